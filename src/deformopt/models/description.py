@@ -1,0 +1,255 @@
+"""Reading and validating robot descriptions (TOML).
+
+A description holds every number of a robot (method.md §2): kinematics, rigid body, limits,
+default PD gains, default disturbance bounds and the list of effects.  :func:`load_robot`
+accepts a shipped robot's name (``"planar3dof"``, ``"scara"``) or a path to any description.
+Every problem is reported as :class:`~deformopt.errors.RobotDescriptionError` naming the file
+and the field, e.g. ``scara.toml: rigid_body.h11: missing``.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+
+from ..errors import RobotDescriptionError
+from .effects import make_effect
+from .kinematics import PlanarChain
+from .rigid_body import LinkChain, LumpedScara
+from .robot import DisturbanceDefaults, Gains, Limits, Robot, TorqueLimits
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["load_robot", "robot_from_dict", "shipped_robots", "robots_dir", "data_dir"]
+
+
+def data_dir(kind: str) -> pathlib.Path:
+    """The folder of shipped data (``"robots"`` or ``"precomputed"``).
+
+    Looked up, in order: ``$DEFORMOPT_DATA/<kind>``, ``deformopt/_data/<kind>`` inside the
+    installed package (wheels), the repository's top-level ``<kind>/`` (editable installs).
+    """
+    import os
+
+    env = os.environ.get("DEFORMOPT_DATA")
+    candidates = [pathlib.Path(env) / kind] if env else []
+    here = pathlib.Path(__file__).resolve()
+    candidates += [here.parents[1] / "_data" / kind, here.parents[3] / kind]
+    for c in candidates:
+        if c.is_dir():
+            return c
+    raise RobotDescriptionError(f"cannot find the shipped {kind!r} folder (looked in {[str(c) for c in candidates]}); set DEFORMOPT_DATA")
+
+
+def robots_dir() -> pathlib.Path:
+    return data_dir("robots")
+
+
+def shipped_robots() -> list[str]:
+    """Names of the robots shipped in ``robots/``."""
+    return sorted(p.stem for p in robots_dir().glob("*.toml"))
+
+
+def load_robot(name_or_path) -> Robot:
+    """Load a robot model by shipped name or from a TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str or path-like
+        ``"planar3dof"``, ``"scara"`` or a path to a robot description.
+
+    Raises
+    ------
+    RobotDescriptionError
+        Unknown name, unreadable file, or an invalid field (the message names file and field).
+    """
+    if isinstance(name_or_path, Robot):
+        return name_or_path
+    text = str(name_or_path)
+    path = pathlib.Path(text)
+    if not (path.suffix == ".toml" or path.exists()):
+        path = robots_dir() / f"{text}.toml"
+        if not path.exists():
+            raise RobotDescriptionError(f"unknown robot {text!r}; shipped robots: {', '.join(shipped_robots())}, or give a path to a .toml file")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RobotDescriptionError(f"{path}: no such file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise RobotDescriptionError(f"{path}: not valid TOML ({exc})") from None
+    return robot_from_dict(raw, source=str(path))
+
+
+class _Reader:
+    """Field access with errors that name the file and the dotted field."""
+
+    def __init__(self, where: str):
+        self.where = where
+
+    def err(self, field: str, msg: str):
+        return RobotDescriptionError(f"{self.where}: {field}: {msg}")
+
+    def table(self, d: dict, key: str, field: str) -> dict:
+        if key not in d:
+            raise self.err(field, "missing table")
+        if not isinstance(d[key], dict):
+            raise self.err(field, "must be a table")
+        return d[key]
+
+    def get(self, d: dict, key: str, field: str, default=...):
+        if key not in d:
+            if default is ...:
+                raise self.err(field, "missing")
+            return default
+        return d[key]
+
+    def number(self, d, key, field, *, positive=False, nonnegative=False, default=...) -> float:
+        v = self.get(d, key, field, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise self.err(field, f"must be a number, got {v!r}")
+        v = float(v)
+        if not np.isfinite(v):
+            raise self.err(field, f"must be finite, got {v}")
+        if positive and v <= 0:
+            raise self.err(field, f"must be > 0, got {v}")
+        if nonnegative and v < 0:
+            raise self.err(field, f"must be >= 0, got {v}")
+        return v
+
+    def vector(self, d, key, field, n, *, positive=False, nonnegative=False, default=...) -> np.ndarray:
+        v = self.get(d, key, field, default)
+        if not isinstance(v, (list, tuple)) or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in v):
+            raise self.err(field, f"must be a list of {n} numbers, got {v!r}")
+        if len(v) != n:
+            raise self.err(field, f"must have {n} values (one per joint), got {len(v)}")
+        arr = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            raise self.err(field, f"must be finite, got {v!r}")
+        if positive and np.any(arr <= 0):
+            raise self.err(field, f"must be > 0, got {v!r}")
+        if nonnegative and np.any(arr < 0):
+            raise self.err(field, f"must be >= 0, got {v!r}")
+        arr.setflags(write=False)
+        return arr
+
+
+def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
+    """Build and validate a :class:`Robot` from a parsed description."""
+    where = pathlib.Path(source).name if source not in ("", "<dict>") else source
+    r = _Reader(where)
+    name = r.get(raw, "name", "name")
+    if not isinstance(name, str) or not name:
+        raise r.err("name", f"must be a non-empty string, got {name!r}")
+    dof = r.get(raw, "dof", "dof")
+    if isinstance(dof, bool) or not isinstance(dof, int) or dof not in (2, 3):
+        raise r.err("dof", f"must be 2 or 3 (planar serial chains), got {dof!r}")
+    gravity = r.vector(raw, "gravity", "gravity", 2)
+
+    kin_t = r.table(raw, "kinematics", "kinematics")
+    if r.get(kin_t, "type", "kinematics.type") != "planar_serial":
+        raise r.err("kinematics.type", f"only 'planar_serial' is supported, got {kin_t.get('type')!r}")
+    lengths = r.vector(kin_t, "link_lengths", "kinematics.link_lengths", dof, positive=True)
+    task = tuple(r.get(kin_t, "task", "kinematics.task"))
+    want = ("x", "y", "phi")[:dof]
+    if task != want:
+        raise r.err("kinematics.task", f"must be {list(want)} for a {dof}-joint planar arm, got {list(task)}")
+    units = tuple(r.get(kin_t, "task_units", "kinematics.task_units", default=list(("m", "m", "rad")[:dof])))
+    if len(units) != dof:
+        raise r.err("kinematics.task_units", f"must have {dof} entries, got {len(units)}")
+    elbow_s = r.get(kin_t, "elbow", "kinematics.elbow")
+    if elbow_s not in ("positive", "negative"):
+        raise r.err("kinematics.elbow", f"must be 'positive' (q2 > 0) or 'negative' (q2 < 0), got {elbow_s!r}")
+    kin = PlanarChain(lengths, task, units, 1 if elbow_s == "positive" else -1)
+
+    rb_t = r.table(raw, "rigid_body", "rigid_body")
+    rb_type = r.get(rb_t, "type", "rigid_body.type")
+    if rb_type == "links":
+        rigid = LinkChain(
+            mass=r.vector(rb_t, "mass", "rigid_body.mass", dof, positive=True),
+            com=r.vector(rb_t, "com", "rigid_body.com", dof, nonnegative=True),
+            inertia=r.vector(rb_t, "inertia", "rigid_body.inertia", dof, nonnegative=True),
+        )
+    elif rb_type == "lumped_scara":
+        if dof != 2:
+            raise r.err("rigid_body.type", "'lumped_scara' needs dof = 2")
+        vals = {k: r.number(rb_t, k, f"rigid_body.{k}") for k in LumpedScara.fields}
+        for k in ("h11", "h22"):
+            if vals[k] <= 0:
+                raise r.err(f"rigid_body.{k}", f"must be > 0 (a diagonal inertia), got {vals[k]}")
+        rigid = LumpedScara(**vals)
+        # M must be positive definite at every q2: check on a dense grid of q2.
+        q2 = np.linspace(-np.pi, np.pi, 721)
+        m11 = vals["h11"] + vals["g11"] * np.cos(q2) + vals["h1"] * np.sin(q2)
+        m12 = vals["h12"] + vals["g12"] * np.cos(q2) + vals["g2"] * np.sin(q2)
+        if np.any(m11 <= 0) or np.any(m11 * vals["h22"] - m12**2 <= 0):
+            raise r.err("rigid_body", "the lumped parameters give a mass matrix that is not positive definite")
+    else:
+        raise r.err("rigid_body.type", f"must be 'links' or 'lumped_scara', got {rb_type!r}")
+
+    lim_t = r.table(raw, "limits", "limits")
+    q_min = r.vector(lim_t, "q_min", "limits.q_min", dof)
+    q_max = r.vector(lim_t, "q_max", "limits.q_max", dof)
+    if np.any(q_min >= q_max):
+        raise r.err("limits.q_min", f"must be below limits.q_max, got {q_min.tolist()} vs {q_max.tolist()}")
+    qd_max = r.vector(lim_t, "qd_max", "limits.qd_max", dof, positive=True)
+    tq_t = r.table(lim_t, "torque", "limits.torque")
+    tq_type = r.get(tq_t, "type", "limits.torque.type")
+    if tq_type == "box":
+        torque = TorqueLimits("box", max=r.vector(tq_t, "max", "limits.torque.max", dof, positive=True))
+    elif tq_type == "speed_dependent":
+        torque = TorqueLimits(
+            "speed_dependent",
+            peak=r.vector(tq_t, "peak", "limits.torque.peak", dof, positive=True),
+            stall=r.vector(tq_t, "stall", "limits.torque.stall", dof, positive=True),
+            slope=r.vector(tq_t, "slope", "limits.torque.slope", dof, nonnegative=True),
+        )
+    else:
+        raise r.err("limits.torque.type", f"must be 'box' or 'speed_dependent', got {tq_type!r}")
+    limits = Limits(q_min, q_max, qd_max, torque)
+
+    c_t = r.table(raw, "control", "control")
+    kp = r.vector(c_t, "kp", "control.kp", dof, positive=True)
+    kv = r.vector(c_t, "kv", "control.kv", dof, positive=True)
+    kp_min = r.vector(c_t, "kp_min", "control.kp_min", dof, positive=True, default=list(kp / 10))
+    kp_max = r.vector(c_t, "kp_max", "control.kp_max", dof, positive=True, default=list(kp * 10))
+    if np.any(kp_min > kp_max):
+        raise r.err("control.kp_min", "must be <= control.kp_max")
+    gains = Gains(kp, kv, kp_min, kp_max)
+
+    d_t = r.table(raw, "disturbance", "disturbance")
+    disturbance = DisturbanceDefaults(
+        linf=r.vector(d_t, "linf", "disturbance.linf", dof, nonnegative=True),
+        paper=r.number(d_t, "paper", "disturbance.paper", nonnegative=True),
+    )
+
+    eff_t = raw.get("effects", {})
+    if not isinstance(eff_t, dict):
+        raise r.err("effects", "must be a table of effect tables")
+    effects = []
+    for ename, params in eff_t.items():
+        if not isinstance(params, dict):
+            raise r.err(f"effects.{ename}", "must be a table of parameters")
+        effects.append(make_effect(ename, dof, params, where=f"{where}: effects.{ename}"))
+
+    known = {"name", "description", "dof", "gravity", "kinematics", "rigid_body", "limits", "control", "disturbance", "effects"}
+    extra = set(raw) - known
+    if extra:
+        raise r.err(", ".join(sorted(extra)), f"unknown top-level field(s); expected {sorted(known)}")
+    return Robot(
+        name=name,
+        dof=dof,
+        description=str(raw.get("description", "")),
+        kinematics=kin,
+        rigid_body=rigid,
+        effects=tuple(effects),
+        gravity=gravity,
+        limits=limits,
+        gains=gains,
+        disturbance=disturbance,
+        source=source,
+    )
