@@ -1,0 +1,1167 @@
+"""Online deformation: Laplacian trajectory editing (LTE) and the Bernstein-spline deformation.
+
+Three ways to move the boundary of a stored optimal trajectory (method.md section 4):
+
+:class:`LaplacianEditor`
+    Discrete LTE.  A sampled trajectory ``P`` (N, dim) on its time grid is replaced by
+    ``P' = P + D`` where ``D`` minimises the time-weighted sum of squared discrete second
+    derivatives (the change of the acceleration profile) subject to new boundary
+    positions and velocities and optional interior via points, each hard or soft
+    (weighted).  The constraint operator is factorised once per (grid, constraint
+    pattern) and turned into a dense solution operator ``G`` (N, n_constraints), cached,
+    so a call is one matrix product ``D = G r``.
+:class:`ConstrainedLTE`
+    The same objective with workspace boxes, half-plane obstacles and velocity boxes, as
+    a QP solved by OSQP.  The problem is set up once per trajectory; a call only updates
+    the bounds (``update(l=..., u=...)``) and warm-starts from the previous solution.
+    An infeasible problem gives :attr:`LTEStatus.INFEASIBLE`, never an exception.
+:func:`spline_deformation` / :class:`SplineDeformer`
+    The closed form of the continuous limit: translation of the optimal trajectory plus a
+    cubic Bernstein spline ``D`` built from the boundary changes of position and velocity,
+    on one segment or on ``m`` equal segments (C2 clamped cubic spline through optional
+    via points at the interior knots), with per-interval bounds (P20) of the deformed
+    trajectory on the superimposed grid, returned as a :class:`DeformedTrajectory`.
+
+Time convention of the spline deformation
+-----------------------------------------
+The deformation is computed on the optimal trajectory's own time span
+``[t_opt[0], t_opt[-1]]`` ("motion time is reduced to fit the time of the optimal
+trajectory"; the minimum acceleration deviation is taken on the original, unscaled
+grid).  An optional ``duration`` then rescales time uniformly about ``t_opt[0]`` by
+``sigma = duration / (t_opt[-1] - t_opt[0])``: ``t_out = t_opt[0] + sigma (t - t_opt[0])``,
+positions unchanged, velocities and their bounds divided by ``sigma``, accelerations by
+``sigma**2``.  Boundary velocities passed in are in the output time; ``None`` keeps the
+optimal trajectory's boundary velocity in that (scaled) time, ``xd_opt[0] / sigma``,
+so a motion from rest stays a motion from rest.
+
+Discretisation of the discrete LTE
+----------------------------------
+The second derivative at interior sample ``i`` is the non-uniform three-point formula;
+rows are weighted by the quadrature weight ``(h_{i-1} + h_i) / 2``, so the objective
+approximates ``int ||D''||^2 dt``.  Boundary velocities are the one-sided differences
+``(P'_1 - P'_0) / h_0`` and ``(P'_{N-1} - P'_{N-2}) / h_{N-2}``; those are the quantities
+met exactly.  With only boundary constraints the discrete minimiser is exactly a cubic
+polynomial in time on every grid, and it converges to the continuous spline deformation
+at first order: ``max |D_discrete - D_spline| = O(1/N)`` (observed ratio 2.0 per doubling
+of N, e.g. 8.6e-3, 4.2e-3, 2.0e-3 for N = 50, 100, 200 and a unit-size boundary change;
+the one-sided velocity difference is the first-order term).
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ._validate import finite_array, increasing_grid
+from .bernstein import (
+    hermite_to_bezier,
+    quadratic_abs_max,
+    restriction_matrices,
+    superimposed_grid,
+)
+from .errors import InputError
+
+__all__ = [
+    "LTEStatus",
+    "LTESettings",
+    "ViaPoint",
+    "LTEResult",
+    "LaplacianEditor",
+    "QPSettings",
+    "QPConstraints",
+    "ConstrainedLTE",
+    "cubic_deformation_control_points",
+    "SplineDeformer",
+    "spline_deformation",
+    "DeformedTrajectory",
+]
+
+logger = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- results
+
+
+class LTEStatus(enum.Enum):
+    """Outcome of a deformation."""
+
+    SOLVED = "solved"
+    #: OSQP stopped at its tolerances but polishing failed: constraints hold to ``eps_abs`` only.
+    SOLVED_INACCURATE = "solved_inaccurate"
+    INFEASIBLE = "infeasible"
+    MAX_ITERATIONS = "max_iterations"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class LTESettings:
+    """Settings of the discrete LTE.
+
+    Attributes
+    ----------
+    boundary_weight : float or None
+        ``None`` makes the boundary positions and velocities hard constraints; a positive
+        number makes them soft, penalised by ``weight * ||residual||^2`` relative to the
+        acceleration objective (see :class:`ViaPoint` for the scale).
+    """
+
+    boundary_weight: float | None = None
+
+    def __post_init__(self):
+        if self.boundary_weight is not None and not self.boundary_weight > 0:
+            raise InputError(f"boundary_weight must be positive or None (hard), got {self.boundary_weight}")
+
+
+@dataclass(frozen=True, eq=False)
+class ViaPoint:
+    """An interior anchor: the deformed trajectory passes through ``position`` at sample ``index``.
+
+    Attributes
+    ----------
+    index : int
+        Sample index, ``2 <= index <= N - 3`` (samples 0, 1, N-2, N-1 carry the boundary
+        position and velocity constraints).
+    position : numpy.ndarray, shape (dim,)
+        Target position (task units, m / rad).
+    weight : float or None
+        ``None``: hard constraint.  Otherwise the penalty on the squared distance, relative
+        to the acceleration objective ``(1/T) int ||D''||^2 dt`` written in units where the
+        mean sample spacing is 1 (so the weight is dimensionless; 1e6 is nearly hard).
+    """
+
+    index: int
+    position: np.ndarray
+    weight: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class LTEResult:
+    """A deformed sampled trajectory.
+
+    Attributes
+    ----------
+    status : LTEStatus
+    positions : numpy.ndarray or None, shape (N, dim)
+        ``P' = P + D``; ``None`` unless the status is SOLVED or SOLVED_INACCURATE.
+    deformation : numpy.ndarray or None, shape (N, dim)
+        ``D = P' - P``.
+    max_violation : float
+        Largest violation of any hard constraint (task units; velocities in units/s),
+        ``nan`` when there is no solution.
+    iterations : int
+        Solver iterations (0 for the closed-form discrete LTE).
+    """
+
+    status: LTEStatus
+    positions: np.ndarray | None
+    deformation: np.ndarray | None
+    max_violation: float
+    iterations: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """True when a deformation is available."""
+        return self.status in (LTEStatus.SOLVED, LTEStatus.SOLVED_INACCURATE)
+
+
+# ------------------------------------------------------------------- discrete operator
+
+
+def _laplacian(t: np.ndarray) -> tuple[sp.csr_matrix, float]:
+    """Weighted non-uniform second-difference operator, scaled to O(1) entries.
+
+    Returns ``(L, h_ref)`` with ``L`` (N-2, N) such that ``||L D||^2`` equals
+    ``h_ref**3 / T * sum_i w_i ||D''_i||^2`` (quadrature weights ``w_i``): the scale keeps
+    the KKT system well conditioned for any N without changing hard-constrained minimisers.
+    """
+    h = np.diff(t)
+    n = t.size
+    span = t[-1] - t[0]
+    h_ref = span / (n - 1)
+    hl, hr = h[:-1], h[1:]
+    quad = 0.5 * (hl + hr)
+    # Three-point second derivative on a non-uniform grid.
+    cl = 2.0 / (hl * (hl + hr))
+    cr = 2.0 / (hr * (hl + hr))
+    cc = -(cl + cr)
+    row_scale = np.sqrt(quad / span) * h_ref**2 * np.sqrt(h_ref)
+    rows = np.repeat(np.arange(n - 2), 3)
+    cols = (np.arange(n - 2)[:, None] + np.arange(3)).ravel()
+    vals = (np.stack([cl, cc, cr], axis=1) * row_scale[:, None]).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n - 2, n)), h_ref
+
+
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """Constraint rows, each ``c0 * D[i0] + c1 * D[i1] = r`` (two-term stencils)."""
+
+    i0: np.ndarray
+    c0: np.ndarray
+    i1: np.ndarray
+    c1: np.ndarray
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        return self.c0[:, None] * p[self.i0] + self.c1[:, None] * p[self.i1]
+
+    def matrix(self, n: int) -> sp.csr_matrix:
+        k = self.i0.size
+        rows = np.concatenate([np.arange(k), np.arange(k)])
+        return sp.csr_matrix(
+            (np.concatenate([self.c0, self.c1]), (rows, np.concatenate([self.i0, self.i1]))), shape=(k, n)
+        )
+
+
+def _boundary_rows(t: np.ndarray, via_index: np.ndarray) -> _Rows:
+    """Rows in the order start position, start velocity, goal position, goal velocity, via..."""
+    n = t.size
+    h0, h1 = t[1] - t[0], t[-1] - t[-2]
+    k = via_index.size
+    i0 = np.concatenate([[0, 0, n - 1, n - 2], via_index])
+    c0 = np.concatenate([[1.0, -1.0 / h0, 1.0, -1.0 / h1], np.ones(k)])
+    i1 = np.concatenate([[0, 1, n - 1, n - 1], via_index])
+    c1 = np.concatenate([[0.0, 1.0 / h0, 0.0, 1.0 / h1], np.zeros(k)])
+    return _Rows(i0=i0.astype(int), c0=c0, i1=i1.astype(int), c1=c1)
+
+
+_NO_VIA = np.zeros(0, dtype=int)
+
+
+def _check_via(via_index: np.ndarray, n: int) -> None:
+    if via_index.size and (via_index.min() < 2 or via_index.max() > n - 3):
+        raise InputError(
+            f"via point indices must lie in [2, {n - 3}] (samples 0, 1, N-2, N-1 hold the boundary "
+            f"constraints), got {via_index.tolist()}"
+        )
+    if np.unique(via_index).size != via_index.size:
+        raise InputError(f"via point indices must be distinct, got {via_index.tolist()}")
+
+
+def _vector(name: str, value, dim: int) -> np.ndarray:
+    """A finite (dim,) vector; the cheap checks first because this sits on the hot path."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (dim,) or not np.isfinite(arr).all():
+        return finite_array(name, value, shape=(dim,))  # raises with the full message
+    return arr
+
+
+def _target_rows(t, p, start, goal, start_vel, goal_vel, via_index, via_pos) -> np.ndarray:
+    """Right-hand sides ``r - C P`` (n_c, dim) of the deformation's constraints.
+
+    Row order as in :func:`_boundary_rows`; a ``None`` velocity or via position keeps the
+    value of ``P`` (zero change).
+    """
+    dim = p.shape[1]
+    r = np.zeros((4 + via_index.size, dim))
+    r[0] = _vector("start", start, dim) - p[0]
+    r[2] = _vector("goal", goal, dim) - p[-1]
+    if start_vel is not None:
+        r[1] = _vector("start_vel", start_vel, dim) - (p[1] - p[0]) / (t[1] - t[0])
+    if goal_vel is not None:
+        r[3] = _vector("goal_vel", goal_vel, dim) - (p[-1] - p[-2]) / (t[-1] - t[-2])
+    if via_pos is not None and via_index.size:
+        r[4:] = via_pos - p[via_index]
+    return r
+
+
+def _validate_path(t: np.ndarray, p, name: str = "P") -> np.ndarray:
+    arr = np.asarray(p, dtype=float)
+    if arr.ndim == 2 and arr.shape[0] == t.size and np.isfinite(arr).all():
+        return arr
+    p = finite_array(name, p)
+    if p.ndim != 2 or p.shape[0] != t.size:
+        raise InputError(f"{name} must have shape ({t.size}, dim) to match the time grid, got {p.shape}")
+    return p
+
+
+class LaplacianEditor:
+    """Discrete Laplacian trajectory editing on a fixed time grid.
+
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Strictly increasing sample times in s, ``N >= 4``.
+    settings : LTESettings
+
+    Notes
+    -----
+    For each constraint pattern (via indices and weights) the KKT system of
+    ``min ||L D||^2 (+ soft penalties)  s.t.  C_hard D = r_hard`` is factorised once
+    (sparse LU) and solved for the unit right-hand sides, giving the solution operator
+    ``G`` (N, n_c) with ``D = G r``; it is cached on the editor.  See the module docstring
+    for the discretisation and the observed O(1/N) convergence to the spline deformation.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = np.linspace(0.0, 1.0, 50)
+    >>> P = np.stack([t, t**2], axis=1)
+    >>> res = LaplacianEditor(t).edit(P, start=[0.1, 0.0], goal=[1.0, 1.2])
+    >>> bool(np.allclose(res.positions[-1], [1.0, 1.2]))
+    True
+    """
+
+    def __init__(self, t, settings: LTESettings = LTESettings()):
+        self.t = increasing_grid("t", t)
+        if self.t.size < 4:
+            raise InputError(f"LTE needs at least 4 samples for 4 boundary constraints, got {self.t.size}")
+        self.settings = settings
+        self._L, self._h_ref = _laplacian(self.t)
+        self._Q = (self._L.T @ self._L).tocsc()
+        self._cache: dict[tuple, tuple[np.ndarray, _Rows, np.ndarray]] = {}
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples N."""
+        return self.t.size
+
+    def _operator(self, via_index: np.ndarray, via_weight: tuple) -> tuple[np.ndarray, _Rows, np.ndarray]:
+        key = (tuple(via_index.tolist()), via_weight)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        n = self.t.size
+        rows = _boundary_rows(self.t, via_index)
+        bw = self.settings.boundary_weight
+        weights = [bw] * 4 + list(via_weight)
+        # Velocity rows carry 1/h; scaling them by h_ref keeps every KKT entry O(1).
+        row_scale = np.where(np.abs(rows.c1) > 0, self._h_ref, 1.0)
+        row_scale[4:] = 1.0
+        cmat = sp.diags(row_scale) @ rows.matrix(n)
+        hard = np.array([w is None for w in weights])
+        soft = ~hard
+        n_c = hard.size
+        q = self._Q
+        rhs_top = sp.csr_matrix((n, n_c))
+        if soft.any():
+            w_int = np.array([w for w in weights if w is not None], dtype=float)
+            cs = cmat[np.flatnonzero(soft)]
+            q = (q + cs.T @ sp.diags(w_int) @ cs).tocsc()
+            # soft columns: C_s^T W (row_scale r_s)
+            top = (cs.T @ sp.diags(w_int)).tocsc()
+            rhs_top = sp.lil_matrix((n, n_c))
+            rhs_top[:, np.flatnonzero(soft)] = top
+            rhs_top = rhs_top.tocsr()
+        ch = cmat[np.flatnonzero(hard)]
+        nh = ch.shape[0]
+        kkt = sp.bmat([[q, ch.T], [ch, None]], format="csc")
+        rhs_bottom = sp.lil_matrix((nh, n_c))
+        for r, c in enumerate(np.flatnonzero(hard)):
+            rhs_bottom[r, c] = 1.0
+        rhs = sp.vstack([rhs_top, rhs_bottom.tocsr()]).toarray()
+        try:
+            lu = spla.splu(kkt)
+        except RuntimeError as exc:
+            raise InputError(
+                "the LTE constraints are singular for this grid: give distinct via indices and "
+                "positive weights, with at least the boundary positions constrained"
+            ) from exc
+        g = lu.solve(rhs)[:n] * row_scale[None, :]
+        self._cache[key] = (g, rows, hard)
+        logger.debug("LTE operator factorised: N=%d, %d constraints (%d hard)", n, n_c, nh)
+        return g, rows, hard
+
+    def edit(self, P, start, goal, start_vel=None, goal_vel=None, via=()) -> LTEResult:
+        """Deform a sampled trajectory to new boundary conditions.
+
+        Parameters
+        ----------
+        P : array_like, shape (N, dim)
+            Original samples on the editor's grid (task units).
+        start, goal : array_like, shape (dim,)
+            New first and last positions.
+        start_vel, goal_vel : array_like, shape (dim,), optional
+            New boundary velocities (units/s) as one-sided differences of ``P'``; ``None``
+            keeps those of ``P``.
+        via : sequence of ViaPoint
+            Interior anchors.
+
+        Returns
+        -------
+        LTEResult
+            Status SOLVED; ``max_violation`` is measured on the hard constraints.
+        """
+        p = _validate_path(self.t, P)
+        dim = p.shape[1]
+        if via:
+            via = tuple(via)
+            via_index = np.array([int(v.index) for v in via], dtype=int)
+            _check_via(via_index, self.t.size)
+            n_c = 4 + via_index.size
+            if self.t.size < n_c:
+                raise InputError(f"{n_c} constraints need at least {n_c} samples, got N={self.t.size}")
+            via_pos = np.array([finite_array(f"via[{i}].position", v.position, shape=(dim,)) for i, v in enumerate(via)])
+            via_weight = tuple(None if v.weight is None else float(v.weight) for v in via)
+            for w in via_weight:
+                if w is not None and not w > 0:
+                    raise InputError(f"via point weights must be positive or None (hard), got {w}")
+        else:
+            via_index, via_pos, via_weight = _NO_VIA, None, ()
+        g, rows, hard = self._operator(via_index, via_weight)
+        r = _target_rows(self.t, p, start, goal, start_vel, goal_vel, via_index, via_pos)
+        d = g @ r
+        viol = np.abs(rows.apply(d) - r)[hard]
+        return LTEResult(
+            status=LTEStatus.SOLVED,
+            positions=p + d,
+            deformation=d,
+            max_violation=float(viol.max()) if viol.size else 0.0,
+        )
+
+
+# -------------------------------------------------------------------- constrained (QP)
+
+
+@dataclass(frozen=True)
+class QPSettings:
+    """OSQP settings of :class:`ConstrainedLTE`.
+
+    Attributes
+    ----------
+    eps_abs, eps_rel : float
+        OSQP termination tolerances: inequalities hold to about ``eps_abs`` (task units).
+        The equalities (boundary, via) are then met to rounding error by projecting the
+        solution with the discrete-LTE operator (a correction of size ``eps_abs``).
+    max_iter : int
+    check_termination : int
+        Iterations between OSQP's convergence checks (small: warm starts stop early).
+    polish : bool
+        OSQP's polishing; off by default because on this objective (a discrete biharmonic,
+        condition number ~N^4) it rarely succeeds and costs a factorisation.  If on and it
+        fails, the status is SOLVED_INACCURATE.
+    """
+
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
+    max_iter: int = 20000
+    check_termination: int = 10
+    polish: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class QPConstraints:
+    """Inequality constraints on every sample of the deformed trajectory ``P'``.
+
+    The structure (which kinds, the half-plane normals) is fixed when the problem is set
+    up; box limits, half-plane offsets and speed limits can change per call.
+
+    Attributes
+    ----------
+    box_lower, box_upper : numpy.ndarray, shape (dim,), optional
+        Workspace box ``box_lower <= P'_i <= box_upper`` (task units).
+    normals : numpy.ndarray, shape (n_h, dim), optional
+        Half-plane obstacles ``normals[j] . P'_i <= offsets[j]``.
+    offsets : numpy.ndarray, shape (n_h,), optional
+    vel_max : numpy.ndarray, shape (dim,), optional
+        Per-axis speed limit on the sample differences ``|P'_{i+1} - P'_i| / h_i`` (units/s).
+    """
+
+    box_lower: np.ndarray | None = None
+    box_upper: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    offsets: np.ndarray | None = None
+    vel_max: np.ndarray | None = None
+
+
+class ConstrainedLTE:
+    """Inequality-constrained LTE of one trajectory, solved by OSQP with warm starts.
+
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Sample times in s.
+    P : array_like, shape (N, dim)
+        Original trajectory (task units).
+    constraints : QPConstraints
+        Kinds of inequality constraints (and their initial values).
+    via_index : sequence of int
+        Sample indices of hard via points (positions given per call).
+    settings : QPSettings
+
+    Notes
+    -----
+    Decision variable: the deformation ``D`` flattened axis-major (``z[a N + i] = D[i, a]``),
+    so the Hessian ``I_dim (x) L^T L`` is block diagonal.  Rows of ``A``: the boundary and
+    via equalities, then the box and half-planes on the free samples, then the speed box on
+    the free differences.  Samples fixed by an equality (0, N-1, the via samples) and the
+    first and last differences (fixed by the boundary velocities) get no inequality rows:
+    duplicated rows would make OSQP's polishing step singular.  Those are checked directly
+    and give INFEASIBLE without calling OSQP.  Only ``l`` and ``u`` depend on the call, so
+    one OSQP setup serves every call.
+    """
+
+    def __init__(self, t, P, constraints: QPConstraints = QPConstraints(), via_index=(), settings: QPSettings = QPSettings()):
+        self.t = increasing_grid("t", t)
+        self.P = _validate_path(self.t, P)
+        n, dim = self.P.shape
+        self.settings = settings
+        self._via_index = np.asarray(via_index, dtype=int).reshape(-1)
+        _check_via(self._via_index, n)
+        n_c = 4 + self._via_index.size
+        if n < n_c:
+            raise InputError(f"{n_c} constraints need at least {n_c} samples, got N={n}")
+        self._kinds = self._structure(constraints, dim)
+        fixed = np.zeros(n, dtype=bool)
+        fixed[[0, n - 1]] = True
+        fixed[self._via_index] = True
+        self._free = np.flatnonzero(~fixed)
+        self._rows = _boundary_rows(self.t, self._via_index)
+        self._a = self._constraint_matrix()
+        lap, _ = _laplacian(self.t)
+        self._solver = osqp.OSQP()
+        self._constraints = constraints
+        # Every bound is set per call (update), so the set-up needs none; the original P may
+        # itself break the limits.
+        rows = self._a.shape[0]
+        self._solver.setup(
+            sp.kron(sp.identity(dim), (lap.T @ lap), format="csc"),
+            np.zeros(n * dim),
+            self._a.tocsc(),
+            np.full(rows, -np.inf),
+            np.full(rows, np.inf),
+            verbose=False,
+            eps_abs=settings.eps_abs,
+            eps_rel=settings.eps_rel,
+            max_iter=settings.max_iter,
+            polishing=settings.polish,
+            check_termination=settings.check_termination,
+            warm_starting=True,
+        )
+        # Minimum-change correction onto the equalities (same objective, hard rows).
+        self._project, _, _ = LaplacianEditor(self.t)._operator(self._via_index, (None,) * self._via_index.size)
+        self._warm: tuple[np.ndarray, np.ndarray] | None = None
+
+    @staticmethod
+    def _structure(c: QPConstraints, dim: int) -> dict:
+        kinds: dict = {}
+        if (c.box_lower is None) != (c.box_upper is None):
+            raise InputError("give both box_lower and box_upper, or neither")
+        if c.box_lower is not None:
+            kinds["box"] = True
+        if (c.normals is None) != (c.offsets is None):
+            raise InputError("give both normals and offsets of the half-planes, or neither")
+        if c.normals is not None:
+            normals = finite_array("normals", c.normals)
+            if normals.ndim != 2 or normals.shape[1] != dim:
+                raise InputError(f"normals must have shape (n_h, {dim}), got {normals.shape}")
+            kinds["half"] = normals
+        if c.vel_max is not None:
+            kinds["vel"] = True
+        return kinds
+
+    def _constraint_matrix(self) -> sp.csr_matrix:
+        n, dim = self.P.shape
+        eye_d = sp.identity(dim, format="csr")
+        pick = sp.identity(n, format="csr")[self._free]
+        blocks = [sp.kron(eye_d, self._rows.matrix(n))]
+        if "box" in self._kinds:
+            blocks.append(sp.kron(eye_d, pick))
+        if "half" in self._kinds:
+            # half-plane major, sample minor: row j n_free + i is normals[j] . D[free[i]]
+            blocks.append(sp.kron(sp.csr_matrix(self._kinds["half"]), pick))
+        if "vel" in self._kinds:
+            h = np.diff(self.t)[1:-1]
+            diff = sp.diags([-1.0 / h, 1.0 / h], [1, 2], shape=(n - 3, n))
+            blocks.append(sp.kron(eye_d, diff))
+        return sp.vstack(blocks, format="csr")
+
+    def _bounds(self, start, goal, start_vel, goal_vel, via_pos, c: QPConstraints) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``l, u`` of ``A z``; raises _Infeasible when a fixed sample breaks a limit."""
+        p, t = self.P, self.t
+        n, dim = p.shape
+        r = _target_rows(t, p, start, goal, start_vel, goal_vel, self._via_index, via_pos)
+        # Positions and end velocities of the deformed trajectory that the equalities fix.
+        fixed_idx = np.concatenate([[0, n - 1], self._via_index])
+        fixed_pos = p[fixed_idx] + np.concatenate([r[[0, 2]], r[4:]])
+        end_vel = np.stack([(p[1] - p[0]) / (t[1] - t[0]), (p[-1] - p[-2]) / (t[-1] - t[-2])]) + r[[1, 3]]
+        pf = p[self._free]
+        lo = [r.T.ravel()]
+        hi = [r.T.ravel()]
+        if "box" in self._kinds:
+            bl = finite_array("box_lower", c.box_lower, shape=(dim,))
+            bu = finite_array("box_upper", c.box_upper, shape=(dim,))
+            if np.any(bl > bu):
+                raise InputError(f"box_lower must be <= box_upper on every axis, got {bl} and {bu}")
+            if np.any(fixed_pos < bl) or np.any(fixed_pos > bu):
+                raise _Infeasible("a boundary or via position lies outside the workspace box")
+            lo.append((bl[None, :] - pf).T.ravel())
+            hi.append((bu[None, :] - pf).T.ravel())
+        if "half" in self._kinds:
+            normals = self._kinds["half"]
+            off = finite_array("offsets", c.offsets, shape=(normals.shape[0],))
+            if np.any(fixed_pos @ normals.T > off[None, :]):
+                raise _Infeasible("a boundary or via position lies inside a half-plane obstacle")
+            hi.append((off[:, None] - normals @ pf.T).ravel())
+            lo.append(np.full(normals.shape[0] * pf.shape[0], -np.inf))
+        if "vel" in self._kinds:
+            vmax = finite_array("vel_max", c.vel_max, shape=(dim,))
+            if np.any(vmax < 0):
+                raise InputError(f"vel_max must be >= 0 on every axis, got {vmax}")
+            if np.any(np.abs(end_vel) > vmax[None, :]):
+                raise _Infeasible("a boundary velocity exceeds vel_max")
+            vp = (np.diff(p, axis=0) / np.diff(t)[:, None])[1:-1]
+            lo.append((-vmax[None, :] - vp).T.ravel())
+            hi.append((vmax[None, :] - vp).T.ravel())
+        return np.concatenate(lo), np.concatenate(hi)
+
+    def solve(self, start, goal, start_vel=None, goal_vel=None, via_positions=None, constraints: QPConstraints | None = None) -> LTEResult:
+        """Deform to new boundary conditions under the inequality constraints.
+
+        Parameters
+        ----------
+        start, goal : array_like, shape (dim,)
+        start_vel, goal_vel : array_like, shape (dim,), optional
+            One-sided-difference boundary velocities (units/s); ``None`` keeps ``P``'s.
+        via_positions : array_like, shape (n_via, dim), optional
+            Positions at the via indices given at set-up (required when there are any).
+        constraints : QPConstraints, optional
+            New values of the inequality limits (same kinds and normals as at set-up);
+            ``None`` keeps the previous call's.
+
+        Returns
+        -------
+        LTEResult
+            INFEASIBLE (positions ``None``) when no deformation meets the constraints;
+            ``max_violation`` is the largest violation of any row of ``A`` (task units,
+            units/s for speed rows).
+        """
+        n, dim = self.P.shape
+        if self._via_index.size:
+            if via_positions is None:
+                raise InputError(f"via_positions (shape ({self._via_index.size}, {dim})) are required")
+            via_pos = finite_array("via_positions", via_positions, shape=(self._via_index.size, dim))
+        else:
+            via_pos = None
+        if constraints is not None:
+            if self._structure(constraints, dim).keys() != self._kinds.keys():
+                raise InputError("the kinds of constraints are fixed at set-up; build a new ConstrainedLTE to change them")
+            if "half" in self._kinds and not np.array_equal(np.asarray(constraints.normals, float), self._kinds["half"]):
+                raise InputError("half-plane normals are fixed at set-up; build a new ConstrainedLTE to change them")
+            self._constraints = constraints
+        try:
+            l, u = self._bounds(start, goal, start_vel, goal_vel, via_pos, self._constraints)
+        except _Infeasible as why:
+            logger.info("constrained LTE infeasible before solving: %s", why)
+            return LTEResult(status=LTEStatus.INFEASIBLE, positions=None, deformation=None, max_violation=float("nan"))
+        self._solver.update(l=l, u=u)
+        if self._warm is not None:
+            self._solver.warm_start(x=self._warm[0], y=self._warm[1])
+        res = self._solver.solve()
+        status = self._status(res)
+        if status not in (LTEStatus.SOLVED, LTEStatus.SOLVED_INACCURATE):
+            logger.info("constrained LTE: %s after %d iterations", res.info.status, res.info.iter)
+            # A failed solve leaves meaningless iterates; the next call starts cold.
+            self._warm = None
+            return LTEResult(status=status, positions=None, deformation=None, max_violation=float("nan"), iterations=int(res.info.iter))
+        self._warm = (res.x.copy(), res.y.copy())
+        d = res.x.reshape(dim, n).T
+        r = _target_rows(self.t, self.P, start, goal, start_vel, goal_vel, self._via_index, via_pos)
+        d = d + self._project @ (r - self._rows.apply(d))
+        ax = self._a @ d.T.ravel()
+        viol = max(float(np.max(l - ax, initial=0.0)), float(np.max(ax - u, initial=0.0)))
+        return LTEResult(status=status, positions=self.P + d, deformation=d, max_violation=viol, iterations=int(res.info.iter))
+
+    def _status(self, res) -> LTEStatus:
+        val = res.info.status_val
+        s = osqp.SolverStatus
+        if val == s.OSQP_SOLVED:
+            if self.settings.polish and res.info.status_polish != 1:
+                return LTEStatus.SOLVED_INACCURATE
+            return LTEStatus.SOLVED
+        if val == s.OSQP_SOLVED_INACCURATE:
+            return LTEStatus.SOLVED_INACCURATE
+        if val in (s.OSQP_PRIMAL_INFEASIBLE, s.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
+            return LTEStatus.INFEASIBLE
+        if val == s.OSQP_MAX_ITER_REACHED:
+            return LTEStatus.MAX_ITERATIONS
+        return LTEStatus.FAILED
+
+
+class _Infeasible(Exception):
+    """Internal: a limit is broken by a sample the equalities fix (never leaves this module)."""
+
+
+# ------------------------------------------------------------------ spline deformation
+
+
+def cubic_deformation_control_points(dp0, dv0, dp1, dv1, duration: float) -> np.ndarray:
+    """Bezier control points of the one-segment cubic deformation (method.md section 4).
+
+    ``a_0 = dp0, a_1 = dp0 + T dv0 / 3, a_2 = dp1 - T dv1 / 3, a_3 = dp1``: the cubic with
+    the given changes of boundary position and velocity, which minimises
+    ``int ||D''||^2 dt`` among all deformations with those boundary values.
+
+    Parameters
+    ----------
+    dp0, dv0, dp1, dv1 : array_like, shape (dim,)
+        Changes of start position, start velocity (units/s), goal position, goal velocity.
+    duration : float
+        Segment duration ``T`` in s.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, dim)
+    """
+    dp0, dv0, dp1, dv1 = (np.asarray(v, dtype=float) for v in (dp0, dv0, dp1, dv1))
+    return np.stack([dp0, dp0 + duration * dv0 / 3.0, dp1 - duration * dv1 / 3.0, dp1])
+
+
+def _segment_map(m: int, span: float, with_via: bool) -> np.ndarray:
+    """Linear map from the inputs ``r`` to the segment control points of the deformation.
+
+    Inputs (rows of ``r``): ``dp0, dv0, dp1, dv1`` and, when ``with_via``, the deformation
+    values at the ``m - 1`` interior knots.  Without via values the knot values come from
+    the one-segment cubic, so the spline *is* that cubic, split at the knots.  The knot
+    slopes solve the C2 conditions of a clamped cubic spline on equal segments,
+    ``s_{k-1} + 4 s_k + s_{k+1} = 3 (D_{k+1} - D_{k-1}) / h``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, 4, n_inputs)
+    """
+    n_in = 4 + (m - 1 if with_via else 0)
+    h = span / m
+    eye = np.eye(n_in)
+    values = np.zeros((m + 1, n_in))
+    values[0], values[m] = eye[0], eye[2]
+    if m > 1:
+        if with_via:
+            values[1:m] = eye[4:]
+        else:
+            a = cubic_deformation_control_points(eye[0], eye[1], eye[2], eye[3], span)
+            s = np.arange(1, m) / m
+            basis = np.stack([(1 - s) ** 3, 3 * s * (1 - s) ** 2, 3 * s**2 * (1 - s), s**3], axis=1)
+            values[1:m] = basis @ a
+    slopes = np.zeros((m + 1, n_in))
+    slopes[0], slopes[m] = eye[1], eye[3]
+    if m > 1:
+        tri = 4.0 * np.eye(m - 1) + np.eye(m - 1, k=1) + np.eye(m - 1, k=-1)
+        rhs = 3.0 * (values[2:] - values[:-2]) / h
+        rhs[0] -= slopes[0]
+        rhs[-1] -= slopes[m]
+        slopes[1:m] = np.linalg.solve(tri, rhs)
+    return np.stack([values[:-1], values[:-1] + h * slopes[:-1] / 3.0, values[1:] - h * slopes[1:] / 3.0, values[1:]], axis=1)
+
+
+# Rows of the stacked per-interval quantities: 4 position control points, 3 velocity
+# control points, the 2 acceleration control points padded to 3 (the last repeated) so
+# velocity and acceleration reduce in one call.
+_POS, _DER = slice(0, 4), slice(4, 10)
+
+
+@dataclass(frozen=True, eq=False)
+class DeformedTrajectory:
+    """A deformed trajectory: piecewise cubic on the superimposed grid, with bounds.
+
+    Built by :class:`SplineDeformer` (or :func:`spline_deformation`), not by hand.  All
+    times are in the output time (after the optional uniform rescaling, see the module
+    docstring); per-interval arrays are indexed by the superimposed intervals
+    ``[t_grid[k], t_grid[k+1]]``.  The (P20) norm bounds are computed with the object;
+    the per-axis bounds, the coordinate ranges and the control points are computed on
+    first access (cached), so a caller that only needs the norm bounds pays for those only.
+
+    Attributes
+    ----------
+    t_grid : numpy.ndarray, shape (K + 1,)
+        Superimposed grid in s: union of the optimal grid and the segment knots.
+    knots : numpy.ndarray, shape (m + 1,)
+        Segment grid of the spline deformation in s.
+    time_scale : float
+        ``sigma = duration / optimal duration``.
+    xd_bound, xdd_bound : numpy.ndarray, shape (K,)
+        Upper bounds of ``||xd_d||_2`` (units/s) and ``||xdd_d||_2`` (units/s^2) on each
+        interval: offline part plus online part, (P20).
+    xd_bound_offline, xdd_bound_offline, xd_bound_online, xdd_bound_online : numpy.ndarray, shape (K,)
+        The two parts: the optimal trajectory's bound (stored offline bound of the parent
+        optimal interval, or the exact/control-point bound on the sub-interval) and the
+        control-point bound of the spline restricted to the interval.
+    """
+
+    t_grid: np.ndarray
+    knots: np.ndarray
+    time_scale: float
+    xd_bound: np.ndarray
+    xdd_bound: np.ndarray
+    xd_bound_offline: np.ndarray
+    xdd_bound_offline: np.ndarray
+    xd_bound_online: np.ndarray
+    xdd_bound_online: np.ndarray
+    # Stacked rows (dim, 10, K) of the spline and of the optimal trajectory (optimal time),
+    # the segment map (4 m, n_in) and the inputs (n_in, dim): what the lazy parts need.
+    _spline_rows: np.ndarray = field(repr=False)
+    _opt_rows: np.ndarray = field(repr=False)
+    _segment_map: np.ndarray = field(repr=False)
+    _inputs: np.ndarray = field(repr=False)
+
+    @functools.cached_property
+    def _rows(self) -> np.ndarray:
+        return self._spline_rows + self._opt_rows
+
+    @functools.cached_property
+    def ctrl(self) -> np.ndarray:
+        """Bezier control points of ``x_d = x_o + D`` on each interval, (K, 4, dim) (task units)."""
+        return self._rows[:, _POS].transpose(2, 1, 0)
+
+    @functools.cached_property
+    def _axis(self) -> np.ndarray:
+        k = self.xd_bound.size
+        axis = np.maximum.reduce(np.abs(self._rows[:, _DER]).reshape(self.dim, 2, 3, k), axis=2)
+        s = self.time_scale
+        if s != 1.0:
+            axis = axis * np.array([[1.0 / s], [1.0 / s**2]])
+        # |v_i| <= ||v||: the per-axis bound never needs to exceed the norm bound.
+        return np.minimum(axis, np.stack([self.xd_bound, self.xdd_bound]))
+
+    @property
+    def xd_bound_axis(self) -> np.ndarray:
+        """Per-axis upper bounds of ``|xd_d,i|`` on each interval, (K, dim) (units/s).
+
+        The combined cubic's control-point bound, capped by :attr:`xd_bound`; tighter than
+        the norm bound and than offline-plus-online per axis.
+        """
+        return self._axis[:, 0].T
+
+    @property
+    def xdd_bound_axis(self) -> np.ndarray:
+        """Per-axis upper bounds of ``|xdd_d,i|`` on each interval, (K, dim) (units/s^2)."""
+        return self._axis[:, 1].T
+
+    @functools.cached_property
+    def x_range(self) -> np.ndarray:
+        """Lower/upper bounds of each coordinate on each interval, (K, dim, 2) (task units).
+
+        Convex hull of the combined control points (valid for the Hermite cubic plus spline).
+        """
+        pos = self._rows[:, _POS]
+        return np.array([np.minimum.reduce(pos, axis=1), np.maximum.reduce(pos, axis=1)]).transpose(2, 1, 0)
+
+    @functools.cached_property
+    def spline_ctrl(self) -> np.ndarray:
+        """Bezier control points of the deformation ``D`` on each segment, (m, 4, dim)."""
+        return (self._segment_map @ self._inputs).reshape(-1, 4, self.dim)
+
+    @property
+    def duration(self) -> float:
+        """Motion time in s."""
+        return float(self.t_grid[-1] - self.t_grid[0])
+
+    @property
+    def dim(self) -> int:
+        """Task-space dimension."""
+        return int(self._inputs.shape[1])
+
+    @property
+    def n_intervals(self) -> int:
+        """Number K of superimposed intervals."""
+        return int(self.xd_bound.size)
+
+    def _locate(self, t, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.atleast_1d(finite_array("t", t))
+        if t.ndim != 1:
+            raise InputError(f"t must be 1-D, got shape {t.shape}")
+        tol = 1e-9 * (grid[-1] - grid[0])
+        if t.size and (t.min() < grid[0] - tol or t.max() > grid[-1] + tol):
+            raise InputError(
+                f"t must lie in [{grid[0]}, {grid[-1]}] s (the deformed motion), got [{t.min()}, {t.max()}]"
+            )
+        k = np.clip(np.searchsorted(grid, t, side="right") - 1, 0, grid.size - 2)
+        h = grid[k + 1] - grid[k]
+        u = np.clip((t - grid[k]) / h, 0.0, 1.0)
+        return k, u, h
+
+    @staticmethod
+    def _cubic(c: np.ndarray, u: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        u = u[:, None]
+        v = 1.0 - u
+        x = v**3 * c[:, 0] + 3 * u * v * v * c[:, 1] + 3 * u * u * v * c[:, 2] + u**3 * c[:, 3]
+        d1 = np.diff(c, axis=1)
+        xd = 3.0 * (v * v * d1[:, 0] + 2 * u * v * d1[:, 1] + u * u * d1[:, 2]) / h[:, None]
+        d2 = np.diff(d1, axis=1)
+        xdd = 6.0 * (v * d2[:, 0] + u * d2[:, 1]) / (h * h)[:, None]
+        return x, xd, xdd
+
+    def evaluate(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration at times ``t``.
+
+        Parameters
+        ----------
+        t : array_like, shape (M,)
+            Times in s inside ``[t_grid[0], t_grid[-1]]``.
+
+        Returns
+        -------
+        x, xd, xdd : numpy.ndarray, each shape (M, dim)
+            Units, units/s, units/s^2.
+        """
+        k, u, h = self._locate(t, self.t_grid)
+        return self._cubic(self.ctrl[k], u, h)
+
+    def evaluate_deformation(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The spline part ``D``, ``D'``, ``D''`` alone at times ``t`` (M,); each (M, dim)."""
+        k, u, h = self._locate(t, self.knots)
+        return self._cubic(self.spline_ctrl[k], u, h)
+
+    def sample(self, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Sample at a fixed rate, both ends included.
+
+        Parameters
+        ----------
+        rate_hz : float
+            Sampling rate in Hz (> 0).
+
+        Returns
+        -------
+        t : numpy.ndarray, shape (M,)
+        x, xd, xdd : numpy.ndarray, each shape (M, dim)
+        """
+        if not (np.isfinite(rate_hz) and rate_hz > 0):
+            raise InputError(f"rate_hz must be a positive number, got {rate_hz}")
+        t0, t1 = self.t_grid[0], self.t_grid[-1]
+        n = int(np.floor((t1 - t0) * rate_hz + 1e-9)) + 1
+        t = t0 + np.arange(n) / rate_hz
+        if t[-1] < t1 - 1e-12 * max(1.0, t1 - t0):
+            t = np.append(t, t1)
+        x, xd, xdd = self.evaluate(t)
+        return t, x, xd, xdd
+
+
+def _norm_rows(a: np.ndarray) -> np.ndarray:
+    """Max over control points of the Euclidean norm over the last axis: (K, c, dim) -> (K,)."""
+    return np.sqrt(np.einsum("kcd,kcd->kc", a, a)).max(axis=1)
+
+
+def _stack_rows(c: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """(K, 4, ...) cubic control points -> (K, 10, ...) positions, scaled xd and padded xdd."""
+    hh = h.reshape((-1,) + (1,) * (c.ndim - 1))
+    d1 = 3.0 * np.diff(c, axis=1) / hh
+    d2 = 6.0 * np.diff(c, n=2, axis=1) / (hh * hh)
+    return np.concatenate([c, d1, d2, d2[:, -1:]], axis=1)
+
+
+class SplineDeformer:
+    """The spline deformation of one optimal trajectory, with everything call-independent precomputed.
+
+    Construct once per library entry (and segment count); :meth:`deform` then costs one
+    small matrix product and a dozen vectorised reductions over the K intervals.
+    Parameters are those of :func:`spline_deformation` without the boundary values.
+
+    Parameters
+    ----------
+    t_opt : array_like, shape (n,)
+        Collocation grid in s, strictly increasing (``t_opt[0]`` may be non-zero).
+    x_opt, xd_opt : array_like, shape (n, dim)
+        Positions and velocities at the grid points; between them the optimal trajectory is
+        the cubic Hermite through ``(x_j, xd_j)`` and ``(x_{j+1}, xd_{j+1})``.
+    xdd_opt : array_like, shape (n, dim), optional
+        Accelerations at the grid points, checked for shape only (the Hermite cubic defines
+        the acceleration used in bounds).
+    segments : int
+        Number ``m >= 1`` of equal deformation segments.
+    xd_bound, xdd_bound : array_like, shape (n-1,), optional
+        Stored offline per-interval sup of ``||xd_o||_2`` and ``||xdd_o||_2``; ``None``
+        computes them here (``xdd``: exact, it is linear; ``xd``: the smaller of the
+        control-point bound and the norm of the exact per-axis sup).
+
+    Attributes
+    ----------
+    grid : deformopt.bernstein.SuperimposedGrid
+        Superimposed grid in the optimal trajectory's time.
+    knots : numpy.ndarray, shape (m + 1,)
+        Segment knots in the optimal trajectory's time.
+    """
+
+    def __init__(self, t_opt, x_opt, xd_opt, xdd_opt=None, *, segments: int = 1, xd_bound=None, xdd_bound=None):
+        t = increasing_grid("t_opt", t_opt)
+        n = t.size
+        x = finite_array("x_opt", x_opt)
+        if x.ndim != 2 or x.shape[0] != n:
+            raise InputError(f"x_opt must have shape ({n}, dim) to match t_opt, got {x.shape}")
+        dim = x.shape[1]
+        xd = finite_array("xd_opt", xd_opt, shape=(n, dim))
+        if xdd_opt is not None:
+            finite_array("xdd_opt", xdd_opt, shape=(n, dim))
+        if int(segments) != segments or segments < 1:
+            raise InputError(f"segments must be a positive integer, got {segments!r}")
+        m = int(segments)
+        self.t_opt, self.x_opt, self.xd_opt, self.segments, self.dim = t, x, xd, m, dim
+        span = t[-1] - t[0]
+        self.knots = t[0] + span * np.arange(m + 1) / m
+        grid = superimposed_grid(t, self.knots)
+        self.grid = grid
+        h = np.diff(grid.t)
+        k = h.size
+        self._k = k
+
+        # Offline part: the optimal Hermite cubic restricted to every superimposed interval.
+        herm = hermite_to_bezier(x[:-1], xd[:-1], x[1:], xd[1:], np.diff(t))
+        u0, u1 = grid.local(t, grid.opt_interval)
+        c_opt = _stack_rows(restriction_matrices(3, u0, u1) @ herm[grid.opt_interval], h)  # (K, 10, dim)
+        xd_axis = quadratic_abs_max(c_opt[:, 4:7])
+        if xd_bound is None:
+            xd_off = np.minimum(_norm_rows(c_opt[:, 4:7]), np.linalg.norm(xd_axis, axis=1))
+        else:
+            xd_off = finite_array("xd_bound", xd_bound, shape=(n - 1,))[grid.opt_interval]
+        if xdd_bound is None:
+            xdd_off = _norm_rows(c_opt[:, 7:])  # linear: the control-point bound is exact
+        else:
+            xdd_off = finite_array("xdd_bound", xdd_bound, shape=(n - 1,))[grid.opt_interval]
+        # Internal layout (dim, 10, K): K is contiguous, so every reduction below runs over
+        # contiguous rows (a reduction over a short middle axis costs ~10x more in numpy).
+        self._c_opt = np.ascontiguousarray(c_opt.transpose(2, 1, 0))
+        self._off = np.stack([xd_off, xdd_off])  # (2, K)
+        self._base = np.stack([x[0], xd[0], x[-1], xd[-1]])
+
+        # Online part: linear maps from the boundary changes to the restricted spline's
+        # control points and their scaled differences, stacked so a call is one product.
+        s0, s1 = grid.local(self.knots, grid.segment)
+        restr = restriction_matrices(3, s0, s1)
+        self._x_at_knots = self._hermite_at(self.knots[1:-1])
+        self._maps = {}
+        for with_via in (False, True) if m > 1 else (False,):
+            seg = _segment_map(m, span, with_via)  # (m, 4, n_in)
+            w = _stack_rows(restr @ seg[grid.segment], h)  # (K, 10, n_in)
+            flat = np.ascontiguousarray(w.transpose(2, 1, 0).reshape(w.shape[2], 10 * k))
+            self._maps[with_via] = (flat, seg.reshape(m * 4, -1))
+        logger.debug("spline deformer: n=%d, m=%d, K=%d intervals, dim=%d", n, m, k, dim)
+
+    def _hermite_at(self, times: np.ndarray) -> np.ndarray:
+        """Optimal trajectory (cubic Hermite) at times (M,) -> (M, dim)."""
+        t, x, xd = self.t_opt, self.x_opt, self.xd_opt
+        j = np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 2)
+        h = t[j + 1] - t[j]
+        u = ((times - t[j]) / h)[:, None]
+        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+        return h00 * x[j] + h10 * h[:, None] * xd[j] + h01 * x[j + 1] + h11 * h[:, None] * xd[j + 1]
+
+    def deform(self, start, goal, start_vel=None, goal_vel=None, *, via=None, duration=None) -> DeformedTrajectory:
+        """Deform to new boundary values; see :func:`spline_deformation` for the parameters."""
+        dim, k = self.dim, self._k
+        sigma = 1.0
+        if duration is not None:
+            if not (np.isfinite(duration) and duration > 0):
+                raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
+            sigma = float(duration) / (self.t_opt[-1] - self.t_opt[0])
+        xd = self.xd_opt
+        # Velocities are given in the output time; the deformation lives in the optimal time.
+        # A None velocity enters as the optimal one itself, so its change is exactly zero.
+        try:
+            v0 = xd[0] if start_vel is None else sigma * np.asarray(start_vel, dtype=float)
+            v1 = xd[-1] if goal_vel is None else sigma * np.asarray(goal_vel, dtype=float)
+            r = np.array([start, v0, goal, v1], dtype=float)
+        except (TypeError, ValueError):
+            r = None
+        # One scalar check: any NaN/inf entry makes the sum non-finite.
+        if r is None or r.shape != (4, dim) or not math.isfinite(r.sum()):
+            for name, value in (("start", start), ("start_vel", start_vel), ("goal", goal), ("goal_vel", goal_vel)):
+                if value is not None:
+                    finite_array(name, value, shape=(dim,))
+            raise InputError(f"start, goal, start_vel, goal_vel must be finite vectors of shape ({dim},)")
+        r -= self._base
+        if via is not None:
+            if self.segments < 2:
+                raise InputError("via points sit at the interior knots: use segments >= 2 to pass via points")
+            r = np.vstack([r, finite_array("via", via, shape=(self.segments - 1, dim)) - self._x_at_knots])
+        flat, seg = self._maps[via is not None]
+        d = (r.T @ flat).reshape(dim, 10, k)  # the spline's stacked rows, (dim, 10, K)
+        dd = d[:, _DER]
+        online = np.sqrt(np.maximum.reduce(np.square(dd).sum(axis=0).reshape(2, 3, k), axis=1))
+        offline = self._off
+        t_grid, knots = self.grid.t, self.knots
+        if sigma != 1.0:
+            scale = np.array([[1.0 / sigma], [1.0 / sigma**2]])
+            online, offline = online * scale, offline * scale
+            t_grid = t_grid[0] + sigma * (t_grid - t_grid[0])
+            knots = knots[0] + sigma * (knots - knots[0])
+        total = offline + online
+        return DeformedTrajectory(
+            t_grid=t_grid,
+            knots=knots,
+            time_scale=sigma,
+            xd_bound=total[0],
+            xdd_bound=total[1],
+            xd_bound_offline=offline[0],
+            xdd_bound_offline=offline[1],
+            xd_bound_online=online[0],
+            xdd_bound_online=online[1],
+            _spline_rows=d,
+            _opt_rows=self._c_opt,
+            _segment_map=seg,
+            _inputs=r,
+        )
+
+
+def spline_deformation(
+    t_opt,
+    x_opt,
+    xd_opt,
+    xdd_opt=None,
+    *,
+    start,
+    goal,
+    start_vel=None,
+    goal_vel=None,
+    segments: int = 1,
+    xd_bound=None,
+    xdd_bound=None,
+    via=None,
+    duration=None,
+) -> DeformedTrajectory:
+    """Closed-form LTE deformation: translation plus cubic Bernstein spline, with bounds.
+
+    The deformed trajectory is ``x_d(t) = x_o(t) + D(t)`` where ``x_o`` is the optimal
+    trajectory (cubic Hermite between its grid points) and ``D`` the C2 cubic spline on
+    ``segments`` equal segments with the changes of boundary position and velocity, through
+    the via points at the interior knots when given (otherwise ``D`` is the single cubic
+    of method.md section 4, merely split at the knots, which tightens nothing in ``D`` but
+    adds knots to the superimposed grid).  Bounds per superimposed interval follow (P20).
+
+    Parameters
+    ----------
+    t_opt : array_like, shape (n,)
+        Optimal trajectory's collocation grid in s (strictly increasing).
+    x_opt, xd_opt : array_like, shape (n, dim)
+        Positions (task units) and velocities (units/s) at the grid points.
+    xdd_opt : array_like, shape (n, dim), optional
+        Accelerations at the grid points (shape-checked, informational).
+    start, goal : array_like, shape (dim,)
+        New boundary positions.
+    start_vel, goal_vel : array_like, shape (dim,), optional
+        New boundary velocities in the output time (units/s); ``None`` keeps the optimal
+        trajectory's (``xd_opt[0] / sigma``, ``xd_opt[-1] / sigma``).
+    segments : int
+        Number of equal deformation segments, ``>= 1``.
+    xd_bound, xdd_bound : array_like, shape (n-1,), optional
+        Stored offline per-interval sup of ``||xd_o||_2``, ``||xdd_o||_2`` (units/s, units/s^2,
+        in the optimal trajectory's own time); ``None`` computes them from the Hermite cubic.
+    via : array_like, shape (segments-1, dim), optional
+        Positions the deformed trajectory must pass at the interior knots.
+    duration : float, optional
+        Motion time in s; ``None`` keeps the optimal trajectory's.  Time is rescaled
+        uniformly about ``t_opt[0]`` (velocity bounds scale by ``1/sigma``, acceleration
+        bounds by ``1/sigma**2``, ``sigma = duration / (t_opt[-1] - t_opt[0])``).
+
+    Returns
+    -------
+    DeformedTrajectory
+
+    Raises
+    ------
+    deformopt.errors.InputError
+        On NaN/inf, mismatched shapes, a non-increasing grid or a bad segment count.
+
+    Notes
+    -----
+    Precomputation (superimposed grid, restriction matrices, offline bounds) is redone on
+    every call here; build a :class:`SplineDeformer` once per library entry for the fast
+    path.
+    """
+    return SplineDeformer(
+        t_opt, x_opt, xd_opt, xdd_opt, segments=segments, xd_bound=xd_bound, xdd_bound=xdd_bound
+    ).deform(start, goal, start_vel, goal_vel, via=via, duration=duration)
