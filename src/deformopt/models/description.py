@@ -236,7 +236,9 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
             raise r.err(f"effects.{ename}", "must be a table of parameters")
         effects.append(make_effect(ename, dof, params, where=f"{where}: effects.{ename}"))
 
-    known = {"name", "description", "dof", "gravity", "kinematics", "rigid_body", "limits", "control", "disturbance", "effects"}
+    home = r.vector(raw, "home", "home", dof, default=None) if "home" in raw else None
+
+    known = {"name", "description", "dof", "gravity", "kinematics", "rigid_body", "limits", "control", "disturbance", "effects", "home"}
     extra = set(raw) - known
     if extra:
         raise r.err(", ".join(sorted(extra)), f"unknown top-level field(s); expected {sorted(known)}")
@@ -251,5 +253,6 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
         limits=limits,
         gains=gains,
         disturbance=disturbance,
+        home=home,
         source=source,
     )

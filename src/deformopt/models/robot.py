@@ -191,6 +191,8 @@ class Robot:
     limits : Limits
     gains : Gains
     disturbance : DisturbanceDefaults
+    home : (dof,) array or None
+        A task pose the robot rests at between motions (default start of ``deformopt retarget``).
     source : str
         The file the model was loaded from ("" if built in memory).
     """
@@ -205,6 +207,7 @@ class Robot:
     limits: Limits
     gains: Gains
     disturbance: DisturbanceDefaults
+    home: np.ndarray | None = None
     source: str = field(default="", compare=False)
 
     # ---- effects -------------------------------------------------------------------------------
@@ -270,11 +273,20 @@ class Robot:
             "control": self.gains.to_dict(),
             "disturbance": self.disturbance.to_dict(),
             "effects": {e.name: effect_dict(e) for e in self.effects},
+            **({"home": [float(v) for v in self.home]} if self.home is not None else {}),
         }
 
     def fingerprint(self) -> str:
-        """SHA-256 of the canonical description: libraries record it to detect a changed robot."""
-        payload = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """SHA-256 of everything that shapes the robot's motions.
+
+        Libraries record it to detect a changed robot.  It covers the name, kinematics, rigid
+        body, gravity, effects and limits; the default PD gains, disturbance defaults and home
+        pose are left out because they change no optimal trajectory.
+        """
+        d = self.to_dict()
+        for key in ("control", "disturbance", "home", "description"):
+            d.pop(key, None)
+        payload = json.dumps(d, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(payload.encode()).hexdigest()
 
     def save(self, path) -> pathlib.Path:
