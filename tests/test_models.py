@@ -272,3 +272,13 @@ def test_with_and_without_effect_return_new_models(robot):
 def test_repo_robot_files_are_the_shipped_ones():
     assert sorted(p.name for p in robots_dir().glob("*.toml")) == ["planar3dof.toml", "scara.toml"]
     assert pathlib.Path(deformopt.load_robot("scara").source).parent == robots_dir()
+
+
+def test_numpy_closed_forms_match_the_casadi_functions(robot, rng):
+    q = random_configurations(robot, rng, 20)
+    qd = rng.normal(size=(20, robot.dof))
+    f = robot.functions
+    np.testing.assert_allclose(robot.forward_kinematics(q), np.asarray(f.fk(q.T)).T, atol=1e-14)
+    np.testing.assert_allclose(robot.jacobian(q), np.asarray(f.jacobian(q.T)).reshape(robot.dof, 20, robot.dof).transpose(1, 0, 2), atol=1e-14)
+    np.testing.assert_allclose(robot.jdot_qd(q, qd), np.asarray(f.jdot_qd(q.T, qd.T)).T, atol=1e-13)
+    np.testing.assert_allclose(robot.inverse_kinematics(robot.forward_kinematics(q)), np.asarray(f.ik(robot.forward_kinematics(q).T)).T, atol=1e-12)

@@ -84,7 +84,32 @@ class PlanarChain:
             return ca.vertcat(q1, q2, x[2] - q1 - q2)
         return ca.vertcat(q1, q2)
 
-    # ---- numeric -------------------------------------------------------------------------------
+    # ---- numeric (closed form, vectorised; no casadi call overhead on the online path) ---------
+    def forward_np(self, q: np.ndarray) -> np.ndarray:
+        """Task poses of ``(N, dof)`` joint angles, ``(N, dof)``."""
+        th = np.cumsum(q, axis=1)
+        x = np.column_stack([(self.link_lengths * np.cos(th)).sum(1), (self.link_lengths * np.sin(th)).sum(1)])
+        return np.column_stack([x, th[:, -1]]) if len(self.task) == 3 else x
+
+    def jacobian_np(self, q: np.ndarray) -> np.ndarray:
+        """Task Jacobians ``(N, dof, dof)``: column j sums the links from joint j outward."""
+        th = np.cumsum(q, axis=1)
+        lc, ls = self.link_lengths * np.cos(th), self.link_lengths * np.sin(th)
+        # reverse cumulative sums: sum over links k >= j
+        sx = np.cumsum(ls[:, ::-1], axis=1)[:, ::-1]
+        sy = np.cumsum(lc[:, ::-1], axis=1)[:, ::-1]
+        rows = [-sx, sy] + ([np.ones_like(sx)] if len(self.task) == 3 else [])
+        return np.stack(rows, axis=1)
+
+    def jdot_qd_np(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """``Jdot qd`` ``(N, dof)``: the centripetal part of the tool acceleration."""
+        th = np.cumsum(q, axis=1)
+        w2 = np.cumsum(qd, axis=1) ** 2
+        ax = -(self.link_lengths * np.cos(th) * w2).sum(1)
+        ay = -(self.link_lengths * np.sin(th) * w2).sum(1)
+        out = [ax, ay] + ([np.zeros_like(ax)] if len(self.task) == 3 else [])
+        return np.column_stack(out)
+
     def reach(self) -> tuple[float, float]:
         """Inner and outer radius (m) of the annulus the wrist (2R part) can reach."""
         l1, l2 = self.link_lengths[:2]

@@ -444,7 +444,9 @@ class Robot:
 
     def forward_kinematics(self, q):
         """Task pose ``x`` (same shape as ``q``): ``(x, y[, phi])`` in m[, rad]."""
-        return self._eval(self.functions.fk, [q], self.dof, names=["q"])
+        qb, single = as_batch("q", q, self.dof)
+        x = self.kinematics.forward_np(qb)
+        return x[0] if single else x
 
     def inverse_kinematics(self, x, *, check_limits: bool = True):
         """Joint angles (rad) for task poses ``x`` on the configured elbow branch.
@@ -479,23 +481,42 @@ class Robot:
         return q[0] if single else q
 
     def jacobian(self, q):
-        """Task Jacobian ``J = dx/dq``: ``(dof, dof)`` or ``(N, dof, dof)``."""
-        return self._eval(self.functions.jacobian, [q], self.dof, self.dof, names=["q"])
+        """Task Jacobian ``J = dx/dq``: ``(dof, dof)`` or ``(N, dof, dof)``.
+
+        Evaluated in closed form with numpy (the same expression as ``functions.jacobian``,
+        without casadi's per-call overhead, since the online check calls it).
+        """
+        qb, single = as_batch("q", q, self.dof)
+        J = self.kinematics.jacobian_np(qb)
+        return J[0] if single else J
 
     def jdot_qd(self, q, qd):
-        """``Jdot(q, qd) @ qd`` (task units / s^2)."""
-        return self._eval(self.functions.jdot_qd, [q, qd], self.dof, names=["q", "qd"])
+        """``Jdot(q, qd) @ qd`` (task units / s^2), closed form."""
+        qb, s1 = as_batch("q", q, self.dof)
+        qdb, s2 = as_batch("qd", qd, self.dof)
+        if qb.shape[0] != qdb.shape[0] and 1 not in (qb.shape[0], qdb.shape[0]):
+            raise InputError(f"q has {qb.shape[0]} samples, qd {qdb.shape[0]}")
+        out = self.kinematics.jdot_qd_np(*np.broadcast_arrays(qb, qdb))
+        return out[0] if s1 and s2 else out
 
-    def inverse_velocity(self, q, xd, *, max_condition: float = 1e8):
-        """Joint velocity ``qd = J^-1 xd`` (rad/s); :class:`SingularityError` near a singularity."""
-        J = np.atleast_3d(self.jacobian(q)) if np.ndim(q) == 2 else self.jacobian(q)[None]
-        xdb, single = as_batch("xd", xd, self.dof)
-        cond = np.linalg.cond(J)
-        if np.any(cond > max_condition):
-            i = int(np.argmax(cond))
-            raise SingularityError(f"configuration {i} is singular (cond(J) = {cond[i]:.3g}); move away from q2 = 0 or pi")
-        qd = np.linalg.solve(J, np.broadcast_to(xdb, (J.shape[0], self.dof))[..., None])[..., 0]
-        return qd[0] if single and np.ndim(q) == 1 else qd
+    def inverse_velocity(self, q, xd, *, min_sin_q2: float = 1e-6):
+        """Joint velocity ``qd = J^-1 xd`` (rad/s).
+
+        Raises
+        ------
+        SingularityError
+            Where ``|sin q2| < min_sin_q2``: the arm is stretched or folded (det J = l1 l2 sin q2).
+        """
+        qb, s1 = as_batch("q", q, self.dof)
+        xdb, s2 = as_batch("xd", xd, self.dof)
+        n = max(qb.shape[0], xdb.shape[0])
+        s = np.abs(np.sin(qb[:, 1]))
+        if np.any(s < min_sin_q2):
+            i = int(np.argmin(s))
+            raise SingularityError(f"configuration {i} (q2 = {qb[i, 1]:.3g} rad) is singular; move away from q2 = 0 or pi")
+        J = np.broadcast_to(self.kinematics.jacobian_np(qb), (n, self.dof, self.dof))
+        qd = np.linalg.solve(J, np.broadcast_to(xdb, (n, self.dof))[..., None])[..., 0]
+        return qd[0] if s1 and s2 else qd
 
     def inverse_acceleration(self, q, qd, xdd):
         """Joint acceleration ``qdd = J^-1 (xdd - Jdot qd)`` (rad/s^2)."""
