@@ -1,0 +1,81 @@
+"""``deformopt retarget`` (one online retarget) and ``deformopt demo`` (the main job)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def _vector(text: str | None, name: str):
+    if text is None:
+        return None
+    try:
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise InputError(f"--{name} must be comma-separated numbers like 0.1,0.4,0.7, got {text!r}") from None
+
+
+def _retargeter(robot: str, library: str | None, mode: str, disturbance):
+    from ..retarget import Retargeter
+
+    return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance)
+
+
+def _retarget(args) -> int:
+    from ..models import load_robot
+
+    robot = load_robot(args.robot)
+    start = _vector(args.start, "start")
+    if start is None:
+        if robot.home is None:
+            raise InputError(f"robot {robot.name!r} has no home pose; give --start")
+        start = robot.home
+    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"))
+    res = rt(start, _vector(args.goal, "goal"), _vector(args.start_vel, "start-vel"), _vector(args.goal_vel, "goal-vel"), args.duration)
+    if args.json:
+        print(json.dumps(res.to_dict(samples=args.samples), indent=2))
+    else:
+        print(f"{robot.name}: {'ACCEPTED' if res.accepted else 'REJECTED'} — {res.reason}")
+        print(f"  entry {res.entry}, gains kp = {np.round(res.gains.kp, 1).tolist()}, kv = {np.round(res.gains.kv, 1).tolist()}")
+        for f in res.fallbacks:
+            print(f"  {f.kind.value:<10} entry {f.entry:>4} segments {f.segments:>3}: {'pass' if f.accepted else 'fail'}  {f.detail}  ({f.seconds * 1e6:.0f} us)")
+        print(f"  time: {res.timings.total * 1e6:.0f} us (deform {res.timings.deform * 1e6:.0f}, check {res.timings.check * 1e6:.0f}, re-tune {res.timings.retune * 1e6:.0f})")
+    if args.csv and res.accepted:
+        res.to_csv(args.csv)
+    if args.plot:
+        from ..plotting.retarget import plot_retarget
+
+        plot_retarget(res).savefig(args.plot, dpi=110)
+    return 0 if res.accepted else 1
+
+
+def _demo(args) -> int:
+    from ._demo import run_demo
+
+    return run_demo(pathlib.Path(args.out), simulate=not args.no_simulate)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("retarget", help="deform a library trajectory to a new goal and check it")
+    p.add_argument("robot", help="robot name (uses its shipped library unless --library)")
+    p.add_argument("--goal", required=True, help="goal pose, e.g. -0.23,0.56,0.64")
+    p.add_argument("--goal-vel", help="goal velocity (default rest)")
+    p.add_argument("--start", help="start pose (default the robot's home pose)")
+    p.add_argument("--start-vel", help="start velocity (default rest)")
+    p.add_argument("--duration", type=float, help="motion time in s (default the library entry's)")
+    p.add_argument("--library", help="path to a library (default the shipped one)")
+    p.add_argument("--mode", choices=("linf", "paper"), default="linf", help="tracking-error bound (default linf)")
+    p.add_argument("--disturbance", help="disturbance bound: per joint rad/s^2 (linf) or d (paper)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--samples", action="store_true", help="include the sampled trajectory in the JSON")
+    p.add_argument("--csv", help="write the sampled trajectory to this CSV file")
+    p.add_argument("--plot", help="write a PNG plot of the motion and its bounds")
+    p.set_defaults(func=_retarget)
+    p = sub.add_parser("demo", help="the main job: the paper's example and SCARA retargets, checked and simulated")
+    p.add_argument("--out", default="deformopt-demo", help="folder for plots (default ./deformopt-demo)")
+    p.add_argument("--no-simulate", action="store_true", help="skip the closed-loop simulations")
+    p.set_defaults(func=_demo)

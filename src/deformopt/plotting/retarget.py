@@ -1,0 +1,63 @@
+"""Figures of a retarget: the motion, its torque bounds against the limits, closed-loop torques."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use(matplotlib.get_backend())  # never force a GUI backend; Agg in headless runs
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["plot_retarget"]
+
+
+def plot_retarget(result, sim_log=None, *, title: str | None = None):
+    """Task-space path, joint torques against the per-segment bounds and the limits.
+
+    Parameters
+    ----------
+    result : deformopt.retarget.RetargetResult
+    sim_log : deformopt.simulate.SimulationLog, optional
+        A closed-loop simulation of the motion; its commanded torques are drawn over the bounds.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    robot = result.robot
+    n = robot.dof
+    fig, axes = plt.subplots(1, n + 1, figsize=(4.2 * (n + 1), 3.6), constrained_layout=True)
+    ax = axes[0]
+    if result.accepted:
+        ax.plot(result.x[:, 0], result.x[:, 1], "C0-", lw=2, label="deformed")
+        for q in result.q[:: max(1, len(result.q) // 6)]:
+            pts = robot.link_points(q)
+            ax.plot(pts[:, 0], pts[:, 1], "-o", color="0.6", ms=3, lw=1)
+    ax.plot(*result.start[:2], "ks", label="start")
+    ax.plot(*result.goal[:2], "r*", ms=12, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"{robot.task_names[0]} [m]")
+    ax.set_ylabel(f"{robot.task_names[1]} [m]")
+    ax.legend(fontsize=8)
+    ax.set_title(title or f"{robot.name}: {'accepted' if result.accepted else 'rejected'}")
+    rep = result.report
+    if rep is not None and result.accepted:
+        grid = result.trajectory.t_grid
+        bound = np.asarray(rep.bound)
+        limit = np.asarray(rep.limit)
+        for j in range(n):
+            a = axes[j + 1]
+            a.stairs(bound[:, j], grid, color="C1", label="bound (per segment)")
+            a.stairs(-bound[:, j], grid, color="C1")
+            a.stairs(limit[:, j], grid, color="k", ls="--", label="limit")
+            a.stairs(-limit[:, j], grid, color="k", ls="--")
+            if sim_log is not None:
+                a.plot(sim_log.t, sim_log.tau_cmd[:, j], "C0", lw=1, label="simulated torque")
+            a.set_xlabel("t [s]")
+            a.set_ylabel(f"tau{j + 1} [N m]")
+            a.legend(fontsize=7, loc="lower right")
+    else:
+        for j in range(n):
+            axes[j + 1].text(0.5, 0.5, "rejected:\nno trajectory", ha="center", va="center", transform=axes[j + 1].transAxes)
+            axes[j + 1].set_axis_off()
+    return fig

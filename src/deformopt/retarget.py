@@ -1,0 +1,485 @@
+"""Online retargeting: deform a stored optimal trajectory to new boundary states, check it, move.
+
+:class:`Retargeter` is built once (library loaded, robot constants ready, spline deformers
+cached per library entry and segment count); calling it runs the pipeline of method.md §7:
+
+1. pick the nearest library entries to the requested boundary states
+   (:meth:`deformopt.library.Library.nearest`);
+2. deform the nearest entry with the closed-form LTE spline deformation
+   (:class:`deformopt.lte.SplineDeformer`) and check it segment-wise
+   (:class:`deformopt.feasibility.FeasibilityChecker`);
+3. on failure, in order and each only if needed: minimax re-tuning of the PD gains
+   (:func:`deformopt.tuning.retune`), more deformation segments (tighter Bernstein bounds),
+   the next library entries;
+4. otherwise reject: the motion must not be executed.
+
+A :class:`RetargetResult` says which of these happened.  An accepted result carries the
+trajectory (task and joint space, evaluable at any time and sampled at the controller rate)
+and the gains to use; a rejected one carries no trajectory at all (its sampled arrays are
+``None``), only the reason, with the term that dominated the torque bound.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import logging
+import math
+import pathlib
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._validate import finite_array
+from .errors import InputError, LibraryError
+from .models import Robot, load_robot
+
+__all__ = ["Retargeter", "RetargetResult", "RetargetSettings", "Fallback", "FallbackKind", "GainSet", "Timings", "retarget"]
+
+log = logging.getLogger(__name__)
+
+
+class FallbackKind(enum.Enum):
+    """The steps of the pipeline, in the order they are tried."""
+
+    DIRECT = "direct"  # deform the entry and check with the given gains
+    RETUNE = "retune"  # minimax re-tuning of the PD gains
+    SEGMENTS = "segments"  # more deformation segments (tighter bounds)
+    NEXT_ENTRY = "next_entry"  # another library entry
+
+
+@dataclass(frozen=True)
+class Fallback:
+    """One attempt of the pipeline and its outcome."""
+
+    kind: FallbackKind
+    entry: int
+    segments: int
+    accepted: bool
+    worst_ratio: float  # largest bound / limit over segments and joints (< 1 accepts)
+    detail: str
+    seconds: float
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """PD gains per joint: ``kp`` (1/s^2) and ``kv`` (1/s)."""
+
+    kp: np.ndarray
+    kv: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"kp": [float(v) for v in self.kp], "kv": [float(v) for v in self.kv]}
+
+
+@dataclass(frozen=True)
+class Timings:
+    """Where the time of one call went (s)."""
+
+    validate: float = 0.0
+    query: float = 0.0
+    deform: float = 0.0
+    check: float = 0.0
+    retune: float = 0.0
+    total: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("validate", "query", "deform", "check", "retune", "total")}
+
+
+@dataclass(frozen=True)
+class RetargetSettings:
+    """Settings of the pipeline.
+
+    Attributes
+    ----------
+    entries : int
+        How many nearest library entries may be tried (>= 1).
+    segments : tuple of int
+        Segment counts of the spline deformation, tried in order (the first is the default).
+    retune : bool
+        Try minimax PD re-tuning before more segments.
+    rate_hz : float
+        Controller rate at which an accepted trajectory is sampled.
+    """
+
+    entries: int = 4
+    segments: tuple = (1, 4, 16)
+    retune: bool = True
+    rate_hz: float = 1000.0
+
+    def __post_init__(self):
+        if int(self.entries) < 1:
+            raise InputError(f"entries must be >= 1, got {self.entries}")
+        if not self.segments or any(int(s) < 1 for s in self.segments):
+            raise InputError(f"segments must be positive integers, got {self.segments}")
+        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise InputError(f"rate_hz must be > 0, got {self.rate_hz}")
+
+
+@dataclass(frozen=True, eq=False)
+class RetargetResult:
+    """The outcome of one retarget call.
+
+    Attributes
+    ----------
+    accepted : bool
+        True only if the deformed trajectory passed the torque-feasibility check.
+    reason : str
+        Why it was accepted (which step) or rejected (with the dominating term).
+    trajectory : deformopt.lte.DeformedTrajectory or None
+        The accepted task-space trajectory, evaluable at any time; ``None`` when rejected.
+    gains : GainSet
+        The gains to run the motion with (re-tuned if that was needed).
+    disturbance : deformopt.feasibility.DisturbanceBound
+        The disturbance bound the check assumed (``mode`` and ``bound``).
+    report : deformopt.feasibility.FeasibilityReport or None
+        The report of the accepted check, or of the attempt that came closest when rejected.
+    entry : int or None
+        Index of the library entry used (or the closest one tried, when rejected).
+    fallbacks : tuple of Fallback
+        Every attempt, in order.
+    timings : Timings
+    start, goal, start_vel, goal_vel : (dim,) arrays
+        The requested boundary states.
+    """
+
+    accepted: bool
+    reason: str
+    trajectory: object
+    gains: GainSet
+    disturbance: object
+    report: object
+    entry: int | None
+    fallbacks: tuple
+    timings: Timings
+    start: np.ndarray
+    goal: np.ndarray
+    start_vel: np.ndarray
+    goal_vel: np.ndarray
+    robot: Robot = field(repr=False)
+    rate_hz: float = 1000.0
+
+    @property
+    def duration(self) -> float | None:
+        return None if self.trajectory is None else self.trajectory.duration
+
+    @functools.cached_property
+    def _sampled(self):
+        if not self.accepted:
+            return None
+        t, x, xd, xdd = self.trajectory.sample(self.rate_hz)
+        q, qd, qdd = self.robot.task_to_joint(x, xd, xdd)
+        return t, x, xd, xdd, q, qd, qdd
+
+    def _get(self, i):
+        s = self._sampled
+        return None if s is None else s[i]
+
+    # Sampled at the controller rate; None for a rejected result (nothing to execute).
+    t = property(lambda self: self._get(0), doc="(M,) sample times, s; None when rejected")
+    x = property(lambda self: self._get(1), doc="(M, dim) task positions; None when rejected")
+    xd = property(lambda self: self._get(2), doc="(M, dim) task velocities; None when rejected")
+    xdd = property(lambda self: self._get(3), doc="(M, dim) task accelerations; None when rejected")
+    q = property(lambda self: self._get(4), doc="(M, dof) joint positions, rad; None when rejected")
+    qd = property(lambda self: self._get(5), doc="(M, dof) joint velocities, rad/s; None when rejected")
+    qdd = property(lambda self: self._get(6), doc="(M, dof) joint accelerations, rad/s^2; None when rejected")
+
+    def evaluate(self, t):
+        """Task ``(x, xd, xdd)`` at any times ``t`` inside the motion (accepted results only)."""
+        if not self.accepted:
+            raise InputError(f"this retarget was rejected ({self.reason}); it has no trajectory to evaluate")
+        return self.trajectory.evaluate(t)
+
+    def torque_bound_at(self, t) -> np.ndarray:
+        """The per-segment torque bound (N m) of the report at times ``t`` (M,): ``(M, dof)``."""
+        if not self.accepted:
+            raise InputError(f"this retarget was rejected ({self.reason}); it has no bounds to execute against")
+        grid = self.trajectory.t_grid
+        k = np.clip(np.searchsorted(grid, np.asarray(t, dtype=float), side="right") - 1, 0, len(grid) - 2)
+        return np.asarray(self.report.bound)[k]
+
+    def simulate(self, *, disturbance=None, plant=None, seed: int = 0):
+        """Run the accepted motion in closed loop with the result's gains.
+
+        Parameters
+        ----------
+        disturbance : deformopt.simulate.Disturbance, optional
+            Default: a random joint-acceleration disturbance at the assumed bound (linf mode),
+            or none (paper mode).
+        plant : Robot, optional
+            The plant (default: the model itself).
+
+        Returns
+        -------
+        deformopt.simulate.SimulationLog
+        """
+        from .simulate import Disturbance, Reference, simulate
+
+        if not self.accepted:
+            raise InputError(f"this retarget was rejected ({self.reason}); it must not be executed")
+        if disturbance is None and getattr(self.disturbance, "mode", "linf") == "linf":
+            disturbance = Disturbance.bounded(np.asarray(self.disturbance.bound, dtype=float), seed=seed)
+        ref = Reference.from_joint(self.t, self.q, self.qd, self.qdd)
+        return simulate(plant or self.robot, ref, controller=self.robot, kp=self.gains.kp, kv=self.gains.kv, disturbance=disturbance)
+
+    def to_dict(self, *, samples: bool = False) -> dict:
+        """A JSON-ready summary (what ``deformopt retarget --json`` prints)."""
+        rep = self.report
+        out = {
+            "robot": self.robot.name,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "entry": self.entry,
+            "duration": self.duration,
+            "start": self.start.tolist(),
+            "goal": self.goal.tolist(),
+            "start_vel": self.start_vel.tolist(),
+            "goal_vel": self.goal_vel.tolist(),
+            "gains": self.gains.to_dict(),
+            "disturbance": self.disturbance.to_dict() if hasattr(self.disturbance, "to_dict") else str(self.disturbance),
+            "report": rep.to_dict() if rep is not None and hasattr(rep, "to_dict") else None,
+            "fallbacks": [
+                {"kind": f.kind.value, "entry": f.entry, "segments": f.segments, "accepted": f.accepted, "worst_ratio": f.worst_ratio, "detail": f.detail, "seconds": f.seconds}
+                for f in self.fallbacks
+            ],
+            "timings": self.timings.to_dict(),
+        }
+        if samples and self.accepted:
+            out["samples"] = {k: getattr(self, k).tolist() for k in ("t", "x", "xd", "xdd", "q", "qd", "qdd")}
+        return out
+
+    def to_csv(self, path) -> pathlib.Path:
+        """Write the sampled trajectory (t, x.., xd.., xdd.., q.., qd.., qdd..) as CSV."""
+        if not self.accepted:
+            raise InputError(f"nothing to write: the retarget was rejected ({self.reason})")
+        names = list(self.robot.task_names)
+        n = self.robot.dof
+        cols = ["t"] + names + [f"d{k}" for k in names] + [f"dd{k}" for k in names]
+        cols += [f"q{i + 1}" for i in range(n)] + [f"dq{i + 1}" for i in range(n)] + [f"ddq{i + 1}" for i in range(n)]
+        data = np.column_stack([self.t, self.x, self.xd, self.xdd, self.q, self.qd, self.qdd])
+        path = pathlib.Path(path)
+        header = f"# robot: {self.robot.name}\n# entry: {self.entry}\n# kp: {self.gains.kp.tolist()}\n# kv: {self.gains.kv.tolist()}\n" + ",".join(cols)
+        np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.10g")
+        return path
+
+
+def _worst_ratio(report) -> float:
+    """Largest bound / limit over the report's segments and joints (finite, >= 0)."""
+    ratio = np.asarray(report.bound, dtype=float) / np.maximum(np.asarray(report.limit, dtype=float), 1e-300)
+    return float(np.max(ratio)) if ratio.size else math.inf
+
+
+def _describe(report) -> str:
+    """One line on where and why a report fails (or its margin when it passes)."""
+    bound = np.asarray(report.bound, dtype=float)
+    limit = np.asarray(report.limit, dtype=float)
+    ratio = bound / np.maximum(limit, 1e-300)
+    k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    dominant = np.asarray(report.dominant)[k, j] if getattr(report, "dominant", None) is not None else "?"
+    dominant = getattr(dominant, "value", dominant)
+    if report.accepted:
+        return f"worst segment {k}, joint {j + 1}: bound {bound[k, j]:.3g} <= limit {limit[k, j]:.3g} N m ({100 * (1 - ratio[k, j]):.0f} % margin)"
+    why = getattr(report, "reason", "") or ""
+    return (
+        f"segment {k}, joint {j + 1}: bound {bound[k, j]:.3g} > limit {limit[k, j]:.3g} N m "
+        f"(+{100 * (ratio[k, j] - 1):.0f} %, dominant term: {dominant})" + (f"; {why}" if why and why not in ("", "accepted") else "")
+    )
+
+
+class Retargeter:
+    """Online retargeting with a shipped or user library (build once, call many times).
+
+    Parameters
+    ----------
+    library : deformopt.library.Library, path or robot name
+        The trajectory library; a robot name loads its shipped library.
+    robot : Robot, str or path, optional
+        The robot model; default: the library's robot.  Its fingerprint must match the
+        library's (else :class:`~deformopt.errors.LibraryError`).
+    gains : GainSet or (kp, kv), optional
+        PD gains per joint; default: the robot description's ``[control]`` gains.
+    disturbance : deformopt.feasibility.DisturbanceBound, float or (dof,) array, optional
+        The disturbance bound the check assumes: for ``mode="linf"`` the joint-acceleration
+        amplitude per joint (rad/s^2), for ``mode="paper"`` the paper's energy bound ``d``;
+        default: the robot description's ``[disturbance]``.
+    mode : {"linf", "paper"}
+        Which tracking-error bound the check uses.
+    settings : RetargetSettings
+    """
+
+    def __init__(self, library, robot=None, gains=None, disturbance=None, mode: str = "linf", settings: RetargetSettings = RetargetSettings()):
+        from . import feasibility
+        from .library import Library
+        from .library import load as load_library
+
+        t0 = time.perf_counter()
+        self.library = library if isinstance(library, Library) else load_library(library)
+        self.robot = load_robot(robot if robot is not None else self.library.robot_name)
+        if self.robot.fingerprint() != self.library.robot_fingerprint:
+            raise LibraryError(
+                f"library {self.library.path} was built for robot {self.library.robot_name!r} with fingerprint "
+                f"{self.library.robot_fingerprint[:12]}…, but the model given has {self.robot.fingerprint()[:12]}…; "
+                "rebuild the library (deformopt build-library) or pass the robot it was built for"
+            )
+        self.settings = settings
+        if gains is None:
+            self.gains = GainSet(self.robot.gains.kp, self.robot.gains.kv)
+        else:
+            kp, kv = (gains.kp, gains.kv) if isinstance(gains, GainSet) else gains
+            self.gains = GainSet(finite_array("kp", kp, shape=(self.robot.dof,)), finite_array("kv", kv, shape=(self.robot.dof,)))
+        self.disturbance = feasibility.DisturbanceBound.coerce(disturbance, mode=mode, robot=self.robot)
+        self.constants = self._constants(feasibility)
+        self.checker = feasibility.FeasibilityChecker(self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance)
+        self._deformers: dict = {}
+        self.setup_time = time.perf_counter() - t0
+        log.info("retargeter for %s ready in %.3f s (%d entries)", self.robot.name, self.setup_time, len(self.library))
+
+    def _constants(self, feasibility):
+        stored = self.library.extras.get("constants")
+        if stored is not None:
+            try:
+                return feasibility.RobotConstants.from_dict(stored)
+            except Exception as exc:  # a stale or foreign constants file must not be trusted
+                raise LibraryError(f"library {self.library.path}: stored robot constants are unreadable ({exc}); rebuild them with deformopt build-library") from exc
+        log.warning("library %s stores no robot constants; computing them over its region (slow, once)", self.library.path)
+        return feasibility.compute_constants(self.robot, region=self.library.region)
+
+    def deformer(self, entry: int, segments: int):
+        """The cached :class:`~deformopt.lte.SplineDeformer` of a library entry."""
+        from .lte import SplineDeformer
+
+        key = (entry, segments)
+        d = self._deformers.get(key)
+        if d is None:
+            e = self.library[entry]
+            d = SplineDeformer(e.t, e.x, e.xd, e.xdd, segments=segments, xd_bound=e.xd_bound, xdd_bound=e.xdd_bound)
+            self._deformers[key] = d
+        return d
+
+    def warm(self) -> None:
+        """Precompute the one-segment deformers of every entry (optional; first calls are then fast too)."""
+        for i in range(len(self.library)):
+            if self.library[i].status.name == "CONVERGED":
+                self.deformer(i, self.settings.segments[0])
+
+    def _validate(self, start, goal, start_vel, goal_vel, duration):
+        dim = self.robot.task_dim
+        start = finite_array("start", start, shape=(dim,))
+        goal = finite_array("goal", goal, shape=(dim,))
+        start_vel = np.zeros(dim) if start_vel is None else finite_array("start_vel", start_vel, shape=(dim,))
+        goal_vel = np.zeros(dim) if goal_vel is None else finite_array("goal_vel", goal_vel, shape=(dim,))
+        if duration is not None and not (np.isfinite(duration) and duration > 0):
+            raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
+        # Reachability (with joint limits) of both ends before any work; raises UnreachableError.
+        q = self.robot.inverse_kinematics(np.stack([start, goal]))
+        self.robot.inverse_velocity(q, np.stack([start_vel, goal_vel]))
+        return start, goal, start_vel, goal_vel
+
+    def __call__(self, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
+        """Retarget to new boundary states.
+
+        Parameters
+        ----------
+        start, goal : (dim,) arrays
+            Task poses (m[, rad]).
+        start_vel, goal_vel : (dim,) arrays, optional
+            Task velocities; default zero (rest).
+        duration : float, optional
+            Motion time (s); default: the library entry's.
+
+        Returns
+        -------
+        RetargetResult
+
+        Raises
+        ------
+        InputError, UnreachableError, SingularityError
+            Malformed or unreachable requests, before any work.
+        """
+        from .tuning import retune
+
+        t_start = time.perf_counter()
+        start, goal, start_vel, goal_vel = self._validate(start, goal, start_vel, goal_vel, duration)
+        t_val = time.perf_counter()
+        candidates = self.library.nearest(start, goal, start_vel, goal_vel, k=self.settings.entries)
+        t_query = time.perf_counter()
+        if not candidates:
+            raise LibraryError(f"library {self.library.path} has no converged entry to deform")
+        fallbacks = []
+        best = None  # (worst ratio, entry, report)
+        spent = {"deform": 0.0, "check": 0.0, "retune": 0.0}
+
+        def finish(accepted, reason, deformed, gains, report, entry):
+            total = time.perf_counter() - t_start
+            timings = Timings(validate=t_val - t_start, query=t_query - t_val, total=total, **spent)
+            return RetargetResult(
+                accepted=accepted,
+                reason=reason,
+                trajectory=deformed if accepted else None,
+                gains=gains,
+                disturbance=self.disturbance,
+                report=report,
+                entry=entry,
+                fallbacks=tuple(fallbacks),
+                timings=timings,
+                start=start,
+                goal=goal,
+                start_vel=start_vel,
+                goal_vel=goal_vel,
+                robot=self.robot,
+                rate_hz=self.settings.rate_hz,
+            )
+
+        for rank, (idx, _dist) in enumerate(candidates):
+            for si, seg in enumerate(self.settings.segments):
+                kind = (FallbackKind.DIRECT if rank == 0 else FallbackKind.NEXT_ENTRY) if si == 0 else FallbackKind.SEGMENTS
+                a = time.perf_counter()
+                deformed = self.deformer(idx, seg).deform(start, goal, start_vel, goal_vel, duration=duration)
+                b = time.perf_counter()
+                report = self.checker.check(deformed)
+                c = time.perf_counter()
+                spent["deform"] += b - a
+                spent["check"] += c - b
+                ratio = _worst_ratio(report)
+                fallbacks.append(Fallback(kind, idx, seg, bool(report.accepted), ratio, _describe(report), c - a))
+                if report.accepted:
+                    why = {FallbackKind.DIRECT: "accepted directly", FallbackKind.SEGMENTS: f"accepted with {seg} deformation segments", FallbackKind.NEXT_ENTRY: f"accepted with library entry {idx} (rank {rank + 1})"}[kind]
+                    return finish(True, why, deformed, self.gains, report, idx)
+                if best is None or ratio < best[0]:
+                    best = (ratio, idx, report)
+                if self.settings.retune:
+                    tuned = retune(self.checker, deformed)
+                    d = time.perf_counter()
+                    spent["retune"] += d - c
+                    ok = bool(tuned.accepted)
+                    tr = tuned.report
+                    ratio_t = _worst_ratio(tr) if tr is not None else math.inf
+                    detail = _describe(tr) if tr is not None else str(tuned.status.value)
+                    fallbacks.append(Fallback(FallbackKind.RETUNE, idx, seg, ok, ratio_t, detail, d - c))
+                    if ok:
+                        return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, {seg} segment{'s' if seg > 1 else ''})", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
+                    if tr is not None and ratio_t < best[0]:
+                        best = (ratio_t, idx, tr)
+        ratio, idx, report = best
+        reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts); closest: entry {idx}, {_describe(report)}"
+        return finish(False, reason, None, self.gains, report, idx)
+
+
+@functools.lru_cache(maxsize=4)
+def _shipped(name: str) -> Retargeter:
+    return Retargeter(name)
+
+
+def retarget(robot: str, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
+    """Retarget with a shipped robot's library and default settings (the retargeter is cached).
+
+    Parameters
+    ----------
+    robot : str
+        ``"planar3dof"`` or ``"scara"``.
+    start, goal, start_vel, goal_vel, duration
+        As for :meth:`Retargeter.__call__`.
+    """
+    return _shipped(str(robot))(start, goal, start_vel, goal_vel, duration)
