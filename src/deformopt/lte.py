@@ -62,6 +62,7 @@ import scipy.sparse.linalg as spla
 
 from ._validate import finite_array, increasing_grid
 from .bernstein import (
+    derivative_control_points,
     hermite_to_bezier,
     quadratic_abs_max,
     restriction_matrices,
@@ -572,8 +573,11 @@ class ConstrainedLTE:
             blocks.append(sp.kron(eye_d, diff))
         return sp.vstack(blocks, format="csr")
 
-    def _bounds(self, start, goal, start_vel, goal_vel, via_pos, c: QPConstraints) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds ``l, u`` of ``A z``; raises _Infeasible when a fixed sample breaks a limit."""
+    def _bounds(self, start, goal, start_vel, goal_vel, via_pos, c: QPConstraints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bounds ``l, u`` of ``A z`` for the deformation z, and the equality targets r (n_c, dim).
+
+        Raises _Infeasible when a sample fixed by the equalities breaks a limit.
+        """
         p, t = self.P, self.t
         n, dim = p.shape
         r = _target_rows(t, p, start, goal, start_vel, goal_vel, self._via_index, via_pos)
@@ -609,7 +613,7 @@ class ConstrainedLTE:
             vp = (np.diff(p, axis=0) / np.diff(t)[:, None])[1:-1]
             lo.append((-vmax[None, :] - vp).T.ravel())
             hi.append((vmax[None, :] - vp).T.ravel())
-        return np.concatenate(lo), np.concatenate(hi)
+        return np.concatenate(lo), np.concatenate(hi), r
 
     def solve(self, start, goal, start_vel=None, goal_vel=None, via_positions=None, constraints: QPConstraints | None = None) -> LTEResult:
         """Deform to new boundary conditions under the inequality constraints.
@@ -646,14 +650,24 @@ class ConstrainedLTE:
                 raise InputError("half-plane normals are fixed at set-up; build a new ConstrainedLTE to change them")
             self._constraints = constraints
         try:
-            l, u = self._bounds(start, goal, start_vel, goal_vel, via_pos, self._constraints)
+            l, u, r = self._bounds(start, goal, start_vel, goal_vel, via_pos, self._constraints)
         except _Infeasible as why:
             logger.info("constrained LTE infeasible before solving: %s", why)
             return LTEResult(status=LTEStatus.INFEASIBLE, positions=None, deformation=None, max_violation=float("nan"))
-        self._solver.update(l=l, u=u)
+        # Solve for the correction E to the equality-only LTE solution D0 (exact, closed form):
+        # the objective's linear term vanishes on C E = 0, so the QP is min ||L E||^2 with the
+        # limits shifted by A D0.  OSQP's error (on an objective of condition ~N^4) then
+        # scales with the size of E, which is zero when no inequality is active.
+        d0 = self._project @ r
+        shift = self._a @ d0.T.ravel()
+        n_eq = self._rows.i0.size * dim
+        le, ue = l - shift, u - shift
+        le[:n_eq] = 0.0
+        ue[:n_eq] = 0.0
+        self._solver.update(l=le, u=ue)
         if self._warm is not None:
             self._solver.warm_start(x=self._warm[0], y=self._warm[1])
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         status = self._status(res)
         if status not in (LTEStatus.SOLVED, LTEStatus.SOLVED_INACCURATE):
             logger.info("constrained LTE: %s after %d iterations", res.info.status, res.info.iter)
@@ -661,8 +675,8 @@ class ConstrainedLTE:
             self._warm = None
             return LTEResult(status=status, positions=None, deformation=None, max_violation=float("nan"), iterations=int(res.info.iter))
         self._warm = (res.x.copy(), res.y.copy())
-        d = res.x.reshape(dim, n).T
-        r = _target_rows(self.t, self.P, start, goal, start_vel, goal_vel, self._via_index, via_pos)
+        d = d0 + res.x.reshape(dim, n).T
+        # The equalities to rounding error: minimum-change projection of OSQP's small residual.
         d = d + self._project @ (r - self._rows.apply(d))
         ax = self._a @ d.T.ravel()
         viol = max(float(np.max(l - ax, initial=0.0)), float(np.max(ax - u, initial=0.0)))
@@ -900,8 +914,17 @@ class DeformedTrajectory:
         x, xd, xdd : numpy.ndarray, each shape (M, dim)
             Units, units/s, units/s^2.
         """
-        k, u, h = self._locate(t, self.t_grid)
-        return self._cubic(self.ctrl[k], u, h)
+        k, u, _ = self._locate(t, self.t_grid)
+        rows = self._rows[:, :, k]  # (dim, 10, M): position, velocity and acceleration control points
+        u = u[None, :]
+        v = 1.0 - u
+        # Velocity and acceleration come from their own control points (computed on the
+        # parent intervals), not from differences of positions over a possibly tiny interval.
+        x = v**3 * rows[:, 0] + 3 * u * v * v * rows[:, 1] + 3 * u * u * v * rows[:, 2] + u**3 * rows[:, 3]
+        xd = v * v * rows[:, 4] + 2 * u * v * rows[:, 5] + u * u * rows[:, 6]
+        xdd = v * rows[:, 7] + u * rows[:, 8]
+        s = self.time_scale
+        return x.T, xd.T / s, xdd.T / (s * s)
 
     def evaluate_deformation(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The spline part ``D``, ``D'``, ``D''`` alone at times ``t`` (M,); each (M, dim)."""
@@ -937,12 +960,32 @@ def _norm_rows(a: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("kcd,kcd->kc", a, a)).max(axis=1)
 
 
-def _stack_rows(c: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """(K, 4, ...) cubic control points -> (K, 10, ...) positions, scaled xd and padded xdd."""
-    hh = h.reshape((-1,) + (1,) * (c.ndim - 1))
-    d1 = 3.0 * np.diff(c, axis=1) / hh
-    d2 = 6.0 * np.diff(c, n=2, axis=1) / (hh * hh)
-    return np.concatenate([c, d1, d2, d2[:, -1:]], axis=1)
+def _stack_rows(parent: np.ndarray, h_parent: np.ndarray, index: np.ndarray, u0: np.ndarray, u1: np.ndarray) -> np.ndarray:
+    """Stacked rows of cubic pieces restricted to sub-intervals.
+
+    Parameters
+    ----------
+    parent : numpy.ndarray, shape (P, 4, c)
+        Cubic Bezier control points on the parent intervals.
+    h_parent : numpy.ndarray, shape (P,)
+        Parent interval durations in s.
+    index, u0, u1 : numpy.ndarray, shape (K,)
+        Parent of each sub-interval and its normalised ends in that parent.
+
+    Returns
+    -------
+    numpy.ndarray, shape (K, 10, c)
+        Positions (4 rows), velocity (3) and acceleration (2, the last repeated) control
+        points in time units.  The derivative curves are formed on the parents and then
+        restricted: restriction leaves the values of a function of time unchanged, and
+        differencing positions over a short sub-interval would lose ``eps / h^2``.
+    """
+    d1 = derivative_control_points(parent, 1, h_parent)
+    d2 = derivative_control_points(parent, 2, h_parent)
+    pos = restriction_matrices(3, u0, u1) @ parent[index]
+    vel = restriction_matrices(2, u0, u1) @ d1[index]
+    acc = restriction_matrices(1, u0, u1) @ d2[index]
+    return np.concatenate([pos, vel, acc, acc[:, -1:]], axis=1)
 
 
 class SplineDeformer:
@@ -1002,7 +1045,7 @@ class SplineDeformer:
         # Offline part: the optimal Hermite cubic restricted to every superimposed interval.
         herm = hermite_to_bezier(x[:-1], xd[:-1], x[1:], xd[1:], np.diff(t))
         u0, u1 = grid.local(t, grid.opt_interval)
-        c_opt = _stack_rows(restriction_matrices(3, u0, u1) @ herm[grid.opt_interval], h)  # (K, 10, dim)
+        c_opt = _stack_rows(herm, np.diff(t), grid.opt_interval, u0, u1)  # (K, 10, dim)
         xd_axis = quadratic_abs_max(c_opt[:, 4:7])
         if xd_bound is None:
             xd_off = np.minimum(_norm_rows(c_opt[:, 4:7]), np.linalg.norm(xd_axis, axis=1))
@@ -1021,12 +1064,11 @@ class SplineDeformer:
         # Online part: linear maps from the boundary changes to the restricted spline's
         # control points and their scaled differences, stacked so a call is one product.
         s0, s1 = grid.local(self.knots, grid.segment)
-        restr = restriction_matrices(3, s0, s1)
         self._x_at_knots = self._hermite_at(self.knots[1:-1])
         self._maps = {}
         for with_via in (False, True) if m > 1 else (False,):
             seg = _segment_map(m, span, with_via)  # (m, 4, n_in)
-            w = _stack_rows(restr @ seg[grid.segment], h)  # (K, 10, n_in)
+            w = _stack_rows(seg, np.full(m, span / m), grid.segment, s0, s1)  # (K, 10, n_in)
             flat = np.ascontiguousarray(w.transpose(2, 1, 0).reshape(w.shape[2], 10 * k))
             self._maps[with_via] = (flat, seg.reshape(m * 4, -1))
         logger.debug("spline deformer: n=%d, m=%d, K=%d intervals, dim=%d", n, m, k, dim)
