@@ -48,6 +48,9 @@ def main(argv=None) -> int:
     except DeformoptError as exc:
         print(f"deformopt {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # output piped into `head` and closed early: not an error
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover
