@@ -248,7 +248,8 @@ def _check_via(via_index: np.ndarray, n: int) -> None:
 def _vector(name: str, value, dim: int) -> np.ndarray:
     """A finite (dim,) vector; the cheap checks first because this sits on the hot path."""
     arr = np.asarray(value, dtype=float)
-    if arr.shape != (dim,) or not np.isfinite(arr).all():
+    # One scalar check: any NaN/inf entry makes the sum non-finite.
+    if arr.shape != (dim,) or not math.isfinite(arr.sum()):
         return finite_array(name, value, shape=(dim,))  # raises with the full message
     return arr
 
@@ -257,12 +258,19 @@ def _target_rows(t, p, start, goal, start_vel, goal_vel, via_index, via_pos) -> 
     """Right-hand sides ``r - C P`` (n_c, dim) of the deformation's constraints.
 
     Row order as in :func:`_boundary_rows`; a ``None`` velocity or via position keeps the
-    value of ``P`` (zero change).
+    value of ``P`` (zero change).  Written for few numpy calls: it sits on the hot path.
     """
     dim = p.shape[1]
+    try:
+        ends = np.array((start, goal), dtype=float)
+    except (TypeError, ValueError):
+        ends = None
+    if ends is None or ends.shape != (2, dim) or not math.isfinite(ends.sum()):
+        _vector("start", start, dim)
+        _vector("goal", goal, dim)
+        raise InputError(f"start and goal must be finite vectors of shape ({dim},)")
     r = np.zeros((4 + via_index.size, dim))
-    r[0] = _vector("start", start, dim) - p[0]
-    r[2] = _vector("goal", goal, dim) - p[-1]
+    r[0:3:2] = ends - p[0 :: p.shape[0] - 1]
     if start_vel is not None:
         r[1] = _vector("start_vel", start_vel, dim) - (p[1] - p[0]) / (t[1] - t[0])
     if goal_vel is not None:
@@ -274,7 +282,7 @@ def _target_rows(t, p, start, goal, start_vel, goal_vel, via_index, via_pos) -> 
 
 def _validate_path(t: np.ndarray, p, name: str = "P") -> np.ndarray:
     arr = np.asarray(p, dtype=float)
-    if arr.ndim == 2 and arr.shape[0] == t.size and np.isfinite(arr).all():
+    if arr.ndim == 2 and arr.shape[0] == t.size and math.isfinite(arr.sum()):
         return arr
     p = finite_array(name, p)
     if p.ndim != 2 or p.shape[0] != t.size:
@@ -316,14 +324,14 @@ class LaplacianEditor:
         self.settings = settings
         self._L, self._h_ref = _laplacian(self.t)
         self._Q = (self._L.T @ self._L).tocsc()
-        self._cache: dict[tuple, tuple[np.ndarray, _Rows, np.ndarray]] = {}
+        self._cache: dict[tuple, tuple[np.ndarray, float]] = {}
 
     @property
     def n_samples(self) -> int:
         """Number of samples N."""
         return self.t.size
 
-    def _operator(self, via_index: np.ndarray, via_weight: tuple) -> tuple[np.ndarray, _Rows, np.ndarray]:
+    def _operator(self, via_index: np.ndarray, via_weight: tuple) -> tuple[np.ndarray, float]:
         key = (tuple(via_index.tolist()), via_weight)
         hit = self._cache.get(key)
         if hit is not None:
@@ -365,9 +373,12 @@ class LaplacianEditor:
                 "positive weights, with at least the boundary positions constrained"
             ) from exc
         g = lu.solve(rhs)[:n] * row_scale[None, :]
-        self._cache[key] = (g, rows, hard)
+        # Residual of the operator on the hard rows, ||C_h G - E_h||_inf (row sums): with it
+        # a call bounds its constraint violation by one max instead of re-applying C.
+        resid = (rows.matrix(n)[np.flatnonzero(hard)] @ g) - np.eye(n_c)[hard]
+        self._cache[key] = (g, float(np.abs(resid).sum(axis=1).max(initial=0.0)) + n_c * np.finfo(float).eps)
         logger.debug("LTE operator factorised: N=%d, %d constraints (%d hard)", n, n_c, nh)
-        return g, rows, hard
+        return self._cache[key]
 
     def edit(self, P, start, goal, start_vel=None, goal_vel=None, via=()) -> LTEResult:
         """Deform a sampled trajectory to new boundary conditions.
@@ -387,7 +398,9 @@ class LaplacianEditor:
         Returns
         -------
         LTEResult
-            Status SOLVED; ``max_violation`` is measured on the hard constraints.
+            Status SOLVED; ``max_violation`` bounds the violation of the hard constraints
+            by ``||C G - I||_inf max|r|`` (operator residual from the factorisation times
+            the size of the requested change), plus the rounding of ``G r``.
         """
         p = _validate_path(self.t, P)
         dim = p.shape[1]
@@ -405,15 +418,14 @@ class LaplacianEditor:
                     raise InputError(f"via point weights must be positive or None (hard), got {w}")
         else:
             via_index, via_pos, via_weight = _NO_VIA, None, ()
-        g, rows, hard = self._operator(via_index, via_weight)
+        g, resid = self._operator(via_index, via_weight)
         r = _target_rows(self.t, p, start, goal, start_vel, goal_vel, via_index, via_pos)
         d = g @ r
-        viol = np.abs(rows.apply(d) - r)[hard]
         return LTEResult(
             status=LTEStatus.SOLVED,
             positions=p + d,
             deformation=d,
-            max_violation=float(viol.max()) if viol.size else 0.0,
+            max_violation=resid * float(np.abs(r).max()),
         )
 
 
@@ -536,7 +548,7 @@ class ConstrainedLTE:
             warm_starting=True,
         )
         # Minimum-change correction onto the equalities (same objective, hard rows).
-        self._project, _, _ = LaplacianEditor(self.t)._operator(self._via_index, (None,) * self._via_index.size)
+        self._project = LaplacianEditor(self.t)._operator(self._via_index, (None,) * self._via_index.size)[0]
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
 
     @staticmethod
