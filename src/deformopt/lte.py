@@ -1076,7 +1076,7 @@ class SplineDeformer:
         # Online part: linear maps from the boundary changes to the restricted spline's
         # control points and their scaled differences, stacked so a call is one product.
         s0, s1 = grid.local(self.knots, grid.segment)
-        self._x_at_knots = self._hermite_at(self.knots[1:-1])
+        self._x_at_knots = self.optimal_positions(self.knots[1:-1])
         self._maps = {}
         for with_via in (False, True) if m > 1 else (False,):
             seg = _segment_map(m, span, with_via)  # (m, 4, n_in)
@@ -1085,9 +1085,20 @@ class SplineDeformer:
             self._maps[with_via] = (flat, seg.reshape(m * 4, -1))
         logger.debug("spline deformer: n=%d, m=%d, K=%d intervals, dim=%d", n, m, k, dim)
 
-    def _hermite_at(self, times: np.ndarray) -> np.ndarray:
-        """Optimal trajectory (cubic Hermite) at times (M,) -> (M, dim)."""
+    def optimal_positions(self, times) -> np.ndarray:
+        """The optimal trajectory (cubic Hermite between grid points) at given times.
+
+        Parameters
+        ----------
+        times : array_like, shape (M,)
+            Times in s inside ``[t_opt[0], t_opt[-1]]`` (the optimal trajectory's own time).
+
+        Returns
+        -------
+        numpy.ndarray, shape (M, dim)
+        """
         t, x, xd = self.t_opt, self.x_opt, self.xd_opt
+        times = np.atleast_1d(finite_array("times", times))
         j = np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 2)
         h = t[j + 1] - t[j]
         u = ((times - t[j]) / h)[:, None]
