@@ -1,0 +1,357 @@
+"""See where the model fails: predicted vs measured torque (issue 7, method.md §8).
+
+Residual ``r = tau_measured - tau_model(q, qd, qdd)`` per joint, with the model evaluated at the
+instant the drive's torque acted (see :mod:`deformopt.validation._model`).
+
+Noise floor
+-----------
+The RMS residual a *perfect* model would leave on this log, per joint, from two independent parts:
+
+* ``sigma_hf``: the white part (torque-sensor noise and the controller's reaction to encoder and
+  velocity noise) from second differences of the residual — the model terms are smooth, so
+  ``Delta^2 r`` is noise with ``var = 6 sigma^2``; the median absolute deviation
+  (``sigma = MAD / 0.6745``) ignores the few samples where Coulomb friction jumps;
+* ``sigma_deriv``: the position noise propagated through the acceleration estimate,
+  ``sqrt(sum_i mean(M_ji^2) sigma_q,i^2 sum_k c_k^2) / gain_j`` with the Savitzky–Golay
+  coefficients ``c_k`` of :mod:`deformopt.validation.log` (zero when ``ddq`` is logged).
+
+``noise_floor = sqrt(sigma_hf^2 + sigma_deriv^2)``.
+
+Where it fails
+--------------
+The residual is smoothed by a centred moving average (``CompareSettings.smoothing``, which only
+lowers its noise) and a window is reported wherever ``|r_smooth| > band * noise_floor`` (default
+3) for at least ``min_duration``; each window lists the state at its peak (a velocity reversal
+within ``min_duration``, acceleration or speed above 70 % of the log's maximum) and its mean pose — the views in which the effects show themselves.
+
+Whiteness
+---------
+Sample autocorrelation of each joint's residual at lags ``1..max_lag`` with the 95 % bounds
+``+-1.96 / sqrt(N)`` of white noise.  Lags inside the derivative filter's window are correlated
+even for a perfect model (the filter's memory), so the verdict uses only lags beyond the window:
+white when at most 10 % of those leave the bounds.
+
+Disturbance bound
+-----------------
+``w = M(q)^-1 (gain r)`` per sample; ``delta_j = (1 + DELTA_MARGIN) * quantile(|w_j|, DELTA_QUANTILE)``
+with ``DELTA_QUANTILE = 0.999`` and ``DELTA_MARGIN = 0.2`` (a high percentile is robust to single
+spikes; the margin covers motions the log did not visit).  It includes the noise, so it is
+conservative; this is the ``linf`` disturbance of method.md §6 that the feasibility check uses.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_coeffs
+
+from ..models.robot import Robot
+from ._model import Prepared, disturbance_samples, gain_of, predict, prepare
+from .log import POLYORDER, MeasurementLog
+
+__all__ = [
+    "DELTA_MARGIN",
+    "DELTA_QUANTILE",
+    "ComparisonReport",
+    "CompareSettings",
+    "MotionState",
+    "ResidualWindow",
+    "Whiteness",
+    "compare",
+    "disturbance_bound",
+    "noise_floor",
+]
+
+logger = logging.getLogger(__name__)
+
+DELTA_QUANTILE = 0.999
+DELTA_MARGIN = 0.2
+
+
+class MotionState(enum.Enum):
+    """What the robot was doing where the residual left the noise band."""
+
+    VELOCITY_REVERSAL = "velocity reversal"
+    HIGH_ACCELERATION = "high acceleration"
+    HIGH_SPEED = "high speed"
+    STEADY = "steady motion"
+
+
+@dataclass(frozen=True)
+class CompareSettings:
+    """Settings of :func:`compare`.
+
+    Attributes
+    ----------
+    band : float
+        Noise band half-width in noise floors.
+    smoothing : float, s
+        Moving-average length applied before the band test.
+    min_duration : float, s
+        Shorter excursions are not reported.
+    max_lag : int
+        Autocorrelation lags (samples).
+    """
+
+    band: float = 3.0
+    smoothing: float = 0.02
+    min_duration: float = 0.01
+    max_lag: int = 200
+
+
+@dataclass(frozen=True)
+class ResidualWindow:
+    """A time window where one joint's residual leaves the noise band.
+
+    Attributes
+    ----------
+    joint : int
+        1-based joint number.
+    t_start, t_end : float, s
+    peak : float, N m
+        Largest smoothed residual (signed).
+    states : tuple of MotionState
+    pose : (dof,) array, rad
+        Mean joint position in the window.
+    mean_speed, mean_acceleration : float
+        Mean |qd_j| (rad/s) and |qdd_j| (rad/s^2) of the joint in the window.
+    """
+
+    joint: int
+    t_start: float
+    t_end: float
+    peak: float
+    states: tuple
+    pose: np.ndarray
+    mean_speed: float
+    mean_acceleration: float
+
+
+@dataclass(frozen=True, eq=False)
+class Whiteness:
+    """Residual autocorrelation per joint.
+
+    Attributes
+    ----------
+    lags : (L,) int array
+    acf : (dof, L) array
+    bound : float
+        95 % bound of white noise, ``1.96 / sqrt(N)``.
+    first_lag : int
+        The first lag used for the verdict (beyond the derivative filter's window).
+    fraction_outside : (dof,) array
+    white : (dof,) bool array
+    """
+
+    lags: np.ndarray
+    acf: np.ndarray
+    bound: float
+    first_lag: int
+    fraction_outside: np.ndarray
+    white: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ComparisonReport:
+    """Predicted vs measured torque of one model on one log.
+
+    Attributes
+    ----------
+    robot : str
+    t : (N,) array, s
+        Sample times (the log without the derivative filter's edge samples).
+    q, qd, qdd : (N, dof) arrays
+        The states used (logged or estimated).
+    measured, predicted, residual : (N, dof) arrays, N m
+    rms, nrmse : (dof,) arrays
+        Residual RMS (N m) and RMS divided by the standard deviation of the measured torque.
+    noise_floor, noise_white, noise_derivative : (dof,) arrays, N m
+        Noise floor and its two parts (module docstring).
+    windows : tuple of ResidualWindow
+    whiteness : Whiteness
+    disturbance : (N, dof) array, rad/s^2
+        ``M^-1 (gain r)``.
+    delta : (dof,) array, rad/s^2
+        The joint-acceleration disturbance bound.
+    """
+
+    robot: str
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    measured: np.ndarray
+    predicted: np.ndarray
+    residual: np.ndarray
+    rms: np.ndarray
+    nrmse: np.ndarray
+    noise_floor: np.ndarray
+    noise_white: np.ndarray
+    noise_derivative: np.ndarray
+    windows: tuple
+    whiteness: Whiteness
+    disturbance: np.ndarray
+    delta: np.ndarray
+
+    def summary(self) -> str:
+        """A short text report (what ``deformopt compare`` prints)."""
+        lines = [f"model {self.robot!r} on {self.t.size} samples ({self.t[-1] - self.t[0]:.2f} s)"]
+        lines.append("joint  rms [N m]  nrmse   noise floor  rms/floor  white  delta [rad/s^2]")
+        for j in range(self.rms.size):
+            lines.append(
+                f"{j + 1:>5}  {self.rms[j]:9.4g}  {self.nrmse[j]:6.3f}  {self.noise_floor[j]:11.4g}  "
+                f"{self.rms[j] / self.noise_floor[j]:9.2f}  {'yes' if self.whiteness.white[j] else 'no':>5}  {self.delta[j]:.4g}"
+            )
+        lines.append(f"{len(self.windows)} window(s) where the residual leaves the +-noise band")
+        for w in self.windows[:12]:
+            lines.append(
+                f"  joint {w.joint}: {w.t_start:7.3f}-{w.t_end:7.3f} s  peak {w.peak:+.3g} N m  "
+                f"{', '.join(s.value for s in w.states)}  |qd| {w.mean_speed:.3g}  |qdd| {w.mean_acceleration:.3g}"
+            )
+        if len(self.windows) > 12:
+            lines.append(f"  ... {len(self.windows) - 12} more")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------
+def noise_floor(robot: Robot, data: Prepared, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(floor, white part, derivative part)`` per joint (N m); see the module docstring."""
+    d2 = np.diff(residual, n=2, axis=0)
+    white = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) / 0.6745 / np.sqrt(6.0)
+    der = data.derivatives
+    if der.qdd_logged:
+        deriv = np.zeros(robot.dof)
+    else:
+        dt = float(np.median(np.diff(data.t)))
+        var_qdd = np.array(
+            [der.position_noise[i] ** 2 * float(np.sum(savgol_coeffs(2 * m + 1, POLYORDER, deriv=2, delta=dt) ** 2)) for i, m in enumerate(der.half_width)]
+        )
+        step = max(1, data.n // 2000)  # the mean of M^2 over a subsample is plenty
+        M2 = np.mean(robot.mass_matrix(data.q[::step]) ** 2, axis=0)
+        deriv = np.sqrt(M2 @ var_qdd) / gain_of(robot)
+    return np.sqrt(white**2 + deriv**2), white, deriv
+
+
+def disturbance_bound(w: np.ndarray) -> np.ndarray:
+    """``(1 + DELTA_MARGIN) * quantile(|w|, DELTA_QUANTILE)`` per joint, rad/s^2."""
+    return (1.0 + DELTA_MARGIN) * np.quantile(np.abs(w), DELTA_QUANTILE, axis=0)
+
+
+def _whiteness(residual: np.ndarray, first_lag: int, max_lag: int) -> Whiteness:
+    n, dof = residual.shape
+    max_lag = int(min(max_lag, n // 4))
+    first_lag = int(min(first_lag, max_lag))
+    x = residual - residual.mean(axis=0)
+    nfft = 1 << int(np.ceil(np.log2(2 * n)))
+    f = np.fft.rfft(x, nfft, axis=0)
+    ac = np.fft.irfft(f * np.conj(f), nfft, axis=0)[: max_lag + 1]
+    ac = (ac / ac[0]).T
+    lags = np.arange(1, max_lag + 1)
+    acf = ac[:, 1:]
+    bound = 1.96 / np.sqrt(n)
+    tail = np.abs(acf[:, first_lag - 1 :]) > bound
+    frac = tail.mean(axis=1)
+    return Whiteness(lags=lags, acf=acf, bound=float(bound), first_lag=first_lag, fraction_outside=frac, white=frac <= 0.1)
+
+
+def _moving_average(x: np.ndarray, k: int) -> np.ndarray:
+    if k <= 1:
+        return x
+    kernel = np.ones(k) / k
+    return np.stack([np.convolve(x[:, j], kernel, mode="same") for j in range(x.shape[1])], axis=1)
+
+
+def _windows(data: Prepared, residual: np.ndarray, floor: np.ndarray, settings: CompareSettings) -> tuple:
+    dt = float(np.median(np.diff(data.t)))
+    smooth = _moving_average(residual, max(1, int(round(settings.smoothing / dt))))
+    speed, acc = np.abs(data.qd), np.abs(data.qdd)
+    vmax, amax = np.max(speed, axis=0), np.max(acc, axis=0)
+    min_len = max(1, int(round(settings.min_duration / dt)))
+    out = []
+    for j in range(data.dof):
+        outside = np.abs(smooth[:, j]) > settings.band * floor[j]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], outside.astype(int), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a < min_len:
+                continue
+            sl = slice(a, b)
+            # The state is read where the excursion peaks: that is where the model fails most.
+            k = a + int(np.argmax(np.abs(smooth[sl, j])))
+            near = slice(max(0, k - min_len), min(data.n, k + min_len + 1))
+            states = []
+            if np.any(np.diff(np.sign(data.qd[near, j])) != 0) or speed[k, j] < 0.1 * vmax[j]:
+                states.append(MotionState.VELOCITY_REVERSAL)
+            if acc[k, j] > 0.7 * amax[j]:
+                states.append(MotionState.HIGH_ACCELERATION)
+            if speed[k, j] > 0.7 * vmax[j]:
+                states.append(MotionState.HIGH_SPEED)
+            out.append(
+                ResidualWindow(
+                    joint=j + 1,
+                    t_start=float(data.t[a]),
+                    t_end=float(data.t[b - 1]),
+                    peak=float(smooth[k, j]),
+                    states=tuple(states) or (MotionState.STEADY,),
+                    pose=data.q[sl].mean(axis=0),
+                    mean_speed=float(speed[sl, j].mean()),
+                    mean_acceleration=float(acc[sl, j].mean()),
+                )
+            )
+    return tuple(sorted(out, key=lambda w: (w.t_start, w.joint)))
+
+
+def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSettings()) -> ComparisonReport:
+    """:func:`compare` on an already prepared log."""
+    predicted = predict(robot, data)
+    residual = data.tau - predicted
+    rms = np.sqrt(np.mean(residual**2, axis=0))
+    spread = np.std(data.tau, axis=0)
+    nrmse = rms / np.where(spread > 0, spread, 1.0)
+    floor, white, deriv = noise_floor(robot, data, residual)
+    w = disturbance_samples(robot, data, residual)
+    first_lag = int(2 * np.max(data.derivatives.half_width) + 1) if not data.derivatives.qdd_logged else 1
+    return ComparisonReport(
+        robot=robot.name,
+        t=data.t,
+        q=data.q,
+        qd=data.qd,
+        qdd=data.qdd,
+        measured=data.tau,
+        predicted=predicted,
+        residual=residual,
+        rms=rms,
+        nrmse=nrmse,
+        noise_floor=floor,
+        noise_white=white,
+        noise_derivative=deriv,
+        windows=_windows(data, residual, floor, settings),
+        whiteness=_whiteness(residual, first_lag, settings.max_lag),
+        disturbance=w,
+        delta=disturbance_bound(w),
+    )
+
+
+def compare(robot: Robot, log: MeasurementLog, settings: CompareSettings = CompareSettings()) -> ComparisonReport:
+    """Compare the model's torque with a measurement log.
+
+    Parameters
+    ----------
+    robot : Robot
+        The model.
+    log : MeasurementLog
+        From :func:`~deformopt.validation.read_log` (or built in memory).
+    settings : CompareSettings
+
+    Returns
+    -------
+    ComparisonReport
+
+    Raises
+    ------
+    LogFormatError
+        The log's dof differs from the robot's, or it is too short for the derivative filter.
+    """
+    return evaluate(robot, prepare(robot, log), settings)

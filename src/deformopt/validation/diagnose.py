@@ -1,0 +1,686 @@
+"""Learn which effect is missing: rank the vocabulary by held-out explained residual (issue 7).
+
+For every effect of :data:`deformopt.models.EFFECTS` a *candidate* model (the robot with that
+effect added, or its parameters re-identified when it is already present) is fitted to the
+residual of the current model and scored on data it was not fitted on.
+
+Fitting
+-------
+Joints are weighted by ``1 / noise_floor`` (maximum likelihood for independent Gaussian noise).
+Samples where a joint moves slower than 3 % of its largest speed in the log are left out for that
+joint, in fits and scores alike (:func:`moving_mask`): there friction is in its stick regime,
+where no ``sign(qd)`` model holds while the joint sticks or chatters, and the sign of an estimated
+velocity is unreliable.  Stribeck friction is still seen between that speed and a few times its
+Stribeck velocity.
+
+* Linear effects (``viscous_friction``, ``coulomb_friction``, ``armature``) — bounded linear least
+  squares on ``robot.with_effect(name, <zeros>).regressor(name, q, qd, qdd)`` with the physical
+  bounds (total friction and inertia >= 0).
+* ``torque_gain`` — linear in ``1 / gain``: the corrected prediction is ``tau_model g0 / g``.
+* ``payload`` — a point mass is linear in ``(m, m o_x, m o_y, m |o|^2)``; the regressors of
+  offsets (0, 0), (+-1, 0), (0, 1) give the four columns, a linear fit starts a bounded
+  ``scipy.optimize.least_squares`` on ``(m, o_x, o_y)``.
+* ``stribeck_friction`` — per joint a grid over the Stribeck velocity (amplitude by least squares
+  at each), then ``least_squares`` on ``(amplitude, velocity)``; the velocity is kept in
+  ``[0.01, 0.5] max|qd|`` (a larger one is Coulomb friction, a smaller one is not resolved).
+* ``joint_offset`` — Gauss–Newton: two linearised steps with the exact ``d tau / d q`` (casadi).
+* ``actuator_delay`` — per joint, the model torque shifted in time; ``least_squares`` on the delay
+  in ``[0, 0.1]`` s started from the linearised estimate ``<r, dtau/dt> / <dtau/dt, dtau/dt>``.
+
+Held-out scoring
+----------------
+The log is cut into ``blocks`` contiguous blocks (default 8); a candidate is fitted on the even
+blocks and scored on the odd ones.  Contiguous blocks, not random samples: residuals are
+autocorrelated, and random samples would let a candidate fit the noise of its test neighbours.
+Reported parameters are those of this fit.
+
+* ``rms_after``: held-out residual RMS per joint with the candidate.
+* ``score``: ``-dBIC`` on the held-out part, ``sum_j n log(mse_before_j / mse_after_j) - k log(n dof)``
+  (``k`` parameters, ``n`` held-out samples): the log-likelihood gain minus the information
+  criterion's price for extra parameters.  Ranking: highest score first.
+* ``significant`` on joint ``j``: the held-out mean-square drop exceeds ``z`` (default 3) times its
+  standard error *and* ``min_gain`` (default 0.1) noise-floor variances.  The drop is
+  ``mean(rb^2 - ra^2) = mean(2 ra c + c^2)`` (``c`` the correction, ``ra`` the residual after);
+  ``c^2`` is a deterministic function of the motion, so the standard error is that of the cross
+  term ``2 ra c``, from the means of 16-64 contiguous sub-blocks (so autocorrelation counts).
+  A candidate is significant when it
+  is so on at least one joint (its ``joints``) and its score is positive.  The verdict is the best
+  significant candidate, or ``"none"``: a model that fits is not "improved" with spurious effects.
+
+Confounding
+-----------
+Two significant candidates whose held-out torque corrections have a correlation above
+``confound`` (default 0.9) cannot be told apart on this log; :data:`SEPARATING_MOTION` says which
+motion would separate them.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import least_squares, lsq_linear
+
+from ..errors import InputError
+from ..models.effects import EFFECTS
+from ..models.robot import Robot
+from ._model import Prepared, delay_of, gain_of, lead, predict, prepare, shift
+from .compare import ComparisonReport, CompareSettings, evaluate
+from .log import MeasurementLog
+
+__all__ = [
+    "SEPARATING_MOTION",
+    "Candidate",
+    "Confounded",
+    "Diagnosis",
+    "DiagnosisStatus",
+    "DiagnoseSettings",
+    "LINEAR_EFFECTS",
+    "diagnose",
+    "held_out_rms",
+    "moving_mask",
+]
+
+logger = logging.getLogger(__name__)
+
+_MAX_DELAY = 0.1  # s
+_MAX_OFFSET = 0.5  # rad
+_GAIN_RANGE = (0.2, 5.0)
+
+SEPARATING_MOTION = {
+    frozenset({"coulomb_friction", "stribeck_friction"}): "slow passes through zero speed (|qd| below and above the Stribeck speed) and some fast ones",
+    frozenset({"coulomb_friction", "viscous_friction"}): "constant-speed moves at several different speeds in both directions",
+    frozenset({"viscous_friction", "stribeck_friction"}): "constant-speed moves at several speeds, including very slow ones",
+    frozenset({"viscous_friction", "actuator_delay"}): "a multi-frequency excitation (several harmonics): a delay grows with frequency, viscous friction does not",
+    frozenset({"armature", "torque_gain"}): "fast accelerations at constant speed against large gravity or Coriolis torques (gain scales all torque, armature only acceleration)",
+    frozenset({"armature", "payload"}): "accelerations in several poses (a payload's inertia changes with the pose, armature does not)",
+    frozenset({"payload", "joint_offset"}): "slow motion through many poses with different accelerations",
+    frozenset({"payload", "torque_gain"}): "slow motion through many poses and fast accelerations",
+    frozenset({"armature", "actuator_delay"}): "accelerations of different frequency content",
+    frozenset({"joint_offset", "torque_gain"}): "slow motion through many poses, held still at a few",
+}
+"""For pairs of effects: a motion that tells them apart."""
+
+
+class DiagnosisStatus(enum.Enum):
+    EFFECT_MISSING = "effect missing"
+    MODEL_FITS = "model fits"
+
+
+@dataclass(frozen=True)
+class DiagnoseSettings:
+    """Settings of :func:`diagnose` (module docstring).
+
+    Attributes
+    ----------
+    blocks : int
+        Contiguous blocks (even: fit, odd: score).
+    z : float
+        Significance in standard errors of the held-out mean-square drop.
+    min_gain : float
+        Minimum held-out mean-square drop, in noise-floor variances.
+    confound : float
+        Correlation above which two candidates are confounded.
+    effects : tuple of str or None
+        Candidates (default: the whole vocabulary).
+    """
+
+    blocks: int = 8
+    z: float = 3.0
+    min_gain: float = 0.1
+    confound: float = 0.9
+    effects: tuple | None = None
+
+    def __post_init__(self):
+        if int(self.blocks) < 2 or int(self.blocks) % 2:
+            raise InputError(f"blocks must be an even number >= 2, got {self.blocks}")
+        unknown = set(self.effects or ()) - set(EFFECTS)
+        if unknown:
+            raise InputError(f"unknown effect(s) {sorted(unknown)}; known: {sorted(EFFECTS)}")
+
+
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """One candidate effect, fitted on the even blocks and scored on the odd ones.
+
+    Attributes
+    ----------
+    effect : str
+    joints : tuple of int
+        1-based joints where the improvement is significant.
+    parameters : dict
+        The effect's parameters (keyed as in robot descriptions; ``robot.with_effect(effect, **parameters)``).
+    uncertainty : dict
+        One standard deviation of each parameter (same keys; NaN where not identifiable).
+    rms_after : (dof,) array, N m
+        Held-out residual RMS with the candidate.
+    gain : (dof,) array, N m^2
+        Held-out mean-square drop per joint.
+    gain_se : (dof,) array, N m^2
+        Its standard error.
+    score : float
+        ``-dBIC`` on the held-out part (higher is better).
+    significant : bool
+    n_params : int
+    correction : (M, dof) array, N m
+        The candidate's torque correction on the held-out samples.
+    """
+
+    effect: str
+    joints: tuple
+    parameters: dict
+    uncertainty: dict
+    rms_after: np.ndarray
+    gain: np.ndarray
+    gain_se: np.ndarray
+    score: float
+    significant: bool
+    n_params: int
+    correction: np.ndarray = field(repr=False)
+
+    def to_json(self) -> dict:
+        return {
+            "effect": self.effect,
+            "joints": [int(j) for j in self.joints],
+            "parameters": _jsonable(self.parameters),
+            "rms_after": [float(v) for v in self.rms_after],
+            "score": float(self.score),
+            "significant": bool(self.significant),
+            "uncertainty": _jsonable(self.uncertainty),
+        }
+
+
+@dataclass(frozen=True)
+class Confounded:
+    """Two candidates this log cannot tell apart."""
+
+    effects: tuple
+    correlation: float
+    separating_motion: str
+
+
+@dataclass(frozen=True, eq=False)
+class Diagnosis:
+    """Ranked candidates and the verdict.
+
+    Attributes
+    ----------
+    robot : str
+    dof : int
+    status : DiagnosisStatus
+    verdict : str
+        The best significant effect, or ``"none"``.
+    rms_before : (dof,) array, N m
+        Held-out residual RMS of the current model.
+    noise_floor : (dof,) array, N m
+    ranking : tuple of Candidate
+        Best first.
+    confounded : tuple of Confounded
+    comparison : ComparisonReport
+        The current model on the whole log.
+    """
+
+    robot: str
+    dof: int
+    status: DiagnosisStatus
+    verdict: str
+    rms_before: np.ndarray
+    noise_floor: np.ndarray
+    ranking: tuple
+    confounded: tuple
+    comparison: ComparisonReport = field(repr=False)
+
+    def candidate(self, effect: str) -> Candidate:
+        for c in self.ranking:
+            if c.effect == effect:
+                return c
+        raise InputError(f"{effect!r} was not a candidate; candidates: {[c.effect for c in self.ranking]}")
+
+    def to_json(self) -> dict:
+        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded``)."""
+        return {
+            "robot": self.robot,
+            "dof": int(self.dof),
+            "rms_before": [float(v) for v in self.rms_before],
+            "noise_floor": [float(v) for v in self.noise_floor],
+            "ranking": [c.to_json() for c in self.ranking],
+            "verdict": self.verdict,
+            "confounded": [
+                {"effects": list(c.effects), "correlation": float(c.correlation), "separating_motion": c.separating_motion}
+                for c in self.confounded
+            ],
+        }
+
+    def summary(self) -> str:
+        lines = [f"model {self.robot!r}: verdict {self.verdict!r} ({self.status.value})"]
+        lines.append("held-out rms before: " + ", ".join(f"{v:.4g}" for v in self.rms_before) + " N m; noise floor: " + ", ".join(f"{v:.4g}" for v in self.noise_floor))
+        for c in self.ranking:
+            params = ", ".join(f"{k}={_fmt(v)}" for k, v in c.parameters.items())
+            lines.append(
+                f"  {c.effect:<18} score {c.score:10.1f}  {'SIGNIFICANT' if c.significant else 'not significant':<15} joints {list(c.joints)}  "
+                f"rms after {', '.join(f'{v:.4g}' for v in c.rms_after)}  [{params}]"
+            )
+        for c in self.confounded:
+            lines.append(f"  confounded: {c.effects[0]} ~ {c.effects[1]} (correlation {c.correlation:.3f}); to separate: {c.separating_motion}")
+        return "\n".join(lines)
+
+
+def _fmt(v):
+    return f"{v:.4g}" if np.ndim(v) == 0 else "[" + ", ".join(f"{x:.4g}" for x in np.ravel(v)) + "]"
+
+
+def _jsonable(d: dict) -> dict:
+    return {k: (float(v) if np.ndim(v) == 0 else [float(x) for x in np.ravel(v)]) for k, v in d.items()}
+
+
+# ------------------------------------------------------------------------------------------------
+# fitting machinery
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Context:
+    """What every candidate fit needs: the prepared log, the base model and its residual."""
+
+    robot: Robot
+    data: Prepared
+    predicted: np.ndarray  # (N, dof) base prediction (shifted)
+    residual: np.ndarray  # (N, dof)
+    sigma: np.ndarray  # (dof,) noise floor (weights)
+    lead: np.ndarray  # (dof,) s
+    mask: np.ndarray  # (N, dof) bool: samples used (not in the stick regime)
+    cache: dict = field(default_factory=dict)  # regressors, shared by the fits of one call
+
+    @property
+    def weight(self) -> np.ndarray:
+        """(N, dof) least-squares weights: ``mask / noise_floor``."""
+        return self.mask / self.sigma
+
+    def shifted(self, series):
+        return shift(self.data.t, series, self.lead)
+
+    def key(self, name: str) -> tuple:
+        """What a regressor of ``name`` depends on besides its own parameters."""
+        offset = self.robot.effect("joint_offset").offset if self.robot.has_effect("joint_offset") else ()
+        return (name, tuple(gain_of(self.robot)), tuple(np.ravel(offset)), tuple(self.lead))
+
+
+def moving_mask(data: Prepared, fraction: float = 0.03) -> np.ndarray:
+    """(N, dof) bool: joint ``j`` moves faster than ``fraction`` of its largest speed in the log."""
+    speed = np.abs(data.qd)
+    return speed > fraction * np.max(speed, axis=0)
+
+
+def context(robot: Robot, data: Prepared, sigma: np.ndarray | None = None, cache: dict | None = None, mask: np.ndarray | None = None) -> Context:
+    predicted = predict(robot, data)
+    residual = data.tau - predicted
+    if sigma is None:
+        from .compare import noise_floor
+
+        sigma = noise_floor(robot, data, residual)[0]
+    sigma = np.where(sigma > 0, sigma, 1e-12)
+    mask = moving_mask(data) if mask is None else mask
+    return Context(robot, data, predicted, residual, sigma, lead(robot, data), mask, {} if cache is None else cache)
+
+
+@dataclass(frozen=True, eq=False)
+class FitOutcome:
+    """A candidate fitted on some rows: its effect parameters and the correction on all samples."""
+
+    parameters: dict
+    uncertainty: dict
+    correction: np.ndarray  # (N, dof)
+    n_params: int
+
+
+def _inflation(res: np.ndarray) -> float:
+    """AR(1) variance inflation ``(1 + rho) / (1 - rho)`` of a (weighted) residual, for honest standard errors."""
+    x = res - res.mean()
+    rho = float(np.dot(x[1:], x[:-1]) / max(np.dot(x, x), 1e-300))
+    rho = min(max(rho, 0.0), 0.99)
+    return (1 + rho) / (1 - rho)
+
+
+def _linear_fit(ctx: Context, Y: np.ndarray, rows: np.ndarray, lb, ub, target=None):
+    """Weighted bounded LS of ``target`` (default: the residual) on ``Y`` (N, dof, p) over ``rows``.
+
+    Returns ``(theta, std)``.
+    """
+    target = ctx.residual if target is None else target
+    w = ctx.weight[rows]
+    A = (Y[rows] * w[:, :, None]).reshape(-1, Y.shape[2])
+    b = (target[rows] * w).ravel()
+    scale = np.linalg.norm(A, axis=0)
+    ok = scale > 1e-12 * max(float(scale.max()), 1e-300)
+    theta = np.zeros(Y.shape[2])
+    std = np.full(Y.shape[2], np.nan)
+    if not np.any(ok):
+        return theta, std
+    As = A[:, ok] / scale[ok]
+    lb = np.broadcast_to(np.asarray(lb, float), theta.shape)[ok] * scale[ok]
+    ub = np.broadcast_to(np.asarray(ub, float), theta.shape)[ok] * scale[ok]
+    sol = lsq_linear(As, b, bounds=(lb, ub), method="bvls" if As.shape[1] <= 8 else "trf")
+    theta[ok] = sol.x / scale[ok]
+    res = b - As @ sol.x
+    s2 = float(np.mean(res**2)) * _inflation(res)
+    cov = np.linalg.pinv(As.T @ As) * s2
+    std[ok] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / scale[ok]
+    return theta, std
+
+
+def _nonlinear_std(jac: np.ndarray, res: np.ndarray) -> np.ndarray:
+    s2 = float(np.mean(res**2)) * _inflation(res)
+    return np.sqrt(np.maximum(np.diag(np.linalg.pinv(jac.T @ jac)), 0.0) * s2)
+
+
+def _regressor(robot: Robot, name: str, data: Prepared, **params) -> np.ndarray:
+    model = robot if robot.has_effect(name) and not params else robot.with_effect(name, **params)
+    return model.regressor(name, data.q, data.qd, data.qdd)
+
+
+def _current(robot: Robot, name: str, key: str, default: np.ndarray) -> np.ndarray:
+    if robot.has_effect(name):
+        from ..models.effects import effect_dict
+
+        return np.asarray(effect_dict(robot.effect(name))[key], float)
+    return default
+
+
+LINEAR_EFFECTS = {"viscous_friction": "coefficient", "coulomb_friction": "coefficient", "armature": "inertia"}
+"""Effects fitted by bounded linear least squares on their regressors (parameter name)."""
+
+
+def _linear_regressor(ctx: Context, name: str) -> np.ndarray:
+    key = ctx.key(name)
+    if key not in ctx.cache:
+        extra = {} if ctx.robot.has_effect(name) else {LINEAR_EFFECTS[name]: 0.0}
+        ctx.cache[key] = ctx.shifted(_regressor(ctx.robot, name, ctx.data, **extra))
+    return ctx.cache[key]
+
+
+def fit_linear_group(ctx: Context, rows: np.ndarray, names) -> dict:
+    """Several linear effects fitted together in one bounded least-squares problem.
+
+    Returns effect name -> :class:`FitOutcome` (each with its own share of the correction).
+    """
+    n = ctx.robot.dof
+    names = list(names)
+    Ys = [_linear_regressor(ctx, e) for e in names]
+    theta0 = [_current(ctx.robot, e, LINEAR_EFFECTS[e], np.zeros(n)) for e in names]
+    Y = np.concatenate(Ys, axis=2)
+    dtheta, std = _linear_fit(ctx, Y, rows, -np.concatenate(theta0), np.inf)
+    out = {}
+    for i, e in enumerate(names):
+        sl = slice(i * n, (i + 1) * n)
+        key = LINEAR_EFFECTS[e]
+        out[e] = FitOutcome({key: theta0[i] + dtheta[sl]}, {key: std[sl]}, Ys[i] @ dtheta[sl], n)
+    return out
+
+
+def fit_linear_friction(ctx: Context, rows: np.ndarray, name: str) -> FitOutcome:
+    """``viscous_friction`` / ``coulomb_friction`` / ``armature``: per-joint coefficient, total >= 0."""
+    return fit_linear_group(ctx, rows, [name])[name]
+
+
+def fit_torque_gain(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    n = ctx.robot.dof
+    g0 = gain_of(ctx.robot)
+    Y = np.zeros((ctx.data.n, n, n))
+    Y[:, np.arange(n), np.arange(n)] = ctx.predicted
+    # corrected prediction = predicted * g0 / g = predicted * (1 + c)
+    lo, hi = g0 / _GAIN_RANGE[1] - 1.0, g0 / _GAIN_RANGE[0] - 1.0
+    c, std_c = _linear_fit(ctx, Y, rows, lo, hi)
+    gain = g0 / (1.0 + c)
+    return FitOutcome({"gain": gain}, {"gain": g0 / (1.0 + c) ** 2 * std_c}, ctx.predicted * c, n)
+
+
+def fit_payload(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    r = ctx.robot
+    key = ctx.key("payload")
+    if key not in ctx.cache:
+        q, qd, qdd = ctx.data.q, ctx.data.qd, ctx.data.qdd
+        f0, fp, fm, fy = (
+            r.with_effect("payload", mass=0.0, offset=list(o)).regressor("payload", q, qd, qdd)[..., 0]
+            for o in ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0))
+        )
+        Y1, Y3 = 0.5 * (fp - fm), 0.5 * (fp + fm) - f0
+        # tau = m (Y0 + ox Y1 + oy Y2 + |o|^2 Y3)
+        ctx.cache[key] = ctx.shifted(np.stack([f0, Y1, fy - f0 - Y3, Y3], axis=2))
+    basis = ctx.cache[key]
+    existing = ctx.shifted(r.effect_torque("payload", ctx.data.q, ctx.data.qd, ctx.data.qdd)) if r.has_effect("payload") else 0.0
+    target = ctx.residual + existing
+    lin, _ = _linear_fit(ctx, basis, rows, [0, -np.inf, -np.inf, -np.inf], np.inf, target=target)
+    reach = float(np.sum(r.kinematics.link_lengths))
+    m0 = max(lin[0], 1e-6)
+    o0 = np.clip(lin[1:3] / m0, -0.9 * reach, 0.9 * reach) if lin[0] > 0 else np.zeros(2)
+    w = ctx.weight[rows]
+    B, T = basis[rows], target[rows]
+
+    def fun(p):
+        m, ox, oy = p
+        pred = m * (B[..., 0] + ox * B[..., 1] + oy * B[..., 2] + (ox * ox + oy * oy) * B[..., 3])
+        return ((T - pred) * w).ravel()
+
+    sol = least_squares(fun, [m0, *o0], bounds=([0.0, -reach, -reach], [np.inf, reach, reach]), x_scale=[max(m0, 1e-3), 0.05, 0.05])
+    m, ox, oy = sol.x
+    std = _nonlinear_std(sol.jac, sol.fun)
+    corr = m * (basis[..., 0] + ox * basis[..., 1] + oy * basis[..., 2] + (ox * ox + oy * oy) * basis[..., 3]) - existing
+    return FitOutcome({"mass": float(m), "offset": np.array([ox, oy])}, {"mass": float(std[0]), "offset": std[1:3]}, corr, 3)
+
+
+def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    r = ctx.robot
+    n = r.dof
+    g = gain_of(r)
+    qd = ctx.shifted(ctx.data.qd)
+    existing = ctx.shifted(r.effect_torque("stribeck_friction", ctx.data.q, ctx.data.qd, ctx.data.qdd)) if r.has_effect("stribeck_friction") else np.zeros_like(qd)
+    target = ctx.residual + existing
+    amp, vel = np.zeros(n), np.ones(n)
+    s_amp, s_vel = np.full(n, np.nan), np.full(n, np.nan)
+    corr = np.zeros_like(qd)
+    for j in range(n):
+        v_hi = 0.5 * float(np.max(np.abs(qd[:, j])))
+        v_lo = 0.02 * v_hi
+        x, y = qd[rows, j], target[rows, j]
+        sg = np.sign(x) / g[j]
+        best = (np.inf, 0.0, v_hi)
+        for v in np.geomspace(v_lo, v_hi, 24):
+            phi = np.exp(-((x / v) ** 2)) * sg
+            a = max(float(np.dot(phi, y) / max(np.dot(phi, phi), 1e-300)), 0.0)
+            cost = float(np.sum((y - a * phi) ** 2))
+            if cost < best[0]:
+                best = (cost, a, v)
+
+        def fun(p, x=x, y=y, sg=sg):
+            return (y - p[0] * np.exp(-((x / p[1]) ** 2)) * sg) * ctx.weight[rows, j]
+
+        sol = least_squares(fun, [best[1], best[2]], bounds=([0.0, v_lo], [np.inf, v_hi]), x_scale=[max(best[1], 1e-3), best[2]])
+        amp[j], vel[j] = sol.x
+        s_amp[j], s_vel[j] = _nonlinear_std(sol.jac, sol.fun)
+        corr[:, j] = amp[j] * np.exp(-((qd[:, j] / vel[j]) ** 2)) * np.sign(qd[:, j]) / g[j]
+    return FitOutcome({"amplitude": amp, "velocity": vel}, {"amplitude": s_amp, "velocity": s_vel}, corr - existing, 2 * n)
+
+
+def _tau_and_dq(robot: Robot) -> ca.Function:
+    n = robot.dof
+    q, qd, qdd = (ca.SX.sym(k, n) for k in ("q", "qd", "qdd"))
+    tau = robot.functions.tau(q, qd, qdd)
+    return ca.Function("tau_dq", [q, qd, qdd], [tau, ca.jacobian(tau, q)])
+
+
+def fit_joint_offset(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    r = ctx.robot
+    n, N = r.dof, ctx.data.n
+    fn = _tau_and_dq(r)
+    o0 = _current(r, "joint_offset", "offset", np.zeros(n))
+    delta = np.zeros(n)
+    std = np.full(n, np.nan)
+    for _ in range(2):
+        out = fn((ctx.data.q + delta).T, ctx.data.qd.T, ctx.data.qdd.T)
+        tau = np.asarray(out[0]).reshape(n, N).T
+        J = np.asarray(out[1]).reshape(n, N, n).transpose(1, 0, 2)
+        corr_now = ctx.shifted(tau) - ctx.predicted
+        step, std = _linear_fit(ctx, ctx.shifted(J), rows, -_MAX_OFFSET - delta, _MAX_OFFSET - delta, target=ctx.residual - corr_now)
+        delta = delta + step
+    out = fn((ctx.data.q + delta).T, ctx.data.qd.T, ctx.data.qdd.T)
+    corr = ctx.shifted(np.asarray(out[0]).reshape(n, N).T) - ctx.predicted
+    ident = np.isfinite(std)
+    return FitOutcome({"offset": o0 + np.where(ident, delta, 0.0)}, {"offset": std}, corr, n)
+
+
+def fit_delay(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    r = ctx.robot
+    n = r.dof
+    t = ctx.data.t
+    model = r.inverse_dynamics(ctx.data.q, ctx.data.qd, ctx.data.qdd)
+    rate = np.gradient(model, t, axis=0)
+    hold = ctx.data.hold
+    d0 = delay_of(r)
+    delay, std = np.zeros(n), np.full(n, np.nan)
+    corr = np.zeros_like(model)
+    for j in range(n):
+        def shifted_j(d, j=j):
+            return np.interp(np.clip(t + hold + d, t[0], t[-1]), t, model[:, j])
+
+        rd = shift(t, rate[:, j : j + 1], [hold + d0[j]])[:, 0]
+        y = ctx.residual[rows, j]
+        guess = d0[j] + float(np.dot(rd[rows], y) / max(np.dot(rd[rows], rd[rows]), 1e-300))
+        guess = float(np.clip(guess, 0.0, _MAX_DELAY))
+
+        def fun(p, j=j):
+            return (ctx.data.tau[rows, j] - shifted_j(p[0])[rows]) * ctx.weight[rows, j]
+
+        sol = least_squares(fun, [guess], bounds=([0.0], [_MAX_DELAY]), x_scale=[1e-3], diff_step=[1e-4])
+        delay[j] = sol.x[0]
+        std[j] = _nonlinear_std(sol.jac, sol.fun)[0]
+        corr[:, j] = shifted_j(delay[j]) - ctx.predicted[:, j]
+    return FitOutcome({"delay": delay}, {"delay": std}, corr, n)
+
+
+def fit_candidate(ctx: Context, rows: np.ndarray, name: str) -> FitOutcome:
+    """Fit effect ``name`` on ``rows`` of the context (see the module docstring for each method)."""
+    if name in LINEAR_EFFECTS:
+        return fit_linear_friction(ctx, rows, name)
+    if name == "torque_gain":
+        return fit_torque_gain(ctx, rows)
+    if name == "payload":
+        return fit_payload(ctx, rows)
+    if name == "stribeck_friction":
+        return fit_stribeck(ctx, rows)
+    if name == "joint_offset":
+        return fit_joint_offset(ctx, rows)
+    if name == "actuator_delay":
+        return fit_delay(ctx, rows)
+    raise InputError(f"no fitting method for effect {name!r}")
+
+
+def split_blocks(n: int, blocks: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """Even blocks (fit), odd blocks (score) and the sub-blocks of the odd part (for standard errors)."""
+    edges = np.linspace(0, n, blocks + 1).astype(int)
+    fit_rows = np.concatenate([np.arange(edges[i], edges[i + 1]) for i in range(0, blocks, 2)])
+    test_rows = np.concatenate([np.arange(edges[i], edges[i + 1]) for i in range(1, blocks, 2)])
+    sub = np.array_split(np.arange(test_rows.size), int(np.clip(test_rows.size // 50, 16, 64)))
+    return fit_rows, test_rows, sub
+
+
+# ------------------------------------------------------------------------------------------------
+def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: DiagnoseSettings, name: str) -> Candidate:
+    m = ctx.mask[test_rows]
+    rb = ctx.residual[test_rows] * m
+    ra = rb - outcome.correction[test_rows] * m
+    count = np.maximum(m.sum(axis=0), 1)
+    mse_b, mse_a = np.sum(rb**2, axis=0) / count, np.sum(ra**2, axis=0) / count
+    gain = mse_b - mse_a
+    # The gain's noise: rb^2 - ra^2 = 2 ra c + c^2 with c the correction; only the cross term
+    # 2 ra c varies with the noise left in ra (c^2 is a deterministic function of the motion), so
+    # its sub-block means (contiguous: autocorrelation included) give the standard error.
+    cross = 2.0 * ra * outcome.correction[test_rows] * m
+    means = np.array([cross[s].sum(axis=0) / np.maximum(m[s].sum(axis=0), 1) for s in sub])
+    se = means.std(axis=0, ddof=1) / np.sqrt(len(sub))
+    n = test_rows.size
+    score = float(np.sum(n * np.log(mse_b / np.maximum(mse_a, 1e-300))) - outcome.n_params * np.log(n * ctx.robot.dof))
+    joint_sig = (gain > settings.z * se) & (gain > settings.min_gain * ctx.sigma**2)
+    joints = tuple(int(j) + 1 for j in np.flatnonzero(joint_sig))
+    return Candidate(
+        effect=name,
+        joints=joints,
+        parameters=outcome.parameters,
+        uncertainty=outcome.uncertainty,
+        rms_after=np.sqrt(mse_a),
+        gain=gain,
+        gain_se=se,
+        score=score,
+        significant=bool(joints) and score > 0,
+        n_params=outcome.n_params,
+        correction=outcome.correction[test_rows],
+    )
+
+
+def held_out_rms(residual: np.ndarray, mask: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """RMS per joint of ``residual[rows]`` over the samples the mask keeps."""
+    m = mask[rows]
+    return np.sqrt(np.sum((residual[rows] * m) ** 2, axis=0) / np.maximum(m.sum(axis=0), 1))
+
+
+def _confounded(ranking, ctx: Context, threshold: float) -> tuple:
+    sig = [c for c in ranking if c.significant]
+    out = []
+    for i, a in enumerate(sig):
+        for b in sig[i + 1 :]:
+            x, y = (a.correction / ctx.sigma).ravel(), (b.correction / ctx.sigma).ravel()
+            den = np.linalg.norm(x) * np.linalg.norm(y)
+            rho = float(np.dot(x, y) / den) if den > 0 else 0.0
+            if rho > threshold:
+                hint = SEPARATING_MOTION.get(frozenset({a.effect, b.effect}), "motion that excites one effect without the other (different speeds, accelerations and poses)")
+                out.append(Confounded((a.effect, b.effect), rho, hint))
+    return tuple(out)
+
+
+def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings = DiagnoseSettings()) -> Diagnosis:
+    """:func:`diagnose` on an already prepared log."""
+    report = evaluate(robot, data, CompareSettings())
+    ctx = context(robot, data, report.noise_floor)
+    fit_rows, test_rows, sub = split_blocks(data.n, int(settings.blocks))
+    names = settings.effects or tuple(EFFECTS)
+    ranking = []
+    for name in names:
+        outcome = fit_candidate(ctx, fit_rows, name)
+        ranking.append(_score(ctx, outcome, test_rows, sub, settings, name))
+        logger.debug("candidate %s: score %.1f", name, ranking[-1].score)
+    ranking.sort(key=lambda c: c.score, reverse=True)
+    best = next((c for c in ranking if c.significant), None)
+    return Diagnosis(
+        robot=robot.name,
+        dof=robot.dof,
+        status=DiagnosisStatus.EFFECT_MISSING if best else DiagnosisStatus.MODEL_FITS,
+        verdict=best.effect if best else "none",
+        rms_before=held_out_rms(ctx.residual, ctx.mask, test_rows),
+        noise_floor=report.noise_floor,
+        ranking=tuple(ranking),
+        confounded=_confounded(ranking, ctx, settings.confound),
+        comparison=report,
+    )
+
+
+def diagnose(robot: Robot, log: MeasurementLog, settings: DiagnoseSettings = DiagnoseSettings()) -> Diagnosis:
+    """Rank every candidate effect by how much of the residual it explains on held-out data.
+
+    Parameters
+    ----------
+    robot : Robot
+        The current model.
+    log : MeasurementLog
+    settings : DiagnoseSettings
+
+    Returns
+    -------
+    Diagnosis
+        ``verdict`` is the best significant effect or ``"none"``.
+
+    Raises
+    ------
+    LogFormatError
+        The log does not match the robot or is too short.
+    """
+    return diagnose_prepared(robot, prepare(robot, log), settings)

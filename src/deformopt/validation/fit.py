@@ -1,0 +1,223 @@
+"""Add effects and watch the error fall (issue 7, method.md §8).
+
+:func:`fit` adds the requested effects to a model one at a time and identifies their parameters
+with the methods of :mod:`deformopt.validation.diagnose` (physical bounds: friction and inertia
+>= 0, gain in [0.2, 5], delays >= 0).  Several effects are fitted jointly: the linear ones
+(viscous, Coulomb, armature) in one least-squares problem, the others by coordinate descent
+(each in turn given the rest, three sweeps).
+
+The *ledger* records each step (nominal -> +effect -> +effect ...) with the held-out RMS per joint:
+every step is fitted on the even contiguous blocks of the log and scored on the odd ones, as in
+:func:`~deformopt.validation.diagnose` (and, as there, without the samples where a joint is
+nearly at rest: friction's stick regime).  The returned robot is then re-fitted on the whole log.
+
+The joint-acceleration disturbance bound ``delta`` (method.md §8, the ``linf`` disturbance the
+feasibility check of §6 consumes) is reported before and after, computed on the whole log as in
+:func:`deformopt.validation.compare.disturbance_bound`.  With ``FitSettings.update_disturbance``
+(default) the returned robot carries the measured ``delta`` as its ``disturbance.linf``, so a
+saved description hands it to the feasibility checker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from ..models.effects import EFFECTS
+from ..models.robot import DisturbanceDefaults, Robot
+from ._model import Prepared, predict, prepare
+from .compare import ComparisonReport, CompareSettings, evaluate
+from .diagnose import LINEAR_EFFECTS, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
+from .log import MeasurementLog
+
+__all__ = ["FitResult", "FitSettings", "FitStatus", "LedgerStep", "fit"]
+
+logger = logging.getLogger(__name__)
+
+
+class FitStatus(enum.Enum):
+    AT_NOISE_FLOOR = "at the noise floor"
+    ABOVE_NOISE_FLOOR = "above the noise floor"
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Settings of :func:`fit`.
+
+    Attributes
+    ----------
+    blocks : int
+        Contiguous blocks for the held-out ledger (even: fit, odd: score).
+    sweeps : int
+        Coordinate-descent sweeps when several effects are fitted together.
+    floor_factor : float
+        ``status`` is ``AT_NOISE_FLOOR`` when every joint's held-out RMS is within this many noise floors.
+    update_disturbance : bool
+        Store the measured ``delta`` as the fitted robot's ``disturbance.linf``.
+    """
+
+    blocks: int = 8
+    sweeps: int = 3
+    floor_factor: float = 1.5
+    update_disturbance: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class LedgerStep:
+    """One step of the ledger.
+
+    Attributes
+    ----------
+    label : str
+        ``"nominal"`` or ``"+effect"``.
+    effects : tuple of str
+        Effects added so far.
+    rms : (dof,) array, N m
+        Held-out residual RMS per joint.
+    parameters : dict
+        Effect -> parameters (as in robot descriptions) of this step's fit.
+    """
+
+    label: str
+    effects: tuple
+    rms: np.ndarray
+    parameters: dict
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """The model with the added effects, and how the error fell.
+
+    Attributes
+    ----------
+    robot : Robot
+        The fitted model (parameters from the whole log).
+    status : FitStatus
+    ledger : tuple of LedgerStep
+    noise_floor : (dof,) array, N m
+    parameters, uncertainty : dict
+        Effect -> parameters / one standard deviation (whole-log fit).
+    delta_before, delta_after : (dof,) arrays, rad/s^2
+        Joint-acceleration disturbance bound of the original and the fitted model.
+    before, after : ComparisonReport
+        Both models on the whole log.
+    """
+
+    robot: Robot
+    status: FitStatus
+    ledger: tuple
+    noise_floor: np.ndarray
+    parameters: dict
+    uncertainty: dict
+    delta_before: np.ndarray
+    delta_after: np.ndarray
+    before: ComparisonReport = field(repr=False)
+    after: ComparisonReport = field(repr=False)
+
+    def table(self) -> str:
+        """The ledger as text (what ``deformopt fit`` prints)."""
+        dof = self.noise_floor.size
+        head = f"{'step':<24}" + "".join(f"  rms{j + 1} [N m]" for j in range(dof)) + "   max rms/floor"
+        lines = [head]
+        for s in self.ledger:
+            lines.append(f"{s.label:<24}" + "".join(f"  {v:11.4g}" for v in s.rms) + f"   {np.max(s.rms / self.noise_floor):8.2f}")
+        lines.append(f"{'noise floor':<24}" + "".join(f"  {v:11.4g}" for v in self.noise_floor))
+        lines.append("delta before: " + ", ".join(f"{v:.4g}" for v in self.delta_before) + " rad/s^2")
+        lines.append("delta after:  " + ", ".join(f"{v:.4g}" for v in self.delta_after) + " rad/s^2")
+        for name, params in self.parameters.items():
+            unc = self.uncertainty.get(name, {})
+            text = ", ".join(f"{k}={_fmt(v)} +- {_fmt(unc.get(k, np.nan))}" for k, v in params.items())
+            lines.append(f"{name}: {text}")
+        lines.append(f"status: {self.status.value}")
+        return "\n".join(lines)
+
+
+def _fmt(v):
+    return f"{float(v):.4g}" if np.ndim(v) == 0 else "[" + ", ".join(f"{x:.4g}" for x in np.ravel(v)) + "]"
+
+
+def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows: np.ndarray, sweeps: int):
+    """Linear effects jointly (one least-squares problem), the others in turn; repeated ``sweeps`` times."""
+    model = robot
+    params, unc = {}, {}
+    cache: dict = {}
+    linear = [e for e in effects if e in LINEAR_EFFECTS]
+    other = [e for e in effects if e not in LINEAR_EFFECTS]
+    for _ in range(sweeps if other and len(effects) > 1 else 1):
+        if linear:
+            for name, outcome in fit_linear_group(context(model, data, sigma, cache), rows, linear).items():
+                model = model.with_effect(name, **outcome.parameters)
+                params[name], unc[name] = outcome.parameters, outcome.uncertainty
+        for name in other:
+            outcome = fit_candidate(context(model, data, sigma, cache), rows, name)
+            model = model.with_effect(name, **outcome.parameters)
+            params[name], unc[name] = outcome.parameters, outcome.uncertainty
+    return model, {e: params[e] for e in effects}, {e: unc[e] for e in effects}
+
+
+def fit(robot: Robot, log: MeasurementLog, add, settings: FitSettings = FitSettings()) -> FitResult:
+    """Add effects to a model and identify their parameters from a measurement log.
+
+    Parameters
+    ----------
+    robot : Robot
+        The current model.
+    log : MeasurementLog
+    add : sequence of str
+        Effects to add (or re-identify), in ledger order, e.g. ``["coulomb_friction"]``.
+    settings : FitSettings
+
+    Returns
+    -------
+    FitResult
+        ``result.robot.save(path)`` writes the fitted model as a robot description.
+
+    Raises
+    ------
+    InputError
+        Unknown or repeated effect names, or nothing to add.
+    LogFormatError
+        The log does not match the robot or is too short.
+    """
+    add = tuple(add)
+    if not add:
+        raise InputError("add at least one effect, e.g. add=['coulomb_friction']")
+    unknown = [a for a in add if a not in EFFECTS]
+    if unknown:
+        raise InputError(f"unknown effect(s) {unknown}; known effects: {', '.join(sorted(EFFECTS))}")
+    if len(set(add)) != len(add):
+        raise InputError(f"each effect once, got {list(add)}")
+    DiagnoseSettings(blocks=settings.blocks)  # validates the block count
+    data = prepare(robot, log)
+    before = evaluate(robot, data, CompareSettings())
+    sigma = before.noise_floor
+    fit_rows, test_rows, _ = split_blocks(data.n, int(settings.blocks))
+    mask = moving_mask(data)
+    ledger = [LedgerStep("nominal", (), held_out_rms(before.residual, mask, test_rows), {})]
+    for k in range(len(add)):
+        model, params, _ = _fit_effects(robot, data, sigma, add[: k + 1], fit_rows, settings.sweeps)
+        rms = held_out_rms(data.tau - predict(model, data), mask, test_rows)
+        ledger.append(LedgerStep("+" + add[k], add[: k + 1], rms, params))
+        logger.info("ledger %s: held-out rms %s", ledger[-1].label, ledger[-1].rms)
+    final, params, unc = _fit_effects(robot, data, sigma, add, np.arange(data.n), settings.sweeps)
+    after = evaluate(final, data, CompareSettings())
+    if settings.update_disturbance:
+        final = dataclasses.replace(final, disturbance=DisturbanceDefaults(linf=np.asarray(after.delta, float), paper=robot.disturbance.paper))
+    ok = bool(np.all(ledger[-1].rms <= settings.floor_factor * sigma))
+    return FitResult(
+        robot=final,
+        status=FitStatus.AT_NOISE_FLOOR if ok else FitStatus.ABOVE_NOISE_FLOOR,
+        ledger=tuple(ledger),
+        noise_floor=sigma,
+        parameters=params,
+        uncertainty=unc,
+        delta_before=before.delta,
+        delta_after=after.delta,
+        before=before,
+        after=after,
+    )

@@ -1,0 +1,504 @@
+"""The measurement log: a CSV file of sampled joint positions and torques (issue 7).
+
+Format (UTF-8)
+--------------
+* Optional leading comment lines ``# key: value`` (metadata, e.g. ``# robot: scara``,
+  ``# units: SI``, ``# torque_hold: zoh``).  Comment lines without ``key: value`` are ignored.
+* A header row, then one row per sample, comma separated.
+* Required columns: ``t`` (s, strictly increasing, uniform or not), ``q1..qn`` (rad),
+  ``tau1..taun`` (N m, the torques the drives applied or report), ``n`` = the robot's dof.
+* Optional: ``dq1..dqn`` (rad/s), ``ddq1..ddqn`` (rad/s^2); all of a group or none.
+* Any other column is kept in :attr:`MeasurementLog.extra` and otherwise ignored.
+
+Metadata keys deformopt interprets: ``robot`` (a mismatch with the model is logged as a
+warning) and ``torque_hold``: ``zoh`` (default: each torque sample is held by the drive over the
+following sample interval, as in a sampled controller) or ``sample`` (the torque is the value at
+the sample instant, e.g. computed from the model).  :mod:`deformopt.validation.compare` uses it.
+
+Derivatives
+-----------
+When velocities or accelerations are not logged they are estimated from ``q`` by a zero-phase
+(centred, symmetric) Savitzky-Golay filter of polynomial order 5 (:data:`POLYORDER`).  Its
+half-width ``m`` (samples) follows from the sample period and the noise level, per joint, by
+minimising the acceleration error predicted from the log's own spectrum:
+
+    J(m) = 4^2 sum_f |H_m(f) + (2 pi f)^2|^2 (S(f) - S_n)  +  S_n (N / 2) sum_k c_k(m)^2
+
+with ``S`` the periodogram of ``q`` (detrended, Hann window), ``S_n`` the noise level (the mean
+over the upper half of the band, ``f > rate / 4``, where only encoder quantisation and position
+noise live, from the median of its exponentially distributed bins), the first sum over the bins
+where the motion stands 20 times above the noise (a white-noise bin does so with probability 2e-9),
+``c_k(m)`` the filter's second-derivative coefficients at the median sample period and
+``H_m(f) = sum_k c_k cos(2 pi f k dt)`` their response (ideal: ``-(2 pi f)^2``).  The first term is
+the filter's bias on the motion, the second the noise it lets through; the window grows with the
+noise and shrinks with the sample period and with fast motion; it is capped at 0.1 s.  The bias
+is weighted 4x (16x in power) because it is systematic: it scales the acceleration like an inertia
+or torque-gain error that a diagnosis would "explain" with a spurious effect, while noise only
+raises the noise floor.  The same window gives ``qd``.  The position noise ``sigma_q``
+(quantisation included, used for the noise floor) comes from fourth differences of ``q``: RMS,
+``var(Delta^4 e) = 70 sigma^2`` for white ``e``, smooth motion adds only ``q'''' dt^4``.
+Non-uniform time stamps (sample-period jitter above 1e-6 relative) are handled by a local quintic
+least-squares fit in the actual times over the same number of neighbours (the Savitzky-Golay
+filter is its uniform special case; the window follows from the median period).
+"""
+
+from __future__ import annotations
+
+import csv
+import enum
+import logging
+import math
+import pathlib
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import savgol_coeffs, savgol_filter
+
+from ..errors import LogFormatError
+
+__all__ = [
+    "POLYORDER",
+    "DerivativeEstimate",
+    "MeasurementLog",
+    "TorqueHold",
+    "estimate_derivatives",
+    "read_log",
+    "write_log",
+]
+
+logger = logging.getLogger(__name__)
+
+POLYORDER = 5
+# A filter bias is systematic (it mimics an inertia or gain error), noise is not: weigh it 4x.
+_BIAS_WEIGHT = 4.0
+_MIN_HALF = 4  # samples: a quintic needs more than 7 points to smooth at all
+_MAX_HALF_SECONDS = 0.1  # s: beyond this the filter would smear the excitation's harmonics
+_MIN_SAMPLES = 16
+_UNIFORM_JITTER = 1e-6
+_META = re.compile(r"^#\s*([A-Za-z0-9_.\-]+)\s*:\s*(.*?)\s*$")
+
+
+class TorqueHold(enum.Enum):
+    """How the logged torque relates to time (the ``torque_hold`` metadata key)."""
+
+    ZOH = "zoh"  # held by the drive over the following sample interval (sampled control)
+    SAMPLE = "sample"  # the value at the sample instant
+
+
+@dataclass(frozen=True, eq=False)
+class MeasurementLog:
+    """One measurement log (immutable).
+
+    Attributes
+    ----------
+    t : (N,) array, s
+        Strictly increasing sample times.
+    q : (N, dof) array, rad
+    tau : (N, dof) array, N m
+    qd : (N, dof) array or None, rad/s
+        Logged velocities (``None`` when the log has no ``dq`` columns).
+    qdd : (N, dof) array or None, rad/s^2
+        Logged accelerations (``None`` when absent).
+    extra : dict of str -> (N,) array
+        Other numeric columns, kept but not interpreted.
+    metadata : dict of str -> str
+        The ``# key: value`` comments.
+    source : str
+        The file it was read from ("" when built in memory).
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    tau: np.ndarray
+    qd: np.ndarray | None = None
+    qdd: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+    source: str = ""
+
+    def __post_init__(self):
+        t = _as_float("t", self.t)
+        if t.ndim != 1 or t.size < _MIN_SAMPLES:
+            raise LogFormatError(f"a log needs a 1-D time column with at least {_MIN_SAMPLES} samples, got shape {t.shape}")
+        n = t.size
+        q = _as_float("q", self.q)
+        if q.ndim != 2 or q.shape[0] != n or q.shape[1] < 1:
+            raise LogFormatError(f"q must have shape ({n}, dof), got {q.shape}")
+        dof = q.shape[1]
+        arrays = {"t": t, "q": q}
+        for name in ("tau", "qd", "qdd"):
+            v = getattr(self, name)
+            if v is None:
+                if name == "tau":
+                    raise LogFormatError("a log needs torques tau")
+                continue
+            a = _as_float(name, v)
+            if a.shape != (n, dof):
+                raise LogFormatError(f"{name} must have shape ({n}, {dof}) like q, got {a.shape}")
+            arrays[name] = a
+        for name, a in arrays.items():
+            if not np.all(np.isfinite(a)):
+                i = int(np.argwhere(~np.isfinite(a))[0][0])
+                raise LogFormatError(f"{name} contains NaN or inf (first at sample {i})")
+        steps = np.diff(t)
+        if np.any(steps <= 0):
+            i = int(np.argmax(steps <= 0))
+            raise LogFormatError(f"time must be strictly increasing: t[{i + 1}] = {t[i + 1]} <= t[{i}] = {t[i]}")
+        for name, a in arrays.items():
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "extra", dict(self.extra))
+        object.__setattr__(self, "metadata", {str(k): str(v) for k, v in self.metadata.items()})
+
+    @property
+    def dof(self) -> int:
+        return int(self.q.shape[1])
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def duration(self) -> float:
+        """Time span of the log (s)."""
+        return float(self.t[-1] - self.t[0])
+
+    @property
+    def sample_period(self) -> float:
+        """Median sample period (s)."""
+        return float(np.median(np.diff(self.t)))
+
+    @property
+    def uniform(self) -> bool:
+        """True when every sample period equals the median within 1e-6 relative."""
+        dt = np.diff(self.t)
+        return bool(np.max(np.abs(dt - np.median(dt))) <= _UNIFORM_JITTER * np.median(dt))
+
+    @property
+    def torque_hold(self) -> TorqueHold:
+        """:class:`TorqueHold` from the ``torque_hold`` metadata (default ``ZOH``)."""
+        raw = self.metadata.get("torque_hold", TorqueHold.ZOH.value).strip().lower()
+        try:
+            return TorqueHold(raw)
+        except ValueError:
+            raise LogFormatError(f"metadata torque_hold: {raw!r}; use 'zoh' or 'sample'") from None
+
+    def segment(self, start: int, stop: int) -> "MeasurementLog":
+        """Samples ``start:stop`` as a new log (metadata kept)."""
+        sl = slice(start, stop)
+        pick = lambda a: None if a is None else a[sl]  # noqa: E731
+        return MeasurementLog(
+            t=self.t[sl], q=self.q[sl], tau=self.tau[sl], qd=pick(self.qd), qdd=pick(self.qdd),
+            extra={k: v[sl] for k, v in self.extra.items()}, metadata=self.metadata, source=self.source,
+        )
+
+
+def _as_float(name, value) -> np.ndarray:
+    try:
+        return np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise LogFormatError(f"{name} must be numeric") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# reading and writing
+# ------------------------------------------------------------------------------------------------
+def _joint_columns(header: list[str], prefix: str) -> list[int]:
+    """Indices ``k`` (1-based) of columns ``prefix + k`` present in the header."""
+    pat = re.compile(rf"^{re.escape(prefix)}([0-9]+)$")
+    return sorted(int(m.group(1)) for h in header if (m := pat.match(h)))
+
+
+def read_log(path, robot=None) -> MeasurementLog:
+    """Read a measurement-log CSV (format in the module docstring).
+
+    Parameters
+    ----------
+    path : str or path-like
+    robot : Robot, optional
+        When given, the log must have exactly ``robot.dof`` joints.
+
+    Returns
+    -------
+    MeasurementLog
+
+    Raises
+    ------
+    LogFormatError
+        Missing or duplicated columns, ragged rows, non-numeric or NaN cells, non-increasing time,
+        a dof that does not match the robot.  The message names the file line and the column.
+    """
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise LogFormatError(f"{path}: no such log file") from None
+    except UnicodeDecodeError as exc:
+        raise LogFormatError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    lines = text.splitlines()
+    metadata: dict[str, str] = {}
+    i = 0
+    while i < len(lines) and (lines[i].lstrip().startswith("#") or not lines[i].strip()):
+        m = _META.match(lines[i].strip())
+        if m:
+            metadata[m.group(1)] = m.group(2)
+        i += 1
+    if i >= len(lines):
+        raise LogFormatError(f"{path}: no header row (expected t, q1..qn, tau1..taun)")
+    header_line = i + 1
+    rows = list(csv.reader(lines[i:]))
+    header = [h.strip() for h in rows[0]]
+    where = f"{path}:{header_line}"
+    seen = set()
+    for h in header:
+        if not h:
+            raise LogFormatError(f"{where}: empty column name in the header")
+        if h in seen:
+            raise LogFormatError(f"{where}: column {h!r} appears twice")
+        seen.add(h)
+    if "t" not in header:
+        raise LogFormatError(f"{where}: missing required column 't' (time, s)")
+    qk = _joint_columns(header, "q")
+    if not qk:
+        raise LogFormatError(f"{where}: missing required columns q1..qn (joint positions, rad)")
+    dof = max(qk)
+    if robot is not None and dof != robot.dof:
+        raise LogFormatError(
+            f"{where}: the log has joint columns up to q{dof} but robot {robot.name!r} has {robot.dof} joints; "
+            f"use the matching robot or columns q1..q{robot.dof}"
+        )
+    groups = {"q": "q", "tau": "tau", "dq": "qd", "ddq": "qdd"}
+    cols: dict[str, list[int]] = {}
+    for prefix in groups:
+        present = _joint_columns(header, prefix)
+        if prefix in ("q", "tau") or present:
+            want = list(range(1, dof + 1))
+            missing = [f"{prefix}{k}" for k in want if k not in present]
+            extra = [f"{prefix}{k}" for k in present if k > dof]
+            if missing:
+                kind = "required" if prefix in ("q", "tau") else "optional group (all or none)"
+                raise LogFormatError(f"{where}: missing column(s) {missing} ({kind}; the log has {dof} joints)")
+            if extra:
+                raise LogFormatError(f"{where}: column(s) {extra} exceed the {dof} joints given by q1..q{dof}")
+            cols[prefix] = [header.index(f"{prefix}{k}") for k in want]
+    body = []
+    line_of = []
+    for k, row in enumerate(rows[1:]):
+        line = header_line + 1 + k
+        if not row or all(not c.strip() for c in row):
+            continue  # blank lines (e.g. a trailing newline) carry no sample
+        if row[0].lstrip().startswith("#"):
+            raise LogFormatError(f"{path}:{line}: comment lines are allowed only before the header")
+        if len(row) != len(header):
+            raise LogFormatError(f"{path}:{line}: {len(row)} cells but the header has {len(header)} columns")
+        body.append(row)
+        line_of.append(line)
+    if len(body) < _MIN_SAMPLES:
+        raise LogFormatError(f"{path}: {len(body)} samples; a log needs at least {_MIN_SAMPLES}")
+    data = np.empty((len(body), len(header)))
+    for k, row in enumerate(body):
+        for c, cell in enumerate(row):
+            try:
+                data[k, c] = float(cell)
+            except ValueError:
+                raise LogFormatError(f"{path}:{line_of[k]}: column {header[c]!r} holds {cell.strip()!r}, not a number") from None
+    bad = ~np.isfinite(data)
+    if np.any(bad):
+        k, c = np.argwhere(bad)[0]
+        raise LogFormatError(f"{path}:{line_of[k]}: column {header[c]!r} is {data[k, c]} (NaN/inf are not allowed)")
+    t = data[:, header.index("t")]
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        k = int(np.argmax(steps <= 0))
+        raise LogFormatError(
+            f"{path}:{line_of[k + 1]}: time must be strictly increasing; t = {t[k + 1]} after t = {t[k]} (line {line_of[k]})"
+        )
+    used = {header.index("t")} | {c for v in cols.values() for c in v}
+    extra = {header[c]: data[:, c].copy() for c in range(len(header)) if c not in used}
+    name = metadata.get("robot")
+    if robot is not None and name and name != robot.name:
+        logger.warning("%s: log says robot %r, comparing with model %r", path, name, robot.name)
+    return MeasurementLog(
+        t=t,
+        q=data[:, cols["q"]],
+        tau=data[:, cols["tau"]],
+        qd=data[:, cols["dq"]] if "dq" in cols else None,
+        qdd=data[:, cols["ddq"]] if "ddq" in cols else None,
+        extra=extra,
+        metadata=metadata,
+        source=str(path),
+    )
+
+
+def write_log(path, t, q, tau, *, qd=None, qdd=None, extra: dict | None = None, metadata: dict | None = None) -> pathlib.Path:
+    """Write a measurement log in the documented CSV format (atomically).
+
+    Parameters
+    ----------
+    path : str or path-like
+    t : (N,) array, s
+    q : (N, dof) array, rad
+    tau : (N, dof) array, N m
+    qd, qdd : (N, dof) arrays, optional
+        Written as ``dq1..dqn`` / ``ddq1..ddqn``.
+    extra : dict of str -> (N,) array, optional
+        Further columns.
+    metadata : dict of str -> str, optional
+        Written as leading ``# key: value`` lines.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    mlog = MeasurementLog(t=t, q=q, tau=tau, qd=qd, qdd=qdd, extra=extra or {}, metadata=metadata or {})
+    return _write(path, mlog)
+
+
+def _write(path, mlog: MeasurementLog) -> pathlib.Path:
+    path = pathlib.Path(path)
+    n = mlog.dof
+    cols = ["t"] + [f"q{i + 1}" for i in range(n)] + [f"tau{i + 1}" for i in range(n)]
+    data = [mlog.t[:, None], mlog.q, mlog.tau]
+    for prefix, arr in (("dq", mlog.qd), ("ddq", mlog.qdd)):
+        if arr is not None:
+            cols += [f"{prefix}{i + 1}" for i in range(n)]
+            data.append(arr)
+    for k, v in mlog.extra.items():
+        v = np.asarray(v, dtype=float)
+        if v.shape != mlog.t.shape:
+            raise LogFormatError(f"extra column {k!r} must have {mlog.t.size} values, got {v.shape}")
+        cols.append(k)
+        data.append(v[:, None])
+    for k, v in mlog.metadata.items():
+        if "\n" in str(v) or not _META.match(f"# {k}: {v}"):
+            raise LogFormatError(f"metadata {k!r}: {v!r} cannot be written as a '# key: value' line")
+    header = "".join(f"# {k}: {v}\n" for k, v in mlog.metadata.items())
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8", newline="") as fh:
+        fh.write(header + ",".join(cols) + "\n")
+        # 12 significant digits keep encoder steps (~1e-5 rad) and microsecond time stamps exact.
+        np.savetxt(fh, np.hstack(data), delimiter=",", fmt="%.12g")
+    tmp.replace(path)
+    return path
+
+
+# ------------------------------------------------------------------------------------------------
+# derivatives
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DerivativeEstimate:
+    """Joint velocities and accelerations used to evaluate the model on a log.
+
+    Attributes
+    ----------
+    qd : (N, dof) array, rad/s
+    qdd : (N, dof) array, rad/s^2
+    qd_logged, qdd_logged : bool
+        Whether the values come from the log (True) or were estimated from ``q``.
+    half_width : (dof,) int array
+        Savitzky–Golay half-width ``m`` per joint (window ``2m + 1`` samples).
+    window : (dof,) array, s
+        Window length ``2 m dt``.
+    position_noise : (dof,) array, rad
+        Estimated standard deviation of the position noise (quantisation included).
+    """
+
+    qd: np.ndarray
+    qdd: np.ndarray
+    qd_logged: bool
+    qdd_logged: bool
+    half_width: np.ndarray
+    window: np.ndarray
+    position_noise: np.ndarray
+
+
+def _position_noise(q: np.ndarray) -> np.ndarray:
+    # 70 = sum of squared binomial(4, k) weights: var(Delta^4 e) = 70 var(e) for white e.  The RMS
+    # (not a median): quantisation makes Delta^4 mostly zero at low speed, yet its error is there.
+    d4 = np.diff(q, n=4, axis=0)
+    return np.sqrt(np.mean(d4**2, axis=0) / 70.0)
+
+
+def _choose_half_width(q_col: np.ndarray, dt: float) -> int:
+    n = q_col.size
+    max_half = int(max(_MIN_HALF, min((n - 1) // 4, round(_MAX_HALF_SECONDS / dt))))
+    x = q_col - np.linspace(q_col[0], q_col[-1], n)  # remove the trend: no jump at the ends
+    spec = np.abs(np.fft.rfft(x * np.hanning(n))) ** 2
+    f = np.fft.rfftfreq(n, dt)
+    # Periodogram bins of white noise are exponential: mean = median / ln 2, P(> 20 mean) = 2e-9.
+    noise = float(np.median(spec[f > 0.25 / dt])) / np.log(2.0)  # the top half holds only noise
+    sig = np.flatnonzero((spec > 20.0 * noise) & (f > 0) & (f <= 0.25 / dt))
+    w = 2 * np.pi * f[sig]
+    power = spec[sig] - noise
+    best, best_cost = _MIN_HALF, np.inf
+    for m in range(_MIN_HALF, max_half + 1):
+        c = savgol_coeffs(2 * m + 1, POLYORDER, deriv=2, delta=dt, use="dot")
+        k = np.arange(-m, m + 1) * dt
+        err = np.cos(np.outer(w, k)) @ c + w * w  # filter's qdd gain on cos(w t) minus the ideal -w^2
+        bias = float(np.sum(err**2 * power))
+        var = noise * (n / 2) * float(np.dot(c, c))
+        cost = _BIAS_WEIGHT**2 * bias + var
+        if cost < best_cost:
+            best, best_cost = m, cost
+    return best
+
+
+def _local_poly(t: np.ndarray, y: np.ndarray, m: int, deriv: int) -> np.ndarray:
+    """Derivative ``deriv`` of a local cubic LS fit over the ``2m + 1`` nearest samples (actual times)."""
+    n = t.size
+    centre = np.clip(np.arange(n), m, n - 1 - m)
+    idx = centre[:, None] + np.arange(-m, m + 1)[None, :]
+    scale = float(np.median(np.diff(t))) * max(m, 1)
+    tau = (t[idx] - t[:, None]) / scale  # each row: the window around sample i, relative to t_i
+    A = tau[..., None] ** np.arange(POLYORDER + 1)
+    AtA = np.einsum("nkp,nkr->npr", A, A)
+    Aty = np.einsum("nkp,nk->np", A, y[idx])
+    coef = np.linalg.solve(AtA, Aty[..., None])[..., 0]
+    return coef[:, deriv] * math.factorial(deriv) / scale**deriv
+
+
+def estimate_derivatives(mlog: MeasurementLog, *, half_width: int | None = None) -> DerivativeEstimate:
+    """Velocities and accelerations of a log: logged values where present, else estimated.
+
+    Parameters
+    ----------
+    mlog : MeasurementLog
+    half_width : int, optional
+        Force the Savitzky–Golay half-width (samples); default: chosen per joint from the sample
+        period and the position noise (module docstring).
+
+    Returns
+    -------
+    DerivativeEstimate
+    """
+    dt = mlog.sample_period
+    sigma = _position_noise(mlog.q)
+    dof = mlog.dof
+    if half_width is not None:
+        if int(half_width) < 2 or 2 * int(half_width) + 1 > mlog.n_samples:
+            raise LogFormatError(f"half_width must be in [2, {(mlog.n_samples - 1) // 2}] samples, got {half_width}")
+        halves = np.full(dof, int(half_width))
+    else:
+        halves = np.array([_choose_half_width(mlog.q[:, j], dt) for j in range(dof)])
+    qd = np.empty_like(mlog.q)
+    qdd = np.empty_like(mlog.q)
+    uniform = mlog.uniform
+    for j in range(dof):
+        m = int(halves[j])
+        if uniform:
+            qd[:, j] = savgol_filter(mlog.q[:, j], 2 * m + 1, POLYORDER, deriv=1, delta=dt, mode="interp")
+            qdd[:, j] = savgol_filter(mlog.q[:, j], 2 * m + 1, POLYORDER, deriv=2, delta=dt, mode="interp")
+        else:
+            qd[:, j] = _local_poly(mlog.t, mlog.q[:, j], m, 1)
+            qdd[:, j] = _local_poly(mlog.t, mlog.q[:, j], m, 2)
+    logger.debug("derivative windows %s samples, position noise %s rad", halves.tolist(), sigma.tolist())
+    return DerivativeEstimate(
+        qd=mlog.qd if mlog.qd is not None else qd,
+        qdd=mlog.qdd if mlog.qdd is not None else qdd,
+        qd_logged=mlog.qd is not None,
+        qdd_logged=mlog.qdd is not None,
+        half_width=halves,
+        window=2 * halves * dt,
+        position_noise=sigma,
+    )
