@@ -15,6 +15,7 @@ from deformopt.lte import (
     LTESettings,
     LTEStatus,
     QPConstraints,
+    QPSettings,
     SplineDeformer,
     ViaPoint,
     cubic_deformation_control_points,
@@ -153,14 +154,20 @@ def _assert_bounds_hold(d: DeformedTrajectory) -> None:
     segments=st.integers(1, 4),
     duration=st.one_of(st.none(), st.floats(0.5, 5.0)),
     scale=st.floats(0.0, 2.0),
+    with_via=st.booleans(),
 )
 @PROFILE
-def test_every_bound_dominates_the_dense_sup(seed, segments, duration, scale):
+def test_every_bound_dominates_the_dense_sup(seed, segments, duration, scale, with_via):
     rng = np.random.default_rng(seed)
     t, x, xd, xdd = library_entry(int(rng.integers(5, 40)), seed=int(rng.integers(1000)))
     dp = scale * rng.normal(size=(4, 3))
+    via = None
+    if with_via and segments > 1:
+        knots = np.linspace(T0, T1, segments + 1)[1:-1]
+        via = SplineDeformer(t, x, xd).optimal_positions(knots) + scale * rng.normal(size=(segments - 1, 3))
     d = spline_deformation(
-        t, x, xd, xdd, start=x[0] + dp[0], goal=x[-1] + dp[1], start_vel=dp[2], goal_vel=dp[3], segments=segments, duration=duration
+        t, x, xd, xdd, start=x[0] + dp[0], goal=x[-1] + dp[1], start_vel=dp[2], goal_vel=dp[3],
+        segments=segments, duration=duration, via=via,
     )
     _assert_bounds_hold(d)
 
@@ -339,8 +346,9 @@ def _discrete_vs_spline(n: int, segments: int = 1, via_offsets=None) -> float:
 
 @pytest.mark.parametrize("segments, via", [(1, None), (3, np.array([[0.2, 0.0, -0.1], [-0.3, 0.2, 0.0]]))])
 def test_discrete_lte_converges_to_the_spline_at_first_order(segments, via):
-    # Observed (boundary only): 8.6e-3, 4.2e-3, 2.0e-3, 1.0e-3 for N = 49..385 -> order 1.0;
-    # the one-sided boundary velocity difference is the O(h) term.
+    # Observed (boundary only): 9.3e-3, 4.6e-3, 2.3e-3, 1.1e-3 for N = 49..385, log2 ratios
+    # 1.03, 1.01, 1.007 -> first order; with via points 1.07, 1.03, 1.02.  The one-sided
+    # boundary velocity difference is the O(h) term.
     ns = np.array([48, 96, 192, 384]) + 1
     errors = np.array([_discrete_vs_spline(int(n), segments, via) for n in ns])
     rates = np.log2(errors[:-1] / errors[1:])
@@ -476,3 +484,31 @@ def test_constrained_lte_bad_input():
         c.solve(p[0], p[-1], constraints=QPConstraints(vel_max=np.ones(3)))
     with pytest.raises(InputError, match="via_positions"):
         ConstrainedLTE(t, p, via_index=[10]).solve(p[0], p[-1])
+
+
+def test_constrained_lte_reports_the_iteration_limit():
+    t, p = sampled(60)
+    # y = cos(2t) dips to -1: a floor at -0.8 must lift it, which takes more than 1 iteration
+    cons = QPConstraints(box_lower=np.array([-2.0, -0.8, -2.0]), box_upper=np.full(3, 2.0))
+    c = ConstrainedLTE(t, p, cons, settings=QPSettings(max_iter=1, check_termination=1))
+    res = c.solve(p[0], p[-1])
+    assert res.status is LTEStatus.MAX_ITERATIONS and res.positions is None
+
+
+@given(seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=15, deadline=None)
+def test_constrained_lte_is_feasible_or_says_so(seed):
+    rng = np.random.default_rng(seed)
+    t, p = sampled(40)
+    lo = p.min(axis=0) - rng.uniform(-0.1, 0.3, 3)
+    hi = p.max(axis=0) + rng.uniform(-0.1, 0.3, 3)
+    hi = np.maximum(hi, lo + 0.05)
+    c = ConstrainedLTE(t, p, QPConstraints(box_lower=lo, box_upper=hi, vel_max=rng.uniform(1.0, 3.0, 3)))
+    start, goal = p[0] + rng.normal(0, 0.1, 3), p[-1] + rng.normal(0, 0.1, 3)
+    res = c.solve(start, goal)
+    if res.ok:
+        q = res.positions
+        assert np.all(q >= lo - 1e-4) and np.all(q <= hi + 1e-4)
+        np.testing.assert_allclose(q[[0, -1]], [start, goal], atol=1e-9, rtol=0)
+    else:
+        assert res.status in (LTEStatus.INFEASIBLE, LTEStatus.MAX_ITERATIONS)

@@ -40,11 +40,14 @@ The second derivative at interior sample ``i`` is the non-uniform three-point fo
 rows are weighted by the quadrature weight ``(h_{i-1} + h_i) / 2``, so the objective
 approximates ``int ||D''||^2 dt``.  Boundary velocities are the one-sided differences
 ``(P'_1 - P'_0) / h_0`` and ``(P'_{N-1} - P'_{N-2}) / h_{N-2}``; those are the quantities
-met exactly.  With only boundary constraints the discrete minimiser is exactly a cubic
-polynomial in time on every grid, and it converges to the continuous spline deformation
-at first order: ``max |D_discrete - D_spline| = O(1/N)`` (observed ratio 2.0 per doubling
-of N, e.g. 8.6e-3, 4.2e-3, 2.0e-3 for N = 50, 100, 200 and a unit-size boundary change;
-the one-sided velocity difference is the first-order term).
+met exactly.  On a uniform grid with only boundary constraints the discrete minimiser is
+exactly a cubic polynomial in time (fourth differences vanish), the one through the
+constrained samples 0, 1, N-2, N-1; so it converges to the continuous spline deformation
+at first order, ``max |D_discrete - D_spline| = O(1/N)``: observed 9.3e-3, 4.6e-3, 2.3e-3,
+1.1e-3, 5.6e-4 for N = 49, 97, 193, 385, 769 (log2 ratios 1.03, 1.01, 1.007, 1.004) for
+boundary changes of size ~0.5; with via points at the knots of a 3-segment spline the
+same order (ratios 1.07 ... 1.01).  The one-sided velocity difference is the O(h) term
+(a second-order one-sided difference does not improve the order).
 """
 
 from __future__ import annotations
@@ -111,7 +114,8 @@ class LTESettings:
     boundary_weight : float or None
         ``None`` makes the boundary positions and velocities hard constraints; a positive
         number makes them soft, penalised by ``weight * ||residual||^2`` relative to the
-        acceleration objective (see :class:`ViaPoint` for the scale).
+        acceleration objective (see :class:`ViaPoint` for the scale; a velocity residual
+        is measured in position change per mean sample spacing).
     """
 
     boundary_weight: float | None = None
@@ -133,9 +137,10 @@ class ViaPoint:
     position : numpy.ndarray, shape (dim,)
         Target position (task units, m / rad).
     weight : float or None
-        ``None``: hard constraint.  Otherwise the penalty on the squared distance, relative
-        to the acceleration objective ``(1/T) int ||D''||^2 dt`` written in units where the
-        mean sample spacing is 1 (so the weight is dimensionless; 1e6 is nearly hard).
+        ``None``: hard constraint.  Otherwise the penalty on the squared distance, added to
+        the objective ``sum_i ||second difference of D at sample i||^2`` in grid units (the
+        mean sample spacing scaled to 1; see ``_laplacian``), so the weight is
+        dimensionless: 1 pulls the trajectory part way, 1e6 makes it nearly hard.
     """
 
     index: int
@@ -179,21 +184,23 @@ class LTEResult:
 def _laplacian(t: np.ndarray) -> tuple[sp.csr_matrix, float]:
     """Weighted non-uniform second-difference operator, scaled to O(1) entries.
 
-    Returns ``(L, h_ref)`` with ``L`` (N-2, N) such that ``||L D||^2`` equals
-    ``h_ref**3 / T * sum_i w_i ||D''_i||^2`` (quadrature weights ``w_i``): the scale keeps
-    the KKT system well conditioned for any N without changing hard-constrained minimisers.
+    Returns ``(L, h_ref)`` with ``L`` (N-2, N) and ``h_ref = T / (N - 1)`` such that
+    ``||L D||^2 = sum_i (w_i / h_ref) ||h_ref^2 D''_i||^2``, with quadrature weights
+    ``w_i = (h_{i-1} + h_i) / 2`` and the three-point ``D''_i``: the squared second
+    differences in grid units, which approximates ``h_ref^3 int ||D''||^2 dt``.  The
+    scale keeps the KKT system well conditioned for any N and does not change a
+    hard-constrained minimiser; soft weights are relative to it.
     """
     h = np.diff(t)
     n = t.size
-    span = t[-1] - t[0]
-    h_ref = span / (n - 1)
+    h_ref = (t[-1] - t[0]) / (n - 1)
     hl, hr = h[:-1], h[1:]
     quad = 0.5 * (hl + hr)
     # Three-point second derivative on a non-uniform grid.
     cl = 2.0 / (hl * (hl + hr))
     cr = 2.0 / (hr * (hl + hr))
     cc = -(cl + cr)
-    row_scale = np.sqrt(quad / span) * h_ref**2 * np.sqrt(h_ref)
+    row_scale = h_ref**2 * np.sqrt(quad / h_ref)
     rows = np.repeat(np.arange(n - 2), 3)
     cols = (np.arange(n - 2)[:, None] + np.arange(3)).ravel()
     vals = (np.stack([cl, cc, cr], axis=1) * row_scale[:, None]).ravel()
