@@ -826,26 +826,37 @@ class DeformedTrajectory:
     xdd_bound_offline: np.ndarray
     xd_bound_online: np.ndarray
     xdd_bound_online: np.ndarray
-    # Stacked rows (dim, 10, K) of the spline and of the optimal trajectory (optimal time),
-    # the segment map (4 m, n_in) and the inputs (n_in, dim): what the lazy parts need.
-    _spline_rows: np.ndarray = field(repr=False)
-    _opt_rows: np.ndarray = field(repr=False)
+    # The spline's derivative rows (dim, 6, K) and the map (n_in, 4 K) to its position rows,
+    # the optimal trajectory's position (dim, 4, K) and derivative (dim, 6, K) rows (all in
+    # the optimal time), the segment map (4 m, n_in) and the inputs (n_in, dim): what the
+    # lazy parts need.
+    _spline_der: np.ndarray = field(repr=False)
+    _position_map: np.ndarray = field(repr=False)
+    _opt_pos: np.ndarray = field(repr=False)
+    _opt_der: np.ndarray = field(repr=False)
     _segment_map: np.ndarray = field(repr=False)
     _inputs: np.ndarray = field(repr=False)
 
     @functools.cached_property
-    def _rows(self) -> np.ndarray:
-        return self._spline_rows + self._opt_rows
+    def _pos(self) -> np.ndarray:
+        """Position control points of x_d per interval, (dim, 4, K)."""
+        dim, _, k = self._spline_der.shape
+        return (self._inputs.T @ self._position_map).reshape(dim, 4, k) + self._opt_pos
+
+    @functools.cached_property
+    def _der(self) -> np.ndarray:
+        """Velocity (3) and padded acceleration (3) control points of x_d, (dim, 6, K), optimal time."""
+        return self._spline_der + self._opt_der
 
     @functools.cached_property
     def ctrl(self) -> np.ndarray:
         """Bezier control points of ``x_d = x_o + D`` on each interval, (K, 4, dim) (task units)."""
-        return self._rows[:, _POS].transpose(2, 1, 0)
+        return self._pos.transpose(2, 1, 0)
 
     @functools.cached_property
     def _axis(self) -> np.ndarray:
         k = self.xd_bound.size
-        axis = np.maximum.reduce(np.abs(self._rows[:, _DER]).reshape(self.dim, 2, 3, k), axis=2)
+        axis = np.maximum.reduce(np.abs(self._der).reshape(self.dim, 2, 3, k), axis=2)
         s = self.time_scale
         if s != 1.0:
             axis = axis * np.array([[1.0 / s], [1.0 / s**2]])
@@ -872,7 +883,7 @@ class DeformedTrajectory:
 
         Convex hull of the combined control points (valid for the Hermite cubic plus spline).
         """
-        pos = self._rows[:, _POS]
+        pos = self._pos
         return np.array([np.minimum.reduce(pos, axis=1), np.maximum.reduce(pos, axis=1)]).transpose(2, 1, 0)
 
     @functools.cached_property
@@ -934,14 +945,15 @@ class DeformedTrajectory:
             Units, units/s, units/s^2.
         """
         k, u, _ = self._locate(t, self.t_grid)
-        rows = self._rows[:, :, k]  # (dim, 10, M): position, velocity and acceleration control points
+        c = self._pos[:, :, k]  # (dim, 4, M) positions; velocity, acceleration below
+        e = self._der[:, :, k]
         u = u[None, :]
         v = 1.0 - u
         # Velocity and acceleration come from their own control points (computed on the
         # parent intervals), not from differences of positions over a possibly tiny interval.
-        x = v**3 * rows[:, 0] + 3 * u * v * v * rows[:, 1] + 3 * u * u * v * rows[:, 2] + u**3 * rows[:, 3]
-        xd = v * v * rows[:, 4] + 2 * u * v * rows[:, 5] + u * u * rows[:, 6]
-        xdd = v * rows[:, 7] + u * rows[:, 8]
+        x = v**3 * c[:, 0] + 3 * u * v * v * c[:, 1] + 3 * u * u * v * c[:, 2] + u**3 * c[:, 3]
+        xd = v * v * e[:, 0] + 2 * u * v * e[:, 1] + u * u * e[:, 2]
+        xdd = v * e[:, 3] + u * e[:, 4]
         s = self.time_scale
         return x.T, xd.T / s, xdd.T / (s * s)
 
@@ -1076,7 +1088,9 @@ class SplineDeformer:
             xdd_off = finite_array("xdd_bound", xdd_bound, shape=(n - 1,))[grid.opt_interval]
         # Internal layout (dim, 10, K): K is contiguous, so every reduction below runs over
         # contiguous rows (a reduction over a short middle axis costs ~10x more in numpy).
-        self._c_opt = np.ascontiguousarray(c_opt.transpose(2, 1, 0))
+        c_opt = c_opt.transpose(2, 1, 0)
+        self._opt_pos = np.ascontiguousarray(c_opt[:, _POS])
+        self._opt_der = np.ascontiguousarray(c_opt[:, _DER])
         self._off = np.stack([xd_off, xdd_off])  # (2, K)
         self._base = np.stack([x[0], xd[0], x[-1], xd[-1]])
 
@@ -1088,8 +1102,11 @@ class SplineDeformer:
         for with_via in (False, True) if m > 1 else (False,):
             seg = _segment_map(m, span, with_via)  # (m, 4, n_in)
             w = _stack_rows(seg, np.full(m, span / m), grid.segment, s0, s1)  # (K, 10, n_in)
-            flat = np.ascontiguousarray(w.transpose(2, 1, 0).reshape(w.shape[2], 10 * k))
-            self._maps[with_via] = (flat, seg.reshape(m * 4, -1))
+            wt = w.transpose(2, 1, 0)  # (n_in, 10, K)
+            # Only the derivative rows are needed for the norm bounds; positions are lazy.
+            der = np.ascontiguousarray(wt[:, _DER].reshape(wt.shape[0], 6 * k))
+            pos = np.ascontiguousarray(wt[:, _POS].reshape(wt.shape[0], 4 * k))
+            self._maps[with_via] = (der, pos, seg.reshape(m * 4, -1))
         logger.debug("spline deformer: n=%d, m=%d, K=%d intervals, dim=%d", n, m, k, dim)
 
     def optimal_positions(self, times) -> np.ndarray:
@@ -1140,9 +1157,8 @@ class SplineDeformer:
             if self.segments < 2:
                 raise InputError("via points sit at the interior knots: use segments >= 2 to pass via points")
             r = np.vstack([r, finite_array("via", via, shape=(self.segments - 1, dim)) - self._x_at_knots])
-        flat, seg = self._maps[via is not None]
-        d = (r.T @ flat).reshape(dim, 10, k)  # the spline's stacked rows, (dim, 10, K)
-        dd = d[:, _DER]
+        der, pos, seg = self._maps[via is not None]
+        dd = (r.T @ der).reshape(dim, 6, k)  # the spline's velocity and acceleration rows
         online = np.sqrt(np.maximum.reduce(np.square(dd).sum(axis=0).reshape(2, 3, k), axis=1))
         offline = self._off
         t_grid, knots = self.grid.t, self.knots
@@ -1162,8 +1178,10 @@ class SplineDeformer:
             xdd_bound_offline=offline[1],
             xd_bound_online=online[0],
             xdd_bound_online=online[1],
-            _spline_rows=d,
-            _opt_rows=self._c_opt,
+            _spline_der=dd,
+            _position_map=pos,
+            _opt_pos=self._opt_pos,
+            _opt_der=self._opt_der,
             _segment_map=seg,
             _inputs=r,
         )
