@@ -1,0 +1,1531 @@
+"""Segment-wise torque feasibility of a deformed trajectory under computed-torque + PD control.
+
+The check of method.md §5-6 (paper theorem (P34)-(P35)), rebuilt so that every step is an
+upper bound that can be proven, and so that the online part is a few vectorised numpy
+operations on the superimposed grid.
+
+Closed loop and the quantity bounded
+------------------------------------
+The controller is computed torque with an outer PD loop (P22)-(P24)::
+
+    tau = M(q) (qdd_d + u) + C(q, qd) qd + G(q) + F(qd),    u = kv ed + kp e,   e = q_d - q
+
+and the plant is the model plus a joint-acceleration disturbance, ``qdd = FD(q, qd, tau) + w``,
+so that ``edd + kv ed + kp e = -w`` per joint.  The bounded quantity is the *commanded* torque
+``tau`` (controller output).  If its bound is below the torque limit at every instant the
+drive never saturates, the error equation above holds exactly, and so do the bounds that
+assumed it (the usual continuity argument: the first saturation instant would contradict the
+bound that holds up to it).  All gains must be critically damped, ``kv = 2 sqrt(kp)``
+(``omega = sqrt(kp)``); the closed forms below use it.
+
+Tracking-error bounds (per joint, ``g(t) = t exp(-omega t)`` the impulse response of
+``G(s) = 1 / (s + omega)^2``):
+
+``linf`` mode, ``|w_i(t)| <= delta_i`` (rad/s^2).  Induced L-infinity gains are the L1 norms
+of the impulse responses:
+    ``|e_i| <= delta_i / kp_i``                       (``||g||_1 = 1/omega^2``)
+    ``|ed_i| <= 2 delta_i / (e omega_i)``             (``||g'||_1 = 2 max g = 2/(e omega)``)
+    ``|u_i| <= (1 + 2 e^-2) delta_i``                 (``(kv s + kp) G`` has impulse response
+    ``omega e^-tau (2 - tau)``, ``tau = omega t``, whose L1 norm is ``1 + 2/e^2 = 1.2707``).
+The direct bound on ``u`` is 2x tighter than ``kp |e| + kv |ed| = (1 + 4/e) delta`` and does
+not grow with the gains: rejecting a disturbance costs about ``delta`` of commanded
+acceleration whatever the gains.
+
+``paper`` mode, ``||tau_d||_2 <= d`` (energy bound, N m s^1/2), so ``||w_i||_2 <= ||w||_2 <=
+minv d`` with ``minv >= ||M^-1||``.  By Cauchy-Schwarz the induced L2 -> L-infinity gains are
+H2 norms (P26)-(P32): ``||G||_2 = (4 omega^3)^-1/2``, ``||s G||_2 = (4 omega)^-1/2`` and
+``||(kv s + kp) G||_2 = (5 omega / 4)^1/2``.
+
+An initial error ``(e0, ed0)`` adds the homogeneous response
+``e_h = (e0 + (ed0 + omega e0) t) e^-omega t``, ``ed_h = (ed0 (1 - tau) - omega e0 tau) e^-tau``,
+``u_h = omega e^-tau (ed0 (2 - tau) + omega e0 (1 - tau))``; each is bounded on every
+superimposed interval by the exact sup of ``|c - tau| e^-tau`` and ``tau e^-tau`` over the
+interval (end points and the interior stationary point), so the bound decays along the motion.
+
+Torque bound (per superimposed interval ``k``, per joint ``i``)
+----------------------------------------------------------------
+Kinematics (P9)-(P21): ``qd = J^-1 xd`` and ``qdd = J^-1 (xdd - Jd qd)`` with
+``||J^-1|| <= 1/sigma`` and ``||Jd qd|| <= j ||qd||^2`` (``Jd qd = sum_a e_a qd^T H_a qd``,
+``H_a`` the Hessian of the forward kinematics, ``j = sup sqrt(sum_a ||H_a||^2)``), so with the
+deformation's bounds ``X1_k >= ||xd_d||``, ``X2_k >= ||xdd_d||`` on the interval::
+
+    ||qd_d|| <= V_k = X1_k / sigma_k,    ||qdd_d|| <= A_k = (X2_k + j_k V_k^2) / sigma_k
+
+The actual state is ``q = q_d - e``, ``qd = qd_d - ed``, hence per joint (``form="per_joint"``,
+Cauchy-Schwarz on row ``i``; ``(C qd)_i = qd^T Gamma_i qd`` with the Christoffel matrices
+``Gamma_i``; friction ``|F_i| <= v_i |qd_i| + k_i``)::
+
+    |tau_i| <= m_i (A_k + ||u||) + c_i (V_k + ||ed||)^2 + g_i + v_i (V_k + |ed_i|) + k_i
+               inertial  feedback   coriolis               gravity  friction
+
+with ``m_i >= ||M_i.||_2``, ``c_i >= ||Gamma_i||_2``, ``g_i >= |G_i|`` over the interval's
+joint range inflated by the position-error bound, divided by the ``torque_gain`` effect when
+present.  ``form="paper"`` is the theorem's all-joint form: one scalar per interval with
+``m >= ||M||``, ``c >= sqrt(sum_i c_i^2)``, ``g >= ||G||``, ``v = max v_i``, ``k = ||k||``
+and the paper's feedback term ``kp |e| + kv |ed|``, compared with every joint's limit.  The
+SCARA's speed-dependent limit is taken at the joint-speed bound ``V_k + |ed_i|``:
+``min(peak, stall - slope (V_k + |ed_i|))``.
+
+Robot constants: sampling plus a proven Lipschitz margin
+--------------------------------------------------------
+Every entry of ``M``, ``Gamma``, ``G``, ``J`` and the Hessians ``H_a`` of a deformopt planar
+chain (links, armature, payload, joint offsets; the SCARA's lumped model) is a
+trigonometric polynomial of degree <= 1 in each joint angle: all of them are sums of
+``cos``/``sin`` of sums of joint angles with coefficients 0 or 1 (the lumped SCARA model is
+``a + b cos q2 + c sin q2``).  For such ``f`` Bernstein's inequality gives
+``|df/dq_j| <= sup |f|`` along every line, so from samples on a torus grid of spacing ``h_j``,
+``sup |f| <= max_samples |f| / (1 - sum_j h_j / 2)``.  Applied to the derivatives
+(which have the same structure) this gives *proven* Lipschitz constants
+``L_j >= sup |df/dq_j|`` of every entry.  :func:`compute_constants` checks the
+structural assumption numerically (harmonics >= 2 along random lines must vanish) and refuses a
+model that violates it.
+
+Over a box with centre ``p`` and half-widths ``r``, each entry deviates from its value at
+``p`` by at most ``delta = sum_j L_j r_j``; matrix-norm bounds follow from
+``| ||A(q)|| - ||A(p)|| | <= ||A(q) - A(p)||_F <= ||delta||_F`` (and Weyl's inequality for
+``sigma_min``).  The same constants inflate a bound from the desired joint range to the
+actual one (``|q_j - q_d,j| <= E_j``) online.
+
+Per-interval joint ranges (why not IK of the ``x_range`` corners): the IK of a task box's
+corners does not bound the joint range of the box (the IK is not monotone: ``q1`` has
+interior extrema, ``q2`` depends on the distance to the base, which is smallest inside the
+box).  Instead the task region is cut into cells; for every cell a sound joint box comes
+from *interval* IK of the planar chain (exact ranges of ``cos``/``sin`` of the orientation
+interval, the wrist box, the exact distance range of a box to the base, the monotone ``acos``,
+the angular range of a box that does not contain the base, the stationary points of the
+elbow angle ``beta(q2)``), and the constants over that box come from its centre sample plus
+the Lipschitz margin.  Cells the arm cannot reach carry no constants.  Online, an
+interval's ``x_range`` selects the cells it touches through a max-pyramid (level ``L``
+holds the maximum over ``2^L + 1`` cells per axis), so the per-interval constants cost one
+gather.  ``scope="region"`` uses the maxima over the whole region instead (the paper's
+workspace constants).  A segment whose range leaves the region, or whose ``sigma_min`` lower
+bound is not positive (a singular pose may lie on it), is rejected with that reason.
+
+Dynamics terms are periodic, so the joint boxes are not wrapped; ``minv`` is taken over all
+configurations.
+"""
+
+from __future__ import annotations
+
+import base64
+import enum
+import functools
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ._validate import finite_array
+from .bernstein import restriction_matrices
+from .errors import InputError, RobotDescriptionError
+
+__all__ = [
+    "TERMS",
+    "DisturbanceMode",
+    "DisturbanceBound",
+    "ErrorBounds",
+    "error_bounds",
+    "RobotConstants",
+    "compute_constants",
+    "interval_ik",
+    "FeasibilityStatus",
+    "FeasibilityReport",
+    "FeasibilityChecker",
+    "check_feasibility",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Names of the torque-bound terms, in the order of :attr:`FeasibilityReport.terms`.
+TERMS = ("inertial", "feedback", "coriolis", "gravity", "friction")
+
+_U_L1 = 1.0 + 2.0 * math.exp(-2.0)  # L1 norm of the impulse response of (kv s + kp) G, critical damping
+_E = math.e
+
+
+def _quartic_product_weights() -> np.ndarray:
+    """``W[i, k, m]``: control point ``m`` of the product of two quadratic Beziers (indices i, k)."""
+    w = np.zeros((3, 3, 5))
+    for i in range(3):
+        for k in range(3):
+            w[i, k, i + k] = math.comb(2, i) * math.comb(2, k) / math.comb(4, i + k)
+    return w
+
+
+_QUARTIC_W = _quartic_product_weights()
+
+
+# ----------------------------------------------------------------------------- disturbance
+
+
+class DisturbanceMode(str, enum.Enum):
+    """Disturbance class the error bounds assume."""
+
+    #: Amplitude bound per joint on the joint-acceleration disturbance, rad/s^2.
+    LINF = "linf"
+    #: The paper's energy bound ``||tau_d||_2 <= d`` (N m s^1/2), ``||w||_2 <= minv d``.
+    PAPER = "paper"
+
+
+@dataclass(frozen=True, eq=False)
+class DisturbanceBound:
+    """The disturbance the feasibility check is proven for.
+
+    Attributes
+    ----------
+    mode : DisturbanceMode
+        ``"linf"`` or ``"paper"`` (a string is accepted).
+    bound : numpy.ndarray or float
+        ``linf``: (dof,) amplitude bound ``delta`` of ``w = M^-1 tau_d`` in rad/s^2 (a scalar
+        is broadcast when the checker is built); ``paper``: the energy bound ``d`` of
+        ``||tau_d||_2`` in N m s^1/2.
+    """
+
+    mode: DisturbanceMode
+    bound: object
+
+    def __post_init__(self):
+        try:
+            mode = DisturbanceMode(self.mode)
+        except ValueError:
+            raise InputError(f"disturbance mode must be 'linf' or 'paper', got {self.mode!r}") from None
+        object.__setattr__(self, "mode", mode)
+        try:
+            b = np.asarray(self.bound, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"disturbance bound must be numeric, got {self.bound!r}") from None
+        if np.any(np.isnan(b)) or np.any(~np.isfinite(b)):
+            raise InputError(f"disturbance bound must be finite (not NaN/inf), got {self.bound!r}")
+        if np.any(b < 0):
+            raise InputError(f"disturbance bound must be >= 0, got {self.bound!r}")
+        if mode is DisturbanceMode.PAPER:
+            if b.ndim != 0:
+                raise InputError(f"the paper-mode disturbance bound d is one number (N m s^1/2), got shape {b.shape}")
+            object.__setattr__(self, "bound", float(b))
+        else:
+            if b.ndim > 1:
+                raise InputError(f"the linf disturbance bound is (dof,) rad/s^2 or a scalar, got shape {b.shape}")
+            b = b.copy()
+            b.setflags(write=False)
+            object.__setattr__(self, "bound", b)
+
+    @classmethod
+    def linf(cls, delta) -> "DisturbanceBound":
+        """Amplitude-bounded joint-acceleration disturbance ``|w_i| <= delta_i`` (rad/s^2)."""
+        return cls(DisturbanceMode.LINF, delta)
+
+    @classmethod
+    def paper(cls, d: float) -> "DisturbanceBound":
+        """The paper's energy-bounded disturbance torque ``||tau_d||_2 <= d``."""
+        return cls(DisturbanceMode.PAPER, d)
+
+    @classmethod
+    def from_robot(cls, robot, mode="linf") -> "DisturbanceBound":
+        """The robot description's documented default for ``mode``."""
+        mode = DisturbanceMode(mode)
+        return cls(mode, robot.disturbance.linf if mode is DisturbanceMode.LINF else robot.disturbance.paper)
+
+    def to_dict(self) -> dict:
+        b = self.bound
+        return {"mode": self.mode.value, "bound": float(b) if np.ndim(b) == 0 else [float(v) for v in b]}
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorBounds:
+    """Forced-response tracking-error bounds per joint (no initial error).
+
+    Attributes
+    ----------
+    e : numpy.ndarray, shape (dof,)
+        ``sup |e_i|`` in rad.
+    ed : numpy.ndarray, shape (dof,)
+        ``sup |ed_i|`` in rad/s.
+    u : numpy.ndarray, shape (dof,)
+        ``sup |u_i|`` (PD output, rad/s^2) from the direct bound of ``(kv s + kp) G``.
+    u_paper : numpy.ndarray, shape (dof,)
+        The paper's looser ``kp_i sup|e_i| + kv_i sup|ed_i|`` (P33).
+    """
+
+    e: np.ndarray
+    ed: np.ndarray
+    u: np.ndarray
+    u_paper: np.ndarray
+
+
+def _check_gains(kp, kv, dof: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    kp = finite_array("kp", kp)
+    kv = finite_array("kv", kv, shape=kp.shape)
+    if kp.ndim != 1 or (dof is not None and kp.shape[0] != dof):
+        raise InputError(f"kp and kv must have shape ({dof},), got {kp.shape}")
+    if np.any(kp <= 0) or np.any(kv <= 0):
+        raise InputError(f"PD gains must be positive, got kp = {kp.tolist()}, kv = {kv.tolist()}")
+    crit = 2.0 * np.sqrt(kp)
+    if np.any(np.abs(kv - crit) > 1e-6 * crit):
+        raise InputError(
+            f"the error bounds assume critically damped gains kv = 2 sqrt(kp): for kp = {kp.tolist()} "
+            f"use kv = {crit.tolist()} (got {kv.tolist()})"
+        )
+    return kp, kv
+
+
+def _forced(kp: np.ndarray, mode: DisturbanceMode, delta, minv: float):
+    """Forced bounds (e, ed, u_direct, u_paper), broadcasting over leading axes of ``kp``."""
+    w = np.sqrt(kp)
+    if mode is DisturbanceMode.LINF:
+        e = delta / kp
+        ed = 2.0 * delta / (_E * w)
+        u = _U_L1 * delta * np.ones_like(kp)
+    else:
+        s = minv * delta
+        e = s / np.sqrt(4.0 * w**3)
+        ed = s / np.sqrt(4.0 * w)
+        u = s * np.sqrt(1.25 * w)
+    return e, ed, u, kp * e + 2.0 * w * ed
+
+
+def error_bounds(kp, kv, disturbance: DisturbanceBound, *, minv: float = 1.0) -> ErrorBounds:
+    """Tracking-error bounds of the critically damped PD loop under ``disturbance``.
+
+    Parameters
+    ----------
+    kp, kv : array_like, shape (dof,)
+        Gains (1/s^2, 1/s), ``kv = 2 sqrt(kp)``.
+    disturbance : DisturbanceBound
+    minv : float
+        Upper bound of ``||M^-1||`` (paper mode only; :attr:`RobotConstants.minv`).
+
+    Returns
+    -------
+    ErrorBounds
+    """
+    kp, kv = _check_gains(kp, kv)
+    delta = np.broadcast_to(disturbance.bound, kp.shape) if disturbance.mode is DisturbanceMode.LINF else disturbance.bound
+    e, ed, u, up = _forced(kp, disturbance.mode, delta, float(minv))
+    return ErrorBounds(e=e, ed=ed, u=u, u_paper=up)
+
+
+def _sup_abs_lin_exp(c: float, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``sup_{tau in [a, b]} |c - tau| e^-tau`` (stationary point at ``tau = c + 1``)."""
+    f = lambda t: np.abs(c - t) * np.exp(-t)  # noqa: E731
+    inside = (a <= c + 1.0) & (c + 1.0 <= b)
+    return np.maximum(np.maximum(f(a), f(b)), np.where(inside, math.exp(-(c + 1.0)), 0.0))
+
+
+def _sup_t_exp(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``sup_{tau in [a, b]} tau e^-tau`` (``a >= 0``)."""
+    t = np.clip(1.0, a, b)
+    return t * np.exp(-t)
+
+
+def _initial_terms(t_grid: np.ndarray, kp: np.ndarray, e0: np.ndarray, ed0: np.ndarray):
+    """Per-interval bounds (K, dof) of the homogeneous response to the initial error."""
+    w = np.sqrt(kp)
+    rel = t_grid - t_grid[0]
+    a = rel[:-1, None] * w
+    b = rel[1:, None] * w
+    e0, ed0 = np.abs(e0), np.abs(ed0)
+    te = _sup_t_exp(a, b)
+    s1 = _sup_abs_lin_exp(1.0, a, b)
+    e_h = e0 * (1.0 + a) * np.exp(-a) + ed0 * te / w
+    ed_h = ed0 * s1 + w * e0 * te
+    u_h = w * ed0 * _sup_abs_lin_exp(2.0, a, b) + w * w * e0 * s1
+    return e_h, ed_h, u_h
+
+
+# ----------------------------------------------------------------------------- kinematics
+
+
+def _cos_range(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact range of ``cos`` over ``[lo, hi]`` (elementwise)."""
+    two_pi = 2.0 * np.pi
+    c_lo, c_hi = np.cos(lo), np.cos(hi)
+    vmin, vmax = np.minimum(c_lo, c_hi), np.maximum(c_lo, c_hi)
+    has_max = two_pi * np.ceil(lo / two_pi) <= hi
+    has_min = np.pi + two_pi * np.ceil((lo - np.pi) / two_pi) <= hi
+    return np.where(has_min, -1.0, vmin), np.where(has_max, 1.0, vmax)
+
+
+def _dist_range(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Range of ``|s|`` for ``s`` in ``[lo, hi]``."""
+    dmin = np.maximum(0.0, np.maximum(lo, -hi))
+    dmax = np.maximum(np.abs(lo), np.abs(hi))
+    return dmin, dmax
+
+
+def interval_ik(robot, box) -> tuple[np.ndarray, np.ndarray]:
+    """Sound joint ranges of the set of task poses in a box (interval IK of a planar chain).
+
+    Parameters
+    ----------
+    robot : Robot
+        A planar 2R or 3R chain (task ``(x, y)`` or ``(x, y, phi)``).
+    box : array_like, shape (N, dim, 2)
+        Task-space boxes (m, m[, rad]): lower and upper bound per coordinate.
+
+    Returns
+    -------
+    q_box : numpy.ndarray, shape (N, dof, 2)
+        For every reachable pose ``x`` in box ``n``, ``IK(x)`` (on the configured elbow branch,
+        up to multiples of 2 pi in ``q1`` and ``q3``) lies in ``q_box[n]`` (rad).
+    reachable : numpy.ndarray of bool, shape (N,)
+        False when no pose of the box is reachable (``q_box`` is NaN there).
+    """
+    kin = robot.kinematics
+    box = finite_array("box", box)
+    dof = kin.dof
+    if box.ndim != 3 or box.shape[1:] != (dof, 2):
+        raise InputError(f"box must have shape (N, {dof}, 2), got {box.shape}")
+    l = kin.link_lengths
+    if dof == 3:
+        phi_lo, phi_hi = box[:, 2, 0], box[:, 2, 1]
+        c_lo, c_hi = _cos_range(phi_lo, phi_hi)
+        s_lo, s_hi = _cos_range(phi_lo - np.pi / 2, phi_hi - np.pi / 2)
+        wx_lo, wx_hi = box[:, 0, 0] - l[2] * c_hi, box[:, 0, 1] - l[2] * c_lo
+        wy_lo, wy_hi = box[:, 1, 0] - l[2] * s_hi, box[:, 1, 1] - l[2] * s_lo
+    else:
+        wx_lo, wx_hi, wy_lo, wy_hi = box[:, 0, 0], box[:, 0, 1], box[:, 1, 0], box[:, 1, 1]
+    dx_min, dx_max = _dist_range(wx_lo, wx_hi)
+    dy_min, dy_max = _dist_range(wy_lo, wy_hi)
+    r2_lo, r2_hi = dx_min**2 + dy_min**2, dx_max**2 + dy_max**2
+    den = 2.0 * l[0] * l[1]
+    c2_lo, c2_hi = (r2_lo - l[0] ** 2 - l[1] ** 2) / den, (r2_hi - l[0] ** 2 - l[1] ** 2) / den
+    reachable = (c2_lo <= 1.0) & (c2_hi >= -1.0)
+    a2_lo = np.arccos(np.clip(c2_hi, -1.0, 1.0))  # |q2| range: acos is decreasing
+    a2_hi = np.arccos(np.clip(c2_lo, -1.0, 1.0))
+    if kin.elbow > 0:
+        q2_lo, q2_hi = a2_lo, a2_hi
+    else:
+        q2_lo, q2_hi = -a2_hi, -a2_lo
+    # Direction of the wrist point: a box not containing the base spans less than pi, with its
+    # extreme directions at corners; relative to the centre direction there is no wrap.
+    cx, cy = 0.5 * (wx_lo + wx_hi), 0.5 * (wy_lo + wy_hi)
+    ac = np.arctan2(cy, cx)
+    corners = [(wx_lo, wy_lo), (wx_lo, wy_hi), (wx_hi, wy_lo), (wx_hi, wy_hi)]
+    rel = np.stack([np.angle(np.exp(1j * (np.arctan2(y, x) - ac))) for x, y in corners])
+    contains = (wx_lo <= 0) & (wx_hi >= 0) & (wy_lo <= 0) & (wy_hi >= 0)
+    al_lo = np.where(contains, ac - np.pi, ac + rel.min(axis=0))
+    al_hi = np.where(contains, ac + np.pi, ac + rel.max(axis=0))
+    # beta(q2) = atan2(l2 sin q2, l1 + l2 cos q2) is continuous on one elbow branch; stationary
+    # where cos q2 = -l2 / l1.
+    beta = lambda q2: np.arctan2(l[1] * np.sin(q2), l[0] + l[1] * np.cos(q2))  # noqa: E731
+    cand = [beta(q2_lo), beta(q2_hi)]
+    if l[1] <= l[0]:
+        qs = kin.elbow * math.acos(-l[1] / l[0])
+        inside = (q2_lo <= qs) & (qs <= q2_hi)
+        bs = beta(np.full_like(q2_lo, qs))
+        cand.append(np.where(inside, bs, cand[0]))
+    cand = np.stack(cand)
+    b_lo, b_hi = cand.min(axis=0), cand.max(axis=0)
+    q1_lo, q1_hi = al_lo - b_hi, al_hi - b_lo
+    cols = [(q1_lo, q1_hi), (q2_lo, q2_hi)]
+    if dof == 3:
+        # q1 + q2 = alpha + gamma(q2), gamma = q2 - beta(q2), stationary where cos q2 = -l1 / l2:
+        # much tighter than adding the q1 and q2 ranges (they move together).
+        gamma = lambda q2: q2 - beta(q2)  # noqa: E731
+        gc = [gamma(q2_lo), gamma(q2_hi)]
+        if l[0] <= l[1]:
+            qs = kin.elbow * math.acos(-l[0] / l[1])
+            inside = (q2_lo <= qs) & (qs <= q2_hi)
+            gc.append(np.where(inside, gamma(np.full_like(q2_lo, qs)), gc[0]))
+        gc = np.stack(gc)
+        q12_lo, q12_hi = al_lo + gc.min(axis=0), al_hi + gc.max(axis=0)
+        cols.append((phi_lo - q12_hi, phi_hi - q12_lo))
+    q_box = np.stack([np.stack(c, axis=-1) for c in cols], axis=1)
+    q_box[~reachable] = np.nan
+    return q_box, reachable
+
+
+# ----------------------------------------------------------------------------- constants
+
+# Table columns: -sigma (so that every column is a maximum), j, then per joint m_i, c_i, g_i,
+# then the all-joint m, c, g.
+def _columns(dof: int) -> dict:
+    return {
+        "negsig": 0,
+        "j": 1,
+        "m_row": slice(2, 2 + dof),
+        "c_row": slice(2 + dof, 2 + 2 * dof),
+        "g_row": slice(2 + 2 * dof, 2 + 3 * dof),
+        "m": 2 + 3 * dof,
+        "c": 3 + 3 * dof,
+        "g": 4 + 3 * dof,
+    }
+
+
+def _entry_functions(robot):
+    """casadi functions of the stacked entries (M, Gamma, G, J, H) and of their q-derivatives."""
+    n = robot.dof
+    q = ca.SX.sym("q", n)
+    M = robot.functions.M(q)
+    dM = [ca.jacobian(M[:, j], q) for j in range(n)]  # dM[j][i, k] = dM_ij / dq_k
+    gam = [0.5 * (dM[j][i, k] + dM[k][i, j] - dM[j][k, i]) for i in range(n) for j in range(n) for k in range(n)]
+    G = robot.functions.G(q)
+    x = robot.functions.fk(q)
+    # A planar chain rotated about its base joint has J(q + s e1) = diag(R(s), 1) J(q): the
+    # singular values of J and ||Jd qd|| do not depend on q1.  Evaluating J and the Hessians at
+    # q1 = 0 makes their Lipschitz constant along q1 zero, so wide q1 ranges cost nothing.
+    at0 = lambda e: ca.substitute(e, q[0], ca.SX(0.0))  # noqa: E731
+    J = at0(ca.jacobian(x, q))
+    H = [at0(ca.hessian(x[a], q)[0]) for a in range(n)]
+    # Row-major stacking so numpy reshapes match the math indices.
+    entries = ca.vertcat(ca.vec(M.T), *gam, G, ca.vec(J.T), *[ca.vec(h.T) for h in H])
+    opts = {"cse": True}
+    f = ca.Function("entries", [q], [entries], opts)
+    df = ca.Function("entries_dq", [q], [ca.jacobian(entries, q)], opts)
+    return f, df
+
+
+def _split(values: np.ndarray, n: int):
+    """(N, n_entries) -> M (N,n,n), Gamma (N,n,n,n), G (N,n), J (N,n,n), H (N,n,n,n)."""
+    o = 0
+    out = []
+    for shape in ((n, n), (n, n, n), (n,), (n, n), (n, n, n)):
+        size = int(np.prod(shape))
+        out.append(values[:, o : o + size].reshape((values.shape[0],) + shape))
+        o += size
+    return out
+
+
+def _eval_batched(fun: ca.Function, q: np.ndarray, chunk: int = 20000) -> np.ndarray:
+    """Evaluate ``fun`` at the rows of ``q`` (N, dof); returns (N, n_out) (flattened output)."""
+    outs = []
+    for s in range(0, q.shape[0], chunk):
+        block = q[s : s + chunk]
+        r = np.asarray(fun(block.T), dtype=float)
+        # casadi concatenates the per-sample outputs (rows, cols) horizontally.
+        nb = block.shape[0]
+        outs.append(r.reshape(r.shape[0], nb, -1).transpose(1, 0, 2).reshape(nb, -1))
+    return np.concatenate(outs, axis=0)
+
+
+def _check_trig_degree(fun: ca.Function, dof: int, rng) -> None:
+    """Harmonics >= 2 of every entry along random coordinate lines must vanish (see module doc)."""
+    n_pts = 7
+    base = rng.uniform(-np.pi, np.pi, (4, dof))
+    ang = 2 * np.pi * np.arange(n_pts) / n_pts
+    pts = []
+    for j in range(dof):
+        p = np.repeat(base, n_pts, axis=0)
+        p[:, j] += np.tile(ang, base.shape[0])
+        pts.append(p)
+    vals = _eval_batched(fun, np.concatenate(pts))  # (dof * 4 * n_pts, n_e)
+    vals = vals.reshape(dof * base.shape[0], n_pts, -1)
+    spec = np.abs(np.fft.rfft(vals, axis=1))
+    scale = np.maximum(spec.max(axis=(0, 1)), 1e-12 * spec.max() + 1e-300)
+    rel_high = (spec[:, 2:, :].max(axis=(0, 1)) / scale).max()
+    if rel_high > 1e-8:
+        raise RobotDescriptionError(
+            "the robot model has terms that are not trigonometric polynomials of degree <= 1 per joint angle; "
+            "the proven Lipschitz constants of compute_constants do not apply to it (relative harmonic-2+ "
+            f"amplitude {rel_high:.2g}); use a planar-chain model"
+        )
+
+
+def _spectral_sym(a: np.ndarray) -> np.ndarray:
+    """Spectral norm of symmetric matrices (..., n, n)."""
+    return np.abs(np.linalg.eigvalsh(a)).max(axis=-1)
+
+
+def _fro(a: np.ndarray, axes) -> np.ndarray:
+    return np.sqrt(np.sum(a * a, axis=axes))
+
+
+def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: np.ndarray, *, with_jacobian: bool = False):
+    """Table rows (N, n_columns) of joint boxes ``centre +- half`` (N, dof).
+
+    Each column is its value at the centre plus ``lipschitz @ half`` (the column-wise
+    Lipschitz constants of :func:`_lipschitz_columns`).  With ``with_jacobian`` also the
+    Jacobian at the centre with ``q1 = 0`` (N, dof, dof).
+    """
+    n = centre.shape[1]
+    M, Gam, G, J, H = _split(_eval_batched(f, centre), n)
+    cols = _columns(n)
+    out = np.empty((centre.shape[0], 5 + 3 * n))
+    out[:, cols["negsig"]] = -np.linalg.svd(J, compute_uv=False)[:, -1]
+    out[:, cols["j"]] = _fro(_spectral_sym(H), -1)
+    out[:, cols["m_row"]] = _fro(M, -1)
+    out[:, cols["c_row"]] = _spectral_sym(Gam)
+    out[:, cols["g_row"]] = np.abs(G)
+    out[:, cols["m"]] = np.linalg.norm(M, ord=2, axis=(-2, -1))
+    out[:, cols["c"]] = _fro(out[:, cols["c_row"]], -1)
+    out[:, cols["g"]] = _fro(out[:, cols["g_row"]], -1)
+    out += half @ lipschitz.T
+    return (out, J, H) if with_jacobian else out
+
+
+def _lipschitz_columns(d_all: np.ndarray, n: int, factor: float) -> np.ndarray:
+    """Column-wise Lipschitz constants (n_columns, dof) from torus samples of the entry derivatives.
+
+    ``d_all`` (N, n_entries, dof) holds ``d entry / d q_j``.  For every column the constant
+    along ``q_j`` bounds ``sup ||d A / d q_j||`` in the column's norm (spectral for matrices,
+    Euclidean for rows, absolute value for scalars), from the samples times the Bernstein
+    factor; derived columns (``j``, ``c``, ``g``) combine them by Minkowski's inequality.
+    """
+    blocks = _split(np.moveaxis(d_all, -1, 1).reshape(-1, d_all.shape[1]), n)
+    N = d_all.shape[0]
+    dM, dGam, dG, dJ, dH = (b.reshape((N, n) + b.shape[1:]) for b in blocks)  # axis 1 = q_j
+    cols = _columns(n)
+    lip = np.zeros((5 + 3 * n, n))
+    lip[cols["negsig"]] = np.linalg.norm(dJ, ord=2, axis=(-2, -1)).max(axis=0)
+    lam_h = _spectral_sym(dH).max(axis=0).T  # (a, j)
+    lip[cols["j"]] = _fro(lam_h, 0)
+    lip[cols["m_row"]] = _fro(dM, -1).max(axis=0).T
+    lip[cols["c_row"]] = _spectral_sym(dGam).max(axis=0).T
+    lip[cols["g_row"]] = np.abs(dG).max(axis=0).T
+    lip[cols["m"]] = _spectral_sym(dM).max(axis=0)
+    lip[cols["c"]] = _fro(lip[cols["c_row"]], 0)
+    lip[cols["g"]] = _fro(lip[cols["g_row"]], 0)
+    return lip * factor
+
+
+def _friction_params(robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(viscous v, Coulomb + Stribeck k, torque gain) per joint from the model's effects."""
+    n = robot.dof
+    v, k, gain = np.zeros(n), np.zeros(n), np.ones(n)
+    for e in robot.effects:
+        if e.name == "viscous_friction":
+            v = v + np.asarray(e.coefficient, float)
+        elif e.name == "coulomb_friction":
+            k = k + np.asarray(e.coefficient, float)
+        elif e.name == "stribeck_friction":
+            k = k + np.asarray(e.amplitude, float)  # |a exp(-(qd/vs)^2) sign| <= a
+        elif e.name == "torque_gain":
+            gain = np.asarray(e.gain, float)
+    return v, k, gain
+
+
+def _round_up32(a: np.ndarray) -> np.ndarray:
+    """float32 copy rounded toward +inf (keeps upper bounds upper bounds)."""
+    b = a.astype(np.float32)
+    low = np.isfinite(a) & (b.astype(float) < a)
+    b[low] = np.nextafter(b[low], np.float32(np.inf))
+    return b
+
+
+@dataclass(frozen=True, eq=False)
+class RobotConstants:
+    """Proven upper bounds of the robot's matrices over a task region, globally and per cell.
+
+    Build with :func:`compute_constants`; store with :meth:`to_dict` (JSON-serialisable) and
+    restore with :meth:`from_dict`.
+
+    Attributes
+    ----------
+    robot_name, fingerprint : str
+        The robot the constants belong to (``Robot.fingerprint()``).
+    task_box : numpy.ndarray, shape (dim, 2)
+        The region (task units).
+    cells : tuple of int
+        Cells per task coordinate.
+    table : numpy.ndarray, shape (*cells, n_columns)
+        Per-cell bounds: ``-sigma_min``, ``j``, ``m_i``, ``c_i``, ``g_i`` (dof each), ``m``,
+        ``c``, ``g``; NaN where no pose is reachable.
+    lipschitz : numpy.ndarray, shape (n_columns, dof)
+        Proven Lipschitz constant of every table column along every joint angle, over all
+        configurations (rad^-1 times the column's unit; zero along ``q1`` for the kinematic
+        columns, see the module docstring).
+    minv : float
+        Upper bound of ``||M(q)^-1||_2`` over all configurations.
+    viscous, coulomb, gain : numpy.ndarray, shape (dof,)
+        Friction bound ``|F_i| <= viscous_i |qd_i| + coulomb_i`` (Coulomb plus Stribeck
+        amplitude, N m s/rad and N m) and the ``torque_gain`` (applied / commanded).
+    """
+
+    robot_name: str
+    fingerprint: str
+    dof: int
+    task_box: np.ndarray
+    cells: tuple
+    table: np.ndarray
+    lipschitz: np.ndarray
+    minv: float
+    viscous: np.ndarray
+    coulomb: np.ndarray
+    gain: np.ndarray
+    method: str = "centre sample + proven trig-polynomial Lipschitz margin over interval-IK cell boxes"
+
+    # ---- global constants --------------------------------------------------------------------
+    @functools.cached_property
+    def region_row(self) -> np.ndarray:
+        """Column-wise maximum over all reachable cells, shape (n_columns,)."""
+        flat = self.table.reshape(-1, self.table.shape[-1])
+        return np.nanmax(flat, axis=0)
+
+    def _col(self, name):
+        return self.region_row[_columns(self.dof)[name]]
+
+    @property
+    def sigma_min(self) -> float:
+        """Lower bound of the smallest singular value of ``J`` over the region (may be <= 0)."""
+        return float(-self._col("negsig"))
+
+    @property
+    def j_max(self) -> float:
+        """Upper bound of ``sqrt(sum_a ||H_a||^2)`` so that ``||Jd qd|| <= j_max ||qd||^2``."""
+        return float(self._col("j"))
+
+    @property
+    def m(self) -> float:
+        """Upper bound of ``||M||_2`` (kg m^2)."""
+        return float(self._col("m"))
+
+    @property
+    def c(self) -> float:
+        """``||C(q, qd) qd|| <= c ||qd||^2``."""
+        return float(self._col("c"))
+
+    @property
+    def g(self) -> float:
+        """Upper bound of ``||G||_2`` (N m)."""
+        return float(self._col("g"))
+
+    @property
+    def m_row(self) -> np.ndarray:
+        """Upper bounds of the row norms ``||M_i.||_2``, shape (dof,)."""
+        return self._col("m_row")
+
+    @property
+    def c_row(self) -> np.ndarray:
+        """Upper bounds of ``||Gamma_i||_2``, shape (dof,)."""
+        return self._col("c_row")
+
+    @property
+    def g_row(self) -> np.ndarray:
+        """Upper bounds of ``|G_i|``, shape (dof,) (N m)."""
+        return self._col("g_row")
+
+    # ---- inflation by a joint-position error ---------------------------------------------------
+    def inflation(self, e: np.ndarray) -> np.ndarray:
+        """Increase of each table column when ``q`` may differ by ``|dq_j| <= e_j`` (rad).
+
+        Parameters
+        ----------
+        e : numpy.ndarray, shape (..., dof)
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., n_columns)
+            Zero for the kinematic columns (they concern the desired motion).
+        """
+        out = e @ self.lipschitz.T
+        cols = _columns(self.dof)
+        out[..., cols["negsig"]] = 0.0
+        out[..., cols["j"]] = 0.0
+        return out
+
+    # ---- lookup ----------------------------------------------------------------------------------
+    @functools.cached_property
+    def _pyramid(self):
+        """Stacked max-pyramid levels (n_levels * n_cells, n_columns) and the span -> level map."""
+        base = np.where(np.isnan(self.table), -np.inf, self.table)
+        dims = self.table.shape[:-1]
+        levels = []
+        cur = base
+        n_levels = max(1, int(math.ceil(math.log2(max(max(dims) - 1, 1)))) + 1)
+        for level in range(n_levels):
+            # level 0 = max over c..c+1 of the cells; level L = max of level L-1 at c and c + 2^(L-1).
+            shift = 1 if level == 0 else 2 ** (level - 1)
+            nxt = cur.copy()
+            for ax in range(len(dims)):
+                s = min(shift, dims[ax] - 1)
+                if s <= 0:
+                    continue
+                sl_a = [slice(None)] * nxt.ndim
+                sl_b = [slice(None)] * nxt.ndim
+                sl_a[ax] = slice(0, dims[ax] - s)
+                sl_b[ax] = slice(s, dims[ax])
+                nxt[tuple(sl_a)] = np.maximum(nxt[tuple(sl_a)], nxt[tuple(sl_b)])
+            levels.append(nxt)
+            cur = nxt
+        # Level L covers cells c .. c + 2^L per axis; level_of_span[s] = smallest such L >= 0.
+        spans = np.arange(max(dims) + 1)
+        level_of_span = np.zeros(spans.size, dtype=np.intp)
+        level_of_span[2:] = np.ceil(np.log2(spans[2:])).astype(np.intp)
+        level_of_span = np.minimum(level_of_span, n_levels - 1)
+        ncell = int(np.prod(dims))
+        strides = np.array([int(np.prod(dims[a + 1 :])) for a in range(len(dims))], dtype=np.intp)
+        stacked = np.concatenate([lv.reshape(ncell, -1) for lv in levels], axis=0)
+        return stacked, level_of_span * ncell, strides, np.asarray(dims)
+
+    def lookup(self, x_range: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-interval constants from task ranges.
+
+        Parameters
+        ----------
+        x_range : numpy.ndarray, shape (K, dim, 2)
+            Lower/upper bound of every task coordinate on each interval.
+
+        Returns
+        -------
+        rows : numpy.ndarray, shape (K, n_columns)
+            Maxima over the cells the ranges touch (``-inf`` if all are unreachable).
+        outside : numpy.ndarray of bool, shape (K,)
+            Ranges leaving the region.
+        """
+        stacked, level_offset, strides, dims = self._pyramid
+        lo_box = self.task_box[:, 0]
+        inv_w = dims / (self.task_box[:, 1] - lo_box)
+        lo = (x_range[:, :, 0] - lo_box) * inv_w
+        hi = (x_range[:, :, 1] - lo_box) * inv_w
+        outside = ((lo < -1e-9) | (hi > dims + 1e-9)).any(axis=1)
+        top = dims - 1
+        i_lo = np.clip(lo.astype(np.intp), 0, top)
+        i_hi = np.clip(hi.astype(np.intp), 0, top)
+        span = (i_hi - i_lo).max(axis=1)
+        return stacked[level_offset[span] + i_lo @ strides], outside
+
+    # ---- storage ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-serialisable dict (the table as base64 float32, rounded toward +inf)."""
+        tab = _round_up32(self.table)
+        return {
+            "format": "deformopt.robot_constants/1",
+            "robot_name": self.robot_name,
+            "fingerprint": self.fingerprint,
+            "dof": self.dof,
+            "task_box": self.task_box.tolist(),
+            "cells": list(self.cells),
+            "table_shape": list(self.table.shape),
+            "table_float32_b64": base64.b64encode(np.ascontiguousarray(tab).tobytes()).decode("ascii"),
+            "lipschitz": self.lipschitz.tolist(),
+            "minv": float(self.minv),
+            "viscous": self.viscous.tolist(),
+            "coulomb": self.coulomb.tolist(),
+            "gain": self.gain.tolist(),
+            "method": self.method,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "RobotConstants":
+        """Inverse of :meth:`to_dict` (:class:`InputError` on a malformed dict)."""
+        try:
+            if data.get("format") != "deformopt.robot_constants/1":
+                raise InputError(f"not a deformopt robot-constants record (format {data.get('format')!r})")
+            shape = tuple(int(s) for s in data["table_shape"])
+            raw = base64.b64decode(data["table_float32_b64"])
+            table = np.frombuffer(raw, dtype=np.float32).astype(float).reshape(shape)
+            return cls(
+                robot_name=str(data["robot_name"]),
+                fingerprint=str(data["fingerprint"]),
+                dof=int(data["dof"]),
+                task_box=np.asarray(data["task_box"], float),
+                cells=tuple(int(c) for c in data["cells"]),
+                table=table,
+                lipschitz=np.asarray(data["lipschitz"], float),
+                minv=float(data["minv"]),
+                viscous=np.asarray(data["viscous"], float),
+                coulomb=np.asarray(data["coulomb"], float),
+                gain=np.asarray(data["gain"], float),
+                method=str(data.get("method", "")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"malformed robot-constants record: {exc}") from exc
+
+
+def _region_box(robot, region) -> np.ndarray:
+    n = robot.dof
+    if region is None:
+        r = float(np.sum(robot.kinematics.link_lengths))
+        rows = [[-r, r], [-r, r]] + ([[-np.pi, np.pi]] if n == 3 else [])
+        return np.asarray(rows, float)
+    if hasattr(region, "task"):
+        region = region.task
+    elif isinstance(region, dict) and "task" in region:
+        region = region["task"]
+    box = finite_array("region", region)
+    if box.shape == (2, n):  # (lower row, upper row)
+        box = box.T
+    if box.shape != (n, 2) or np.any(box[:, 1] <= box[:, 0]):
+        raise InputError(f"region must be a task box of shape ({n}, 2) with lower < upper, got {box.tolist()}")
+    return box
+
+
+def _default_cells(robot) -> tuple:
+    return (32, 32, 24) if robot.dof == 3 else (64, 64)
+
+
+def _minv_bound(robot, lip_m: np.ndarray, budget: int = 60000) -> float:
+    """Upper bound of ``||M^-1||`` over all configurations: ``1 / (min lambda_min - margin)``.
+
+    ``M`` is sampled on a torus grid that is fine along the joints it depends on (non-zero
+    Lipschitz constant ``lip_m[j] >= sup ||dM/dq_j||``; a planar chain's ``M`` never depends
+    on ``q1``) and a single point along the others; Weyl's inequality turns the distance to
+    the nearest sample into an eigenvalue margin.
+    """
+    n = robot.dof
+    dep = np.flatnonzero(lip_m > 0)
+    pts = max(8, int(budget ** (1.0 / max(dep.size, 1))))
+    axes = [2 * np.pi * np.arange(pts) / pts if j in dep else np.zeros(1) for j in range(n)]
+    q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+    M = _eval_batched(robot.functions.M, q).reshape(-1, n, n)
+    lam_lo = np.linalg.eigvalsh(M)[:, 0].min() - float(np.sum(lip_m[dep])) * np.pi / pts
+    if lam_lo <= 0:
+        raise RobotDescriptionError(
+            f"could not bound the mass matrix away from singular (eigenvalue lower bound {lam_lo:.3g}); "
+            "the model needs positive inertia on every joint"
+        )
+    return float(1.0 / lam_lo)
+
+
+def compute_constants(robot, region=None, *, cells=None, torus_points: int | None = None, seed: int = 0) -> RobotConstants:
+    """Proven robot constants over a task region, per cell and globally (offline, seconds).
+
+    Parameters
+    ----------
+    robot : Robot
+        A deformopt planar-chain model.
+    region : array_like (dim, 2), object with ``.task``, dict with ``"task"``, or None
+        Task box (m, m[, rad]).  ``None``: the square of the arm's reach (and
+        ``phi in [-pi, pi]``).
+    cells : sequence of int, optional
+        Cells per task coordinate (default (32, 32, 24) for 3 joints, (64, 64) for 2).
+    torus_points : int, optional
+        Grid points per joint angle on the torus for the Lipschitz constants (default 20 for
+        3 joints, 48 for 2); the Bernstein factor ``1 / (1 - dof pi / torus_points)`` makes any
+        value sound, larger ones tighter.
+    seed : int
+        Seed of the structural check's random lines.
+
+    Returns
+    -------
+    RobotConstants
+
+    Raises
+    ------
+    RobotDescriptionError
+        The model's terms are not trigonometric polynomials of degree <= 1 per joint.
+    InputError
+        A malformed region or cell count.
+    """
+    n = robot.dof
+    if robot.task_dim != n:
+        raise InputError(f"constants need a square Jacobian; robot {robot.name!r} has dof {n}, task dim {robot.task_dim}")
+    box = _region_box(robot, region)
+    cells = tuple(_default_cells(robot) if cells is None else (int(c) for c in cells))
+    if len(cells) != n or min(cells) < 1:
+        raise InputError(f"cells must be {n} positive integers, got {cells}")
+    tp = int(torus_points or (20 if n == 3 else 48))
+    if n * np.pi / tp >= 0.9:
+        raise InputError(f"torus_points = {tp} is too coarse for {n} joints; use more than {int(n * np.pi / 0.9) + 1}")
+    t0 = time.perf_counter()
+    f, df = _entry_functions(robot)
+    _check_trig_degree(f, n, np.random.default_rng(seed))
+
+    # Proven Lipschitz constants of every entry (torus grid + Bernstein factor).
+    grid1 = 2 * np.pi * np.arange(tp) / tp
+    qt = np.stack(np.meshgrid(*([grid1] * n), indexing="ij"), axis=-1).reshape(-1, n)
+    factor = 1.0 / (1.0 - n * np.pi / tp)  # sum_j h_j / 2 with h = 2 pi / tp
+    n_e = int(f.size1_out(0))
+    d_all = _eval_batched(df, qt, chunk=4000).reshape(qt.shape[0], n_e, n)
+    lip = _lipschitz_columns(d_all, n, factor)
+    minv = _minv_bound(robot, lip[_columns(n)["m"]])
+
+    # Cells: interval IK -> joint box -> centre sample + Lipschitz margin.
+    edges = [np.linspace(box[a, 0], box[a, 1], cells[a] + 1) for a in range(n)]
+    lo_idx = np.stack(np.meshgrid(*[np.arange(c) for c in cells], indexing="ij"), axis=-1).reshape(-1, n)
+    cbox = np.stack([np.stack([edges[a][lo_idx[:, a]], edges[a][lo_idx[:, a] + 1]], axis=-1) for a in range(n)], axis=1)
+    # Pad the cells so that rounding in the online index computation never misses a cell.
+    pad = 1e-9 * (box[:, 1] - box[:, 0])
+    cbox = cbox + np.stack([-pad, pad], axis=-1)[None]
+    q_box, reach = interval_ik(robot, cbox)
+    ncell = cbox.shape[0]
+    cols = _columns(n)
+    table = np.full((ncell, 5 + 3 * n), np.nan)
+    idx = np.flatnonzero(reach)
+    if idx.size:
+        qb = q_box[idx]
+        table[idx] = _box_rows(f, lip, qb.mean(axis=-1), 0.5 * (qb[..., 1] - qb[..., 0]))
+    v, k, gain = _friction_params(robot)
+    out = RobotConstants(
+        robot_name=robot.name,
+        fingerprint=robot.fingerprint(),
+        dof=n,
+        task_box=box,
+        cells=cells,
+        table=table.reshape(cells + (5 + 3 * n,)),
+        lipschitz=lip,
+        minv=float(minv),
+        viscous=v,
+        coulomb=k,
+        gain=gain,
+    )
+    logger.info(
+        "robot constants for %s: %d cells (%d reachable), %.2f s", robot.name, ncell, idx.size, time.perf_counter() - t0
+    )
+    return out
+
+
+# ----------------------------------------------------------------------------- the check
+
+
+class FeasibilityStatus(enum.Enum):
+    """Outcome of a feasibility check."""
+
+    ACCEPTED = "accepted"
+    TORQUE_LIMIT = "torque bound above the limit"
+    SINGULAR = "near a singular pose"
+    OUTSIDE_REGION = "outside the region of the robot constants"
+
+
+@dataclass(frozen=True, eq=False)
+class FeasibilityReport:
+    """Verdict of the torque-feasibility check on the superimposed grid.
+
+    Attributes
+    ----------
+    status : FeasibilityStatus
+    reason : str
+        Human-readable explanation (which segment and joint, which term dominates).
+    t_grid : numpy.ndarray, shape (K + 1,)
+        Superimposed grid (s).
+    bound : numpy.ndarray, shape (K, dof)
+        Upper bound of ``|tau_i|`` (commanded, N m) on each interval; NaN where the constants
+        are unavailable (rejected intervals).
+    limit : numpy.ndarray, shape (K, dof)
+        Torque limit magnitude (N m) on each interval (speed-dependent limits at the
+        interval's joint-speed bound).
+    terms : numpy.ndarray, shape (5, K, dof)
+        The bound split into :data:`TERMS` (N m, before division by the torque gain).
+    joint_speed : numpy.ndarray, shape (K, dof)
+        Bound of the actual joint speed ``|qd_i|`` (rad/s).
+    mode : DisturbanceMode
+    form : str
+        ``"per_joint"`` or ``"paper"``.
+    scope : str
+        ``"segment"`` or ``"region"`` constants.
+    kp, kv : numpy.ndarray, shape (dof,)
+    errors : ErrorBounds
+        Forced error bounds the report used.
+    check_time : float
+        Wall time of the check (s).
+    """
+
+    status: FeasibilityStatus
+    reason: str
+    t_grid: np.ndarray
+    bound: np.ndarray
+    limit: np.ndarray
+    terms: np.ndarray
+    joint_speed: np.ndarray
+    mode: DisturbanceMode
+    form: str
+    scope: str
+    kp: np.ndarray
+    kv: np.ndarray
+    errors: ErrorBounds
+    check_time: float = 0.0
+
+    @property
+    def accepted(self) -> bool:
+        """True when the motion is proven torque feasible."""
+        return self.status is FeasibilityStatus.ACCEPTED
+
+    @property
+    def margin(self) -> np.ndarray:
+        """``limit - bound`` (K, dof), N m (negative where infeasible)."""
+        return self.limit - self.bound
+
+    @property
+    def normalised(self) -> np.ndarray:
+        """``bound / limit`` (K, dof); feasible where <= 1."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.limit > 0, self.bound / self.limit, np.inf)
+
+    @property
+    def dominant(self) -> np.ndarray:
+        """Name of the largest term per interval and joint, (K, dof) array of str."""
+        return np.asarray(TERMS, dtype=object)[np.argmax(np.nan_to_num(self.terms, nan=-np.inf), axis=0)]
+
+    @property
+    def timings(self) -> dict:
+        """``{"check_s": ...}``."""
+        return {"check_s": self.check_time}
+
+    def summary(self) -> str:
+        """A short multi-line text: verdict and the tightest interval per joint."""
+        lines = [f"{self.status.name}: {self.reason}"]
+        ratio = self.normalised
+        for i in range(self.bound.shape[1]):
+            k = int(np.nanargmax(ratio[:, i])) if np.any(np.isfinite(ratio[:, i])) else 0
+            lines.append(
+                f"  joint {i + 1}: max bound/limit {ratio[k, i]:.3f} on interval {k} "
+                f"(bound {self.bound[k, i]:.3g} N m, limit {self.limit[k, i]:.3g} N m, dominant {self.dominant[k, i]})"
+            )
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True, eq=False)
+class _Prepared:
+    """Gain-independent per-interval quantities of one check (reused by the gain tuner)."""
+
+    t_grid: np.ndarray
+    rows: np.ndarray
+    outside: np.ndarray
+    singular: np.ndarray
+    qd: np.ndarray
+    qd_joint: np.ndarray
+    qdd: np.ndarray
+
+
+_FORMS = ("per_joint", "paper")
+_SCOPES = ("segment", "cells", "region")
+_ENTRY_CACHE: dict = {}
+
+
+def _entries_for(robot) -> ca.Function:
+    key = robot.fingerprint()
+    if key not in _ENTRY_CACHE:
+        _ENTRY_CACHE[key] = _entry_functions(robot)[0]
+    return _ENTRY_CACHE[key]
+
+
+class FeasibilityChecker:
+    """The online torque-feasibility check, with everything motion-independent precomputed.
+
+    Parameters
+    ----------
+    robot : Robot
+        The controller's model (torque limits and friction come from it).
+    constants : RobotConstants
+        From :func:`compute_constants` for this robot (checked by fingerprint).
+    kp, kv : array_like, shape (dof,)
+        Positive, critically damped PD gains (1/s^2, 1/s).
+    disturbance : DisturbanceBound
+    form : {"per_joint", "paper"}
+        The tighter per-joint bound or the paper's all-joint bound (P34).
+    scope : {"segment", "cells", "region"}
+        Where the robot constants come from: ``"segment"`` evaluates them on every
+        superimposed interval's own joint box (interval IK of its task range, one batched
+        model evaluation: tightest, about a millisecond); ``"cells"`` looks them up in the
+        precomputed task-cell table (a gather: fastest, looser); ``"region"`` uses the
+        maxima over the whole region (the paper's workspace constants).
+    initial_error : tuple of array_like (e0, ed0), optional
+        Initial tracking error (rad, rad/s) at the first grid time; default zero.
+    sigma_tol : float
+        Intervals whose ``sigma_min`` lower bound is below this are rejected as singular.
+    subdivide : int
+        Split every superimposed interval into this many equal pieces (de Casteljau on the
+        deformed cubic, needs ``deformed.ctrl``) for the task and joint ranges: smaller joint
+        boxes give smaller Lipschitz margins, at ``subdivide`` times the cost.  The speed and
+        acceleration bounds stay those of the whole interval.
+
+    Raises
+    ------
+    InputError
+        Non-positive or not critically damped gains, a bad disturbance bound, constants of
+        another robot.
+    """
+
+    def __init__(
+        self,
+        robot,
+        constants: RobotConstants,
+        kp,
+        kv,
+        disturbance: DisturbanceBound,
+        *,
+        form: str = "per_joint",
+        scope: str = "segment",
+        initial_error=None,
+        sigma_tol: float = 1e-6,
+        subdivide: int = 1,
+    ):
+        n = robot.dof
+        if not isinstance(constants, RobotConstants):
+            raise InputError("constants must be a RobotConstants (see compute_constants)")
+        if constants.fingerprint != robot.fingerprint():
+            raise InputError(
+                f"the constants were computed for another model of {constants.robot_name!r} "
+                "(fingerprint differs); recompute them with compute_constants(robot)"
+            )
+        if form not in _FORMS:
+            raise InputError(f"form must be one of {_FORMS}, got {form!r}")
+        if scope not in _SCOPES:
+            raise InputError(f"scope must be one of {_SCOPES}, got {scope!r}")
+        if not isinstance(disturbance, DisturbanceBound):
+            raise InputError("disturbance must be a DisturbanceBound (DisturbanceBound.linf(delta) or .paper(d))")
+        if disturbance.mode is DisturbanceMode.LINF:
+            delta = np.broadcast_to(disturbance.bound, (n,)) if np.ndim(disturbance.bound) == 0 else disturbance.bound
+            if delta.shape != (n,):
+                raise InputError(f"the linf disturbance bound must have shape ({n},), got {delta.shape}")
+            self._delta = np.array(delta, float)
+        else:
+            self._delta = float(disturbance.bound)
+        if not (np.isfinite(sigma_tol) and sigma_tol > 0):
+            raise InputError(f"sigma_tol must be positive, got {sigma_tol}")
+        self.robot = robot
+        self.constants = constants
+        self.disturbance = disturbance
+        self.form = form
+        self.scope = scope
+        self.sigma_tol = float(sigma_tol)
+        if int(subdivide) != subdivide or subdivide < 1:
+            raise InputError(f"subdivide must be a positive integer, got {subdivide!r}")
+        self.subdivide = int(subdivide)
+        edges = np.arange(self.subdivide + 1) / self.subdivide
+        self._restrict = restriction_matrices(3, edges[:-1], edges[1:])  # (S, 4, 4)
+        if initial_error is None:
+            self._e0 = None
+        else:
+            e0, ed0 = initial_error
+            self._e0 = (finite_array("e0", e0, shape=(n,)), finite_array("ed0", ed0, shape=(n,)))
+        tl = robot.limits.torque
+        self._speed_dep = tl.type != "box"
+        if self._speed_dep:
+            self._peak, self._stall, self._slope = (np.asarray(a, float) for a in (tl.peak, tl.stall, tl.slope))
+        else:
+            self._tau_max = np.asarray(tl.max, float)
+        self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
+        self._cols = _columns(n)
+        self._entries = _entries_for(robot) if scope == "segment" else None
+        self.set_gains(kp, kv)
+
+    # ---- gains ---------------------------------------------------------------------------------
+    def set_gains(self, kp, kv) -> None:
+        """Replace the PD gains (recomputes the error bounds and the constants' inflation)."""
+        kp, kv = _check_gains(kp, kv, self.robot.dof)
+        self.kp, self.kv = kp, kv
+        e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, self.constants.minv)
+        self.errors = ErrorBounds(e=e, ed=ed, u=u, u_paper=up)
+        if self._e0 is None:
+            self._infl = self.constants.inflation(e)
+        # With an initial error the inflation depends on the grid: computed per check.
+
+    # ---- the check -------------------------------------------------------------------------------
+    def check(self, deformed) -> FeasibilityReport:
+        """Check a deformed trajectory.
+
+        Parameters
+        ----------
+        deformed : DeformedTrajectory or any object with ``t_grid`` (K+1,), ``x_range``
+            (K, dim, 2), ``xd_bound`` and ``xdd_bound`` (K,); with ``subdivide > 1`` also
+            ``ctrl`` (K, 4, dim), the Bezier control points of each interval.
+
+        Returns
+        -------
+        FeasibilityReport
+        """
+        t_start = time.perf_counter()
+        x_range, sub = self._pieces(deformed)
+        return self.check_arrays(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, ctrl=sub, _t_start=t_start)
+
+    def _pieces(self, deformed):
+        """Task ranges (K, S, dim, 2) and control points (K, S, 4, dim) or None of the pieces."""
+        x_range = deformed.x_range
+        ctrl = getattr(deformed, "ctrl", None)
+        if self.subdivide > 1:
+            if ctrl is None:
+                raise InputError("subdivide > 1 needs the deformed trajectory's Bezier control points (deformed.ctrl)")
+            sub = np.einsum("sij,kjd->ksid", self._restrict, np.asarray(ctrl, float))  # (K, S, 4, dim)
+            return np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1), sub
+        return x_range, (None if ctrl is None else np.asarray(ctrl, float)[:, None])
+
+    def prepare_deformed(self, deformed) -> "_Prepared":
+        """:meth:`prepare` for a deformed trajectory (what :func:`deformopt.tuning.retune` reuses)."""
+        x_range, sub = self._pieces(deformed)
+        t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
+        return self.prepare(t_grid, x_range, x1, x2, ctrl)
+
+
+    def check_arrays(self, t_grid, x_range, xd_bound, xdd_bound, *, ctrl=None, _t_start=None) -> FeasibilityReport:
+        """Check from plain per-interval arrays.
+
+        Parameters
+        ----------
+        t_grid : array_like, shape (K + 1,)
+            Interval grid (s), increasing.
+        x_range : array_like, shape (K, dim, 2) or (K, S, dim, 2)
+            Task-coordinate range on each interval (or on ``S`` pieces of each interval).
+        xd_bound, xdd_bound : array_like, shape (K,)
+            Upper bounds of ``||xd||_2`` and ``||xdd||_2`` on each interval.
+        ctrl : array_like, shape (K, S, 4, dim), optional
+            Bezier control points of the trajectory on each piece (interval duration / S).
+            With ``scope="segment"`` they give the tighter kinematic bound
+            ``||J^-1(q) xd|| <= max_k ||J^-1(p) a'_k|| + ||J^-1(q) - J^-1(p)|| ||xd||`` at the
+            piece's joint-box centre ``p`` instead of ``||xd|| / sigma_min``.
+
+        Returns
+        -------
+        FeasibilityReport
+        """
+        t_start = time.perf_counter() if _t_start is None else _t_start
+        prep = self.prepare(*self._validated(t_grid, x_range, xd_bound, xdd_bound, ctrl))
+        return self._report(prep, t_start)
+
+    def _validated(self, t_grid, x_range, xd_bound, xdd_bound, ctrl):
+        t_grid = np.asarray(t_grid, float)
+        x_range = np.asarray(x_range, float)
+        x1 = np.asarray(xd_bound, float)
+        x2 = np.asarray(xdd_bound, float)
+        n = self.robot.dof
+        kk = t_grid.shape[0] - 1
+        if x_range.ndim == 3:
+            x_range = x_range[:, None]
+        if x_range.ndim != 4 or x_range.shape[0] != kk or x_range.shape[2:] != (n, 2) or x1.shape != (kk,) or x2.shape != (kk,):
+            raise InputError(
+                f"per-interval arrays must match t_grid ({kk} intervals): x_range {x_range.shape} (want ({kk}, {n}, 2)), "
+                f"xd_bound {x1.shape}, xdd_bound {x2.shape} (want ({kk},))"
+            )
+        if not (np.isfinite(x_range).all() and np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
+            raise InputError("the deformed trajectory's grid or bounds contain NaN or inf")
+        if ctrl is not None:
+            ctrl = np.asarray(ctrl, float)
+            if ctrl.shape != x_range.shape[:2] + (4, n):
+                raise InputError(f"ctrl must have shape {x_range.shape[:2] + (4, n)}, got {ctrl.shape}")
+        return t_grid, x_range, x1, x2, ctrl
+
+
+    def _rows(self, x_range, t_grid, ctrl):
+        """Per-interval constants (K, n_columns), outside mask (K,) and refined kinematic bounds.
+
+        ``x_range`` is (K, S, dim, 2); the kinematic bounds ``(||qd||, |qd_i|, ||qdd||)`` are
+        refined only for ``scope="segment"`` with control points, else ``None``.
+        """
+        kk, ns = x_range.shape[:2]
+        flat = x_range.reshape((kk * ns,) + x_range.shape[2:])
+        use_ctrl = ctrl is not None and self.scope == "segment"
+        rows, outside, boxes = self._piece_rows(flat)
+        kin = None
+        if use_ctrl:
+            h = np.repeat(np.diff(t_grid) / ns, ns)
+            kin = self._refined_kinematics(rows, boxes, ctrl.reshape((kk * ns,) + ctrl.shape[2:]), h)
+            kin = tuple(a.reshape((kk, ns) + a.shape[1:]).max(axis=1) for a in kin)
+        if ns > 1:
+            rows = rows.reshape(kk, ns, -1).max(axis=1)
+            outside = outside.reshape(kk, ns).any(axis=1)
+        return rows, outside, kin
+
+    def _refined_kinematics(self, rows, boxes, ctrl, h):
+        """Kinematic bounds per piece from ``J^-1`` at the box centre plus its perturbation.
+
+        ``boxes = (J0, H0, centre, half)``: the Jacobian and the forward-kinematics Hessians
+        at the joint-box centre with ``q1 = 0``, the centre and the half-widths (P, dof).  With
+        ``J(q) = J(p) + D``, ``||D|| <= lip . r + r_1 ||J0(p)||`` and
+        ``||J^-1(q) - J^-1(p)|| <= ||D|| / (sigma_lo sigma_p)``.  The centripetal part
+        ``J^-1 Jd qd = J0^-1 w0`` with ``w0_a = qd^T H0_a qd`` (the base rotation cancels) is
+        bounded entry by entry from the per-joint speed bounds:
+        ``|w0_a| <= |qd|^T (|H0_a(p)| + lip_j . r) |qd|``.
+        """
+        n = self.robot.dof
+        j0, h0, centre, r = boxes
+        cols = self._cols
+        lip_j = self.constants.lipschitz[cols["negsig"]]
+        # J(p) = diag(R(p1), 1) J0(p) for a planar chain (position rows rotate with q1).
+        c1, s1 = np.cos(centre[:, 0]), np.sin(centre[:, 0])
+        jp = j0.copy()
+        jp[:, 0] = c1[:, None] * j0[:, 0] - s1[:, None] * j0[:, 1]
+        jp[:, 1] = s1[:, None] * j0[:, 0] + c1[:, None] * j0[:, 1]
+        sv = np.linalg.svd(j0, compute_uv=False)
+        sig_p = sv[:, -1]
+        sig_lo = -rows[:, cols["negsig"]]
+        dj = r @ lip_j + r[:, 0] * sv[:, 0]  # ||J(q) - J(p)|| <= Lip r + |q1 - p1| ||J0(p)||
+        with np.errstate(divide="ignore", invalid="ignore"):
+            jinv = np.linalg.inv(np.where((sig_p > self.sigma_tol)[:, None, None], jp, np.eye(n)))
+            delta = np.where(sig_lo > self.sigma_tol, dj / (sig_lo * sig_p), np.nan)
+            inv_lo = np.where(sig_lo > self.sigma_tol, 1.0 / sig_lo, np.nan)
+        d1 = 3.0 * np.diff(ctrl, axis=1) / h[:, None, None]  # (P, 3, n) velocity control points
+        d2 = 2.0 * np.diff(d1, axis=1) / h[:, None, None]  # (P, 2, n)
+        v1 = np.einsum("pij,pcj->pci", jinv, d1)
+        v2 = np.einsum("pij,pcj->pci", jinv, d2)
+        x1 = _fro(d1, -1).max(axis=1)
+        x2 = _fro(d2, -1).max(axis=1)
+        qd_n = _fro(v1, -1).max(axis=1) + delta * x1
+        qd_i = np.abs(v1).max(axis=1) + (delta * x1)[:, None]
+        # Centripetal term J^-1 Jd qd = J0(q)^-1 w0(q, qd), w0_a = qd^T H0_a qd (the base rotation
+        # cancels).  Its main part at the centre, J0(p)^-1 w0(p, y) with y = J(p)^-1 xd(t) a
+        # quadratic Bezier, is a quartic Bezier: bounded by its control points.  The rest:
+        # ||J0(q)^-1 - J0(p)^-1|| j V^2 + ||J0(p)^-1|| ((lip_j . r) V^2 + j_p (V + Y) delta x1).
+        lip_h = self.constants.lipschitz[cols["j"]]
+        yhy = np.einsum("pia,pbij,pkj->pbak", v1, h0, v1)  # (P, a, 3, 3): y_i^T H_a y_k
+        quart = np.einsum("ikm,pbik->pbm", _QUARTIC_W, yhy)  # (P, a, 5) control points of w0(p, y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            j0inv = np.linalg.inv(np.where((sig_p > self.sigma_tol)[:, None, None], j0, np.eye(n)))
+            delta0 = np.where(sig_lo > self.sigma_tol, (r @ lip_j) / (sig_lo * sig_p), np.nan)
+            inv_p = np.where(sig_p > self.sigma_tol, 1.0 / sig_p, np.nan)
+        main = _fro(np.einsum("pab,pbm->pam", j0inv, quart), 1).max(axis=-1)
+        j_p = _fro(_spectral_sym(h0), -1)
+        y_max = _fro(v1, -1).max(axis=1)
+        v_sq = qd_n * qd_n
+        cent = main + delta0 * rows[:, cols["j"]] * v_sq + inv_p * ((r @ lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
+        cent = np.minimum(cent, inv_lo * rows[:, cols["j"]] * v_sq)
+        qdd_n = _fro(v2, -1).max(axis=1) + delta * x2 + cent
+        return qd_n, qd_i, qdd_n
+
+    def _piece_rows(self, x_range):
+        c = self.constants
+        if self.scope == "cells":
+            return c.lookup(x_range) + (None,)
+        if self.scope == "region":
+            rows, outside = c.lookup(x_range)
+            return np.broadcast_to(c.region_row, rows.shape), outside, None
+        # "segment": interval IK of each interval's own task range, constants at the box centre
+        # plus the Lipschitz margin (one batched model evaluation).
+        lo_box, hi_box = c.task_box[:, 0], c.task_box[:, 1]
+        outside = ((x_range[:, :, 0] < lo_box - 1e-9) | (x_range[:, :, 1] > hi_box + 1e-9)).any(axis=1)
+        n = self.robot.dof
+        q_box, reach = interval_ik(self.robot, x_range)
+        rows = np.full((x_range.shape[0], 5 + 3 * n), -np.inf)
+        j0 = np.tile(np.eye(n), (x_range.shape[0], 1, 1))
+        h0 = np.zeros((x_range.shape[0], n, n, n))
+        centre = np.zeros((x_range.shape[0], n))
+        half = np.zeros((x_range.shape[0], n))
+        idx = np.flatnonzero(reach)
+        if idx.size:
+            qb = q_box[idx]
+            centre[idx] = qb.mean(axis=-1)
+            half[idx] = 0.5 * (qb[..., 1] - qb[..., 0])
+            rows[idx], j0[idx], h0[idx] = _box_rows(self._entries, c.lipschitz, centre[idx], half[idx], with_jacobian=True)
+        return rows, outside, (j0, h0, centre, half)
+
+    def prepare(self, t_grid, x_range, x1, x2, ctrl=None) -> "_Prepared":
+        """The gain-independent part of a check (constants and kinematic bounds per interval)."""
+        rows, outside, kin = self._rows(x_range, t_grid, ctrl)
+        # All cells touched unreachable: the motion cannot be executed on this arm.
+        outside = outside | ~np.isfinite(rows[:, 0])
+        cols = self._cols
+        sig = -rows[:, cols["negsig"]]
+        singular = (sig <= self.sigma_tol) & ~outside
+        if kin is None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv_sig = np.where(sig > self.sigma_tol, 1.0 / np.where(sig > 0, sig, 1.0), np.nan)
+            qd_b = x1 * inv_sig
+            qdd_b = (x2 + rows[:, cols["j"]] * qd_b * qd_b) * inv_sig
+            qd_joint = np.broadcast_to(qd_b[:, None], (qd_b.size, self.robot.dof))
+        else:
+            qd_b, qd_joint, qdd_b = kin
+            bad = singular | outside
+            qd_b = np.where(bad, np.nan, qd_b)
+            qdd_b = np.where(bad, np.nan, qdd_b)
+            qd_joint = np.where(bad[:, None], np.nan, qd_joint)
+        return _Prepared(t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b)
+
+    def _report(self, prep: "_Prepared", t_start: float) -> FeasibilityReport:
+        t_grid, rows, outside, singular = prep.t_grid, prep.rows, prep.outside, prep.singular
+        terms, bound, limit, speed = self._core(prep, self.kp[None])
+        terms, bound, limit, speed = terms[:, 0], bound[0], limit[0], speed[0]
+        margin = limit - bound
+        if outside.any():
+            k = int(np.argmax(outside))
+            status = FeasibilityStatus.OUTSIDE_REGION
+            reason = (
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s) leaves the task region "
+                f"{self.constants.task_box.tolist()} of the robot constants; compute constants for a larger region"
+            )
+        elif singular.any():
+            k = int(np.argmax(singular))
+            status = FeasibilityStatus.SINGULAR
+            reason = (
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s) may pass through or near a singular pose "
+                f"(sigma_min lower bound {-rows[k, 0]:.3g} <= {self.sigma_tol:g}); joint velocities are unbounded there"
+            )
+        elif not (margin >= 0).all():
+            ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
+            k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
+            dom = TERMS[int(np.argmax(terms[:, k, i]))]
+            status = FeasibilityStatus.TORQUE_LIMIT
+            reason = (
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: torque bound {bound[k, i]:.4g} N m "
+                f"exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom}); "
+                f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
+            )
+        else:
+            status = FeasibilityStatus.ACCEPTED
+            reason = "every interval's torque bound is within the limits"
+        return FeasibilityReport(
+            status=status,
+            reason=reason,
+            t_grid=t_grid,
+            bound=bound,
+            limit=limit,
+            terms=terms,
+            joint_speed=speed,
+            mode=self.disturbance.mode,
+            form=self.form,
+            scope=self.scope,
+            kp=self.kp,
+            kv=self.kv,
+            errors=self.errors,
+            check_time=time.perf_counter() - t_start,
+        )
+
+    def _core(self, prep: "_Prepared", kp):
+        """Vectorised bound arithmetic for a batch of gains ``kp`` (B, dof).
+
+        Returns terms (5, B, K, dof), bound (B, K, dof), limit (B, K, dof) and the joint
+        speed bound (B, K, dof).
+        """
+        t_grid, rows = prep.t_grid, prep.rows
+        cols = self._cols
+        c = self.constants
+        e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv)  # (B, dof)
+        e = e[:, None, :]
+        ed = ed[:, None, :]
+        u = u[:, None, :]
+        if self._e0 is not None:
+            eh, edh, uh = _initial_terms(t_grid, kp[:, None, :], *self._e0)  # broadcast (B, K, dof)
+            eh, edh, uh = np.broadcast_arrays(eh, edh, uh)
+            e, ed, u = e + eh, ed + edh, u + uh
+            infl = c.inflation(e.max(axis=1))[:, None, :]
+        elif kp.shape[0] == 1 and np.array_equal(kp[0], self.kp):
+            infl = self._infl[None, None, :]
+        else:
+            infl = c.inflation(e[:, 0, :])[:, None, :]
+        if self.form == "paper":
+            w = np.sqrt(kp)[:, None, :]
+            u = kp[:, None, :] * e + 2.0 * w * ed
+        qd_b, qdd_b = prep.qd, prep.qdd
+        ed_norm = np.sqrt(np.sum(ed * ed, axis=-1))  # (B, K or 1)
+        u_norm = np.sqrt(np.sum(u * u, axis=-1))
+        speed = prep.qd_joint[None] + ed  # (B, K, dof) bound of |qd_i|
+        vq = (qd_b[None, :] + ed_norm)[..., None]
+        if self.form == "per_joint":
+            m_i = rows[None, :, cols["m_row"]] + infl[..., cols["m_row"]]
+            inertial = m_i * qdd_b[None, :, None]
+            feedback = m_i * u_norm[..., None]
+            coriolis = (rows[None, :, cols["c_row"]] + infl[..., cols["c_row"]]) * vq * vq
+            gravity = rows[None, :, cols["g_row"]] + infl[..., cols["g_row"]]
+            friction = self._v * speed + self._k
+            gain = self._gain
+        else:
+            m = rows[None, :, cols["m"]] + infl[..., cols["m"]]
+            inertial = (m * qdd_b[None, :])[..., None]
+            feedback = (m * u_norm)[..., None]
+            coriolis = (rows[None, :, cols["c"]] + infl[..., cols["c"]])[..., None] * vq * vq
+            gravity = (rows[None, :, cols["g"]] + infl[..., cols["g"]])[..., None]
+            friction = float(np.max(self._v)) * vq + float(np.linalg.norm(self._k))
+            gain = float(np.min(self._gain))
+        terms = np.stack(np.broadcast_arrays(inertial, feedback, coriolis, gravity, friction))
+        bound = terms.sum(axis=0) / gain
+        if self._speed_dep:
+            limit = np.minimum(self._peak, self._stall - self._slope * speed)
+        else:
+            limit = np.broadcast_to(self._tau_max, bound.shape[:-1] + (self._tau_max.size,))
+        return terms, bound, limit, speed
+
+
+def check_feasibility(
+    robot,
+    deformed,
+    *,
+    constants: RobotConstants | None = None,
+    kp=None,
+    kv=None,
+    disturbance: DisturbanceBound | None = None,
+    form: str = "per_joint",
+    scope: str = "segment",
+) -> FeasibilityReport:
+    """One-shot convenience: build a :class:`FeasibilityChecker` and check ``deformed``.
+
+    Defaults: the robot's gains and documented ``linf`` disturbance; constants over the
+    default region (computed here, seconds: pass precomputed ``constants`` online).
+    """
+    constants = compute_constants(robot) if constants is None else constants
+    kp = robot.gains.kp if kp is None else kp
+    kv = robot.gains.kv if kv is None else kv
+    disturbance = DisturbanceBound.from_robot(robot, "linf") if disturbance is None else disturbance
+    return FeasibilityChecker(robot, constants, kp, kv, disturbance, form=form, scope=scope).check(deformed)
