@@ -295,9 +295,14 @@ def test_discrete_lte_meets_hard_constraints(boundary_vel):
 
 def test_discrete_lte_zero_change_is_exactly_zero():
     t, p = sampled(60)
-    res = LaplacianEditor(t).edit(p, p[0], p[-1], via=(ViaPoint(20, p[20].copy()),))
-    assert np.all(res.deformation == 0.0)
-    assert np.array_equal(res.positions, p)
+    ed = LaplacianEditor(t)
+    for res in (
+        ed.edit(p, p[0], p[-1]),
+        ed.edit(p, p[0], p[-1], (p[1] - p[0]) / (t[1] - t[0]), None),
+        ed.edit(p, p[0], p[-1], via=(ViaPoint(20, p[20].copy()),)),
+    ):
+        assert np.all(res.deformation == 0.0)
+        assert np.array_equal(res.positions, p)
 
 
 def test_discrete_lte_factorisation_is_cached_per_pattern():

@@ -261,13 +261,8 @@ def _vector(name: str, value, dim: int) -> np.ndarray:
     return arr
 
 
-def _target_rows(t, p, start, goal, start_vel, goal_vel, via_index, via_pos) -> np.ndarray:
-    """Right-hand sides ``r - C P`` (n_c, dim) of the deformation's constraints.
-
-    Row order as in :func:`_boundary_rows`; a ``None`` velocity or via position keeps the
-    value of ``P`` (zero change).  Written for few numpy calls: it sits on the hot path.
-    """
-    dim = p.shape[1]
+def _vector_pair(start, goal, dim: int) -> np.ndarray:
+    """``start`` and ``goal`` as one finite (2, dim) array (one conversion, one check)."""
     try:
         ends = np.array((start, goal), dtype=float)
     except (TypeError, ValueError):
@@ -276,6 +271,17 @@ def _target_rows(t, p, start, goal, start_vel, goal_vel, via_index, via_pos) -> 
         _vector("start", start, dim)
         _vector("goal", goal, dim)
         raise InputError(f"start and goal must be finite vectors of shape ({dim},)")
+    return ends
+
+
+def _target_rows(t, p, start, goal, start_vel, goal_vel, via_index, via_pos) -> np.ndarray:
+    """Right-hand sides ``r - C P`` (n_c, dim) of the deformation's constraints.
+
+    Row order as in :func:`_boundary_rows`; a ``None`` velocity or via position keeps the
+    value of ``P`` (zero change).  Written for few numpy calls: it sits on the hot path.
+    """
+    dim = p.shape[1]
+    ends = _vector_pair(start, goal, dim)
     r = np.zeros((4 + via_index.size, dim))
     r[0:3:2] = ends - p[0 :: p.shape[0] - 1]
     if start_vel is not None:
@@ -332,6 +338,7 @@ class LaplacianEditor:
         self._L, self._h_ref = _laplacian(self.t)
         self._Q = (self._L.T @ self._L).tocsc()
         self._cache: dict[tuple, tuple[np.ndarray, float]] = {}
+        self._g_ends: np.ndarray | None = None
 
     @property
     def n_samples(self) -> int:
@@ -387,6 +394,12 @@ class LaplacianEditor:
         logger.debug("LTE operator factorised: N=%d, %d constraints (%d hard)", n, n_c, nh)
         return self._cache[key]
 
+    def _ends_operator(self, g: np.ndarray) -> np.ndarray:
+        """The position columns (N, 2) of the boundary-only operator, contiguous (cached)."""
+        if self._g_ends is None:
+            self._g_ends = np.ascontiguousarray(g[:, [0, 2]])
+        return self._g_ends
+
     def edit(self, P, start, goal, start_vel=None, goal_vel=None, via=()) -> LTEResult:
         """Deform a sampled trajectory to new boundary conditions.
 
@@ -423,6 +436,13 @@ class LaplacianEditor:
             for w in via_weight:
                 if w is not None and not w > 0:
                     raise InputError(f"via point weights must be positive or None (hard), got {w}")
+        elif start_vel is None and goal_vel is None:
+            # The common case (positions only): two columns of G and no zero rows in r.
+            g, resid = self._operator(_NO_VIA, ())
+            ends = _vector_pair(start, goal, dim)
+            r = ends - p[0 :: p.shape[0] - 1]
+            d = self._ends_operator(g) @ r
+            return LTEResult(status=LTEStatus.SOLVED, positions=p + d, deformation=d, max_violation=resid * float(np.abs(r).max()))
         else:
             via_index, via_pos, via_weight = _NO_VIA, None, ()
         g, resid = self._operator(via_index, via_weight)
