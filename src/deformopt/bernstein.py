@@ -33,7 +33,7 @@ from math import comb
 
 import numpy as np
 
-from ._validate import finite_array, increasing_grid
+from ._validate import increasing_grid
 from .errors import InputError
 
 __all__ = [

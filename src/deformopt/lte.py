@@ -14,7 +14,9 @@ Three ways to move the boundary of a stored optimal trajectory (method.md sectio
     The same objective with workspace boxes, half-plane obstacles and velocity boxes, as
     a QP solved by OSQP.  The problem is set up once per trajectory; a call only updates
     the bounds (``update(l=..., u=...)``) and warm-starts from the previous solution.
-    An infeasible problem gives :attr:`LTEStatus.INFEASIBLE`, never an exception.
+    OSQP solves for the correction to the closed-form (equality-only) LTE solution, so
+    inactive limits leave that solution exact and the equalities are met to rounding
+    error.  An infeasible problem gives :attr:`LTEStatus.INFEASIBLE`, never an exception.
 :func:`spline_deformation` / :class:`SplineDeformer`
     The closed form of the continuous limit: translation of the optimal trajectory plus a
     cubic Bernstein spline ``D`` built from the boundary changes of position and velocity,
@@ -887,8 +889,9 @@ class DeformedTrajectory:
     def xd_bound_axis(self) -> np.ndarray:
         """Per-axis upper bounds of ``|xd_d,i|`` on each interval, (K, dim) (units/s).
 
-        The combined cubic's control-point bound, capped by :attr:`xd_bound`; tighter than
-        the norm bound and than offline-plus-online per axis.
+        The control-point bound of the combined cubic ``x_o + D`` on the interval (P20
+        applied to the sum, so no triangle inequality between the two parts), capped by
+        :attr:`xd_bound`; never looser than the norm bound, usually much tighter.
         """
         return self._axis[:, 0].T
 
