@@ -1070,6 +1070,8 @@ class _Prepared:
     qd: np.ndarray
     qd_joint: np.ndarray
     qdd: np.ndarray
+    x1: np.ndarray
+    x2: np.ndarray
 
 
 _FORMS = ("per_joint", "paper")
@@ -1111,8 +1113,11 @@ class FeasibilityChecker:
     subdivide : int
         Split every superimposed interval into this many equal pieces (de Casteljau on the
         deformed cubic, needs ``deformed.ctrl``) for the task and joint ranges: smaller joint
-        boxes give smaller Lipschitz margins, at ``subdivide`` times the cost.  The speed and
-        acceleration bounds stay those of the whole interval.
+        boxes give smaller Lipschitz margins, at ``subdivide`` times the cost.
+    max_subdivide : int
+        Intervals whose bound exceeds the limit (or that look singular) are re-bounded on
+        4x finer pieces, repeatedly up to this many pieces, before the verdict (needs
+        ``deformed.ctrl``; ``max_subdivide = subdivide`` switches it off).
 
     Raises
     ------
@@ -1133,7 +1138,8 @@ class FeasibilityChecker:
         scope: str = "segment",
         initial_error=None,
         sigma_tol: float = 1e-6,
-        subdivide: int = 1,
+        subdivide: int = 4,
+        max_subdivide: int = 64,
     ):
         n = robot.dof
         if not isinstance(constants, RobotConstants):
@@ -1167,6 +1173,9 @@ class FeasibilityChecker:
         if int(subdivide) != subdivide or subdivide < 1:
             raise InputError(f"subdivide must be a positive integer, got {subdivide!r}")
         self.subdivide = int(subdivide)
+        if int(max_subdivide) != max_subdivide or max_subdivide < self.subdivide:
+            raise InputError(f"max_subdivide must be an integer >= subdivide = {self.subdivide}, got {max_subdivide!r}")
+        self.max_subdivide = int(max_subdivide)
         edges = np.arange(self.subdivide + 1) / self.subdivide
         self._restrict = restriction_matrices(3, edges[:-1], edges[1:])  # (S, 4, 4)
         if initial_error is None:
@@ -1211,8 +1220,7 @@ class FeasibilityChecker:
         FeasibilityReport
         """
         t_start = time.perf_counter()
-        x_range, sub = self._pieces(deformed)
-        return self.check_arrays(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, ctrl=sub, _t_start=t_start)
+        return self._report(self.prepare_deformed(deformed), t_start)
 
     def _pieces(self, deformed):
         """Task ranges (K, S, dim, 2) and control points (K, S, 4, dim) or None of the pieces."""
@@ -1229,7 +1237,11 @@ class FeasibilityChecker:
         """:meth:`prepare` for a deformed trajectory (what :func:`deformopt.tuning.retune` reuses)."""
         x_range, sub = self._pieces(deformed)
         t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
-        return self.prepare(t_grid, x_range, x1, x2, ctrl)
+        prep = self.prepare(t_grid, x_range, x1, x2, ctrl)
+        full = getattr(deformed, "ctrl", None)
+        if self.max_subdivide > self.subdivide and full is not None:
+            prep = self._refine(prep, np.asarray(full, float))
+        return prep
 
 
     def check_arrays(self, t_grid, x_range, xd_bound, xdd_bound, *, ctrl=None, _t_start=None) -> FeasibilityReport:
@@ -1280,7 +1292,7 @@ class FeasibilityChecker:
         return t_grid, x_range, x1, x2, ctrl
 
 
-    def _rows(self, x_range, t_grid, ctrl):
+    def _rows(self, x_range, h, ctrl):
         """Per-interval constants (K, n_columns), outside mask (K,) and refined kinematic bounds.
 
         ``x_range`` is (K, S, dim, 2); the kinematic bounds ``(||qd||, |qd_i|, ||qdd||)`` are
@@ -1292,8 +1304,7 @@ class FeasibilityChecker:
         rows, outside, boxes = self._piece_rows(flat)
         kin = None
         if use_ctrl:
-            h = np.repeat(np.diff(t_grid) / ns, ns)
-            kin = self._refined_kinematics(rows, boxes, ctrl.reshape((kk * ns,) + ctrl.shape[2:]), h)
+            kin = self._refined_kinematics(rows, boxes, ctrl.reshape((kk * ns,) + ctrl.shape[2:]), np.repeat(h / ns, ns))
             kin = tuple(a.reshape((kk, ns) + a.shape[1:]).max(axis=1) for a in kin)
         if ns > 1:
             rows = rows.reshape(kk, ns, -1).max(axis=1)
@@ -1384,7 +1395,10 @@ class FeasibilityChecker:
 
     def prepare(self, t_grid, x_range, x1, x2, ctrl=None) -> "_Prepared":
         """The gain-independent part of a check (constants and kinematic bounds per interval)."""
-        rows, outside, kin = self._rows(x_range, t_grid, ctrl)
+        rows, outside, kin = self._rows(x_range, np.diff(t_grid), ctrl)
+        return self._finish(t_grid, rows, outside, kin, x1, x2)
+
+    def _finish(self, t_grid, rows, outside, kin, x1, x2) -> "_Prepared":
         # All cells touched unreachable: the motion cannot be executed on this arm.
         outside = outside | ~np.isfinite(rows[:, 0])
         cols = self._cols
@@ -1402,7 +1416,40 @@ class FeasibilityChecker:
             qd_b = np.where(bad, np.nan, qd_b)
             qdd_b = np.where(bad, np.nan, qdd_b)
             qd_joint = np.where(bad[:, None], np.nan, qd_joint)
-        return _Prepared(t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b)
+        return _Prepared(
+            t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b, x1=x1, x2=x2
+        )
+
+    def _refine(self, prep: "_Prepared", ctrl: np.ndarray) -> "_Prepared":
+        """Re-bound the failing intervals on finer pieces (x4 per round, up to ``max_subdivide``).
+
+        Each subdivision gives valid upper bounds of the same quantities, so the elementwise
+        minimum over subdivisions is one too (the paper's "more segments" fallback, applied
+        only where it is needed).
+        """
+        pieces = self.subdivide
+        while pieces < self.max_subdivide:
+            _, bound, limit, _ = self._core(prep, self.kp[None])
+            bad = (~(bound[0] <= limit[0])).any(axis=1) | prep.singular | prep.outside
+            idx = np.flatnonzero(bad)
+            if idx.size == 0:
+                break
+            pieces = min(pieces * 4, self.max_subdivide)
+            edges = np.arange(pieces + 1) / pieces
+            sub = np.einsum("sij,kjd->ksid", restriction_matrices(3, edges[:-1], edges[1:]), ctrl[idx])
+            xr = np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1)
+            rows_i, outside_i, kin_i = self._rows(xr, np.diff(prep.t_grid)[idx], sub if self.scope == "segment" else None)
+            rows = prep.rows.copy()
+            rows[idx] = np.fmin(rows[idx], rows_i)
+            outside = prep.outside.copy()
+            outside[idx] = outside_i | ~np.isfinite(rows_i[:, 0])
+            kin = None
+            if kin_i is not None:
+                kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd)]
+                for full, part in zip(kin, kin_i):
+                    full[idx] = np.fmin(full[idx], part)
+            prep = self._finish(prep.t_grid, rows, outside, kin, prep.x1, prep.x2)
+        return prep
 
     def _report(self, prep: "_Prepared", t_start: float) -> FeasibilityReport:
         t_grid, rows, outside, singular = prep.t_grid, prep.rows, prep.outside, prep.singular
