@@ -135,6 +135,7 @@ __all__ = [
     "FeasibilityReport",
     "FeasibilityChecker",
     "check_feasibility",
+    "interval_maxima",
 ]
 
 logger = logging.getLogger(__name__)
@@ -838,8 +839,6 @@ def _region_box(robot, region) -> np.ndarray:
     elif isinstance(region, dict) and "task" in region:
         region = region["task"]
     box = finite_array("region", region)
-    if box.shape == (2, n):  # (lower row, upper row)
-        box = box.T
     if box.shape != (n, 2) or np.any(box[:, 1] <= box[:, 0]):
         raise InputError(f"region must be a task box of shape ({n}, 2) with lower < upper, got {box.tolist()}")
     return box
@@ -1205,6 +1204,28 @@ class FeasibilityChecker:
             self._infl = self.constants.inflation(e)
         # With an initial error the inflation depends on the grid: computed per check.
 
+    def error_envelope(self, t_grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bounds of ``|e_i|``, ``|ed_i|`` and ``|u_i|`` on every interval of ``t_grid``.
+
+        Parameters
+        ----------
+        t_grid : array_like, shape (K + 1,)
+            Interval grid in s; the initial error acts at ``t_grid[0]``.
+
+        Returns
+        -------
+        e, ed, u : numpy.ndarray, each shape (K, dof)
+            rad, rad/s, rad/s^2: forced bounds plus the decaying initial-error response
+            (``u`` is the direct bound, see the module docstring).
+        """
+        t_grid = finite_array("t_grid", t_grid)
+        kk = t_grid.size - 1
+        e, ed, u = (np.broadcast_to(a, (kk, a.size)).copy() for a in (self.errors.e, self.errors.ed, self.errors.u))
+        if self._e0 is not None:
+            eh, edh, uh = _initial_terms(t_grid, self.kp, *self._e0)
+            e, ed, u = e + eh, ed + edh, u + uh
+        return e, ed, u
+
     # ---- the check -------------------------------------------------------------------------------
     def check(self, deformed) -> FeasibilityReport:
         """Check a deformed trajectory.
@@ -1352,8 +1373,8 @@ class FeasibilityChecker:
         # quadratic Bezier, is a quartic Bezier: bounded by its control points.  The rest:
         # ||J0(q)^-1 - J0(p)^-1|| j V^2 + ||J0(p)^-1|| ((lip_j . r) V^2 + j_p (V + Y) delta x1).
         lip_h = self.constants.lipschitz[cols["j"]]
-        yhy = np.einsum("pia,pbij,pkj->pbak", v1, h0, v1)  # (P, a, 3, 3): y_i^T H_a y_k
-        quart = np.einsum("ikm,pbik->pbm", _QUARTIC_W, yhy)  # (P, a, 5) control points of w0(p, y)
+        yhy = np.einsum("pck,pbkl,pdl->pbcd", v1, h0, v1)  # (P, a, 3, 3): y_c^T H_a y_d
+        quart = np.einsum("cdm,pbcd->pbm", _QUARTIC_W, yhy)  # (P, a, 5) control points of w0(p, y)
         with np.errstate(divide="ignore", invalid="ignore"):
             j0inv = np.linalg.inv(np.where((sig_p > self.sigma_tol)[:, None, None], j0, np.eye(n)))
             delta0 = np.where(sig_lo > self.sigma_tol, (r @ lip_j) / (sig_lo * sig_p), np.nan)
@@ -1546,13 +1567,46 @@ class FeasibilityChecker:
             gravity = (rows[None, :, cols["g"]] + infl[..., cols["g"]])[..., None]
             friction = float(np.max(self._v)) * vq + float(np.linalg.norm(self._k))
             gain = float(np.min(self._gain))
-        terms = np.stack(np.broadcast_arrays(inertial, feedback, coriolis, gravity, friction))
+        shape = (kp.shape[0], rows.shape[0], self.robot.dof)
+        terms = np.stack([np.broadcast_to(a, shape) for a in (inertial, feedback, coriolis, gravity, friction)])
         bound = terms.sum(axis=0) / gain
         if self._speed_dep:
             limit = np.minimum(self._peak, self._stall - self._slope * speed)
         else:
             limit = np.broadcast_to(self._tau_max, bound.shape[:-1] + (self._tau_max.size,))
         return terms, bound, limit, speed
+
+
+def interval_maxima(t_grid, t, values) -> np.ndarray:
+    """Largest ``|values|`` over the samples inside each interval (closed intervals).
+
+    Parameters
+    ----------
+    t_grid : array_like, shape (K + 1,)
+        Interval grid (s).
+    t : array_like, shape (N,)
+        Sample times (s).
+    values : array_like, shape (N, dof)
+
+    Returns
+    -------
+    numpy.ndarray, shape (K, dof)
+        ``nan`` for intervals without samples.  A sample on a knot counts for both
+        neighbouring intervals.
+    """
+    t_grid = finite_array("t_grid", t_grid)
+    t = finite_array("t", t)
+    v = np.abs(finite_array("values", values, shape=(t.size, None)))
+    kk = t_grid.size - 1
+    out = np.full((kk, v.shape[1]), -np.inf)
+    tol = 1e-12 * max(1.0, abs(t_grid[-1]))
+    right = np.clip(np.searchsorted(t_grid, t + tol, side="right") - 1, 0, kk - 1)
+    left = np.clip(np.searchsorted(t_grid, t - tol, side="left") - 1, 0, kk - 1)
+    inside = (t >= t_grid[0] - tol) & (t <= t_grid[-1] + tol)
+    for idx in (left, right):
+        np.maximum.at(out, idx[inside], v[inside])
+    out[np.isneginf(out)] = np.nan
+    return out
 
 
 def check_feasibility(

@@ -1,0 +1,453 @@
+"""Feasibility check: proven constants, error bounds, and closed-loop soundness (issue 5).
+
+The central property: for every deformation the checker *accepts*, the simulated closed loop
+(plant = model + a disturbance inside the assumed class) never commands a torque above the
+per-interval bound.  Any violation is a false accept, i.e. a bug.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import deformopt
+from deformopt.errors import InputError
+from deformopt.feasibility import (
+    TERMS,
+    DisturbanceBound,
+    DisturbanceMode,
+    FeasibilityChecker,
+    FeasibilityStatus,
+    RobotConstants,
+    compute_constants,
+    error_bounds,
+    interval_ik,
+    interval_maxima,
+)
+from deformopt.lte import spline_deformation
+from deformopt.simulate import Disturbance, Reference, SimulationSettings, _quintic_hermite, simulate
+
+ROBOTS = ("planar3dof", "scara")
+# Rest-to-rest optimal stand-ins (task space), well inside the workspace.
+MOTIONS = {
+    "planar3dof": dict(start=[0.0, 0.40, 0.6], goal=[0.15, 0.45, 0.75], duration=2.0),
+    "scara": dict(start=[0.80, 0.20], goal=[0.60, 0.60], duration=2.5),
+}
+_CACHE: dict = {}
+
+
+def robot_and_constants(name):
+    if name not in _CACHE:
+        robot = deformopt.load_robot(name)
+        _CACHE[name] = (robot, compute_constants(robot))
+    return _CACHE[name]
+
+
+def optimal(name, n=21):
+    """Quintic rest-to-rest stand-in for a library trajectory: (t, x, xd, xdd)."""
+    m = MOTIONS[name]
+    x0, x1 = np.asarray(m["start"], float), np.asarray(m["goal"], float)
+    t = np.linspace(0.0, m["duration"], n)
+    z = np.zeros((2, x0.size))
+    x, xd, xdd = _quintic_hermite(np.array([0.0, m["duration"]]), np.stack([x0, x1]), z, z, t)
+    return t, x, xd, xdd
+
+
+def deform(name, offset, goal_vel=None, segments=1):
+    t, x, xd, xdd = optimal(name)
+    goal = x[-1] + np.asarray(offset, float)
+    return spline_deformation(t, x, xd, xdd, start=x[0], goal=goal, goal_vel=goal_vel, segments=segments)
+
+
+def reference(robot, deformed, rate=500.0):
+    t, x, xd, xdd = deformed.sample(rate)
+    return Reference.from_task(robot, t, x, xd, xdd)
+
+
+def disturbance_for(robot, constants, mode):
+    if mode == "linf":
+        return DisturbanceBound.linf(robot.disturbance.linf)
+    return DisturbanceBound.paper(0.05)
+
+
+# ----------------------------------------------------------------------------- constants
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_interval_ik_contains_every_ik_solution(name):
+    robot, constants = robot_and_constants(name)
+    rng = np.random.default_rng(1)
+    n = robot.dof
+    box_lo = constants.task_box[:, 0]
+    span = constants.task_box[:, 1] - box_lo
+    checked = 0
+    for width in (0.01, 0.1, 0.4):
+        lo = box_lo + rng.uniform(0, 1, (40, n)) * span * (1 - width)
+        boxes = np.stack([lo, lo + width * span], axis=-1)
+        q_box, reach = interval_ik(robot, boxes)
+        for b, qb, ok in zip(boxes, q_box, reach):
+            x = b[:, 0] + rng.uniform(0, 1, (200, n)) * (b[:, 1] - b[:, 0])
+            wrist = x[:, :2] - (robot.kinematics.link_lengths[2] * np.stack([np.cos(x[:, 2]), np.sin(x[:, 2])], 1) if n == 3 else 0)
+            r = np.hypot(wrist[:, 0], wrist[:, 1])
+            r_in, r_out = robot.kinematics.reach()
+            x = x[(r > r_in + 1e-9) & (r < r_out - 1e-9)]
+            if not len(x):
+                continue
+            assert ok, "a box with reachable poses was declared unreachable"
+            q = robot.inverse_kinematics(x, check_limits=False)
+            # q1 (and q3) are defined modulo 2 pi; the box is unwrapped.
+            for j in range(n):
+                period = 2 * np.pi if j != 1 else None
+                qj = q[:, j]
+                if period:
+                    qj = qb[j, 0] + np.mod(qj - qb[j, 0], period)
+                assert np.all(qj >= qb[j, 0] - 1e-9) and np.all(qj <= qb[j, 1] + 1e-9), (j, qb[j], qj.min(), qj.max())
+            checked += 1
+    assert checked > 30
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_cell_constants_are_upper_bounds_of_dense_samples(name):
+    robot, constants = robot_and_constants(name)
+    rng = np.random.default_rng(2)
+    n = robot.dof
+    cols_table = constants.table.reshape(-1, constants.table.shape[-1])
+    reachable = np.flatnonzero(np.isfinite(cols_table[:, 0]))
+    cells = np.asarray(constants.cells)
+    w = (constants.task_box[:, 1] - constants.task_box[:, 0]) / cells
+    worst = 0.0
+    for flat in rng.choice(reachable, 25, replace=False):
+        idx = np.array(np.unravel_index(flat, constants.cells))
+        lo = constants.task_box[:, 0] + idx * w
+        x = lo + rng.uniform(0, 1, (300, n)) * w
+        try:
+            q = robot.inverse_kinematics(x, check_limits=False)
+        except deformopt.UnreachableError:
+            # keep only reachable poses
+            keep = []
+            for xi in x:
+                try:
+                    robot.inverse_kinematics(xi, check_limits=False)
+                    keep.append(xi)
+                except deformopt.UnreachableError:
+                    pass
+            if not keep:
+                continue
+            q = robot.inverse_kinematics(np.array(keep), check_limits=False)
+        row = cols_table[flat]
+        M = robot.mass_matrix(q)
+        G = robot.gravity_torque(q)
+        J = robot.jacobian(q)
+        qd = rng.normal(size=q.shape)
+        cqd = robot.coriolis(q, qd)
+        jd = robot.jdot_qd(q, qd)
+        qn2 = np.sum(qd * qd, axis=1)
+        sig = np.linalg.svd(J, compute_uv=False)[:, -1]
+        assert np.all(sig >= -row[0] - 1e-12)
+        assert np.all(np.linalg.norm(jd, axis=1) <= row[1] * qn2 + 1e-12)
+        m_row = np.linalg.norm(M, axis=2)
+        assert np.all(m_row <= row[2 : 2 + n] + 1e-12)
+        assert np.all(np.abs(cqd) <= row[2 + n : 2 + 2 * n] * qn2[:, None] + 1e-12)
+        assert np.all(np.abs(G) <= row[2 + 2 * n : 2 + 3 * n] + 1e-12)
+        assert np.all(np.linalg.norm(M, ord=2, axis=(1, 2)) <= row[2 + 3 * n] + 1e-12)
+        assert np.all(np.linalg.norm(np.linalg.inv(M), ord=2, axis=(1, 2)) <= constants.minv)
+        worst = max(worst, float(np.max(m_row / row[2 : 2 + n])))
+    # The bound is not vacuous: sampled row norms come within a few per cent.
+    assert worst > 0.8
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_lipschitz_constants_hold_between_random_configurations(name):
+    robot, constants = robot_and_constants(name)
+    from deformopt.feasibility import _box_rows, _entries_for
+
+    rng = np.random.default_rng(3)
+    n = robot.dof
+    p = rng.uniform(-np.pi, np.pi, (400, n))
+    dq = rng.normal(scale=0.05, size=p.shape)
+    f = _entries_for(robot)
+    zero = np.zeros_like(p)
+    a = _box_rows(f, constants.lipschitz, p, zero)
+    b = _box_rows(f, constants.lipschitz, p + dq, zero)
+    allowed = np.abs(dq) @ constants.lipschitz.T
+    assert np.all(np.abs(a - b) <= allowed + 1e-12)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_constants_round_trip_through_json(name):
+    robot, constants = robot_and_constants(name)
+    back = RobotConstants.from_dict(json.loads(json.dumps(constants.to_dict())))
+    assert back.fingerprint == robot.fingerprint()
+    finite = np.isfinite(constants.table)
+    # float32 storage is rounded toward +inf: never below the computed bounds.
+    assert np.all(back.table[finite] >= constants.table[finite])
+    assert np.allclose(back.table[finite], constants.table[finite], rtol=1e-6, atol=1e-9)
+    assert np.isnan(back.table[~finite]).all()
+    with pytest.raises(InputError):
+        RobotConstants.from_dict({"format": "something else"})
+
+
+# ----------------------------------------------------------------------------- error bounds
+
+
+def _hold_reference(robot, name, duration):
+    x0 = np.asarray(MOTIONS[name]["start"], float)
+    q0 = robot.inverse_kinematics(x0)
+    z = np.zeros((2, robot.dof))
+    return Reference.from_joint(np.array([0.0, duration]), np.stack([q0, q0]), z, z)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_linf_error_bounds_hold_and_are_reached_by_the_worst_case(name):
+    """Continuous-time bounds, so the controller is sampled fast (0.1 ms) here."""
+    robot, constants = robot_and_constants(name)
+    delta = robot.disturbance.linf
+    kp, kv = robot.gains.kp, robot.gains.kv
+    eb = error_bounds(kp, kv, DisturbanceBound.linf(delta))
+    omega = np.sqrt(kp)
+    T = 10.0 / omega.min()
+    fast = SimulationSettings(dt=1e-4)
+    ref = _hold_reference(robot, name, T)
+    # Constant disturbance: the worst case for e (g >= 0); e tends to delta / kp.
+    log = simulate(robot, ref, disturbance=Disturbance.bang_bang(delta), settings=fast)
+    e = np.abs(log.error).max(axis=0)
+    assert np.all(e <= eb.e * 1.002)
+    assert np.all(e >= 0.99 * eb.e)
+    # One sign switch tau* before T: worst case for ed (tau* = 1/omega) and for u (tau* = 2/omega).
+    # The error dynamics are decoupled per joint, so joint i's switch time is tested on joint i.
+    for i in range(robot.dof):
+        for lag, name_, bound in ((1.0, "ed", eb.ed), (2.0, "u", eb.u)):
+            log = simulate(robot, ref, disturbance=Disturbance.bang_bang(delta, switch_times=[T - lag / omega[i]]), settings=fast)
+            ed = log.qd_ref - log.qd_true
+            value = np.abs(ed) if name_ == "ed" else np.abs(kp * log.error + kv * ed)
+            peak = value.max(axis=0)
+            assert np.all(peak <= bound * 1.002), (name_, peak, bound)
+            assert peak[i] >= 0.98 * bound[i], (name_, peak[i], bound[i])
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_paper_error_bounds_hold_under_energy_bounded_disturbances(name):
+    robot, constants = robot_and_constants(name)
+    d = 0.05
+    eb = error_bounds(robot.gains.kp, robot.gains.kv, DisturbanceBound.paper(d), minv=constants.minv)
+    ref = _hold_reference(robot, name, 1.0)
+    for seed in range(3):
+        log = simulate(robot, ref, disturbance=Disturbance.energy(constants.minv * d, 0.5, seed=seed, hold=0.01))
+        assert np.all(np.abs(log.error).max(axis=0) <= eb.e * 1.01)
+        assert np.all(np.abs(log.qd_ref - log.qd_true).max(axis=0) <= eb.ed * 1.01)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_initial_error_envelope_bounds_the_simulated_decay(name):
+    robot, constants = robot_and_constants(name)
+    rng = np.random.default_rng(4)
+    e0 = rng.uniform(-0.02, 0.02, robot.dof)
+    ed0 = rng.uniform(-0.2, 0.2, robot.dof)
+    checker = FeasibilityChecker(
+        robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.linf(0.0), initial_error=(e0, ed0)
+    )
+    grid = np.linspace(0.0, 0.6, 31)
+    e_env, ed_env, _ = checker.error_envelope(grid)
+    ref = _hold_reference(robot, name, 0.6)
+    q_ref0, _, _ = ref.evaluate(np.array([0.0]))
+    log = simulate(robot, ref, q0=q_ref0[0] - e0, qd0=-ed0)
+    e_int = interval_maxima(grid, log.t, log.error)
+    ed_int = interval_maxima(grid, log.t, log.qd_ref - log.qd_true)
+    assert np.all(e_int <= e_env * 1.01 + 1e-7)
+    assert np.all(ed_int <= ed_env * 1.01 + 1e-6)
+    # It decays: the last interval's envelope is far below the first one.
+    assert np.all(e_env[-1] < 0.1 * e_env[0])
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def _assert_sound(robot, checker, deformed, disturbances):
+    report = checker.check(deformed)
+    if not report.accepted:
+        return False
+    ref = reference(robot, deformed)
+    for dist in disturbances:
+        log = simulate(robot, ref, kp=checker.kp, kv=checker.kv, disturbance=dist)
+        sim = interval_maxima(report.t_grid, log.t, log.tau_cmd)
+        excess = sim - report.bound
+        assert np.all(excess <= 1e-9), (
+            f"false accept: simulated |tau| exceeds the bound by {np.nanmax(excess):.3g} N m "
+            f"(interval, joint {np.unravel_index(np.nanargmax(excess), excess.shape)})"
+        )
+        assert not log.saturated.any()
+    return True
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("mode", ["linf", "paper"])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    frac=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+    vel=st.floats(-1.0, 1.0),
+    segments=st.integers(1, 3),
+    seed=st.integers(0, 2**16),
+)
+def test_accepted_deformations_are_torque_sound_in_closed_loop(name, mode, frac, vel, segments, seed):
+    robot, constants = robot_and_constants(name)
+    n = robot.dof
+    scale = np.array([0.08, 0.08, 0.3])[:n]
+    offset = np.asarray(frac[:n]) * scale
+    goal_vel = vel * 0.1 * np.ones(n)
+    deformed = deform(name, offset, goal_vel, segments)
+    dist = disturbance_for(robot, constants, mode)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
+    duration = deformed.duration
+    if mode == "linf":
+        delta = robot.disturbance.linf
+        omega = np.sqrt(robot.gains.kp).min()
+        switches = np.arange(2.0 / omega, duration, 4.0 / omega)
+        sims = [
+            Disturbance.bounded(delta, seed=seed, hold=0.02),
+            Disturbance.bang_bang(delta, switch_times=switches, signs=np.where(np.arange(n) % 2, -1.0, 1.0)),
+            Disturbance.bang_bang(delta, signs=-np.ones(n)),
+        ]
+    else:
+        sims = [Disturbance.energy(constants.minv * dist.bound, duration, seed=seed, hold=0.02)]
+    if _assert_sound(robot, checker, deformed, sims):
+        _ACCEPTED[(name, mode)] = _ACCEPTED.get((name, mode), 0) + 1
+
+
+_ACCEPTED: dict = {}
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("mode", ["linf", "paper"])
+def test_the_random_harness_saw_accepted_motions(name, mode):
+    """Runs after the hypothesis test (file order): most random deformations must be accepted."""
+    assert _ACCEPTED.get((name, mode), 0) >= 5
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_nominal_motion_is_accepted_and_sound_in_every_form(name):
+    """The unmodified stand-in motions are accepted in the per-joint form (so the harness above tests something)."""
+    robot, constants = robot_and_constants(name)
+    deformed = deform(name, np.zeros(robot.dof))
+    dist = DisturbanceBound.linf(robot.disturbance.linf)
+    delta = robot.disturbance.linf
+    sims = [Disturbance.bang_bang(delta), Disturbance.bounded(delta, seed=5)]
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="per_joint")
+    assert _assert_sound(robot, checker, deformed, sims)
+    # The all-joint form compares one scalar with every joint's limit; sound whenever it accepts
+    # (on the planar arm it rejects: the 8 N m wrist limit, as the paper notes for unequal motors).
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="paper")
+    _assert_sound(robot, checker, deformed, sims)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_per_joint_form_is_never_looser_than_the_paper_form(name):
+    robot, constants = robot_and_constants(name)
+    deformed = deform(name, np.r_[0.05, -0.03, 0.2][: robot.dof], 0.05 * np.ones(robot.dof), 2)
+    for dist in (DisturbanceBound.linf(robot.disturbance.linf), DisturbanceBound.paper(0.05)):
+        pj = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="per_joint").check(deformed)
+        pa = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="paper").check(deformed)
+        assert np.all(pj.bound <= pa.bound + 1e-9)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_report_structure(name):
+    robot, constants = robot_and_constants(name)
+    deformed = deform(name, np.zeros(robot.dof))
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
+    rep = checker.check(deformed)
+    k = deformed.t_grid.size - 1
+    assert rep.bound.shape == rep.limit.shape == rep.margin.shape == (k, robot.dof)
+    assert rep.terms.shape == (5, k, robot.dof)
+    assert np.allclose(rep.terms.sum(axis=0) / constants.gain, rep.bound)
+    assert np.allclose(rep.margin, rep.limit - rep.bound)
+    assert set(np.unique(rep.dominant)) <= set(TERMS)
+    assert rep.mode is DisturbanceMode.LINF and rep.form == "per_joint"
+    assert rep.check_time > 0 and rep.timings["check_s"] == rep.check_time
+    # The same arrays through the plain-array API (no control points: the coarser sigma bound).
+    plain = checker.check_arrays(deformed.t_grid, deformed.x_range, deformed.xd_bound, deformed.xdd_bound)
+    assert plain.bound.shape == rep.bound.shape
+    if plain.accepted:
+        assert np.all(rep.bound <= plain.bound * (1 + 1e-9))
+
+
+def test_speed_dependent_limit_falls_with_the_joint_speed_bound():
+    robot, constants = robot_and_constants("scara")
+    deformed = deform("scara", np.zeros(2), goal_vel=[-0.6, 0.6])
+    rep = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot)).check(deformed)
+    t = robot.limits.torque
+    expected = np.minimum(t.peak, t.stall - t.slope * rep.joint_speed)
+    assert np.allclose(rep.limit, expected)
+    fast = rep.joint_speed > (t.stall - t.peak) / t.slope
+    assert fast.any() and np.all(rep.limit[fast] < t.peak.min())
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    "kp, kv",
+    [([-1.0, 100.0], [20.0, 20.0]), ([0.0, 100.0], [0.0, 20.0]), ([100.0, 100.0], [15.0, 20.0]), ([np.nan, 100.0], [20.0, 20.0])],
+)
+def test_bad_gains_raise(kp, kv):
+    robot, constants = robot_and_constants("scara")
+    with pytest.raises(InputError):
+        FeasibilityChecker(robot, constants, kp, kv, DisturbanceBound.from_robot(robot))
+
+
+@pytest.mark.parametrize("bound", [-0.1, np.nan, np.inf, [0.5, -0.5]])
+def test_bad_disturbance_raises(bound):
+    with pytest.raises(InputError):
+        DisturbanceBound.linf(bound)
+    if np.ndim(bound) == 0:
+        with pytest.raises(InputError):
+            DisturbanceBound.paper(bound)
+    with pytest.raises(InputError):
+        DisturbanceBound("energy", 1.0)
+
+
+def test_constants_of_another_model_are_refused():
+    robot, constants = robot_and_constants("scara")
+    other = robot.with_effect("payload", mass=2.0)
+    with pytest.raises(InputError):
+        FeasibilityChecker(other, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
+
+
+def test_singular_pose_is_rejected_not_accepted():
+    robot, constants = robot_and_constants("scara")
+    r_out = float(np.sum(robot.kinematics.link_lengths))
+    # Straight out to the fully stretched arm (q2 = 0) and back: a singular pose on the path.
+    t = np.linspace(0.0, 2.0, 21)
+    s = np.sin(np.pi * t / 2.0)
+    x = np.stack([0.9 + (r_out - 0.9) * s, np.zeros_like(t)], axis=1)
+    xd = np.gradient(x, t, axis=0)
+    deformed = spline_deformation(t, x, xd, start=x[0], goal=x[-1])
+    rep = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot)).check(deformed)
+    assert not rep.accepted
+    assert rep.status is FeasibilityStatus.SINGULAR
+    assert "singular" in rep.reason
+
+
+def test_motion_leaving_the_region_is_rejected():
+    robot = deformopt.load_robot("scara")
+    constants = compute_constants(robot, region=[[0.4, 1.0], [-0.2, 0.7]], cells=(8, 8))
+    deformed = deform("scara", [0.0, 0.3])
+    rep = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot)).check(deformed)
+    assert rep.status is FeasibilityStatus.OUTSIDE_REGION and not rep.accepted
+
+
+def test_bad_arrays_raise():
+    robot, constants = robot_and_constants("scara")
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
+    deformed = deform("scara", np.zeros(2))
+    with pytest.raises(InputError):
+        checker.check_arrays(deformed.t_grid, deformed.x_range, deformed.xd_bound[:-1], deformed.xdd_bound)
+    bad = deformed.xd_bound.copy()
+    bad[0] = np.nan
+    with pytest.raises(InputError):
+        checker.check_arrays(deformed.t_grid, deformed.x_range, bad, deformed.xdd_bound)
+    with pytest.raises(InputError):
+        FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), form="loose")
