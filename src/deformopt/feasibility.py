@@ -113,7 +113,7 @@ import functools
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -1002,6 +1002,9 @@ class FeasibilityReport:
         Forced error bounds the report used.
     check_time : float
         Wall time of the check (s).
+    prepared : object
+        The gain-independent intermediate results (private structure), so that
+        :func:`deformopt.tuning.retune` called with ``report=`` does not redo them.
     """
 
     status: FeasibilityStatus
@@ -1018,6 +1021,7 @@ class FeasibilityReport:
     kv: np.ndarray
     errors: ErrorBounds
     check_time: float = 0.0
+    prepared: object = field(default=None, repr=False, compare=False)
 
     @property
     def accepted(self) -> bool:
@@ -1519,6 +1523,7 @@ class FeasibilityChecker:
             kv=self.kv,
             errors=self.errors,
             check_time=time.perf_counter() - t_start,
+            prepared=prep,
         )
 
     def _core(self, prep: "_Prepared", kp):

@@ -164,6 +164,7 @@ def retune(
     kp_min=None,
     kp_max=None,
     settings: TuningSettings = TuningSettings(),
+    report: FeasibilityReport | None = None,
 ) -> TuningResult:
     """Minimax re-tuning of the PD gains for one deformed trajectory (P37).
 
@@ -177,6 +178,9 @@ def retune(
     kp_min, kp_max : array_like, shape (dof,), optional
         Allowed range of ``kp`` (1/s^2); default the robot's ``gains.kp_min`` / ``kp_max``.
     settings : TuningSettings
+    report : FeasibilityReport, optional
+        The report of ``checker.check(deformed)`` just computed: its gain-independent part
+        is reused (the re-tuning then costs only the search).
 
     Returns
     -------
@@ -198,7 +202,7 @@ def retune(
     hi = finite_array("kp_max", robot.gains.kp_max if kp_max is None else kp_max, shape=(n,))
     if np.any(lo <= 0) or np.any(hi < lo):
         raise InputError(f"need 0 < kp_min <= kp_max, got kp_min = {lo.tolist()}, kp_max = {hi.tolist()}")
-    prep = base.prepare_deformed(deformed)
+    prep = report.prepared if report is not None and report.prepared is not None else base.prepare_deformed(deformed)
     kp0 = np.clip(base.kp, lo, hi)
     initial = float(_objective(base, prep, base.kp[None])[0])
     evaluations = 1
