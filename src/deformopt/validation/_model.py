@@ -1,13 +1,16 @@
 """Shared machinery: a log prepared for model evaluation, and the model's prediction of it.
 
 What the drives log is compared with the model at the right instant.  With a zero-order-hold
-drive (``torque_hold: zoh``, the default) sample ``k`` is applied over ``[t_k, t_k+1)``, while
-the accelerations estimated from ``q`` are centred at the sample: the torque that produced the
-acceleration at ``t_k`` is the mean of samples ``k - 1`` and ``k``, i.e. the log leads the model
-by half a sample, ``tau_log(t) = tau_model(t + dt / 2)``.  An ``actuator_delay`` ``d`` (applied
-torque = command ``d`` seconds earlier) adds to that lead: ``tau_log(t) = tau_model(t + dt/2 + d)``.
-The prediction is therefore the model torque at the samples, linearly interpolated at the shifted
-times (joint by joint, since delays differ per joint).
+drive (``torque_hold: zoh``, the default) sample ``k`` is applied over ``[t_k, t_k+1)``: it is the
+torque of the interval's midpoint.  The model is therefore evaluated at the states of the
+midpoint, the mean of samples ``k`` and ``k + 1`` (a linear interpolation, exact to
+``dt^2 q'' / 8``).  An ``actuator_delay`` ``d`` (applied torque = command ``d`` seconds earlier)
+makes the log lead the model further, ``tau_log(t) = tau_model(t + d)``: the model torque is
+linearly interpolated at the shifted times, joint by joint (delays differ per joint).
+
+Long logs are decimated for diagnosis and fitting (at most ``max_samples`` evenly spaced
+samples, after the derivative filter has used the full rate): the torque noise is white, so this
+costs only statistical efficiency, and it bounds the run time whatever the log's length.
 """
 
 from __future__ import annotations
@@ -30,10 +33,17 @@ class Prepared:
     Attributes
     ----------
     t : (N,) array, s
+        Sample times of the logged torques.
     q, qd, qdd : (N, dof) arrays
+        The states at which the model is evaluated (the hold interval's midpoint for a
+        zero-order-hold drive), rad, rad/s, rad/s^2.
     tau : (N, dof) array, N m (measured)
     hold : float, s
-        The zero-order-hold lead (``dt / 2`` or 0).
+        Half the sample period for a zero-order-hold drive, else 0 (already in the states).
+    sample_period : float, s
+        Of the original log.
+    stride : int
+        Decimation (1 = every sample).
     derivatives : DerivativeEstimate
         Of the untrimmed log.
     trim : int
@@ -46,6 +56,8 @@ class Prepared:
     qdd: np.ndarray
     tau: np.ndarray
     hold: float
+    sample_period: float
+    stride: int
     derivatives: DerivativeEstimate
     trim: int
 
@@ -58,19 +70,41 @@ class Prepared:
         return int(self.q.shape[1])
 
 
-def prepare(robot: Robot, mlog: MeasurementLog, *, half_width: int | None = None) -> Prepared:
-    """Estimate derivatives, drop the edge samples the filter extrapolates, check the dof."""
+def prepare(robot: Robot, mlog: MeasurementLog, *, half_width: int | None = None, max_samples: int | None = None) -> Prepared:
+    """Estimate derivatives, move the states to the hold midpoint, trim the edges, decimate.
+
+    Parameters
+    ----------
+    robot : Robot
+    mlog : MeasurementLog
+    half_width : int, optional
+        Force the derivative filter's half-width (samples).
+    max_samples : int, optional
+        Decimate to at most this many samples (default: keep all).
+
+    Raises
+    ------
+    LogFormatError
+        The log's dof differs from the robot's, or it is too short.
+    """
     if mlog.dof != robot.dof:
         raise LogFormatError(f"the log has {mlog.dof} joints but robot {robot.name!r} has {robot.dof}; use the matching robot")
     der = estimate_derivatives(mlog, half_width=half_width)
     trim = int(np.max(der.half_width)) if not (der.qd_logged and der.qdd_logged) else 1
     if mlog.n_samples - 2 * trim < 64:
         raise LogFormatError(f"the log has {mlog.n_samples} samples; at least {2 * trim + 64} are needed for the derivative filter and statistics")
-    sl = slice(trim, mlog.n_samples - trim)
-    hold = 0.5 * mlog.sample_period if mlog.torque_hold is TorqueHold.ZOH else 0.0
+    states = [mlog.q, der.qd, der.qdd]
+    zoh = mlog.torque_hold is TorqueHold.ZOH
+    if zoh:
+        states = [np.vstack([0.5 * (x[:-1] + x[1:]), x[-1:]]) for x in states]  # the last sample is trimmed
+    n_kept = mlog.n_samples - 2 * trim
+    stride = max(1, int(np.ceil(n_kept / max_samples))) if max_samples else 1
+    sl = slice(trim, mlog.n_samples - trim, stride)
+    q, qd, qdd = (x[sl] for x in states)
     return Prepared(
-        t=mlog.t[sl], q=mlog.q[sl], qd=der.qd[sl], qdd=der.qdd[sl], tau=mlog.tau[sl],
-        hold=hold, derivatives=der, trim=trim,
+        t=mlog.t[sl], q=q, qd=qd, qdd=qdd, tau=mlog.tau[sl],
+        hold=0.5 * mlog.sample_period if zoh else 0.0, sample_period=mlog.sample_period, stride=stride,
+        derivatives=der, trim=trim,
     )
 
 
@@ -102,8 +136,8 @@ def delay_of(robot: Robot) -> np.ndarray:
 
 
 def lead(robot: Robot, data: Prepared) -> np.ndarray:
-    """Per-joint lead (s) of the log over the model: hold plus actuator delay."""
-    return data.hold + delay_of(robot)
+    """Per-joint lead (s) of the log over the model states: the actuator delay (the hold is in the states)."""
+    return delay_of(robot)
 
 
 def predict(robot: Robot, data: Prepared) -> np.ndarray:

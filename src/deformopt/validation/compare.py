@@ -225,7 +225,7 @@ def noise_floor(robot: Robot, data: Prepared, residual: np.ndarray) -> tuple[np.
     if der.qdd_logged:
         deriv = np.zeros(robot.dof)
     else:
-        dt = float(np.median(np.diff(data.t)))
+        dt = data.sample_period
         var_qdd = np.array(
             [der.position_noise[i] ** 2 * float(np.sum(savgol_coeffs(2 * m + 1, POLYORDER, deriv=2, delta=dt) ** 2)) for i, m in enumerate(der.half_width)]
         )
@@ -312,7 +312,7 @@ def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSe
     nrmse = rms / np.where(spread > 0, spread, 1.0)
     floor, white, deriv = noise_floor(robot, data, residual)
     w = disturbance_samples(robot, data, residual)
-    first_lag = int(2 * np.max(data.derivatives.half_width) + 1) if not data.derivatives.qdd_logged else 1
+    first_lag = int(np.ceil((2 * np.max(data.derivatives.half_width) + 1) / data.stride)) if not data.derivatives.qdd_logged else 1
     return ComparisonReport(
         robot=robot.name,
         t=data.t,

@@ -27,6 +27,14 @@ Stribeck velocity.
 * ``actuator_delay`` — per joint, the model torque shifted in time; ``least_squares`` on the delay
   in ``[0, 0.1]`` s started from the linearised estimate ``<r, dtau/dt> / <dtau/dt, dtau/dt>``.
 
+Every candidate is first fitted alone on the current model's residual.  An effect the model
+already has is a candidate too: its parameters are re-identified.  A new effect is also tried with
+the linear effects already in the model (e.g. a nominal viscous friction, or a Coulomb friction
+added in the previous step) re-identified jointly (``refit_linear``), and compared with that
+re-identification alone: an effect fitted before its correlated partner was known has absorbed
+part of it, and only a joint fit lets the partner show, while the comparison credits the new
+effect only with what it adds.  The better-scoring of the two tries is reported.
+
 Held-out scoring
 ----------------
 The log is cut into ``blocks`` contiguous blocks (default 8); a candidate is fitted on the even
@@ -35,7 +43,7 @@ autocorrelated, and random samples would let a candidate fit the noise of its te
 Reported parameters are those of this fit.
 
 * ``rms_after``: held-out residual RMS per joint with the candidate.
-* ``score``: ``-dBIC`` on the held-out part, ``sum_j n log(mse_before_j / mse_after_j) - k log(n dof)``
+* ``score``: ``-dBIC`` on the held-out part against the reference (above), ``sum_j n log(mse_before_j / mse_after_j) - k log(n dof)``
   (``k`` parameters, ``n`` held-out samples): the log-likelihood gain minus the information
   criterion's price for extra parameters.  Ranking: highest score first.
 * ``significant`` on joint ``j``: the held-out mean-square drop exceeds ``z`` (default 3) times its
@@ -79,6 +87,7 @@ __all__ = [
     "DiagnosisStatus",
     "DiagnoseSettings",
     "LINEAR_EFFECTS",
+    "MAX_SAMPLES",
     "diagnose",
     "held_out_rms",
     "moving_mask",
@@ -126,6 +135,8 @@ class DiagnoseSettings:
         Correlation above which two candidates are confounded.
     effects : tuple of str or None
         Candidates (default: the whole vocabulary).
+    refit_linear : bool
+        Re-identify the linear effects already in the model with every candidate.
     """
 
     blocks: int = 8
@@ -133,6 +144,7 @@ class DiagnoseSettings:
     min_gain: float = 0.1
     confound: float = 0.9
     effects: tuple | None = None
+    refit_linear: bool = True
 
     def __post_init__(self):
         if int(self.blocks) < 2 or int(self.blocks) % 2:
@@ -165,6 +177,8 @@ class Candidate:
         ``-dBIC`` on the held-out part (higher is better).
     significant : bool
     n_params : int
+    refitted : dict
+        Linear effects already in the model, re-identified with the candidate: effect -> parameters.
     correction : (M, dof) array, N m
         The candidate's torque correction on the held-out samples.
     """
@@ -179,7 +193,8 @@ class Candidate:
     score: float
     significant: bool
     n_params: int
-    correction: np.ndarray = field(repr=False)
+    refitted: dict = field(default_factory=dict)
+    correction: np.ndarray = field(default=None, repr=False)
 
     def to_json(self) -> dict:
         return {
@@ -190,6 +205,7 @@ class Candidate:
             "score": float(self.score),
             "significant": bool(self.significant),
             "uncertainty": _jsonable(self.uncertainty),
+            "refitted": {k: _jsonable(v) for k, v in self.refitted.items()},
         }
 
 
@@ -399,17 +415,18 @@ def _linear_regressor(ctx: Context, name: str) -> np.ndarray:
     return ctx.cache[key]
 
 
-def fit_linear_group(ctx: Context, rows: np.ndarray, names) -> dict:
+def fit_linear_group(ctx: Context, rows: np.ndarray, names, target: np.ndarray | None = None) -> dict:
     """Several linear effects fitted together in one bounded least-squares problem.
 
-    Returns effect name -> :class:`FitOutcome` (each with its own share of the correction).
+    ``target`` defaults to the context's residual.  Returns effect name -> :class:`FitOutcome`
+    (each with its own share of the correction).
     """
     n = ctx.robot.dof
     names = list(names)
     Ys = [_linear_regressor(ctx, e) for e in names]
     theta0 = [_current(ctx.robot, e, LINEAR_EFFECTS[e], np.zeros(n)) for e in names]
     Y = np.concatenate(Ys, axis=2)
-    dtheta, std = _linear_fit(ctx, Y, rows, -np.concatenate(theta0), np.inf)
+    dtheta, std = _linear_fit(ctx, Y, rows, -np.concatenate(theta0), np.inf, target=target)
     out = {}
     for i, e in enumerate(names):
         sl = slice(i * n, (i + 1) * n)
@@ -535,17 +552,16 @@ def fit_delay(ctx: Context, rows: np.ndarray) -> FitOutcome:
     t = ctx.data.t
     model = r.inverse_dynamics(ctx.data.q, ctx.data.qd, ctx.data.qdd)
     rate = np.gradient(model, t, axis=0)
-    hold = ctx.data.hold
     d0 = delay_of(r)
     delay, std = np.zeros(n), np.full(n, np.nan)
     corr = np.zeros_like(model)
     for j in range(n):
         def shifted_j(d, j=j):
-            return np.interp(np.clip(t + hold + d, t[0], t[-1]), t, model[:, j])
+            return np.interp(np.clip(t + d, t[0], t[-1]), t, model[:, j])
 
-        rd = shift(t, rate[:, j : j + 1], [hold + d0[j]])[:, 0]
-        y = ctx.residual[rows, j]
-        guess = d0[j] + float(np.dot(rd[rows], y) / max(np.dot(rd[rows], rd[rows]), 1e-300))
+        rd = shift(t, rate[:, j : j + 1], [d0[j]])[:, 0]
+        y = ctx.residual[rows, j] * ctx.mask[rows, j]
+        guess = d0[j] + float(np.dot(rd[rows], y) / max(np.dot(rd[rows] * ctx.mask[rows, j], rd[rows]), 1e-300))
         guess = float(np.clip(guess, 0.0, _MAX_DELAY))
 
         def fun(p, j=j):
@@ -575,6 +591,24 @@ def fit_candidate(ctx: Context, rows: np.ndarray, name: str) -> FitOutcome:
     raise InputError(f"no fitting method for effect {name!r}")
 
 
+def with_refit(ctx: Context, rows: np.ndarray, name: str, alone: FitOutcome, refit) -> tuple[FitOutcome, dict]:
+    """Candidate ``name`` with the linear effects ``refit`` already in the model re-identified.
+
+    A linear candidate is refitted together with them in one least-squares problem; any other
+    keeps its fit ``alone`` and they are fitted to what it leaves.  Returns the outcome (its
+    correction includes the re-identification) and ``{effect: parameters}`` of the re-identified.
+    """
+    refit = [e for e in refit if e != name]
+    if name in LINEAR_EFFECTS:
+        outs = fit_linear_group(ctx, rows, [name, *refit])
+        main = outs.pop(name)
+    else:
+        main = alone
+        outs = fit_linear_group(ctx, rows, refit, target=ctx.residual - main.correction)
+    total = main.correction + sum(o.correction for o in outs.values())
+    return FitOutcome(main.parameters, main.uncertainty, total, main.n_params), {e: o.parameters for e, o in outs.items()}
+
+
 def split_blocks(n: int, blocks: int) -> tuple[np.ndarray, np.ndarray, list]:
     """Even blocks (fit), odd blocks (score) and the sub-blocks of the odd part (for standard errors)."""
     edges = np.linspace(0, n, blocks + 1).astype(int)
@@ -585,9 +619,10 @@ def split_blocks(n: int, blocks: int) -> tuple[np.ndarray, np.ndarray, list]:
 
 
 # ------------------------------------------------------------------------------------------------
-def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: DiagnoseSettings, name: str) -> Candidate:
+def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: DiagnoseSettings, name: str, refitted: dict, reference) -> Candidate:
+    """Held-out comparison of the candidate with ``reference`` (a correction; ``None`` = the current model)."""
     m = ctx.mask[test_rows]
-    rb = ctx.residual[test_rows] * m
+    rb = (ctx.residual[test_rows] - (0.0 if reference is None else reference[test_rows])) * m
     ra = rb - outcome.correction[test_rows] * m
     count = np.maximum(m.sum(axis=0), 1)
     mse_b, mse_a = np.sum(rb**2, axis=0) / count, np.sum(ra**2, axis=0) / count
@@ -607,12 +642,13 @@ def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: Diagnose
         joints=joints,
         parameters=outcome.parameters,
         uncertainty=outcome.uncertainty,
-        rms_after=np.sqrt(mse_a),
+        rms_after=held_out_rms(ctx.residual - outcome.correction, ctx.mask, test_rows),
         gain=gain,
         gain_se=se,
         score=score,
         significant=bool(joints) and score > 0,
         n_params=outcome.n_params,
+        refitted=refitted,
         correction=outcome.correction[test_rows],
     )
 
@@ -637,6 +673,10 @@ def _confounded(ranking, ctx: Context, threshold: float) -> tuple:
     return tuple(out)
 
 
+MAX_SAMPLES = 8000
+"""Diagnosis and fitting use at most this many (evenly spaced) samples of a log."""
+
+
 def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings = DiagnoseSettings()) -> Diagnosis:
     """:func:`diagnose` on an already prepared log."""
     report = evaluate(robot, data, CompareSettings())
@@ -644,10 +684,20 @@ def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings =
     fit_rows, test_rows, sub = split_blocks(data.n, int(settings.blocks))
     names = settings.effects or tuple(EFFECTS)
     ranking = []
+    refit = [e for e in robot.effect_names if e in LINEAR_EFFECTS] if settings.refit_linear else []
+    baseline = sum(o.correction for o in fit_linear_group(ctx, fit_rows, refit).values()) if refit else None
     for name in names:
-        outcome = fit_candidate(ctx, fit_rows, name)
-        ranking.append(_score(ctx, outcome, test_rows, sub, settings, name))
-        logger.debug("candidate %s: score %.1f", name, ranking[-1].score)
+        alone = fit_candidate(ctx, fit_rows, name)
+        best = _score(ctx, alone, test_rows, sub, settings, name, {}, None)
+        if refit and not robot.has_effect(name):
+            joint, refitted = with_refit(ctx, fit_rows, name, alone, refit)
+            other = _score(ctx, joint, test_rows, sub, settings, name, refitted, baseline)
+            if other.score > best.score:
+                best = other
+            if not best.significant and other.significant:
+                best = other
+        ranking.append(best)
+        logger.debug("candidate %s: score %.1f", name, best.score)
     ranking.sort(key=lambda c: c.score, reverse=True)
     best = next((c for c in ranking if c.significant), None)
     return Diagnosis(
@@ -683,4 +733,4 @@ def diagnose(robot: Robot, log: MeasurementLog, settings: DiagnoseSettings = Dia
     LogFormatError
         The log does not match the robot or is too short.
     """
-    return diagnose_prepared(robot, prepare(robot, log), settings)
+    return diagnose_prepared(robot, prepare(robot, log, max_samples=MAX_SAMPLES), settings)

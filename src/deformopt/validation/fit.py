@@ -4,7 +4,8 @@
 with the methods of :mod:`deformopt.validation.diagnose` (physical bounds: friction and inertia
 >= 0, gain in [0.2, 5], delays >= 0).  Several effects are fitted jointly: the linear ones
 (viscous, Coulomb, armature) in one least-squares problem, the others by coordinate descent
-(each in turn given the rest, three sweeps).
+(each in turn given the rest, three sweeps).  The linear effects already in the model are
+re-identified with them (``FitSettings.refit_linear``), as in the diagnosis.
 
 The *ledger* records each step (nominal -> +effect -> +effect ...) with the held-out RMS per joint:
 every step is fitted on the even contiguous blocks of the log and scored on the odd ones, as in
@@ -32,7 +33,7 @@ from ..models.effects import EFFECTS
 from ..models.robot import DisturbanceDefaults, Robot
 from ._model import Prepared, predict, prepare
 from .compare import ComparisonReport, CompareSettings, evaluate
-from .diagnose import LINEAR_EFFECTS, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
+from .diagnose import LINEAR_EFFECTS, MAX_SAMPLES, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
 from .log import MeasurementLog
 
 __all__ = ["FitResult", "FitSettings", "FitStatus", "LedgerStep", "fit"]
@@ -59,12 +60,16 @@ class FitSettings:
         ``status`` is ``AT_NOISE_FLOOR`` when every joint's held-out RMS is within this many noise floors.
     update_disturbance : bool
         Store the measured ``delta`` as the fitted robot's ``disturbance.linf``.
+    refit_linear : bool
+        Re-identify the linear effects already in the model (viscous, Coulomb, armature) together
+        with the added ones (as :func:`~deformopt.validation.diagnose` does).
     """
 
     blocks: int = 8
     sweeps: int = 3
     floor_factor: float = 1.5
     update_disturbance: bool = True
+    refit_linear: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,7 +106,8 @@ class FitResult:
     ledger : tuple of LedgerStep
     noise_floor : (dof,) array, N m
     parameters, uncertainty : dict
-        Effect -> parameters / one standard deviation (whole-log fit).
+        Effect -> parameters / one standard deviation (whole-log fit), for the added effects and
+        the re-identified linear ones.
     delta_before, delta_after : (dof,) arrays, rad/s^2
         Joint-acceleration disturbance bound of the original and the fitted model.
     before, after : ComparisonReport
@@ -141,14 +147,20 @@ def _fmt(v):
     return f"{float(v):.4g}" if np.ndim(v) == 0 else "[" + ", ".join(f"{x:.4g}" for x in np.ravel(v)) + "]"
 
 
-def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows: np.ndarray, sweeps: int):
-    """Linear effects jointly (one least-squares problem), the others in turn; repeated ``sweeps`` times."""
+def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows: np.ndarray, settings: FitSettings):
+    """Linear effects jointly (one least-squares problem), the others in turn; repeated ``sweeps`` times.
+
+    With ``settings.refit_linear`` the linear effects already in ``robot`` join the linear group.
+    Returns the model and the parameters / uncertainties of every effect fitted.
+    """
     model = robot
     params, unc = {}, {}
     cache: dict = {}
     linear = [e for e in effects if e in LINEAR_EFFECTS]
+    if settings.refit_linear:
+        linear += [e for e in robot.effect_names if e in LINEAR_EFFECTS and e not in linear]
     other = [e for e in effects if e not in LINEAR_EFFECTS]
-    for _ in range(sweeps if other and len(effects) > 1 else 1):
+    for _ in range(settings.sweeps if other and len(linear) + len(other) > 1 else 1):
         if linear:
             for name, outcome in fit_linear_group(context(model, data, sigma, cache), rows, linear).items():
                 model = model.with_effect(name, **outcome.parameters)
@@ -157,7 +169,7 @@ def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows:
             outcome = fit_candidate(context(model, data, sigma, cache), rows, name)
             model = model.with_effect(name, **outcome.parameters)
             params[name], unc[name] = outcome.parameters, outcome.uncertainty
-    return model, {e: params[e] for e in effects}, {e: unc[e] for e in effects}
+    return model, params, unc
 
 
 def fit(robot: Robot, log: MeasurementLog, add, settings: FitSettings = FitSettings()) -> FitResult:
@@ -193,18 +205,18 @@ def fit(robot: Robot, log: MeasurementLog, add, settings: FitSettings = FitSetti
     if len(set(add)) != len(add):
         raise InputError(f"each effect once, got {list(add)}")
     DiagnoseSettings(blocks=settings.blocks)  # validates the block count
-    data = prepare(robot, log)
+    data = prepare(robot, log, max_samples=MAX_SAMPLES)
     before = evaluate(robot, data, CompareSettings())
     sigma = before.noise_floor
     fit_rows, test_rows, _ = split_blocks(data.n, int(settings.blocks))
     mask = moving_mask(data)
     ledger = [LedgerStep("nominal", (), held_out_rms(before.residual, mask, test_rows), {})]
     for k in range(len(add)):
-        model, params, _ = _fit_effects(robot, data, sigma, add[: k + 1], fit_rows, settings.sweeps)
+        model, params, _ = _fit_effects(robot, data, sigma, add[: k + 1], fit_rows, settings)
         rms = held_out_rms(data.tau - predict(model, data), mask, test_rows)
         ledger.append(LedgerStep("+" + add[k], add[: k + 1], rms, params))
         logger.info("ledger %s: held-out rms %s", ledger[-1].label, ledger[-1].rms)
-    final, params, unc = _fit_effects(robot, data, sigma, add, np.arange(data.n), settings.sweeps)
+    final, params, unc = _fit_effects(robot, data, sigma, add, np.arange(data.n), settings)
     after = evaluate(final, data, CompareSettings())
     if settings.update_disturbance:
         final = dataclasses.replace(final, disturbance=DisturbanceDefaults(linf=np.asarray(after.delta, float), paper=robot.disturbance.paper))

@@ -22,24 +22,29 @@ When velocities or accelerations are not logged they are estimated from ``q`` by
 half-width ``m`` (samples) follows from the sample period and the noise level, per joint, by
 minimising the acceleration error predicted from the log's own spectrum:
 
-    J(m) = 4^2 sum_f |H_m(f) + (2 pi f)^2|^2 (S(f) - S_n)  +  S_n (N / 2) sum_k c_k(m)^2
+    J(m) = 4^2 sum_{f in band} |H_m(f) + (2 pi f)^2|^2 (S(f) - S_n)  +  S_n (N / 2) sum_k c_k(m)^2
 
-with ``S`` the periodogram of ``q`` (detrended, Hann window), ``S_n`` the noise level (the mean
-over the upper half of the band, ``f > rate / 4``, where only encoder quantisation and position
-noise live, from the median of its exponentially distributed bins), the first sum over the bins
-where the motion stands 20 times above the noise (a white-noise bin does so with probability 2e-9),
-``c_k(m)`` the filter's second-derivative coefficients at the median sample period and
-``H_m(f) = sum_k c_k cos(2 pi f k dt)`` their response (ideal: ``-(2 pi f)^2``).  The first term is
-the filter's bias on the motion, the second the noise it lets through; the window grows with the
-noise and shrinks with the sample period and with fast motion; it is capped at 0.1 s.  The bias
-is weighted 4x (16x in power) because it is systematic: it scales the acceleration like an inertia
-or torque-gain error that a diagnosis would "explain" with a spurious effect, while noise only
-raises the noise floor.  The same window gives ``qd``.  The position noise ``sigma_q``
-(quantisation included, used for the noise floor) comes from fourth differences of ``q``: RMS,
-``var(Delta^4 e) = 70 sigma^2`` for white ``e``, smooth motion adds only ``q'''' dt^4``.
-Non-uniform time stamps (sample-period jitter above 1e-6 relative) are handled by a local quintic
-least-squares fit in the actual times over the same number of neighbours (the Savitzky-Golay
-filter is its uniform special case; the window follows from the median period).
+``S`` is the periodogram of ``q``, computed as that of ``Delta^2 q`` (Hann taper) divided by the
+second difference's gain ``|2 - 2 cos(2 pi f dt)|^2`` (the spectrum of ``q`` itself spans too many
+decades for any taper's side lobes).  ``S_n`` is the noise level: the mean over the upper half of
+the band (``f > rate / 4``: encoder quantisation and position noise only), from the median of its
+exponentially distributed bins.  The motion's band runs from the lowest frequency to the first
+five bins in a row that fall below ``20 S_n`` (a white-noise bin exceeds it with probability 2e-9;
+isolated tones above the band are noise).  ``c_k(m)`` are the filter's second-derivative
+coefficients at the median sample period and ``H_m(f) = sum_k c_k cos(2 pi f k dt)`` their
+response (ideal: ``-(2 pi f)^2``): the first term is the filter's bias on the motion, the second
+the noise it lets through.  The window grows with the noise and shrinks with the sample period
+and with fast motion; it is capped at 0.1 s.  The bias is weighted 4x (16x in power) because it
+is systematic: it scales the acceleration like an inertia or torque-gain error that a diagnosis
+would "explain" with a spurious effect, while noise only raises the noise floor.  The same window
+gives ``qd``.
+
+The position noise ``sigma_q`` (quantisation included; used for the noise floor) comes from fourth
+differences of ``q`` (RMS; ``var(Delta^4 e) = 70 sigma^2`` for white ``e``; smooth motion adds
+only ``q'''' dt^4``).  Non-uniform time stamps (sample-period jitter above 1e-6 relative) are
+handled by local quintic least-squares fits in the actual times over the same number of
+neighbours (the Savitzky-Golay filter is their uniform special case; the window follows from the
+median period), and ``sigma_q`` then from the residual of such a fit over 17 samples.
 """
 
 from __future__ import annotations
@@ -73,6 +78,7 @@ POLYORDER = 5
 # A filter bias is systematic (it mimics an inertia or gain error), noise is not: weigh it 4x.
 _BIAS_WEIGHT = 4.0
 _MIN_HALF = 4  # samples: a quintic needs more than 7 points to smooth at all
+_NOISE_HALF = 8
 _MAX_HALF_SECONDS = 0.1  # s: beyond this the filter would smear the excitation's harmonics
 _MIN_SAMPLES = 16
 _UNIFORM_JITTER = 1e-6
@@ -183,6 +189,10 @@ class MeasurementLog:
             return TorqueHold(raw)
         except ValueError:
             raise LogFormatError(f"metadata torque_hold: {raw!r}; use 'zoh' or 'sample'") from None
+
+    def save(self, path) -> pathlib.Path:
+        """Write the log as CSV in the documented format (see :func:`write_log`)."""
+        return _write(path, self)
 
     def segment(self, start: int, stop: int) -> "MeasurementLog":
         """Samples ``start:stop`` as a new log (metadata kept)."""
@@ -413,22 +423,40 @@ class DerivativeEstimate:
     position_noise: np.ndarray
 
 
-def _position_noise(q: np.ndarray) -> np.ndarray:
-    # 70 = sum of squared binomial(4, k) weights: var(Delta^4 e) = 70 var(e) for white e.  The RMS
-    # (not a median): quantisation makes Delta^4 mostly zero at low speed, yet its error is there.
-    d4 = np.diff(q, n=4, axis=0)
-    return np.sqrt(np.mean(d4**2, axis=0) / 70.0)
+def _position_noise(t: np.ndarray, q: np.ndarray, uniform: bool) -> np.ndarray:
+    if uniform:
+        # 70 = sum of squared binomial(4, k) weights: var(Delta^4 e) = 70 var(e) for white e.  The
+        # RMS, not a median: quantisation makes Delta^4 mostly zero at low speed, yet its error is there.
+        d4 = np.diff(q, n=4, axis=0)
+        return np.sqrt(np.mean(d4**2, axis=0) / 70.0)
+    # Jittered time stamps: the residual of a local quintic over 17 samples (its bias on smooth
+    # motion is negligible), corrected for the fit's degrees of freedom.
+    m = _NOISE_HALF
+    res = np.stack([q[:, j] - _local_poly(t, q[:, j], m, 0) for j in range(q.shape[1])], axis=1)[m:-m]
+    return np.sqrt(np.mean(res**2, axis=0) / (1.0 - (POLYORDER + 1) / (2 * m + 1)))
 
 
 def _choose_half_width(q_col: np.ndarray, dt: float) -> int:
     n = q_col.size
     max_half = int(max(_MIN_HALF, min((n - 1) // 4, round(_MAX_HALF_SECONDS / dt))))
-    x = q_col - np.linspace(q_col[0], q_col[-1], n)  # remove the trend: no jump at the ends
-    spec = np.abs(np.fft.rfft(x * np.hanning(n))) ** 2
-    f = np.fft.rfftfreq(n, dt)
+    # The spectrum of q spans ~12 decades from the motion to the encoder noise, more than any
+    # taper's side lobes; that of Delta^2 q (the acceleration) does not.  Dividing by the second
+    # difference's gain |2 - 2 cos(w dt)|^2 gives back the spectrum of q.
+    d2 = np.diff(q_col, n=2)
+    spec = np.abs(np.fft.rfft((d2 - d2.mean()) * np.hanning(d2.size))) ** 2
+    f = np.fft.rfftfreq(d2.size, dt)
+    gain = (2.0 - 2.0 * np.cos(2 * np.pi * f * dt)) ** 2
+    spec[1:] /= gain[1:]
+    spec[0] = 0.0
     # Periodogram bins of white noise are exponential: mean = median / ln 2, P(> 20 mean) = 2e-9.
     noise = float(np.median(spec[f > 0.25 / dt])) / np.log(2.0)  # the top half holds only noise
-    sig = np.flatnonzero((spec > 20.0 * noise) & (f > 0) & (f <= 0.25 / dt))
+    above = spec > 20.0 * noise
+    # The motion's band ends at the first 5 bins in a row below the threshold (isolated tones
+    # above it, e.g. from quantisation, are noise, not motion).
+    run = np.convolve(~above, np.ones(5, dtype=int), mode="full")[4:]
+    stop = int(np.argmax(run[1:] == 5)) + 1 if np.any(run[1:] == 5) else f.size
+    sig = np.flatnonzero(above[:stop])
+    sig = sig[sig > 0]
     w = 2 * np.pi * f[sig]
     power = spec[sig] - noise
     best, best_cost = _MIN_HALF, np.inf
@@ -473,14 +501,19 @@ def estimate_derivatives(mlog: MeasurementLog, *, half_width: int | None = None)
     DerivativeEstimate
     """
     dt = mlog.sample_period
-    sigma = _position_noise(mlog.q)
+    sigma = _position_noise(mlog.t, mlog.q, mlog.uniform)
     dof = mlog.dof
     if half_width is not None:
         if int(half_width) < 2 or 2 * int(half_width) + 1 > mlog.n_samples:
             raise LogFormatError(f"half_width must be in [2, {(mlog.n_samples - 1) // 2}] samples, got {half_width}")
         halves = np.full(dof, int(half_width))
     else:
-        halves = np.array([_choose_half_width(mlog.q[:, j], dt) for j in range(dof)])
+        q_grid = mlog.q
+        if not mlog.uniform:  # the spectrum needs a uniform grid: a cubic spline puts q on one
+            from scipy.interpolate import CubicSpline
+
+            q_grid = CubicSpline(mlog.t, mlog.q, axis=0)(mlog.t[0] + dt * np.arange(mlog.n_samples))
+        halves = np.array([_choose_half_width(q_grid[:, j], dt) for j in range(dof)])
     qd = np.empty_like(mlog.q)
     qdd = np.empty_like(mlog.q)
     uniform = mlog.uniform
