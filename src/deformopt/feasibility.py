@@ -112,6 +112,7 @@ import enum
 import functools
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -490,8 +491,76 @@ def _split(values: np.ndarray, n: int):
     return out
 
 
-def _eval_batched(fun: ca.Function, q: np.ndarray, chunk: int = 20000) -> np.ndarray:
+class _Evaluator:
+    """Batched evaluation of a one-input SX function on rows ``q`` (N, n_in) -> (N, n_out).
+
+    The check calls the model at a few hundred joint boxes per motion; casadi's generic call
+    spends most of its time converting numpy <-> DM.  This evaluator maps the (densified)
+    function over a fixed batch size and binds preallocated numpy buffers with
+    :meth:`casadi.Function.buffer` (zero-copy), and optionally JIT-compiles it with the
+    system C compiler (``jit=True``; falls back to the virtual machine when no compiler
+    works).  Not thread-safe: one evaluator per thread.
+    """
+
+    _MAX_BATCH = 8192
+
+    def __init__(self, fun: ca.Function, *, jit: bool = False):
+        x = fun.sx_in()
+        out = ca.densify(fun.call(x)[0])
+        self.n_in = int(fun.size1_in(0))
+        self.n_out = int(out.numel())
+        name = fun.name() + "_dense"
+        flat = ca.vec(out.T)  # row-major, as numpy reshapes it
+        self.fun = ca.Function(name, x, [flat])
+        self.jit = False
+        if jit:
+            try:
+                import atexit
+                import shutil
+                import tempfile
+
+                folder = tempfile.mkdtemp(prefix="deformopt_jit_")
+                atexit.register(shutil.rmtree, folder, True)
+                opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": ["-O2"], "directory": folder, "cleanup": False}}
+                self.fun = ca.Function(name + "_jit", x, [flat], opts)
+                self.jit = True
+            except Exception as exc:  # no working C compiler: the interpreted function is exact too
+                logger.warning("JIT compilation of %s failed (%s); using the casadi virtual machine", name, exc)
+        self._cache: dict = {}
+
+    def _slot(self, size: int):
+        slot = self._cache.get(size)
+        if slot is None:
+            fm = self.fun.map(size)
+            buf, run = fm.buffer()
+            arg = np.zeros(size * self.n_in)
+            res = np.zeros(size * self.n_out)
+            buf.set_arg(0, memoryview(arg))
+            buf.set_res(0, memoryview(res))
+            slot = (buf, run, arg, res, fm)
+            self._cache[size] = slot
+        return slot
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(q, dtype=float)
+        n = q.shape[0]
+        out = np.empty((n, self.n_out))
+        for s in range(0, n, self._MAX_BATCH):
+            block = q[s : s + self._MAX_BATCH]
+            m = block.shape[0]
+            size = max(16, 1 << (m - 1).bit_length())
+            _, run, arg, res, _ = self._slot(size)
+            arg[: m * self.n_in] = block.ravel()  # (m, n_in) C order = (n_in, m) column-major
+            arg[m * self.n_in :] = 0.0
+            run()
+            out[s : s + m] = res[: m * self.n_out].reshape(m, self.n_out)
+        return out
+
+
+def _eval_batched(fun, q: np.ndarray, chunk: int = 20000) -> np.ndarray:
     """Evaluate ``fun`` at the rows of ``q`` (N, dof); returns (N, n_out) (flattened output)."""
+    if isinstance(fun, _Evaluator):
+        return fun(q)
     outs = []
     for s in range(0, q.shape[0], chunk):
         block = q[s : s + chunk]
@@ -861,7 +930,7 @@ def _minv_bound(robot, lip_m: np.ndarray, budget: int = 60000) -> float:
     pts = max(8, int(budget ** (1.0 / max(dep.size, 1))))
     axes = [2 * np.pi * np.arange(pts) / pts if j in dep else np.zeros(1) for j in range(n)]
     q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
-    M = _eval_batched(robot.functions.M, q).reshape(-1, n, n)
+    M = _eval_batched(_Evaluator(robot.functions.M), q).reshape(-1, n, n)
     lam_lo = np.linalg.eigvalsh(M)[:, 0].min() - float(np.sum(lip_m[dep])) * np.pi / pts
     if lam_lo <= 0:
         raise RobotDescriptionError(
@@ -912,14 +981,15 @@ def compute_constants(robot, region=None, *, cells=None, torus_points: int | Non
     if n * np.pi / tp >= 0.9:
         raise InputError(f"torus_points = {tp} is too coarse for {n} joints; use more than {int(n * np.pi / 0.9) + 1}")
     t0 = time.perf_counter()
-    f, df = _entry_functions(robot)
+    f_sym, df_sym = _entry_functions(robot)
+    f, df = _Evaluator(f_sym), _Evaluator(df_sym)
     _check_trig_degree(f, n, np.random.default_rng(seed))
 
     # Proven Lipschitz constants of every entry (torus grid + Bernstein factor).
     grid1 = 2 * np.pi * np.arange(tp) / tp
     qt = np.stack(np.meshgrid(*([grid1] * n), indexing="ij"), axis=-1).reshape(-1, n)
     factor = 1.0 / (1.0 - n * np.pi / tp)  # sum_j h_j / 2 with h = 2 pi / tp
-    n_e = int(f.size1_out(0))
+    n_e = int(f_sym.size1_out(0))
     d_all = _eval_batched(df, qt, chunk=4000).reshape(qt.shape[0], n_e, n)
     lip = _lipschitz_columns(d_all, n, factor)
     minv = _minv_bound(robot, lip[_columns(n)["m"]])
@@ -1080,12 +1150,15 @@ class _Prepared:
 _FORMS = ("per_joint", "paper")
 _SCOPES = ("segment", "cells", "region")
 _ENTRY_CACHE: dict = {}
+#: JIT-compile the online model evaluation (set DEFORMOPT_JIT=0 to use casadi's interpreter).
+_JIT = os.environ.get("DEFORMOPT_JIT", "1") != "0"
 
 
-def _entries_for(robot) -> ca.Function:
+def _entries_for(robot) -> _Evaluator:
+    """The robot's entry function as a cached (JIT-compiled when possible) batch evaluator."""
     key = robot.fingerprint()
     if key not in _ENTRY_CACHE:
-        _ENTRY_CACHE[key] = _entry_functions(robot)[0]
+        _ENTRY_CACHE[key] = _Evaluator(_entry_functions(robot)[0], jit=_JIT)
     return _ENTRY_CACHE[key]
 
 
