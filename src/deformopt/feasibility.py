@@ -594,9 +594,69 @@ def _check_trig_degree(fun: ca.Function, dof: int, rng) -> None:
         )
 
 
+def _sym_eigvals(a: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending) of symmetric matrices (..., n, n), closed form for n <= 3.
+
+    numpy's batched LAPACK call costs microseconds per 3x3 matrix, which dominated the online
+    check; the closed forms (2x2 directly, 3x3 by the trigonometric method) are a few array
+    operations, exact to rounding.
+    """
+    n = a.shape[-1]
+    if n == 1:
+        return a[..., 0]
+    if n == 2:
+        m = 0.5 * (a[..., 0, 0] + a[..., 1, 1])
+        r = np.hypot(0.5 * (a[..., 0, 0] - a[..., 1, 1]), a[..., 0, 1])
+        return np.stack([m - r, m + r], axis=-1)
+    if n != 3:
+        return np.linalg.eigvalsh(a)
+    p1 = a[..., 0, 1] ** 2 + a[..., 0, 2] ** 2 + a[..., 1, 2] ** 2
+    q = (a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2]) / 3.0
+    d0, d1, d2 = a[..., 0, 0] - q, a[..., 1, 1] - q, a[..., 2, 2] - q
+    p = np.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    b01, b02, b12 = a[..., 0, 1] / safe, a[..., 0, 2] / safe, a[..., 1, 2] / safe
+    e0, e1, e2 = d0 / safe, d1 / safe, d2 / safe
+    det = e0 * (e1 * e2 - b12 * b12) - b01 * (b01 * e2 - b12 * b02) + b02 * (b01 * b12 - e1 * b02)
+    phi = np.arccos(np.clip(0.5 * det, -1.0, 1.0)) / 3.0
+    hi = q + 2.0 * p * np.cos(phi)
+    lo = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return np.stack([lo, 3.0 * q - hi - lo, hi], axis=-1)
+
+
+# Relative allowance for rounding in the closed forms (kept on the safe side of every bound).
+_ROUND = 1e-9
+
+
 def _spectral_sym(a: np.ndarray) -> np.ndarray:
-    """Spectral norm of symmetric matrices (..., n, n)."""
-    return np.abs(np.linalg.eigvalsh(a)).max(axis=-1)
+    """Spectral norm of symmetric matrices (..., n, n) (rounded up)."""
+    ev = _sym_eigvals(a)
+    return np.maximum(np.abs(ev[..., 0]), np.abs(ev[..., -1])) * (1.0 + _ROUND)
+
+
+def _singular_extremes(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(smallest, largest) singular values of square matrices (..., n, n), rounded outward."""
+    ev = _sym_eigvals(np.swapaxes(a, -1, -2) @ a)
+    top = np.maximum(ev[..., -1], 0.0)
+    # Eigenvalues of A^T A carry an absolute rounding error of order eps ||A||^2.
+    lo = np.sqrt(np.maximum(ev[..., 0] - 1e-12 * top, 0.0))
+    return lo, np.sqrt(top) * (1.0 + _ROUND)
+
+
+def _inv_small(a: np.ndarray) -> np.ndarray:
+    """Inverses of (..., n, n) matrices, closed form (adjugate) for n <= 3."""
+    n = a.shape[-1]
+    if n == 2:
+        det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+        adj = np.stack([np.stack([a[..., 1, 1], -a[..., 0, 1]], -1), np.stack([-a[..., 1, 0], a[..., 0, 0]], -1)], -2)
+        return adj / det[..., None, None]
+    if n == 3:
+        c0 = np.cross(a[..., 1, :], a[..., 2, :])
+        c1 = np.cross(a[..., 2, :], a[..., 0, :])
+        c2 = np.cross(a[..., 0, :], a[..., 1, :])
+        det = np.sum(a[..., 0, :] * c0, axis=-1)
+        return np.stack([c0, c1, c2], axis=-1) / det[..., None, None]
+    return np.linalg.inv(a)
 
 
 def _fro(a: np.ndarray, axes) -> np.ndarray:
@@ -614,12 +674,12 @@ def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: n
     M, Gam, G, J, H = _split(_eval_batched(f, centre), n)
     cols = _columns(n)
     out = np.empty((centre.shape[0], 5 + 3 * n))
-    out[:, cols["negsig"]] = -np.linalg.svd(J, compute_uv=False)[:, -1]
+    out[:, cols["negsig"]] = -_singular_extremes(J)[0]
     out[:, cols["j"]] = _fro(_spectral_sym(H), -1)
     out[:, cols["m_row"]] = _fro(M, -1)
     out[:, cols["c_row"]] = _spectral_sym(Gam)
     out[:, cols["g_row"]] = np.abs(G)
-    out[:, cols["m"]] = np.linalg.norm(M, ord=2, axis=(-2, -1))
+    out[:, cols["m"]] = _spectral_sym(M)
     out[:, cols["c"]] = _fro(out[:, cols["c_row"]], -1)
     out[:, cols["g"]] = _fro(out[:, cols["g_row"]], -1)
     out += half @ lipschitz.T
@@ -639,7 +699,7 @@ def _lipschitz_columns(d_all: np.ndarray, n: int, factor: float) -> np.ndarray:
     dM, dGam, dG, dJ, dH = (b.reshape((N, n) + b.shape[1:]) for b in blocks)  # axis 1 = q_j
     cols = _columns(n)
     lip = np.zeros((5 + 3 * n, n))
-    lip[cols["negsig"]] = np.linalg.norm(dJ, ord=2, axis=(-2, -1)).max(axis=0)
+    lip[cols["negsig"]] = _singular_extremes(dJ)[1].max(axis=0)
     lam_h = _spectral_sym(dH).max(axis=0).T  # (a, j)
     lip[cols["j"]] = _fro(lam_h, 0)
     lip[cols["m_row"]] = _fro(dM, -1).max(axis=0).T
@@ -1429,18 +1489,18 @@ class FeasibilityChecker:
         jp = j0.copy()
         jp[:, 0] = c1[:, None] * j0[:, 0] - s1[:, None] * j0[:, 1]
         jp[:, 1] = s1[:, None] * j0[:, 0] + c1[:, None] * j0[:, 1]
-        sv = np.linalg.svd(j0, compute_uv=False)
-        sig_p = sv[:, -1]
+        sig_p, sv_max = _singular_extremes(j0)
         sig_lo = -rows[:, cols["negsig"]]
-        dj = r @ lip_j + r[:, 0] * sv[:, 0]  # ||J(q) - J(p)|| <= Lip r + |q1 - p1| ||J0(p)||
+        dj = r @ lip_j + r[:, 0] * sv_max  # ||J(q) - J(p)|| <= Lip r + |q1 - p1| ||J0(p)||
         with np.errstate(divide="ignore", invalid="ignore"):
-            jinv = np.linalg.inv(np.where((sig_p > self.sigma_tol)[:, None, None], jp, np.eye(n)))
+            jinv = _inv_small(np.where((sig_p > self.sigma_tol)[:, None, None], jp, np.eye(n)))
             delta = np.where(sig_lo > self.sigma_tol, dj / (sig_lo * sig_p), np.nan)
             inv_lo = np.where(sig_lo > self.sigma_tol, 1.0 / sig_lo, np.nan)
         d1 = 3.0 * np.diff(ctrl, axis=1) / h[:, None, None]  # (P, 3, n) velocity control points
         d2 = 2.0 * np.diff(d1, axis=1) / h[:, None, None]  # (P, 2, n)
-        v1 = np.einsum("pij,pcj->pci", jinv, d1)
-        v2 = np.einsum("pij,pcj->pci", jinv, d2)
+        jinv_t = np.swapaxes(jinv, 1, 2)
+        v1 = d1 @ jinv_t  # (P, 3, n): J(p)^-1 applied to every control point
+        v2 = d2 @ jinv_t
         x1 = _fro(d1, -1).max(axis=1)
         x2 = _fro(d2, -1).max(axis=1)
         qd_n = _fro(v1, -1).max(axis=1) + delta * x1
@@ -1450,13 +1510,13 @@ class FeasibilityChecker:
         # quadratic Bezier, is a quartic Bezier: bounded by its control points.  The rest:
         # ||J0(q)^-1 - J0(p)^-1|| j V^2 + ||J0(p)^-1|| ((lip_j . r) V^2 + j_p (V + Y) delta x1).
         lip_h = self.constants.lipschitz[cols["j"]]
-        yhy = np.einsum("pck,pbkl,pdl->pbcd", v1, h0, v1)  # (P, a, 3, 3): y_c^T H_a y_d
-        quart = np.einsum("cdm,pbcd->pbm", _QUARTIC_W, yhy)  # (P, a, 5) control points of w0(p, y)
+        yhy = (v1[:, None] @ h0) @ np.swapaxes(v1, 1, 2)[:, None]  # (P, a, 3, 3): y_c^T H_a y_d
+        quart = yhy.reshape(yhy.shape[0], yhy.shape[1], 9) @ _QUARTIC_W.reshape(9, 5)  # (P, a, 5)
         with np.errstate(divide="ignore", invalid="ignore"):
-            j0inv = np.linalg.inv(np.where((sig_p > self.sigma_tol)[:, None, None], j0, np.eye(n)))
+            j0inv = _inv_small(np.where((sig_p > self.sigma_tol)[:, None, None], j0, np.eye(n)))
             delta0 = np.where(sig_lo > self.sigma_tol, (r @ lip_j) / (sig_lo * sig_p), np.nan)
             inv_p = np.where(sig_p > self.sigma_tol, 1.0 / sig_p, np.nan)
-        main = _fro(np.einsum("pab,pbm->pam", j0inv, quart), 1).max(axis=-1)
+        main = _fro(j0inv @ quart, 1).max(axis=-1)
         j_p = _fro(_spectral_sym(h0), -1)
         y_max = _fro(v1, -1).max(axis=1)
         v_sq = qd_n * qd_n
