@@ -1,0 +1,928 @@
+"""Trajectory libraries: many optimal trajectories of one robot, built offline, queried online.
+
+A library is a folder::
+
+    DIR/manifest.json       format, robot name and fingerprint, deformopt version, the build
+                            spec, the region covered, and one record per entry (key, status,
+                            scalars, SHA-256 checksum of its arrays)
+    DIR/library.npz         all entries packed field by field (written when a build finishes)
+    DIR/entries/KEY.npz     one file per entry (written during a build; may be deleted after
+                            packing, e.g. for the shipped libraries)
+    DIR/extras/NAME.json    JSON data other stages store beside the library (robot constants)
+
+Everything is ``.npz`` (read with ``allow_pickle=False``) and JSON: no pickle.  Each write goes
+to a temporary file in the same folder and is renamed into place (``os.replace``), so a build
+killed at any moment leaves only complete files behind; the manifest is rewritten after every
+batch of entries, and a restarted build skips the entries it finds (resumable).  Loading checks
+the robot fingerprint and every entry's checksum and raises :class:`~deformopt.errors.LibraryError`
+naming the entry and the reason.
+
+Each entry is a :class:`~deformopt.collocation.TrajectoryResult` including the per-interval
+bounds of method.md §4 (``xd_bound``, ``xdd_bound`` and their per-axis versions), and the
+IPOPT primal/dual solution so that an entry can warm-start a re-optimisation.
+
+**Query distance.**  :meth:`Library.nearest` ranks converged entries by
+
+    d^2 = sum_i [((s_i - s'_i)^2 + (g_i - g'_i)^2) / L_i^2
+                 + ((v0_i - v0'_i)^2 + (v1_i - v1'_i)^2) / V_i^2]
+
+over task axes ``i``, with ``s, g`` the start and goal poses and ``v0, v1`` the boundary
+velocities; ``L_i`` is the extent of the library's task box along axis ``i`` (so positions and
+orientations weigh alike) and ``V_i = L_i / T_med`` with ``T_med`` the median entry duration
+(a velocity that crosses the box in one typical motion).  Both are in
+:attr:`Library.distance_scales`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import pathlib
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .collocation import Constraints, Cost, SolverSettings, SolverState, Status, TrajectoryResult, get_problem, joint_map
+from .errors import InputError, LibraryError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "Library",
+    "LibraryRegion",
+    "BuildSpec",
+    "Task",
+    "BuildReport",
+    "load",
+    "build",
+    "read_spec",
+    "entry_checksum",
+    "FORMAT",
+    "FORMAT_VERSION",
+]
+
+log = logging.getLogger(__name__)
+
+FORMAT = "deformopt-trajectory-library"
+FORMAT_VERSION = 1
+
+# Arrays of one entry, in checksum order; "node" fields have n rows, "interval" fields n-1 rows.
+_NODE = ("t", "x", "xd", "xdd", "q", "qd", "qdd", "tau")
+_INTERVAL = ("xdd_centre", "xd_bound", "xdd_bound", "xd_bound_axis", "xdd_bound_axis", "q_range")
+_BOUNDARY = ("start", "goal", "start_vel", "goal_vel")
+_SOLVER = ("sol_x", "sol_lam_x", "sol_lam_g")
+_FIELDS = _NODE + _INTERVAL + _BOUNDARY + _SOLVER
+_META = ("key", "status", "duration", "cost", "cost_name", "iterations", "solve_time", "message", "torque_reserve", "robot_name", "nlp_key")
+
+
+# --------------------------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------------------------
+def _atomic_write(path: pathlib.Path, write) -> None:
+    """Write through ``write(fileobj)`` to a temp file beside ``path``, fsync, rename into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; libraries are shared read-only data
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _write_json(path: pathlib.Path, data) -> None:
+    _atomic_write(path, lambda f: f.write((json.dumps(data, indent=1, sort_keys=True) + "\n").encode()))
+
+
+def entry_checksum(arrays: dict) -> str:
+    """SHA-256 over an entry's arrays (fixed field order, dtype, shape and bytes)."""
+    h = hashlib.sha256()
+    for k in _FIELDS:
+        a = np.ascontiguousarray(arrays[k], dtype=float)
+        h.update(k.encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _result_arrays(r: TrajectoryResult) -> dict:
+    st = r.solver_state
+    empty = np.zeros(0)
+    return {
+        **{k: np.asarray(getattr(r, k), float) for k in _NODE + _INTERVAL + _BOUNDARY},
+        "sol_x": st.x if st is not None else empty,
+        "sol_lam_x": st.lam_x if st is not None else empty,
+        "sol_lam_g": st.lam_g if st is not None else empty,
+    }
+
+
+def _result_meta(key: str, r: TrajectoryResult) -> dict:
+    return {
+        "key": key, "status": r.status.value, "duration": float(r.duration), "cost": float(r.cost), "cost_name": r.cost_name,
+        "iterations": int(r.iterations), "solve_time": float(r.solve_time), "message": r.message,
+        "torque_reserve": float(r.torque_reserve), "robot_name": r.robot_name,
+        "nlp_key": r.solver_state.nlp_key if r.solver_state is not None else "",
+    }
+
+
+def _make_result(meta: dict, arrays: dict, jm) -> TrajectoryResult:
+    st = None
+    if arrays["sol_x"].size:
+        st = SolverState(meta["nlp_key"], arrays["sol_x"], arrays["sol_lam_x"], arrays["sol_lam_g"])
+    return TrajectoryResult(
+        status=Status(meta["status"]), duration=meta["duration"], cost=meta["cost"], cost_name=meta["cost_name"],
+        iterations=meta["iterations"], solve_time=meta["solve_time"], robot_name=meta["robot_name"], message=meta["message"],
+        torque_reserve=meta["torque_reserve"], solver_state=st, joint_map=jm,
+        **{k: arrays[k] for k in _NODE + _INTERVAL + _BOUNDARY},
+    )
+
+
+def _write_entry(folder: pathlib.Path, meta: dict, arrays: dict) -> None:
+    def w(f):
+        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+
+    _atomic_write(folder / "entries" / f"{meta['key']}.npz", w)
+
+
+def _read_entry(path: pathlib.Path) -> tuple[dict, dict]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            arrays = {k: np.asarray(z[k], float) for k in _FIELDS}
+    except Exception as exc:  # zipfile.BadZipFile, KeyError, ValueError, EOFError...
+        raise LibraryError(f"entry file {path.name} is unreadable (corrupt or truncated): {exc}") from None
+    return meta, arrays
+
+
+# --------------------------------------------------------------------------------------------
+# the library
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class LibraryRegion:
+    """The region the converged entries cover.
+
+    Attributes
+    ----------
+    q_min, q_max : (dof,) arrays, rad
+        Joint-space box of every entry's (sampled) joint range.
+    x_min, x_max : (dim,) arrays
+        Task-space box of every entry's grid poses (m, rad).
+    """
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    x_min: np.ndarray
+    x_max: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {k: [float(v) for v in getattr(self, k)] for k in ("q_min", "q_max", "x_min", "x_max")}
+
+
+class Library:
+    """A loaded trajectory library (use :func:`load`).
+
+    ``len(lib)``, ``lib[i]`` (a :class:`~deformopt.collocation.TrajectoryResult`), iteration,
+    :meth:`nearest`, :attr:`region`, :attr:`extras` and :meth:`write_extra`.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    robot_name : str
+    robot_fingerprint : str
+    manifest : dict
+    keys : list of str
+        Entry keys, in library order.
+    """
+
+    def __init__(self, path: pathlib.Path, manifest: dict, metas: list, arrays: list, robot):
+        self.path = path
+        self.manifest = manifest
+        self.robot_name = manifest["robot_name"]
+        self.robot_fingerprint = manifest["robot_fingerprint"]
+        self.robot = robot
+        self._metas = metas
+        self._arrays = arrays
+        self.keys = [m["key"] for m in metas]
+        self._jm = joint_map(robot) if robot is not None else None
+        self._cache: dict = {}
+        self.extras = self._read_extras()
+        self._ok = np.array([Status(m["status"]).ok for m in metas], dtype=bool)
+        d = lambda k: np.array([a[k] for a in arrays]).reshape(len(arrays), -1)  # noqa: E731
+        self._bnd = {k: d(k) for k in _BOUNDARY} if arrays else {}
+        self.region = self._region()
+
+    # ---- container ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._metas)
+
+    def __getitem__(self, i) -> TrajectoryResult:
+        if isinstance(i, str):
+            i = self.keys.index(i)
+        i = range(len(self))[i]
+        r = self._cache.get(i)
+        if r is None:
+            r = self._cache[i] = _make_result(self._metas[i], self._arrays[i], self._jm)
+        return r
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def __repr__(self) -> str:
+        return f"Library({self.robot_name!r}, {len(self)} entries, {int(self._ok.sum())} converged, path={str(self.path)!r})"
+
+    @property
+    def records(self) -> list[dict]:
+        """Per entry: key, status, duration, cost, cost_name, iterations, solve_time, ... (copies)."""
+        return [dict(m) for m in self._metas]
+
+    @property
+    def converged(self) -> np.ndarray:
+        """(E,) bool: which entries converged (or were solved to IPOPT's acceptable level)."""
+        return self._ok.copy()
+
+    # ---- region and query ----------------------------------------------------------------------
+    def _region(self) -> LibraryRegion | None:
+        ok = np.flatnonzero(self._ok)
+        if ok.size == 0:
+            return None
+        qr = np.concatenate([self._arrays[i]["q_range"] for i in ok])
+        xs = np.concatenate([self._arrays[i]["x"] for i in ok])
+        return LibraryRegion(q_min=qr[:, :, 0].min(axis=0), q_max=qr[:, :, 1].max(axis=0), x_min=xs.min(axis=0), x_max=xs.max(axis=0))
+
+    @property
+    def distance_scales(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(L, V)``: the position and velocity scales of the query distance (see the module docstring)."""
+        if self.region is None:
+            raise LibraryError(f"library {self.path} has no converged entry")
+        L = np.maximum(self.region.x_max - self.region.x_min, 1e-3)
+        durations = np.array([m["duration"] for m, ok in zip(self._metas, self._ok) if ok])
+        return L, L / float(np.median(durations))
+
+    def nearest(self, start, goal, start_vel=None, goal_vel=None, *, k: int = 5, cost_name: str | None = None) -> list[tuple[int, float]]:
+        """The ``k`` converged entries nearest to the requested boundary states.
+
+        Parameters
+        ----------
+        start, goal : (dim,) arrays
+            Task poses.
+        start_vel, goal_vel : (dim,) arrays, optional
+            Boundary velocities; ``None`` means at rest.
+        k : int
+        cost_name : str, optional
+            Only entries of this cost.
+
+        Returns
+        -------
+        list of (index, distance)
+            Sorted by the scaled distance of the module docstring (dimensionless).
+        """
+        dim = self._bnd["start"].shape[1] if self._bnd else 0
+        from ._validate import finite_array
+
+        q = {
+            "start": finite_array("start", start, shape=(dim,)),
+            "goal": finite_array("goal", goal, shape=(dim,)),
+            "start_vel": np.zeros(dim) if start_vel is None else finite_array("start_vel", start_vel, shape=(dim,)),
+            "goal_vel": np.zeros(dim) if goal_vel is None else finite_array("goal_vel", goal_vel, shape=(dim,)),
+        }
+        if int(k) != k or k < 1:
+            raise InputError(f"k must be a positive integer, got {k!r}")
+        L, V = self.distance_scales
+        d2 = np.zeros(len(self))
+        for name, scale in (("start", L), ("goal", L), ("start_vel", V), ("goal_vel", V)):
+            d2 += (((self._bnd[name] - q[name]) / scale) ** 2).sum(axis=1)
+        mask = self._ok.copy()
+        if cost_name is not None:
+            mask &= np.array([m["cost_name"] == cost_name for m in self._metas])
+        idx = np.flatnonzero(mask)
+        order = idx[np.argsort(d2[idx], kind="stable")][: int(k)]
+        return [(int(i), float(np.sqrt(d2[i]))) for i in order]
+
+    # ---- extras ----------------------------------------------------------------------------
+    def _read_extras(self) -> dict:
+        out = {}
+        folder = self.path / "extras"
+        if folder.is_dir():
+            for p in sorted(folder.glob("*.json")):
+                try:
+                    out[p.stem] = json.loads(p.read_text(encoding="utf-8"))
+                except (OSError, ValueError) as exc:
+                    raise LibraryError(f"extra {p.name} of library {self.path} is unreadable: {exc}") from None
+        return out
+
+    def write_extra(self, name: str, data: dict) -> pathlib.Path:
+        """Store a JSON-serialisable dict as ``extras/NAME.json`` (atomic) and in :attr:`extras`."""
+        if not name or not all(c.isalnum() or c in "-_" for c in name):
+            raise InputError(f"extra name must be letters, digits, '-' or '_', got {name!r}")
+        try:
+            json.dumps(data)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"extra {name!r} is not JSON-serialisable: {exc}") from None
+        path = self.path / "extras" / f"{name}.json"
+        _write_json(path, data)
+        self.extras[name] = json.loads(json.dumps(data))
+        return path
+
+
+def _shipped_dir(name: str) -> pathlib.Path:
+    from .models import data_dir
+
+    return data_dir("precomputed") / name
+
+
+def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library:
+    """Load a library folder, or the shipped library of a robot by name.
+
+    Parameters
+    ----------
+    path_or_robot_name : str or path-like
+        A library folder, or ``"planar3dof"`` / ``"scara"`` for ``precomputed/<name>/``.
+    robot : Robot, optional
+        The model to check against (default: ``load_robot(manifest robot name)``).
+    check_robot : bool
+        Require the robot fingerprint to match (a changed robot description makes the stored
+        optima and bounds stale).
+
+    Raises
+    ------
+    LibraryError
+        Missing or unreadable manifest, another robot, or an entry that is missing, corrupt,
+        truncated or fails its checksum (the message names the entry).
+    """
+    p = pathlib.Path(str(path_or_robot_name))
+    if not (p / "manifest.json").exists() and not p.is_absolute() and len(p.parts) == 1:
+        shipped = _shipped_dir(p.name)
+        if (shipped / "manifest.json").exists():
+            p = shipped
+    mpath = p / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise LibraryError(f"no library at {p}: {mpath.name} is missing (build one with `deformopt build-library`)") from None
+    except (OSError, ValueError) as exc:
+        raise LibraryError(f"manifest of library {p} is unreadable: {exc}") from None
+    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+        raise LibraryError(f"{mpath} is not a deformopt library of format version {FORMAT_VERSION}")
+    if robot is None:
+        from .models import load_robot
+
+        robot = load_robot(manifest["robot_name"])
+    if check_robot and robot.fingerprint() != manifest["robot_fingerprint"]:
+        raise LibraryError(
+            f"library {p} was built for another description of robot {manifest['robot_name']!r} "
+            f"(fingerprint {manifest['robot_fingerprint'][:12]}..., current {robot.fingerprint()[:12]}...); rebuild it"
+        )
+    records = manifest["entries"]
+    metas, arrays = [], []
+    packed = _read_pack(p, manifest) if manifest.get("packed") else {}
+    for rec in records:
+        key = rec["key"]
+        if key in packed:
+            arr = packed[key]
+        else:
+            f = p / "entries" / f"{key}.npz"
+            if not f.exists():
+                raise LibraryError(f"library {p}: entry {key} is missing (neither in {manifest.get('packed')} nor entries/{key}.npz)")
+            meta_f, arr = _read_entry(f)
+        if entry_checksum(arr) != rec["checksum"]:
+            raise LibraryError(f"library {p}: entry {key} fails its checksum (the file was modified or corrupted); rebuild that entry")
+        metas.append({k: rec[k] for k in _META})
+        arrays.append(arr)
+    return Library(p, manifest, metas, arrays, robot)
+
+
+# --------------------------------------------------------------------------------------------
+# packing: one npz with every field concatenated over entries (loads in milliseconds)
+# --------------------------------------------------------------------------------------------
+def _pack(folder: pathlib.Path, keys: list, arrays: list) -> str:
+    """Write ``library.npz``: per field, the entries' arrays flattened and concatenated, with shapes."""
+    out = {"keys": np.array(keys, dtype=str)}
+    for f in _FIELDS:
+        parts = [np.asarray(a[f], float) for a in arrays]
+        shapes = np.full((len(parts), 3), -1, dtype=np.int64)
+        for i, a in enumerate(parts):
+            shapes[i, : a.ndim] = a.shape
+        out[f] = np.concatenate([a.ravel() for a in parts]) if parts else np.zeros(0)
+        out[f + "__shape"] = shapes
+    _atomic_write(folder / "library.npz", lambda fh: np.savez(fh, **out))
+    return "library.npz"
+
+
+def _read_pack(folder: pathlib.Path, manifest: dict) -> dict:
+    """``{key: {field: array}}`` from ``library.npz``."""
+    path = folder / manifest["packed"]
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise LibraryError(f"library {folder}: the packed file {path.name} is missing") from None
+    except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError...
+        raise LibraryError(f"library {folder}: the packed file {path.name} is unreadable (corrupt or truncated): {exc}") from None
+    try:
+        keys = [str(k) for k in data["keys"]]
+        out = {k: {} for k in keys}
+        for f in _FIELDS:
+            shapes, flat = data[f + "__shape"], data[f]
+            if shapes.shape != (len(keys), 3):
+                raise ValueError(f"field {f} has shapes for {shapes.shape[0]} entries, the file has {len(keys)} keys")
+            sizes = [int(np.prod([d for d in row if d >= 0])) for row in shapes]
+            offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+            if offs[-1] != flat.size:
+                raise ValueError(f"field {f} holds {flat.size} numbers, its shapes need {offs[-1]}")
+            for i, k in enumerate(keys):
+                out[k][f] = flat[offs[i]:offs[i + 1]].reshape(tuple(int(d) for d in shapes[i] if d >= 0))
+    except (KeyError, ValueError) as exc:
+        raise LibraryError(f"library {folder}: the packed file {path.name} is inconsistent ({exc}); rebuild the library") from None
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# build specs
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Task:
+    """One trajectory to build: boundary states, cost and duration.
+
+    Attributes
+    ----------
+    key : str
+        ``GROUP-HASH``: the hash covers everything that determines the solution, so a resumed
+        build recognises finished entries and a changed spec never reuses stale ones.
+    group : str
+    cost : dict
+        Cost weights (see :class:`~deformopt.collocation.Cost`).
+    start, goal, start_vel, goal_vel : tuple of float
+    duration : float, s
+        Fixed duration, or the initial guess of a free-time cost.
+    """
+
+    key: str
+    group: str
+    cost: dict
+    start: tuple
+    goal: tuple
+    start_vel: tuple
+    goal_vel: tuple
+    duration: float
+
+
+@dataclass(frozen=True)
+class BuildSpec:
+    """A parsed build spec (see :func:`read_spec` for the TOML format).
+
+    Attributes
+    ----------
+    robot : str
+        Shipped robot name or description path.
+    N : int
+        Grid intervals of every trajectory.
+    constraints : Constraints
+    solver : SolverSettings
+    tasks : tuple of Task
+    skipped : tuple of (group, reason) pairs
+        Requested boundary states that cannot be planned (unreachable, singular, too fast).
+    raw : dict
+        The spec as read (recorded in the manifest).
+    chunk : int
+        Trajectories per work item; each item is solved in order, warm-starting from its
+        predecessor, so larger chunks warm-start more and parallelise less.
+    store_solver_state : bool
+        Keep each entry's IPOPT primal/dual vectors (for warm-started re-optimisation); they
+        more than double an entry's size, so the shipped libraries leave them out.
+    warm_free_time : bool
+        Warm-start free-time (minimum-time) costs too.  Off by default: measured on planar3dof
+        at N = 40, a primal-dual warm start of minimum time from a neighbour took 200-300 IPOPT
+        iterations against 30-40 cold (the active torque limits switch elsewhere).
+    """
+
+    robot: str
+    N: int
+    constraints: Constraints
+    solver: SolverSettings
+    tasks: tuple
+    skipped: tuple
+    raw: dict
+    chunk: int = 8
+    warm_free_time: bool = False
+    store_solver_state: bool = True
+
+
+def _grid(group: dict, name: str, dim: int, task_names) -> list:
+    """Explicit list ``name + 's'`` plus the cartesian product ``name + '_grid'`` (one list per task axis)."""
+    pts = [tuple(float(v) for v in p) for p in group.get(name + "s", [])]
+    grid = group.get(name + "_grid")
+    if grid is not None:
+        missing = [a for a in task_names if a not in grid]
+        if missing:
+            raise InputError(f"{name}_grid needs a list for every task axis {list(task_names)}; missing {missing}")
+        axes = [np.asarray(grid[a], float).ravel() for a in task_names]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        pts += [tuple(float(v) for v in row) for row in np.stack([m.ravel() for m in mesh], axis=1)]
+    for p in pts:
+        if len(p) != dim:
+            raise InputError(f"{name} {p} has {len(p)} coordinates, the robot's task space has {dim}")
+    return pts
+
+
+def read_spec(spec, *, robot=None) -> BuildSpec:
+    """Parse a build spec (a TOML path or the equivalent dict) and expand its groups into tasks.
+
+    Format::
+
+        robot = "planar3dof"
+        N = 40
+        chunk = 8                      # optional
+        [constraints]                  # optional, fields of collocation.Constraints
+        torque_reserve = 0.15
+        [solver]                       # optional, fields of collocation.SolverSettings
+        tol = 1e-8
+        [[group]]
+        name = "paper"
+        cost = "energy"                # or a table of weights: {energy = 1.0, time = 0.2}
+        duration = 1.0                 # s: fixed, or the initial guess of a free-time cost
+        starts = [[0.0, 0.30, 0.785]]  # and/or start_grid = {x = [...], y = [...], phi = [...]}
+        goals = [[0.18, 0.46, 0.785]]  # and/or goal_grid
+        start_vels = [[0, 0, 0]]       # default: at rest
+        goal_vels = [[-0.4, 0.4, 0.08]]
+        same_start_goal = false        # optional: keep start == goal pairs (default skipped)
+
+    Every group expands to the product starts x goals x start_vels x goal_vels.  States the
+    robot cannot plan (unreachable, singular, too fast) are listed in ``skipped`` instead.
+    """
+    from .collocation import check_boundary_state
+    from .models import load_robot
+
+    if isinstance(spec, dict):
+        raw = spec
+    else:
+        path = pathlib.Path(spec)
+        try:
+            raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputError(f"build spec {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"build spec {path} is not valid TOML: {exc}") from None
+    for k in ("robot", "N", "group"):
+        if k not in raw:
+            raise InputError(f"build spec: missing {k!r} (see deformopt.library.read_spec for the format)")
+    robot = robot or load_robot(raw["robot"])
+    dim = robot.task_dim
+    try:
+        constraints = Constraints(**raw.get("constraints", {}))
+        solver = SolverSettings(**raw.get("solver", {}))
+    except TypeError as exc:
+        raise InputError(f"build spec: {exc}") from None
+    N = int(raw["N"])
+    tasks, skipped, seen = [], [], set()
+    for gi, g in enumerate(raw["group"]):
+        gname = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(g.get("name", f"g{gi}")))
+        cost = Cost.parse(g.get("cost", "energy"))
+        weights = {k: getattr(cost, k) for k in ("time", "energy", "torque_rate", "jerk") if getattr(cost, k) > 0}
+        duration = float(g.get("duration", 1.0))
+        starts, goals = _grid(g, "start", dim, robot.task_names), _grid(g, "goal", dim, robot.task_names)
+        v0s = [tuple(map(float, v)) for v in g.get("start_vels", [[0.0] * dim])]
+        v1s = [tuple(map(float, v)) for v in g.get("goal_vels", [[0.0] * dim])]
+        if not starts or not goals:
+            raise InputError(f"build spec group {gname!r} needs starts (or start_grid) and goals (or goal_grid)")
+        bad = {}
+        for s0 in starts:
+            for s1 in goals:
+                if s0 == s1 and not g.get("same_start_goal", False):
+                    continue
+                for v0 in v0s:
+                    for v1 in v1s:
+                        reason = None
+                        for nm, pose, vel in (("start", s0, v0), ("goal", s1, v1)):
+                            if (pose, vel) not in bad:
+                                try:
+                                    check_boundary_state(robot, pose, vel, constraints=constraints, name=nm)
+                                    bad[(pose, vel)] = None
+                                except InputError as exc:
+                                    bad[(pose, vel)] = str(exc)
+                            reason = reason or bad[(pose, vel)]
+                        if reason:
+                            skipped.append((gname, reason))
+                            continue
+                        ident = json.dumps([weights, s0, s1, v0, v1, duration, N, constraints.to_dict()], sort_keys=True)
+                        key = f"{gname}-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
+                        if key in seen:
+                            continue
+                        seen.add(key)
+                        tasks.append(Task(key, gname, weights, s0, s1, v0, v1, duration))
+    if skipped:
+        log.warning("build spec: %d requested trajectories skipped (boundary states that cannot be planned), e.g. %s",
+                    len(skipped), skipped[0][1])
+    return BuildSpec(robot=str(raw["robot"]), N=N, constraints=constraints, solver=solver, tasks=tuple(tasks),
+                     skipped=tuple(skipped), raw=raw, chunk=int(raw.get("chunk", 8)),
+                     warm_free_time=bool(raw.get("warm_free_time", False)),
+                     store_solver_state=bool(raw.get("store_solver_state", True)))
+
+
+# --------------------------------------------------------------------------------------------
+# building
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BuildReport:
+    """What a build did.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    total : int
+        Trajectories in the spec.
+    built : int
+        Solved by this run.
+    reused : int
+        Found finished from an earlier (interrupted) run.
+    failed : int
+        Entries (of all) whose solve did not converge (recorded with their status).
+    skipped : int
+        Boundary states the spec asked for that cannot be planned.
+    wall_time : float, s
+    """
+
+    path: pathlib.Path
+    total: int
+    built: int
+    reused: int
+    failed: int
+    skipped: int
+    wall_time: float
+
+
+def _order_chain(tasks: list) -> list:
+    """Greedy nearest-neighbour order over the boundary states (consecutive tasks warm-start each other)."""
+    if len(tasks) <= 2:
+        return list(tasks)
+    feats = np.array([t.start + t.goal + t.start_vel + t.goal_vel for t in tasks])
+    scale = np.maximum(feats.std(axis=0), 1e-6)
+    f = feats / scale
+    left = list(range(len(tasks)))
+    order = [left.pop(0)]
+    while left:
+        d = np.linalg.norm(f[left] - f[order[-1]], axis=1)
+        order.append(left.pop(int(np.argmin(d))))
+    return [tasks[i] for i in order]
+
+
+def _chunks(spec: BuildSpec, todo: list) -> list:
+    groups: dict = {}
+    for t in todo:
+        groups.setdefault(json.dumps(sorted(t.cost)), []).append(t)
+    out = []
+    for ts in groups.values():
+        ordered = _order_chain(ts)
+        out += [ordered[i:i + spec.chunk] for i in range(0, len(ordered), spec.chunk)]
+    return out
+
+
+# Problem caches per thread: dask workers may run several tasks in threads of one process.
+_LOCAL = threading.local()
+
+
+def _solve_chunk(robot_desc: dict, N: int, constraints: dict, solver: dict, tasks: list, warm_free_time: bool,
+                 store_solver_state: bool = True) -> list:
+    """Solve ``tasks`` (dicts) in order, each warm-started from its converged predecessor.
+
+    Runs in worker processes (local pool or dask): takes and returns plain data only.
+    """
+    from .collocation import CollocationProblem
+    from .models import robot_from_dict
+
+    cache = getattr(_LOCAL, "problems", None)
+    if cache is None:
+        cache = _LOCAL.problems = {}
+    cons = Constraints(**constraints)
+    sett = SolverSettings(**solver)
+    out, prev = [], None
+    robot = None
+    for t in tasks:
+        cost = Cost(**t["cost"])
+        key = (json.dumps(robot_desc, sort_keys=True), N, cost.structure, cons.structure, sett)
+        prob = cache.get(key)
+        if prob is None:
+            robot = robot or robot_from_dict(robot_desc)
+            prob = cache[key] = CollocationProblem(robot, N, cost=cost, constraints=cons, settings=sett)
+        warm = prev if (prev is not None and prev.ok and (warm_free_time or not cost.free_time)) else None
+        res = prob.solve(t["start"], t["goal"], t["start_vel"], t["goal_vel"], t["duration"], warm=warm, cost=cost)
+        if warm is not None and not res.ok:
+            # A warm start can stall where a cold start succeeds: retry cold before recording a failure.
+            res = prob.solve(t["start"], t["goal"], t["start_vel"], t["goal_vel"], t["duration"], cost=cost)
+        prev = res
+        arrays = _result_arrays(res)
+        if not store_solver_state:
+            arrays.update({k: np.zeros(0) for k in _SOLVER})
+        out.append((_result_meta(t["key"], res), arrays))
+    return out
+
+
+def _existing(folder: pathlib.Path, manifest: dict | None, wanted: set) -> dict:
+    """Finished entries of an earlier run: ``{key: (meta, arrays)}`` (unreadable files are rebuilt)."""
+    found = {}
+    if manifest and manifest.get("packed") and (folder / manifest["packed"]).exists():
+        try:
+            packed = _read_pack(folder, manifest)
+            recs = {r["key"]: r for r in manifest["entries"]}
+            for k, arr in packed.items():
+                if k in wanted and k in recs and entry_checksum(arr) == recs[k]["checksum"]:
+                    found[k] = ({m: recs[k][m] for m in _META}, arr)
+        except LibraryError as exc:
+            log.warning("ignoring the packed file of %s (%s); its entries are rebuilt", folder, exc)
+    edir = folder / "entries"
+    if edir.is_dir():
+        for p in edir.glob(".*.tmp"):
+            p.unlink()  # leftovers of a killed write
+        for p in edir.glob("*.npz"):
+            if p.stem in wanted and p.stem not in found:
+                try:
+                    found[p.stem] = _read_entry(p)
+                except LibraryError as exc:
+                    log.warning("rebuilding entry %s: %s", p.stem, exc)
+    return found
+
+
+def _write_manifest(folder: pathlib.Path, spec: BuildSpec, robot, entries: dict, order: list, packed: str | None, region) -> dict:
+    from . import __version__
+
+    records = []
+    for k in order:
+        if k in entries:
+            meta, arr = entries[k]
+            records.append({**meta, "checksum": entry_checksum(arr)})
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "robot_name": robot.name,
+        "robot_fingerprint": robot.fingerprint(),
+        "deformopt_version": __version__,
+        "settings": {
+            "N": spec.N,
+            "constraints": spec.constraints.to_dict(),
+            "solver": dataclasses.asdict(spec.solver),
+            "chunk": spec.chunk,
+            "warm_free_time": spec.warm_free_time,
+            "store_solver_state": spec.store_solver_state,
+        },
+        "spec": spec.raw,
+        "packed": packed,
+        "region": region.to_dict() if region is not None else None,
+        "skipped": [{"group": g, "reason": r} for g, r in spec.skipped],
+        "entries": records,
+    }
+    _write_json(folder / "manifest.json", manifest)
+    return manifest
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """One BLAS/OpenMP thread per worker process while the pool starts (one worker per core;
+    threaded linear algebra inside every worker oversubscribes the cores and was measured to
+    double each solve's time)."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in names}
+    for k in names:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: str | None = None,
+          progress: bool = True, keep_entries: bool = True, robot=None) -> BuildReport:
+    """Build (or finish building) a library.
+
+    Parameters
+    ----------
+    spec : BuildSpec, dict or path
+        See :func:`read_spec`.
+    out : path
+        Library folder (created).  Entries already there are kept (resume).
+    workers : int
+        Local worker processes (``executor="process"``); ``1`` solves in this process.
+    executor : {"process", "dask"}
+        ``"dask"`` submits the work items to a dask.distributed scheduler.
+    scheduler : str
+        The dask scheduler address (``tcp://host:port``), required with ``executor="dask"``.
+    progress : bool
+        Show a tqdm progress bar (on stderr).
+    keep_entries : bool
+        Keep ``entries/*.npz`` after packing (``False`` leaves only ``library.npz``).
+    robot : Robot, optional
+        Overrides the spec's robot (it must have the same name).
+
+    Returns
+    -------
+    BuildReport
+    """
+    from tqdm.auto import tqdm
+
+    from .models import load_robot
+
+    t0 = time.perf_counter()
+    robot = robot or (spec.robot if isinstance(spec, BuildSpec) else None)
+    if not isinstance(spec, BuildSpec):
+        spec = read_spec(spec, robot=robot if robot is not None and not isinstance(robot, str) else None)
+    robot = load_robot(spec.robot) if robot is None or isinstance(robot, str) else robot
+    if executor not in ("process", "dask"):
+        raise InputError(f"executor must be 'process' or 'dask', got {executor!r}")
+    if executor == "dask" and not scheduler:
+        raise InputError("executor='dask' needs scheduler='tcp://HOST:PORT' (a running dask.distributed scheduler)")
+    if int(workers) != workers or workers < 1:
+        raise InputError(f"workers must be a positive integer, got {workers!r}")
+    folder = pathlib.Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    manifest = None
+    if (folder / "manifest.json").exists():
+        try:
+            manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+        except ValueError:
+            manifest = None
+        if manifest and manifest.get("robot_fingerprint") != robot.fingerprint():
+            raise LibraryError(
+                f"{folder} holds a library of another robot description ({manifest.get('robot_name')!r}, "
+                f"fingerprint {str(manifest.get('robot_fingerprint'))[:12]}...); choose another --out or delete it"
+            )
+    order = [t.key for t in spec.tasks]
+    entries = _existing(folder, manifest, set(order))
+    reused = len(entries)
+    todo = [t for t in spec.tasks if t.key not in entries]
+    packed = manifest.get("packed") if manifest and manifest.get("packed") and (folder / manifest["packed"]).exists() else None
+    log.info("library %s: %d trajectories, %d already built, %d to solve", folder, len(order), reused, len(todo))
+
+    chunks = _chunks(spec, todo)
+    desc = robot.to_dict()
+    cons, sett = spec.constraints.to_dict(), dataclasses.asdict(spec.solver)
+    bar = tqdm(total=len(todo), desc=f"build {robot.name}", unit="traj", disable=not progress, file=sys.stderr)
+    last_manifest = time.perf_counter()
+
+    def record(items):
+        nonlocal last_manifest
+        for meta, arr in items:
+            _write_entry(folder, meta, arr)
+            entries[meta["key"]] = (meta, arr)
+        bar.update(len(items))
+        if time.perf_counter() - last_manifest > 2.0:
+            _write_manifest(folder, spec, robot, entries, order, packed, None)
+            last_manifest = time.perf_counter()
+
+    payloads = [[dataclasses.asdict(t) for t in c] for c in chunks]
+    try:
+        if executor == "dask":
+            from dask.distributed import Client, as_completed
+
+            with Client(scheduler, timeout="30s") as client:
+                futs = [client.submit(_solve_chunk, desc, spec.N, cons, sett, p, spec.warm_free_time, spec.store_solver_state, pure=False) for p in payloads]
+                for fut in as_completed(futs):
+                    record(fut.result())
+        elif workers == 1:
+            for p in payloads:
+                record(_solve_chunk(desc, spec.N, cons, sett, p, spec.warm_free_time, spec.store_solver_state))
+        else:
+            import multiprocessing
+
+            ctx = multiprocessing.get_context("spawn")  # casadi objects must not be forked mid-use
+            with _single_threaded_children(), concurrent.futures.ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
+                futs = [pool.submit(_solve_chunk, desc, spec.N, cons, sett, p, spec.warm_free_time, spec.store_solver_state) for p in payloads]
+                for fut in concurrent.futures.as_completed(futs):
+                    record(fut.result())
+    finally:
+        bar.close()
+        _write_manifest(folder, spec, robot, entries, order, packed, None)
+
+    keys = [k for k in order if k in entries]
+    packed = _pack(folder, keys, [entries[k][1] for k in keys])
+    lib_metas = [entries[k][0] for k in keys]
+    tmp = Library(folder, {"robot_name": robot.name, "robot_fingerprint": robot.fingerprint()}, lib_metas,
+                  [entries[k][1] for k in keys], None)
+    _write_manifest(folder, spec, robot, entries, order, packed, tmp.region)
+    if not keep_entries and (folder / "entries").is_dir():
+        for p in (folder / "entries").glob("*.npz"):
+            p.unlink()
+        (folder / "entries").rmdir()
+    failed = sum(1 for k in keys if not Status(entries[k][0]["status"]).ok)
+    wall = time.perf_counter() - t0
+    log.info("library %s: %d entries (%d failed) in %.1f s", folder, len(keys), failed, wall)
+    return BuildReport(path=folder, total=len(order), built=len(todo), reused=reused, failed=failed,
+                       skipped=len(spec.skipped), wall_time=wall)

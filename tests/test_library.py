@@ -1,0 +1,250 @@
+"""Trajectory libraries: build, resume, integrity, query, and the shipped libraries."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+import deformopt
+from deformopt import collocation as co
+from deformopt import library as L
+from deformopt.errors import InputError, LibraryError
+
+PI4 = float(np.pi / 4)
+START = [0.0, 0.30, PI4]
+
+
+def small_spec(n_goals: int = 4, chunk: int = 2, N: int = 10, extra_groups=()) -> dict:
+    xs = [0.05, 0.10, 0.15, 0.20, 0.25, -0.05, -0.10, -0.15][:n_goals]
+    return {
+        "robot": "planar3dof",
+        "N": N,
+        "chunk": chunk,
+        "constraints": {"torque_reserve": 0.1},
+        "group": [
+            {"name": "e", "cost": "energy", "duration": 1.0, "starts": [START], "goals": [[x, 0.45, PI4] for x in xs],
+             "goal_vels": [[0.0, 0.0, 0.0]]},
+            *extra_groups,
+        ],
+    }
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """A small library with one deliberately infeasible entry (far goal in 0.05 s)."""
+    out = tmp_path_factory.mktemp("lib") / "small"
+    bad = {"name": "bad", "cost": "energy", "duration": 0.05, "starts": [START], "goals": [[-0.25, 0.5, 1.5]]}
+    spec = small_spec(extra_groups=[bad])
+    spec["solver"] = {"max_iter": 150}
+    rep = L.build(spec, out, progress=False)
+    return out, rep
+
+
+def test_build_load_index_and_query(built):
+    out, rep = built
+    assert rep.total == 5 and rep.built == 5 and rep.reused == 0 and rep.failed == 1
+    lib = L.load(out)
+    assert len(lib) == 5
+    assert lib.robot_name == "planar3dof"
+    assert lib.robot_fingerprint == deformopt.load_robot("planar3dof").fingerprint()
+    entries = list(lib)
+    assert all(isinstance(e, co.TrajectoryResult) for e in entries)
+    assert sum(e.ok for e in entries) == 4
+    bad = [i for i, e in enumerate(entries) if not e.ok][0]
+    assert lib[bad].status in (co.Status.INFEASIBLE, co.Status.ITERATION_LIMIT, co.Status.SOLVER_ERROR)
+    # Querying an entry's own boundary states finds it at distance 0; failed entries never come back.
+    for i, e in enumerate(entries):
+        hits = lib.nearest(e.start, e.goal, e.start_vel, e.goal_vel, k=10)
+        assert bad not in [h[0] for h in hits]
+        if e.ok:
+            assert hits[0] == (i, 0.0)
+        assert [h[1] for h in hits] == sorted(h[1] for h in hits)
+    # The entries carry the offline bounds of their own interpolant.
+    e = entries[0]
+    b = co.hermite_interval_bounds(e.t, e.x, e.xd)
+    np.testing.assert_allclose(e.xd_bound, b.xd_norm)
+    np.testing.assert_allclose(e.xdd_bound_axis, b.xdd_axis)
+    assert e.sample([0.5]).q.shape == (1, 3)
+    # The region contains every converged entry's joints and poses.
+    reg = lib.region
+    for e in entries:
+        if e.ok:
+            assert np.all(e.q >= reg.q_min - 1e-9) and np.all(e.q <= reg.q_max + 1e-9)
+            assert np.all(e.x >= reg.x_min - 1e-12) and np.all(e.x <= reg.x_max + 1e-12)
+    with pytest.raises(InputError):
+        lib.nearest(START, [0.1, 0.4], k=1)
+
+
+def test_warm_started_entries_match_cold_solves(built):
+    out, _ = built
+    lib = L.load(out)
+    prob = co.CollocationProblem(deformopt.load_robot("planar3dof"), 10, cost="energy", constraints=co.Constraints(torque_reserve=0.1))
+    for e in list(lib)[:4]:
+        cold = prob.solve(e.start, e.goal, e.start_vel, e.goal_vel, e.duration)
+        assert cold.cost == pytest.approx(e.cost, rel=1e-6)
+        np.testing.assert_allclose(cold.x, e.x, atol=1e-6)
+
+
+def test_rebuild_reuses_everything_and_extras_roundtrip(built, tmp_path):
+    out, _ = built
+    rep = L.build(L.read_spec(json.loads((out / "manifest.json").read_text())["spec"]), out, progress=False)
+    assert rep.built == 0 and rep.reused == 5
+    lib = L.load(out)
+    lib.write_extra("constants", {"m": [1.0, 2.0], "note": "test"})
+    assert L.load(out).extras["constants"] == {"m": [1.0, 2.0], "note": "test"}
+    with pytest.raises(InputError):
+        lib.write_extra("../evil", {})
+    with pytest.raises(InputError):
+        lib.write_extra("x", {"a": object()})
+
+
+def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_corrupted_truncated_and_foreign_libraries_are_detected(built, tmp_path):
+    out, _ = built
+    # A changed number inside the packed file fails that entry's checksum.
+    lib_dir = _copy(out, tmp_path / "flipped")
+    pack = dict(np.load(lib_dir / "library.npz", allow_pickle=False))
+    pack["x"] = pack["x"].copy()
+    pack["x"][5] += 1e-3  # inside the first entry
+    np.savez(lib_dir / "library.npz", **pack)
+    first = json.loads((lib_dir / "manifest.json").read_text())["entries"][0]["key"]
+    with pytest.raises(LibraryError, match=first):
+        L.load(lib_dir)
+    # A truncated packed file.
+    lib_dir = _copy(out, tmp_path / "truncated")
+    data = (lib_dir / "library.npz").read_bytes()
+    (lib_dir / "library.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(LibraryError, match="corrupt or truncated"):
+        L.load(lib_dir)
+    # An entry file that disappeared (unpacked library).
+    lib_dir = _copy(out, tmp_path / "missing")
+    man = json.loads((lib_dir / "manifest.json").read_text())
+    man["packed"] = None
+    (lib_dir / "manifest.json").write_text(json.dumps(man))
+    victim = man["entries"][2]["key"]
+    (lib_dir / "entries" / f"{victim}.npz").unlink()
+    with pytest.raises(LibraryError, match=victim):
+        L.load(lib_dir)
+    # Another robot description.
+    heavier = deformopt.load_robot("planar3dof").with_effect("payload", mass=0.5)
+    with pytest.raises(LibraryError, match="another description"):
+        L.load(out, robot=heavier)
+    with pytest.raises(LibraryError, match="missing"):
+        L.load(tmp_path / "nowhere")
+
+
+def test_kill_and_resume_loses_nothing(tmp_path):
+    out = tmp_path / "killed"
+    spec = small_spec(n_goals=8, chunk=1, N=10)
+    spec_path = tmp_path / "spec.json"
+    spec_path.write_text(json.dumps(spec))
+    script = textwrap.dedent(f"""
+        import json, time
+        from deformopt import collocation, library
+        _solve = collocation.CollocationProblem.solve
+        def slow(self, *a, **k):  # slow enough to be killed mid-build
+            time.sleep(0.4)
+            return _solve(self, *a, **k)
+        collocation.CollocationProblem.solve = slow
+        library.build(json.load(open({str(spec_path)!r})), {str(out)!r}, progress=False)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            files = list((out / "entries").glob("*.npz")) if (out / "entries").is_dir() else []
+            if len(files) >= 3:
+                break
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert not (out / "library.npz").exists()  # killed before the end
+    before = {p.name: p.read_bytes() for p in (out / "entries").glob("*.npz")}
+    assert 3 <= len(before) < 8
+    rep = L.build(spec, out, progress=False)
+    assert rep.reused >= len(before) and rep.reused + rep.built == 8
+    lib = L.load(out)
+    assert len(lib) == 8 and all(e.ok for e in lib)
+    for name, data in before.items():  # nothing written before the kill was lost or rewritten
+        assert (out / "entries" / name).read_bytes() == data
+    assert not list((out / "entries").glob(".*.tmp"))
+
+
+def test_process_pool_and_dask_builds_agree(tmp_path):
+    from dask.distributed import LocalCluster
+
+    spec = small_spec(n_goals=2, chunk=1, N=8)
+    pool = L.build(spec, tmp_path / "pool", workers=2, progress=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1")
+        dask = L.build(spec, tmp_path / "dask", executor="dask", scheduler=cluster.scheduler_address, progress=False)
+    assert pool.built == dask.built == 2
+    a, b = L.load(tmp_path / "pool"), L.load(tmp_path / "dask")
+    for ea, eb in zip(a, b):
+        assert ea.cost == pytest.approx(eb.cost, rel=1e-8)
+    with pytest.raises(InputError, match="scheduler"):
+        L.build(spec, tmp_path / "x", executor="dask")
+
+
+def test_spec_errors_are_clear(tmp_path):
+    with pytest.raises(InputError, match="missing 'group'"):
+        L.read_spec({"robot": "planar3dof", "N": 10})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("robot = ")
+    with pytest.raises(InputError, match="TOML"):
+        L.read_spec(bad)
+    spec = small_spec(n_goals=1)
+    spec["group"][0]["goals"].append([2.0, 2.0, 0.0])  # outside the workspace: skipped, with the reason
+    s = L.read_spec(spec)
+    assert len(s.tasks) == 1 and len(s.skipped) == 1 and "outside the workspace" in s.skipped[0][1]
+
+
+# ---- the shipped libraries ---------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["planar3dof", "scara"])
+def test_shipped_libraries_load_and_match_current_robots(name):
+    robot = deformopt.load_robot(name)
+    lib = L.load(name)  # checks the fingerprint and every checksum
+    assert lib.robot_fingerprint == robot.fingerprint()
+    assert lib.manifest["deformopt_version"] == deformopt.__version__
+    assert 50 <= len(lib) <= 400
+    assert lib.converged.mean() > 0.95
+    spec = L.read_spec(lib.path.parent / f"{name}.spec.toml")
+    assert sorted(t.key for t in spec.tasks) == sorted(lib.keys)  # the committed spec built it
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(lib), 5, replace=False):
+        e = lib[int(i)]
+        lo, hi = robot.torque_limits(e.qd)
+        tol = 1e-5 * robot.limits.torque.magnitude
+        assert np.all(e.tau <= (1 - e.torque_reserve) * hi + tol) and np.all(e.tau >= (1 - e.torque_reserve) * lo - tol)
+        np.testing.assert_allclose(e.x[0], e.start, atol=1e-7)
+        np.testing.assert_allclose(e.xd[-1], e.goal_vel, atol=1e-7)
+        np.testing.assert_allclose(e.xd_bound, co.hermite_interval_bounds(e.t, e.x, e.xd).xd_norm)
+
+
+def test_shipped_planar_library_holds_the_paper_example():
+    lib = L.load("planar3dof")
+    hits = lib.nearest(START, [0.18, 0.46, PI4], goal_vel=[-0.4, 0.4, 0.08], k=3)
+    assert hits[0][1] == pytest.approx(0.0, abs=1e-12)
+    costs = {lib[i].cost_name for i, d in hits if d < 1e-12}
+    assert "energy" in costs
+    # Entries near the paper's deformed goal exist (its velocity exceeds qd2's limit: 0.8 x it is stored).
+    hits = lib.nearest(START, [-0.23, 0.56, 0.64], goal_vel=[-0.53, 0.66, 0.03], k=1)
+    e = lib[hits[0][0]]
+    np.testing.assert_allclose(e.goal, [-0.23, 0.56, 0.64])
