@@ -161,14 +161,16 @@ def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows:
         linear += [e for e in robot.effect_names if e in LINEAR_EFFECTS and e not in linear]
     other = [e for e in effects if e not in LINEAR_EFFECTS]
     for _ in range(settings.sweeps if other and len(linear) + len(other) > 1 else 1):
-        if linear:
-            for name, outcome in fit_linear_group(context(model, data, sigma, cache), rows, linear).items():
-                model = model.with_effect(name, **outcome.parameters)
-                params[name], unc[name] = outcome.parameters, outcome.uncertainty
+        # The new nonlinear effects first: re-identifying the present linear ones before them
+        # would let those absorb what the new effects explain.
         for name in other:
             outcome = fit_candidate(context(model, data, sigma, cache), rows, name)
             model = model.with_effect(name, **outcome.parameters)
             params[name], unc[name] = outcome.parameters, outcome.uncertainty
+        if linear:
+            for name, outcome in fit_linear_group(context(model, data, sigma, cache), rows, linear).items():
+                model = model.with_effect(name, **outcome.parameters)
+                params[name], unc[name] = outcome.parameters, outcome.uncertainty
     return model, params, unc
 
 
