@@ -683,7 +683,7 @@ def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: n
     out[:, cols["c"]] = _fro(out[:, cols["c_row"]], -1)
     out[:, cols["g"]] = _fro(out[:, cols["g_row"]], -1)
     out += half @ lipschitz.T
-    return (out, J, H) if with_jacobian else out
+    return (out, J, H, M) if with_jacobian else out
 
 
 def _lipschitz_columns(d_all: np.ndarray, n: int, factor: float) -> np.ndarray:
@@ -1203,6 +1203,8 @@ class _Prepared:
     qd: np.ndarray
     qd_joint: np.ndarray
     qdd: np.ndarray
+    qdd_joint: np.ndarray
+    m_abs: object
     x1: np.ndarray
     x2: np.ndarray
 
@@ -1481,7 +1483,7 @@ class FeasibilityChecker:
         ``|w0_a| <= |qd|^T (|H0_a(p)| + lip_j . r) |qd|``.
         """
         n = self.robot.dof
-        j0, h0, centre, r = boxes
+        j0, h0, centre, r, m0 = boxes
         cols = self._cols
         lip_j = self.constants.lipschitz[cols["negsig"]]
         # J(p) = diag(R(p1), 1) J0(p) for a planar chain (position rows rotate with q1).
@@ -1521,9 +1523,15 @@ class FeasibilityChecker:
         y_max = _fro(v1, -1).max(axis=1)
         v_sq = qd_n * qd_n
         cent = main + delta0 * rows[:, cols["j"]] * v_sq + inv_p * ((r @ lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
-        cent = np.minimum(cent, inv_lo * rows[:, cols["j"]] * v_sq)
-        qdd_n = _fro(v2, -1).max(axis=1) + delta * x2 + cent
-        return qd_n, qd_i, qdd_n
+        cent_alt = inv_lo * rows[:, cols["j"]] * v_sq
+        qdd_n = _fro(v2, -1).max(axis=1) + delta * x2 + np.minimum(cent, cent_alt)
+        # Per joint: the same pieces, the joint's component of the main parts.
+        rest = cent - main
+        main_i = np.abs(j0inv @ quart).max(axis=-1)
+        qdd_i = np.abs(v2).max(axis=1) + (delta * x2)[:, None] + np.minimum(main_i + rest[:, None], cent_alt[:, None])
+        # Entry bounds of M on the box (an entry moves no more than its row's norm).
+        m_abs = np.abs(m0) + (r @ self.constants.lipschitz[cols["m_row"]].T)[:, :, None]
+        return qd_n, qd_i, qdd_n, qdd_i, m_abs
 
     def _piece_rows(self, x_range):
         c = self.constants
@@ -1541,6 +1549,7 @@ class FeasibilityChecker:
         rows = np.full((x_range.shape[0], 5 + 3 * n), -np.inf)
         j0 = np.tile(np.eye(n), (x_range.shape[0], 1, 1))
         h0 = np.zeros((x_range.shape[0], n, n, n))
+        m0 = np.zeros((x_range.shape[0], n, n))
         centre = np.zeros((x_range.shape[0], n))
         half = np.zeros((x_range.shape[0], n))
         idx = np.flatnonzero(reach)
@@ -1548,8 +1557,8 @@ class FeasibilityChecker:
             qb = q_box[idx]
             centre[idx] = qb.mean(axis=-1)
             half[idx] = 0.5 * (qb[..., 1] - qb[..., 0])
-            rows[idx], j0[idx], h0[idx] = _box_rows(self._entries, c.lipschitz, centre[idx], half[idx], with_jacobian=True)
-        return rows, outside, (j0, h0, centre, half)
+            rows[idx], j0[idx], h0[idx], m0[idx] = _box_rows(self._entries, c.lipschitz, centre[idx], half[idx], with_jacobian=True)
+        return rows, outside, (j0, h0, centre, half, m0)
 
     def prepare(self, t_grid, x_range, x1, x2, ctrl=None) -> "_Prepared":
         """The gain-independent part of a check (constants and kinematic bounds per interval)."""
@@ -1562,20 +1571,26 @@ class FeasibilityChecker:
         cols = self._cols
         sig = -rows[:, cols["negsig"]]
         singular = (sig <= self.sigma_tol) & ~outside
+        n = self.robot.dof
         if kin is None:
             with np.errstate(divide="ignore", invalid="ignore"):
                 inv_sig = np.where(sig > self.sigma_tol, 1.0 / np.where(sig > 0, sig, 1.0), np.nan)
             qd_b = x1 * inv_sig
             qdd_b = (x2 + rows[:, cols["j"]] * qd_b * qd_b) * inv_sig
-            qd_joint = np.broadcast_to(qd_b[:, None], (qd_b.size, self.robot.dof))
+            qd_joint = np.broadcast_to(qd_b[:, None], (qd_b.size, n))
+            qdd_joint = np.broadcast_to(qdd_b[:, None], (qdd_b.size, n))
+            m_abs = None
         else:
-            qd_b, qd_joint, qdd_b = kin
+            qd_b, qd_joint, qdd_b, qdd_joint, m_abs = kin
             bad = singular | outside
             qd_b = np.where(bad, np.nan, qd_b)
             qdd_b = np.where(bad, np.nan, qdd_b)
             qd_joint = np.where(bad[:, None], np.nan, qd_joint)
+            qdd_joint = np.where(bad[:, None], np.nan, qdd_joint)
+            m_abs = np.where(bad[:, None, None], np.nan, m_abs)
         return _Prepared(
-            t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b, x1=x1, x2=x2
+            t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b,
+            qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2,
         )
 
     def _refine(self, prep: "_Prepared", ctrl: np.ndarray) -> "_Prepared":
@@ -1602,8 +1617,8 @@ class FeasibilityChecker:
             outside = prep.outside.copy()
             outside[idx] = outside_i | ~np.isfinite(rows_i[:, 0])
             kin = None
-            if kin_i is not None:
-                kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd)]
+            if kin_i is not None and prep.m_abs is not None:
+                kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd, prep.qdd_joint, prep.m_abs)]
                 for full, part in zip(kin, kin_i):
                     full[idx] = np.fmin(full[idx], part)
             prep = self._finish(prep.t_grid, rows, outside, kin, prep.x1, prep.x2)
@@ -1693,6 +1708,11 @@ class FeasibilityChecker:
             m_i = rows[None, :, cols["m_row"]] + infl[..., cols["m_row"]]
             inertial = m_i * qdd_b[None, :, None]
             feedback = m_i * u_norm[..., None]
+            if prep.m_abs is not None:
+                # Entry-wise alternative |M_i. a| <= sum_j |M_ij| |a_j| with per-joint bounds.
+                m_abs = prep.m_abs[None] + infl[..., cols["m_row"]][..., :, None]  # (B, K, n, n)
+                inertial = np.minimum(inertial, (m_abs @ prep.qdd_joint[None, :, :, None])[..., 0])
+                feedback = np.minimum(feedback, (m_abs @ np.broadcast_to(u, m_abs.shape[:-1])[..., None])[..., 0])
             coriolis = (rows[None, :, cols["c_row"]] + infl[..., cols["c_row"]]) * vq * vq
             gravity = rows[None, :, cols["g_row"]] + infl[..., cols["g_row"]]
             friction = self._v * speed + self._k

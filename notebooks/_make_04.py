@@ -1,0 +1,198 @@
+"""Generate notebooks/04_feasibility.ipynb (run: python notebooks/_make_04.py)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import nbformat as nbf
+
+cells = []
+
+
+def md(text):
+    cells.append(nbf.v4.new_markdown_cell(text.strip()))
+
+
+def code(text):
+    cells.append(nbf.v4.new_code_cell(text.strip()))
+
+
+md(r"""
+# 04 — Torque feasibility of a deformed trajectory, proven in closed loop
+
+Before a deformed trajectory is executed, `deformopt.feasibility` bounds the torque the
+computed-torque + PD controller will command on every interval of the superimposed grid,
+for *any* disturbance in a stated class, and compares it with the limits (paper theorem
+(P34), per joint).  If the check fails, `deformopt.tuning.retune` searches PD gains (P37).
+
+Every constant is a proven upper bound (sampling plus a Lipschitz margin that is itself
+proven for the trigonometric structure of planar-chain models; interval IK for the joint
+range of each interval); the derivation is in the module docstring of
+`deformopt.feasibility`.  This notebook shows the verdict on the paper's example, what the
+bound is made of, how it compares with simulated torques, and what the disturbance bound and
+the gains do.
+""")
+
+code(r"""
+import matplotlib
+matplotlib.use("Agg")
+import numpy as np
+import deformopt
+from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants, interval_maxima
+from deformopt.lte import spline_deformation
+from deformopt.simulate import Disturbance, Reference, simulate, _quintic_hermite
+from deformopt.tuning import retune
+from deformopt.plotting.feasibility import plot_bounds, plot_terms, plot_normalised
+
+robot = deformopt.load_robot("planar3dof")
+constants = compute_constants(robot)          # offline; stored with the library (to_dict / from_dict)
+print(f"sigma_min lower bound over the whole reach: {constants.sigma_min:.3g} (singular poses inside: the per-interval constants matter)")
+print(f"minv = {constants.minv:.3g}, per-joint |G| bounds {np.round(constants.g_row, 2)} N m")
+""")
+
+md(r"""
+## The paper's example
+
+Start `(0, 0.30, pi/4)` at rest.  The library is not used here: a quintic stand-in for the
+optimal trajectory runs to the optimal goal `(0.18, 0.46, pi/4)` with velocity
+`(-0.4, 0.4, 0.08)` in 2 s, and is deformed to the paper's goal `(-0.23, 0.56, 0.64)` with
+velocity `(-0.53, 0.66, 0.03)`.  Gains: the paper's `kp = (1369, 1089, 841)`,
+`kv = (74, 66, 58)`; disturbance: the robot's documented default `|w_i| <= 2 rad/s^2`.
+""")
+
+code(r"""
+def stand_in(start, goal, goal_vel, duration, n=41):
+    t = np.linspace(0.0, duration, n)
+    z = np.zeros(len(start))
+    x, xd, xdd = _quintic_hermite(np.array([0.0, duration]), np.array([start, goal]), np.array([z, goal_vel]), np.array([z, z]), t)
+    return t, x, xd, xdd
+
+start = np.array([0.0, 0.30, np.pi / 4])
+t, x, xd, xdd = stand_in(start, [0.18, 0.46, np.pi / 4], [-0.4, 0.4, 0.08], 2.0)
+goal, goal_vel = np.array([-0.23, 0.56, 0.64]), np.array([-0.53, 0.66, 0.03])
+deformed = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel, segments=2)
+
+kp, kv = np.array([1369.0, 1089.0, 841.0]), np.array([74.0, 66.0, 58.0])
+checker = FeasibilityChecker(robot, constants, kp, kv, DisturbanceBound.linf(robot.disturbance.linf))
+report = checker.check(deformed)
+print(report.summary())
+q_goal = robot.inverse_kinematics(goal)
+print("joint speed the goal velocity needs:", np.round(robot.inverse_velocity(q_goal, goal_vel), 2), "rad/s; limits", robot.limits.qd_max)
+""")
+
+md(r"""
+The verdict comes with the bound, the limit and the dominant term for every interval and
+joint (`report.bound`, `report.limit`, `report.margin`, `report.dominant`).  Here the last
+intervals fail: the paper's goal velocity needs more than 7 rad/s at the elbow with the link
+data deformopt uses, above the joint-speed limits too, and near the goal the inertial term
+dominates.  The last rows:
+""")
+
+code(r"""
+rows = range(report.bound.shape[0] - 5, report.bound.shape[0])
+print("interval  t0 [s]   bound [N m]              limit     dominant")
+for k in rows:
+    print(f"{k:8d}  {report.t_grid[k]:.3f}  {np.array2string(report.bound[k], precision=1):24s} {np.array2string(report.limit[k], precision=0):10s} {list(report.dominant[k])}")
+fig = plot_terms(report, joint=1)
+""")
+
+md(r"""
+### What re-tuning does
+
+With the amplitude-bounded disturbance every bound falls with `kp` (the feedback effort to
+reject `|w| <= delta` is about `delta` whatever the gains), so the minimax gains are the
+largest allowed ones — and they cannot remove an inertial term that the motion itself needs.
+Re-tuning reports that honestly:
+""")
+
+code(r"""
+tuned = retune(checker, deformed, report=report)
+print(tuned.status.name, "-", tuned.status.value)
+print("kp:", np.round(tuned.kp, 0), " max bound/limit:", round(tuned.initial_objective, 3), "->", round(tuned.objective, 3))
+""")
+
+md(r"""
+The next fallbacks of the paper are more segments (already applied automatically: failing
+intervals are re-bounded on finer pieces) and another library trajectory.  A slower motion
+(the same path in 4 s) is accepted:
+""")
+
+code(r"""
+slow = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel * 2.0 / 4.0, segments=2, duration=4.0)
+report_slow = checker.check(slow)
+print(report_slow.summary())
+""")
+
+md(r"""
+## Bounds against the closed loop
+
+The soundness claim, made visible: the plant is the model plus a worst-case bang-bang
+disturbance `w = -delta` (aligned with the error impulse response, which is positive); the
+simulated commanded torque stays below the per-interval bound.  Dashed: the paper's
+all-joint bound (one scalar against every joint's limit) and the per-joint bound with
+constants over the whole region instead of per interval.
+""")
+
+code(r"""
+ts, xs, xds, xdds = slow.sample(500.0)
+ref = Reference.from_task(robot, ts, xs, xds, xdds)
+delta = robot.disturbance.linf
+worst = None
+for dist in (Disturbance.bang_bang(delta, signs=-np.ones(3)), Disturbance.bang_bang(delta), Disturbance.bounded(delta, seed=1, hold=0.02)):
+    log = simulate(robot, ref, kp=kp, kv=kv, disturbance=dist)
+    m = interval_maxima(report_slow.t_grid, log.t, log.tau_cmd)
+    worst = m if worst is None else np.fmax(worst, m)
+    if worst is m:
+        first_log = log
+print("simulated torque ever above the bound:", bool(np.any(worst > report_slow.bound)))
+ratio = np.nanmax(report_slow.bound / robot.limits.torque.magnitude, axis=1) / np.nanmax(worst / robot.limits.torque.magnitude, axis=1)
+print(f"bound / simulated worst case (utilisation, per interval): median {np.median(ratio):.2f}x, max {ratio.max():.2f}x")
+others = {
+    "paper all-joint": FeasibilityChecker(robot, constants, kp, kv, DisturbanceBound.linf(delta), form="paper").check(slow),
+}
+fig = plot_bounds(report_slow, simulated=first_log.tau_cmd, sim_t=first_log.t, reports=others)
+""")
+
+md(r"""
+## What the disturbance bound and the gains do
+
+`linf` mode: the error and its rate shrink with `kp`, the feedback effort does not, so a
+larger disturbance bound raises every bound by about `m_i * 1.27 delta`.  `paper` mode (an
+energy bound `||tau_d||_2 <= d`): the feedback term grows like `kp^(1/4)` while the errors
+shrink — a genuine trade-off, which is where the minimax re-tuning earns its keep.
+""")
+
+code(r"""
+deltas = np.array([0.5, 2.0, 8.0, 32.0, 128.0])
+lin = [np.nanmax(FeasibilityChecker(robot, constants, kp, kv, DisturbanceBound.linf(d)).check(slow).normalised) for d in deltas]
+scales = np.array([0.1, 0.3, 1.0, 3.0, 7.0])
+pap = [np.nanmax(FeasibilityChecker(robot, constants, kp * s, 2 * np.sqrt(kp * s), DisturbanceBound.paper(0.2)).check(slow).normalised) for s in scales]
+fig = plot_normalised({"linf: vs delta [rad/s^2]": (deltas, lin)}, xlabel="disturbance bound delta [rad/s^2]", title="amplitude-bounded disturbance")
+fig = plot_normalised({"paper, d = 0.2: vs kp / kp_paper": (scales, pap)}, xlabel="gain scale", title="energy-bounded disturbance")
+""")
+
+md(r"""
+## Re-tuning in action
+
+In paper mode with `d = 0.05 N m s^1/2`, the largest allowed gains make the motion infeasible
+(the feedback term); the minimax search finds gains in range that make it feasible, and the
+closed loop with them stays below the new bounds.
+""")
+
+code(r"""
+dist = DisturbanceBound.paper(0.05)
+hi = robot.gains.kp_max
+stiff = FeasibilityChecker(robot, constants, hi, 2 * np.sqrt(hi), dist)
+before = stiff.check(slow)
+print("at kp_max:", before.status.name, f"(max bound/limit {np.nanmax(before.normalised):.2f})")
+res = retune(stiff, slow, report=before)
+print("retune:", res.status.name, "kp =", np.round(res.kp, 1), f"max bound/limit {res.objective:.2f}", f"({res.elapsed * 1e3:.1f} ms, {res.evaluations} gain vectors)")
+log = simulate(robot, ref, kp=res.kp, kv=res.kv, disturbance=Disturbance.energy(constants.minv * dist.bound, slow.duration, seed=3, hold=0.02))
+sim = interval_maxima(res.report.t_grid, log.t, log.tau_cmd)
+print("closed loop at the tuned gains above the bound:", bool(np.any(sim > res.report.bound)))
+""")
+
+nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
+path = pathlib.Path(__file__).with_name("04_feasibility.ipynb")
+nbf.write(nb, path)
+print("wrote", path)
