@@ -44,12 +44,26 @@ interval (end points and the interior stationary point), so the bound decays alo
 
 Torque bound (per superimposed interval ``k``, per joint ``i``)
 ----------------------------------------------------------------
-Kinematics (P9)-(P21): ``qd = J^-1 xd`` and ``qdd = J^-1 (xdd - Jd qd)`` with
-``||J^-1|| <= 1/sigma`` and ``||Jd qd|| <= j ||qd||^2`` (``Jd qd = sum_a e_a qd^T H_a qd``,
+Kinematics (P9)-(P21): ``qd = J^-1 xd`` and ``qdd = J^-1 (xdd - Jd qd)``.  The paper's form
+uses ``||J^-1|| <= 1/sigma`` and ``||Jd qd|| <= j ||qd||^2`` (``Jd qd = sum_a e_a qd^T H_a qd``,
 ``H_a`` the Hessian of the forward kinematics, ``j = sup sqrt(sum_a ||H_a||^2)``), so with the
 deformation's bounds ``X1_k >= ||xd_d||``, ``X2_k >= ||xdd_d||`` on the interval::
 
     ||qd_d|| <= V_k = X1_k / sigma_k,    ||qdd_d|| <= A_k = (X2_k + j_k V_k^2) / sigma_k
+
+This is loose by up to ``cond(J)`` (about 10 on the planar arm, where ``J`` mixes metres and
+radians).  When the deformed trajectory's Bezier control points are available (``scope=
+"segment"``) the check uses instead, on each piece with joint-box centre ``p``:
+``||J^-1(q) xd|| <= max_c ||J^-1(p) a'_c|| + ||J^-1(q) - J^-1(p)|| ||xd||`` (convex hull of the
+mapped velocity control points ``a'_c``; ``||J^-1(q) - J^-1(p)|| <= ||D|| / (sigma_lo sigma_p)``
+with ``||D|| <= Lip r + r_1 ||J0(p)||``), the same per joint, the same for ``xdd``, and for the
+centripetal part the quartic Bezier ``J0(p)^-1 w0(p, y(t))`` with ``y = J(p)^-1 xd(t)``
+(control points of the product of two quadratics) plus its perturbation; the inertial and
+feedback terms then also have the entry-wise form ``sum_j |M_ij| |a_j|`` with per-joint
+acceleration bounds, and the smaller of the two is used.  Intervals whose bound still
+exceeds the limit, or looks singular, are re-bounded on 4x finer pieces (de Casteljau),
+repeatedly up to ``max_subdivide`` pieces — the paper's "more segments" remedy applied where
+it is needed; every subdivision gives valid bounds, so their minimum is one.
 
 The actual state is ``q = q_d - e``, ``qd = qd_d - ed``, hence per joint (``form="per_joint"``,
 Cauchy-Schwarz on row ``i``; ``(C qd)_i = qd^T Gamma_i qd`` with the Christoffel matrices
@@ -102,7 +116,26 @@ workspace constants).  A segment whose range leaves the region, or whose ``sigma
 bound is not positive (a singular pose may lie on it), is rejected with that reason.
 
 Dynamics terms are periodic, so the joint boxes are not wrapped; ``minv`` is taken over all
-configurations.
+configurations.  A planar chain rotated about its base has ``J(q + s e1) = diag(R(s), 1)
+J(q)``, so ``J`` and the Hessians are evaluated at ``q1 = 0`` (their singular values and
+``||Jd qd||`` do not depend on ``q1``), which makes wide ``q1`` ranges free.
+
+Scopes and cost
+---------------
+``scope="segment"`` (default) evaluates the model at every piece's joint-box centre (one
+batched, JIT-compiled call; a few milliseconds for 100 intervals) and is the tight mode.
+``scope="cells"`` looks the constants up in the precomputed task-cell table (no model
+evaluation; a few hundred microseconds, but the cells' joint boxes are wide, so it is loose
+and near-singular cells reject).  ``scope="region"`` uses the maxima over the whole region
+(the paper's workspace constants; usable only for regions far from singular poses).
+
+Limits of the proof
+-------------------
+The error bounds are for the continuous-time loop.  A controller sampled at ``dt`` with a
+zero-order hold adds a relative error of order ``omega dt`` (about 4 % at 1 kHz and
+``kp = 1369``; see the error-bound tests, which use 0.1 ms).  The torque bounds' margins
+absorb it in every closed-loop test at 1 kHz, but it is not part of the proof.  The model
+must be the controller's model (the disturbance class covers everything else).
 """
 
 from __future__ import annotations
