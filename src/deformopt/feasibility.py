@@ -1707,7 +1707,7 @@ class FeasibilityChecker:
             prepared=prep,
         )
 
-    def _core(self, prep: "_Prepared", kp):
+    def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True):
         """Vectorised bound arithmetic for a batch of gains ``kp`` (B, dof).
 
         Returns terms (5, B, K, dof), bound (B, K, dof), limit (B, K, dof) and the joint
@@ -1759,8 +1759,12 @@ class FeasibilityChecker:
             friction = float(np.max(self._v)) * vq + float(np.linalg.norm(self._k))
             gain = float(np.min(self._gain))
         shape = (kp.shape[0], rows.shape[0], self.robot.dof)
-        terms = np.stack([np.broadcast_to(a, shape) for a in (inertial, feedback, coriolis, gravity, friction)])
-        bound = terms.sum(axis=0) / gain
+        if with_terms:
+            terms = np.stack([np.broadcast_to(a, shape) for a in (inertial, feedback, coriolis, gravity, friction)])
+            bound = terms.sum(axis=0) / gain
+        else:  # the tuner needs only the sum
+            terms = None
+            bound = np.broadcast_to((inertial + feedback + coriolis + gravity + friction) / gain, shape)
         if self._speed_dep:
             limit = np.minimum(self._peak, self._stall - self._slope * speed)
         else:

@@ -78,8 +78,8 @@ class TuningSettings:
         Stop when a sweep improves the objective by less than this (relative).
     """
 
-    grid: int = 24
-    refine: int = 12
+    grid: int = 16
+    refine: int = 8
     sweeps: int = 4
     tol: float = 1e-4
 
@@ -137,7 +137,7 @@ class TuningResult:
 
 def _objective(checker: FeasibilityChecker, prep, kp: np.ndarray) -> np.ndarray:
     """``max bound/limit`` for a batch of gains ``kp`` (B, dof) -> (B,)."""
-    _, bound, limit, _ = checker._core(prep, kp)
+    _, bound, limit, _ = checker._core(prep, kp, with_terms=False)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
     ratio = np.where(np.isnan(ratio), np.inf, ratio)
