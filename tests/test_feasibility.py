@@ -451,3 +451,15 @@ def test_bad_arrays_raise():
         checker.check_arrays(deformed.t_grid, deformed.x_range, bad, deformed.xdd_bound)
     with pytest.raises(InputError):
         FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), form="loose")
+
+
+def test_cli_constants_writes_a_record_the_checker_reads(tmp_path, capsys):
+    from deformopt.cli import main
+
+    out = tmp_path / "scara_constants.json"
+    assert main(["constants", "scara", "--cells", "8,8", "--region", "0.4,0.85,0.0,0.65", "-o", str(out)]) == 0
+    assert "sigma_min" in capsys.readouterr().out
+    constants = RobotConstants.from_dict(json.loads(out.read_text()))
+    robot = deformopt.load_robot("scara")
+    assert constants.cells == (8, 8) and constants.fingerprint == robot.fingerprint()
+    assert main(["constants", "scara", "--region", "1,2"]) == 2
