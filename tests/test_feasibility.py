@@ -463,3 +463,18 @@ def test_cli_constants_writes_a_record_the_checker_reads(tmp_path, capsys):
     robot = deformopt.load_robot("scara")
     assert constants.cells == (8, 8) and constants.fingerprint == robot.fingerprint()
     assert main(["constants", "scara", "--region", "1,2"]) == 2
+
+
+def test_region_forms_and_margin():
+    from types import SimpleNamespace
+
+    robot = deformopt.load_robot("scara")
+    lib_like = SimpleNamespace(x_min=np.array([0.5, 0.1]), x_max=np.array([0.8, 0.5]))
+    c = compute_constants(robot, region=lib_like, cells=(4, 4))
+    assert np.allclose(c.task_box, [[0.4, 0.9], [0.0, 0.6]])  # library boxes get the default margin
+    c = compute_constants(robot, region={"task": [[0.5, 0.8], [0.1, 0.5]]}, margin=0.0, cells=(4, 4))
+    assert np.allclose(c.task_box, [[0.5, 0.8], [0.1, 0.5]])
+    with pytest.raises(InputError):
+        compute_constants(robot, region=[[0.5, 0.5], [0.1, 0.5]], cells=(4, 4))
+    with pytest.raises(InputError):
+        compute_constants(robot, region=[[0.5, 0.8, 0.1, 0.5]], cells=(4, 4))

@@ -170,6 +170,7 @@ __all__ = [
     "FeasibilityChecker",
     "check_feasibility",
     "interval_maxima",
+    "LIBRARY_REGION_MARGIN",
 ]
 
 logger = logging.getLogger(__name__)
@@ -990,19 +991,33 @@ class RobotConstants:
             raise InputError(f"malformed robot-constants record: {exc}") from exc
 
 
-def _region_box(robot, region) -> np.ndarray:
+#: Margin (m, rad) added around a library's region: deformations move goals beyond the entries.
+LIBRARY_REGION_MARGIN = 0.1
+
+
+def _region_box(robot, region, margin) -> np.ndarray:
     n = robot.dof
     if region is None:
         r = float(np.sum(robot.kinematics.link_lengths))
         rows = [[-r, r], [-r, r]] + ([[-np.pi, np.pi]] if n == 3 else [])
         return np.asarray(rows, float)
-    if hasattr(region, "task"):
+    default_margin = 0.0
+    if hasattr(region, "x_min") and hasattr(region, "x_max"):  # deformopt.library.LibraryRegion
+        region = np.stack([np.asarray(region.x_min, float), np.asarray(region.x_max, float)], axis=-1)
+        default_margin = LIBRARY_REGION_MARGIN
+    elif hasattr(region, "task"):
         region = region.task
     elif isinstance(region, dict) and "task" in region:
         region = region["task"]
     box = finite_array("region", region)
-    if box.shape != (n, 2) or np.any(box[:, 1] <= box[:, 0]):
-        raise InputError(f"region must be a task box of shape ({n}, 2) with lower < upper, got {box.tolist()}")
+    if box.shape != (n, 2):
+        raise InputError(f"region must be a task box of shape ({n}, 2) (lower, upper per coordinate), got shape {box.shape}")
+    pad = default_margin if margin is None else float(margin)
+    if not (np.isfinite(pad) and pad >= 0):
+        raise InputError(f"margin must be >= 0, got {margin!r}")
+    box = box + np.array([-pad, pad])
+    if np.any(box[:, 1] <= box[:, 0]):
+        raise InputError(f"region must have lower < upper on every coordinate, got {box.tolist()}; give a margin")
     return box
 
 
@@ -1033,16 +1048,24 @@ def _minv_bound(robot, lip_m: np.ndarray, budget: int = 60000) -> float:
     return float(1.0 / lam_lo)
 
 
-def compute_constants(robot, region=None, *, cells=None, torus_points: int | None = None, seed: int = 0) -> RobotConstants:
+def compute_constants(
+    robot, region=None, *, margin: float | None = None, cells=None, torus_points: int | None = None, seed: int = 0
+) -> RobotConstants:
     """Proven robot constants over a task region, per cell and globally (offline, seconds).
 
     Parameters
     ----------
     robot : Robot
         A deformopt planar-chain model.
-    region : array_like (dim, 2), object with ``.task``, dict with ``"task"``, or None
-        Task box (m, m[, rad]).  ``None``: the square of the arm's reach (and
-        ``phi in [-pi, pi]``).
+    region : array_like (dim, 2), LibraryRegion, object with ``.task``, dict with ``"task"``, or None
+        Task box (m, m[, rad]), lower and upper bound per coordinate.  A
+        :class:`deformopt.library.LibraryRegion` contributes its ``x_min``/``x_max`` box.
+        ``None``: the square of the arm's reach (and ``phi in [-pi, pi]``).  Deformed motions
+        that leave the box are rejected (``OUTSIDE_REGION``).
+    margin : float, optional
+        Added on both sides of every coordinate (task units).  Default 0, or
+        :data:`LIBRARY_REGION_MARGIN` (0.1) for a library region, whose box only spans the
+        stored entries.
     cells : sequence of int, optional
         Cells per task coordinate (default (32, 32, 24) for 3 joints, (64, 64) for 2).
     torus_points : int, optional
@@ -1066,7 +1089,7 @@ def compute_constants(robot, region=None, *, cells=None, torus_points: int | Non
     n = robot.dof
     if robot.task_dim != n:
         raise InputError(f"constants need a square Jacobian; robot {robot.name!r} has dof {n}, task dim {robot.task_dim}")
-    box = _region_box(robot, region)
+    box = _region_box(robot, region, margin)
     cells = tuple(_default_cells(robot) if cells is None else (int(c) for c in cells))
     if len(cells) != n or min(cells) < 1:
         raise InputError(f"cells must be {n} positive integers, got {cells}")
