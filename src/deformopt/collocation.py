@@ -281,6 +281,11 @@ class SolverSettings:
     max_wall_time : float, s
     warm_mu : float
         Initial barrier parameter of a warm-started solve (small: the warm point is near optimal).
+    warm_max_iter : int
+        Iteration cap of a warm-started solve.  A good neighbour converges in 3-6 iterations;
+        a warm start that needs many more was measured to need 5-10x the iterations of a cold
+        start (the active joint limits differ), so it stops early and
+        :meth:`CollocationProblem.solve` retries cold.
     linear_solver : str
     print_level : int
         IPOPT's print level (0 silent).
@@ -289,7 +294,8 @@ class SolverSettings:
     tol: float = 1e-8
     max_iter: int = 1000
     max_wall_time: float = 60.0
-    warm_mu: float = 1e-8
+    warm_mu: float = 1e-5
+    warm_max_iter: int = 25
     linear_solver: str = "mumps"
     print_level: int = 0
 
@@ -311,6 +317,7 @@ class SolverSettings:
                 {
                     "ipopt.warm_start_init_point": "yes",
                     "ipopt.mu_init": self.warm_mu,
+                    "ipopt.max_iter": int(min(self.warm_max_iter, self.max_iter)),
                     "ipopt.warm_start_bound_push": push,
                     "ipopt.warm_start_bound_frac": push,
                     "ipopt.warm_start_slack_bound_push": push,
@@ -1121,11 +1128,21 @@ class CollocationProblem:
             args.update(x0=st.x, lam_x0=st.lam_x, lam_g0=st.lam_g)
         else:
             args["x0"] = np.clip(self._guess(start, goal, v0, v1, duration), lbx, ubx)
-        solver = self._solver(use_warm)
-        t0 = time.perf_counter()
+        solver = self._solver(use_warm)  # (building the warm instance is not solve time)
+        t1 = time.perf_counter()
         sol = solver(**args)
-        wall = time.perf_counter() - t0
         stats = solver.stats()
+        iters = int(stats.get("iter_count", -1))
+        if use_warm and not stats.get("success", False):
+            # The neighbour was too far: a cold start is cheaper than continuing (see warm_max_iter).
+            log.debug("warm start stopped after %d iterations (%s); retrying cold", iters, stats.get("return_status"))
+            args = {k: v for k, v in args.items() if k not in ("x0", "lam_x0", "lam_g0")}
+            args["x0"] = np.clip(self._guess(start, goal, v0, v1, duration), lbx, ubx)
+            solver = self._solver(False)
+            sol = solver(**args)
+            stats = solver.stats()
+            iters += int(stats.get("iter_count", 0))
+        wall = time.perf_counter() - t1
         ret = stats.get("return_status", "unknown")
         status = _IPOPT_STATUS.get(ret, Status.SOLVER_ERROR)
         if not stats.get("success", False) and status.ok:
@@ -1134,7 +1151,7 @@ class CollocationProblem:
         state = SolverState(self.key, xv, np.asarray(sol["lam_x"], float).ravel(), np.asarray(sol["lam_g"], float).ravel())
         if not np.all(np.isfinite(xv)):
             status = Status.SOLVER_ERROR
-        res = self._result(xv, p, state, status, float(sol["f"]), c.name, int(stats.get("iter_count", -1)), wall, ret,
+        res = self._result(xv, p, state, status, float(sol["f"]), c.name, iters, wall, ret,
                            start, goal, v0, v1, duration, reserve)
         log.debug("solve %s: %s in %d iterations, %.1f ms (%s)", self.key, res.status.value, res.iterations, 1e3 * wall,
                   "warm" if use_warm else "cold")

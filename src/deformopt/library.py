@@ -721,10 +721,8 @@ def _solve_chunk(robot_desc: dict, N: int, constraints: dict, solver: dict, task
             robot = robot or robot_from_dict(robot_desc)
             prob = cache[key] = CollocationProblem(robot, N, cost=cost, constraints=cons, settings=sett)
         warm = prev if (prev is not None and prev.ok and (warm_free_time or not cost.free_time)) else None
+        # solve() itself falls back to a cold start when the warm start stalls.
         res = prob.solve(t["start"], t["goal"], t["start_vel"], t["goal_vel"], t["duration"], warm=warm, cost=cost)
-        if warm is not None and not res.ok:
-            # A warm start can stall where a cold start succeeds: retry cold before recording a failure.
-            res = prob.solve(t["start"], t["goal"], t["start_vel"], t["goal_vel"], t["duration"], cost=cost)
         prev = res
         arrays = _result_arrays(res)
         if not store_solver_state:
@@ -836,7 +834,7 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
     -------
     BuildReport
     """
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     from .models import load_robot
 

@@ -1,0 +1,147 @@
+"""Generate notebooks/02_offline_library.ipynb (run: python notebooks/_make_02.py)."""
+
+import pathlib
+
+import nbformat as nbf
+
+cells = []
+md = lambda s: cells.append(nbf.v4.new_markdown_cell(s.strip()))  # noqa: E731
+code = lambda s: cells.append(nbf.v4.new_code_cell(s.strip()))  # noqa: E731
+
+md("""
+# 02 — Offline: optimal trajectories and the trajectory library
+
+The offline stage (method.md §3) computes optimal task-space trajectories by Hermite–Simpson
+direct collocation solved with IPOPT, and stores many of them — for a grid of boundary states
+and several costs — in a **library** that the online stage deforms.
+
+This notebook (small settings, so it runs in CI):
+
+1. solves the paper's example once per cost and compares the results;
+2. builds a small library with the progress bar, and inspects the coverage of the shipped one;
+3. computes a path-constrained minimum-time motion of the SCARA and shows its torques against
+   the speed-dependent limits.
+""")
+code("""
+import logging, tempfile, pathlib
+import numpy as np
+%matplotlib inline
+import matplotlib.pyplot as plt
+
+import deformopt
+from deformopt import collocation as co, library as lib
+from deformopt.plotting import library as plots
+
+robot = deformopt.load_robot("planar3dof")
+start = np.array([0.0, 0.30, np.pi / 4])       # the paper's start, at rest
+goal = np.array([0.18, 0.46, np.pi / 4])       # the paper's optimal goal ...
+goal_vel = np.array([-0.4, 0.4, 0.08])         # ... reached with this velocity
+N = 20                                          # grid intervals (small for CI)
+""")
+md("""
+## 1. One trajectory per cost
+
+`co.solve` builds the NLP for (robot, N, cost, constraints) once per process and reuses it.
+Fixed-duration costs get the motion time; `cost="time"` frees it. The torques are piecewise
+linear (P5), the states cubic Hermite (P6)–(P7), the dynamics hold at grid points and interval
+centres, and the plan keeps a 10 % torque reserve for feedback and later deformation.
+""")
+code("""
+cons = co.Constraints(torque_reserve=0.1)
+results = {}
+for cost in ["energy", "torque_rate", "jerk", "time"]:
+    r = co.solve(robot, start, goal, goal_vel=goal_vel, cost=cost, duration=1.0, N=N, constraints=cons)
+    results[cost] = r
+    energy = float((np.diff(r.t)[:, None] / 3 * (r.tau[:-1]**2 + r.tau[:-1] * r.tau[1:] + r.tau[1:]**2)).sum())
+    print(f"{cost:12s} {r.status.name:10s} T = {r.duration:.3f} s  int tau^2 dt = {energy:8.2f}  "
+          f"max|tau| = {np.abs(r.tau).max(axis=0).round(2)}  {r.iterations} iterations, {1e3 * r.solve_time:.0f} ms")
+""")
+code("""
+fig = plots.plot_trajectories(results)
+""")
+md("""
+The minimum-energy trajectory has the smallest $\\int \\tau^2 dt$ of the fixed-duration ones;
+minimum time is far faster and rides the (reserved) torque limits:
+""")
+code("""
+fig = plots.plot_torques(robot, results["time"])
+""")
+md("""
+**Warm starts.** The NLP's boundary states, duration and cost weights are parameters, so a
+neighbouring result (same problem) starts IPOPT from its primal *and* dual solution:
+""")
+code("""
+prob = co.get_problem(robot, N, cost="energy", constraints=cons)
+near = goal + np.array([0.02, -0.01, 0.0])
+cold = prob.solve(start, near, None, goal_vel, 1.0)
+warm = prob.solve(start, near, None, goal_vel, 1.0, warm=results["energy"])
+print(f"cold: {cold.iterations} iterations, warm from the neighbour: {warm.iterations} iterations; "
+      f"same optimum: {abs(cold.cost - warm.cost) / cold.cost:.1e} relative difference")
+""")
+md("""
+## 2. A small library, and the shipped one
+
+A build spec lists groups of boundary states (explicit lists or grids) and costs. The build is
+resumable (finished entries are skipped), writes every file atomically, verifies checksums on
+load, and runs on a local process pool (`workers=`) or a dask cluster (`executor="dask"`).
+""")
+code("""
+spec = {
+    "robot": "planar3dof", "N": N, "chunk": 4, "constraints": {"torque_reserve": 0.1},
+    "group": [{"name": "demo", "cost": "energy", "duration": 1.0, "starts": [start.tolist()],
+               "goal_grid": {"x": [0.0, 0.1, 0.2], "y": [0.4, 0.5], "phi": [np.pi / 4]},
+               "goal_vels": [[0, 0, 0], goal_vel.tolist()]}],
+}
+out = pathlib.Path(tempfile.mkdtemp()) / "demo_library"
+report = lib.build(spec, out, progress=True)
+print(report)
+small = lib.load(out)
+print(small, "\\nregion:", small.region)
+""")
+code("""
+hits = small.nearest(start, goal, goal_vel=goal_vel, k=3)
+for i, d in hits:
+    e = small[i]
+    print(f"entry {i}: goal {e.goal.round(3)}, goal_vel {e.goal_vel.round(3)}, distance {d:.3f}")
+""")
+md("""
+The shipped library (`precomputed/planar3dof/`, built from `precomputed/planar3dof.spec.toml`)
+covers goals around the paper's example and its deformed goal $(-0.23, 0.56, 0.64)$ with
+several goal velocities and costs. Each entry stores its per-interval offline bounds
+(method.md §4), so the online check never recomputes them:
+""")
+code("""
+shipped = lib.load("planar3dof")
+print(shipped)
+fig = plots.plot_coverage(shipped)
+i, d = shipped.nearest(start, [-0.23, 0.56, 0.64], goal_vel=[-0.53, 0.66, 0.03], k=1)[0]
+e = shipped[i]
+print(f"nearest to the deformed goal: entry {i} ({e.cost_name}), goal {e.goal}, goal_vel {e.goal_vel}, distance {d:.3f}")
+print("sup ||xd|| per interval (first 5):", e.xd_bound[:5].round(3))
+""")
+md("""
+## 3. Path-constrained minimum time (SCARA)
+
+`min_time_along_path` fixes the path (a C2 spline through waypoints) and finds the fastest
+rest-to-rest motion along it under the SCARA's speed-dependent torque limits
+$\\max(-309.42, -1146 - 984.987\\,\\dot q_i) \\le \\tau_i \\le \\min(309.42, 1146 - 984.987\\,\\dot q_i)$.
+The duration converges as N grows:
+""")
+code("""
+scara = deformopt.load_robot("scara")
+waypoints = np.array([[0.8, 0.3], [0.6, 0.6], [0.2, 0.9]])
+path = {n: co.min_time_along_path(scara, waypoints, N=n) for n in (10, 20, 40)}
+for n, r in path.items():
+    print(f"N = {n:3d}: {r.status.name}, t_f = {r.duration:.4f} s ({r.iterations} iterations)")
+fig = plots.plot_torques(scara, path[40])
+""")
+code("""
+fig = plots.plot_arm(scara, path[40], frames=6)
+""")
+
+nb = nbf.v4.new_notebook()
+nb.cells = cells
+nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+out = pathlib.Path(__file__).resolve().parent / "02_offline_library.ipynb"
+nbf.write(nb, out)
+print(out)
