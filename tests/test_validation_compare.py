@@ -14,6 +14,7 @@ from deformopt import LogFormatError, load_robot  # noqa: E402
 from deformopt.cli import main  # noqa: E402
 from deformopt.cli.validation import parse_hidden  # noqa: E402
 from deformopt.errors import InputError  # noqa: E402
+from deformopt.validation.compare import DELTA_SMOOTHING  # noqa: E402
 from deformopt.validation import MeasurementLog, MotionState, compare, disturbance_bound, fourier_excitation, read_log  # noqa: E402
 
 
@@ -36,9 +37,14 @@ def test_perfect_model_leaves_white_noise_at_the_floor(robot_name):
     assert rep.windows == ()
     assert np.all(rep.whiteness.white)
     assert np.all(np.abs(rep.whiteness.acf) < 5 * rep.whiteness.bound)
-    # delta is the residual mapped through M^-1, at its documented quantile and margin
-    w = np.linalg.solve(robot.mass_matrix(rep.q), rep.residual[..., None])[..., 0]
+    # delta is the smoothed residual mapped through M^-1, at its documented quantile and margin;
+    # white measurement noise is no disturbance of the arm: it is averaged away
+    k = int(round(DELTA_SMOOTHING * 1000.0))
+    smooth = np.stack([np.convolve(rep.residual[:, j], np.ones(k) / k, mode="same") for j in range(robot.dof)], axis=1)
+    w = np.linalg.solve(robot.mass_matrix(rep.q), smooth[..., None])[..., 0]
     np.testing.assert_allclose(rep.delta, disturbance_bound(w))
+    raw = np.linalg.solve(robot.mass_matrix(rep.q), rep.residual[..., None])[..., 0]
+    assert np.all(rep.delta < 0.5 * disturbance_bound(raw))
     np.testing.assert_allclose(rep.nrmse, rep.rms / np.std(rep.measured, axis=0))
 
 

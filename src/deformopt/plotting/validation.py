@@ -74,7 +74,7 @@ def plot_residual_views(report):
             ax.axhline(0.0, color="k", lw=0.5)
             ax.axhspan(-3 * report.noise_floor[j], 3 * report.noise_floor[j], color="C2", alpha=0.15)
             if j == dof - 1:
-                ax.set_xlabel(f"{name}{j + 1} [{unit}]" if unit else f"{name}")
+                ax.set_xlabel(f"{name} of the row's joint" + (f" [{unit}]" if unit else ""))
             if k == 0:
                 ax.set_ylabel(f"r{j + 1} [N m]")
     axes[0, 0].set_title("vs qd (viscous)")

@@ -33,10 +33,15 @@ white when at most 10 % of those leave the bounds.
 
 Disturbance bound
 -----------------
-``w = M(q)^-1 (gain r)`` per sample; ``delta_j = (1 + DELTA_MARGIN) * quantile(|w_j|, DELTA_QUANTILE)``
-with ``DELTA_QUANTILE = 0.999`` and ``DELTA_MARGIN = 0.2`` (a high percentile is robust to single
-spikes; the margin covers motions the log did not visit).  It includes the noise, so it is
-conservative; this is the ``linf`` disturbance of method.md §6 that the feasibility check uses.
+``w = M(q)^-1 (gain r_s)`` per sample, with ``r_s`` the residual smoothed by a centred moving
+average over ``DELTA_SMOOTHING = 0.02`` s, and
+``delta_j = (1 + DELTA_MARGIN) * quantile(|w_j|, DELTA_QUANTILE)`` with ``DELTA_QUANTILE = 0.999``
+and ``DELTA_MARGIN = 0.2``.  The smoothing removes the white measurement noise (torque-sensor and
+derivative noise act on the log, not on the arm) by the factor ``sqrt(rate * 0.02)`` while it
+passes every disturbance the computed-torque loops can respond to: their bandwidth
+``sqrt(kp) / (2 pi)`` is 1.6-6 Hz for the shipped robots, the average's first zero 50 Hz.  The
+high percentile is robust to single spikes; the margin covers motions the log did not visit.  This
+is the ``linf`` disturbance of method.md §6 that the feasibility check consumes.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ from .log import POLYORDER, MeasurementLog
 __all__ = [
     "DELTA_MARGIN",
     "DELTA_QUANTILE",
+    "DELTA_SMOOTHING",
     "ComparisonReport",
     "CompareSettings",
     "MotionState",
@@ -69,6 +75,7 @@ logger = logging.getLogger(__name__)
 
 DELTA_QUANTILE = 0.999
 DELTA_MARGIN = 0.2
+DELTA_SMOOTHING = 0.02  # s
 
 
 class MotionState(enum.Enum):
@@ -173,7 +180,7 @@ class ComparisonReport:
     windows : tuple of ResidualWindow
     whiteness : Whiteness
     disturbance : (N, dof) array, rad/s^2
-        ``M^-1 (gain r)``.
+        ``M^-1 (gain r_s)`` with ``r_s`` the smoothed residual (module docstring).
     delta : (dof,) array, rad/s^2
         The joint-acceleration disturbance bound.
     """
@@ -311,7 +318,8 @@ def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSe
     spread = np.std(data.tau, axis=0)
     nrmse = rms / np.where(spread > 0, spread, 1.0)
     floor, white, deriv = noise_floor(robot, data, residual)
-    w = disturbance_samples(robot, data, residual)
+    k = max(1, int(round(DELTA_SMOOTHING / float(np.median(np.diff(data.t))))))
+    w = disturbance_samples(robot, data, _moving_average(residual, k))
     first_lag = int(np.ceil((2 * np.max(data.derivatives.half_width) + 1) / data.stride)) if not data.derivatives.qdd_logged else 1
     return ComparisonReport(
         robot=robot.name,

@@ -1,0 +1,182 @@
+"""Generate notebooks/05_model_vs_measurements.ipynb (run: python notebooks/_make_05.py)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import nbformat as nbf
+
+cells = []
+
+
+def md(text):
+    cells.append(nbf.v4.new_markdown_cell(text.strip()))
+
+
+def code(text):
+    cells.append(nbf.v4.new_code_cell(text.strip()))
+
+
+md(r"""
+# 05 — Model against measurements: see where it fails, learn what is missing, add it
+
+A robot model is a sum of named effects (method.md §8).  Here the "real" arm is the planar 3R
+arm carrying a **payload the model does not know about**: 0.5 kg at 3 cm beyond the tool.  We
+
+1. record a measurement log (the plant simulator tracks an exciting trajectory with a
+   computed-torque controller that uses the nominal model; encoders are quantised, torques noisy);
+2. **compare** the nominal model with the log: where and how it fails;
+3. **diagnose**: rank every effect of the vocabulary by how much of the residual it explains on
+   held-out data;
+4. **fit** the winner and watch the error fall to the noise floor;
+5. carry the measured joint-acceleration disturbance bound `delta` into the torque-feasibility
+   check: a motion that the nominal model's `delta` rejects passes with the fitted model's.
+
+The same steps on the command line: `deformopt simulate planar3dof --hidden payload:mass=0.5,offset=[0.03,0] --out log.csv`,
+`deformopt compare planar3dof --data log.csv --plots plots/`, `deformopt diagnose planar3dof --data log.csv --json`,
+`deformopt fit planar3dof --data log.csv --add payload --out fitted.toml`.
+""")
+
+code(r"""
+import matplotlib
+matplotlib.use("Agg")
+import tempfile, pathlib
+import numpy as np
+import deformopt
+from deformopt.validation import LogSettings, compare, diagnose, fit, read_log, simulate_log
+from deformopt.plotting.validation import plot_ledger, plot_residual_time, plot_residual_views
+
+robot = deformopt.load_robot("planar3dof")
+hidden = {"payload": {"mass": 0.5, "offset": [0.03, 0.0]}}
+mlog = simulate_log(robot, hidden, LogSettings(duration=6.0, rate=1000.0, velocities=False, seed=7))
+path = mlog.save(pathlib.Path(tempfile.mkdtemp()) / "log.csv")
+mlog = read_log(path, robot)          # what a user does with a log from the real arm
+print(path.read_text().splitlines()[:8])
+print(f"{mlog.n_samples} samples at {1 / mlog.sample_period:.0f} Hz; logged velocities: {mlog.qd is not None}")
+""")
+
+md(r"""
+The log holds only what an arm measures: time, quantised joint angles and the torques the drives
+report (`dq` columns are optional; here they are absent, so velocities and accelerations are
+estimated with a zero-phase Savitzky–Golay filter whose window follows from the sample rate and
+the noise, see `deformopt.validation.log`).
+
+## 1. Where the nominal model fails
+""")
+
+code(r"""
+before = compare(robot, mlog)
+print(before.summary())
+fig = plot_residual_time(before)
+""")
+
+md(r"""
+The residual is far outside the noise band on every joint, all the time, and it is not white:
+the model misses something large.  The views against velocity, its sign, acceleration and pose
+are where each effect shows itself: Coulomb friction as a step at `sign(qd)`, viscous friction
+as a line against `qd`, an inertia error as a line against `qdd`, gravity on an unknown mass or
+a joint offset as a pattern over the pose.  Here there is no step and no single line: the
+residual loops through every view, a pose-dependent torque mixed with the motion.  The eye cannot
+name it; the diagnosis can.
+""")
+
+code(r"""
+fig = plot_residual_views(before)
+""")
+
+md(r"""
+## 2. Which effect is missing
+
+Every effect of the vocabulary is fitted on the even contiguous blocks of the log and scored on
+the odd ones; the score is the held-out log-likelihood gain minus a BIC penalty for its
+parameters; "significant" means the held-out improvement is beyond its standard error and a
+tenth of the noise variance.  Pairs that this motion cannot tell apart are reported with the
+motion that would separate them.
+""")
+
+code(r"""
+diag = diagnose(robot, mlog)
+print(diag.summary())
+""")
+
+md(r"""
+## 3. Add it and watch the error fall
+
+`fit` adds the effect, identifies its parameters (physically bounded: mass >= 0, friction >= 0,
+inertia > 0) and re-identifies the linear effects the model already has.  The ledger gives the
+held-out RMS per joint after each step; the dotted lines are the noise floors.
+""")
+
+code(r"""
+result = fit(robot, mlog, add=[diag.verdict])
+print(result.table())
+print("payload truth:", hidden["payload"])
+fig = plot_ledger(result)
+""")
+
+code(r"""
+after = compare(result.robot, mlog)
+print(after.summary())
+print("diagnosis of the fitted model:", diagnose(result.robot, mlog).verdict)
+fitted_path = result.robot.save(path.with_name("fitted.toml"))
+print("saved", fitted_path.name, "-> deformopt.load_robot reads it back:", deformopt.load_robot(fitted_path).effect_names)
+""")
+
+md(r"""
+## 4. A better model, a smaller disturbance, more accepted motions
+
+The residual mapped to joint accelerations, `w = M(q)^-1 r`, bounds the modelling error as a
+joint-acceleration disturbance `|w_i| <= delta_i` (the thesis's view, method.md §6/§8); the
+torque-feasibility check is proven for that class.  With the nominal model the missing payload
+*is* the disturbance; with the fitted model the controller compensates the payload and only the
+small remainder is.  The fitted `delta` is stored in the saved description (`[disturbance] linf`).
+
+The check below is `deformopt.feasibility.FeasibilityChecker` on the paper's example deformation
+(start `(0, 0.30, pi/4)`, goal `(-0.23, 0.56, 0.64)`), slowed to 4.1 s, with the paper's gains.
+""")
+
+code(r"""
+from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants
+from deformopt.lte import spline_deformation
+from deformopt.simulate import _quintic_hermite
+
+def stand_in(start, goal, goal_vel, duration, n=41):
+    t = np.linspace(0.0, duration, n)
+    z = np.zeros(len(start))
+    x, xd, xdd = _quintic_hermite(np.array([0.0, duration]), np.array([start, goal]), np.array([z, goal_vel]), np.array([z, z]), t)
+    return t, x, xd, xdd
+
+start = np.array([0.0, 0.30, np.pi / 4])
+t, x, xd, xdd = stand_in(start, [0.18, 0.46, np.pi / 4], [-0.4, 0.4, 0.08], 2.0)
+goal, goal_vel = np.array([-0.23, 0.56, 0.64]), np.array([-0.53, 0.66, 0.03])
+duration = 4.1
+deformed = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel * 2.0 / duration, segments=2, duration=duration)
+kp, kv = robot.gains.kp, robot.gains.kv
+
+verdicts = {}
+for label, model, delta in (
+    ("nominal model, measured delta", robot, result.delta_before),
+    ("fitted model, measured delta", result.robot, result.delta_after),
+):
+    report = FeasibilityChecker(model, compute_constants(model), kp, kv, DisturbanceBound.linf(delta)).check(deformed)
+    verdicts[label] = report.status.name
+    print(f"{label:32s} delta = {np.round(delta, 2)} rad/s^2 -> {report.status.name:13s} max bound/limit {np.nanmax(report.bound / report.limit):.3f}")
+assert verdicts["nominal model, measured delta"] != "ACCEPTED" and verdicts["fitted model, measured delta"] == "ACCEPTED"
+print(f"(the description's documented default delta = {robot.disturbance.linf} rad/s^2 was a guess: the measurement shows "
+      f"the nominal model's real error is {np.round(result.delta_before / robot.disturbance.linf, 1)} times larger)")
+""")
+
+md(r"""
+**Retargeting.** This last step uses the feasibility checker directly, not
+`deformopt.retarget.Retargeter`: a retargeter is tied to a library built for one model (its
+fingerprint), and the shipped planar library was built for the nominal model, so the fitted model
+needs its own library (`deformopt build-library` with `fitted.toml`) before the full retarget
+pipeline can run on it.  The verdicts above are the ones that pipeline's check would return.
+""")
+
+nb = nbf.v4.new_notebook()
+nb["cells"] = cells
+nb["metadata"]["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+out = pathlib.Path(__file__).resolve().parent / "05_model_vs_measurements.ipynb"
+nbf.write(nb, out)
+print("wrote", out)
