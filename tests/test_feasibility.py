@@ -478,3 +478,41 @@ def test_region_forms_and_margin():
         compute_constants(robot, region=[[0.5, 0.5], [0.1, 0.5]], cells=(4, 4))
     with pytest.raises(InputError):
         compute_constants(robot, region=[[0.5, 0.8, 0.1, 0.5]], cells=(4, 4))
+
+
+def test_initial_error_is_covered_in_closed_loop():
+    robot, constants = robot_and_constants("planar3dof")
+    deformed = deform("planar3dof", [0.03, -0.02, 0.1])
+    e0 = np.array([0.01, -0.01, 0.02])
+    ed0 = np.array([-0.05, 0.05, 0.1])
+    dist = DisturbanceBound.linf(robot.disturbance.linf)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, initial_error=(e0, ed0))
+    report = checker.check(deformed)
+    plain = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist).check(deformed)
+    assert report.accepted
+    # The initial error raises the first intervals' bounds and has decayed by the end.
+    assert report.bound[0].sum() > plain.bound[0].sum()
+    assert np.allclose(report.bound[-1], plain.bound[-1], rtol=1e-3)
+    ref = reference(robot, deformed)
+    q_ref, qd_ref, _ = ref.evaluate(np.array([deformed.t_grid[0]]))
+    for d in (Disturbance.bang_bang(robot.disturbance.linf), Disturbance.bang_bang(robot.disturbance.linf, signs=-np.ones(3))):
+        log = simulate(robot, ref, disturbance=d, q0=q_ref[0] - e0, qd0=qd_ref[0] - ed0)
+        assert np.all(interval_maxima(report.t_grid, log.t, log.tau_cmd) <= report.bound + 1e-9)
+
+
+def test_friction_payload_and_torque_gain_effects_are_covered():
+    base = deformopt.load_robot("scara")
+    robot = (
+        base.with_effect("coulomb_friction", coefficient=[8.0, 4.0])
+        .with_effect("viscous_friction", coefficient=[3.0, 1.5])
+        .with_effect("payload", mass=5.0)
+        .with_effect("torque_gain", gain=[0.9, 1.1])
+    )
+    constants = compute_constants(robot, region=[[0.4, 0.95], [0.0, 0.7]], cells=(16, 16))
+    assert np.allclose(constants.coulomb, [8.0, 4.0]) and np.allclose(constants.gain, [0.9, 1.1])
+    dist = DisturbanceBound.linf(robot.disturbance.linf)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
+    deformed = deform("scara", [0.05, -0.05], [0.05, 0.05])
+    delta = robot.disturbance.linf
+    sims = [Disturbance.bang_bang(delta), Disturbance.bang_bang(delta, signs=-np.ones(2)), Disturbance.bounded(delta, seed=3, hold=0.02)]
+    assert _assert_sound(robot, checker, deformed, sims)

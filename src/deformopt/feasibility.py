@@ -1747,7 +1747,7 @@ class FeasibilityChecker:
             eh, edh, uh = _initial_terms(t_grid, kp[:, None, :], *self._e0)  # broadcast (B, K, dof)
             eh, edh, uh = np.broadcast_arrays(eh, edh, uh)
             e, ed, u = e + eh, ed + edh, u + uh
-            infl = c.inflation(e.max(axis=1))[:, None, :]
+            infl = c.inflation(e)  # per interval: the initial error decays
         elif kp.shape[0] == 1 and np.array_equal(kp[0], self.kp):
             infl = self._infl[None, None, :]
         else:
