@@ -516,3 +516,15 @@ def test_friction_payload_and_torque_gain_effects_are_covered():
     delta = robot.disturbance.linf
     sims = [Disturbance.bang_bang(delta), Disturbance.bang_bang(delta, signs=-np.ones(2)), Disturbance.bounded(delta, seed=3, hold=0.02)]
     assert _assert_sound(robot, checker, deformed, sims)
+
+
+def test_stand_in_without_control_points_gets_the_coarse_sound_check():
+    from types import SimpleNamespace
+
+    robot, constants = robot_and_constants("scara")
+    deformed = deform("scara", np.zeros(2))
+    stand_in = SimpleNamespace(t_grid=deformed.t_grid, x_range=deformed.x_range, xd_bound=deformed.xd_bound, xdd_bound=deformed.xdd_bound)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
+    coarse, fine = checker.check(stand_in), checker.check(deformed)
+    assert coarse.bound.shape == fine.bound.shape
+    assert np.all(fine.bound <= coarse.bound * (1 + 1e-9))

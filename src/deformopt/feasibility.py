@@ -1306,7 +1306,7 @@ class FeasibilityChecker:
         Intervals whose ``sigma_min`` lower bound is below this are rejected as singular.
     subdivide : int
         Split every superimposed interval into this many equal pieces (de Casteljau on the
-        deformed cubic, needs ``deformed.ctrl``) for the task and joint ranges: smaller joint
+        deformed cubic; only with ``deformed.ctrl``) for the task and joint ranges: smaller joint
         boxes give smaller Lipschitz margins, at ``subdivide`` times the cost.
     max_subdivide : int
         Intervals whose bound exceeds the limit (or that look singular) are re-bounded on
@@ -1428,8 +1428,10 @@ class FeasibilityChecker:
         Parameters
         ----------
         deformed : DeformedTrajectory or any object with ``t_grid`` (K+1,), ``x_range``
-            (K, dim, 2), ``xd_bound`` and ``xdd_bound`` (K,); with ``subdivide > 1`` also
-            ``ctrl`` (K, 4, dim), the Bezier control points of each interval.
+            (K, dim, 2), ``xd_bound`` and ``xdd_bound`` (K,).  When it also has ``ctrl``
+            (K, 4, dim), the Bezier control points of each interval, the refined kinematic
+            bound, the subdivision and the refinement of failing intervals are used;
+            without, the (looser, still sound) ``sigma_min`` bounds on whole intervals.
 
         Returns
         -------
@@ -1442,9 +1444,10 @@ class FeasibilityChecker:
         """Task ranges (K, S, dim, 2) and control points (K, S, 4, dim) or None of the pieces."""
         x_range = deformed.x_range
         ctrl = getattr(deformed, "ctrl", None)
+        if ctrl is None:
+            # Plain ranges only (no control points): sound, without the refined kinematic bound.
+            return x_range, None
         if self.subdivide > 1:
-            if ctrl is None:
-                raise InputError("subdivide > 1 needs the deformed trajectory's Bezier control points (deformed.ctrl)")
             sub = np.einsum("sij,kjd->ksid", self._restrict, np.asarray(ctrl, float))  # (K, S, 4, dim)
             return np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1), sub
         return x_range, (None if ctrl is None else np.asarray(ctrl, float)[:, None])
