@@ -285,7 +285,7 @@ def _assert_sound(robot, checker, deformed, disturbances):
 
 @pytest.mark.parametrize("name", ROBOTS)
 @pytest.mark.parametrize("mode", ["linf", "paper"])
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     frac=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
     vel=st.floats(-1.0, 1.0),
@@ -324,7 +324,7 @@ _ACCEPTED: dict = {}
 @pytest.mark.parametrize("mode", ["linf", "paper"])
 def test_the_random_harness_saw_accepted_motions(name, mode):
     """Runs after the hypothesis test (file order): most random deformations must be accepted."""
-    assert _ACCEPTED.get((name, mode), 0) >= 5
+    assert _ACCEPTED.get((name, mode), 0) >= 10
 
 
 @pytest.mark.parametrize("name", ROBOTS)
