@@ -1002,7 +1002,12 @@ class CollocationProblem:
     def _solver(self, warm: bool):
         if warm not in self._solvers:
             t0 = time.perf_counter()
-            self._solvers[warm] = ca.nlpsol(f"dircol_{self.key}_{'warm' if warm else 'cold'}", "ipopt", self._nlp, self.settings.ipopt_options(warm))
+            opts = self.settings.ipopt_options(warm)
+            other = self._solvers.get(not warm)
+            if other is not None:
+                # Reuse the derivative functions of the other instance: generating them is most of the build.
+                opts.update({k: other.get_function(f) for k, f in (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))})
+            self._solvers[warm] = ca.nlpsol(f"dircol_{self.key}_{'warm' if warm else 'cold'}", "ipopt", self._nlp, opts)
             log.debug("IPOPT instance (%s) built in %.2f s", "warm" if warm else "cold", time.perf_counter() - t0)
         return self._solvers[warm]
 

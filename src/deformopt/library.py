@@ -683,14 +683,22 @@ def _order_chain(tasks: list) -> list:
 
 
 def _chunks(spec: BuildSpec, todo: list) -> list:
+    """Work items: runs of neighbouring tasks of one cost (warm-started in order).
+
+    Tasks that are not warm-started (free time, unless ``warm_free_time``) gain nothing from
+    long runs and are the slowest solves, so they go in pairs and first: the pool then ends
+    with short items instead of waiting on a long minimum-time tail.
+    """
     groups: dict = {}
     for t in todo:
-        groups.setdefault(json.dumps(sorted(t.cost)), []).append(t)
-    out = []
+        groups.setdefault(json.dumps(sorted(t.cost.items())), []).append(t)
+    slow, fast = [], []
     for ts in groups.values():
+        free = ts[0].cost.get("time", 0) > 0
+        size = 2 if (free and not spec.warm_free_time) else spec.chunk
         ordered = _order_chain(ts)
-        out += [ordered[i:i + spec.chunk] for i in range(0, len(ordered), spec.chunk)]
-    return out
+        (slow if free else fast).extend(ordered[i:i + size] for i in range(0, len(ordered), size))
+    return slow + fast
 
 
 # Problem caches per thread: dask workers may run several tasks in threads of one process.
