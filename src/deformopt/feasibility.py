@@ -1463,7 +1463,7 @@ class FeasibilityChecker:
         return prep
 
 
-    def check_arrays(self, t_grid, x_range, xd_bound, xdd_bound, *, ctrl=None, _t_start=None) -> FeasibilityReport:
+    def check_arrays(self, t_grid, x_range, xd_bound, xdd_bound, *, ctrl=None) -> FeasibilityReport:
         """Check from plain per-interval arrays.
 
         Parameters
@@ -1484,7 +1484,7 @@ class FeasibilityChecker:
         -------
         FeasibilityReport
         """
-        t_start = time.perf_counter() if _t_start is None else _t_start
+        t_start = time.perf_counter()
         prep = self.prepare(*self._validated(t_grid, x_range, xd_bound, xdd_bound, ctrl))
         return self._report(prep, t_start)
 
