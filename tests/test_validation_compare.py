@@ -15,7 +15,7 @@ from deformopt.cli import main  # noqa: E402
 from deformopt.cli.validation import parse_hidden  # noqa: E402
 from deformopt.errors import InputError  # noqa: E402
 from deformopt.validation.compare import DELTA_SMOOTHING  # noqa: E402
-from deformopt.validation import MeasurementLog, MotionState, compare, disturbance_bound, fourier_excitation, read_log  # noqa: E402
+from deformopt.validation import MeasurementLog, MotionState, ResidualStatus, compare, disturbance_bound, fourier_excitation, read_log  # noqa: E402
 
 
 def _model_log(robot, plant, noise, seed, duration=4.0, rate=1000.0):
@@ -35,6 +35,7 @@ def test_perfect_model_leaves_white_noise_at_the_floor(robot_name):
     np.testing.assert_allclose(rep.noise_floor, noise, rtol=0.1)  # states are logged: no derivative part
     np.testing.assert_allclose(rep.rms, noise, rtol=0.05)
     assert rep.windows == ()
+    assert rep.status is ResidualStatus.AT_NOISE_FLOOR
     assert np.all(rep.whiteness.white)
     assert np.all(np.abs(rep.whiteness.acf) < 5 * rep.whiteness.bound)
     # delta is the smoothed residual mapped through M^-1, at its documented quantile and margin;
@@ -59,6 +60,7 @@ def test_missing_coulomb_shows_windows_and_coloured_residual(robot_name):
     np.testing.assert_allclose(rep.rms, fc, rtol=0.05)
     assert np.all(rep.rms > 10 * rep.noise_floor)
     assert not np.any(rep.whiteness.white)
+    assert rep.status is ResidualStatus.ABOVE_NOISE_FLOOR
     assert {w.joint for w in rep.windows} == set(range(1, robot.dof + 1))
     # the sign of the residual in each window is the sign of the joint's motion there
     for w in rep.windows:
@@ -128,3 +130,16 @@ def test_cli_simulate_diagnose_fit_contract(tmp_path, capsys):
     bad.write_text("t,q1,tau1\n" + "\n".join(f"{k},0,0" for k in range(20)))
     assert main(["diagnose", "scara", "--data", str(bad)]) == 2
     assert "robot 'scara' has 2 joints" in capsys.readouterr().err
+
+
+def test_json_is_strict_even_for_unidentifiable_parameters(capsys, tmp_path):
+    """The SCARA's dynamics do not depend on q1: a joint-1 offset is not identifiable (null in JSON)."""
+    log_path = tmp_path / "log.csv"
+    assert main(["simulate", "scara", "--out", str(log_path), "--duration", "2", "--seed", "9"]) == 0
+    capsys.readouterr()
+    assert main(["diagnose", "scara", "--data", str(log_path), "--json"]) == 0
+    text = capsys.readouterr().out
+    out = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    offset = next(c for c in out["ranking"] if c["effect"] == "joint_offset")
+    assert offset["uncertainty"]["offset"][0] is None and offset["parameters"]["offset"][0] == 0.0
+    assert out["verdict"] == "none"

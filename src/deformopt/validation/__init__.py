@@ -10,10 +10,10 @@ The stages (issue 7, method.md §8):
 * :func:`fit` — the model with effects added and identified, the ledger of the falling error.
 """
 
-from .compare import ComparisonReport, CompareSettings, MotionState, ResidualWindow, Whiteness, compare, disturbance_bound
+from .compare import ComparisonReport, CompareSettings, MotionState, ResidualStatus, ResidualWindow, Whiteness, compare, disturbance_bound
 from .diagnose import Candidate, Confounded, Diagnosis, DiagnoseSettings, DiagnosisStatus, diagnose
 from .excitation import Excitation, ExcitationSettings, LogSettings, fourier_excitation, plant_with, simulate_log
-from .fit import FitResult, FitSettings, FitStatus, LedgerStep, fit
+from .fit import FitResult, FitSettings, LedgerStep, fit
 from .log import DerivativeEstimate, MeasurementLog, TorqueHold, estimate_derivatives, read_log, write_log
 
 __all__ = [
@@ -29,11 +29,11 @@ __all__ = [
     "ExcitationSettings",
     "FitResult",
     "FitSettings",
-    "FitStatus",
     "LedgerStep",
     "LogSettings",
     "MeasurementLog",
     "MotionState",
+    "ResidualStatus",
     "ResidualWindow",
     "TorqueHold",
     "Whiteness",

@@ -63,7 +63,9 @@ __all__ = [
     "DELTA_SMOOTHING",
     "ComparisonReport",
     "CompareSettings",
+    "FLOOR_FACTOR",
     "MotionState",
+    "ResidualStatus",
     "ResidualWindow",
     "Whiteness",
     "compare",
@@ -76,6 +78,17 @@ logger = logging.getLogger(__name__)
 DELTA_QUANTILE = 0.999
 DELTA_MARGIN = 0.2
 DELTA_SMOOTHING = 0.02  # s
+
+
+class ResidualStatus(enum.Enum):
+    """Whether a model's residual is at the noise floor (every joint within 1.5 noise floors)."""
+
+    AT_NOISE_FLOOR = "at the noise floor"
+    ABOVE_NOISE_FLOOR = "above the noise floor"
+
+
+FLOOR_FACTOR = 1.5
+"""A residual RMS within this many noise floors counts as at the floor."""
 
 
 class MotionState(enum.Enum):
@@ -168,6 +181,8 @@ class ComparisonReport:
     Attributes
     ----------
     robot : str
+    status : ResidualStatus
+        ``AT_NOISE_FLOOR`` when every joint's residual RMS is within :data:`FLOOR_FACTOR` noise floors.
     t : (N,) array, s
         Sample times (the log without the derivative filter's edge samples).
     q, qd, qdd : (N, dof) arrays
@@ -186,6 +201,7 @@ class ComparisonReport:
     """
 
     robot: str
+    status: ResidualStatus
     t: np.ndarray
     q: np.ndarray
     qd: np.ndarray
@@ -212,7 +228,7 @@ class ComparisonReport:
                 f"{j + 1:>5}  {self.rms[j]:9.4g}  {self.nrmse[j]:6.3f}  {self.noise_floor[j]:11.4g}  "
                 f"{self.rms[j] / self.noise_floor[j]:9.2f}  {'yes' if self.whiteness.white[j] else 'no':>5}  {self.delta[j]:.4g}"
             )
-        lines.append(f"{len(self.windows)} window(s) where the residual leaves the +-noise band")
+        lines.append(f"status: {self.status.value}; {len(self.windows)} window(s) where the residual leaves the +-noise band")
         for w in self.windows[:12]:
             lines.append(
                 f"  joint {w.joint}: {w.t_start:7.3f}-{w.t_end:7.3f} s  peak {w.peak:+.3g} N m  "
@@ -323,6 +339,7 @@ def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSe
     first_lag = int(np.ceil((2 * np.max(data.derivatives.half_width) + 1) / data.stride)) if not data.derivatives.qdd_logged else 1
     return ComparisonReport(
         robot=robot.name,
+        status=ResidualStatus.AT_NOISE_FLOOR if np.all(rms <= FLOOR_FACTOR * floor) else ResidualStatus.ABOVE_NOISE_FLOOR,
         t=data.t,
         q=data.q,
         qd=data.qd,

@@ -201,8 +201,8 @@ class Candidate:
             "effect": self.effect,
             "joints": [int(j) for j in self.joints],
             "parameters": _jsonable(self.parameters),
-            "rms_after": [float(v) for v in self.rms_after],
-            "score": float(self.score),
+            "rms_after": [_number(v) for v in self.rms_after],
+            "score": _number(self.score),
             "significant": bool(self.significant),
             "uncertainty": _jsonable(self.uncertainty),
             "refitted": {k: _jsonable(v) for k, v in self.refitted.items()},
@@ -256,12 +256,13 @@ class Diagnosis:
         raise InputError(f"{effect!r} was not a candidate; candidates: {[c.effect for c in self.ranking]}")
 
     def to_json(self) -> dict:
-        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded``)."""
+        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded`` and, per
+        candidate, ``uncertainty`` and ``refitted``); strict JSON: a non-identifiable value is ``null``."""
         return {
             "robot": self.robot,
             "dof": int(self.dof),
-            "rms_before": [float(v) for v in self.rms_before],
-            "noise_floor": [float(v) for v in self.noise_floor],
+            "rms_before": [_number(v) for v in self.rms_before],
+            "noise_floor": [_number(v) for v in self.noise_floor],
             "ranking": [c.to_json() for c in self.ranking],
             "verdict": self.verdict,
             "confounded": [
@@ -288,8 +289,14 @@ def _fmt(v):
     return f"{v:.4g}" if np.ndim(v) == 0 else "[" + ", ".join(f"{x:.4g}" for x in np.ravel(v)) + "]"
 
 
+def _number(x):
+    """A JSON-safe float: ``None`` for NaN/inf (not identifiable), which strict JSON cannot hold."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 def _jsonable(d: dict) -> dict:
-    return {k: (float(v) if np.ndim(v) == 0 else [float(x) for x in np.ravel(v)]) for k, v in d.items()}
+    return {k: (_number(v) if np.ndim(v) == 0 else [_number(x) for x in np.ravel(v)]) for k, v in d.items()}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -22,7 +22,6 @@ saved description hands it to the feasibility checker.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import logging
 from dataclasses import dataclass, field
 
@@ -32,18 +31,13 @@ from ..errors import InputError
 from ..models.effects import EFFECTS
 from ..models.robot import DisturbanceDefaults, Robot
 from ._model import Prepared, predict, prepare
-from .compare import ComparisonReport, CompareSettings, evaluate
+from .compare import FLOOR_FACTOR, ComparisonReport, CompareSettings, ResidualStatus, evaluate
 from .diagnose import LINEAR_EFFECTS, MAX_SAMPLES, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
 from .log import MeasurementLog
 
-__all__ = ["FitResult", "FitSettings", "FitStatus", "LedgerStep", "fit"]
+__all__ = ["FitResult", "FitSettings", "LedgerStep", "fit"]
 
 logger = logging.getLogger(__name__)
-
-
-class FitStatus(enum.Enum):
-    AT_NOISE_FLOOR = "at the noise floor"
-    ABOVE_NOISE_FLOOR = "above the noise floor"
 
 
 @dataclass(frozen=True)
@@ -67,7 +61,7 @@ class FitSettings:
 
     blocks: int = 8
     sweeps: int = 3
-    floor_factor: float = 1.5
+    floor_factor: float = FLOOR_FACTOR
     update_disturbance: bool = True
     refit_linear: bool = True
 
@@ -102,7 +96,8 @@ class FitResult:
     ----------
     robot : Robot
         The fitted model (parameters from the whole log).
-    status : FitStatus
+    status : ResidualStatus
+        ``AT_NOISE_FLOOR`` when the last ledger step's held-out RMS is within ``floor_factor`` noise floors.
     ledger : tuple of LedgerStep
     noise_floor : (dof,) array, N m
     parameters, uncertainty : dict
@@ -115,7 +110,7 @@ class FitResult:
     """
 
     robot: Robot
-    status: FitStatus
+    status: ResidualStatus
     ledger: tuple
     noise_floor: np.ndarray
     parameters: dict
@@ -225,7 +220,7 @@ def fit(robot: Robot, log: MeasurementLog, add, settings: FitSettings = FitSetti
     ok = bool(np.all(ledger[-1].rms <= settings.floor_factor * sigma))
     return FitResult(
         robot=final,
-        status=FitStatus.AT_NOISE_FLOOR if ok else FitStatus.ABOVE_NOISE_FLOOR,
+        status=ResidualStatus.AT_NOISE_FLOOR if ok else ResidualStatus.ABOVE_NOISE_FLOOR,
         ledger=tuple(ledger),
         noise_floor=sigma,
         parameters=params,

@@ -44,7 +44,8 @@ differences of ``q`` (RMS; ``var(Delta^4 e) = 70 sigma^2`` for white ``e``; smoo
 only ``q'''' dt^4``).  Non-uniform time stamps (sample-period jitter above 1e-6 relative) are
 handled by local quintic least-squares fits in the actual times over the same number of
 neighbours (the Savitzky-Golay filter is their uniform special case; the window follows from the
-median period), and ``sigma_q`` then from the residual of such a fit over 17 samples.
+median period, on a cubic-spline resampling of ``q`` to it), and ``sigma_q`` then from the
+residual of such a fit over 17 samples.
 """
 
 from __future__ import annotations
