@@ -143,3 +143,41 @@ def test_json_is_strict_even_for_unidentifiable_parameters(capsys, tmp_path):
     offset = next(c for c in out["ranking"] if c["effect"] == "joint_offset")
     assert offset["uncertainty"]["offset"][0] is None and offset["parameters"]["offset"][0] == 0.0
     assert out["verdict"] == "none"
+
+
+@pytest.mark.parametrize("robot_name", ["scara", "planar3dof"])
+def test_excitation_respects_the_limits(robot_name):
+    from deformopt.validation import ExcitationSettings
+
+    robot = load_robot(robot_name)
+    settings = ExcitationSettings(seed=3)
+    exc = fourier_excitation(robot, settings)
+    t = np.linspace(0.0, settings.period, 3001)
+    q, qd, qdd = exc.evaluate(t)
+    mid, half = 0.5 * (robot.limits.q_max + robot.limits.q_min), 0.5 * (robot.limits.q_max - robot.limits.q_min)
+    assert np.all(np.abs(q - mid) <= settings.position_fraction * half + 1e-9)
+    assert np.all(np.abs(qd) <= settings.speed_fraction * robot.limits.qd_max + 1e-9)
+    lo, hi = robot.torque_limits(qd)
+    tau = robot.inverse_dynamics(q, qd, qdd)
+    assert np.all(tau <= settings.torque_fraction * hi + 1e-9) and np.all(tau >= settings.torque_fraction * lo - 1e-9)
+    # derivatives are consistent (the excitation is what the controller is asked to track)
+    np.testing.assert_allclose(np.gradient(q, t, axis=0)[5:-5], qd[5:-5], rtol=0, atol=1e-4 * np.abs(qd).max())
+    np.testing.assert_allclose(np.gradient(qd, t, axis=0)[5:-5], qdd[5:-5], rtol=0, atol=1e-3 * np.abs(qdd).max())
+    # and it moves every joint through both directions many times (velocity reversals for friction)
+    assert np.all(np.sum(np.diff(np.sign(qd), axis=0) != 0, axis=0) >= 4)
+
+
+def test_jittered_time_stamps_with_estimated_derivatives():
+    """A zero-order-hold log with jittered sample times: the perfect model sits at the noise floor."""
+    robot = load_robot("scara")
+    rng = np.random.default_rng(8)
+    t = np.cumsum(rng.uniform(0.8e-3, 1.2e-3, 4000))
+    q, qd, qdd = fourier_excitation(robot).evaluate(t)
+    mid = 0.5 * (t[:-1] + t[1:])
+    qm, qdm, qddm = fourier_excitation(robot).evaluate(mid)  # the hold interval's midpoint
+    tau = np.vstack([robot.inverse_dynamics(qm, qdm, qddm), np.zeros((1, 2))]) + 0.3 * rng.standard_normal(q.shape)
+    res = 2 * np.pi / 2**17
+    mlog = MeasurementLog(t=t, q=np.round(q / res) * res, tau=tau)
+    rep = compare(robot, mlog)
+    assert rep.status is ResidualStatus.AT_NOISE_FLOOR, rep.summary()
+    np.testing.assert_allclose(rep.noise_white, 0.3, rtol=0.15)
