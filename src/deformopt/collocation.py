@@ -987,7 +987,10 @@ class CollocationProblem:
         if not s.linear_controls:
             blocks.append(("Uc", Uc))
         X = ca.vertcat(*[ca.vec(b) for _, b in blocks] + ([T] if free else []))
-        G = ca.vertcat(*g)
+        # Common-subexpression elimination: the inlined forward maps and inverse dynamics share
+        # trigonometric terms of q; merging them roughly halves the cost of the derivatives.
+        G = ca.cse(ca.vertcat(*g))
+        J = ca.cse(J)
         self._nlp = {"x": X, "p": P, "f": J, "g": G}
         self._lbg = np.concatenate(lbg)
         self._ubg = np.concatenate(ubg)
