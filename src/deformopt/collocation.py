@@ -774,12 +774,12 @@ class _RobotJointMap:
     """``(x, xd, xdd) -> (q, qd, qdd)`` batches through the robot's symbolic task_to_joint."""
 
     def __init__(self, robot):
-        self._f = robot.smooth_functions.task_to_joint
+        self._robot = robot  # the casadi functions are built on first use (library loads stay fast)
         self.dof = robot.dof
 
     def __call__(self, x, xd, xdd):
         x, xd, xdd = (np.atleast_2d(np.asarray(a, float)) for a in (x, xd, xdd))
-        out = self._f(x.T, xd.T, xdd.T)
+        out = self._robot.smooth_functions.task_to_joint(x.T, xd.T, xdd.T)
         return tuple(np.asarray(o, float).reshape(self.dof, -1).T for o in out)
 
 

@@ -389,7 +389,9 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
             f"library {p} was built for another description of robot {manifest['robot_name']!r} "
             f"(fingerprint {manifest['robot_fingerprint'][:12]}..., current {robot.fingerprint()[:12]}...); rebuild it"
         )
-    records = manifest["entries"]
+    records = manifest.get("entries")
+    if not isinstance(records, list) or not all(isinstance(r, dict) and "key" in r and "checksum" in r for r in records):
+        raise LibraryError(f"manifest of library {p} has no valid entry list; rebuild the library")
     metas, arrays = [], []
     packed = _read_pack(p, manifest) if manifest.get("packed") else {}
     for rec in records:
@@ -403,7 +405,10 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
             meta_f, arr = _read_entry(f)
         if entry_checksum(arr) != rec["checksum"]:
             raise LibraryError(f"library {p}: entry {key} fails its checksum (the file was modified or corrupted); rebuild that entry")
-        metas.append({k: rec[k] for k in _META})
+        try:
+            metas.append({k: rec[k] for k in _META})
+        except KeyError as exc:
+            raise LibraryError(f"library {p}: the manifest record of entry {key} lacks {exc}; rebuild that entry") from None
         arrays.append(arr)
     return Library(p, manifest, metas, arrays, robot)
 
@@ -442,12 +447,12 @@ def _read_pack(folder: pathlib.Path, manifest: dict) -> dict:
             shapes, flat = data[f + "__shape"], data[f]
             if shapes.shape != (len(keys), 3):
                 raise ValueError(f"field {f} has shapes for {shapes.shape[0]} entries, the file has {len(keys)} keys")
-            sizes = [int(np.prod([d for d in row if d >= 0])) for row in shapes]
-            offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+            sizes = np.where(shapes >= 0, shapes, 1).prod(axis=1)
+            offs = np.concatenate([[0], np.cumsum(sizes)]).tolist()
             if offs[-1] != flat.size:
                 raise ValueError(f"field {f} holds {flat.size} numbers, its shapes need {offs[-1]}")
-            for i, k in enumerate(keys):
-                out[k][f] = flat[offs[i]:offs[i + 1]].reshape(tuple(int(d) for d in shapes[i] if d >= 0))
+            for i, (k, row) in enumerate(zip(keys, shapes.tolist())):
+                out[k][f] = flat[offs[i]:offs[i + 1]].reshape([d for d in row if d >= 0])
     except (KeyError, ValueError) as exc:
         raise LibraryError(f"library {folder}: the packed file {path.name} is inconsistent ({exc}); rebuild the library") from None
     return out
@@ -847,10 +852,11 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
     from .models import load_robot
 
     t0 = time.perf_counter()
-    robot = robot or (spec.robot if isinstance(spec, BuildSpec) else None)
     if not isinstance(spec, BuildSpec):
-        spec = read_spec(spec, robot=robot if robot is not None and not isinstance(robot, str) else None)
-    robot = load_robot(spec.robot) if robot is None or isinstance(robot, str) else robot
+        spec = read_spec(spec, robot=robot)
+    robot = robot if robot is not None else load_robot(spec.robot)
+    if robot.name != load_robot(spec.robot).name:
+        raise InputError(f"the spec is for robot {spec.robot!r}, the model given is {robot.name!r}")
     if executor not in ("process", "dask"):
         raise InputError(f"executor must be 'process' or 'dask', got {executor!r}")
     if executor == "dask" and not scheduler:
