@@ -62,6 +62,7 @@ __all__ = [
     "CollocationProblem",
     "TrajectoryResult",
     "TrajectorySample",
+    "SolverState",
     "IntervalBounds",
     "hermite_interval_bounds",
     "check_boundary_state",

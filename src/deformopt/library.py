@@ -226,7 +226,7 @@ class Library:
         self._ok = np.array([Status(m["status"]).ok for m in metas], dtype=bool)
         d = lambda k: np.array([a[k] for a in arrays]).reshape(len(arrays), -1)  # noqa: E731
         self._bnd = {k: d(k) for k in _BOUNDARY} if arrays else {}
-        self.region = self._region()
+        self.region = _region(metas, arrays)
 
     # ---- container ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -257,15 +257,7 @@ class Library:
         """(E,) bool: which entries converged (or were solved to IPOPT's acceptable level)."""
         return self._ok.copy()
 
-    # ---- region and query ----------------------------------------------------------------------
-    def _region(self) -> LibraryRegion | None:
-        ok = np.flatnonzero(self._ok)
-        if ok.size == 0:
-            return None
-        qr = np.concatenate([self._arrays[i]["q_range"] for i in ok])
-        xs = np.concatenate([self._arrays[i]["x"] for i in ok])
-        return LibraryRegion(q_min=qr[:, :, 0].min(axis=0), q_max=qr[:, :, 1].max(axis=0), x_min=xs.min(axis=0), x_max=xs.max(axis=0))
-
+    # ---- query ---------------------------------------------------------------------------------
     @property
     def distance_scales(self) -> tuple[np.ndarray, np.ndarray]:
         """``(L, V)``: the position and velocity scales of the query distance (see the module docstring)."""
@@ -339,6 +331,16 @@ class Library:
         _write_json(path, data)
         self.extras[name] = json.loads(json.dumps(data))
         return path
+
+
+def _region(metas: list, arrays: list) -> LibraryRegion | None:
+    """The joint and task boxes of the converged entries (``None`` if none converged)."""
+    ok = [a for m, a in zip(metas, arrays) if Status(m["status"]).ok]
+    if not ok:
+        return None
+    qr = np.concatenate([a["q_range"] for a in ok])
+    xs = np.concatenate([a["x"] for a in ok])
+    return LibraryRegion(q_min=qr[:, :, 0].min(axis=0), q_max=qr[:, :, 1].max(axis=0), x_min=xs.min(axis=0), x_max=xs.max(axis=0))
 
 
 def _shipped_dir(name: str) -> pathlib.Path:
@@ -776,7 +778,9 @@ def _write_manifest(folder: pathlib.Path, spec: BuildSpec, robot, entries: dict,
     for k in order:
         if k in entries:
             meta, arr = entries[k]
-            records.append({**meta, "checksum": entry_checksum(arr)})
+            if "checksum" not in meta:  # computed once per entry, the manifest is rewritten often
+                meta["checksum"] = entry_checksum(arr)
+            records.append(dict(meta))
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -925,10 +929,8 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
 
     keys = [k for k in order if k in entries]
     packed = _pack(folder, keys, [entries[k][1] for k in keys])
-    lib_metas = [entries[k][0] for k in keys]
-    tmp = Library(folder, {"robot_name": robot.name, "robot_fingerprint": robot.fingerprint()}, lib_metas,
-                  [entries[k][1] for k in keys], None)
-    _write_manifest(folder, spec, robot, entries, order, packed, tmp.region)
+    region = _region([entries[k][0] for k in keys], [entries[k][1] for k in keys])
+    _write_manifest(folder, spec, robot, entries, order, packed, region)
     if not keep_entries and (folder / "entries").is_dir():
         for p in (folder / "entries").glob("*.npz"):
             p.unlink()
