@@ -102,12 +102,18 @@ class RetargetSettings:
         Try minimax PD re-tuning before more segments.
     rate_hz : float
         Controller rate at which an accepted trajectory is sampled.
+    joint_tolerance : float, rad
+        How far the *bound* of a joint's range may pass its position limit.  Library
+        trajectories ride on active joint limits (collocation enforces them at the nodes and
+        centres), and the interval bound of a trajectory lying on its limit exceeds the limit by
+        the bound's slack; 0.02 rad (about 1 degree) accepts that and nothing more.
     """
 
     entries: int = 4
     segments: tuple = (1, 4, 16)
     retune: bool = True
     rate_hz: float = 1000.0
+    joint_tolerance: float = 0.02
 
     def __post_init__(self):
         if int(self.entries) < 1:
@@ -116,6 +122,8 @@ class RetargetSettings:
             raise InputError(f"segments must be positive integers, got {self.segments}")
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise InputError(f"rate_hz must be > 0, got {self.rate_hz}")
+        if not (np.isfinite(self.joint_tolerance) and self.joint_tolerance >= 0):
+            raise InputError(f"joint_tolerance must be >= 0 rad, got {self.joint_tolerance}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,26 +274,62 @@ class RetargetResult:
 
 
 def _worst_ratio(report) -> float:
-    """Largest bound / limit over the report's segments and joints (finite, >= 0)."""
-    ratio = np.asarray(report.bound, dtype=float) / np.maximum(np.asarray(report.limit, dtype=float), 1e-300)
-    return float(np.max(ratio)) if ratio.size else math.inf
+    """Largest bound / limit over the report's intervals and joints (inf where unbounded)."""
+    ratio = np.asarray(report.normalised, dtype=float)
+    return float(np.max(np.where(np.isnan(ratio), np.inf, ratio))) if ratio.size else math.inf
 
 
 def _describe(report) -> str:
-    """One line on where and why a report fails (or its margin when it passes)."""
-    bound = np.asarray(report.bound, dtype=float)
-    limit = np.asarray(report.limit, dtype=float)
-    ratio = bound / np.maximum(limit, 1e-300)
-    k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-    dominant = np.asarray(report.dominant)[k, j] if getattr(report, "dominant", None) is not None else "?"
-    dominant = getattr(dominant, "value", dominant)
-    if report.accepted:
-        return f"worst segment {k}, joint {j + 1}: bound {bound[k, j]:.3g} <= limit {limit[k, j]:.3g} N m ({100 * (1 - ratio[k, j]):.0f} % margin)"
-    why = getattr(report, "reason", "") or ""
-    return (
-        f"segment {k}, joint {j + 1}: bound {bound[k, j]:.3g} > limit {limit[k, j]:.3g} N m "
-        f"(+{100 * (ratio[k, j] - 1):.0f} %, dominant term: {dominant})" + (f"; {why}" if why and why not in ("", "accepted") else "")
-    )
+    """One line: the checker's reason, with the worst bound/limit ratio."""
+    ratio = _worst_ratio(report)
+    return f"{report.reason} (max bound/limit {ratio:.2f})" if math.isfinite(ratio) else report.reason
+
+
+def _kinematic_violation(robot, deformed, report, tol: float) -> str:
+    """Why the deformed motion breaks a joint position or speed limit ("" when it does not).
+
+    Sound: the joint speed is the checker's per-interval upper bound, and the joint range of
+    each interval is the interval IK of the interval's task-space box (the convex hull of its
+    Bezier control points), compared with the limits up to the 2 pi ambiguity of the angles
+    (the limits span less than 2 pi, so at most one shift can fit).
+    """
+    from .feasibility import interval_ik
+
+    lim = robot.limits
+    speed = np.asarray(report.joint_speed, dtype=float)
+    over = speed > lim.qd_max * (1 + 1e-9)
+    if np.any(over):
+        k, j = np.argwhere(over)[np.argmax((speed / lim.qd_max)[over])]
+        return (
+            f"joint {j + 1} speed bound {speed[k, j]:.2f} rad/s exceeds its limit {lim.qd_max[j]:.2f} rad/s on interval {k} "
+            f"([{deformed.t_grid[k]:.3g}, {deformed.t_grid[k + 1]:.3g}] s); ask for a slower goal velocity or a longer duration"
+        )
+    q_box, reach = interval_ik(robot, deformed.x_range)
+    if not np.all(reach):
+        k = int(np.argmin(reach))
+        return f"interval {k} leaves the workspace"
+    mid = 0.5 * (lim.q_min + lim.q_max)
+    shift = 2 * np.pi * np.round((mid - q_box.mean(axis=-1)) / (2 * np.pi))
+    lo, hi = q_box[..., 0] + shift, q_box[..., 1] + shift
+    bad = (lo < lim.q_min - tol) | (hi > lim.q_max + tol)
+    if np.any(bad):
+        k, j = np.argwhere(bad)[0]
+        return (
+            f"joint {j + 1} may reach [{lo[k, j]:.2f}, {hi[k, j]:.2f}] rad on interval {k}, outside its limits "
+            f"[{lim.q_min[j]:.2f}, {lim.q_max[j]:.2f}] rad"
+        )
+    return ""
+
+
+def _disturbance(value, mode: str, robot):
+    """The :class:`~deformopt.feasibility.DisturbanceBound` from a bound, a number/array or None."""
+    from .feasibility import DisturbanceBound
+
+    if isinstance(value, DisturbanceBound):
+        return value
+    if value is None:
+        return DisturbanceBound.from_robot(robot, mode)
+    return DisturbanceBound(mode, value if mode == "linf" else float(np.asarray(value, dtype=float).ravel()[0]) if np.size(value) == 1 else value)
 
 
 class Retargeter:
@@ -329,7 +373,7 @@ class Retargeter:
         else:
             kp, kv = (gains.kp, gains.kv) if isinstance(gains, GainSet) else gains
             self.gains = GainSet(finite_array("kp", kp, shape=(self.robot.dof,)), finite_array("kv", kv, shape=(self.robot.dof,)))
-        self.disturbance = feasibility.DisturbanceBound.coerce(disturbance, mode=mode, robot=self.robot)
+        self.disturbance = _disturbance(disturbance, mode, self.robot)
         self.constants = self._constants(feasibility)
         self.checker = feasibility.FeasibilityChecker(self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance)
         self._deformers: dict = {}
@@ -443,20 +487,24 @@ class Retargeter:
                 spent["deform"] += b - a
                 spent["check"] += c - b
                 ratio = _worst_ratio(report)
-                fallbacks.append(Fallback(kind, idx, seg, bool(report.accepted), ratio, _describe(report), c - a))
+                kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
+                fallbacks.append(Fallback(kind, idx, seg, bool(report.accepted and not kin), ratio, kin or _describe(report), time.perf_counter() - a))
+                if kin:  # torque-feasible but kinematically not: gains cannot help, tighter bounds or another entry may
+                    continue
                 if report.accepted:
                     why = {FallbackKind.DIRECT: "accepted directly", FallbackKind.SEGMENTS: f"accepted with {seg} deformation segments", FallbackKind.NEXT_ENTRY: f"accepted with library entry {idx} (rank {rank + 1})"}[kind]
                     return finish(True, why, deformed, self.gains, report, idx)
                 if best is None or ratio < best[0]:
                     best = (ratio, idx, report)
                 if self.settings.retune:
-                    tuned = retune(self.checker, deformed)
+                    tuned = retune(self.checker, deformed, report=report)
                     d = time.perf_counter()
                     spent["retune"] += d - c
-                    ok = bool(tuned.accepted)
                     tr = tuned.report
+                    kin = _kinematic_violation(self.robot, deformed, tr, self.settings.joint_tolerance) if tuned.feasible else ""
+                    ok = bool(tuned.feasible) and not kin
                     ratio_t = _worst_ratio(tr) if tr is not None else math.inf
-                    detail = _describe(tr) if tr is not None else str(tuned.status.value)
+                    detail = kin or (_describe(tr) if tr is not None else str(tuned.status.value))
                     fallbacks.append(Fallback(FallbackKind.RETUNE, idx, seg, ok, ratio_t, detail, d - c))
                     if ok:
                         return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, {seg} segment{'s' if seg > 1 else ''})", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)

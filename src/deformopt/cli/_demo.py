@@ -21,11 +21,18 @@ PAPER = {
     "kv": np.array([74.0, 66.0, 58.0]),
 }
 
+# (start, goal, goal velocity, duration): the second is too fast in the library's 2 s (the
+# speed-dependent limit collapses near 1.16 rad/s) and is rejected; the third asks for 2.5 s.
 SCARA_GOALS = [
-    (np.array([0.6, 0.4]), np.array([0.2, 0.9]), None),
-    (np.array([0.6, 0.4]), np.array([-0.5, 0.7]), None),
-    (np.array([0.9, 0.1]), np.array([0.3, 0.8]), np.array([-0.2, 0.2])),
+    (np.array([0.8, 0.3]), np.array([0.2, 0.85]), None, None),
+    (np.array([0.8, 0.3]), np.array([-0.45, 0.65]), None, None),
+    (np.array([0.8, 0.3]), np.array([-0.45, 0.65]), None, 2.5),
+    (np.array([0.3, 0.8]), np.array([0.75, 0.45]), np.array([0.0, 0.2]), None),
 ]
+
+
+def _fmt(v) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in np.asarray(v, dtype=float)) + ")"
 
 
 def _line(stream, text=""):
@@ -72,10 +79,12 @@ def run_demo(out: pathlib.Path, *, simulate: bool = True, stream=None) -> int:
     _line(stream, "deformopt demo — scara (speed-dependent torque limits)")
     rt = Retargeter("scara")
     _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance}")
-    for i, (start, goal, goal_vel) in enumerate(SCARA_GOALS):
-        res = rt(start, goal, goal_vel=goal_vel)
+    for i, (start, goal, goal_vel, duration) in enumerate(SCARA_GOALS):
+        res = rt(start, goal, goal_vel=goal_vel, duration=duration)
         sim = res.simulate() if (simulate and res.accepted) else None
-        _report(stream, f"  {tuple(start)} -> {tuple(goal)}" + (f", goal velocity {tuple(goal_vel)}" if goal_vel is not None else ""), res, sim)
+        label = f"  {_fmt(start)} -> {_fmt(goal)}" + (f", goal velocity {_fmt(goal_vel)}" if goal_vel is not None else "")
+        label += f", duration {duration:g} s" if duration is not None else ", library duration"
+        _report(stream, label, res, sim)
         if sim is not None:
             ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
         plot_retarget(res, sim, title=f"scara retarget {i + 1}").savefig(out / f"scara_{i + 1}.png", dpi=110)
