@@ -9,7 +9,8 @@ cached per library entry and segment count); calling it runs the pipeline of met
    (:class:`deformopt.lte.SplineDeformer`) and check it segment-wise
    (:class:`deformopt.feasibility.FeasibilityChecker`);
 3. on failure, in order and each only if needed: minimax re-tuning of the PD gains
-   (:func:`deformopt.tuning.retune`), more deformation segments (tighter Bernstein bounds),
+   (:func:`deformopt.tuning.retune`), more segments (the failing intervals re-bounded on
+   finer Bernstein pieces by de Casteljau subdivision: tighter bounds, more computation),
    the next library entries;
 4. otherwise reject: the motion must not be executed.
 
@@ -45,7 +46,7 @@ class FallbackKind(enum.Enum):
 
     DIRECT = "direct"  # deform the entry and check with the given gains
     RETUNE = "retune"  # minimax re-tuning of the PD gains
-    SEGMENTS = "segments"  # more deformation segments (tighter bounds)
+    SEGMENTS = "segments"  # more segments: failing intervals re-bounded on finer pieces
     NEXT_ENTRY = "next_entry"  # another library entry
 
 
@@ -55,7 +56,7 @@ class Fallback:
 
     kind: FallbackKind
     entry: int
-    segments: int
+    pieces: int  # Bernstein pieces per interval the check used (up to, for the refined check)
     accepted: bool
     worst_ratio: float  # largest bound / limit over segments and joints (< 1 accepts)
     detail: str
@@ -96,12 +97,23 @@ class RetargetSettings:
     ----------
     entries : int
         How many nearest library entries may be tried (>= 1).
-    segments : tuple of int
-        Segment counts of the spline deformation, tried in order (the first is the default).
     retune : bool
-        Try minimax PD re-tuning before more segments.
+        Try minimax PD re-tuning when a check fails.
+    pieces, max_pieces : int
+        The check bounds each superimposed interval on ``pieces`` Bernstein pieces and
+        re-bounds the failing ones on finer pieces (x4 per round, de Casteljau subdivision of
+        the interval's control points) up to ``max_pieces``.
+    fallback_pieces : int
+        The "more segments" fallback: the same re-bounding up to this many pieces (tighter
+        bounds, more computation); ``fallback_pieces <= max_pieces`` switches it off.
+        (Splitting the *deformation* itself into more spline segments adds nothing here: its
+        bound is already taken per superimposed interval on the restricted control points.)
     rate_hz : float
         Controller rate at which an accepted trajectory is sampled.
+    form : {"per_joint", "paper"}
+        Torque-bound form of the checker (per-joint rows, or the paper's all-joint norms).
+    scope : {"segment", "cells", "region"}
+        Where the checker's robot constants come from (per-interval joint boxes: tightest).
     joint_tolerance : float, rad
         How far the *bound* of a joint's range may pass its position limit.  Library
         trajectories ride on active joint limits (collocation enforces them at the nodes and
@@ -110,16 +122,20 @@ class RetargetSettings:
     """
 
     entries: int = 4
-    segments: tuple = (1, 4, 16)
     retune: bool = True
+    pieces: int = 4
+    max_pieces: int = 64
+    fallback_pieces: int = 256
     rate_hz: float = 1000.0
+    form: str = "per_joint"
+    scope: str = "segment"
     joint_tolerance: float = 0.02
 
     def __post_init__(self):
         if int(self.entries) < 1:
             raise InputError(f"entries must be >= 1, got {self.entries}")
-        if not self.segments or any(int(s) < 1 for s in self.segments):
-            raise InputError(f"segments must be positive integers, got {self.segments}")
+        if int(self.pieces) < 1 or int(self.max_pieces) < int(self.pieces):
+            raise InputError(f"need 1 <= pieces <= max_pieces, got pieces = {self.pieces}, max_pieces = {self.max_pieces}")
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise InputError(f"rate_hz must be > 0, got {self.rate_hz}")
         if not (np.isfinite(self.joint_tolerance) and self.joint_tolerance >= 0):
@@ -249,7 +265,7 @@ class RetargetResult:
             "disturbance": self.disturbance.to_dict() if hasattr(self.disturbance, "to_dict") else str(self.disturbance),
             "report": rep.to_dict() if rep is not None and hasattr(rep, "to_dict") else None,
             "fallbacks": [
-                {"kind": f.kind.value, "entry": f.entry, "segments": f.segments, "accepted": f.accepted, "worst_ratio": f.worst_ratio, "detail": f.detail, "seconds": f.seconds}
+                {"kind": f.kind.value, "entry": f.entry, "pieces": f.pieces, "accepted": f.accepted, "worst_ratio": f.worst_ratio, "detail": f.detail, "seconds": f.seconds}
                 for f in self.fallbacks
             ],
             "timings": self.timings.to_dict(),
@@ -375,7 +391,16 @@ class Retargeter:
             self.gains = GainSet(finite_array("kp", kp, shape=(self.robot.dof,)), finite_array("kv", kv, shape=(self.robot.dof,)))
         self.disturbance = _disturbance(disturbance, mode, self.robot)
         self.constants = self._constants(feasibility)
-        self.checker = feasibility.FeasibilityChecker(self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance)
+        st = settings
+
+        def checker(max_pieces):
+            return feasibility.FeasibilityChecker(
+                self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance, form=st.form, scope=st.scope, subdivide=st.pieces, max_subdivide=max_pieces
+            )
+
+        # The "more segments" fallback is the same check with a finer refinement limit.
+        self.checker = checker(st.max_pieces)
+        self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
         self.setup_time = time.perf_counter() - t0
         log.info("retargeter for %s ready in %.3f s (%d entries)", self.robot.name, self.setup_time, len(self.library))
@@ -390,23 +415,23 @@ class Retargeter:
         log.warning("library %s stores no robot constants; computing them over its region (slow, once)", self.library.path)
         return feasibility.compute_constants(self.robot, region=self.library.region)
 
-    def deformer(self, entry: int, segments: int):
-        """The cached :class:`~deformopt.lte.SplineDeformer` of a library entry."""
+    def deformer(self, entry: int):
+        """The cached :class:`~deformopt.lte.SplineDeformer` of a library entry (one cubic segment:
+        the LTE solution for boundary constraints)."""
         from .lte import SplineDeformer
 
-        key = (entry, segments)
-        d = self._deformers.get(key)
+        d = self._deformers.get(entry)
         if d is None:
             e = self.library[entry]
-            d = SplineDeformer(e.t, e.x, e.xd, e.xdd, segments=segments, xd_bound=e.xd_bound, xdd_bound=e.xdd_bound)
-            self._deformers[key] = d
+            d = SplineDeformer(e.t, e.x, e.xd, e.xdd, segments=1, xd_bound=e.xd_bound, xdd_bound=e.xdd_bound)
+            self._deformers[entry] = d
         return d
 
     def warm(self) -> None:
         """Precompute the one-segment deformers of every entry (optional; first calls are then fast too)."""
         for i in range(len(self.library)):
             if self.library[i].status.name == "CONVERGED":
-                self.deformer(i, self.settings.segments[0])
+                self.deformer(i)
 
     def _validate(self, start, goal, start_vel, goal_vel, duration):
         dim = self.robot.task_dim
@@ -476,28 +501,35 @@ class Retargeter:
                 rate_hz=self.settings.rate_hz,
             )
 
+        steps = [(FallbackKind.DIRECT, self.checker, self.settings.max_pieces)]
+        if self.refined_checker is not None:
+            steps.append((FallbackKind.SEGMENTS, self.refined_checker, self.settings.fallback_pieces))
         for rank, (idx, _dist) in enumerate(candidates):
-            for si, seg in enumerate(self.settings.segments):
-                kind = (FallbackKind.DIRECT if rank == 0 else FallbackKind.NEXT_ENTRY) if si == 0 else FallbackKind.SEGMENTS
-                a = time.perf_counter()
-                deformed = self.deformer(idx, seg).deform(start, goal, start_vel, goal_vel, duration=duration)
+            a = time.perf_counter()
+            deformed = self.deformer(idx).deform(start, goal, start_vel, goal_vel, duration=duration)
+            spent["deform"] += time.perf_counter() - a
+            for si, (step, checker, pieces) in enumerate(steps):
+                kind = FallbackKind.NEXT_ENTRY if (step is FallbackKind.DIRECT and rank > 0) else step
                 b = time.perf_counter()
-                report = self.checker.check(deformed)
+                report = checker.check(deformed)
                 c = time.perf_counter()
-                spent["deform"] += b - a
                 spent["check"] += c - b
                 ratio = _worst_ratio(report)
                 kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
-                fallbacks.append(Fallback(kind, idx, seg, bool(report.accepted and not kin), ratio, kin or _describe(report), time.perf_counter() - a))
-                if kin:  # torque-feasible but kinematically not: gains cannot help, tighter bounds or another entry may
-                    continue
-                if report.accepted:
-                    why = {FallbackKind.DIRECT: "accepted directly", FallbackKind.SEGMENTS: f"accepted with {seg} deformation segments", FallbackKind.NEXT_ENTRY: f"accepted with library entry {idx} (rank {rank + 1})"}[kind]
+                fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, kin or _describe(report), time.perf_counter() - b))
+                if report.accepted and not kin:
+                    why = {
+                        FallbackKind.DIRECT: "accepted directly",
+                        FallbackKind.SEGMENTS: f"accepted after re-bounding the failing intervals on up to {pieces} pieces",
+                        FallbackKind.NEXT_ENTRY: f"accepted with library entry {idx} (rank {rank + 1} of the nearest)",
+                    }[kind]
                     return finish(True, why, deformed, self.gains, report, idx)
                 if best is None or ratio < best[0]:
                     best = (ratio, idx, report)
+                if kin:  # torque-feasible but kinematically not: gains cannot help, another entry may
+                    break
                 if self.settings.retune:
-                    tuned = retune(self.checker, deformed, report=report)
+                    tuned = retune(checker, deformed, report=report)
                     d = time.perf_counter()
                     spent["retune"] += d - c
                     tr = tuned.report
@@ -505,9 +537,9 @@ class Retargeter:
                     ok = bool(tuned.feasible) and not kin
                     ratio_t = _worst_ratio(tr) if tr is not None else math.inf
                     detail = kin or (_describe(tr) if tr is not None else str(tuned.status.value))
-                    fallbacks.append(Fallback(FallbackKind.RETUNE, idx, seg, ok, ratio_t, detail, d - c))
+                    fallbacks.append(Fallback(FallbackKind.RETUNE, idx, pieces, ok, ratio_t, detail, d - c))
                     if ok:
-                        return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, {seg} segment{'s' if seg > 1 else ''})", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
+                        return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, up to {pieces} pieces per interval)", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
                     if tr is not None and ratio_t < best[0]:
                         best = (ratio_t, idx, tr)
         ratio, idx, report = best

@@ -42,7 +42,7 @@ def _retarget(args) -> int:
         print(f"{robot.name}: {'ACCEPTED' if res.accepted else 'REJECTED'} — {res.reason}")
         print(f"  entry {res.entry}, gains kp = {np.round(res.gains.kp, 1).tolist()}, kv = {np.round(res.gains.kv, 1).tolist()}")
         for f in res.fallbacks:
-            print(f"  {f.kind.value:<10} entry {f.entry:>4} segments {f.segments:>3}: {'pass' if f.accepted else 'fail'}  {f.detail}  ({f.seconds * 1e6:.0f} us)")
+            print(f"  {f.kind.value:<10} entry {f.entry:>4} pieces {f.pieces:>3}: {'pass' if f.accepted else 'fail'}  {f.detail}  ({f.seconds * 1e6:.0f} us)")
         print(f"  time: {res.timings.total * 1e6:.0f} us (deform {res.timings.deform * 1e6:.0f}, check {res.timings.check * 1e6:.0f}, re-tune {res.timings.retune * 1e6:.0f})")
     if args.csv and res.accepted:
         res.to_csv(args.csv)
