@@ -1,0 +1,168 @@
+"""retarget(): the online pipeline end to end, its fallback chain, rejects and bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import deformopt
+from deformopt.errors import InputError, LibraryError, UnreachableError
+from deformopt.retarget import FallbackKind, GainSet, Retargeter, RetargetSettings, retarget
+from deformopt.simulate import Disturbance
+
+PAPER_START = np.array([0.0, 0.30, math.pi / 4])
+PAPER_GOAL = np.array([-0.23, 0.56, 0.64])
+
+
+@pytest.fixture(scope="module")
+def planar():
+    return Retargeter("planar3dof")
+
+
+@pytest.fixture(scope="module")
+def scara():
+    return Retargeter("scara")
+
+
+def _assert_sound_in_closed_loop(res, seeds=(0, 1)):
+    """Simulated commanded torque stays under the per-interval bound and inside the limits.
+
+    Disturbances inside the assumed class: random amplitude-bounded, and a constant one at
+    the bound (the worst case for the position error).
+    """
+    delta = np.asarray(res.disturbance.bound, dtype=float)
+    runs = [res.simulate(seed=s) for s in seeds] + [res.simulate(disturbance=Disturbance.bang_bang(delta))]
+    for log in runs:
+        bound = res.torque_bound_at(log.t)
+        assert np.all(np.abs(log.tau_cmd) <= bound), "a simulated torque exceeded its proven bound"
+        lo, hi = res.robot.torque_limits(log.qd_true)
+        assert np.all(log.tau_cmd <= hi + 1e-9) and np.all(log.tau_cmd >= lo - 1e-9)
+        assert not log.saturated.any()
+
+
+def test_library_forms_and_attributes(planar):
+    lib = planar.library
+    assert isinstance(lib, deformopt.library.Library)
+    assert Retargeter(lib).library is lib
+    assert Retargeter(lib.path).library.robot_name == "planar3dof"
+    assert planar.robot.name == "planar3dof" and len(lib) > 0
+
+
+def test_paper_start_to_deformed_goal_at_rest_is_accepted_and_sound(planar):
+    res = planar(PAPER_START, PAPER_GOAL)
+    assert res.accepted and res.fallbacks[0].kind is FallbackKind.DIRECT
+    assert res.trajectory is not None and res.report.accepted
+    # the boundary states are met exactly by the deformed trajectory
+    x, xd, _ = res.evaluate([res.t[0], res.t[-1]])
+    np.testing.assert_allclose(x, [PAPER_START, PAPER_GOAL], atol=1e-9)
+    np.testing.assert_allclose(xd, 0.0, atol=1e-9)
+    # sampled at the controller rate, joint space consistent with task space
+    assert np.allclose(np.diff(res.t)[:-1], 1e-3)
+    np.testing.assert_allclose(res.robot.forward_kinematics(res.q), res.x, atol=1e-9)
+    assert np.all(np.asarray(res.report.bound) <= np.asarray(res.report.limit))
+    _assert_sound_in_closed_loop(res)
+
+
+def test_scara_accepted_motion_is_sound(scara):
+    res = scara([0.8, 0.3], [0.2, 0.85])
+    assert res.accepted
+    _assert_sound_in_closed_loop(res)
+
+
+def test_module_level_retarget_uses_the_shipped_library():
+    res = retarget("scara", [0.8, 0.3], [0.2, 0.85])
+    assert res.accepted and res.robot.name == "scara"
+
+
+def test_retune_fallback(planar):
+    """Gains far too soft fail the check; the minimax re-tuning finds gains that pass."""
+    kp = np.full(3, 5.0)
+    rt = Retargeter(planar.library, gains=GainSet(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1))
+    res = rt(PAPER_START, PAPER_GOAL)
+    kinds = [f.kind for f in res.fallbacks]
+    assert kinds[:2] == [FallbackKind.DIRECT, FallbackKind.RETUNE]
+    assert not res.fallbacks[0].accepted and res.accepted and res.fallbacks[-1].kind is FallbackKind.RETUNE
+    assert np.all(res.gains.kp > kp) and np.allclose(res.gains.kv, 2 * np.sqrt(res.gains.kp))
+    lo, hi = rt.robot.gains.kp_min, rt.robot.gains.kp_max
+    assert np.all(res.gains.kp >= lo - 1e-9) and np.all(res.gains.kp <= hi + 1e-9)
+    _assert_sound_in_closed_loop(res, seeds=(0,))
+
+
+def test_more_segments_fallback(planar):
+    """A disturbance bound at which 64 pieces per interval are not tight enough but 256 are."""
+    rt = Retargeter(planar.library, disturbance=[13.0] * 3, settings=RetargetSettings(entries=1, retune=False))
+    res = rt(PAPER_START, PAPER_GOAL)
+    assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT, FallbackKind.SEGMENTS]
+    assert res.fallbacks[1].worst_ratio < res.fallbacks[0].worst_ratio  # finer pieces never loosen
+    assert res.accepted
+    _assert_sound_in_closed_loop(res, seeds=(0,))
+
+
+def test_next_entry_fallback(planar):
+    """The nearest entry rides its joint-3 limit after deformation; a farther entry does not."""
+    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.2, 0.2, 0.0])
+    kinds = [f.kind for f in res.fallbacks]
+    assert res.accepted and kinds[-1] is FallbackKind.NEXT_ENTRY
+    assert res.entry != res.fallbacks[0].entry
+    assert "joint" in res.fallbacks[0].detail
+    _assert_sound_in_closed_loop(res, seeds=(0,))
+
+
+def test_too_violent_goal_is_rejected_with_the_dominant_term(planar):
+    # The paper's deformed goal velocity needs qd2 = -6.05 rad/s at that pose (limit 5).
+    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53, 0.66, 0.03])
+    assert not res.accepted
+    assert res.reason.startswith("rejected") and "dominant term" in res.reason
+    # a reject carries nothing that could be executed
+    assert res.trajectory is None and res.t is None and res.q is None and res.x is None
+    for call in (lambda: res.evaluate([0.0]), lambda: res.simulate(), lambda: res.to_csv("x.csv"), lambda: res.torque_bound_at([0.0])):
+        with pytest.raises(InputError, match="rejected"):
+            call()
+    assert len(res.fallbacks) >= 2 and not any(f.accepted for f in res.fallbacks)
+    json.dumps(res.to_dict())  # still reportable
+
+
+def test_bad_input_raises_before_any_work(planar):
+    with pytest.raises(InputError, match="NaN"):
+        planar(PAPER_START, [np.nan, 0.5, 0.6])
+    with pytest.raises(InputError, match="shape"):
+        planar(PAPER_START, [0.1, 0.5])
+    with pytest.raises(UnreachableError) as exc:
+        planar(PAPER_START, [1.5, 0.5, 0.6])
+    assert exc.value.distance > 0.5
+    with pytest.raises(InputError, match="duration"):
+        planar(PAPER_START, PAPER_GOAL, duration=-1.0)
+    with pytest.raises(InputError):
+        Retargeter("planar3dof", disturbance=[-1.0, 1.0, 1.0])
+    with pytest.raises(InputError):
+        RetargetSettings(entries=0)
+
+
+def test_library_for_another_robot_is_refused(planar):
+    heavier = planar.robot.with_effect("payload", mass=1.0)
+    with pytest.raises(LibraryError, match="fingerprint"):
+        Retargeter(planar.library, robot=heavier)
+
+
+def test_json_and_csv_outputs(planar, tmp_path):
+    res = planar(PAPER_START, PAPER_GOAL)
+    d = json.loads(json.dumps(res.to_dict(samples=True)))
+    assert d["accepted"] and d["gains"]["kp"] == [1369.0, 1089.0, 841.0]
+    assert d["disturbance"]["mode"] == "linf" and len(d["samples"]["q"]) == len(res.t)
+    path = res.to_csv(tmp_path / "traj.csv")
+    data = np.loadtxt(path, delimiter=",", comments="#", skiprows=5)
+    np.testing.assert_allclose(data[:, 0], res.t)
+    np.testing.assert_allclose(data[:, -9:-6], res.q, atol=1e-9)
+
+
+def test_cli_retarget_json(capsys):
+    from deformopt.cli import main
+
+    rc = main(["retarget", "scara", "--goal", "0.2,0.85", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["accepted"] and out["robot"] == "scara"
+    rc = main(["retarget", "planar3dof", "--goal", "2,0,0"])
+    assert rc == 2 and "outside the workspace" in capsys.readouterr().err
