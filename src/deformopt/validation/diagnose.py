@@ -43,17 +43,22 @@ autocorrelated, and random samples would let a candidate fit the noise of its te
 Reported parameters are those of this fit.
 
 * ``rms_after``: held-out residual RMS per joint with the candidate.
-* ``score``: ``-dBIC`` on the held-out part against the reference (above), ``sum_j n log(mse_before_j / mse_after_j) - k log(n dof)``
-  (``k`` parameters, ``n`` held-out samples): the log-likelihood gain minus the information
-  criterion's price for extra parameters.  Ranking: highest score first.
-* ``significant`` on joint ``j``: the held-out mean-square drop exceeds ``z`` (default 3) times its
-  standard error *and* ``min_gain`` (default 0.1) noise-floor variances.  The drop is
+* ``score``: ``-dBIC`` on the held-out part against the reference (above),
+  ``sum_j n log(mse_ref_j / mse_after_j) - k log(n dof)`` (``k`` parameters, ``n`` held-out
+  samples): the log-likelihood gain minus the information criterion's price for extra
+  parameters.  Ranking: highest score first.
+* ``significant`` on joint ``j``: the held-out mean-square drop exceeds ``z`` (default 3) times
+  its standard error *and* ``min_gain`` (default 0.1) noise-floor variances.  The drop is
   ``mean(rb^2 - ra^2) = mean(2 ra c + c^2)`` (``c`` the correction, ``ra`` the residual after);
   ``c^2`` is a deterministic function of the motion, so the standard error is that of the cross
-  term ``2 ra c``, from the means of 16-64 contiguous sub-blocks (so autocorrelation counts).
-  A candidate is significant when it
-  is so on at least one joint (its ``joints``) and its score is positive.  The verdict is the best
-  significant candidate, or ``"none"``: a model that fits is not "improved" with spurious effects.
+  term ``2 ra c``, from the means of 16-64 contiguous sub-blocks (so autocorrelation counts).  A
+  candidate is significant when it is so on at least one joint (its ``joints``) and its score is
+  positive.  The verdict is the best significant candidate, or ``"none"``: a model that fits is
+  not "improved" with spurious effects.
+
+Logs longer than :data:`MAX_SAMPLES` (8000) samples are decimated to that many evenly spaced
+samples after the derivative filter has used the full rate (see :mod:`._model`), which bounds the
+run time whatever the log's length.
 
 Confounding
 -----------
