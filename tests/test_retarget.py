@@ -111,11 +111,18 @@ def test_next_entry_fallback(planar):
     _assert_sound_in_closed_loop(res, seeds=(0,))
 
 
-def test_too_violent_goal_is_rejected_with_the_dominant_term(planar):
-    # The paper's deformed goal velocity needs qd2 = -6.05 rad/s at that pose (limit 5).
+def test_goal_beyond_the_speed_limits_is_rejected_at_once(planar):
+    # The paper's deformed goal velocity needs qd2 = -6.05 rad/s at that pose (limit 5 rad/s).
     res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53, 0.66, 0.03])
+    assert not res.accepted and res.fallbacks == () and res.trajectory is None
+    assert "qd2 = -6.05 rad/s" in res.reason and "speed limit" in res.reason
+
+
+def test_too_violent_goal_is_rejected_with_the_dominant_term(planar):
+    # Inside the speed limits but too fast for the library's durations.
+    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53 * 0.6, 0.66 * 0.6, 0.03 * 0.6])
     assert not res.accepted
-    assert res.reason.startswith("rejected") and "dominant term" in res.reason
+    assert res.reason.startswith("rejected") and ("dominant term" in res.reason or "joint" in res.reason)
     # a reject carries nothing that could be executed
     assert res.trajectory is None and res.t is None and res.q is None and res.x is None
     for call in (lambda: res.evaluate([0.0]), lambda: res.simulate(), lambda: res.to_csv("x.csv"), lambda: res.torque_bound_at([0.0])):

@@ -443,8 +443,20 @@ class Retargeter:
             raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
         # Reachability (with joint limits) of both ends before any work; raises UnreachableError.
         q = self.robot.inverse_kinematics(np.stack([start, goal]))
-        self.robot.inverse_velocity(q, np.stack([start_vel, goal_vel]))
-        return start, goal, start_vel, goal_vel
+        qd = self.robot.inverse_velocity(q, np.stack([start_vel, goal_vel]))
+        return start, goal, start_vel, goal_vel, qd
+
+    def _boundary_speed(self, qd) -> str:
+        """Why a boundary state is beyond the joint speed limits ("" if it is not)."""
+        over = np.abs(qd) > self.robot.limits.qd_max
+        if not np.any(over):
+            return ""
+        i, j = np.argwhere(over)[0]
+        return (
+            f"rejected: the {'start' if i == 0 else 'goal'} velocity needs qd{j + 1} = {qd[i, j]:.2f} rad/s at that pose, "
+            f"beyond the joint speed limit {self.robot.limits.qd_max[j]:.2f} rad/s (dominant term: joint speed); no motion can "
+            "start or end in this state: ask for a slower boundary velocity"
+        )
 
     def __call__(self, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
         """Retarget to new boundary states.
@@ -470,14 +482,15 @@ class Retargeter:
         from .tuning import retune
 
         t_start = time.perf_counter()
-        start, goal, start_vel, goal_vel = self._validate(start, goal, start_vel, goal_vel, duration)
+        start, goal, start_vel, goal_vel, qd = self._validate(start, goal, start_vel, goal_vel, duration)
         t_val = time.perf_counter()
-        candidates = self.library.nearest(start, goal, start_vel, goal_vel, k=self.settings.entries)
+        too_fast = self._boundary_speed(qd)
+        candidates = [] if too_fast else self.library.nearest(start, goal, start_vel, goal_vel, k=self.settings.entries)
         t_query = time.perf_counter()
-        if not candidates:
+        if not candidates and not too_fast:
             raise LibraryError(f"library {self.library.path} has no converged entry to deform")
         fallbacks = []
-        best = None  # (worst ratio, entry, report)
+        best = None  # (worst ratio, entry, report, detail) of the attempt that came closest
         spent = {"deform": 0.0, "check": 0.0, "retune": 0.0}
 
         def finish(accepted, reason, deformed, gains, report, entry):
@@ -525,7 +538,7 @@ class Retargeter:
                     }[kind]
                     return finish(True, why, deformed, self.gains, report, idx)
                 if best is None or ratio < best[0]:
-                    best = (ratio, idx, report)
+                    best = (ratio, idx, report, fallbacks[-1].detail)
                 if kin:  # torque-feasible but kinematically not: gains cannot help, another entry may
                     break
                 if self.settings.retune:
@@ -541,9 +554,11 @@ class Retargeter:
                     if ok:
                         return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, up to {pieces} pieces per interval)", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
                     if tr is not None and ratio_t < best[0]:
-                        best = (ratio_t, idx, tr)
-        ratio, idx, report = best
-        reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts); closest: entry {idx}, {_describe(report)}"
+                        best = (ratio_t, idx, tr, detail)
+        if too_fast:
+            return finish(False, too_fast, None, self.gains, None, None)
+        ratio, idx, report, detail = best
+        reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts); closest: entry {idx}, {detail}"
         return finish(False, reason, None, self.gains, report, idx)
 
 
