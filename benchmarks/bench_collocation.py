@@ -73,6 +73,21 @@ def _build_rows(quick: bool) -> list[dict]:
     return rows
 
 
+def _path_rows(quick: bool) -> list[dict]:
+    """Thesis §2.5.1 circle for the SCARA: convergence of the time-optimal t_f in N (published: 3.683 s)."""
+    robot = deformopt.load_robot("scara")
+    s = np.linspace(0, 2 * np.pi, 49)
+    wp = np.column_stack([0.55 - np.sqrt(0.125) * np.cos(s), 0.55 + np.sqrt(0.125) * np.sin(s)])
+    out = []
+    for N in (25, 50) if quick else (25, 50, 100, 200):
+        t0 = time.perf_counter()
+        res = co.min_time_along_path(robot, wp, N=N, velocity_limits=False)
+        out.append({"name": f"scara thesis circle min time along path, N={N}", "value": res.duration, "unit": "s",
+                    "goal": "3.683 s published", "note": f"{res.status.name}, {time.perf_counter() - t0:.1f} s wall incl. build "
+                    "(PMP shooting 3.683 s, thesis DP 3.727 s)"})
+    return out
+
+
 def rows(quick: bool) -> list[dict]:
     repeat = 3 if quick else 9
     out = []
@@ -80,7 +95,7 @@ def rows(quick: bool) -> list[dict]:
         for N in (30, 60):
             out += _solve_rows(name, N, "energy", repeat)
         out += _solve_rows(name, 30, "time", max(2, repeat // 3))
-    return out + _build_rows(quick)
+    return out + _path_rows(quick) + _build_rows(quick)
 
 
 if __name__ == "__main__":

@@ -138,6 +138,19 @@ fig = plots.plot_torques(scara, path[40])
 code("""
 fig = plots.plot_arm(scara, path[40], frames=6)
 """)
+md("""
+**Against a published result.** The thesis (§2.5.1) drives the same SCARA around the circle
+$y(s) = (0.55 - \\sqrt{0.125}\\cos s,\\ 0.55 + \\sqrt{0.125}\\sin s)$, $s \\in [0, 2\\pi]$, from rest to rest;
+its time-optimal $t_f$ is 3.683 s (PMP shooting after Bobrow et al.; 3.727 s by its dynamic
+programming):
+""")
+code("""
+s = np.linspace(0, 2 * np.pi, 25)
+circle = np.column_stack([0.55 - np.sqrt(0.125) * np.cos(s), 0.55 + np.sqrt(0.125) * np.sin(s)])
+for n in (25, 50):
+    r = co.min_time_along_path(scara, circle, N=n, velocity_limits=False)
+    print(f"N = {n}: {r.status.name}, t_f = {r.duration:.4f} s (published 3.683 s)")
+""")
 
 nb = nbf.v4.new_notebook()
 nb.cells = cells

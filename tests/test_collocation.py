@@ -297,3 +297,16 @@ def test_result_is_frozen_and_sample_rejects_extrapolation(energy_results):
         res.sample([res.duration + 0.1])
     assert res.xd_bound.shape == (10,) and res.xd_bound_axis.shape == (10, 3)
     assert res.q_range.shape == (10, 3, 2)
+
+
+def test_min_time_along_the_thesis_circle_matches_the_published_time(robots):
+    """Thesis §2.5.1: the SCARA traces the circle y = (0.55 - sqrt(0.125) cos s, 0.55 + sqrt(0.125) sin s),
+    s in [0, 2 pi], from rest to rest under its speed-dependent torque limits; the time-optimal
+    t_f is 3.683 s (PMP shooting after Bobrow et al.; 3.727 s by the thesis's dynamic programming)."""
+    s = np.linspace(0, 2 * np.pi, 25)
+    wp = np.column_stack([0.55 - np.sqrt(0.125) * np.cos(s), 0.55 + np.sqrt(0.125) * np.sin(s)])
+    res = co.min_time_along_path(robots["scara"], wp, N=50, velocity_limits=False)
+    assert res.ok
+    assert res.duration == pytest.approx(3.683, rel=0.01)
+    lo, hi = robots["scara"].torque_limits(res.qd)
+    assert np.all(res.tau <= hi + 1e-3) and np.all(res.tau >= lo - 1e-3)

@@ -370,6 +370,10 @@ class SecondOrderSystem:
         its grid neighbours.  ``False``: the centre controls are free variables (piecewise
         quadratic controls), needed when ``n_u > dim`` (e.g. along a path, where one path
         acceleration cannot make every joint torque linear).
+    symbolic : {"SX", "MX"}
+        ``"SX"`` inlines every point's functions into one scalar graph (fastest to evaluate);
+        ``"MX"`` keeps them as calls (much faster to build when the per-point functions are
+        large, e.g. a spline path inside the inverse dynamics; for problems solved once).
     guess : callable, optional
         ``guess(start, goal, start_vel, goal_vel, duration, ts) -> (z, zd, zdd)`` each
         ``(len(ts), n_z)``: the cold-start point at times ``ts``.  Default (``z = y`` only): the
@@ -397,6 +401,7 @@ class SecondOrderSystem:
     y_lower: np.ndarray | None = None
     y_upper: np.ndarray | None = None
     linear_controls: bool = True
+    symbolic: str = "SX"
     guess: object = None
     key: str = ""
 
@@ -895,14 +900,15 @@ class CollocationProblem:
     def _build(self):
         s, N, n = self.system, self.N, self.N + 1
         d, nz, m = s.dim, s.n_z, s.n_u
+        sym = ca.MX.sym if s.symbolic == "MX" else ca.SX.sym
         ident = s.forward is None
-        Z, Zd, Zdd = (ca.SX.sym(k, nz, n) for k in ("Z", "Zd", "Zdd"))
-        Zddc = ca.SX.sym("Zddc", nz, N)
-        Zc, Zdc = (None, None) if ident else (ca.SX.sym("Zc", nz, N), ca.SX.sym("Zdc", nz, N))
-        U = ca.SX.sym("U", m, n)
+        Z, Zd, Zdd = (sym(k, nz, n) for k in ("Z", "Zd", "Zdd"))
+        Zddc = sym("Zddc", nz, N)
+        Zc, Zdc = (None, None) if ident else (sym("Zc", nz, N), sym("Zdc", nz, N))
+        U = sym("U", m, n)
         free = self.cost.free_time
-        T = ca.SX.sym("T") if free else None
-        P = ca.SX.sym("p", 4 * d + 1 + len(_COST_TERMS) + 1)
+        T = sym("T") if free else None
+        P = sym("p", 4 * d + 1 + len(_COST_TERMS) + 1)
         p_start, p_goal, p_v0, p_v1 = (P[i * d:(i + 1) * d] for i in range(4))
         p_T = P[4 * d]
         w = P[4 * d + 1:4 * d + 1 + len(_COST_TERMS)]
@@ -933,7 +939,7 @@ class CollocationProblem:
             Yc_, Ydc_, Yddc = (ca.horzcat(*[f[i] for f in fc]) for i in range(3))
             add(Yc_ - yc, 0.0, 0.0)
             add(Ydc_ - ydc, 0.0, 0.0)
-        Uc = 0.5 * (U[:, :-1] + U[:, 1:]) if s.linear_controls else ca.SX.sym("Uc", m, N)
+        Uc = 0.5 * (U[:, :-1] + U[:, 1:]) if s.linear_controls else sym("Uc", m, N)
         add(Y[:, 1:] - Y[:, :-1] - h / 6 * (Yd[:, :-1] + 4 * ydc + Yd[:, 1:]), 0.0, 0.0)
         add(Yd[:, 1:] - Yd[:, :-1] - h / 6 * (Ydd[:, :-1] + 4 * Yddc + Ydd[:, 1:]), 0.0, 0.0)
         ID = s.inverse_dynamics
@@ -1344,7 +1350,7 @@ def min_time_along_path(robot, waypoints, *, N: int = 60, torque_reserve: float 
     system = SecondOrderSystem(
         name=robot.name, dim=1, n_u=robot.dof, inverse_dynamics=ID, u_lower=lo_u, u_upper=hi_u, control_constraints=cc,
         path_constraints=pc, path_lower=plo, path_upper=phi, y_lower=np.array([0.0]), y_upper=np.array([S]), key=key,
-        linear_controls=False,
+        linear_controls=False, symbolic="MX",
     )
     prob = CollocationProblem(system, N, cost="time", settings=settings)
     # A slow initial guess (about 3 s per metre of path): feasible torques, IPOPT shortens it.
