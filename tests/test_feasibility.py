@@ -528,3 +528,37 @@ def test_stand_in_without_control_points_gets_the_coarse_sound_check():
     coarse, fine = checker.check(stand_in), checker.check(deformed)
     assert coarse.bound.shape == fine.bound.shape
     assert np.all(fine.bound <= coarse.bound * (1 + 1e-9))
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_fused_kernel_matches_the_numpy_reference(name):
+    """The JIT-compiled per-piece kernel is the numpy bound arithmetic, piece by piece."""
+    robot, constants = robot_and_constants(name)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.linf(robot.disturbance.linf))
+    rng = np.random.default_rng(7)
+    n = robot.dof
+    deformed = deform(name, rng.uniform(-0.05, 0.05, n), 0.05 * np.ones(n), segments=2)
+    _, sub = checker._pieces(deformed)
+    # Plus random pieces all over the region: unreachable, near-singular and wide ones included.
+    lo, hi = constants.task_box[:, 0], constants.task_box[:, 1]
+    extra = lo + rng.uniform(0, 1, (60, 1, 1, n)) * (hi - lo) + rng.normal(scale=0.05, size=(60, 1, 4, n))
+    h = np.concatenate([np.diff(deformed.t_grid), rng.uniform(0.01, 0.5, 60)])
+    for ctrl, hh in ((sub, h[: sub.shape[0]]), (extra, h[sub.shape[0] :])):
+        fused = checker._kernel_rows(ctrl, hh)
+        kernel, checker._kernel = checker._kernel, None
+        try:
+            ref = checker._rows(np.stack([ctrl.min(axis=2), ctrl.max(axis=2)], axis=-1), hh, ctrl)
+        finally:
+            checker._kernel = kernel
+        # The fused kernel marks unreachable pieces outside (the reference leaves -inf rows).
+        reach = np.isfinite(ref[0][:, 0])
+        assert np.array_equal(fused[1], ref[1] | ~reach)
+        assert np.all(np.isnan(fused[0][~reach]))
+        np.testing.assert_allclose(fused[0][reach], ref[0][reach], rtol=1e-9, atol=1e-12)
+        # Kinematic bounds: equal where the piece is provably regular, NaN (never finite) elsewhere.
+        regular = reach & (-ref[0][:, 0] > checker.sigma_tol)
+        assert 0 < regular.sum()
+        for a, b in zip(fused[2], ref[2]):
+            a, b = np.asarray(a), np.asarray(b)
+            np.testing.assert_allclose(a[regular], b[regular], rtol=1e-9, atol=1e-12)
+            assert np.all(np.isnan(a[~regular]))

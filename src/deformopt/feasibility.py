@@ -141,6 +141,7 @@ must be the controller's model (the disturbance class covers everything else).
 from __future__ import annotations
 
 import base64
+import copy
 import enum
 import functools
 import logging
@@ -562,33 +563,45 @@ class _Evaluator:
                 logger.warning("JIT compilation of %s failed (%s); using the casadi virtual machine", name, exc)
         self._cache: dict = {}
 
+        self._fixed = np.zeros(0)
+
+    def with_fixed(self, fixed) -> "_Evaluator":
+        """The same compiled function with the trailing inputs of every row fixed to ``fixed``.
+
+        The fixed part is written into the (per-copy) buffers once, so a call copies only the
+        varying leading columns.
+        """
+        other = copy.copy(self)
+        other._fixed = np.asarray(fixed, float).ravel().copy()
+        other._cache = {}
+        return other
+
     def _slot(self, size: int):
         slot = self._cache.get(size)
         if slot is None:
             fm = self.fun.map(size)
             buf, run = fm.buffer()
-            arg = np.zeros(size * self.n_in)
-            res = np.zeros(size * self.n_out)
-            buf.set_arg(0, memoryview(arg))
-            buf.set_res(0, memoryview(res))
+            arg = np.zeros((size, self.n_in))  # (size, n_in) C order = (n_in, size) column-major
+            if self._fixed.size:
+                arg[:, self.n_in - self._fixed.size :] = self._fixed
+            res = np.zeros((size, self.n_out))
+            buf.set_arg(0, memoryview(arg.reshape(-1)))
+            buf.set_res(0, memoryview(res.reshape(-1)))
             slot = (buf, run, arg, res, fm)
             self._cache[size] = slot
         return slot
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
-        q = np.ascontiguousarray(q, dtype=float)
+        """Rows ``q`` (N, n_in - n_fixed) -> (N, n_out)."""
         n = q.shape[0]
-        out = np.empty((n, self.n_out))
-        for s in range(0, n, self._MAX_BATCH):
-            block = q[s : s + self._MAX_BATCH]
-            m = block.shape[0]
-            size = max(16, 1 << (m - 1).bit_length())
+        width = self.n_in - self._fixed.size
+        if n <= self._MAX_BATCH:
+            size = max(16, 1 << (n - 1).bit_length())
             _, run, arg, res, _ = self._slot(size)
-            arg[: m * self.n_in] = block.ravel()  # (m, n_in) C order = (n_in, m) column-major
-            arg[m * self.n_in :] = 0.0
+            arg[:n, :width] = q
             run()
-            out[s : s + m] = res[: m * self.n_out].reshape(m, self.n_out)
-        return out
+            return res[:n].copy()
+        return np.concatenate([self(q[s : s + self._MAX_BATCH]) for s in range(0, n, self._MAX_BATCH)])
 
 
 def _eval_batched(fun, q: np.ndarray, chunk: int = 20000) -> np.ndarray:
@@ -767,6 +780,281 @@ def _round_up32(a: np.ndarray) -> np.ndarray:
     low = np.isfinite(a) & (b.astype(float) < a)
     b[low] = np.nextafter(b[low], np.float32(np.inf))
     return b
+
+
+# ----------------------------------------------------------------------------- fused online kernel
+#
+# The tight check (scope="segment") bounds every piece of the deformed trajectory from its
+# Bezier control points alone.  Doing that with numpy costs a few hundred array operations on
+# small (P, 3, 3) arrays, i.e. milliseconds of interpreter overhead.  The kernel below is the
+# same arithmetic (interval IK, entries at the joint-box centre, Lipschitz margins, refined
+# kinematic bounds) written once as a scalar casadi SX graph per piece, mapped over the pieces
+# and JIT-compiled: one call per check.  ``tests/test_feasibility.py`` checks it against the
+# numpy implementation (``_piece_rows`` + ``_refined_kinematics``), which stays as the
+# reference and serves objects without control points.
+
+
+def _sx_fmax(vals):
+    out = vals[0]
+    for v in vals[1:]:
+        out = ca.fmax(out, v)
+    return out
+
+
+def _sx_fmin(vals):
+    out = vals[0]
+    for v in vals[1:]:
+        out = ca.fmin(out, v)
+    return out
+
+
+def _sx_norm(vals):
+    return ca.sqrt(sum(v * v for v in vals))
+
+
+def _sx_sym_eigvals(a):
+    """Extreme eigenvalues (lo, hi) of a symmetric matrix given as nested lists (n <= 3), as in :func:`_sym_eigvals`."""
+    n = len(a)
+    if n == 1:
+        return a[0][0], a[0][0]
+    if n == 2:
+        m = 0.5 * (a[0][0] + a[1][1])
+        d = 0.5 * (a[0][0] - a[1][1])
+        r = ca.sqrt(d * d + a[0][1] * a[0][1])
+        return m - r, m + r
+    p1 = a[0][1] ** 2 + a[0][2] ** 2 + a[1][2] ** 2
+    q = (a[0][0] + a[1][1] + a[2][2]) / 3.0
+    d0, d1, d2 = a[0][0] - q, a[1][1] - q, a[2][2] - q
+    p = ca.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
+    safe = ca.if_else(p > 0, p, 1.0)
+    b01, b02, b12 = a[0][1] / safe, a[0][2] / safe, a[1][2] / safe
+    e0, e1, e2 = d0 / safe, d1 / safe, d2 / safe
+    det = e0 * (e1 * e2 - b12 * b12) - b01 * (b01 * e2 - b12 * b02) + b02 * (b01 * b12 - e1 * b02)
+    phi = ca.acos(ca.fmin(ca.fmax(0.5 * det, -1.0), 1.0)) / 3.0
+    return q + 2.0 * p * ca.cos(phi + 2.0 * np.pi / 3.0), q + 2.0 * p * ca.cos(phi)
+
+
+def _sx_spectral_sym(a):
+    lo, hi = _sx_sym_eigvals(a)
+    return ca.fmax(ca.fabs(lo), ca.fabs(hi)) * (1.0 + _ROUND)
+
+
+def _sx_matmul(a, b):
+    return [[sum(a[i][k] * b[k][j] for k in range(len(b))) for j in range(len(b[0]))] for i in range(len(a))]
+
+
+def _sx_transpose(a):
+    return [list(r) for r in zip(*a)]
+
+
+def _sx_singular_extremes(a):
+    ev_lo, ev_hi = _sx_sym_eigvals(_sx_matmul(_sx_transpose(a), a))
+    top = ca.fmax(ev_hi, 0.0)
+    return ca.sqrt(ca.fmax(ev_lo - 1e-12 * top, 0.0)), ca.sqrt(top) * (1.0 + _ROUND)
+
+
+def _sx_inv(a):
+    n = len(a)
+    if n == 1:
+        return [[1.0 / a[0][0]]]
+    if n == 2:
+        det = a[0][0] * a[1][1] - a[0][1] * a[1][0]
+        return [[a[1][1] / det, -a[0][1] / det], [-a[1][0] / det, a[0][0] / det]]
+
+    def cross(u, v):
+        return [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+
+    c0, c1, c2 = cross(a[1], a[2]), cross(a[2], a[0]), cross(a[0], a[1])
+    det = sum(a[0][k] * c0[k] for k in range(3))
+    return [[c0[i] / det, c1[i] / det, c2[i] / det] for i in range(3)]
+
+
+def _sx_cos_range(lo, hi):
+    two_pi = 2.0 * np.pi
+    c_lo, c_hi = ca.cos(lo), ca.cos(hi)
+    has_max = two_pi * ca.ceil(lo / two_pi) <= hi
+    has_min = np.pi + two_pi * ca.ceil((lo - np.pi) / two_pi) <= hi
+    return ca.if_else(has_min, -1.0, ca.fmin(c_lo, c_hi)), ca.if_else(has_max, 1.0, ca.fmax(c_lo, c_hi))
+
+
+def _sx_interval_ik(kin, lo, hi):
+    """:func:`interval_ik` of one task box (lists of SX scalars): (q_lo, q_hi, reachable)."""
+    n = kin.dof
+    l = [float(v) for v in kin.link_lengths]
+    if n == 3:
+        c_lo, c_hi = _sx_cos_range(lo[2], hi[2])
+        s_lo, s_hi = _sx_cos_range(lo[2] - np.pi / 2, hi[2] - np.pi / 2)
+        wx_lo, wx_hi = lo[0] - l[2] * c_hi, hi[0] - l[2] * c_lo
+        wy_lo, wy_hi = lo[1] - l[2] * s_hi, hi[1] - l[2] * s_lo
+    else:
+        wx_lo, wx_hi, wy_lo, wy_hi = lo[0], hi[0], lo[1], hi[1]
+
+    def dist_range(a, b):
+        return ca.fmax(0.0, ca.fmax(a, -b)), ca.fmax(ca.fabs(a), ca.fabs(b))
+
+    dx_min, dx_max = dist_range(wx_lo, wx_hi)
+    dy_min, dy_max = dist_range(wy_lo, wy_hi)
+    den = 2.0 * l[0] * l[1]
+    c2_lo = (dx_min**2 + dy_min**2 - l[0] ** 2 - l[1] ** 2) / den
+    c2_hi = (dx_max**2 + dy_max**2 - l[0] ** 2 - l[1] ** 2) / den
+    reachable = ca.logic_and(c2_lo <= 1.0, c2_hi >= -1.0)
+    clip = lambda v: ca.fmin(ca.fmax(v, -1.0), 1.0)  # noqa: E731
+    a2_lo, a2_hi = ca.acos(clip(c2_hi)), ca.acos(clip(c2_lo))
+    q2_lo, q2_hi = (a2_lo, a2_hi) if kin.elbow > 0 else (-a2_hi, -a2_lo)
+    ac = ca.atan2(0.5 * (wy_lo + wy_hi), 0.5 * (wx_lo + wx_hi))
+    rel = []
+    for x, y in ((wx_lo, wy_lo), (wx_lo, wy_hi), (wx_hi, wy_lo), (wx_hi, wy_hi)):
+        d = ca.atan2(y, x) - ac
+        rel.append(ca.atan2(ca.sin(d), ca.cos(d)))  # = numpy's angle(exp(1j d))
+    contains = ca.logic_and(ca.logic_and(wx_lo <= 0, wx_hi >= 0), ca.logic_and(wy_lo <= 0, wy_hi >= 0))
+    al_lo = ca.if_else(contains, ac - np.pi, ac + _sx_fmin(rel))
+    al_hi = ca.if_else(contains, ac + np.pi, ac + _sx_fmax(rel))
+    beta = lambda q2: ca.atan2(l[1] * ca.sin(q2), l[0] + l[1] * ca.cos(q2))  # noqa: E731
+    cand = [beta(q2_lo), beta(q2_hi)]
+    if l[1] <= l[0]:
+        qs = kin.elbow * math.acos(-l[1] / l[0])
+        cand.append(ca.if_else(ca.logic_and(q2_lo <= qs, qs <= q2_hi), beta(ca.SX(qs)), cand[0]))
+    q_lo, q_hi = [al_lo - _sx_fmax(cand), q2_lo], [al_hi - _sx_fmin(cand), q2_hi]
+    if n == 3:
+        gamma = lambda q2: q2 - beta(q2)  # noqa: E731
+        gc = [gamma(q2_lo), gamma(q2_hi)]
+        if l[0] <= l[1]:
+            qs = kin.elbow * math.acos(-l[0] / l[1])
+            gc.append(ca.if_else(ca.logic_and(q2_lo <= qs, qs <= q2_hi), gamma(ca.SX(qs)), gc[0]))
+        q_lo.append(lo[2] - (al_hi + _sx_fmax(gc)))
+        q_hi.append(hi[2] - (al_lo + _sx_fmin(gc)))
+    return q_lo, q_hi, reachable
+
+
+def _piece_layout(n: int) -> dict:
+    """Column layout of the fused kernel's output per piece."""
+    nc = 5 + 3 * n
+    o = {"outside": 0, "rows": slice(1, 1 + nc)}
+    o["qd"] = 1 + nc
+    o["qd_joint"] = slice(2 + nc, 2 + nc + n)
+    o["qdd"] = 2 + nc + n
+    o["qdd_joint"] = slice(3 + nc + n, 3 + nc + 2 * n)
+    o["m_abs"] = slice(3 + nc + 2 * n, 3 + nc + 2 * n + n * n)
+    o["size"] = 3 + nc + 2 * n + n * n
+    return o
+
+
+def _piece_function(robot) -> ca.Function:
+    """The fused per-piece kernel as a scalar SX function.
+
+    Input ``z`` = (control points (4, dof) row-major, piece duration h, Lipschitz table
+    (n_columns, dof) row-major, task box (dof, 2) row-major, sigma_tol); output laid out as
+    :func:`_piece_layout`: outside flag (1.0: the box leaves the region or no pose of it is
+    reachable), the constants row, ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|`` bounds and
+    the entry bounds ``|M_ij|``.  Kinematic bounds are NaN where the piece may be singular,
+    everything is NaN where it is unreachable (NaN propagates through the max over pieces, so
+    such an interval can never borrow a bound from its other pieces).
+    """
+    n = robot.dof
+    nc = 5 + 3 * n
+    cols = _columns(n)
+    z = ca.SX.sym("z", 4 * n + 1 + nc * n + 2 * n + 1)
+    ctrl = [[z[m * n + d] for d in range(n)] for m in range(4)]
+    h = z[4 * n]
+    o = 4 * n + 1
+    lip = [[z[o + c * n + j] for j in range(n)] for c in range(nc)]
+    o += nc * n
+    box = [(z[o + 2 * d], z[o + 2 * d + 1]) for d in range(n)]
+    tol = z[o + 2 * n]
+    lo = [_sx_fmin([ctrl[m][d] for m in range(4)]) for d in range(n)]
+    hi = [_sx_fmax([ctrl[m][d] for m in range(4)]) for d in range(n)]
+    outside = 0
+    for d in range(n):
+        outside = ca.logic_or(outside, ca.logic_or(lo[d] < box[d][0] - 1e-9, hi[d] > box[d][1] + 1e-9))
+    q_lo, q_hi, reach = _sx_interval_ik(robot.kinematics, lo, hi)
+    centre = [0.5 * (a + b) for a, b in zip(q_lo, q_hi)]
+    r = [0.5 * (b - a) for a, b in zip(q_lo, q_hi)]
+    ent = _entry_functions(robot)[0](ca.vertcat(*centre))
+    k = 0
+
+    def take(shape):
+        nonlocal k
+        size = int(np.prod(shape))
+        vals = [ent[k + s] for s in range(size)]
+        k += size
+        for dim in reversed(shape[1:]):  # row-major nesting
+            vals = [vals[s : s + dim] for s in range(0, len(vals), dim)]
+        return vals
+
+    M, Gam, G, J0, H0 = take((n, n)), take((n, n, n)), take((n,)), take((n, n)), take((n, n, n))
+    # Constants row at the centre plus the Lipschitz margin (as _box_rows).
+    row = [None] * nc
+    sig_p, sv_max = _sx_singular_extremes(J0)
+    row[cols["negsig"]] = -sig_p
+    j_p = _sx_norm([_sx_spectral_sym(H0[a]) for a in range(n)])
+    row[cols["j"]] = j_p
+    m_row = cols["m_row"].start
+    c_row = cols["c_row"].start
+    g_row = cols["g_row"].start
+    for i in range(n):
+        row[m_row + i] = _sx_norm(M[i])
+        row[c_row + i] = _sx_spectral_sym(Gam[i])
+        row[g_row + i] = ca.fabs(G[i])
+    row[cols["m"]] = _sx_spectral_sym(M)
+    row[cols["c"]] = _sx_norm(row[c_row : c_row + n])
+    row[cols["g"]] = _sx_norm(row[g_row : g_row + n])
+    dot = lambda a, b: sum(x * y for x, y in zip(a, b))  # noqa: E731
+    row = [row[c] + dot(r, lip[c]) for c in range(nc)]
+    # Refined kinematics (as _refined_kinematics).
+    lip_j, lip_h = lip[cols["negsig"]], lip[cols["j"]]
+    c1, s1 = ca.cos(centre[0]), ca.sin(centre[0])
+    jp = [list(rw) for rw in J0]
+    jp[0] = [c1 * J0[0][j] - s1 * J0[1][j] for j in range(n)]
+    jp[1] = [s1 * J0[0][j] + c1 * J0[1][j] for j in range(n)]
+    sig_lo = -row[cols["negsig"]]
+    ok = sig_lo > tol
+    dj = dot(r, lip_j) + r[0] * sv_max
+    jinv = _sx_inv(jp)
+    delta = dj / (sig_lo * sig_p)
+    d1 = [[3.0 * (ctrl[m + 1][d] - ctrl[m][d]) / h for d in range(n)] for m in range(3)]
+    d2 = [[2.0 * (d1[m + 1][d] - d1[m][d]) / h for d in range(n)] for m in range(2)]
+    v1 = [[dot(jinv[i], d1[m]) for i in range(n)] for m in range(3)]
+    v2 = [[dot(jinv[i], d2[m]) for i in range(n)] for m in range(2)]
+    x1 = _sx_fmax([_sx_norm(d) for d in d1])
+    x2 = _sx_fmax([_sx_norm(d) for d in d2])
+    y_max = _sx_fmax([_sx_norm(v) for v in v1])
+    qd_n = y_max + delta * x1
+    qd_i = [_sx_fmax([ca.fabs(v1[m][i]) for m in range(3)]) + delta * x1 for i in range(n)]
+    # Quartic Bezier J0(p)^-1 w0(p, y(t)), w0_a = y^T H0_a y with y the quadratic Bezier v1.
+    quart = [[0] * 5 for _ in range(n)]
+    for a in range(n):
+        for c in range(3):
+            hy = [dot(H0[a][row_], v1[c]) for row_ in range(n)]  # H_a y_c
+            for d in range(3):
+                w = _QUARTIC_W[c, d]
+                yhy = dot(v1[d], hy)  # y_d^T H_a y_c (H_a symmetric)
+                for m in range(5):
+                    if w[m]:
+                        quart[a][m] = quart[a][m] + float(w[m]) * yhy
+    j0inv = _sx_inv(J0)
+    jq = [[dot(j0inv[i], [quart[a][m] for a in range(n)]) for m in range(5)] for i in range(n)]
+    main = _sx_fmax([_sx_norm([jq[i][m] for i in range(n)]) for m in range(5)])
+    delta0 = dot(r, lip_j) / (sig_lo * sig_p)
+    inv_p = 1.0 / sig_p
+    v_sq = qd_n * qd_n
+    j_row = row[cols["j"]]
+    cent = main + delta0 * j_row * v_sq + inv_p * (dot(r, lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
+    cent_alt = j_row * v_sq / sig_lo
+    qdd_n = _sx_fmax([_sx_norm(v) for v in v2]) + delta * x2 + ca.fmin(cent, cent_alt)
+    rest = cent - main
+    qdd_i = [
+        _sx_fmax([ca.fabs(v2[m][i]) for m in range(2)]) + delta * x2
+        + ca.fmin(_sx_fmax([ca.fabs(jq[i][m]) for m in range(5)]) + rest, cent_alt)
+        for i in range(n)
+    ]
+    m_abs = [ca.fabs(M[i][j]) + dot(r, lip[m_row + i]) for i in range(n) for j in range(n)]
+    nan = float("nan")
+    kin_out = [ca.if_else(ok, v, nan) for v in [qd_n, *qd_i, qdd_n, *qdd_i, *m_abs]]
+    row_out = [ca.if_else(reach, v, nan) for v in row]
+    kin_out = [ca.if_else(reach, v, nan) for v in kin_out]
+    out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out)
+    assert out.numel() == _piece_layout(n)["size"]
+    return ca.Function("piece_bounds", [z], [out], {"cse": True})
 
 
 @dataclass(frozen=True, eq=False)
@@ -1272,6 +1560,16 @@ _ENTRY_CACHE: dict = {}
 _JIT = os.environ.get("DEFORMOPT_JIT", "1") != "0"
 
 
+def _kernel_for(robot) -> _Evaluator:
+    """The fused per-piece kernel of the robot (:func:`_piece_function`), cached, JIT-compiled when possible."""
+    key = ("kernel", robot.fingerprint())
+    if key not in _ENTRY_CACHE:
+        t0 = time.perf_counter()
+        _ENTRY_CACHE[key] = _Evaluator(_piece_function(robot), jit=_JIT)
+        logger.info("fused feasibility kernel for %s built in %.2f s (jit=%s)", robot.name, time.perf_counter() - t0, _ENTRY_CACHE[key].jit)
+    return _ENTRY_CACHE[key]
+
+
 def _entries_for(robot) -> _Evaluator:
     """The robot's entry function as a cached (JIT-compiled when possible) batch evaluator."""
     key = robot.fingerprint()
@@ -1386,6 +1684,11 @@ class FeasibilityChecker:
         self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
         self._cols = _columns(n)
         self._entries = _entries_for(robot) if scope == "segment" else None
+        self._layout = _piece_layout(n)
+        self._kernel = None
+        if scope == "segment":
+            fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
+            self._kernel = _kernel_for(robot).with_fixed(fixed)
         self.set_gains(kp, kv)
 
     # ---- gains ---------------------------------------------------------------------------------
@@ -1518,6 +1821,8 @@ class FeasibilityChecker:
         refined only for ``scope="segment"`` with control points, else ``None``.
         """
         kk, ns = x_range.shape[:2]
+        if ctrl is not None and self._kernel is not None:
+            return self._kernel_rows(ctrl, h)
         flat = x_range.reshape((kk * ns,) + x_range.shape[2:])
         use_ctrl = ctrl is not None and self.scope == "segment"
         rows, outside, boxes = self._piece_rows(flat)
@@ -1529,6 +1834,21 @@ class FeasibilityChecker:
             rows = rows.reshape(kk, ns, -1).max(axis=1)
             outside = outside.reshape(kk, ns).any(axis=1)
         return rows, outside, kin
+
+    def _kernel_rows(self, ctrl, h):
+        """:meth:`_rows` from control points (K, S, 4, dim) with the fused kernel (one call)."""
+        kk, ns = ctrl.shape[:2]
+        n = self.robot.dof
+        z = np.empty((kk * ns, 4 * n + 1))
+        z[:, : 4 * n] = ctrl.reshape(kk * ns, 4 * n)
+        z[:, 4 * n] = np.repeat(h / ns, ns)
+        out = self._kernel(z)
+        if ns > 1:
+            out = out.reshape(kk, ns, -1).max(axis=1)  # NaN (unreachable / singular piece) propagates
+        lay = self._layout
+        kin = (out[:, lay["qd"]], out[:, lay["qd_joint"]], out[:, lay["qdd"]], out[:, lay["qdd_joint"]],
+               out[:, lay["m_abs"]].reshape(kk, n, n))
+        return out[:, lay["rows"]], out[:, 0] > 0, kin
 
     def _refined_kinematics(self, rows, boxes, ctrl, h):
         """Kinematic bounds per piece from ``J^-1`` at the box centre plus its perturbation.
