@@ -1,0 +1,113 @@
+"""Generate notebooks/01_quickstart.ipynb (run: python notebooks/_make_01.py)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import nbformat as nbf
+
+cells = []
+
+
+def md(text):
+    cells.append(nbf.v4.new_markdown_cell(text.strip()))
+
+
+def code(text):
+    cells.append(nbf.v4.new_code_cell(text.strip()))
+
+
+md(r"""
+# 01 — Quick start: retarget a stored optimal trajectory, check it, simulate it
+
+`deformopt` ships a library of optimal trajectories per robot (`precomputed/`).  Online,
+`Retargeter` picks the nearest entry to the requested boundary states, bends it with the
+closed-form Laplacian trajectory editing (translation + cubic Bernstein spline), bounds the
+torque the computed-torque + PD controller will command on every interval, and accepts or
+rejects the motion *before* the robot moves.
+""")
+code(r"""
+import math
+import numpy as np
+import matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+import deformopt
+from deformopt.retarget import Retargeter
+from deformopt.plotting.retarget import plot_retarget
+
+rt = Retargeter("planar3dof")          # loads the shipped library, robot constants, checker
+print(rt.library)
+print(f"ready in {rt.setup_time:.2f} s; gains kp = {rt.gains.kp}, disturbance {rt.disturbance.to_dict()}")
+""")
+md(r"""
+## The paper's example
+
+Start $(0, 0.30, \pi/4)$ at rest, deformed goal $(-0.23, 0.56, 0.64)$.  We first ask for the
+goal at rest.
+""")
+code(r"""
+start = np.array([0.0, 0.30, math.pi / 4])
+goal = np.array([-0.23, 0.56, 0.64])
+res = rt(start, goal)
+print(res.accepted, "-", res.reason)
+print(f"library entry {res.entry}, duration {res.duration:.2f} s, {len(res.t)} samples at 1 kHz")
+print(res.report.summary())
+print({k: f"{v * 1e3:.2f} ms" for k, v in res.timings.to_dict().items()})
+""")
+md(r"""
+The accepted result carries the trajectory in task and joint space, sampled at the
+controller rate, and evaluable at any time.  The report holds per interval and joint the
+torque bound, the limit and the term that dominates.
+""")
+code(r"""
+bound, limit = np.asarray(res.report.bound), np.asarray(res.report.limit)
+print("bound/limit per joint (max over intervals):", (bound / limit).max(axis=0).round(3))
+print("dominant terms of the tightest intervals:", [res.report.dominant[int(np.argmax(bound[:, j] / limit[:, j])), j] for j in range(3)])
+x, xd, xdd = res.evaluate([0.0, res.duration / 2, res.duration])
+print("x at start / middle / end:\n", x.round(4))
+""")
+md(r"""
+## Simulate it in closed loop
+
+The plant is the model plus a joint-acceleration disturbance inside the assumed class
+($|w_i| \le \delta_i$).  The commanded torque must stay below the per-interval bound.
+""")
+code(r"""
+log = res.simulate(seed=0)
+ratio = np.abs(log.tau_cmd) / res.torque_bound_at(log.t)
+print("max |tau| / bound per joint:", ratio.max(axis=0).round(3), "-> inside the bounds:", bool(np.all(ratio <= 1)))
+fig = plot_retarget(res, log, title="paper example, goal at rest")
+""")
+md(r"""
+## The paper's goal velocity, and what the pipeline does with harder requests
+
+With this project's link data the paper's goal velocity $(-0.53, 0.66, 0.03)$ needs
+$\dot q_2 = -6.05$ rad/s at the goal pose, beyond the 5 rad/s speed limit: no motion can end
+in that state, and the request is rejected at once.  Slower goal velocities go through the
+fallback chain (re-tuning, finer bounds, other library entries).
+""")
+code(r"""
+for scale in (1.0, 0.7, 0.4):
+    gv = scale * np.array([-0.53, 0.66, 0.03])
+    r = rt(start, goal, goal_vel=gv)
+    print(f"goal velocity x{scale}: {'ACCEPTED' if r.accepted else 'REJECTED'} - {r.reason[:140]}")
+    for f in r.fallbacks[:4]:
+        print(f"    {f.kind.value:<10} entry {f.entry:>3}: {'pass' if f.accepted else 'fail'} ({f.seconds * 1e3:.1f} ms)")
+""")
+md(r"""
+## A SCARA retarget with its speed-dependent torque limits
+
+Too fast in the library's 2 s, accepted when we allow 2.5 s.
+""")
+code(r"""
+rs = Retargeter("scara")
+for duration in (None, 2.5):
+    r = rs([0.8, 0.3], [-0.45, 0.65], duration=duration)
+    print(f"duration {duration}: {'ACCEPTED' if r.accepted else 'REJECTED'} - {r.reason[:150]}")
+fig = plot_retarget(r, r.simulate(), title="scara, 2.5 s")
+""")
+
+nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
+nbf.write(nb, pathlib.Path(__file__).with_name("01_quickstart.ipynb"))
