@@ -74,6 +74,7 @@ def test_scara_accepted_motion_is_sound(scara):
 
 def test_module_level_retarget_uses_the_shipped_library():
     res = retarget("scara", [0.8, 0.3], [0.2, 0.85])
+    assert deformopt.retarget("scara", [0.8, 0.3], [0.2, 0.85]).accepted  # the module is callable too
     assert res.accepted and res.robot.name == "scara"
 
 

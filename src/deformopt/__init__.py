@@ -20,6 +20,9 @@ from .errors import (
 )
 from .models import EFFECTS, Robot, load_robot, shipped_robots
 
+from . import retarget  # the module is callable: deformopt.retarget(robot, start, goal, ...)
+from .retarget import Retargeter, RetargetResult, RetargetSettings
+
 __version__ = "0.1.0"
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -31,6 +34,9 @@ __all__ = [
     "InputError",
     "LibraryError",
     "LogFormatError",
+    "Retargeter",
+    "RetargetResult",
+    "RetargetSettings",
     "Robot",
     "RobotDescriptionError",
     "SingularityError",
@@ -38,5 +44,6 @@ __all__ = [
     "UnreachableError",
     "__version__",
     "load_robot",
+    "retarget",
     "shipped_robots",
 ]

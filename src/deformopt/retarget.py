@@ -27,7 +27,9 @@ import functools
 import logging
 import math
 import pathlib
+import sys
 import time
+import types
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -578,3 +580,13 @@ def retarget(robot: str, start, goal, start_vel=None, goal_vel=None, duration=No
         As for :meth:`Retargeter.__call__`.
     """
     return _shipped(str(robot))(start, goal, start_vel, goal_vel, duration)
+
+
+class _CallableModule(types.ModuleType):
+    """``deformopt.retarget`` is both this module and the convenience function."""
+
+    def __call__(self, robot: str, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
+        return retarget(robot, start, goal, start_vel, goal_vel, duration)
+
+
+sys.modules[__name__].__class__ = _CallableModule
