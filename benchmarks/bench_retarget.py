@@ -114,7 +114,8 @@ def rows(quick: bool) -> list[dict]:
             note = f"median {np.median(times[k]) * 1e3:.1f} ms per call" if times[k] else ""
             out.append({"name": f"{name}: acceptance study ({n} goals): {k.replace('_', ' ')}", "value": 100.0 * v / max(n, 1), "unit": "%", "note": note})
         # Missed opportunities: does a full DirCol re-solve pass the same check?
-        sample = rejected[: 6 if quick else 30]
+        # (boundary states beyond the speed limits admit no motion at all: not an opportunity)
+        sample = [item for item in rejected if item[2].entry is not None][: 6 if quick else 30]
         missed = sum(_dircol_check(rt, case["start"], g, gv, float(rt.library[r.entry].duration), cons)[1] for g, gv, r in sample)
         out.append({"name": f"{name}: missed opportunities (rejected, DirCol passes)", "value": 100.0 * missed / max(len(sample), 1), "unit": "%", "note": f"{missed} of {len(sample)} rejected goals re-solved"})
         # False accepts: closed loop under the assumed disturbance class.
