@@ -901,11 +901,11 @@ def _sx_interval_ik(kin, lo, hi):
     clip = lambda v: ca.fmin(ca.fmax(v, -1.0), 1.0)  # noqa: E731
     a2_lo, a2_hi = ca.acos(clip(c2_hi)), ca.acos(clip(c2_lo))
     q2_lo, q2_hi = (a2_lo, a2_hi) if kin.elbow > 0 else (-a2_hi, -a2_lo)
-    ac = ca.atan2(0.5 * (wy_lo + wy_hi), 0.5 * (wx_lo + wx_hi))
-    rel = []
-    for x, y in ((wx_lo, wy_lo), (wx_lo, wy_hi), (wx_hi, wy_lo), (wx_hi, wy_hi)):
-        d = ca.atan2(y, x) - ac
-        rel.append(ca.atan2(ca.sin(d), ca.cos(d)))  # = numpy's angle(exp(1j d))
+    cx, cy = 0.5 * (wx_lo + wx_hi), 0.5 * (wy_lo + wy_hi)
+    ac = ca.atan2(cy, cx)
+    # A corner's direction relative to the centre's, wrapped to (-pi, pi] like numpy's
+    # angle(exp(1j (atan2(y, x) - ac))), with one atan2 instead of four trig calls.
+    rel = [ca.atan2(cx * y - cy * x, cx * x + cy * y) for x, y in ((wx_lo, wy_lo), (wx_lo, wy_hi), (wx_hi, wy_lo), (wx_hi, wy_hi))]
     contains = ca.logic_and(ca.logic_and(wx_lo <= 0, wx_hi >= 0), ca.logic_and(wy_lo <= 0, wy_hi >= 0))
     al_lo = ca.if_else(contains, ac - np.pi, ac + _sx_fmin(rel))
     al_hi = ca.if_else(contains, ac + np.pi, ac + _sx_fmax(rel))
@@ -1551,6 +1551,8 @@ class _Prepared:
     m_abs: object
     x1: np.ndarray
     x2: np.ndarray
+    #: Gain-independent products the bound arithmetic reuses across gain candidates.
+    derived: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 _FORMS = ("per_joint", "paper")
@@ -1696,6 +1698,7 @@ class FeasibilityChecker:
         """Replace the PD gains (recomputes the error bounds and the constants' inflation)."""
         kp, kv = _check_gains(kp, kv, self.robot.dof)
         self.kp, self.kv = kp, kv
+        self._memo = None
         e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, self.constants.minv)
         self.errors = ErrorBounds(e=e, ed=ed, u=u, u_paper=up)
         if self._e0 is None:
@@ -1981,7 +1984,7 @@ class FeasibilityChecker:
         """
         pieces = self.subdivide
         while pieces < self.max_subdivide:
-            _, bound, limit, _ = self._core(prep, self.kp[None])
+            _, bound, limit, _ = self._own_core(prep)
             bad = (~(bound[0] <= limit[0])).any(axis=1) | prep.singular | prep.outside
             idx = np.flatnonzero(bad)
             if idx.size == 0:
@@ -2005,7 +2008,7 @@ class FeasibilityChecker:
 
     def _report(self, prep: "_Prepared", t_start: float) -> FeasibilityReport:
         t_grid, rows, outside, singular = prep.t_grid, prep.rows, prep.outside, prep.singular
-        terms, bound, limit, speed = self._core(prep, self.kp[None])
+        terms, bound, limit, speed = self._own_core(prep)
         terms, bound, limit, speed = terms[:, 0], bound[0], limit[0], speed[0]
         margin = limit - bound
         if outside.any():
@@ -2053,6 +2056,16 @@ class FeasibilityChecker:
             prepared=prep,
         )
 
+    def _own_core(self, prep: "_Prepared"):
+        """:meth:`_core` at the checker's gains, memoised for the last ``prep`` (the refinement's
+        last round and the report need the same numbers)."""
+        memo = self._memo
+        if memo is not None and memo[0] is prep and memo[1] is self.kp:
+            return memo[2]
+        out = self._core(prep, self.kp[None])
+        self._memo = (prep, self.kp, out)
+        return out
+
     def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True):
         """Vectorised bound arithmetic for a batch of gains ``kp`` (B, dof).
 
@@ -2089,9 +2102,21 @@ class FeasibilityChecker:
             feedback = m_i * u_norm[..., None]
             if prep.m_abs is not None:
                 # Entry-wise alternative |M_i. a| <= sum_j |M_ij| |a_j| with per-joint bounds.
-                m_abs = prep.m_abs[None] + infl[..., cols["m_row"]][..., :, None]  # (B, K, n, n)
-                inertial = np.minimum(inertial, (m_abs @ prep.qdd_joint[None, :, :, None])[..., 0])
-                feedback = np.minimum(feedback, (m_abs @ np.broadcast_to(u, m_abs.shape[:-1])[..., None])[..., 0])
+                # The inflation adds the same amount to every entry of row i, so
+                # sum_j (|M_ij| + infl_i) a_j = (|M| a)_i + infl_i sum_j a_j: the gain-independent
+                # product is computed once per prepared motion, not per gain candidate.
+                d = prep.derived
+                if "m_abs_qdd" not in d:
+                    d["m_abs_qdd"] = (prep.m_abs @ prep.qdd_joint[..., None])[..., 0]  # (K, n)
+                    d["qdd_sum"] = prep.qdd_joint.sum(axis=-1)[:, None]  # (K, 1)
+                infl_m = infl[..., cols["m_row"]]  # (B, 1 or K, n)
+                inertial = np.minimum(inertial, d["m_abs_qdd"] + infl_m * d["qdd_sum"])
+                kk, n = prep.m_abs.shape[:2]
+                if u.shape[1] == 1:  # one u per gain vector: one matrix product for the batch
+                    m_u = (prep.m_abs.reshape(kk * n, n) @ u[:, 0].T).reshape(kk, n, -1).transpose(2, 0, 1)
+                else:
+                    m_u = (prep.m_abs[None] @ u[..., None])[..., 0]
+                feedback = np.minimum(feedback, m_u + infl_m * u.sum(axis=-1, keepdims=True))
             coriolis = (rows[None, :, cols["c_row"]] + infl[..., cols["c_row"]]) * vq * vq
             gravity = rows[None, :, cols["g_row"]] + infl[..., cols["g_row"]]
             friction = self._v * speed + self._k
