@@ -181,3 +181,19 @@ def test_jittered_time_stamps_with_estimated_derivatives():
     rep = compare(robot, mlog)
     assert rep.status is ResidualStatus.AT_NOISE_FLOOR, rep.summary()
     np.testing.assert_allclose(rep.noise_white, 0.3, rtol=0.15)
+
+
+def test_a_joint_that_never_moves_gets_nothing_attributed():
+    from deformopt.validation import diagnose
+
+    robot = load_robot("scara")
+    t = np.arange(4000) * 1e-3
+    q, qd, qdd = fourier_excitation(robot).evaluate(t)
+    q[:, 1], qd[:, 1], qdd[:, 1] = 1.0, 0.0, 0.0
+    plant = robot.with_effect("coulomb_friction", coefficient=[2.0, 0.0])
+    tau = plant.inverse_dynamics(q, qd, qdd) + 0.3 * np.random.default_rng(0).standard_normal(q.shape)
+    diag = diagnose(robot, MeasurementLog(t=t, q=q, tau=tau, metadata={"torque_hold": "sample"}))
+    assert diag.verdict == "coulomb_friction" and diag.ranking[0].joints == (1,)
+    for c in diag.ranking:
+        assert np.all(np.isfinite(c.rms_after)) and 2 not in c.joints
+    json.dumps(diag.to_json(), allow_nan=False)

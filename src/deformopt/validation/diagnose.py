@@ -101,6 +101,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _MAX_DELAY = 0.1  # s
+_MIN_SPEED = 1e-4  # rad/s
 _MAX_OFFSET = 0.5  # rad
 _GAIN_RANGE = (0.2, 5.0)
 
@@ -335,9 +336,12 @@ class Context:
 
 
 def moving_mask(data: Prepared, fraction: float = 0.03) -> np.ndarray:
-    """(N, dof) bool: joint ``j`` moves faster than ``fraction`` of its largest speed in the log."""
+    """(N, dof) bool: joint ``j`` moves faster than ``fraction`` of its largest speed in the log (and 1e-4 rad/s)."""
     speed = np.abs(data.qd)
-    return speed > fraction * np.max(speed, axis=0)
+    # 1e-4 rad/s: below any encoder's resolution per second; a joint that never moves has no samples.
+    mask = speed > np.maximum(fraction * np.max(speed, axis=0), _MIN_SPEED)
+    mask[:, ~np.any(mask, axis=0)] = True  # a joint at rest all along: judge it on every sample
+    return mask
 
 
 def context(robot: Robot, data: Prepared, sigma: np.ndarray | None = None, cache: dict | None = None, mask: np.ndarray | None = None) -> Context:
@@ -380,7 +384,9 @@ def _linear_fit(ctx: Context, Y: np.ndarray, rows: np.ndarray, lb, ub, target=No
     A = (Y[rows] * w[:, :, None]).reshape(-1, Y.shape[2])
     b = (target[rows] * w).ravel()
     scale = np.linalg.norm(A, axis=0)
-    ok = scale > 1e-12 * max(float(scale.max()), 1e-300)
+    # A column this much weaker than the strongest is not excited by the log (e.g. a joint that
+    # never moves): its parameter is left unchanged and reported with NaN uncertainty.
+    ok = scale > 1e-8 * max(float(scale.max()), 1e-300)
     theta = np.zeros(Y.shape[2])
     std = np.full(Y.shape[2], np.nan)
     if not np.any(ok):
@@ -511,6 +517,8 @@ def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
     for j in range(n):
         v_hi = 0.5 * float(np.max(np.abs(qd[:, j])))
         v_lo = 0.02 * v_hi
+        if v_hi <= _MIN_SPEED or not np.any(ctx.mask[rows, j]):
+            continue  # the joint never moves: no friction to see
         x, y = qd[rows, j], target[rows, j]
         sg = np.sign(x) / g[j]
         best = (np.inf, 0.0, v_hi)
@@ -646,7 +654,8 @@ def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: Diagnose
     means = np.array([cross[s].sum(axis=0) / np.maximum(m[s].sum(axis=0), 1) for s in sub])
     se = means.std(axis=0, ddof=1) / np.sqrt(len(sub))
     n = test_rows.size
-    score = float(np.sum(n * np.log(mse_b / np.maximum(mse_a, 1e-300))) - outcome.n_params * np.log(n * ctx.robot.dof))
+    tiny = 1e-300  # a joint that never moves has no samples: it adds nothing to the score
+    score = float(np.sum(n * np.log(np.maximum(mse_b, tiny) / np.maximum(mse_a, tiny))) - outcome.n_params * np.log(n * ctx.robot.dof))
     joint_sig = (gain > settings.z * se) & (gain > settings.min_gain * ctx.sigma**2)
     joints = tuple(int(j) + 1 for j in np.flatnonzero(joint_sig))
     return Candidate(
