@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .collocation import Constraints, Cost, SolverSettings, SolverState, Status, TrajectoryResult, get_problem, joint_map
+from .collocation import Constraints, Cost, SolverSettings, SolverState, Status, TrajectoryResult, joint_map
 from .errors import InputError, LibraryError
 
 if sys.version_info >= (3, 11):
@@ -404,7 +404,7 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
             f = p / "entries" / f"{key}.npz"
             if not f.exists():
                 raise LibraryError(f"library {p}: entry {key} is missing (neither in {manifest.get('packed')} nor entries/{key}.npz)")
-            meta_f, arr = _read_entry(f)
+            _, arr = _read_entry(f)  # its scalars are in the manifest record
         if entry_checksum(arr) != rec["checksum"]:
             raise LibraryError(f"library {p}: entry {key} fails its checksum (the file was modified or corrupted); rebuild that entry")
         try:
