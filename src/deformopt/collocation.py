@@ -1308,10 +1308,12 @@ def min_time_along_path(robot, waypoints, *, N: int = 60, torque_reserve: float 
 
     Notes
     -----
-    The duration converges as ``N`` grows (see ``benchmarks/bench_collocation.py`` and the test
-    ``test_min_time_along_path_converges``); the Hermite–Simpson scheme with piecewise-linear
-    torques resolves torque switches only to one grid interval, so the duration error falls
-    roughly like ``1/N`` where the optimal torque switches.
+    The duration converges as ``N`` grows.  On the thesis's SCARA circle (§2.5.1, published
+    time-optimal ``t_f = 3.683 s`` by PMP shooting, 3.727 s by its dynamic programming) it gives
+    3.660, 3.678, 3.6755, 3.6757 s for N = 25, 50, 100, 200 (``benchmarks/bench_collocation.py``,
+    ``tests/test_collocation.py``).  Along a path the one path acceleration cannot make every
+    joint torque linear, so the controls here are piecewise quadratic (``linear_controls=False``);
+    torque switches are resolved to one grid interval.
     """
     if isinstance(robot, str):
         from .models import load_robot
