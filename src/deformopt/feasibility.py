@@ -556,7 +556,7 @@ class _Evaluator:
 
                 folder = tempfile.mkdtemp(prefix="deformopt_jit_")
                 atexit.register(shutil.rmtree, folder, True)
-                opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": ["-O2"], "directory": folder, "cleanup": False}}
+                opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": ["-O1"], "directory": folder, "cleanup": False}}
                 self.fun = ca.Function(name + "_jit", x, [flat], opts)
                 self.jit = True
             except Exception as exc:  # no working C compiler: the interpreted function is exact too
@@ -1607,10 +1607,12 @@ class FeasibilityChecker:
     subdivide : int
         Split every superimposed interval into this many equal pieces (de Casteljau on the
         deformed cubic; only with ``deformed.ctrl``) for the task and joint ranges: smaller joint
-        boxes give smaller Lipschitz margins, at ``subdivide`` times the cost.
+        boxes give smaller Lipschitz margins, at ``subdivide`` times the cost.  The default 2
+        is within about 1 % of 4 at the median interval (``benchmarks/bench_feasibility.py``)
+        at half the cost of the online check.
     max_subdivide : int
         Intervals whose bound exceeds the limit (or that look singular) are re-bounded on
-        4x finer pieces, repeatedly up to this many pieces, before the verdict (needs
+        finer pieces (at least 16, then 4x finer), repeatedly up to this many pieces, before the verdict (needs
         ``deformed.ctrl``; ``max_subdivide = subdivide`` switches it off).
 
     Raises
@@ -1632,7 +1634,7 @@ class FeasibilityChecker:
         scope: str = "segment",
         initial_error=None,
         sigma_tol: float = 1e-6,
-        subdivide: int = 4,
+        subdivide: int = 2,
         max_subdivide: int = 64,
     ):
         n = robot.dof
@@ -1758,11 +1760,23 @@ class FeasibilityChecker:
             return np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1), sub
         return x_range, (None if ctrl is None else np.asarray(ctrl, float)[:, None])
 
-    def prepare_deformed(self, deformed) -> "_Prepared":
-        """:meth:`prepare` for a deformed trajectory (what :func:`deformopt.tuning.retune` reuses)."""
+    def prepare_deformed(self, deformed, *, refine: bool = True) -> "_Prepared":
+        """:meth:`prepare` for a deformed trajectory (what :func:`deformopt.tuning.retune` reuses).
+
+        With ``refine`` the intervals failing at the checker's gains are re-bounded on finer
+        pieces (:meth:`refine`); the gain tuner prepares without and refines at its result.
+        """
         x_range, sub = self._pieces(deformed)
         t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
         prep = self.prepare(t_grid, x_range, x1, x2, ctrl)
+        return self.refine(prep, deformed) if refine else prep
+
+    def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
+        """``prep`` with the intervals that fail at the checker's gains re-bounded on finer pieces.
+
+        A no-op without control points or with ``max_subdivide == subdivide``; refining an
+        already refined ``prep`` again is sound (every subdivision bounds the same quantities).
+        """
         full = getattr(deformed, "ctrl", None)
         if self.max_subdivide > self.subdivide and full is not None:
             prep = self._refine(prep, np.asarray(full, float))
@@ -1976,7 +1990,7 @@ class FeasibilityChecker:
         )
 
     def _refine(self, prep: "_Prepared", ctrl: np.ndarray) -> "_Prepared":
-        """Re-bound the failing intervals on finer pieces (x4 per round, up to ``max_subdivide``).
+        """Re-bound the failing intervals on finer pieces (16, then x4 per round, up to ``max_subdivide``).
 
         Each subdivision gives valid upper bounds of the same quantities, so the elementwise
         minimum over subdivisions is one too (the paper's "more segments" fallback, applied
@@ -1989,7 +2003,7 @@ class FeasibilityChecker:
             idx = np.flatnonzero(bad)
             if idx.size == 0:
                 break
-            pieces = min(pieces * 4, self.max_subdivide)
+            pieces = min(max(pieces * 4, 16), self.max_subdivide)
             edges = np.arange(pieces + 1) / pieces
             sub = np.einsum("sij,kjd->ksid", restriction_matrices(3, edges[:-1], edges[1:]), ctrl[idx])
             xr = np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1)

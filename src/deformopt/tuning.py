@@ -202,7 +202,12 @@ def retune(
     hi = finite_array("kp_max", robot.gains.kp_max if kp_max is None else kp_max, shape=(n,))
     if np.any(lo <= 0) or np.any(hi < lo):
         raise InputError(f"need 0 < kp_min <= kp_max, got kp_min = {lo.tolist()}, kp_max = {hi.tolist()}")
-    prep = report.prepared if report is not None and report.prepared is not None else base.prepare_deformed(deformed)
+    # From scratch, the search runs on the unrefined bounds and only the result's failing
+    # intervals are refined (refining those of the old gains first would be wasted work).
+    reused = report is not None and report.prepared is not None
+    prep = report.prepared if reused else base.prepare_deformed(deformed, refine=False)
+    if not reused and (prep.outside.any() or prep.singular.any()):
+        prep = base.refine(prep, deformed)  # finer pieces may clear a near-singular interval
     kp0 = np.clip(base.kp, lo, hi)
     initial = float(_objective(base, prep, base.kp[None])[0])
     evaluations = 1
@@ -244,7 +249,8 @@ def retune(
             break
     kv = 2.0 * np.sqrt(kp)
     checker.set_gains(kp, kv)
-    report = checker._report(prep, t0)
+    # The verdict is the real check at the new gains: refine what fails at them.
+    report = checker._report(checker.refine(prep, deformed), t0)
     status = TuningStatus.FEASIBLE if report.status is FeasibilityStatus.ACCEPTED else TuningStatus.INFEASIBLE
     result = TuningResult(status, kp, kv, report, best, initial, evaluations, time.perf_counter() - t0)
     logger.info("retune: %s, objective %.4g -> %.4g, kp = %s", status.name, initial, best, np.round(kp, 1).tolist())
