@@ -287,6 +287,11 @@ class SolverSettings:
         a warm start that needs many more was measured to need 5-10x the iterations of a cold
         start (the active joint limits differ), so it stops early and
         :meth:`CollocationProblem.solve` retries cold.
+    mu_strategy : {"adaptive", "monotone"}
+        IPOPT's barrier update of cold solves.  ``"adaptive"`` was measured on planar3dof at
+        N = 40 (five minimum-time and five minimum-energy problems) to need 513 iterations in all
+        against 773 with ``"monotone"``, and to converge fully where monotone stopped at the
+        acceptable level.  Warm starts always use a monotone update from ``warm_mu``.
     linear_solver : str
     print_level : int
         IPOPT's print level (0 silent).
@@ -297,6 +302,7 @@ class SolverSettings:
     max_wall_time: float = 60.0
     warm_mu: float = 1e-5
     warm_max_iter: int = 25
+    mu_strategy: str = "adaptive"
     linear_solver: str = "mumps"
     print_level: int = 0
 
@@ -312,6 +318,8 @@ class SolverSettings:
             "print_time": False,
             "error_on_fail": False,
         }
+        if not warm:
+            opts["ipopt.mu_strategy"] = self.mu_strategy
         if warm:
             push = 1e-9
             opts.update(
