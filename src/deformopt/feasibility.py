@@ -2076,29 +2076,34 @@ class FeasibilityChecker:
         memo = self._memo
         if memo is not None and memo[0] is prep and memo[1] is self.kp:
             return memo[2]
-        out = self._core(prep, self.kp[None])
+        out = self._core(prep, self.kp[None], own=True)
         self._memo = (prep, self.kp, out)
         return out
 
-    def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True):
+    def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True, own: bool = False):
         """Vectorised bound arithmetic for a batch of gains ``kp`` (B, dof).
 
         Returns terms (5, B, K, dof), bound (B, K, dof), limit (B, K, dof) and the joint
-        speed bound (B, K, dof).
+        speed bound (B, K, dof).  ``own``: ``kp`` is ``self.kp[None]`` (its error bounds are
+        reused).
         """
         t_grid, rows = prep.t_grid, prep.rows
         cols = self._cols
         c = self.constants
-        e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv)  # (B, dof)
-        e = e[:, None, :]
-        ed = ed[:, None, :]
-        u = u[:, None, :]
+        if own:
+            eb = self.errors
+            e, ed, u = eb.e[None, None], eb.ed[None, None], eb.u[None, None]
+        else:
+            e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv)  # (B, dof)
+            e = e[:, None, :]
+            ed = ed[:, None, :]
+            u = u[:, None, :]
         if self._e0 is not None:
             eh, edh, uh = _initial_terms(t_grid, kp[:, None, :], *self._e0)  # broadcast (B, K, dof)
             eh, edh, uh = np.broadcast_arrays(eh, edh, uh)
             e, ed, u = e + eh, ed + edh, u + uh
             infl = c.inflation(e)  # per interval: the initial error decays
-        elif kp.shape[0] == 1 and np.array_equal(kp[0], self.kp):
+        elif own:
             infl = self._infl[None, None, :]
         else:
             infl = c.inflation(e[:, 0, :])[:, None, :]
@@ -2106,8 +2111,9 @@ class FeasibilityChecker:
             w = np.sqrt(kp)[:, None, :]
             u = kp[:, None, :] * e + 2.0 * w * ed
         qd_b, qdd_b = prep.qd, prep.qdd
-        ed_norm = np.sqrt(np.sum(ed * ed, axis=-1))  # (B, K or 1)
-        u_norm = np.sqrt(np.sum(u * u, axis=-1))
+        # np.add.reduce: the ufunc directly (np.sum's Python wrapper costs more than the sum here).
+        ed_norm = np.sqrt(np.add.reduce(ed * ed, axis=-1))  # (B, K or 1)
+        u_norm = np.sqrt(np.add.reduce(u * u, axis=-1))
         speed = prep.qd_joint[None] + ed  # (B, K, dof) bound of |qd_i|
         vq = (qd_b[None, :] + ed_norm)[..., None]
         if self.form == "per_joint":
@@ -2130,7 +2136,7 @@ class FeasibilityChecker:
                     m_u = (prep.m_abs.reshape(kk * n, n) @ u[:, 0].T).reshape(kk, n, -1).transpose(2, 0, 1)
                 else:
                     m_u = (prep.m_abs[None] @ u[..., None])[..., 0]
-                feedback = np.minimum(feedback, m_u + infl_m * u.sum(axis=-1, keepdims=True))
+                feedback = np.minimum(feedback, m_u + infl_m * np.add.reduce(u, axis=-1, keepdims=True))
             coriolis = (rows[None, :, cols["c_row"]] + infl[..., cols["c_row"]]) * vq * vq
             gravity = rows[None, :, cols["g_row"]] + infl[..., cols["g_row"]]
             friction = self._v * speed + self._k
@@ -2145,15 +2151,18 @@ class FeasibilityChecker:
             gain = float(np.min(self._gain))
         shape = (kp.shape[0], rows.shape[0], self.robot.dof)
         if with_terms:
-            terms = np.stack([np.broadcast_to(a, shape) for a in (inertial, feedback, coriolis, gravity, friction)])
-            bound = terms.sum(axis=0) / gain
+            terms = np.empty((5,) + shape)  # assignment broadcasts (much cheaper than broadcast_to + stack)
+            for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
+                slot[...] = a
+            bound = np.add.reduce(terms, axis=0) / gain
         else:  # the tuner needs only the sum
             terms = None
             bound = np.broadcast_to((inertial + feedback + coriolis + gravity + friction) / gain, shape)
         if self._speed_dep:
             limit = np.minimum(self._peak, self._stall - self._slope * speed)
         else:
-            limit = np.broadcast_to(self._tau_max, bound.shape[:-1] + (self._tau_max.size,))
+            limit = np.empty(bound.shape)
+            limit[...] = self._tau_max
         return terms, bound, limit, speed
 
 
