@@ -63,7 +63,10 @@ feedback terms then also have the entry-wise form ``sum_j |M_ij| |a_j|`` with pe
 acceleration bounds, and the smaller of the two is used.  Intervals whose bound still
 exceeds the limit, or looks singular, are re-bounded on 4x finer pieces (de Casteljau),
 repeatedly up to ``max_subdivide`` pieces — the paper's "more segments" remedy applied where
-it is needed; every subdivision gives valid bounds, so their minimum is one.
+it is needed; every subdivision gives valid bounds, so their minimum is one.  A torque
+failure whose last refinement improved it by less than its remaining excess is not refined
+further (the motion is rejected either way; this saves the 64-piece rounds on hopeless
+intervals).
 
 The actual state is ``q = q_d - e``, ``qd = qd_d - ed``, hence per joint (``form="per_joint"``,
 Cauchy-Schwarz on row ``i``; ``(C qd)_i = qd^T Gamma_i qd`` with the Christoffel matrices
@@ -122,8 +125,12 @@ J(q)``, so ``J`` and the Hessians are evaluated at ``q1 = 0`` (their singular va
 
 Scopes and cost
 ---------------
-``scope="segment"`` (default) evaluates the model at every piece's joint-box centre (one
-batched, JIT-compiled call; a few milliseconds for 100 intervals) and is the tight mode.
+``scope="segment"`` (default) evaluates the model at every piece's joint-box centre and is
+the tight mode: the whole per-piece computation (interval IK, model entries at the centre,
+Lipschitz margins, refined kinematic bounds) is one scalar casadi graph
+(:func:`_piece_function`), mapped over the pieces and JIT-compiled, so a check is one call
+(about 3 us per piece, 2 pieces per interval by default) plus a few dozen numpy operations on
+the K intervals.
 ``scope="cells"`` looks the constants up in the precomputed task-cell table (no model
 evaluation; a few hundred microseconds, but the cells' joint boxes are wide, so it is loose
 and near-singular cells reject).  ``scope="region"`` uses the maxima over the whole region
@@ -1612,7 +1619,7 @@ class FeasibilityChecker:
         at half the cost of the online check.
     max_subdivide : int
         Intervals whose bound exceeds the limit (or that look singular) are re-bounded on
-        finer pieces (at least 16, then 4x finer), repeatedly up to this many pieces, before the verdict (needs
+        4x finer pieces, repeatedly up to this many pieces, before the verdict (needs
         ``deformed.ctrl``; ``max_subdivide = subdivide`` switches it off).
 
     Raises
@@ -1990,20 +1997,33 @@ class FeasibilityChecker:
         )
 
     def _refine(self, prep: "_Prepared", ctrl: np.ndarray) -> "_Prepared":
-        """Re-bound the failing intervals on finer pieces (16, then x4 per round, up to ``max_subdivide``).
+        """Re-bound the failing intervals on finer pieces (x4 per round, up to ``max_subdivide``).
 
         Each subdivision gives valid upper bounds of the same quantities, so the elementwise
         minimum over subdivisions is one too (the paper's "more segments" fallback, applied
         only where it is needed).
         """
         pieces = self.subdivide
+        prev = None
         while pieces < self.max_subdivide:
             _, bound, limit, _ = self._own_core(prep)
-            bad = (~(bound[0] <= limit[0])).any(axis=1) | prep.singular | prep.outside
+            over = (~(bound[0] <= limit[0])).any(axis=1)
+            bad = over | prep.singular | prep.outside
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.nan_to_num(np.max(bound[0] / limit[0], axis=1), nan=np.inf)
+            if prev is not None:
+                # A torque failure that the last (much finer) round improved by less than its
+                # remaining excess is not fixed by the next one (the Lipschitz margins that
+                # subdivision removes shrink with the pieces): stop refining it.  This only
+                # saves work on motions that are rejected anyway; it never accepts anything.
+                with np.errstate(invalid="ignore"):  # inf - inf on rejected intervals: not hopeless
+                    hopeless = over & ~(prep.singular | prep.outside) & (ratio - 1.0 > prev - ratio)
+                bad &= ~hopeless
+            prev = ratio
             idx = np.flatnonzero(bad)
             if idx.size == 0:
                 break
-            pieces = min(max(pieces * 4, 16), self.max_subdivide)
+            pieces = min(pieces * 4, self.max_subdivide)
             edges = np.arange(pieces + 1) / pieces
             sub = np.einsum("sij,kjd->ksid", restriction_matrices(3, edges[:-1], edges[1:]), ctrl[idx])
             xr = np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1)
