@@ -30,7 +30,8 @@ arm carrying a **payload the model does not know about**: 0.5 kg at 3 cm beyond 
    held-out data;
 4. **fit** the winner and watch the error fall to the noise floor;
 5. carry the measured joint-acceleration disturbance bound `delta` into the torque-feasibility
-   check: a motion that the nominal model's `delta` rejects passes with the fitted model's.
+   check and the retarget pipeline: motions that the nominal model's `delta` rejects pass with the
+   fitted model's.
 
 The same steps on the command line: `deformopt simulate planar3dof --hidden payload:mass=0.5,offset=[0.03,0] --out log.csv`,
 `deformopt compare planar3dof --data log.csv --plots plots/`, `deformopt diagnose planar3dof --data log.csv --json`,
@@ -167,11 +168,47 @@ print(f"(the description's documented default delta = {robot.disturbance.linf} r
 """)
 
 md(r"""
-**Retargeting.** This last step uses the feasibility checker directly, not
-`deformopt.retarget.Retargeter`: a retargeter is tied to a library built for one model (its
-fingerprint), and the shipped planar library was built for the nominal model, so the fitted model
-needs its own library (`deformopt build-library` with `fitted.toml`) before the full retarget
-pipeline can run on it.  The verdicts above are the ones that pipeline's check would return.
+## 5. The retarget pipeline
+
+`deformopt.retarget.Retargeter` runs the whole online pipeline (nearest library entries, spline
+deformation, the check, re-tuning, more segments, other entries) for the model its library was
+built for — the nominal one (a library records its robot's fingerprint).  With the nominal model
+the honest disturbance bound is the one just measured for it; requests near the library's
+motions that the pipeline must then reject exist.  The same deformation of the same library entry
+passes the check with the fitted model and its `delta` (a retargeter for the fitted model needs a
+library built with `fitted.toml`: `deformopt build-library`; its check would be this one).
+""")
+
+code(r"""
+from deformopt.retarget import Retargeter
+
+nominal_rt = Retargeter("planar3dof", disturbance=result.delta_before)
+fitted_checker = FeasibilityChecker(result.robot, compute_constants(result.robot, region=nominal_rt.library.region),
+                                    kp, kv, DisturbanceBound.linf(result.delta_after))
+rng = np.random.default_rng(1)
+lib = nominal_rt.library
+found = None
+for _ in range(300):   # requests near library motions: the first that the nominal model's delta rejects
+    e = lib[int(rng.integers(len(lib)))]
+    if e.status.name != "CONVERGED":
+        continue
+    goal = e.x[-1] + rng.normal(0.0, [0.02, 0.02, 0.05])
+    try:
+        res_nominal = nominal_rt(e.x[0], goal, e.xd[0], e.xd[-1])
+    except deformopt.DeformoptError:   # unreachable or singular request: draw another
+        continue
+    if res_nominal.accepted:
+        continue
+    deformed_entry = nominal_rt.deformer(res_nominal.entry).deform(e.x[0], goal, e.xd[0], e.xd[-1])
+    report_fitted = fitted_checker.check(deformed_entry)
+    if report_fitted.status.name == "ACCEPTED":
+        found = (e.x[0], goal, e.xd[0], e.xd[-1])
+        break
+assert found is not None
+print("request: start", np.round(found[0], 3), "goal", np.round(found[1], 3), "goal velocity", np.round(found[3], 3))
+print("nominal model, measured delta:", res_nominal.reason)
+print(f"fitted model, measured delta:  {report_fitted.status.name} (entry {res_nominal.entry}, max bound/limit "
+      f"{np.nanmax(report_fitted.bound / report_fitted.limit):.3f})")
 """)
 
 nb = nbf.v4.new_notebook()

@@ -22,3 +22,4 @@ def test_notebook_05_executes_and_the_error_falls():
     assert "verdict 'payload'" in text
     assert "status: at the noise floor" in text
     assert "diagnosis of the fitted model: none" in text
+    assert "nominal model, measured delta: rejected" in text and "fitted model, measured delta:  ACCEPTED" in text
