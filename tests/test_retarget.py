@@ -174,3 +174,7 @@ def test_cli_retarget_json(capsys):
     assert rc == 0 and out["accepted"] and out["robot"] == "scara"
     rc = main(["retarget", "planar3dof", "--goal", "2,0,0"])
     assert rc == 2 and "outside the workspace" in capsys.readouterr().err
+    # negative numbers after an option are a vector, not another option
+    rc = main(["retarget", "planar3dof", "--goal", "-0.23,0.56,0.64", "--goal-vel", "-0.53,0.66,0.03", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 1 and not out["accepted"] and out["goal"] == [-0.23, 0.56, 0.64]

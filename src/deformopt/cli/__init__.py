@@ -12,6 +12,7 @@ import argparse
 import importlib
 import logging
 import pkgutil
+import re
 import sys
 
 from ..errors import DeformoptError
@@ -36,9 +37,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_NUMBER_LIST = re.compile(r"^-[0-9.]+(e-?[0-9]+)?(,-?[0-9.]+(e-?[0-9]+)?)*$")
+
+
+def _glue_negative_vectors(argv: list[str]) -> list[str]:
+    """``--goal -0.23,0.56`` -> ``--goal=-0.23,0.56``: argparse would read the value as an option."""
+    out = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a.startswith("--") and "=" not in a and i + 1 < len(argv) and _NUMBER_LIST.match(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_glue_negative_vectors(list(sys.argv[1:] if argv is None else argv)))
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)], format="%(levelname)s %(name)s: %(message)s")
     if not getattr(args, "func", None):
         parser.print_help()
