@@ -2177,7 +2177,9 @@ class FeasibilityChecker:
             bound = np.add.reduce(terms, axis=0) / gain
         else:  # the tuner needs only the sum
             terms = None
-            bound = np.broadcast_to((inertial + feedback + coriolis + gravity + friction) / gain, shape)
+            bound = (inertial + feedback + coriolis + gravity + friction) / gain
+            if bound.shape != shape:
+                bound = np.broadcast_to(bound, shape)
         if self._speed_dep:
             limit = np.minimum(self._peak, self._stall - self._slope * speed)
         else:

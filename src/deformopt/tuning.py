@@ -139,9 +139,14 @@ def _objective(checker: FeasibilityChecker, prep, kp: np.ndarray) -> np.ndarray:
     """``max bound/limit`` for a batch of gains ``kp`` (B, dof) -> (B,)."""
     _, bound, limit, _ = checker._core(prep, kp, with_terms=False)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
-    ratio = np.where(np.isnan(ratio), np.inf, ratio)
-    return ratio.reshape(kp.shape[0], -1).max(axis=1)
+        if not checker._speed_dep:
+            # A box limit does not depend on the gains: multiply by its inverse (inf where the
+            # limit is 0, so any positive bound is infeasible there; NaN -> inf below).
+            ratio = bound * np.where(checker._tau_max > 0, 1.0 / np.where(checker._tau_max > 0, checker._tau_max, 1.0), np.inf)
+        else:
+            ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
+    ratio = ratio.reshape(kp.shape[0], -1)
+    return np.where(np.isnan(ratio), np.inf, ratio).max(axis=1)
 
 
 def _as_checker(checker_or_parts) -> FeasibilityChecker:
