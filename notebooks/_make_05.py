@@ -199,16 +199,18 @@ for _ in range(300):   # requests near library motions: the first that the nomin
         continue
     if res_nominal.accepted:
         continue
+    # the same deformation of the same entry, checked for both models: torque is the only difference
     deformed_entry = nominal_rt.deformer(res_nominal.entry).deform(e.x[0], goal, e.xd[0], e.xd[-1])
+    report_nominal = nominal_rt.checker.check(deformed_entry)
     report_fitted = fitted_checker.check(deformed_entry)
-    if report_fitted.status.name == "ACCEPTED":
+    if report_nominal.status.name == "TORQUE_LIMIT" and report_fitted.status.name == "ACCEPTED":
         found = (e.x[0], goal, e.xd[0], e.xd[-1])
         break
 assert found is not None
 print("request: start", np.round(found[0], 3), "goal", np.round(found[1], 3), "goal velocity", np.round(found[3], 3))
-print("nominal model, measured delta:", res_nominal.reason)
-print(f"fitted model, measured delta:  {report_fitted.status.name} (entry {res_nominal.entry}, max bound/limit "
-      f"{np.nanmax(report_fitted.bound / report_fitted.limit):.3f})")
+print("retarget pipeline, nominal model, measured delta:", res_nominal.reason)
+for label, rep in (("nominal model, measured delta:", report_nominal), ("fitted model, measured delta: ", report_fitted)):
+    print(f"{label} entry {res_nominal.entry}, one segment: {rep.status.name} (max bound/limit {np.nanmax(rep.bound / rep.limit):.3f})")
 """)
 
 nb = nbf.v4.new_notebook()

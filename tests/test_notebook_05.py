@@ -22,4 +22,5 @@ def test_notebook_05_executes_and_the_error_falls():
     assert "verdict 'payload'" in text
     assert "status: at the noise floor" in text
     assert "diagnosis of the fitted model: none" in text
-    assert "nominal model, measured delta: rejected" in text and "fitted model, measured delta:  ACCEPTED" in text
+    assert "retarget pipeline, nominal model, measured delta: rejected" in text
+    assert "one segment: TORQUE_LIMIT" in text and "one segment: ACCEPTED" in text
