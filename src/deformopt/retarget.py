@@ -413,8 +413,8 @@ class Retargeter:
             try:
                 return feasibility.RobotConstants.from_dict(stored)
             except Exception as exc:  # a stale or foreign constants file must not be trusted
-                raise LibraryError(f"library {self.library.path}: stored robot constants are unreadable ({exc}); rebuild them with deformopt build-library") from exc
-        log.warning("library %s stores no robot constants; computing them over its region (slow, once)", self.library.path)
+                raise LibraryError(f"library {self.library.path}: stored robot constants are unreadable ({exc}); recompute them with: deformopt constants ROBOT --library LIBRARY") from exc
+        log.warning("library %s stores no robot constants; computing them over its region (once per process; store them with: deformopt constants %s --library %s)", self.library.path, self.robot.name, self.library.path)
         return feasibility.compute_constants(self.robot, region=self.library.region)
 
     def deformer(self, entry: int):

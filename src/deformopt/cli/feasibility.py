@@ -31,7 +31,15 @@ def _constants(args) -> int:
         cells = None if args.cells is None else [int(c) for c in args.cells.split(",")]
     except ValueError as exc:
         raise InputError(f"--cells must be comma-separated integers, e.g. 32,32,24; got {args.cells!r}") from exc
-    constants = compute_constants(robot, region=_parse_region(args.region, robot.dof), cells=cells)
+    lib = None
+    if args.library:
+        from ..library import load
+
+        lib = load(args.library, robot=robot)
+    region = _parse_region(args.region, robot.dof)
+    if region is None and lib is not None:
+        region = lib.region
+    constants = compute_constants(robot, region=region, cells=cells)
     print(f"robot constants for {robot.name} over the task box {constants.task_box.tolist()}")
     print(f"  cells {list(constants.cells)}, reachable {int(np.isfinite(constants.table[..., 0]).sum())}")
     print(f"  region: sigma_min >= {constants.sigma_min:.4g}, j_max <= {constants.j_max:.4g}, ||M|| <= {constants.m:.4g}, "
@@ -42,6 +50,8 @@ def _constants(args) -> int:
         path = pathlib.Path(args.output)
         path.write_text(json.dumps(constants.to_dict()), encoding="utf-8")
         print(f"  written to {path}")
+    if lib is not None:
+        print(f"  stored with the library: {lib.write_extra('constants', constants.to_dict())}")
     return 0
 
 
@@ -51,4 +61,5 @@ def register(sub) -> None:
     p.add_argument("--region", help="task box lo1,hi1,lo2,hi2[,lo3,hi3] (m, m[, rad]); default: the arm's reach")
     p.add_argument("--cells", help="cells per task coordinate, e.g. 32,32,24")
     p.add_argument("-o", "--output", help="write the constants as JSON (RobotConstants.from_dict reads it)")
+    p.add_argument("--library", help="a library folder (or shipped robot name): its region by default, and store the constants in it")
     p.set_defaults(func=_constants)

@@ -31,6 +31,15 @@ def _build(args) -> int:
                 progress=not args.no_progress, keep_entries=not args.pack_only, robot=robot)
     print(f"{rep.path}: {rep.total} trajectories ({rep.built} solved now, {rep.reused} reused, {rep.failed} not converged, "
           f"{rep.skipped} requested states skipped) in {rep.wall_time:.1f} s")
+    if not args.no_constants:
+        # The online check needs the robot constants over the library's region: store them with it.
+        from ..feasibility import compute_constants
+        from ..library import load
+
+        lib = load(rep.path, robot=robot)
+        if lib.region is not None:
+            path = lib.write_extra("constants", compute_constants(robot, region=lib.region).to_dict())
+            print(f"robot constants of the feasibility check stored in {path}")
     return 0
 
 
@@ -87,6 +96,7 @@ def register(sub) -> None:
     p.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://127.0.0.1:8786 (with --executor dask)")
     p.add_argument("--pack-only", action="store_true", help="keep only the packed library.npz (drop entries/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-constants", action="store_true", help="do not compute the feasibility check's robot constants for the library")
     p.set_defaults(func=_build)
 
     p = sub.add_parser("library-info", help="summary of a trajectory library")
