@@ -153,6 +153,24 @@ def test_library_for_another_robot_is_refused(planar):
     heavier = planar.robot.with_effect("payload", mass=1.0)
     with pytest.raises(LibraryError, match="fingerprint"):
         Retargeter(planar.library, robot=heavier)
+    other_arm = deformopt.models.robot_from_dict({**planar.robot.to_dict(), "kinematics": {**planar.robot.to_dict()["kinematics"], "link_lengths": [0.36, 0.30, 0.12]}})
+    with pytest.raises(LibraryError, match="kinematics"):
+        Retargeter(planar.library, robot=other_arm, allow_model_update=True)
+
+
+def test_a_reidentified_model_is_checked_with_its_own_dynamics(planar):
+    """With a 1 kg payload the same deformed motion needs more torque: the check uses the new model."""
+    heavier = planar.robot.with_effect("payload", mass=1.0)
+    rt = Retargeter(planar.library, robot=heavier, allow_model_update=True)
+    assert rt.model_updated and rt.robot is heavier
+    a = planar(PAPER_START, PAPER_GOAL)
+    nominal = planar.checker.check(a.trajectory)
+    loaded = rt.checker.check(a.trajectory)
+    # joint 1 carries the payload's weight at every pose: its bound grows on every interval
+    assert np.all(loaded.bound[:, 0] > nominal.bound[:, 0])
+    b = rt(PAPER_START, PAPER_GOAL)
+    if b.accepted:  # whatever the verdict, an accepted motion must be sound for the new plant
+        _assert_sound_in_closed_loop(b, seeds=(0,))
 
 
 def test_json_and_csv_outputs(planar, tmp_path):

@@ -369,9 +369,24 @@ class Retargeter:
     mode : {"linf", "paper"}
         Which tracking-error bound the check uses.
     settings : RetargetSettings
+    allow_model_update : bool
+        Accept a robot model whose dynamics differ from the one the library was built for (a
+        model identified from measurements, :func:`deformopt.validation.fit`), as long as the
+        kinematics and limits are the same.  The stored trajectories are then no longer optimal
+        for the model, but every deformation is still checked with *this* model, so an accept
+        stays sound; the robot constants are recomputed for it (about a second).
     """
 
-    def __init__(self, library, robot=None, gains=None, disturbance=None, mode: str = "linf", settings: RetargetSettings = RetargetSettings()):
+    def __init__(
+        self,
+        library,
+        robot=None,
+        gains=None,
+        disturbance=None,
+        mode: str = "linf",
+        settings: RetargetSettings = RetargetSettings(),
+        allow_model_update: bool = False,
+    ):
         from . import feasibility
         from .library import Library
         from .library import load as load_library
@@ -379,11 +394,15 @@ class Retargeter:
         t0 = time.perf_counter()
         self.library = library if isinstance(library, Library) else load_library(library)
         self.robot = load_robot(robot if robot is not None else self.library.robot_name)
-        if self.robot.fingerprint() != self.library.robot_fingerprint:
+        self.model_updated = self.robot.fingerprint() != self.library.robot_fingerprint
+        if self.model_updated and allow_model_update:
+            self._check_same_arm()
+        elif self.model_updated:
             raise LibraryError(
                 f"library {self.library.path} was built for robot {self.library.robot_name!r} with fingerprint "
                 f"{self.library.robot_fingerprint[:12]}…, but the model given has {self.robot.fingerprint()[:12]}…; "
-                "rebuild the library (deformopt build-library) or pass the robot it was built for"
+                "rebuild the library (deformopt build-library), pass the robot it was built for, or pass "
+                "allow_model_update=True for a re-identified model of the same arm"
             )
         self.settings = settings
         if gains is None:
@@ -407,7 +426,23 @@ class Retargeter:
         self.setup_time = time.perf_counter() - t0
         log.info("retargeter for %s ready in %.3f s (%d entries)", self.robot.name, self.setup_time, len(self.library))
 
+    def _check_same_arm(self) -> None:
+        """A model update may change dynamics, not the arm: same kinematics and limits."""
+        from .models import load_robot as _load
+
+        built = _load(self.library.robot_name)
+        mine, theirs = self.robot.to_dict(), built.to_dict()
+        for key in ("dof", "kinematics", "limits"):
+            if mine[key] != theirs[key]:
+                raise LibraryError(
+                    f"the model given differs from the library's robot {self.library.robot_name!r} in its {key}; "
+                    "a model update may only change dynamics (effects, rigid body): rebuild the library for this arm"
+                )
+
     def _constants(self, feasibility):
+        if self.model_updated:
+            log.info("model differs from the library's: computing robot constants for it")
+            return feasibility.compute_constants(self.robot, region=self.library.region)
         stored = self.library.extras.get("constants")
         if stored is not None:
             try:
