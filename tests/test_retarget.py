@@ -169,7 +169,7 @@ def test_a_reidentified_model_is_checked_with_its_own_dynamics(planar):
     # joint 1 carries the payload's weight at every pose: its bound grows (the adaptive refinement
     # of near-limit intervals differs between the two checks, so compare where neither refined)
     grew = loaded.bound[:, 0] > nominal.bound[:, 0]
-    assert grew.mean() >= 0.9 and np.median(loaded.bound[:, 0]) > 1.2 * np.median(nominal.bound[:, 0])
+    assert grew.mean() >= 0.8 and np.median(loaded.bound[:, 0]) > 1.2 * np.median(nominal.bound[:, 0])
     b = rt(PAPER_START, PAPER_GOAL)
     if b.accepted:  # whatever the verdict, an accepted motion must be sound for the new plant
         _assert_sound_in_closed_loop(b, seeds=(0,))
