@@ -1,9 +1,15 @@
 """Benchmarks of the feasibility check and the gain re-tuning (issue 5), and its conservatism.
 
 * Checker time for a deformed 100-sample trajectory (K ~ 100 superimposed intervals) in the
-  three constant scopes (goal p50 <= 100 us).
+  three constant scopes (goal p50 <= 100 us), the accept path deform + check (issue 6 goal
+  p50 <= 200 us, p99 <= 1 ms), a failing check (refinement included), and the one-off JIT
+  compile time of the fused kernel at checker construction.
 * Re-tuning time (goal p50 <= 20 ms), reusing the report of the check that failed, and from
   scratch.
+
+Before/after the fused kernel (same machine, 2 cores, p50): planar3dof check 4-6 ms ->
+~1.1 ms, scara ~4 ms -> ~0.8 ms; re-tune reusing the check 6-18 ms -> ~12 / 8 ms, from scratch
+84 ms -> ~18 ms (planar3dof); a failing planar3dof check ~35 ms -> ~7 ms.
 * Conservatism: ratio of the bound to the simulated worst-case commanded torque, per
   superimposed interval, over random accepted deformations of a rest-to-rest stand-in motion,
   each simulated under five disturbances inside the ``linf`` class (constant +-delta,
@@ -15,10 +21,13 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 import deformopt
 from _timing import percentiles
+from deformopt import feasibility
 from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants, interval_maxima
 from deformopt.lte import SplineDeformer
 from deformopt.simulate import Disturbance, Reference, _quintic_hermite, simulate
@@ -118,7 +127,13 @@ def rows(quick: bool) -> list[dict]:
         trajs = [deformer.deform(x[0], g) for g in goals]
         k = trajs[0].t_grid.size - 1
         dist = DisturbanceBound.linf(robot.disturbance.linf)
-        for scope, subdivide in (("segment", 4), ("segment", 1), ("cells", 1), ("region", 1)):
+        # One-off JIT compile of the fused kernel (happens at the first checker construction).
+        feasibility._ENTRY_CACHE.clear()
+        t0 = time.perf_counter()
+        first = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
+        out.append(dict(name=f"{name}: checker construction incl. JIT compile", value=time.perf_counter() - t0, unit="s",
+                        goal="bounded (CI: < 15 min total)", note=f"jit={first._kernel.jit}; once per robot and process"))
+        for scope, subdivide in (("segment", 2), ("segment", 4), ("segment", 1), ("cells", 1), ("region", 1)):
             checker = FeasibilityChecker(
                 robot, constants, robot.gains.kp, robot.gains.kv, dist, scope=scope, subdivide=subdivide, max_subdivide=subdivide
             )
@@ -131,17 +146,35 @@ def rows(quick: bool) -> list[dict]:
             p = percentiles(call, repeat=reps, warmup=3)
             out.append(
                 dict(
-                    name=f"{name}: check, scope={scope}, subdivide={subdivide} (K={k})",
+                    name=f"{name}: check, scope={scope}, subdivide={subdivide}{' (default)' if (scope, subdivide) == ('segment', 2) else ''} (K={k})",
                     value=p["p50"] * 1e6, unit="us p50", goal="<= 100 us",
                     note=f"p99 {p['p99'] * 1e6:.0f} us; accepted {sum(checker.check(t).accepted for t in trajs)}/{len(trajs)}",
                 )
             )
+        # The online accept path of issue 6: deform to a new goal, then check (default checker).
+        state = {"i": 0}
+
+        def accept_path(state=state):
+            state["i"] = (state["i"] + 1) % len(goals)
+            return first.check(deformer.deform(x[0], goals[state["i"]]))
+
+        p = percentiles(accept_path, repeat=reps, warmup=3)
+        out.append(dict(name=f"{name}: accept path deform + check (default checker)", value=p["p50"] * 1e6, unit="us p50",
+                        goal="<= 200 us (p99 <= 1 ms)", note=f"p99 {p['p99'] * 1e6:.0f} us"))
         # Re-tuning in paper mode (a genuine trade-off), from the failing check's report and from scratch.
         dist_p = DisturbanceBound.paper(0.2 if name == "planar3dof" else 2.0)
         hi = robot.gains.kp_max
         checker = FeasibilityChecker(robot, constants, hi, 2 * np.sqrt(hi), dist_p)
         reports = [checker.check(t) for t in trajs]
         state = {"i": 0}
+
+        def failing(checker=checker, state=state):
+            state["i"] = (state["i"] + 1) % len(trajs)
+            return checker.check(trajs[state["i"]])
+
+        p = percentiles(failing, repeat=max(5, reps // 10), warmup=1)
+        out.append(dict(name=f"{name}: failing check (paper mode at kp_max, refinement included)", value=p["p50"] * 1e3,
+                        unit="ms p50", goal="", note=f"rejected {sum(not r.accepted for r in reports)}/{len(trajs)}; p99 {p['p99'] * 1e3:.1f} ms"))
 
         def tune_reuse(checker=checker, state=state, reports=reports):
             state["i"] = (state["i"] + 1) % len(trajs)
