@@ -6,10 +6,9 @@ import pathlib
 import subprocess
 import sys
 
-import pytest
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
+import nbformat  # noqa: E402  (a test dependency: a missing one must fail, not skip)
+import nbclient  # noqa: E402
 
 NOTEBOOK = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "03_deformation.ipynb"
 

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import pathlib
 
-import pytest
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
+import nbformat  # noqa: E402  (a test dependency: a missing one must fail, not skip)
+import nbclient  # noqa: E402
 
 NOTEBOOK = pathlib.Path(__file__).resolve().parents[1] / "notebooks" / "05_model_vs_measurements.ipynb"
 
