@@ -562,3 +562,18 @@ def test_fused_kernel_matches_the_numpy_reference(name):
             a, b = np.asarray(a), np.asarray(b)
             np.testing.assert_allclose(a[regular], b[regular], rtol=1e-9, atol=1e-12)
             assert np.all(np.isnan(a[~regular]))
+
+
+def test_nan_control_points_raise_instead_of_rejecting():
+    robot, constants = robot_and_constants("planar3dof")
+    deformed = deform("planar3dof", [0.02, 0.0, 0.1])
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.linf(robot.disturbance.linf))
+    ctrl = np.array(deformed.ctrl)
+    ctrl[3, 1, 0] = np.nan
+    from types import SimpleNamespace
+
+    bad = SimpleNamespace(t_grid=deformed.t_grid, x_range=deformed.x_range, xd_bound=deformed.xd_bound, xdd_bound=deformed.xdd_bound, ctrl=ctrl)
+    with pytest.raises(InputError, match="NaN"):
+        checker.check(bad)
+    with pytest.raises(InputError, match="ctrl"):
+        checker.check(SimpleNamespace(**{**vars(bad), "ctrl": ctrl[:-1]}))

@@ -598,6 +598,12 @@ class _Evaluator:
             self._cache[size] = slot
         return slot
 
+    def batch(self, n: int):
+        """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
+        buffers (valid until the next call), for callers that build the input in place."""
+        _, run, arg, res, _ = self._slot(max(16, 1 << (n - 1).bit_length()))
+        return arg[:n, : self.n_in - self._fixed.size], run, res[:n]
+
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """Rows ``q`` (N, n_in - n_fixed) -> (N, n_out)."""
         n = q.shape[0]
@@ -1681,6 +1687,7 @@ class FeasibilityChecker:
         self.max_subdivide = int(max_subdivide)
         edges = np.arange(self.subdivide + 1) / self.subdivide
         self._restrict = restriction_matrices(3, edges[:-1], edges[1:])  # (S, 4, 4)
+        self._restrict_flat = np.ascontiguousarray(self._restrict.reshape(-1, 4))  # (S * 4, 4)
         if initial_error is None:
             self._e0 = None
         else:
@@ -1773,10 +1780,34 @@ class FeasibilityChecker:
         With ``refine`` the intervals failing at the checker's gains are re-bounded on finer
         pieces (:meth:`refine`); the gain tuner prepares without and refines at its result.
         """
-        x_range, sub = self._pieces(deformed)
-        t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
-        prep = self.prepare(t_grid, x_range, x1, x2, ctrl)
+        ctrl = getattr(deformed, "ctrl", None)
+        if ctrl is not None and self._kernel is not None:
+            # The fused kernel needs only the control points (it bounds the ranges itself).
+            t_grid, ctrl, x1, x2 = self._validated_ctrl(deformed.t_grid, ctrl, deformed.xd_bound, deformed.xdd_bound)
+            kk, n = ctrl.shape[0], self.robot.dof
+            sub = (self._restrict_flat @ ctrl).reshape(kk, self.subdivide, 4, n)
+            prep = self._finish(t_grid, *self._kernel_rows(sub, np.diff(t_grid)), x1, x2)
+        else:
+            x_range, sub = self._pieces(deformed)
+            t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
+            prep = self.prepare(t_grid, x_range, x1, x2, ctrl)
         return self.refine(prep, deformed) if refine else prep
+
+    def _validated_ctrl(self, t_grid, ctrl, xd_bound, xdd_bound):
+        t_grid = np.asarray(t_grid, float)
+        ctrl = np.asarray(ctrl, float)
+        x1 = np.asarray(xd_bound, float)
+        x2 = np.asarray(xdd_bound, float)
+        n = self.robot.dof
+        kk = t_grid.shape[0] - 1
+        if ctrl.shape != (kk, 4, n) or x1.shape != (kk,) or x2.shape != (kk,):
+            raise InputError(
+                f"per-interval arrays must match t_grid ({kk} intervals): ctrl {ctrl.shape} (want ({kk}, 4, {n})), "
+                f"xd_bound {x1.shape}, xdd_bound {x2.shape} (want ({kk},))"
+            )
+        if not (np.isfinite(ctrl).all() and np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
+            raise InputError("the deformed trajectory's grid, control points or bounds contain NaN or inf")
+        return t_grid, ctrl, x1, x2
 
     def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
         """``prep`` with the intervals that fail at the checker's gains re-bounded on finer pieces.
@@ -1863,10 +1894,17 @@ class FeasibilityChecker:
         """:meth:`_rows` from control points (K, S, 4, dim) with the fused kernel (one call)."""
         kk, ns = ctrl.shape[:2]
         n = self.robot.dof
-        z = np.empty((kk * ns, 4 * n + 1))
-        z[:, : 4 * n] = ctrl.reshape(kk * ns, 4 * n)
-        z[:, 4 * n] = np.repeat(h / ns, ns)
-        out = self._kernel(z)
+        if kk * ns <= self._kernel._MAX_BATCH:  # fill the kernel's input buffer in place
+            z, run, res = self._kernel.batch(kk * ns)
+            z[:, : 4 * n] = ctrl.reshape(kk * ns, 4 * n)
+            z[:, 4 * n] = np.repeat(h / ns, ns)
+            run()
+            out = res.copy() if ns == 1 else res
+        else:
+            z = np.empty((kk * ns, 4 * n + 1))
+            z[:, : 4 * n] = ctrl.reshape(kk * ns, 4 * n)
+            z[:, 4 * n] = np.repeat(h / ns, ns)
+            out = self._kernel(z)
         if ns > 1:
             out = out.reshape(kk, ns, -1).max(axis=1)  # NaN (unreachable / singular piece) propagates
         lay = self._layout
@@ -1986,11 +2024,12 @@ class FeasibilityChecker:
         else:
             qd_b, qd_joint, qdd_b, qdd_joint, m_abs = kin
             bad = singular | outside
-            qd_b = np.where(bad, np.nan, qd_b)
-            qdd_b = np.where(bad, np.nan, qdd_b)
-            qd_joint = np.where(bad[:, None], np.nan, qd_joint)
-            qdd_joint = np.where(bad[:, None], np.nan, qdd_joint)
-            m_abs = np.where(bad[:, None, None], np.nan, m_abs)
+            if bad.any():
+                qd_b = np.where(bad, np.nan, qd_b)
+                qdd_b = np.where(bad, np.nan, qdd_b)
+                qd_joint = np.where(bad[:, None], np.nan, qd_joint)
+                qdd_joint = np.where(bad[:, None], np.nan, qdd_joint)
+                m_abs = np.where(bad[:, None, None], np.nan, m_abs)
         return _Prepared(
             t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b,
             qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2,
@@ -2009,6 +2048,8 @@ class FeasibilityChecker:
             _, bound, limit, _ = self._own_core(prep)
             over = (~(bound[0] <= limit[0])).any(axis=1)
             bad = over | prep.singular | prep.outside
+            if not bad.any():
+                break
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.nan_to_num(np.max(bound[0] / limit[0], axis=1), nan=np.inf)
             if prev is not None:
