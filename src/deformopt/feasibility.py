@@ -1793,20 +1793,27 @@ class FeasibilityChecker:
             prep = self.prepare(t_grid, x_range, x1, x2, ctrl)
         return self.refine(prep, deformed) if refine else prep
 
-    def _validated_ctrl(self, t_grid, ctrl, xd_bound, xdd_bound):
+    @staticmethod
+    def _grid_and_bounds(t_grid, xd_bound, xdd_bound):
+        """Float arrays t_grid (K+1,), xd_bound, xdd_bound (K,), checked for shape and finiteness."""
         t_grid = np.asarray(t_grid, float)
-        ctrl = np.asarray(ctrl, float)
         x1 = np.asarray(xd_bound, float)
         x2 = np.asarray(xdd_bound, float)
-        n = self.robot.dof
         kk = t_grid.shape[0] - 1
-        if ctrl.shape != (kk, 4, n) or x1.shape != (kk,) or x2.shape != (kk,):
-            raise InputError(
-                f"per-interval arrays must match t_grid ({kk} intervals): ctrl {ctrl.shape} (want ({kk}, 4, {n})), "
-                f"xd_bound {x1.shape}, xdd_bound {x2.shape} (want ({kk},))"
-            )
-        if not (np.isfinite(ctrl).all() and np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
-            raise InputError("the deformed trajectory's grid, control points or bounds contain NaN or inf")
+        if x1.shape != (kk,) or x2.shape != (kk,):
+            raise InputError(f"xd_bound {x1.shape} and xdd_bound {x2.shape} must have one value per interval of t_grid, ({kk},)")
+        if not (np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
+            raise InputError("the deformed trajectory's grid or bounds contain NaN or inf")
+        return t_grid, x1, x2, kk
+
+    def _validated_ctrl(self, t_grid, ctrl, xd_bound, xdd_bound):
+        t_grid, x1, x2, kk = self._grid_and_bounds(t_grid, xd_bound, xdd_bound)
+        ctrl = np.asarray(ctrl, float)
+        n = self.robot.dof
+        if ctrl.shape != (kk, 4, n):
+            raise InputError(f"ctrl must have shape ({kk}, 4, {n}) (control points per interval of t_grid), got {ctrl.shape}")
+        if not np.isfinite(ctrl).all():
+            raise InputError("the deformed trajectory's control points contain NaN or inf")
         return t_grid, ctrl, x1, x2
 
     def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
@@ -1847,21 +1854,15 @@ class FeasibilityChecker:
         return self._report(prep, t_start)
 
     def _validated(self, t_grid, x_range, xd_bound, xdd_bound, ctrl):
-        t_grid = np.asarray(t_grid, float)
+        t_grid, x1, x2, kk = self._grid_and_bounds(t_grid, xd_bound, xdd_bound)
         x_range = np.asarray(x_range, float)
-        x1 = np.asarray(xd_bound, float)
-        x2 = np.asarray(xdd_bound, float)
         n = self.robot.dof
-        kk = t_grid.shape[0] - 1
         if x_range.ndim == 3:
             x_range = x_range[:, None]
-        if x_range.ndim != 4 or x_range.shape[0] != kk or x_range.shape[2:] != (n, 2) or x1.shape != (kk,) or x2.shape != (kk,):
-            raise InputError(
-                f"per-interval arrays must match t_grid ({kk} intervals): x_range {x_range.shape} (want ({kk}, {n}, 2)), "
-                f"xd_bound {x1.shape}, xdd_bound {x2.shape} (want ({kk},))"
-            )
-        if not (np.isfinite(x_range).all() and np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
-            raise InputError("the deformed trajectory's grid or bounds contain NaN or inf")
+        if x_range.ndim != 4 or x_range.shape[0] != kk or x_range.shape[2:] != (n, 2):
+            raise InputError(f"x_range must match t_grid ({kk} intervals): got {x_range.shape}, want ({kk}, {n}, 2)")
+        if not np.isfinite(x_range).all():
+            raise InputError("the deformed trajectory's task ranges contain NaN or inf")
         if ctrl is not None:
             ctrl = np.asarray(ctrl, float)
             if ctrl.shape != x_range.shape[:2] + (4, n):
