@@ -29,9 +29,7 @@ rejects the motion *before* the robot moves.
 code(r"""
 import math
 import numpy as np
-import matplotlib
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
+import matplotlib.pyplot as plt  # inline figures in Jupyter (and when executed headless by nbclient)
 
 import deformopt
 from deformopt.retarget import Retargeter
