@@ -7,9 +7,11 @@
 * Re-tuning time (goal p50 <= 20 ms), reusing the report of the check that failed, and from
   scratch.
 
-Before/after the fused kernel (same machine, 2 cores, p50): planar3dof check 4-6 ms ->
-~1.1 ms, scara ~4 ms -> ~0.8 ms; re-tune reusing the check 6-18 ms -> ~12 / 8 ms, from scratch
-84 ms -> ~18 ms (planar3dof); a failing planar3dof check ~35 ms -> ~7 ms.
+Before/after the fused JIT kernel (same machine and load, 2 cores, p50; old = commit 4fa0951):
+planar3dof check 5.7 ms -> 0.92 ms, scara 3.9 ms -> 0.61 ms; deform + check 5.8 -> 1.0 ms and
+4.0 -> 0.68 ms; a failing planar3dof check (paper mode) 63 -> 6.4 ms; re-tune reusing the check
+16.2 -> 10.7 ms (scara 5.7 -> 4.1 ms), from scratch 79 -> 11.7 ms (scara 9.4 -> 4.6 ms).
+The 100 us / 200 us goals are not met: the kernel costs ~3 us per piece (200 pieces).
 * Conservatism: ratio of the bound to the simulated worst-case commanded torque, per
   superimposed interval, over random accepted deformations of a rest-to-rest stand-in motion,
   each simulated under five disturbances inside the ``linf`` class (constant +-delta,
