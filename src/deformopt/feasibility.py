@@ -1701,7 +1701,6 @@ class FeasibilityChecker:
             self._tau_max = np.asarray(tl.max, float)
         self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
         self._cols = _columns(n)
-        self._entries = _entries_for(robot) if scope == "segment" else None
         self._layout = _piece_layout(n)
         self._kernel = None
         if scope == "segment":
@@ -1999,7 +1998,7 @@ class FeasibilityChecker:
             qb = q_box[idx]
             centre[idx] = qb.mean(axis=-1)
             half[idx] = 0.5 * (qb[..., 1] - qb[..., 0])
-            rows[idx], j0[idx], h0[idx], m0[idx] = _box_rows(self._entries, c.lipschitz, centre[idx], half[idx], with_jacobian=True)
+            rows[idx], j0[idx], h0[idx], m0[idx] = _box_rows(_entries_for(self.robot), c.lipschitz, centre[idx], half[idx], with_jacobian=True)
         return rows, outside, (j0, h0, centre, half, m0)
 
     def prepare(self, t_grid, x_range, x1, x2, ctrl=None) -> "_Prepared":
