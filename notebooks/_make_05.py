@@ -171,46 +171,49 @@ md(r"""
 ## 5. The retarget pipeline
 
 `deformopt.retarget.Retargeter` runs the whole online pipeline (nearest library entries, spline
-deformation, the check, re-tuning, more segments, other entries) for the model its library was
-built for — the nominal one (a library records its robot's fingerprint).  With the nominal model
-the honest disturbance bound is the one just measured for it; requests near the library's
-motions that the pipeline must then reject exist.  The same deformation of the same library entry
-passes the check with the fitted model and its `delta` (a retargeter for the fitted model needs a
-library built with `fitted.toml`: `deformopt build-library`; its check would be this one).
+deformation, the check, re-tuning, more segments, other entries).  With the nominal model the
+honest disturbance bound is the one just measured for it, and requests near the library's motions
+that the pipeline must then reject exist.  The fitted model is a re-identified model of the *same
+arm* (same kinematics and limits, other dynamics), so it can use the same library:
+`Retargeter(library, robot=fitted, allow_model_update=True)` checks every deformation with the
+fitted model and its `delta` (the stored trajectories are optimal for the nominal model, but the
+check is what makes a motion safe).
 """)
 
 code(r"""
 from deformopt.retarget import Retargeter
 
 nominal_rt = Retargeter("planar3dof", disturbance=result.delta_before)
-fitted_checker = FeasibilityChecker(result.robot, compute_constants(result.robot, region=nominal_rt.library.region),
-                                    kp, kv, DisturbanceBound.linf(result.delta_after))
-rng = np.random.default_rng(1)
 lib = nominal_rt.library
+fitted_rt = Retargeter(lib, robot=result.robot, disturbance=result.delta_after, allow_model_update=True)
+rng = np.random.default_rng(1)
 found = None
-for _ in range(300):   # requests near library motions: the first that the nominal model's delta rejects
+for _ in range(300):   # requests near library motions: the first the nominal pipeline rejects and the fitted one accepts
     e = lib[int(rng.integers(len(lib)))]
     if e.status.name != "CONVERGED":
         continue
-    goal = e.x[-1] + rng.normal(0.0, [0.02, 0.02, 0.05])
+    request = (e.x[0], e.x[-1] + rng.normal(0.0, [0.02, 0.02, 0.05]), e.xd[0], e.xd[-1])
     try:
-        res_nominal = nominal_rt(e.x[0], goal, e.xd[0], e.xd[-1])
+        res_nominal = nominal_rt(*request)
     except deformopt.DeformoptError:   # unreachable or singular request: draw another
         continue
     if res_nominal.accepted:
         continue
-    # the same deformation of the same entry, checked for both models: torque is the only difference
-    deformed_entry = nominal_rt.deformer(res_nominal.entry).deform(e.x[0], goal, e.xd[0], e.xd[-1])
-    report_nominal = nominal_rt.checker.check(deformed_entry)
-    report_fitted = fitted_checker.check(deformed_entry)
-    if report_nominal.status.name == "TORQUE_LIMIT" and report_fitted.status.name == "ACCEPTED":
-        found = (e.x[0], goal, e.xd[0], e.xd[-1])
+    res_fitted = fitted_rt(*request)
+    if res_fitted.accepted:
+        found = request
         break
 assert found is not None
 print("request: start", np.round(found[0], 3), "goal", np.round(found[1], 3), "goal velocity", np.round(found[3], 3))
-print("retarget pipeline, nominal model, measured delta:", res_nominal.reason)
-for label, rep in (("nominal model, measured delta:", report_nominal), ("fitted model, measured delta: ", report_fitted)):
-    print(f"{label} entry {res_nominal.entry}, one segment: {rep.status.name} (max bound/limit {np.nanmax(rep.bound / rep.limit):.3f})")
+print("retarget pipeline, nominal model, measured delta:", "accepted" if res_nominal.accepted else "rejected", "-", res_nominal.reason)
+print("retarget pipeline, fitted model, measured delta:", "accepted" if res_fitted.accepted else "rejected", "-", res_fitted.reason)
+# The entry the fitted pipeline used, deformed the same way, checked with both models (finest pieces):
+deformed_entry = fitted_rt.deformer(res_fitted.entry).deform(*found)
+for label, checker in (("nominal model, measured delta:", nominal_rt.refined_checker), ("fitted model, measured delta: ", fitted_rt.refined_checker)):
+    rep = checker.check(deformed_entry)
+    print(f"{label} entry {res_fitted.entry}, one segment: {rep.status.name} (max bound/limit {np.nanmax(rep.bound / rep.limit):.3f})")
+log_fitted = res_fitted.simulate(plant=result.robot)
+print("closed loop on the fitted plant: max |tau| / bound =", float(np.max(np.abs(log_fitted.tau_cmd) / res_fitted.torque_bound_at(log_fitted.t))).__round__(3))
 """)
 
 nb = nbf.v4.new_notebook()
