@@ -164,12 +164,15 @@ def test_a_reidentified_model_is_checked_with_its_own_dynamics(planar):
     rt = Retargeter(planar.library, robot=heavier, allow_model_update=True)
     assert rt.model_updated and rt.robot is heavier
     a = planar(PAPER_START, PAPER_GOAL)
-    nominal = planar.checker.check(a.trajectory)
-    loaded = rt.checker.check(a.trajectory)
-    # joint 1 carries the payload's weight at every pose: its bound grows (the adaptive refinement
-    # of near-limit intervals differs between the two checks, so compare where neither refined)
-    grew = loaded.bound[:, 0] > nominal.bound[:, 0]
-    assert grew.mean() >= 0.8 and np.median(loaded.bound[:, 0]) > 1.2 * np.median(nominal.bound[:, 0])
+    from deformopt.feasibility import FeasibilityChecker
+
+    def unrefined(r):  # the same pieces everywhere, so the two bounds are comparable interval by interval
+        return FeasibilityChecker(r.robot, r.constants, r.gains.kp, r.gains.kv, r.disturbance, subdivide=2, max_subdivide=2)
+
+    nominal = unrefined(planar).check(a.trajectory)
+    loaded = unrefined(rt).check(a.trajectory)
+    # joint 1 carries the payload's weight at every pose: its bound grows on every interval
+    assert np.all(loaded.bound[:, 0] > nominal.bound[:, 0])
     b = rt(PAPER_START, PAPER_GOAL)
     if b.accepted:  # whatever the verdict, an accepted motion must be sound for the new plant
         _assert_sound_in_closed_loop(b, seeds=(0,))

@@ -125,7 +125,7 @@ class RetargetSettings:
 
     entries: int = 4
     retune: bool = True
-    pieces: int = 4
+    pieces: int = 2
     max_pieces: int = 64
     fallback_pieces: int = 256
     rate_hz: float = 1000.0
