@@ -248,3 +248,21 @@ def test_shipped_planar_library_holds_the_paper_example():
     hits = lib.nearest(START, [-0.23, 0.56, 0.64], goal_vel=[-0.53, 0.66, 0.03], k=1)
     e = lib[hits[0][0]]
     np.testing.assert_allclose(e.goal, [-0.23, 0.56, 0.64])
+
+
+def test_nearest_matches_the_documented_scaled_distance():
+    lib = L.load("scara")
+    Ls, V = lib.distance_scales
+    rng = np.random.default_rng(5)
+    start, goal = np.array([0.8, 0.3]), rng.uniform([-0.5, 0.3], [0.9, 0.9])
+    gv = rng.normal(0, 0.2, 2)
+    brute = []
+    for i, e in enumerate(lib):
+        if e.ok:
+            d2 = np.sum(((e.start - start) / Ls) ** 2) + np.sum(((e.goal - goal) / Ls) ** 2)
+            d2 += np.sum((e.start_vel / V) ** 2) + np.sum(((e.goal_vel - gv) / V) ** 2)
+            brute.append((float(np.sqrt(d2)), i))
+    brute.sort()
+    hits = lib.nearest(start, goal, None, gv, k=6)
+    assert [h[0] for h in hits] == [i for _, i in brute[:6]]
+    np.testing.assert_allclose([h[1] for h in hits], [d for d, _ in brute[:6]], rtol=1e-12)

@@ -38,6 +38,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -258,7 +259,7 @@ class Library:
         return self._ok.copy()
 
     # ---- query ---------------------------------------------------------------------------------
-    @property
+    @functools.cached_property
     def distance_scales(self) -> tuple[np.ndarray, np.ndarray]:
         """``(L, V)``: the position and velocity scales of the query distance (see the module docstring)."""
         if self.region is None:
@@ -266,6 +267,14 @@ class Library:
         L = np.maximum(self.region.x_max - self.region.x_min, 1e-3)
         durations = np.array([m["duration"] for m, ok in zip(self._metas, self._ok) if ok])
         return L, L / float(np.median(durations))
+
+    @functools.cached_property
+    def _scaled_boundaries(self) -> tuple[np.ndarray, np.ndarray]:
+        """Boundary states of every entry, stacked and scaled once: ``(E, 4 dim)`` and the scale row."""
+        L, V = self.distance_scales
+        scale = np.concatenate([L, L, V, V])
+        stacked = np.hstack([self._bnd[k] for k in ("start", "goal", "start_vel", "goal_vel")])
+        return stacked / scale, scale
 
     def nearest(self, start, goal, start_vel=None, goal_vel=None, *, k: int = 5, cost_name: str | None = None) -> list[tuple[int, float]]:
         """The ``k`` converged entries nearest to the requested boundary states.
@@ -288,21 +297,22 @@ class Library:
         dim = self._bnd["start"].shape[1] if self._bnd else 0
         from ._validate import finite_array
 
-        q = {
-            "start": finite_array("start", start, shape=(dim,)),
-            "goal": finite_array("goal", goal, shape=(dim,)),
-            "start_vel": np.zeros(dim) if start_vel is None else finite_array("start_vel", start_vel, shape=(dim,)),
-            "goal_vel": np.zeros(dim) if goal_vel is None else finite_array("goal_vel", goal_vel, shape=(dim,)),
-        }
+        zero = np.zeros(dim)
+        query = np.concatenate(
+            [
+                finite_array("start", start, shape=(dim,)),
+                finite_array("goal", goal, shape=(dim,)),
+                zero if start_vel is None else finite_array("start_vel", start_vel, shape=(dim,)),
+                zero if goal_vel is None else finite_array("goal_vel", goal_vel, shape=(dim,)),
+            ]
+        )
         if int(k) != k or k < 1:
             raise InputError(f"k must be a positive integer, got {k!r}")
-        L, V = self.distance_scales
-        d2 = np.zeros(len(self))
-        for name, scale in (("start", L), ("goal", L), ("start_vel", V), ("goal_vel", V)):
-            d2 += (((self._bnd[name] - q[name]) / scale) ** 2).sum(axis=1)
-        mask = self._ok.copy()
+        scaled, scale = self._scaled_boundaries
+        d2 = np.square(scaled - query / scale).sum(axis=1)
+        mask = self._ok
         if cost_name is not None:
-            mask &= np.array([m["cost_name"] == cost_name for m in self._metas])
+            mask = mask & np.array([m["cost_name"] == cost_name for m in self._metas])
         idx = np.flatnonzero(mask)
         order = idx[np.argsort(d2[idx], kind="stable")][: int(k)]
         return [(int(i), float(np.sqrt(d2[i]))) for i in order]
