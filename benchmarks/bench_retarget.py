@@ -56,8 +56,12 @@ def _dircol_check(rt, start, goal, goal_vel, duration, cons, warm=None):
         return res, False
     from deformopt.lte import SplineDeformer
 
+    from deformopt.retarget import _kinematic_violation
+
     d = SplineDeformer(res.t, res.x, res.xd, segments=1, xd_bound=res.xd_bound, xdd_bound=res.xdd_bound).deform(res.x[0], res.x[-1])
-    return res, bool(rt.checker.check(d).accepted)
+    # the same check as retarget's: torque bound (finest pieces) and joint limits / speeds
+    report = (rt.refined_checker or rt.checker).check(d)
+    return res, bool(report.accepted) and not _kinematic_violation(rt.robot, d, report, rt.settings.joint_tolerance)
 
 
 def rows(quick: bool) -> list[dict]:
