@@ -400,6 +400,7 @@ class LaplacianEditor:
         """The position columns (N, 2) of the boundary-only operator, contiguous (cached)."""
         if self._g_ends is None:
             self._g_ends = np.ascontiguousarray(g[:, [0, 2]])
+            self._ends_resid = self._operator(_NO_VIA, ())[1]
         return self._g_ends
 
     def edit(self, P, start, goal, start_vel=None, goal_vel=None, via=()) -> LTEResult:
@@ -440,11 +441,20 @@ class LaplacianEditor:
                     raise InputError(f"via point weights must be positive or None (hard), got {w}")
         elif start_vel is None and goal_vel is None:
             # The common case (positions only): two columns of G and no zero rows in r.
-            g, resid = self._operator(_NO_VIA, ())
-            ends = _vector_pair(start, goal, dim)
+            if self._g_ends is None:
+                self._ends_operator(self._operator(_NO_VIA, ())[0])
+            try:
+                ends = np.array((start, goal), dtype=float)
+            except (TypeError, ValueError):
+                ends = None
+            if ends is None or ends.shape != (2, dim):
+                _vector_pair(start, goal, dim)  # raises the precise error
             r = ends - p[0 :: p.shape[0] - 1]
-            d = self._ends_operator(g) @ r
-            return LTEResult(status=LTEStatus.SOLVED, positions=p + d, deformation=d, max_violation=resid * float(np.abs(r).max()))
+            size = float(np.abs(r).max())
+            if not math.isfinite(size):  # NaN/inf in start or goal (P was checked above)
+                _vector_pair(start, goal, dim)
+            d = self._g_ends @ r
+            return LTEResult(status=LTEStatus.SOLVED, positions=p + d, deformation=d, max_violation=self._ends_resid * size)
         else:
             via_index, via_pos, via_weight = _NO_VIA, None, ()
         g, resid = self._operator(via_index, via_weight)
