@@ -256,7 +256,10 @@ def _check_via(via_index: np.ndarray, n: int) -> None:
 
 def _vector(name: str, value, dim: int) -> np.ndarray:
     """A finite (dim,) vector; the cheap checks first because this sits on the hot path."""
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return finite_array(name, value, shape=(dim,))  # raises "must be numeric"
     # One scalar check: any NaN/inf entry makes the sum non-finite.
     if arr.shape != (dim,) or not math.isfinite(arr.sum()):
         return finite_array(name, value, shape=(dim,))  # raises with the full message
