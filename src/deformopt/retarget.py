@@ -472,16 +472,25 @@ class Retargeter:
 
     def _validate(self, start, goal, start_vel, goal_vel, duration):
         dim = self.robot.task_dim
-        start = finite_array("start", start, shape=(dim,))
-        goal = finite_array("goal", goal, shape=(dim,))
-        start_vel = np.zeros(dim) if start_vel is None else finite_array("start_vel", start_vel, shape=(dim,))
-        goal_vel = np.zeros(dim) if goal_vel is None else finite_array("goal_vel", goal_vel, shape=(dim,))
+        zero = np.zeros(dim)
+        try:
+            # One conversion and one finiteness check on the hot path; the slow path names the culprit.
+            states = np.array([start, goal, zero if start_vel is None else start_vel, zero if goal_vel is None else goal_vel], dtype=float)
+            ok = states.shape == (4, dim) and math.isfinite(states.sum())
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            for name, value in (("start", start), ("goal", goal), ("start_vel", start_vel), ("goal_vel", goal_vel)):
+                if value is not None:
+                    finite_array(name, value, shape=(dim,))
+            raise InputError(f"start, goal, start_vel and goal_vel must be finite vectors of shape ({dim},)")
         if duration is not None and not (np.isfinite(duration) and duration > 0):
             raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
         # Reachability (with joint limits) of both ends before any work; raises UnreachableError.
-        q = self.robot.inverse_kinematics(np.stack([start, goal]))
-        qd = self.robot.inverse_velocity(q, np.stack([start_vel, goal_vel]))
-        return start, goal, start_vel, goal_vel, qd
+        q = self.robot.inverse_kinematics(states[:2])
+        # At rest (the common request) the joint speeds are zero: no Jacobian solve needed.
+        qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, self.robot.dof))
+        return states[0], states[1], states[2], states[3], qd
 
     def _boundary_speed(self, qd) -> str:
         """Why a boundary state is beyond the joint speed limits ("" if it is not)."""
