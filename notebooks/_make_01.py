@@ -2,19 +2,10 @@
 
 from __future__ import annotations
 
-import pathlib
+from _nb import Notebook
 
-import nbformat as nbf
-
-cells = []
-
-
-def md(text):
-    cells.append(nbf.v4.new_markdown_cell(text.strip()))
-
-
-def code(text):
-    cells.append(nbf.v4.new_code_cell(text.strip()))
+nb = Notebook()
+md, code = nb.md, nb.code
 
 
 md(r"""
@@ -107,5 +98,4 @@ for duration in (None, 2.5):
 fig = plot_retarget(r, r.simulate(), title="scara, 2.5 s")
 """)
 
-nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
-nbf.write(nb, pathlib.Path(__file__).with_name("01_quickstart.ipynb"))
+nb.write("01_quickstart.ipynb")

@@ -1,12 +1,9 @@
 """Generate notebooks/02_offline_library.ipynb (run: python notebooks/_make_02.py)."""
 
-import pathlib
+from _nb import Notebook
 
-import nbformat as nbf
-
-cells = []
-md = lambda s: cells.append(nbf.v4.new_markdown_cell(s.strip()))  # noqa: E731
-code = lambda s: cells.append(nbf.v4.new_code_cell(s.strip()))  # noqa: E731
+nb = Notebook()
+md, code = nb.md, nb.code
 
 md("""
 # 02 — Offline: optimal trajectories and the trajectory library
@@ -152,9 +149,4 @@ for n in (25, 50):
     print(f"N = {n}: {r.status.name}, t_f = {r.duration:.4f} s (published 3.683 s)")
 """)
 
-nb = nbf.v4.new_notebook()
-nb.cells = cells
-nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-out = pathlib.Path(__file__).resolve().parent / "02_offline_library.ipynb"
-nbf.write(nb, out)
-print(out)
+nb.write("02_offline_library.ipynb")

@@ -2,19 +2,10 @@
 
 from __future__ import annotations
 
-import pathlib
+from _nb import Notebook
 
-import nbformat as nbf
-
-cells = []
-
-
-def md(text):
-    cells.append(nbf.v4.new_markdown_cell(text.strip()))
-
-
-def code(text):
-    cells.append(nbf.v4.new_code_cell(text.strip()))
+nb = Notebook()
+md, code = nb.md, nb.code
 
 
 md(r"""
@@ -192,7 +183,4 @@ sim = interval_maxima(res.report.t_grid, log.t, log.tau_cmd)
 print("closed loop at the tuned gains above the bound:", bool(np.any(sim > res.report.bound)))
 """)
 
-nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
-path = pathlib.Path(__file__).with_name("04_feasibility.ipynb")
-nbf.write(nb, path)
-print("wrote", path)
+nb.write("04_feasibility.ipynb")

@@ -2,19 +2,10 @@
 
 from __future__ import annotations
 
-import pathlib
+from _nb import Notebook
 
-import nbformat as nbf
-
-cells = []
-
-
-def md(text):
-    cells.append(nbf.v4.new_markdown_cell(text.strip()))
-
-
-def code(text):
-    cells.append(nbf.v4.new_code_cell(text.strip()))
+nb = Notebook()
+md, code = nb.md, nb.code
 
 
 md(r"""
@@ -216,9 +207,4 @@ log_fitted = res_fitted.simulate(plant=result.robot)
 print("closed loop on the fitted plant: max |tau| / bound =", float(np.max(np.abs(log_fitted.tau_cmd) / res_fitted.torque_bound_at(log_fitted.t))).__round__(3))
 """)
 
-nb = nbf.v4.new_notebook()
-nb["cells"] = cells
-nb["metadata"]["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-out = pathlib.Path(__file__).resolve().parent / "05_model_vs_measurements.ipynb"
-nbf.write(nb, out)
-print("wrote", out)
+nb.write("05_model_vs_measurements.ipynb")

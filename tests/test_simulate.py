@@ -126,20 +126,6 @@ def test_function_disturbance_matches_scheduled(robot, rng):
     np.testing.assert_allclose(a.q_true, b.q_true, atol=1e-12)
 
 
-def test_log_to_csv(tmp_path, rng):
-    import deformopt
-
-    r = deformopt.load_robot("scara")
-    log = simulate(r, _rest_to_rest(r, rng, T=0.2), sensors=SensorModel(torque_noise=0.1, seed=1))
-    path = log.to_csv(tmp_path / "log.csv")
-    lines = path.read_text().splitlines()
-    assert lines[0] == "# robot: scara"
-    header = [ln for ln in lines if not ln.startswith("#")][0]
-    assert header == "t,q1,q2,tau1,tau2,dq1,dq2"
-    data = np.loadtxt(path, delimiter=",", comments="#", skiprows=4)
-    np.testing.assert_allclose(data[:, 3:5], log.tau, rtol=1e-9)
-
-
 def test_bad_inputs(robot, rng):
     ref = _rest_to_rest(robot, rng)
     with pytest.raises(InputError, match="positive"):

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import enum
 import logging
-import pathlib
 import weakref
 from dataclasses import dataclass, field
 from typing import Callable
@@ -326,6 +325,9 @@ class SimulationLog:
     w : (N, dof) array, rad/s^2
         The injected joint-acceleration disturbance.
     saturated : (N, dof) bool array
+
+    The measurement-log CSV format is owned by :mod:`deformopt.validation` (``write_log``,
+    ``simulate_log``): a log holds only measured quantities, never this object's true state.
     """
 
     t: np.ndarray
@@ -353,29 +355,6 @@ class SimulationLog:
     def error_rate(self) -> np.ndarray:
         """``ed = qd_ref - qd_true`` (N, dof), rad/s."""
         return self.qd_ref - self.qd_true
-
-    def to_csv(self, path, *, robot_name: str | None = None, velocities: bool = True, metadata: dict | None = None) -> pathlib.Path:
-        """Write the measurement-log CSV (deformopt's log format; see :mod:`deformopt.validation`).
-
-        Columns ``t, q1..qn, tau1..taun`` and, with ``velocities``, ``dq1..dqn`` — the measured
-        quantities only, never the true state.
-        """
-        path = pathlib.Path(path)
-        n = self.q.shape[1]
-        cols = ["t"] + [f"q{i + 1}" for i in range(n)] + [f"tau{i + 1}" for i in range(n)]
-        data = [self.t[:, None], self.q, self.tau]
-        if velocities:
-            cols += [f"dq{i + 1}" for i in range(n)]
-            data.append(self.qd)
-        meta = {"robot": robot_name or self.robot_name, "units": "SI", "source": "deformopt.simulate"}
-        meta.update(metadata or {})
-        header = "".join(f"# {k}: {v}\n" for k, v in meta.items() if v != "")
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8", newline="") as fh:
-            fh.write(header + ",".join(cols) + "\n")
-            np.savetxt(fh, np.hstack(data), delimiter=",", fmt="%.10g")
-        tmp.replace(path)
-        return path
 
 
 # ------------------------------------------------------------------------------------------------
