@@ -387,7 +387,7 @@ class Retargeter:
         settings: RetargetSettings = RetargetSettings(),
         allow_model_update: bool = False,
     ):
-        from . import feasibility
+        from . import feasibility, lte, tuning  # noqa: F401  (imported here, not on the first call's clock)
         from .library import Library
         from .library import load as load_library
 

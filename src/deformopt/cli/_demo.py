@@ -66,19 +66,27 @@ def run_demo(out: pathlib.Path, *, simulate: bool = True, stream=None) -> int:
 
     _line(stream, "deformopt demo — planar3dof, the paper's example (section V)")
     rt = Retargeter("planar3dof", gains=GainSet(PAPER["kp"], PAPER["kv"]))
-    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance}")
-    rt(PAPER["start"], PAPER["goal"], goal_vel=PAPER["goal_vel"])  # first call builds the entry's deformer
-    res = rt(PAPER["start"], PAPER["goal"], goal_vel=PAPER["goal_vel"])
-    sim = res.simulate() if (simulate and res.accepted) else None
-    _report(stream, "  start (0, 0.30, pi/4) -> goal (-0.23, 0.56, 0.64), goal velocity (-0.53, 0.66, 0.03)", res, sim)
-    if sim is not None:
-        ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
-    plot_retarget(res, sim, title="planar3dof: paper example").savefig(out / "planar3dof_paper_example.png", dpi=110)
+    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance.to_dict()}")
+    # The paper's goal velocity first; with this project's link data it is beyond the joint
+    # speed limits at the goal pose. Then the same goal at rest, and at 40 % of that velocity.
+    requests = [
+        ("goal velocity (-0.53, 0.66, 0.03) [paper]", PAPER["goal_vel"]),
+        ("at rest", None),
+        ("goal velocity 0.4 x (-0.53, 0.66, 0.03)", 0.4 * PAPER["goal_vel"]),
+    ]
+    for i, (label, goal_vel) in enumerate(requests):
+        rt(PAPER["start"], PAPER["goal"], goal_vel=goal_vel)  # the first call builds the entries' deformers
+        res = rt(PAPER["start"], PAPER["goal"], goal_vel=goal_vel)
+        sim = res.simulate() if (simulate and res.accepted) else None
+        _report(stream, f"  start (0, 0.30, pi/4) -> goal (-0.23, 0.56, 0.64), {label}", res, sim)
+        if sim is not None:
+            ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
+        plot_retarget(res, sim, title=f"planar3dof: paper example, {label}").savefig(out / f"planar3dof_paper_example_{i + 1}.png", dpi=110)
 
     _line(stream)
     _line(stream, "deformopt demo — scara (speed-dependent torque limits)")
     rt = Retargeter("scara")
-    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance}")
+    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance.to_dict()}")
     for i, (start, goal, goal_vel, duration) in enumerate(SCARA_GOALS):
         res = rt(start, goal, goal_vel=goal_vel, duration=duration)
         sim = res.simulate() if (simulate and res.accepted) else None
