@@ -313,18 +313,24 @@ def test_accepted_deformations_are_torque_sound_in_closed_loop(name, mode, frac,
         ]
     else:
         sims = [Disturbance.energy(constants.minv * dist.bound, duration, seed=seed, hold=0.02)]
-    if _assert_sound(robot, checker, deformed, sims):
-        _ACCEPTED[(name, mode)] = _ACCEPTED.get((name, mode), 0) + 1
-
-
-_ACCEPTED: dict = {}
+    _assert_sound(robot, checker, deformed, sims)
 
 
 @pytest.mark.parametrize("name", ROBOTS)
 @pytest.mark.parametrize("mode", ["linf", "paper"])
-def test_the_random_harness_saw_accepted_motions(name, mode):
-    """Runs after the hypothesis test (file order): most random deformations must be accepted."""
-    assert _ACCEPTED.get((name, mode), 0) >= 10
+def test_the_random_harness_sees_accepted_motions(name, mode):
+    """Most deformations drawn like the hypothesis test's are accepted, so its soundness
+    assertions are exercised (checked here on its own: xdist may run tests in any worker)."""
+    robot, constants = robot_and_constants(name)
+    n = robot.dof
+    rng = np.random.default_rng(11)
+    scale = np.array([0.08, 0.08, 0.3])[:n]
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, disturbance_for(robot, constants, mode))
+    accepted = 0
+    for _ in range(20):
+        deformed = deform(name, rng.uniform(-1, 1, n) * scale, rng.uniform(-1, 1) * 0.1 * np.ones(n), int(rng.integers(1, 4)))
+        accepted += checker.check(deformed).accepted
+    assert accepted >= 10
 
 
 @pytest.mark.parametrize("name", ROBOTS)

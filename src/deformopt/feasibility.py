@@ -2105,9 +2105,15 @@ class FeasibilityChecker:
             k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
             dom = TERMS[int(np.argmax(terms[:, k, i]))]
             status = FeasibilityStatus.TORQUE_LIMIT
+            if limit[k, i] <= 0:  # a speed-dependent limit that leaves no torque at this speed
+                what = (
+                    f"the speed-dependent torque limit at the joint-speed bound {speed[k, i]:.3g} rad/s leaves no torque "
+                    f"({limit[k, i]:.4g} N m) against a bound of {bound[k, i]:.4g} N m (dominant term: {dom}): too fast for the drive"
+                )
+            else:
+                what = f"torque bound {bound[k, i]:.4g} N m exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom})"
             reason = (
-                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: torque bound {bound[k, i]:.4g} N m "
-                f"exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom}); "
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: {what}; "
                 f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
             )
         else:
