@@ -1963,8 +1963,10 @@ class FeasibilityChecker:
         j_p = _fro(_spectral_sym(h0), -1)
         y_max = _fro(v1, -1).max(axis=1)
         v_sq = qd_n * qd_n
-        cent = main + delta0 * rows[:, cols["j"]] * v_sq + inv_p * ((r @ lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
-        cent_alt = inv_lo * rows[:, cols["j"]] * v_sq
+        # NaN marks singular or unreachable pieces (rejected downstream); inf * 0 there is expected.
+        with np.errstate(invalid="ignore"):
+            cent = main + delta0 * rows[:, cols["j"]] * v_sq + inv_p * ((r @ lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
+            cent_alt = inv_lo * rows[:, cols["j"]] * v_sq
         qdd_n = _fro(v2, -1).max(axis=1) + delta * x2 + np.minimum(cent, cent_alt)
         # Per joint: the same pieces, the joint's component of the main parts.
         rest = cent - main
