@@ -183,6 +183,9 @@ def test_json_and_csv_outputs(planar, tmp_path):
     d = json.loads(json.dumps(res.to_dict(samples=True)))
     assert d["accepted"] and d["gains"]["kp"] == [1369.0, 1089.0, 841.0]
     assert d["disturbance"]["mode"] == "linf" and len(d["samples"]["q"]) == len(res.t)
+    K = res.trajectory.n_intervals
+    assert np.shape(d["report"]["bound"]) == (K, 3) and np.shape(d["report"]["limit"]) == (K, 3)
+    assert d["report"]["status"] == "ACCEPTED" and set(np.ravel(d["report"]["dominant"])) <= {"inertial", "feedback", "coriolis", "gravity", "friction"}
     path = res.to_csv(tmp_path / "traj.csv")
     data = np.loadtxt(path, delimiter=",", comments="#", skiprows=5)
     np.testing.assert_allclose(data[:, 0], res.t)

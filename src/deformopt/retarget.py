@@ -265,7 +265,7 @@ class RetargetResult:
             "goal_vel": self.goal_vel.tolist(),
             "gains": self.gains.to_dict(),
             "disturbance": self.disturbance.to_dict() if hasattr(self.disturbance, "to_dict") else str(self.disturbance),
-            "report": rep.to_dict() if rep is not None and hasattr(rep, "to_dict") else None,
+            "report": _report_dict(rep) if rep is not None else None,
             "fallbacks": [
                 {"kind": f.kind.value, "entry": f.entry, "pieces": f.pieces, "accepted": f.accepted, "worst_ratio": f.worst_ratio, "detail": f.detail, "seconds": f.seconds}
                 for f in self.fallbacks
@@ -289,6 +289,26 @@ class RetargetResult:
         header = f"# robot: {self.robot.name}\n# entry: {self.entry}\n# kp: {self.gains.kp.tolist()}\n# kv: {self.gains.kv.tolist()}\n" + ",".join(cols)
         np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.10g")
         return path
+
+
+def _report_dict(rep) -> dict:
+    """The feasibility report as JSON: per interval (K) and joint the bound, limit, margin and dominant term."""
+
+    def rows(a):
+        return [[None if not np.isfinite(v) else float(v) for v in row] for row in np.asarray(a, dtype=float)]
+
+    return {
+        "status": rep.status.name,
+        "reason": rep.reason,
+        "mode": getattr(rep.mode, "value", str(rep.mode)),
+        "form": rep.form,
+        "t_grid": [float(v) for v in rep.t_grid],
+        "bound": rows(rep.bound),
+        "limit": rows(rep.limit),
+        "margin": rows(rep.margin),
+        "joint_speed": rows(rep.joint_speed),
+        "dominant": [list(map(str, row)) for row in np.asarray(rep.dominant)],
+    }
 
 
 def _worst_ratio(report) -> float:
