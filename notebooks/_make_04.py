@@ -31,7 +31,7 @@ import numpy as np
 import deformopt
 from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants, interval_maxima
 from deformopt.lte import spline_deformation
-from deformopt.simulate import Disturbance, Reference, simulate, _quintic_hermite
+from deformopt.simulate import Disturbance, Reference, simulate
 from deformopt.tuning import retune
 from deformopt.plotting.feasibility import plot_bounds, plot_terms, plot_normalised
 
@@ -44,22 +44,23 @@ print(f"minv = {constants.minv:.3g}, per-joint |G| bounds {np.round(constants.g_
 md(r"""
 ## The paper's example
 
-Start `(0, 0.30, pi/4)` at rest.  The library is not used here: a quintic stand-in for the
-optimal trajectory runs to the optimal goal `(0.18, 0.46, pi/4)` with velocity
-`(-0.4, 0.4, 0.08)` in 2 s, and is deformed to the paper's goal `(-0.23, 0.56, 0.64)` with
-velocity `(-0.53, 0.66, 0.03)`.  Gains: the paper's `kp = (1369, 1089, 841)`,
+Start `(0, 0.30, pi/4)` at rest.  The optimal trajectory is the shipped library's minimum-energy
+motion to the optimal goal `(0.18, 0.46, pi/4)` with velocity `(-0.4, 0.4, 0.08)` in 1 s; it is
+deformed to the paper's goal `(-0.23, 0.56, 0.64)` with velocity `(-0.53, 0.66, 0.03)` (which,
+with this project's link data, needs more joint-2 speed than the arm has: see below).  Gains: the paper's `kp = (1369, 1089, 841)`,
 `kv = (74, 66, 58)`; disturbance: the robot's documented default `|w_i| <= 2 rad/s^2`.
 """)
 
 code(r"""
-def stand_in(start, goal, goal_vel, duration, n=41):
-    t = np.linspace(0.0, duration, n)
-    z = np.zeros(len(start))
-    x, xd, xdd = _quintic_hermite(np.array([0.0, duration]), np.array([start, goal]), np.array([z, goal_vel]), np.array([z, z]), t)
-    return t, x, xd, xdd
+import deformopt.library
 
+# The paper's optimal trajectory, from the shipped library: minimum energy in 1 s from
+# (0, 0.30, pi/4) at rest to (0.18, 0.46, pi/4) with velocity (-0.4, 0.4, 0.08).
 start = np.array([0.0, 0.30, np.pi / 4])
-t, x, xd, xdd = stand_in(start, [0.18, 0.46, np.pi / 4], [-0.4, 0.4, 0.08], 2.0)
+lib = deformopt.library.load("planar3dof")
+entry = lib[lib.nearest(start, [0.18, 0.46, np.pi / 4], goal_vel=[-0.4, 0.4, 0.08], k=1, cost_name="energy")[0][0]]
+print(f"library entry: {entry.cost_name}, {entry.duration:.2f} s, goal {np.round(entry.goal, 3)}, goal velocity {np.round(entry.goal_vel, 3)}")
+t, x, xd, xdd = entry.t, entry.x, entry.xd, entry.xdd
 goal, goal_vel = np.array([-0.23, 0.56, 0.64]), np.array([-0.53, 0.66, 0.03])
 deformed = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel, segments=2)
 
@@ -105,11 +106,11 @@ print("kp:", np.round(tuned.kp, 0), " max bound/limit:", round(tuned.initial_obj
 md(r"""
 The next fallbacks of the paper are more segments (already applied automatically: failing
 intervals are re-bounded on finer pieces) and another library trajectory.  A slower motion
-(the same path in 4 s) is accepted:
+(the same path in 4 s, the goal velocity scaled with it) is accepted:
 """)
 
 code(r"""
-slow = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel * 2.0 / 4.0, segments=2, duration=4.0)
+slow = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel * entry.duration / 4.0, segments=2, duration=4.0)
 report_slow = checker.check(slow)
 print(report_slow.summary())
 """)
@@ -126,7 +127,7 @@ constants over the whole region instead of per interval.
 
 code(r"""
 ts, xs, xds, xdds = slow.sample(500.0)
-ref = Reference.from_task(robot, ts, xs, xds, xdds)
+ref = Reference.from_task(robot, ts, xs, xds, xdds, check_limits=False)  # the optimum rides joint 3's limit
 delta = robot.disturbance.linf
 worst = None
 for dist in (Disturbance.bang_bang(delta, signs=-np.ones(3)), Disturbance.bang_bang(delta), Disturbance.bounded(delta, seed=1, hold=0.02)):

@@ -196,7 +196,8 @@ class RetargetResult:
         if not self.accepted:
             return None
         t, x, xd, xdd = self.trajectory.sample(self.rate_hz)
-        q, qd, qdd = self.robot.task_to_joint(x, xd, xdd)
+        # The check verified the joint limits with RetargetSettings.joint_tolerance.
+        q, qd, qdd = self.robot.task_to_joint(x, xd, xdd, check_limits=False)
         return t, x, xd, xdd, q, qd, qdd
 
     def _get(self, i):

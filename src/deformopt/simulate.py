@@ -113,13 +113,15 @@ class Reference:
         return cls(float(t[0]), float(t[-1]), dof, lambda tt: _quintic_hermite(t, q, qd, qdd, tt))
 
     @classmethod
-    def from_task(cls, robot: Robot, t, x, xd, xdd) -> "Reference":
-        """A reference from task-space samples, converted with the robot's IK (joint limits checked).
+    def from_task(cls, robot: Robot, t, x, xd, xdd, *, check_limits: bool = True) -> "Reference":
+        """A reference from task-space samples, converted with the robot's IK.
 
         Between samples the joint reference is the quintic Hermite of the converted samples,
         which agrees with the IK of the task interpolant to the sampling's interpolation error.
+        ``check_limits`` checks the joint position limits (off for motions whose limits were
+        verified with a tolerance, such as optima that ride an active joint limit).
         """
-        q, qd, qdd = robot.task_to_joint(x, xd, xdd)
+        q, qd, qdd = robot.task_to_joint(x, xd, xdd, check_limits=check_limits)
         return cls.from_joint(t, q, qd, qdd)
 
     @classmethod

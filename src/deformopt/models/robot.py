@@ -523,9 +523,13 @@ class Robot:
         rhs = np.asarray(xdd, dtype=float) - self.jdot_qd(q, qd)
         return self.inverse_velocity(q, rhs)
 
-    def task_to_joint(self, x, xd, xdd):
-        """``(q, qd, qdd)`` of task-space samples (IK with limit check, inverse velocity and acceleration)."""
-        q = self.inverse_kinematics(x)
+    def task_to_joint(self, x, xd, xdd, *, check_limits: bool = True):
+        """``(q, qd, qdd)`` of task-space samples (IK, inverse velocity and acceleration).
+
+        ``check_limits=False`` skips the joint-limit check of the IK (for trajectories whose
+        limits were already verified with a tolerance, e.g. accepted retargets).
+        """
+        q = self.inverse_kinematics(x, check_limits=check_limits)
         qd = self.inverse_velocity(q, xd)
         return q, qd, self.inverse_acceleration(q, qd, xdd)
 
