@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import os
+
 import matplotlib
 import numpy as np
 import pytest
+from hypothesis import settings
 
 matplotlib.use("Agg")
+
+# Locally hypothesis explores new random examples on every run; in CI (CI=true) it replays a
+# fixed, derandomised set so that a red build always means a change, not the dice.
+settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("dev", deadline=None)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 import deformopt  # noqa: E402
 
