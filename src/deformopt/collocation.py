@@ -281,7 +281,21 @@ class SolverSettings:
     max_iter : int
     max_wall_time : float, s
     warm_mu : float
-        Initial barrier parameter of a warm-started solve (small: the warm point is near optimal).
+        Initial barrier parameter of a warm-started solve from a neighbour farther than
+        ``near_distance`` (small: the warm point is near optimal).
+    near_warm_mu : float
+        Initial barrier parameter of a warm start from a neighbour within ``near_distance``.
+        Below ``tol``, so the monotone update never lowers it: measured on planar3dof, minimum
+        energy, N = 60, goal moved ~2 cm (nine neighbours), ``1e-5`` needed 5-6 iterations (two
+        extra steps walk the barrier down to ``tol``), ``1e-9`` needs 3-4.  From a farther
+        neighbour (library grid steps of 6-10 cm) the tiny barrier more often stalls and falls
+        back cold: 1156 against 947 iterations over the first 42 warm solves of the shipped
+        planar3dof spec, hence the two regimes.
+    near_distance : float
+        Largest change of any boundary-state component (task units: m, rad, m/s, rad/s) and of
+        a fixed duration (s) between the neighbour and the request for which a warm start uses
+        ``near_warm_mu``.  On that planar3dof library data the small barrier won every warm
+        start with changes up to 0.04 and lost about half of those at 0.06-0.07.
     warm_max_iter : int
         Iteration cap of a warm-started solve.  A good neighbour converges in 3-6 iterations;
         a warm start that needs many more was measured to need 5-10x the iterations of a cold
@@ -301,12 +315,16 @@ class SolverSettings:
     max_iter: int = 1000
     max_wall_time: float = 60.0
     warm_mu: float = 1e-5
+    near_warm_mu: float = 1e-9
+    near_distance: float = 0.05
     warm_max_iter: int = 25
     mu_strategy: str = "adaptive"
     linear_solver: str = "mumps"
     print_level: int = 0
 
-    def ipopt_options(self, warm: bool) -> dict:
+    def ipopt_options(self, warm: bool, near: bool = False) -> dict:
+        """casadi ``nlpsol`` options of a cold solve, or of a warm start (``near``: from a
+        neighbour within ``near_distance``)."""
         opts = {
             "ipopt.tol": self.tol,
             "ipopt.acceptable_tol": max(1e-6, 100 * self.tol),
@@ -317,6 +335,7 @@ class SolverSettings:
             "ipopt.linear_solver": self.linear_solver,
             "print_time": False,
             "error_on_fail": False,
+            "calc_lam_p": False,  # the parameters' multipliers are never used
         }
         if not warm:
             opts["ipopt.mu_strategy"] = self.mu_strategy
@@ -325,15 +344,25 @@ class SolverSettings:
             opts.update(
                 {
                     "ipopt.warm_start_init_point": "yes",
-                    "ipopt.mu_init": self.warm_mu,
+                    "ipopt.mu_init": self.near_warm_mu if near else self.warm_mu,
                     "ipopt.max_iter": int(min(self.warm_max_iter, self.max_iter)),
                     "ipopt.warm_start_bound_push": push,
                     "ipopt.warm_start_bound_frac": push,
                     "ipopt.warm_start_slack_bound_push": push,
                     "ipopt.warm_start_slack_bound_frac": push,
                     "ipopt.warm_start_mult_bound_push": push,
+                    # IPOPT's gradient-based scaling costs one more constraint Jacobian per call (~3 ms
+                    # of ~40 ms at N = 60) and left the problem unscaled anyway (bit-identical warm
+                    # solutions on planar3dof at N = 60; the same library entries on both robots at
+                    # N = 40); a stalled warm start retries cold, with the scaling.
+                    "ipopt.nlp_scaling_method": "none",
                 }
             )
+            if self.linear_solver == "mumps":
+                # MUMPS' own (permuting) scaling of the KKT matrix is recomputed on every call and was
+                # measured to be ~8 ms of a ~48 ms warm solve (planar3dof, N = 60); near the optimum
+                # the KKT system is well conditioned without it (same iterations, same solutions).
+                opts.update({"ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0})
         return opts
 
 
@@ -877,7 +906,8 @@ class CollocationProblem:
     -----
     The NLP parameters are ``p = (start, goal, start_vel, goal_vel, duration, weights (5),
     scale = 1 - reserve)``; building the IPOPT instance (symbolic derivatives included) happens
-    once here, a second instance with warm-start options is built at the first warm solve.
+    once here; the warm-start instances (one for near neighbours, one for farther ones, see
+    :class:`SolverSettings`) are built at their first use and share the derivative functions.
     """
 
     def __init__(self, system, N: int = 40, *, cost="energy", constraints: Constraints | None = None, settings: SolverSettings | None = None):
@@ -1015,19 +1045,20 @@ class CollocationProblem:
         self._ident = ident
         self._task_fun = ca.Function("task_nodes", [X, P], [Y, Yd, Ydd, Yddc])
         self._solvers = {}
-        self._solver(warm=False)
+        self._solver("cold")
 
-    def _solver(self, warm: bool):
-        if warm not in self._solvers:
+    def _solver(self, kind: str):
+        """The IPOPT instance of ``kind`` ("cold", "warm", "near"), built on first use."""
+        if kind not in self._solvers:
             t0 = time.perf_counter()
-            opts = self.settings.ipopt_options(warm)
-            other = self._solvers.get(not warm)
+            opts = self.settings.ipopt_options(kind != "cold", near=kind == "near")
+            other = self._solvers.get("cold")
             if other is not None:
-                # Reuse the derivative functions of the other instance: generating them is most of the build.
+                # Reuse the derivative functions of the cold instance: generating them is most of the build.
                 opts.update({k: other.get_function(f) for k, f in (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))})
-            self._solvers[warm] = ca.nlpsol(f"dircol_{self.key}_{'warm' if warm else 'cold'}", "ipopt", self._nlp, opts)
-            log.debug("IPOPT instance (%s) built in %.2f s", "warm" if warm else "cold", time.perf_counter() - t0)
-        return self._solvers[warm]
+            self._solvers[kind] = ca.nlpsol(f"dircol_{self.key}_{kind}", "ipopt", self._nlp, opts)
+            log.debug("IPOPT instance (%s) built in %.2f s", kind, time.perf_counter() - t0)
+        return self._solvers[kind]
 
     def _bounds(self, scale: float):
         s = self.system
@@ -1151,7 +1182,12 @@ class CollocationProblem:
             args.update(x0=st.x, lam_x0=st.lam_x, lam_g0=st.lam_g)
         else:
             args["x0"] = np.clip(self._guess(start, goal, v0, v1, duration), lbx, ubx)
-        solver = self._solver(use_warm)  # (building the warm instance is not solve time)
+        kind = "cold"
+        if use_warm:
+            change = np.concatenate([start - warm.start, goal - warm.goal, v0 - warm.start_vel, v1 - warm.goal_vel,
+                                     [0.0 if self._free else duration - warm.duration]])
+            kind = "near" if np.max(np.abs(change)) <= self.settings.near_distance else "warm"
+        solver = self._solver(kind)  # (building a warm instance is not solve time)
         t1 = time.perf_counter()
         sol = solver(**args)
         stats = solver.stats()
@@ -1161,7 +1197,7 @@ class CollocationProblem:
             log.debug("warm start stopped after %d iterations (%s); retrying cold", iters, stats.get("return_status"))
             args = {k: v for k, v in args.items() if k not in ("x0", "lam_x0", "lam_g0")}
             args["x0"] = np.clip(self._guess(start, goal, v0, v1, duration), lbx, ubx)
-            solver = self._solver(False)
+            solver = self._solver("cold")
             sol = solver(**args)
             stats = solver.stats()
             iters += int(stats.get("iter_count", 0))
@@ -1177,7 +1213,7 @@ class CollocationProblem:
         res = self._result(xv, p, state, status, float(sol["f"]), c.name, iters, wall, ret,
                            start, goal, v0, v1, duration, reserve)
         log.debug("solve %s: %s in %d iterations, %.1f ms (%s)", self.key, res.status.value, res.iterations, 1e3 * wall,
-                  "warm" if use_warm else "cold")
+                  kind)
         return res
 
     def _result(self, xv, p, state, status, cost, cost_name, iters, wall, ret, start, goal, v0, v1, duration, reserve):
