@@ -368,7 +368,8 @@ def _disturbance(value, mode: str, robot):
         return value
     if value is None:
         return DisturbanceBound.from_robot(robot, mode)
-    return DisturbanceBound(mode, value if mode == "linf" else float(np.asarray(value, dtype=float).ravel()[0]) if np.size(value) == 1 else value)
+    # paper mode takes one number d: a one-element array is accepted as that number
+    return DisturbanceBound(mode, value if mode == "linf" else np.squeeze(value))
 
 
 class Retargeter:
