@@ -564,10 +564,22 @@ def test_fused_kernel_matches_the_numpy_reference(name):
         # Kinematic bounds: equal where the piece is provably regular, NaN (never finite) elsewhere.
         regular = reach & (-ref[0][:, 0] > checker.sigma_tol)
         assert 0 < regular.sum()
-        for a, b in zip(fused[2], ref[2]):
+        for a, b in zip(fused[2][:5], ref[2][:5]):
             a, b = np.asarray(a), np.asarray(b)
             np.testing.assert_allclose(a[regular], b[regular], rtol=1e-9, atol=1e-12)
             assert np.all(np.isnan(a[~regular]))
+        # Joint range: the numpy interval IK of the piece's box, moved to the limits' branch.
+        # (per piece, then the hull over the interval's pieces)
+        kk, ns = ctrl.shape[:2]
+        boxes = np.stack([ctrl.min(axis=2), ctrl.max(axis=2)], axis=-1).reshape(kk * ns, n, 2)
+        q_box, ok = interval_ik(robot, boxes)
+        assert np.array_equal(ok.reshape(kk, ns).all(axis=1), reach)
+        mid = 0.5 * (robot.limits.q_min + robot.limits.q_max)
+        q_box = q_box + 2 * np.pi * np.floor((mid - q_box.mean(axis=-1)) / (2 * np.pi) + 0.5)[..., None]
+        q_box = q_box.reshape(kk, ns, n, 2)
+        hull = np.stack([q_box[..., 0].min(axis=1), q_box[..., 1].max(axis=1)], axis=-1)
+        np.testing.assert_allclose(fused[2][5][reach], hull[reach], rtol=1e-9, atol=1e-12)
+        assert np.all(np.isnan(fused[2][5][~reach]))
 
 
 def test_nan_control_points_raise_instead_of_rejecting():

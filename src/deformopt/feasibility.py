@@ -948,34 +948,45 @@ def _piece_layout(n: int) -> dict:
     o["qdd"] = 2 + nc + n
     o["qdd_joint"] = slice(3 + nc + n, 3 + nc + 2 * n)
     o["m_abs"] = slice(3 + nc + 2 * n, 3 + nc + 2 * n + n * n)
-    o["size"] = 3 + nc + 2 * n + n * n
+    end = 3 + nc + 2 * n + n * n
+    # The joint range as (-q_lo, q_hi), so the max over a piece's sub-pieces is their hull.
+    o["neg_q_lo"] = slice(end, end + n)
+    o["q_hi"] = slice(end + n, end + 2 * n)
+    o["size"] = end + 2 * n
     return o
 
 
 def _piece_function(robot) -> ca.Function:
     """The fused per-piece kernel as a scalar SX function.
 
-    Input ``z`` = (control points (4, dof) row-major, piece duration h, Lipschitz table
-    (n_columns, dof) row-major, task box (dof, 2) row-major, sigma_tol); output laid out as
-    :func:`_piece_layout`: outside flag (1.0: the box leaves the region or no pose of it is
-    reachable), the constants row, ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|`` bounds and
-    the entry bounds ``|M_ij|``.  Kinematic bounds are NaN where the piece may be singular,
-    everything is NaN where it is unreachable (NaN propagates through the max over pieces, so
-    such an interval can never borrow a bound from its other pieces).
+    Input ``z`` = (control points (4, dof) row-major, piece duration h, inflation (dof,),
+    Lipschitz table (n_columns, dof) row-major, task box (dof, 2) row-major, sigma_tol); output
+    laid out as :func:`_piece_layout`: outside flag (1.0: the box leaves the region or no pose
+    of it is reachable), the constants row, ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|``
+    bounds, the entry bounds ``|M_ij|`` and the joint range.  Kinematic bounds are NaN where the
+    piece may be singular, everything is NaN where it is unreachable (NaN propagates through
+    the max over pieces, so such an interval can never borrow a bound from its other pieces).
+
+    The task box is the control points' hull grown by the inflation on every side: every bound
+    then holds for *any* pose of the grown box (not only along the curve), with the curve's own
+    velocity and acceleration; :class:`BaseBounds` uses this to bound deformations of a stored
+    trajectory.  The joint range is shifted by a multiple of 2 pi so that its centre is within
+    pi of the middle of the joint limits (so the hull over pieces stays in one branch).
     """
     n = robot.dof
     nc = 5 + 3 * n
     cols = _columns(n)
-    z = ca.SX.sym("z", 4 * n + 1 + nc * n + 2 * n + 1)
+    z = ca.SX.sym("z", 5 * n + 1 + nc * n + 2 * n + 1)
     ctrl = [[z[m * n + d] for d in range(n)] for m in range(4)]
     h = z[4 * n]
-    o = 4 * n + 1
+    infl = [z[4 * n + 1 + d] for d in range(n)]
+    o = 5 * n + 1
     lip = [[z[o + c * n + j] for j in range(n)] for c in range(nc)]
     o += nc * n
     box = [(z[o + 2 * d], z[o + 2 * d + 1]) for d in range(n)]
     tol = z[o + 2 * n]
-    lo = [_sx_fmin([ctrl[m][d] for m in range(4)]) for d in range(n)]
-    hi = [_sx_fmax([ctrl[m][d] for m in range(4)]) for d in range(n)]
+    lo = [_sx_fmin([ctrl[m][d] for m in range(4)]) - infl[d] for d in range(n)]
+    hi = [_sx_fmax([ctrl[m][d] for m in range(4)]) + infl[d] for d in range(n)]
     outside = 0
     for d in range(n):
         outside = ca.logic_or(outside, ca.logic_or(lo[d] < box[d][0] - 1e-9, hi[d] > box[d][1] + 1e-9))
@@ -1065,7 +1076,14 @@ def _piece_function(robot) -> ca.Function:
     kin_out = [ca.if_else(ok, v, nan) for v in [qd_n, *qd_i, qdd_n, *qdd_i, *m_abs]]
     row_out = [ca.if_else(reach, v, nan) for v in row]
     kin_out = [ca.if_else(reach, v, nan) for v in kin_out]
-    out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out)
+    lim = robot.limits
+    q_out_lo, q_out_hi = [], []
+    for j in range(n):
+        mid = 0.5 * (float(lim.q_min[j]) + float(lim.q_max[j]))
+        shift = 2.0 * np.pi * ca.floor((mid - centre[j]) / (2.0 * np.pi) + 0.5)
+        q_out_lo.append(ca.if_else(reach, -(q_lo[j] + shift), nan))
+        q_out_hi.append(ca.if_else(reach, q_hi[j] + shift, nan))
+    out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out, *q_out_lo, *q_out_hi)
     assert out.numel() == _piece_layout(n)["size"]
     return ca.Function("piece_bounds", [z], [out], {"cse": True})
 
@@ -1564,6 +1582,9 @@ class _Prepared:
     m_abs: object
     x1: np.ndarray
     x2: np.ndarray
+    #: Sound joint range per interval (K, dof, 2), rad, from the fused kernel's interval IK
+    #: (None on the paths without it).
+    q_range: np.ndarray | None = None
     #: Gain-independent products the bound arithmetic reuses across gain candidates.
     derived: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -1884,7 +1905,7 @@ class FeasibilityChecker:
         kin = None
         if use_ctrl:
             kin = self._refined_kinematics(rows, boxes, ctrl.reshape((kk * ns,) + ctrl.shape[2:]), np.repeat(h / ns, ns))
-            kin = tuple(a.reshape((kk, ns) + a.shape[1:]).max(axis=1) for a in kin)
+            kin = tuple(None if a is None else a.reshape((kk, ns) + a.shape[1:]).max(axis=1) for a in kin)
         if ns > 1:
             rows = rows.reshape(kk, ns, -1).max(axis=1)
             outside = outside.reshape(kk, ns).any(axis=1)
@@ -1894,23 +1915,37 @@ class FeasibilityChecker:
         """:meth:`_rows` from control points (K, S, 4, dim) with the fused kernel (one call)."""
         kk, ns = ctrl.shape[:2]
         n = self.robot.dof
-        if kk * ns <= self._kernel._MAX_BATCH:  # fill the kernel's input buffer in place
-            z, run, res = self._kernel.batch(kk * ns)
-            z[:, : 4 * n] = ctrl.reshape(kk * ns, 4 * n)
-            z[:, 4 * n] = np.repeat(h / ns, ns)
-            run()
-            out = res.copy() if ns == 1 else res
-        else:
-            z = np.empty((kk * ns, 4 * n + 1))
-            z[:, : 4 * n] = ctrl.reshape(kk * ns, 4 * n)
-            z[:, 4 * n] = np.repeat(h / ns, ns)
-            out = self._kernel(z)
+        out = self._run_kernel(ctrl.reshape(kk * ns, 4 * n), np.repeat(h / ns, ns), 0.0)
         if ns > 1:
             out = out.reshape(kk, ns, -1).max(axis=1)  # NaN (unreachable / singular piece) propagates
+        return self._unpack(out)
+
+    def _run_kernel(self, ctrl_rows, h, inflation):
+        """The fused kernel on pieces: control points (P, 4 dim) row-major, durations (P,),
+        task-box inflation (P, dim) or scalar; returns (P, layout size) (a view of the buffer
+        when it fits one, valid until the next call)."""
+        n = self.robot.dof
+        p = ctrl_rows.shape[0]
+        if p <= self._kernel._MAX_BATCH:  # fill the kernel's input buffer in place
+            z, run, res = self._kernel.batch(p)
+        else:
+            z = np.empty((p, 5 * n + 1))
+        z[:, : 4 * n] = ctrl_rows
+        z[:, 4 * n] = h
+        z[:, 4 * n + 1 : 5 * n + 1] = inflation
+        if p <= self._kernel._MAX_BATCH:
+            run()
+            return res
+        return self._kernel(z)
+
+    def _unpack(self, out):
+        """Kernel rows (K, layout size) -> (constants rows, outside, kinematic bounds)."""
         lay = self._layout
-        kin = (out[:, lay["qd"]], out[:, lay["qd_joint"]], out[:, lay["qdd"]], out[:, lay["qdd_joint"]],
-               out[:, lay["m_abs"]].reshape(kk, n, n))
-        return out[:, lay["rows"]], out[:, 0] > 0, kin
+        kk, n = out.shape[0], self.robot.dof
+        q_range = np.stack([-out[:, lay["neg_q_lo"]], out[:, lay["q_hi"]]], axis=-1)
+        kin = (out[:, lay["qd"]].copy(), out[:, lay["qd_joint"]].copy(), out[:, lay["qdd"]].copy(), out[:, lay["qdd_joint"]].copy(),
+               out[:, lay["m_abs"]].reshape(kk, n, n).copy(), q_range)
+        return out[:, lay["rows"]].copy(), out[:, 0] > 0, kin
 
     def _refined_kinematics(self, rows, boxes, ctrl, h):
         """Kinematic bounds per piece from ``J^-1`` at the box centre plus its perturbation.
@@ -1974,7 +2009,7 @@ class FeasibilityChecker:
         qdd_i = np.abs(v2).max(axis=1) + (delta * x2)[:, None] + np.minimum(main_i + rest[:, None], cent_alt[:, None])
         # Entry bounds of M on the box (an entry moves no more than its row's norm).
         m_abs = np.abs(m0) + (r @ self.constants.lipschitz[cols["m_row"]].T)[:, :, None]
-        return qd_n, qd_i, qdd_n, qdd_i, m_abs
+        return qd_n, qd_i, qdd_n, qdd_i, m_abs, None
 
     def _piece_rows(self, x_range):
         c = self.constants
@@ -2015,6 +2050,7 @@ class FeasibilityChecker:
         sig = -rows[:, cols["negsig"]]
         singular = (sig <= self.sigma_tol) & ~outside
         n = self.robot.dof
+        q_range = None
         if kin is None:
             with np.errstate(divide="ignore", invalid="ignore"):
                 inv_sig = np.where(sig > self.sigma_tol, 1.0 / np.where(sig > 0, sig, 1.0), np.nan)
@@ -2024,7 +2060,7 @@ class FeasibilityChecker:
             qdd_joint = np.broadcast_to(qdd_b[:, None], (qdd_b.size, n))
             m_abs = None
         else:
-            qd_b, qd_joint, qdd_b, qdd_joint, m_abs = kin
+            qd_b, qd_joint, qdd_b, qdd_joint, m_abs, q_range = kin
             bad = singular | outside
             if bad.any():
                 qd_b = np.where(bad, np.nan, qd_b)
@@ -2034,7 +2070,7 @@ class FeasibilityChecker:
                 m_abs = np.where(bad[:, None, None], np.nan, m_abs)
         return _Prepared(
             t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b,
-            qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2,
+            qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2, q_range=q_range,
         )
 
     def _refine(self, prep: "_Prepared", ctrl: np.ndarray) -> "_Prepared":
@@ -2078,8 +2114,15 @@ class FeasibilityChecker:
             kin = None
             if kin_i is not None and prep.m_abs is not None:
                 kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd, prep.qdd_joint, prep.m_abs)]
-                for full, part in zip(kin, kin_i):
+                for full, part in zip(kin, kin_i[:5]):
                     full[idx] = np.fmin(full[idx], part)
+                # Joint ranges are replaced, not intersected: two hulls of one set may sit in
+                # different 2 pi branches, and their intersection would then not contain it.
+                q_range = None
+                if prep.q_range is not None and kin_i[5] is not None:
+                    q_range = prep.q_range.copy()
+                    q_range[idx] = kin_i[5]
+                kin.append(q_range)
             prep = self._finish(prep.t_grid, rows, outside, kin, prep.x1, prep.x2)
         return prep
 
