@@ -183,7 +183,7 @@ for _ in range(300):   # requests near library motions: the first the nominal pi
     e = lib[int(rng.integers(len(lib)))]
     if e.status.name != "CONVERGED":
         continue
-    request = (e.x[0], e.x[-1] + rng.normal(0.0, [0.02, 0.02, 0.05]), e.xd[0], e.xd[-1])
+    request = (e.x[0], e.x[-1] + rng.normal(0.0, [0.06, 0.06, 0.15]), e.xd[0], e.xd[-1])
     try:
         res_nominal = nominal_rt(*request)
     except deformopt.DeformoptError:   # unreachable or singular request: draw another

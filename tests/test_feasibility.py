@@ -595,3 +595,42 @@ def test_nan_control_points_raise_instead_of_rejecting():
         checker.check(bad)
     with pytest.raises(InputError, match="ctrl"):
         checker.check(SimpleNamespace(**{**vars(bad), "ctrl": ctrl[:-1]}))
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_one_call_check_is_the_step_by_step_arithmetic(name):
+    """With one piece per interval the compiled check (kernel and torque bounds fused) gives
+    the numpy route's numbers; with more pieces its per-piece bounds are never looser."""
+    robot, constants = robot_and_constants(name)
+    rng = np.random.default_rng(11)
+    n = robot.dof
+    for subdivide in (1, 2):
+        checker = FeasibilityChecker(
+            robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), subdivide=subdivide, max_subdivide=subdivide
+        )
+        fused = checker._fused_evaluator()
+        for _ in range(4):
+            deformed = deform(name, rng.uniform(-0.04, 0.04, n), rng.uniform(-0.1, 0.1, n))
+            t_grid, ctrl, _, _ = checker._validated_ctrl(deformed.t_grid, deformed.ctrl, deformed.xd_bound, deformed.xdd_bound)
+            out = checker._fused_pieces(fused, ctrl, np.diff(t_grid), subdivide)
+            step = checker._report(checker.prepare_deformed(deformed, refine=False), 0.0)
+            o = 1 + 5 * n
+            bound, limit, speed = out[:, o : o + n], out[:, o + n : o + 2 * n], out[:, o + 2 * n : o + 3 * n]
+            terms = out[:, 1:o].reshape(-1, 5, n).transpose(1, 0, 2)
+            ok = np.isfinite(step.bound).all(axis=1)
+            assert ok.any()
+            if subdivide == 1:
+                for a, b in ((bound, step.bound), (limit, step.limit), (speed, step.joint_speed), (terms, step.terms)):
+                    np.testing.assert_allclose(a[..., ok, :] if a.ndim == 3 else a[ok], b[..., ok, :] if b.ndim == 3 else b[ok], rtol=1e-9, atol=1e-9)
+            else:  # per-piece bounds: at most the bound of the pieces' worst case
+                assert np.all(bound[ok] <= step.bound[ok] * (1 + 1e-9))
+                np.testing.assert_allclose(speed[ok], step.joint_speed[ok], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(terms.sum(axis=0)[ok] / constants.gain, bound[ok], rtol=1e-9)
+            # the verdict column: an interval passes exactly when it is regular and within its limits
+            assert np.array_equal(out[:, 0] > 0, ~((bound <= limit).all(axis=1) & ok & ~step.prepared.singular))
+            report = checker.check(deformed)
+            if step.accepted:
+                assert report.accepted and report.prepared is None  # took the one-call route
+                assert report.joint_range.shape == (deformed.n_intervals, n, 2)
+            elif report.accepted:
+                assert np.all(bound <= limit)

@@ -94,7 +94,8 @@ def test_retune_fallback(planar):
 
 def test_more_segments_fallback(planar):
     """A disturbance bound at which 64 pieces per interval are not tight enough but 256 are."""
-    rt = Retargeter(planar.library, disturbance=[13.0] * 3, settings=RetargetSettings(entries=1, retune=False))
+    # (13.5-15.5 rad/s^2 is that window for this entry: 13 passes at 64 pieces, 16 fails at 256.)
+    rt = Retargeter(planar.library, disturbance=[14.5] * 3, settings=RetargetSettings(entries=1, retune=False))
     res = rt(PAPER_START, PAPER_GOAL)
     assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT, FallbackKind.SEGMENTS]
     assert res.fallbacks[1].worst_ratio < res.fallbacks[0].worst_ratio  # finer pieces never loosen

@@ -128,9 +128,14 @@ Scopes and cost
 ``scope="segment"`` (default) evaluates the model at every piece's joint-box centre and is
 the tight mode: the whole per-piece computation (interval IK, model entries at the centre,
 Lipschitz margins, refined kinematic bounds) is one scalar casadi graph
-(:func:`_piece_function`), mapped over the pieces and JIT-compiled, so a check is one call
-(about 3 us per piece, 2 pieces per interval by default) plus a few dozen numpy operations on
-the K intervals.
+(:func:`_piece_function`), mapped over the pieces and JIT-compiled.  For the per-joint form
+at the checker's gains the torque bounds are compiled into the same graph
+(:func:`_fused_function`), so a check that accepts is one call per refinement round (about
+1.2 us per piece on the SCARA and 2.3 us on the planar arm on a 2-core VM, 2 pieces per
+interval by default) plus a dozen numpy operations; the bound of a piece then uses the
+piece's own kinematic bounds, so it is never looser than the step-by-step route (which takes
+the maxima over the interval's pieces first).  A check that fails there is redone step by
+step (numpy arithmetic on the kernel's rows), which also writes the reject's detail.
 ``scope="cells"`` looks the constants up in the precomputed task-cell table (no model
 evaluation; a few hundred microseconds, but the cells' joint boxes are wide, so it is loose
 and near-singular cells reject).  ``scope="region"`` uses the maxima over the whole region
@@ -583,6 +588,12 @@ class _Evaluator:
         other._cache = {}
         return other
 
+    def set_fixed(self, fixed) -> None:
+        """Replace the fixed trailing inputs (rewrites the cached buffers in place)."""
+        self._fixed = np.asarray(fixed, float).ravel().copy()
+        for _, _, arg, _, _ in self._cache.values():
+            arg[:, self.n_in - self._fixed.size :] = self._fixed
+
     def _slot(self, size: int):
         slot = self._cache.get(size)
         if slot is None:
@@ -601,16 +612,21 @@ class _Evaluator:
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
         buffers (valid until the next call), for callers that build the input in place."""
-        _, run, arg, res, _ = self._slot(max(16, 1 << (n - 1).bit_length()))
+        _, run, arg, res, _ = self._slot(self._size(n))
         return arg[:n, : self.n_in - self._fixed.size], run, res[:n]
+
+    @staticmethod
+    def _size(n: int) -> int:
+        """Batch size for ``n`` rows: a multiple of 8 up to 256 (little wasted work on the
+        online sizes, at most 32 small slots), a power of two above."""
+        return max(8, -(-n // 8) * 8) if n <= 256 else 1 << (n - 1).bit_length()
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """Rows ``q`` (N, n_in - n_fixed) -> (N, n_out)."""
         n = q.shape[0]
         width = self.n_in - self._fixed.size
         if n <= self._MAX_BATCH:
-            size = max(16, 1 << (n - 1).bit_length())
-            _, run, arg, res, _ = self._slot(size)
+            _, run, arg, res, _ = self._slot(self._size(n))
             arg[:n, :width] = q
             run()
             return res[:n].copy()
@@ -959,34 +975,30 @@ def _piece_layout(n: int) -> dict:
 def _piece_function(robot) -> ca.Function:
     """The fused per-piece kernel as a scalar SX function.
 
-    Input ``z`` = (control points (4, dof) row-major, piece duration h, inflation (dof,),
-    Lipschitz table (n_columns, dof) row-major, task box (dof, 2) row-major, sigma_tol); output
+    Input ``z`` = (control points (4, dof) row-major, piece duration h, Lipschitz table
+    (n_columns, dof) row-major, task box (dof, 2) row-major, sigma_tol); output
     laid out as :func:`_piece_layout`: outside flag (1.0: the box leaves the region or no pose
     of it is reachable), the constants row, ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|``
     bounds, the entry bounds ``|M_ij|`` and the joint range.  Kinematic bounds are NaN where the
     piece may be singular, everything is NaN where it is unreachable (NaN propagates through
     the max over pieces, so such an interval can never borrow a bound from its other pieces).
 
-    The task box is the control points' hull grown by the inflation on every side: every bound
-    then holds for *any* pose of the grown box (not only along the curve), with the curve's own
-    velocity and acceleration; :class:`BaseBounds` uses this to bound deformations of a stored
-    trajectory.  The joint range is shifted by a multiple of 2 pi so that its centre is within
-    pi of the middle of the joint limits (so the hull over pieces stays in one branch).
+    The joint range is shifted by a multiple of 2 pi so that its centre is within pi of the
+    middle of the joint limits (so the hull over pieces stays in one branch).
     """
     n = robot.dof
     nc = 5 + 3 * n
     cols = _columns(n)
-    z = ca.SX.sym("z", 5 * n + 1 + nc * n + 2 * n + 1)
+    z = ca.SX.sym("z", 4 * n + 1 + nc * n + 2 * n + 1)
     ctrl = [[z[m * n + d] for d in range(n)] for m in range(4)]
     h = z[4 * n]
-    infl = [z[4 * n + 1 + d] for d in range(n)]
-    o = 5 * n + 1
+    o = 4 * n + 1
     lip = [[z[o + c * n + j] for j in range(n)] for c in range(nc)]
     o += nc * n
     box = [(z[o + 2 * d], z[o + 2 * d + 1]) for d in range(n)]
     tol = z[o + 2 * n]
-    lo = [_sx_fmin([ctrl[m][d] for m in range(4)]) - infl[d] for d in range(n)]
-    hi = [_sx_fmax([ctrl[m][d] for m in range(4)]) + infl[d] for d in range(n)]
+    lo = [_sx_fmin([ctrl[m][d] for m in range(4)]) for d in range(n)]
+    hi = [_sx_fmax([ctrl[m][d] for m in range(4)]) for d in range(n)]
     outside = 0
     for d in range(n):
         outside = ca.logic_or(outside, ca.logic_or(lo[d] < box[d][0] - 1e-9, hi[d] > box[d][1] + 1e-9))
@@ -1086,6 +1098,90 @@ def _piece_function(robot) -> ca.Function:
     out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out, *q_out_lo, *q_out_hi)
     assert out.numel() == _piece_layout(n)["size"]
     return ca.Function("piece_bounds", [z], [out], {"cse": True})
+
+
+def _core_terms(robot, row, fixed):
+    """Torque bounds of one piece from its kernel row (SX scalars; see :func:`_fused_function`)."""
+    n = robot.dof
+    nc = 5 + 3 * n
+    cols = _columns(n)
+    lay = _piece_layout(n)
+    o = 0
+
+    def take(m):
+        nonlocal o
+        vals = [fixed[o + i] for i in range(m)]
+        o += m
+        return vals
+
+    e, ed, u, infl = take(n), take(n), take(n), take(nc)
+    visc, coul, gain, la, lb, lc = (take(n) for _ in range(6))
+    r0 = lay["rows"].start
+    rows = row[r0 : r0 + nc]
+    qd = row[lay["qd"]]
+    qdj = [row[lay["qd_joint"].start + i] for i in range(n)]
+    qdd = row[lay["qdd"]]
+    qddj = [row[lay["qdd_joint"].start + i] for i in range(n)]
+    m_abs = [[row[lay["m_abs"].start + i * n + j] for j in range(n)] for i in range(n)]
+    ed_norm, u_norm = _sx_norm(ed), _sx_norm(u)
+    vq = qd + ed_norm
+    qdd_sum, u_sum = sum(qddj), sum(u)
+    terms = [[None] * n for _ in range(5)]
+    bound, limit, speed = [], [], []
+    m0, c0, g0 = cols["m_row"].start, cols["c_row"].start, cols["g_row"].start
+    for i in range(n):
+        m_i = rows[m0 + i] + infl[m0 + i]
+        inertial = ca.fmin(m_i * qdd, sum(m_abs[i][j] * qddj[j] for j in range(n)) + infl[m0 + i] * qdd_sum)
+        feedback = ca.fmin(m_i * u_norm, sum(m_abs[i][j] * u[j] for j in range(n)) + infl[m0 + i] * u_sum)
+        coriolis = (rows[c0 + i] + infl[c0 + i]) * vq * vq
+        gravity = rows[g0 + i] + infl[g0 + i]
+        sp = qdj[i] + ed[i]
+        friction = visc[i] * sp + coul[i]
+        for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
+            slot[i] = a
+        bound.append((inertial + feedback + coriolis + gravity + friction) / gain[i])
+        limit.append(ca.fmin(la[i], lb[i] - lc[i] * sp) if robot.limits.torque.type != "box" else la[i])
+        speed.append(sp)
+    return terms, bound, limit, speed
+
+
+#: Size of the gain-dependent fixed part of :func:`_fused_function`'s input.
+def _core_fixed_size(n: int) -> int:
+    return 3 * n + (5 + 3 * n) + 6 * n
+
+
+def _fused_function(robot) -> ca.Function:
+    """The whole check of one piece (kernel and torque bounds) as a scalar SX function.
+
+    Input: the kernel's input (:func:`_piece_function`: control points, duration, Lipschitz
+    table, task box, ``sigma_tol``) followed by the gain-dependent part: forced error
+    bounds ``e``, ``ed``, ``u``, the constants' inflation row, viscous and Coulomb bounds, the
+    torque gain and the three torque-limit parameters (``peak``, ``stall``, ``slope``; for a
+    box limit ``tau_max`` and two unused), dof values each but the inflation row.
+    Output: ``fail`` (1 unless the piece is inside the region, reachable, provably regular and
+    every joint's bound within its limit), the terms (5, dof), the bound, the limit, the
+    joint-speed bound and the joint range as ``(-q_lo, q_hi)`` (dof each): the max over an
+    interval's pieces is the interval's verdict, bound and range.  The arithmetic is
+    :meth:`FeasibilityChecker._finish` and :meth:`FeasibilityChecker._core` (per-joint form, the
+    checker's own gains, no initial error) on one piece; a test holds them equal.
+    """
+    n = robot.dof
+    kern = _piece_function(robot)
+    nk = int(kern.size1_in(0))
+    z = ca.SX.sym("z", nk + _core_fixed_size(n))
+    row = kern(z[:nk])
+    row = [row[i] for i in range(row.numel())]
+    lay = _piece_layout(n)
+    cols = _columns(n)
+    tol = z[nk - 1]
+    sig_lo = -row[lay["rows"].start + cols["negsig"]]
+    terms, bound, limit, speed = _core_terms(robot, row, [z[nk + i] for i in range(_core_fixed_size(n))])
+    ok = ca.logic_and(ca.logic_not(row[lay["outside"]] > 0), sig_lo > tol)
+    for b_, lim in zip(bound, limit):
+        ok = ca.logic_and(ok, b_ <= lim)
+    q = [row[lay["neg_q_lo"].start + i] for i in range(n)] + [row[lay["q_hi"].start + i] for i in range(n)]
+    out = ca.vertcat(ca.logic_not(ok), *[t for tt in terms for t in tt], *bound, *limit, *speed, *q)
+    return ca.Function("piece_check", [z], [out], {"cse": True})
 
 
 @dataclass(frozen=True, eq=False)
@@ -1509,7 +1605,12 @@ class FeasibilityReport:
         Wall time of the check (s).
     prepared : object
         The gain-independent intermediate results (private structure), so that
-        :func:`deformopt.tuning.retune` called with ``report=`` does not redo them.
+        :func:`deformopt.tuning.retune` called with ``report=`` does not redo them (None when
+        the check took the one-call route of :meth:`FeasibilityChecker.check`).
+    joint_range : numpy.ndarray, shape (K, dof, 2), or None
+        A sound range of every joint angle on every interval (rad, shifted by multiples of
+        2 pi towards the middle of the joint limits), from the kernel's interval IK; None on
+        the paths without the kernel.
     """
 
     status: FeasibilityStatus
@@ -1527,6 +1628,7 @@ class FeasibilityReport:
     errors: ErrorBounds
     check_time: float = 0.0
     prepared: object = field(default=None, repr=False, compare=False)
+    joint_range: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def accepted(self) -> bool:
@@ -1589,6 +1691,7 @@ class _Prepared:
     derived: dict = field(default_factory=dict, repr=False, compare=False)
 
 
+_ACCEPTED = "every interval's torque bound is within the limits"
 _FORMS = ("per_joint", "paper")
 _SCOPES = ("segment", "cells", "region")
 _ENTRY_CACHE: dict = {}
@@ -1724,9 +1827,11 @@ class FeasibilityChecker:
         self._cols = _columns(n)
         self._layout = _piece_layout(n)
         self._kernel = None
+        self._fused = None
+        self._restrict_cache: dict = {}
         if scope == "segment":
-            fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
-            self._kernel = _kernel_for(robot).with_fixed(fixed)
+            self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
+            self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)
         self.set_gains(kp, kv)
 
     # ---- gains ---------------------------------------------------------------------------------
@@ -1740,6 +1845,33 @@ class FeasibilityChecker:
         if self._e0 is None:
             self._infl = self.constants.inflation(e)
         # With an initial error the inflation depends on the grid: computed per check.
+        if getattr(self, "_fused", None) is not None:
+            self._fused.set_fixed(self._fused_fixed())
+
+    def _fused_fixed(self) -> np.ndarray:
+        """The whole fixed input of :func:`_fused_function` at the current gains."""
+        n = self.robot.dof
+        if self._speed_dep:
+            lim = (self._peak, self._stall, self._slope)
+        else:
+            lim = (self._tau_max, np.zeros(n), np.zeros(n))
+        eb = self.errors
+        parts = (eb.e, eb.ed, eb.u, self._infl, self._v, self._k, self._gain) + lim
+        core = np.concatenate([np.broadcast_to(np.asarray(a, float), (np.size(a),)) for a in parts])
+        return np.concatenate([self._kernel_fixed, core])
+
+    def _fused_evaluator(self) -> "_Evaluator | None":
+        """The compiled whole check (per-joint form, own gains, no initial error), or None."""
+        if self.form != "per_joint" or self._e0 is not None or self._kernel is None:
+            return None
+        if self._fused is None:
+            key = ("fused", self.robot.fingerprint())
+            if key not in _ENTRY_CACHE:
+                t0 = time.perf_counter()
+                _ENTRY_CACHE[key] = _Evaluator(_fused_function(self.robot), jit=_JIT)
+                logger.info("fused check of %s built in %.2f s", self.robot.name, time.perf_counter() - t0)
+            self._fused = _ENTRY_CACHE[key].with_fixed(self._fused_fixed())
+        return self._fused
 
     def error_envelope(self, t_grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bounds of ``|e_i|``, ``|ed_i|`` and ``|u_i|`` on every interval of ``t_grid``.
@@ -1778,9 +1910,129 @@ class FeasibilityChecker:
         Returns
         -------
         FeasibilityReport
+
+        Notes
+        -----
+        With control points, the per-joint form, the checker's gains and no initial error, the
+        whole check is first one compiled call over all pieces (:func:`_fused_function`); when
+        every piece passes, that is the report (``prepared`` is then None).  Otherwise the
+        same bounds are computed step by step and the failing intervals refined, which gives
+        the report of a reject its full detail.
         """
         t_start = time.perf_counter()
+        ctrl = getattr(deformed, "ctrl", None)
+        fused = self._fused_evaluator() if ctrl is not None else None
+        if fused is not None:
+            t_grid, ctrl, _, _ = self._validated_ctrl(deformed.t_grid, ctrl, deformed.xd_bound, deformed.xdd_bound)
+            rep = self._fused_check(fused, t_grid, ctrl, t_start)
+            if rep is not None:
+                return rep
         return self._report(self.prepare_deformed(deformed), t_start)
+
+    def _fused_pieces(self, fused, ctrl, h, pieces: int):
+        """:func:`_fused_function` on ``pieces`` equal pieces of every interval, reduced to one
+        row per interval (the max: verdict, bounds and joint-range hull; NaN propagates), or
+        None when the pieces do not fit one batch."""
+        kk, n = ctrl.shape[0], self.robot.dof
+        p = kk * pieces
+        if p > fused._MAX_BATCH:
+            return None
+        z, run, res = fused.batch(p)
+        if pieces > 1:
+            flat = self._restrict_cache.get(pieces)
+            if flat is None:
+                edges = np.arange(pieces + 1) / pieces
+                flat = np.ascontiguousarray(restriction_matrices(3, edges[:-1], edges[1:]).reshape(-1, 4))
+                self._restrict_cache[pieces] = flat
+            z[:, : 4 * n] = (flat @ ctrl).reshape(p, 4 * n)
+            z[:, 4 * n] = np.repeat(h / pieces, pieces)
+            run()
+            return self._reduce_pieces(res.reshape(kk, pieces, -1))
+        z[:, : 4 * n] = ctrl.reshape(p, 4 * n)
+        z[:, 4 * n] = h
+        run()
+        return res.copy()
+
+    def _reduce_pieces(self, r: np.ndarray) -> np.ndarray:
+        """Per-piece rows (K, S, width) -> per-interval rows with the step-by-step route's
+        meaning: the joint-speed bound and the joint-range hull are the max over the pieces,
+        the limit is taken at that speed bound, the bound is the largest piece bound with that
+        piece's terms (so they still sum to it), and an interval fails when a piece is bad or
+        its bound exceeds its limit.  NaN propagates."""
+        kk, n = r.shape[0], self.robot.dof
+        o = 1 + 5 * n
+        out = r.max(axis=1)
+        worst = np.argmax(r[:, :, o : o + n], axis=1)  # (K, n); the first NaN when there is one
+        terms = np.take_along_axis(r[:, :, 1:o].reshape(kk, -1, 5, n), worst[:, None, None, :], axis=1)
+        out[:, 1:o] = terms.reshape(kk, 5 * n)
+        speed = out[:, o + 2 * n : o + 3 * n]
+        if self._speed_dep:
+            out[:, o + n : o + 2 * n] = np.minimum(self._peak, self._stall - self._slope * speed)
+        with np.errstate(invalid="ignore"):
+            over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)
+        out[:, 0] = np.maximum(out[:, 0], over)
+        return out
+
+    def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
+        """The compiled check with its own refinement of failing intervals (x4 pieces a round up
+        to ``max_subdivide``); None when some interval still fails (the caller then takes the
+        step-by-step route, which writes the reject's full report)."""
+        n = self.robot.dof
+        h = np.diff(t_grid)
+        pieces = self.subdivide
+        out = self._fused_pieces(fused, ctrl, h, pieces)
+        if out is None:
+            return None
+        o = 1 + 5 * n
+        prev = None
+        fail = out[:, 0] > 0
+        while fail.any():
+            if pieces >= self.max_subdivide:
+                return None
+            idx = np.flatnonzero(fail)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.nan_to_num(np.max(out[idx, o : o + n] / out[idx, o + n : o + 2 * n], axis=1), nan=np.inf)
+            with np.errstate(invalid="ignore"):  # inf - inf where a piece was not regular yet
+                hopeless = np.isfinite(ratio) & (ratio - 1.0 > prev[fail] - ratio) if prev is not None else None
+            if hopeless is not None and hopeless.any():
+                return None  # a refinement that will not get there: the long route rejects it
+            prev = np.full(out.shape[0], np.inf)
+            prev[idx] = ratio
+            pieces = min(pieces * 4, self.max_subdivide)
+            finer = self._fused_pieces(fused, ctrl[idx], h[idx], pieces)
+            if finer is None:
+                return None
+            # Each subdivision's row is a sound bound on its own: the finest one is reported.
+            out[idx] = finer
+            fail = out[:, 0] > 0
+        kk = out.shape[0]
+        terms = out[:, 1 : 1 + 5 * n].reshape(kk, 5, n).transpose(1, 0, 2)
+        o = 1 + 5 * n
+        q_range = np.stack([-out[:, o + 3 * n : o + 4 * n], out[:, o + 4 * n :]], axis=-1)
+        return self._new_report(
+            FeasibilityStatus.ACCEPTED, _ACCEPTED, t_grid, out[:, o : o + n], out[:, o + n : o + 2 * n], terms,
+            out[:, o + 2 * n : o + 3 * n], t_start, None, q_range,
+        )
+
+    def _new_report(self, status, reason, t_grid, bound, limit, terms, speed, t_start, prep, q_range) -> FeasibilityReport:
+        return FeasibilityReport(
+            status=status,
+            reason=reason,
+            t_grid=t_grid,
+            bound=bound,
+            limit=limit,
+            terms=terms,
+            joint_speed=speed,
+            mode=self.disturbance.mode,
+            form=self.form,
+            scope=self.scope,
+            kp=self.kp,
+            kv=self.kv,
+            errors=self.errors,
+            check_time=time.perf_counter() - t_start,
+            prepared=prep,
+            joint_range=q_range,
+        )
 
     def _pieces(self, deformed):
         """Task ranges (K, S, dim, 2) and control points (K, S, 4, dim) or None of the pieces."""
@@ -1915,24 +2167,23 @@ class FeasibilityChecker:
         """:meth:`_rows` from control points (K, S, 4, dim) with the fused kernel (one call)."""
         kk, ns = ctrl.shape[:2]
         n = self.robot.dof
-        out = self._run_kernel(ctrl.reshape(kk * ns, 4 * n), np.repeat(h / ns, ns), 0.0)
+        out = self._run_kernel(ctrl.reshape(kk * ns, 4 * n), np.repeat(h / ns, ns))
         if ns > 1:
             out = out.reshape(kk, ns, -1).max(axis=1)  # NaN (unreachable / singular piece) propagates
         return self._unpack(out)
 
-    def _run_kernel(self, ctrl_rows, h, inflation):
-        """The fused kernel on pieces: control points (P, 4 dim) row-major, durations (P,),
-        task-box inflation (P, dim) or scalar; returns (P, layout size) (a view of the buffer
-        when it fits one, valid until the next call)."""
+    def _run_kernel(self, ctrl_rows, h):
+        """The fused kernel on pieces: control points (P, 4 dim) row-major and durations (P,);
+        returns (P, layout size) (a view of the buffer when it fits one, valid until the next
+        call)."""
         n = self.robot.dof
         p = ctrl_rows.shape[0]
         if p <= self._kernel._MAX_BATCH:  # fill the kernel's input buffer in place
             z, run, res = self._kernel.batch(p)
         else:
-            z = np.empty((p, 5 * n + 1))
+            z = np.empty((p, 4 * n + 1))
         z[:, : 4 * n] = ctrl_rows
         z[:, 4 * n] = h
-        z[:, 4 * n + 1 : 5 * n + 1] = inflation
         if p <= self._kernel._MAX_BATCH:
             run()
             return res
@@ -2163,24 +2414,8 @@ class FeasibilityChecker:
             )
         else:
             status = FeasibilityStatus.ACCEPTED
-            reason = "every interval's torque bound is within the limits"
-        return FeasibilityReport(
-            status=status,
-            reason=reason,
-            t_grid=t_grid,
-            bound=bound,
-            limit=limit,
-            terms=terms,
-            joint_speed=speed,
-            mode=self.disturbance.mode,
-            form=self.form,
-            scope=self.scope,
-            kp=self.kp,
-            kv=self.kv,
-            errors=self.errors,
-            check_time=time.perf_counter() - t_start,
-            prepared=prep,
-        )
+            reason = _ACCEPTED
+        return self._new_report(status, reason, t_grid, bound, limit, terms, speed, t_start, prep, prep.q_range)
 
     def _own_core(self, prep: "_Prepared"):
         """:meth:`_core` at the checker's gains, memoised for the last ``prep`` (the refinement's

@@ -336,6 +336,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
 
     lim = robot.limits
     speed = np.asarray(report.joint_speed, dtype=float)
+    q_box = getattr(report, "joint_range", None)
     over = speed > lim.qd_max * (1 + 1e-9)
     if np.any(over):
         k, j = np.argwhere(over)[np.argmax((speed / lim.qd_max)[over])]
@@ -343,7 +344,10 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
             f"joint {j + 1} speed bound {speed[k, j]:.2f} rad/s exceeds its limit {lim.qd_max[j]:.2f} rad/s on interval {k} "
             f"([{deformed.t_grid[k]:.3g}, {deformed.t_grid[k + 1]:.3g}] s); ask for a slower goal velocity or a longer duration"
         )
-    q_box, reach = interval_ik(robot, deformed.x_range)
+    if q_box is None:  # a check without the kernel: interval IK of the whole intervals
+        q_box, reach = interval_ik(robot, deformed.x_range)
+    else:  # the checker's own sound ranges (its pieces' hull): NaN where unreachable
+        reach = np.isfinite(q_box).all(axis=(1, 2))
     if not np.all(reach):
         k = int(np.argmin(reach))
         return f"interval {k} leaves the workspace"
