@@ -608,11 +608,17 @@ def test_one_call_check_is_the_step_by_step_arithmetic(name):
         checker = FeasibilityChecker(
             robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), subdivide=subdivide, max_subdivide=subdivide
         )
-        fused = checker._fused_evaluator()
+        per_piece, per_interval = checker._fused_evaluator()
         for _ in range(4):
             deformed = deform(name, rng.uniform(-0.04, 0.04, n), rng.uniform(-0.1, 0.1, n))
             t_grid, ctrl, _, _ = checker._validated_ctrl(deformed.t_grid, deformed.ctrl, deformed.xd_bound, deformed.xdd_bound)
-            out = checker._fused_pieces(fused, ctrl, np.diff(t_grid), subdivide)
+            out = checker._fused_pieces(per_piece, ctrl, np.diff(t_grid), subdivide)
+            # the per-interval graph (pieces cut and reduced inside) is the same numbers
+            z, run, res = per_interval.batch(ctrl.shape[0])
+            z[:, : 4 * n] = ctrl.reshape(-1, 4 * n)
+            z[:, 4 * n] = np.diff(t_grid)
+            run()
+            np.testing.assert_allclose(res, out, rtol=1e-9, atol=1e-12)
             step = checker._report(checker.prepare_deformed(deformed, refine=False), 0.0)
             o = 1 + 5 * n
             bound, limit, speed = out[:, o : o + n], out[:, o + n : o + 2 * n], out[:, o + 2 * n : o + 3 * n]

@@ -1184,6 +1184,57 @@ def _fused_function(robot) -> ca.Function:
     return ca.Function("piece_check", [z], [out], {"cse": True})
 
 
+def _interval_function(robot, pieces: int) -> ca.Function:
+    """:func:`_fused_function` on ``pieces`` equal pieces of one interval, reduced in the graph.
+
+    Input: the interval's control points (4, dof) row-major, its duration, then the fixed part
+    of :func:`_fused_function`.  Output: the per-piece layout of :func:`_fused_function` for
+    the whole interval, with the meaning of :meth:`FeasibilityChecker._reduce_pieces`: the
+    joint-speed bound and the joint-range hull are the max over the pieces, the limit is
+    taken at that speed bound, the bound is the largest piece bound with that piece's terms,
+    and ``fail`` is set when any piece fails or the bound exceeds the limit.  (A NaN piece
+    always fails, so the graph's NaN-ignoring ``fmax`` never hides one.)
+    """
+    n = robot.dof
+    piece = _fused_function(robot)
+    n_fixed = int(piece.size1_in(0)) - (4 * n + 1)
+    z = ca.SX.sym("z", 4 * n + 1 + n_fixed)
+    ctrl = ca.reshape(z[: 4 * n], n, 4).T  # (4, n): row-major input
+    h = z[4 * n]
+    fixed = z[4 * n + 1 :]
+    edges = np.arange(pieces + 1) / pieces
+    restrict = restriction_matrices(3, edges[:-1], edges[1:])
+    outs = [piece(ca.vertcat(ca.vec(ca.mtimes(ca.DM(restrict[p]), ctrl).T), h / pieces, fixed)) for p in range(pieces)]
+    o = 1 + 5 * n
+    fail = outs[0][0]
+    best_b = [outs[0][o + i] for i in range(n)]
+    best_t = [[outs[0][1 + t * n + i] for i in range(n)] for t in range(5)]
+    speed = [outs[0][o + 2 * n + i] for i in range(n)]
+    q = [outs[0][o + 3 * n + i] for i in range(2 * n)]
+    for out in outs[1:]:
+        fail = ca.fmax(fail, out[0])
+        for i in range(n):
+            take = out[o + i] > best_b[i]
+            best_b[i] = ca.if_else(take, out[o + i], best_b[i])
+            for t in range(5):
+                best_t[t][i] = ca.if_else(take, out[1 + t * n + i], best_t[t][i])
+            speed[i] = ca.fmax(speed[i], out[o + 2 * n + i])
+        q = [ca.fmax(a, out[o + 3 * n + j]) for j, a in enumerate(q)]
+    # The limit at the interval's speed bound (fixed layout of _fused_function: kernel part,
+    # then e, ed, u (dof each), the inflation row, viscous, Coulomb, gain, la, lb, lc).
+    nc = 5 + 3 * n
+    base = n_fixed - _core_fixed_size(n) + 3 * n + nc + 3 * n
+    la, lb, lc = ([fixed[base + k * n + i] for i in range(n)] for k in range(3))
+    if robot.limits.torque.type != "box":
+        limit = [ca.fmin(la[i], lb[i] - lc[i] * speed[i]) for i in range(n)]
+    else:
+        limit = la
+    for b_, lim in zip(best_b, limit):
+        fail = ca.fmax(fail, ca.logic_not(b_ <= lim))
+    out = ca.vertcat(fail, *[t for tt in best_t for t in tt], *best_b, *limit, *speed, *q)
+    return ca.Function("interval_check", [z], [out], {"cse": True})
+
+
 @dataclass(frozen=True, eq=False)
 class RobotConstants:
     """Proven upper bounds of the robot's matrices over a task region, globally and per cell.
@@ -1829,10 +1880,12 @@ class FeasibilityChecker:
         self._kernel = None
         self._fused = None
         self._restrict_cache: dict = {}
+        self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
         if scope == "segment":
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)
         self.set_gains(kp, kv)
+        self._fused_evaluator()  # compiled now (once per robot and process), not on the first check
 
     # ---- gains ---------------------------------------------------------------------------------
     def set_gains(self, kp, kv) -> None:
@@ -1846,7 +1899,8 @@ class FeasibilityChecker:
             self._infl = self.constants.inflation(e)
         # With an initial error the inflation depends on the grid: computed per check.
         if getattr(self, "_fused", None) is not None:
-            self._fused.set_fixed(self._fused_fixed())
+            for ev in self._fused:
+                ev.set_fixed(self._fused_fixed())
 
     def _fused_fixed(self) -> np.ndarray:
         """The whole fixed input of :func:`_fused_function` at the current gains."""
@@ -1860,17 +1914,24 @@ class FeasibilityChecker:
         core = np.concatenate([np.broadcast_to(np.asarray(a, float), (np.size(a),)) for a in parts])
         return np.concatenate([self._kernel_fixed, core])
 
-    def _fused_evaluator(self) -> "_Evaluator | None":
-        """The compiled whole check (per-joint form, own gains, no initial error), or None."""
+    def _fused_evaluator(self) -> "tuple[_Evaluator, _Evaluator] | None":
+        """The compiled whole check (per-joint form, own gains, no initial error) per piece
+        and per interval of ``subdivide`` pieces, or None."""
         if self.form != "per_joint" or self._e0 is not None or self._kernel is None:
             return None
         if self._fused is None:
-            key = ("fused", self.robot.fingerprint())
-            if key not in _ENTRY_CACHE:
-                t0 = time.perf_counter()
-                _ENTRY_CACHE[key] = _Evaluator(_fused_function(self.robot), jit=_JIT)
-                logger.info("fused check of %s built in %.2f s", self.robot.name, time.perf_counter() - t0)
-            self._fused = _ENTRY_CACHE[key].with_fixed(self._fused_fixed())
+            fixed = self._fused_fixed()
+            pair = []
+            for key, build in (
+                (("fused", self.robot.fingerprint()), lambda: _fused_function(self.robot)),
+                (("interval", self.subdivide, self.robot.fingerprint()), lambda: _interval_function(self.robot, self.subdivide)),
+            ):
+                if key not in _ENTRY_CACHE:
+                    t0 = time.perf_counter()
+                    _ENTRY_CACHE[key] = _Evaluator(build(), jit=_JIT)
+                    logger.info("compiled check %s of %s built in %.2f s", key[0], self.robot.name, time.perf_counter() - t0)
+                pair.append(_ENTRY_CACHE[key].with_fixed(fixed))
+            self._fused = tuple(pair)
         return self._fused
 
     def error_envelope(self, t_grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1923,10 +1984,14 @@ class FeasibilityChecker:
         ctrl = getattr(deformed, "ctrl", None)
         fused = self._fused_evaluator() if ctrl is not None else None
         if fused is not None:
-            t_grid, ctrl, _, _ = self._validated_ctrl(deformed.t_grid, ctrl, deformed.xd_bound, deformed.xdd_bound)
-            rep = self._fused_check(fused, t_grid, ctrl, t_start)
-            if rep is not None:
-                return rep
+            t_grid = np.asarray(deformed.t_grid, float)
+            ctrl = np.asarray(ctrl, float)
+            # One scalar test for the whole input on the hot path (NaN or inf anywhere makes the
+            # sum non-finite); the step-by-step route below names what is wrong.
+            if ctrl.shape == (t_grid.shape[0] - 1, 4, self.robot.dof) and math.isfinite(ctrl.sum() + t_grid.sum()):
+                rep = self._fused_check(fused, t_grid, ctrl, t_start)
+                if rep is not None:
+                    return rep
         return self._report(self.prepare_deformed(deformed), t_start)
 
     def _fused_pieces(self, fused, ctrl, h, pieces: int):
@@ -1959,17 +2024,18 @@ class FeasibilityChecker:
         the limit is taken at that speed bound, the bound is the largest piece bound with that
         piece's terms (so they still sum to it), and an interval fails when a piece is bad or
         its bound exceeds its limit.  NaN propagates."""
-        kk, n = r.shape[0], self.robot.dof
+        kk, ns, width = r.shape
+        n = self.robot.dof
         o = 1 + 5 * n
-        out = r.max(axis=1)
+        out = np.maximum.reduce(r, axis=1)
         worst = np.argmax(r[:, :, o : o + n], axis=1)  # (K, n); the first NaN when there is one
-        terms = np.take_along_axis(r[:, :, 1:o].reshape(kk, -1, 5, n), worst[:, None, None, :], axis=1)
-        out[:, 1:o] = terms.reshape(kk, 5 * n)
+        # terms of the worst piece: flat row index k * S + worst, columns 1 + t * n + j
+        rows = (np.arange(kk)[:, None] * ns + worst)[:, None, :]  # (K, 1, n)
+        out[:, 1:o] = r.reshape(kk * ns, width)[rows, self._term_cols].reshape(kk, 5 * n)
         speed = out[:, o + 2 * n : o + 3 * n]
         if self._speed_dep:
             out[:, o + n : o + 2 * n] = np.minimum(self._peak, self._stall - self._slope * speed)
-        with np.errstate(invalid="ignore"):
-            over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)
+        over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)  # NaN compares False
         out[:, 0] = np.maximum(out[:, 0], over)
         return out
 
@@ -1979,10 +2045,18 @@ class FeasibilityChecker:
         step-by-step route, which writes the reject's full report)."""
         n = self.robot.dof
         h = np.diff(t_grid)
+        if not h.min() > 0:
+            return None  # the step-by-step route raises the error
         pieces = self.subdivide
-        out = self._fused_pieces(fused, ctrl, h, pieces)
-        if out is None:
+        fused, per_interval = fused
+        kk = ctrl.shape[0]
+        if kk > per_interval._MAX_BATCH:
             return None
+        z, run, res = per_interval.batch(kk)
+        z[:, : 4 * n] = ctrl.reshape(kk, 4 * n)
+        z[:, 4 * n] = h
+        run()
+        out = res.copy()
         o = 1 + 5 * n
         prev = None
         fail = out[:, 0] > 0
@@ -2005,7 +2079,6 @@ class FeasibilityChecker:
             # Each subdivision's row is a sound bound on its own: the finest one is reported.
             out[idx] = finer
             fail = out[:, 0] > 0
-        kk = out.shape[0]
         terms = out[:, 1 : 1 + 5 * n].reshape(kk, 5, n).transpose(1, 0, 2)
         o = 1 + 5 * n
         q_range = np.stack([-out[:, o + 3 * n : o + 4 * n], out[:, o + 4 * n :]], axis=-1)
@@ -2076,6 +2149,8 @@ class FeasibilityChecker:
             raise InputError(f"xd_bound {x1.shape} and xdd_bound {x2.shape} must have one value per interval of t_grid, ({kk},)")
         if not (np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
             raise InputError("the deformed trajectory's grid or bounds contain NaN or inf")
+        if not np.all(np.diff(t_grid) > 0):
+            raise InputError("the deformed trajectory's t_grid must be strictly increasing")
         return t_grid, x1, x2, kk
 
     def _validated_ctrl(self, t_grid, ctrl, xd_bound, xdd_bound):

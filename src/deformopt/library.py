@@ -42,6 +42,7 @@ import functools
 import hashlib
 import json
 import logging
+import math
 import os
 import pathlib
 import sys
@@ -298,14 +299,15 @@ class Library:
         from ._validate import finite_array
 
         zero = np.zeros(dim)
-        query = np.concatenate(
-            [
-                finite_array("start", start, shape=(dim,)),
-                finite_array("goal", goal, shape=(dim,)),
-                zero if start_vel is None else finite_array("start_vel", start_vel, shape=(dim,)),
-                zero if goal_vel is None else finite_array("goal_vel", goal_vel, shape=(dim,)),
-            ]
-        )
+        values = {"start": start, "goal": goal, "start_vel": zero if start_vel is None else start_vel, "goal_vel": zero if goal_vel is None else goal_vel}
+        try:  # one conversion and one finiteness test on the online path
+            query = np.array(list(values.values()), dtype=float).ravel()
+            ok = query.shape == (4 * dim,) and math.isfinite(query.sum())
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:  # name the culprit
+            for name, value in values.items():
+                finite_array(name, value, shape=(dim,))
         if int(k) != k or k < 1:
             raise InputError(f"k must be a positive integer, got {k!r}")
         scaled, scale = self._scaled_boundaries

@@ -314,13 +314,18 @@ def _report_dict(rep) -> dict:
 
 def _worst_ratio(report) -> float:
     """Largest bound / limit over the report's intervals and joints (inf where unbounded)."""
+    if report.bound.size == 0:
+        return math.inf
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = float(np.max(report.bound / report.limit))
+    if math.isfinite(r) and r >= 0:  # every limit positive (the usual case): one division
+        return r
     ratio = np.asarray(report.normalised, dtype=float)
-    return float(np.max(np.where(np.isnan(ratio), np.inf, ratio))) if ratio.size else math.inf
+    return float(np.max(np.where(np.isnan(ratio), np.inf, ratio)))
 
 
-def _describe(report) -> str:
+def _describe(report, ratio: float) -> str:
     """One line: the checker's reason, with the worst bound/limit ratio."""
-    ratio = _worst_ratio(report)
     return f"{report.reason} (max bound/limit {ratio:.2f})" if math.isfinite(ratio) else report.reason
 
 
@@ -338,7 +343,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     speed = np.asarray(report.joint_speed, dtype=float)
     q_box = getattr(report, "joint_range", None)
     over = speed > lim.qd_max * (1 + 1e-9)
-    if np.any(over):
+    if over.any():
         k, j = np.argwhere(over)[np.argmax((speed / lim.qd_max)[over])]
         return (
             f"joint {j + 1} speed bound {speed[k, j]:.2f} rad/s exceeds its limit {lim.qd_max[j]:.2f} rad/s on interval {k} "
@@ -346,16 +351,16 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
         )
     if q_box is None:  # a check without the kernel: interval IK of the whole intervals
         q_box, reach = interval_ik(robot, deformed.x_range)
-    else:  # the checker's own sound ranges (its pieces' hull): NaN where unreachable
-        reach = np.isfinite(q_box).all(axis=(1, 2))
-    if not np.all(reach):
+        mid = 0.5 * (lim.q_min + lim.q_max)
+        q_box = q_box + (2 * np.pi * np.round((mid - q_box.mean(axis=-1)) / (2 * np.pi)))[..., None]
+    else:  # the checker's own sound ranges (its pieces' hull, already in the limits' branch)
+        reach = np.isfinite(q_box).all(axis=(1, 2))  # NaN where unreachable
+    if not reach.all():
         k = int(np.argmin(reach))
         return f"interval {k} leaves the workspace"
-    mid = 0.5 * (lim.q_min + lim.q_max)
-    shift = 2 * np.pi * np.round((mid - q_box.mean(axis=-1)) / (2 * np.pi))
-    lo, hi = q_box[..., 0] + shift, q_box[..., 1] + shift
+    lo, hi = q_box[..., 0], q_box[..., 1]
     bad = (lo < lim.q_min - tol) | (hi > lim.q_max + tol)
-    if np.any(bad):
+    if bad.any():
         k, j = np.argwhere(bad)[0]
         return (
             f"joint {j + 1} may reach [{lo[k, j]:.2f}, {hi[k, j]:.2f}] rad on interval {k}, outside its limits "
@@ -601,7 +606,7 @@ class Retargeter:
                 spent["check"] += c - b
                 ratio = _worst_ratio(report)
                 kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
-                fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, kin or _describe(report), time.perf_counter() - b))
+                fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, kin or _describe(report, ratio), time.perf_counter() - b))
                 if report.accepted and not kin:
                     why = {
                         FallbackKind.DIRECT: "accepted directly",
@@ -621,7 +626,7 @@ class Retargeter:
                     kin = _kinematic_violation(self.robot, deformed, tr, self.settings.joint_tolerance) if tuned.feasible else ""
                     ok = bool(tuned.feasible) and not kin
                     ratio_t = _worst_ratio(tr) if tr is not None else math.inf
-                    detail = kin or (_describe(tr) if tr is not None else str(tuned.status.value))
+                    detail = kin or (_describe(tr, ratio_t) if tr is not None else str(tuned.status.value))
                     fallbacks.append(Fallback(FallbackKind.RETUNE, idx, pieces, ok, ratio_t, detail, d - c))
                     if ok:
                         return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, up to {pieces} pieces per interval)", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
