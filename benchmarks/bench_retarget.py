@@ -68,6 +68,10 @@ def rows(quick: bool) -> list[dict]:
     out = []
     for name, case in CASES.items():
         rt = Retargeter(name)
+        t0 = time.perf_counter()
+        rt.warm()  # every entry's deformer now, so no timed call pays for building one
+        out.append({"name": f"{name}: Retargeter.warm() (deformers of all entries)", "value": (time.perf_counter() - t0) * 1e3, "unit": "ms",
+                    "note": f"{len(rt.library)} entries; without it the first call to an entry builds its deformer"})
         call = lambda: rt(case["start"], case["goal"], goal_vel=case["goal_vel"])  # noqa: E731
         res = call()
         assert res.accepted, res.reason
@@ -114,6 +118,15 @@ def rows(quick: bool) -> list[dict]:
             times[kind].append(r.timings.total)
             (accepted if r.accepted else rejected).append((goal, gv, r))
         n = sum(counts.values())
+        # The accept path over the grid (warm caches): every directly accepted goal, timed again.
+        direct = [(g, gv) for g, gv, r in accepted if len(r.fallbacks) == 1][: 30 if quick else None]
+        per_goal = [percentiles(lambda g=g, gv=gv: rt(case["start"], g, goal_vel=gv), repeat=5, warmup=1)["p50"] for g, gv in direct]
+        if per_goal:
+            g50, g99 = np.percentile(per_goal, [50, 99])
+            out.append({"name": f"{name}: accept path over the grid's direct accepts", "value": g50 * 1e6, "unit": "us", "goal": "p50 <= 200 us",
+                        "note": f"p99 {g99 * 1e6:.0f} us (goal <= 1 ms) over {len(per_goal)} goals"})
+            out.append({"name": f"{name}: speed-up over cold / warm DirCol at the grid p50", "value": c / g50, "unit": "x", "goal": ">= 1000x",
+                        "note": f"{w / g50:.0f}x over warm (goal >= 100x)"})
         for k, v in counts.items():
             note = f"median {np.median(times[k]) * 1e3:.1f} ms per call" if times[k] else ""
             out.append({"name": f"{name}: acceptance study ({n} goals): {k.replace('_', ' ')}", "value": 100.0 * v / max(n, 1), "unit": "%", "note": note})

@@ -612,7 +612,11 @@ def test_one_call_check_is_the_step_by_step_arithmetic(name):
         for _ in range(4):
             deformed = deform(name, rng.uniform(-0.04, 0.04, n), rng.uniform(-0.1, 0.1, n))
             t_grid, ctrl, _, _ = checker._validated_ctrl(deformed.t_grid, deformed.ctrl, deformed.xd_bound, deformed.xdd_bound)
-            out = checker._fused_pieces(per_piece, ctrl, np.diff(t_grid), subdivide)
+            kk = ctrl.shape[0]
+            iv = np.repeat(np.arange(kk), subdivide)
+            leaves = checker._leaf_rows(per_piece, *checker._split(ctrl, np.diff(t_grid), subdivide))
+            which, out = checker._reduce_leaves(iv, leaves)
+            assert np.array_equal(which, np.arange(kk))
             # the per-interval graph (pieces cut and reduced inside) is the same numbers
             z, run, res = per_interval.batch(ctrl.shape[0])
             z[:, : 4 * n] = ctrl.reshape(-1, 4 * n)

@@ -111,3 +111,19 @@ def test_bad_ranges_raise():
         retune("not a checker", deformed)
     with pytest.raises(InputError):
         TuningSettings(grid=2)
+
+
+@pytest.mark.parametrize("name", ["planar3dof", "scara"])
+def test_retuning_leaves_the_callers_checker_alone(name):
+    """The tuner works on a copy: the checker it was given checks at its own gains afterwards."""
+    robot, constants = robot_and_constants(name)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
+    deformed = deform(name, np.zeros(robot.dof))
+    before = checker.check(deformed)
+    assert before.accepted and before.prepared is None  # the compiled route, whose buffers a copy shares
+    tuned = retune(checker, deformed)
+    assert tuned.feasible and not np.allclose(tuned.kp, robot.gains.kp)
+    after = checker.check(deformed)
+    assert np.array_equal(after.kp, robot.gains.kp)
+    np.testing.assert_array_equal(after.bound, before.bound)
+    assert after.status is before.status

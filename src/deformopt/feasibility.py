@@ -549,7 +549,9 @@ class _Evaluator:
     works).  Not thread-safe: one evaluator per thread.
     """
 
-    _MAX_BATCH = 8192
+    #: Rows per call of a mapped function: larger inputs run in chunks (a map's set-up grows
+    #: with its size, about 2.5 us a row, so a new large size would be a latency spike).
+    _CHUNK = 256
 
     def __init__(self, fun: ca.Function, *, jit: bool = False):
         x = fun.sx_in()
@@ -588,12 +590,6 @@ class _Evaluator:
         other._cache = {}
         return other
 
-    def set_fixed(self, fixed) -> None:
-        """Replace the fixed trailing inputs (rewrites the cached buffers in place)."""
-        self._fixed = np.asarray(fixed, float).ravel().copy()
-        for _, _, arg, _, _ in self._cache.values():
-            arg[:, self.n_in - self._fixed.size :] = self._fixed
-
     def _slot(self, size: int):
         slot = self._cache.get(size)
         if slot is None:
@@ -611,26 +607,43 @@ class _Evaluator:
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
-        buffers (valid until the next call), for callers that build the input in place."""
+        buffers (valid until the next call), for callers that build the input in place;
+        ``n <= _CHUNK``."""
+        if n > self._CHUNK:
+            raise ValueError(f"batch of {n} rows > {self._CHUNK}: use rows() or call the evaluator")
         _, run, arg, res, _ = self._slot(self._size(n))
         return arg[:n, : self.n_in - self._fixed.size], run, res[:n]
 
+    def rows(self, n: int, fill) -> np.ndarray:
+        """Evaluate ``n`` rows whose input ``fill(z)`` writes into ``z`` (n, n_in - n_fixed):
+        in place when they fit one chunk (the output is then a view of the buffer, valid until
+        the next call), else chunk by chunk."""
+        if n <= self._CHUNK:
+            z, run, res = self.batch(n)
+            fill(z)
+            run()
+            return res
+        z = np.empty((n, self.n_in - self._fixed.size))
+        fill(z)
+        return self(z)
+
     @staticmethod
     def _size(n: int) -> int:
-        """Batch size for ``n`` rows: a multiple of 8 up to 256 (little wasted work on the
-        online sizes, at most 32 small slots), a power of two above."""
-        return max(8, -(-n // 8) * 8) if n <= 256 else 1 << (n - 1).bit_length()
+        """Slot size for ``n <= _CHUNK`` rows: a multiple of 8 (little wasted work, at most 32 slots)."""
+        return max(8, -(-n // 8) * 8)
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """Rows ``q`` (N, n_in - n_fixed) -> (N, n_out)."""
         n = q.shape[0]
         width = self.n_in - self._fixed.size
-        if n <= self._MAX_BATCH:
-            _, run, arg, res, _ = self._slot(self._size(n))
-            arg[:n, :width] = q
+        out = np.empty((n, self.n_out))
+        for s in range(0, n, self._CHUNK):
+            m = min(self._CHUNK, n - s)
+            _, run, arg, res, _ = self._slot(self._size(m))
+            arg[:m, :width] = q[s : s + m]
             run()
-            return res[:n].copy()
-        return np.concatenate([self(q[s : s + self._MAX_BATCH]) for s in range(0, n, self._MAX_BATCH)])
+            out[s : s + m] = res[:m]
+        return out
 
 
 def _eval_batched(fun, q: np.ndarray, chunk: int = 20000) -> np.ndarray:
@@ -701,7 +714,11 @@ def _sym_eigvals(a: np.ndarray) -> np.ndarray:
 
 
 # Relative allowance for rounding in the closed forms (kept on the safe side of every bound).
-_ROUND = 1e-9
+# The trigonometric 3x3 method loses accuracy where two eigenvalues meet: acos is evaluated
+# near +-1, where a rounding error eps in its argument moves the angle by sqrt(2 eps), so the
+# eigenvalues move by up to about 2 p sqrt(20 eps) / 3 ~ 5e-8 p (p <= the spectral radius);
+# 1e-7 of the largest magnitude covers it.
+_ROUND = 1e-7
 
 
 def _spectral_sym(a: np.ndarray) -> np.ndarray:
@@ -714,8 +731,8 @@ def _singular_extremes(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(smallest, largest) singular values of square matrices (..., n, n), rounded outward."""
     ev = _sym_eigvals(np.swapaxes(a, -1, -2) @ a)
     top = np.maximum(ev[..., -1], 0.0)
-    # Eigenvalues of A^T A carry an absolute rounding error of order eps ||A||^2.
-    lo = np.sqrt(np.maximum(ev[..., 0] - 1e-12 * top, 0.0))
+    # Eigenvalues of A^T A carry an absolute rounding error of up to _ROUND ||A||^2 (above).
+    lo = np.sqrt(np.maximum(ev[..., 0] - _ROUND * top, 0.0))
     return lo, np.sqrt(top) * (1.0 + _ROUND)
 
 
@@ -879,7 +896,7 @@ def _sx_transpose(a):
 def _sx_singular_extremes(a):
     ev_lo, ev_hi = _sx_sym_eigvals(_sx_matmul(_sx_transpose(a), a))
     top = ca.fmax(ev_hi, 0.0)
-    return ca.sqrt(ca.fmax(ev_lo - 1e-12 * top, 0.0)), ca.sqrt(top) * (1.0 + _ROUND)
+    return ca.sqrt(ca.fmax(ev_lo - _ROUND * top, 0.0)), ca.sqrt(top) * (1.0 + _ROUND)
 
 
 def _sx_inv(a):
@@ -1189,7 +1206,7 @@ def _interval_function(robot, pieces: int) -> ca.Function:
 
     Input: the interval's control points (4, dof) row-major, its duration, then the fixed part
     of :func:`_fused_function`.  Output: the per-piece layout of :func:`_fused_function` for
-    the whole interval, with the meaning of :meth:`FeasibilityChecker._reduce_pieces`: the
+    the whole interval, with the meaning of :meth:`FeasibilityChecker._interval_verdict`: the
     joint-speed bound and the joint-range hull are the max over the pieces, the limit is
     taken at that speed bound, the bound is the largest piece bound with that piece's terms,
     and ``fail`` is set when any piece fails or the bound exceeds the limit.  (A NaN piece
@@ -1879,8 +1896,8 @@ class FeasibilityChecker:
         self._layout = _piece_layout(n)
         self._kernel = None
         self._fused = None
-        self._restrict_cache: dict = {}
         self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
+        self._split_cache: dict = {}
         if scope == "segment":
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)
@@ -1899,8 +1916,10 @@ class FeasibilityChecker:
             self._infl = self.constants.inflation(e)
         # With an initial error the inflation depends on the grid: computed per check.
         if getattr(self, "_fused", None) is not None:
-            for ev in self._fused:
-                ev.set_fixed(self._fused_fixed())
+            # New copies, never the buffers in place: a copy.copy of this checker (the gain
+            # tuner's) shares the evaluators, and must not change the original's gains.
+            fixed = self._fused_fixed()
+            self._fused = tuple(ev.with_fixed(fixed) for ev in self._fused)
 
     def _fused_fixed(self) -> np.ndarray:
         """The whole fixed input of :func:`_fused_function` at the current gains."""
@@ -1994,44 +2013,12 @@ class FeasibilityChecker:
                     return rep
         return self._report(self.prepare_deformed(deformed), t_start)
 
-    def _fused_pieces(self, fused, ctrl, h, pieces: int):
-        """:func:`_fused_function` on ``pieces`` equal pieces of every interval, reduced to one
-        row per interval (the max: verdict, bounds and joint-range hull; NaN propagates), or
-        None when the pieces do not fit one batch."""
-        kk, n = ctrl.shape[0], self.robot.dof
-        p = kk * pieces
-        if p > fused._MAX_BATCH:
-            return None
-        z, run, res = fused.batch(p)
-        if pieces > 1:
-            flat = self._restrict_cache.get(pieces)
-            if flat is None:
-                edges = np.arange(pieces + 1) / pieces
-                flat = np.ascontiguousarray(restriction_matrices(3, edges[:-1], edges[1:]).reshape(-1, 4))
-                self._restrict_cache[pieces] = flat
-            z[:, : 4 * n] = (flat @ ctrl).reshape(p, 4 * n)
-            z[:, 4 * n] = np.repeat(h / pieces, pieces)
-            run()
-            return self._reduce_pieces(res.reshape(kk, pieces, -1))
-        z[:, : 4 * n] = ctrl.reshape(p, 4 * n)
-        z[:, 4 * n] = h
-        run()
-        return res.copy()
-
-    def _reduce_pieces(self, r: np.ndarray) -> np.ndarray:
-        """Per-piece rows (K, S, width) -> per-interval rows with the step-by-step route's
-        meaning: the joint-speed bound and the joint-range hull are the max over the pieces,
-        the limit is taken at that speed bound, the bound is the largest piece bound with that
-        piece's terms (so they still sum to it), and an interval fails when a piece is bad or
-        its bound exceeds its limit.  NaN propagates."""
-        kk, ns, width = r.shape
+    def _interval_verdict(self, out: np.ndarray) -> np.ndarray:
+        """Rows reduced over an interval's pieces (the max of every column, the worst piece's
+        terms): the limit at the interval's speed bound, and ``fail`` where a piece failed or the
+        bound exceeds that limit (in place; returned).  The meaning of :func:`_interval_function`."""
         n = self.robot.dof
         o = 1 + 5 * n
-        out = np.maximum.reduce(r, axis=1)
-        worst = np.argmax(r[:, :, o : o + n], axis=1)  # (K, n); the first NaN when there is one
-        # terms of the worst piece: flat row index k * S + worst, columns 1 + t * n + j
-        rows = (np.arange(kk)[:, None] * ns + worst)[:, None, :]  # (K, 1, n)
-        out[:, 1:o] = r.reshape(kk * ns, width)[rows, self._term_cols].reshape(kk, 5 * n)
         speed = out[:, o + 2 * n : o + 3 * n]
         if self._speed_dep:
             out[:, o + n : o + 2 * n] = np.minimum(self._peak, self._stall - self._slope * speed)
@@ -2039,46 +2026,108 @@ class FeasibilityChecker:
         out[:, 0] = np.maximum(out[:, 0], over)
         return out
 
+    def _leaf_rows(self, per_piece, ctrl, h):
+        """Per-piece rows (P, width) of pieces with control points (P, 4, dim) and durations (P,)."""
+        n = self.robot.dof
+        p = ctrl.shape[0]
+
+        def fill(z):
+            z[:, : 4 * n] = ctrl.reshape(p, 4 * n)
+            z[:, 4 * n] = h
+
+        return per_piece.rows(p, fill).copy()
+
+    def _split(self, ctrl, h, parts: int):
+        """Every piece (P, 4, dim), (P,) cut into ``parts`` equal pieces (de Casteljau as one
+        matrix product), piece by piece in order."""
+        flat = self._split_cache.get(parts)
+        if flat is None:
+            edges = np.arange(parts + 1) / parts
+            flat = np.ascontiguousarray(restriction_matrices(3, edges[:-1], edges[1:]).reshape(-1, 4))
+            self._split_cache[parts] = flat
+        p, _, d = ctrl.shape
+        return (flat @ ctrl).reshape(p * parts, 4, d), np.repeat(h / parts, parts)
+
+    def _reduce_leaves(self, iv: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-interval rows from pieces of any widths, as :func:`_interval_function` reduces
+        them: (the intervals, their rows)."""
+        n = self.robot.dof
+        o = 1 + 5 * n
+        order = np.argsort(iv, kind="stable")
+        iv, rows = iv[order], rows[order]
+        starts = np.flatnonzero(np.r_[True, iv[1:] != iv[:-1]])
+        ends = np.r_[starts[1:], iv.size] - 1
+        out = np.maximum.reduceat(rows, starts, axis=0)
+        for j in range(n):  # the terms of each interval's worst piece, joint by joint
+            worst = np.lexsort((rows[:, o + j], iv))[ends]
+            out[:, self._term_cols[:, j]] = rows[worst][:, self._term_cols[:, j]]
+        return iv[starts], self._interval_verdict(out)
+
+    def _refine_pieces(self, per_piece, ctrl, h, out):
+        """Re-bound the failing intervals on finer pieces, refining only the pieces that fail.
+
+        The failing intervals are cut into ``4 subdivide`` pieces; every piece that still
+        fails is cut into 4 (at the end into 2), down to ``1 / max_subdivide`` of its interval.
+        Every piece's row bounds its own stretch, so an interval is bounded by the reduction of
+        its current pieces (:meth:`_reduce_leaves`).  Returns the refined rows, or None when a
+        piece cannot be refined further, its last refinement improved it by less than its
+        remaining excess (the step-by-step route then writes the reject).
+        """
+        n = self.robot.dof
+        o = 1 + 5 * n
+        idx = np.flatnonzero(out[:, 0] > 0)
+        m = 4 * self.subdivide
+        if m > self.max_subdivide:
+            return None
+        iv = np.repeat(idx, m)
+        pc, ph = self._split(ctrl[idx], h[idx], m)
+        width = m  # pieces per interval at the current depth
+        parent = None
+        done_iv, done_rows = [], []
+        while iv.size:
+            rows = self._leaf_rows(per_piece, pc, ph)
+            bad = rows[:, 0] > 0
+            done_iv.append(iv[~bad])
+            done_rows.append(rows[~bad])
+            if not bad.any():
+                break
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
+                if parent is not None and np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio)):
+                    return None  # a refinement that will not get there
+            split = min(4, self.max_subdivide // width)
+            if split < 2:
+                return None  # as fine as allowed and still failing
+            width *= split
+            parent = np.repeat(ratio, split)
+            iv = np.repeat(iv[bad], split)
+            pc, ph = self._split(pc[bad], ph[bad], split)
+        which, rows = self._reduce_leaves(np.concatenate(done_iv), np.concatenate(done_rows))
+        out[which] = rows
+        return None if (out[:, 0] > 0).any() else out
+
     def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
-        """The compiled check with its own refinement of failing intervals (x4 pieces a round up
-        to ``max_subdivide``); None when some interval still fails (the caller then takes the
-        step-by-step route, which writes the reject's full report)."""
+        """The compiled check: every interval on ``subdivide`` pieces in one call, then the
+        failing ones refined piece by piece (:meth:`_refine_pieces`); None when some interval
+        still fails (the caller then takes the step-by-step route, which writes the reject's
+        full report)."""
         n = self.robot.dof
         h = np.diff(t_grid)
         if not h.min() > 0:
             return None  # the step-by-step route raises the error
-        pieces = self.subdivide
         fused, per_interval = fused
         kk = ctrl.shape[0]
-        if kk > per_interval._MAX_BATCH:
-            return None
-        z, run, res = per_interval.batch(kk)
-        z[:, : 4 * n] = ctrl.reshape(kk, 4 * n)
-        z[:, 4 * n] = h
-        run()
-        out = res.copy()
+
+        def fill(z):
+            z[:, : 4 * n] = ctrl.reshape(kk, 4 * n)
+            z[:, 4 * n] = h
+
+        out = per_interval.rows(kk, fill).copy()
+        if (out[:, 0] > 0).any():
+            out = self._refine_pieces(fused, ctrl, h, out)
+            if out is None:
+                return None
         o = 1 + 5 * n
-        prev = None
-        fail = out[:, 0] > 0
-        while fail.any():
-            if pieces >= self.max_subdivide:
-                return None
-            idx = np.flatnonzero(fail)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.nan_to_num(np.max(out[idx, o : o + n] / out[idx, o + n : o + 2 * n], axis=1), nan=np.inf)
-            with np.errstate(invalid="ignore"):  # inf - inf where a piece was not regular yet
-                hopeless = np.isfinite(ratio) & (ratio - 1.0 > prev[fail] - ratio) if prev is not None else None
-            if hopeless is not None and hopeless.any():
-                return None  # a refinement that will not get there: the long route rejects it
-            prev = np.full(out.shape[0], np.inf)
-            prev[idx] = ratio
-            pieces = min(pieces * 4, self.max_subdivide)
-            finer = self._fused_pieces(fused, ctrl[idx], h[idx], pieces)
-            if finer is None:
-                return None
-            # Each subdivision's row is a sound bound on its own: the finest one is reported.
-            out[idx] = finer
-            fail = out[:, 0] > 0
         terms = out[:, 1 : 1 + 5 * n].reshape(kk, 5, n).transpose(1, 0, 2)
         o = 1 + 5 * n
         q_range = np.stack([-out[:, o + 3 * n : o + 4 * n], out[:, o + 4 * n :]], axis=-1)
@@ -2252,17 +2301,12 @@ class FeasibilityChecker:
         returns (P, layout size) (a view of the buffer when it fits one, valid until the next
         call)."""
         n = self.robot.dof
-        p = ctrl_rows.shape[0]
-        if p <= self._kernel._MAX_BATCH:  # fill the kernel's input buffer in place
-            z, run, res = self._kernel.batch(p)
-        else:
-            z = np.empty((p, 4 * n + 1))
-        z[:, : 4 * n] = ctrl_rows
-        z[:, 4 * n] = h
-        if p <= self._kernel._MAX_BATCH:
-            run()
-            return res
-        return self._kernel(z)
+
+        def fill(z):
+            z[:, : 4 * n] = ctrl_rows
+            z[:, 4 * n] = h
+
+        return self._kernel.rows(ctrl_rows.shape[0], fill)
 
     def _unpack(self, out):
         """Kernel rows (K, layout size) -> (constants rows, outside, kinematic bounds)."""
