@@ -164,7 +164,8 @@ md(r"""
 `deformopt.retarget.Retargeter` runs the whole online pipeline (nearest library entries, spline
 deformation, the check, re-tuning, more segments, other entries).  With the nominal model the
 honest disturbance bound is the one just measured for it, and requests near the library's motions
-that the pipeline must then reject exist.  The fitted model is a re-identified model of the *same
+that the pipeline must then reject exist (the search below asks for them 40 % faster than the
+stored motions, where the torque bounds bind).  The fitted model is a re-identified model of the *same
 arm* (same kinematics and limits, other dynamics), so it can use the same library:
 `Retargeter(library, robot=fitted, allow_model_update=True)` checks every deformation with the
 fitted model and its `delta` (the stored trajectories are optimal for the nominal model, but the
@@ -179,11 +180,11 @@ lib = nominal_rt.library
 fitted_rt = Retargeter(lib, robot=result.robot, disturbance=result.delta_after, allow_model_update=True)
 rng = np.random.default_rng(1)
 found = None
-for _ in range(300):   # requests near library motions: the first the nominal pipeline rejects and the fitted one accepts
+for _ in range(300):   # faster requests near library motions: the first the nominal pipeline rejects and the fitted one accepts
     e = lib[int(rng.integers(len(lib)))]
     if e.status.name != "CONVERGED":
         continue
-    request = (e.x[0], e.x[-1] + rng.normal(0.0, [0.06, 0.06, 0.15]), e.xd[0], e.xd[-1])
+    request = (e.x[0], e.x[-1] + rng.normal(0.0, [0.02, 0.02, 0.05]), e.xd[0], e.xd[-1], 0.6 * e.duration)
     try:
         res_nominal = nominal_rt(*request)
     except deformopt.DeformoptError:   # unreachable or singular request: draw another
@@ -195,11 +196,11 @@ for _ in range(300):   # requests near library motions: the first the nominal pi
         found = request
         break
 assert found is not None
-print("request: start", np.round(found[0], 3), "goal", np.round(found[1], 3), "goal velocity", np.round(found[3], 3))
+print("request: start", np.round(found[0], 3), "goal", np.round(found[1], 3), "goal velocity", np.round(found[3], 3), f"duration {found[4]:.2f} s")
 print("retarget pipeline, nominal model, measured delta:", "accepted" if res_nominal.accepted else "rejected", "-", res_nominal.reason)
 print("retarget pipeline, fitted model, measured delta:", "accepted" if res_fitted.accepted else "rejected", "-", res_fitted.reason)
 # The entry the fitted pipeline used, deformed the same way, checked with both models (finest pieces):
-deformed_entry = fitted_rt.deformer(res_fitted.entry).deform(*found)
+deformed_entry = fitted_rt.deformer(res_fitted.entry).deform(*found[:4], duration=found[4])
 for label, checker in (("nominal model, measured delta:", nominal_rt.refined_checker), ("fitted model, measured delta: ", fitted_rt.refined_checker)):
     rep = checker.check(deformed_entry)
     print(f"{label} entry {res_fitted.entry}, one segment: {rep.status.name} (max bound/limit {np.nanmax(rep.bound / rep.limit):.3f})")

@@ -122,7 +122,7 @@ def test_goal_beyond_the_speed_limits_is_rejected_at_once(planar):
 
 def test_too_violent_goal_is_rejected_with_the_dominant_term(planar):
     # Inside the speed limits but too fast for the library's durations.
-    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53 * 0.6, 0.66 * 0.6, 0.03 * 0.6])
+    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53 * 0.8, 0.66 * 0.8, 0.03 * 0.8])
     assert not res.accepted
     assert res.reason.startswith("rejected") and ("dominant term" in res.reason or "joint" in res.reason)
     # a reject carries nothing that could be executed

@@ -130,12 +130,15 @@ the tight mode: the whole per-piece computation (interval IK, model entries at t
 Lipschitz margins, refined kinematic bounds) is one scalar casadi graph
 (:func:`_piece_function`), mapped over the pieces and JIT-compiled.  For the per-joint form
 at the checker's gains the torque bounds are compiled into the same graph
-(:func:`_fused_function`), so a check that accepts is one call per refinement round (about
-1.2 us per piece on the SCARA and 2.3 us on the planar arm on a 2-core VM, 2 pieces per
-interval by default) plus a dozen numpy operations; the bound of a piece then uses the
-piece's own kinematic bounds, so it is never looser than the step-by-step route (which takes
-the maxima over the interval's pieces first).  A check that fails there is redone step by
-step (numpy arithmetic on the kernel's rows), which also writes the reject's detail.
+(:func:`_fused_function`; :func:`_interval_function` cuts an interval into its ``subdivide``
+pieces and reduces them inside the graph), so a check that accepts is one call (about 1.2 us
+per piece on the SCARA and 2.5 us on the planar arm on a 2-core VM, 2 pieces per interval by
+default) plus a dozen numpy operations, and one more call per refinement round, in which only
+the pieces that still fail are cut again (:meth:`FeasibilityChecker._refine_pieces`).  The
+bound of a piece uses the piece's own kinematic bounds, so it is never looser than the
+step-by-step route (which takes the maxima over the interval's pieces first).  A check that
+fails there is redone step by step (numpy arithmetic on the kernel's rows), which also writes
+the reject's detail.
 ``scope="cells"`` looks the constants up in the precomputed task-cell table (no model
 evaluation; a few hundred microseconds, but the cells' joint boxes are wide, so it is loose
 and near-singular cells reject).  ``scope="region"`` uses the maxima over the whole region
@@ -1802,7 +1805,7 @@ class FeasibilityChecker:
     scope : {"segment", "cells", "region"}
         Where the robot constants come from: ``"segment"`` evaluates them on every
         superimposed interval's own joint box (interval IK of its task range, one batched
-        model evaluation: tightest, about a millisecond); ``"cells"`` looks them up in the
+        model evaluation: tightest, 0.1-1 ms for 40 intervals); ``"cells"`` looks them up in the
         precomputed task-cell table (a gather: fastest, looser); ``"region"`` uses the
         maxima over the whole region (the paper's workspace constants).
     initial_error : tuple of array_like (e0, ed0), optional
@@ -1817,7 +1820,8 @@ class FeasibilityChecker:
         at half the cost of the online check.
     max_subdivide : int
         Intervals whose bound exceeds the limit (or that look singular) are re-bounded on
-        4x finer pieces, repeatedly up to this many pieces, before the verdict (needs
+        4x finer pieces (only the pieces that still fail, on the compiled route), repeatedly
+        down to ``1 / max_subdivide`` of the interval, before the verdict (needs
         ``deformed.ctrl``; ``max_subdivide = subdivide`` switches it off).
 
     Raises

@@ -98,13 +98,18 @@ class RetargetSettings:
     Attributes
     ----------
     entries : int
-        How many nearest library entries may be tried (>= 1).
+        How many nearest library entries may be tried (>= 1).  8 by default: on the acceptance
+        grid of ``benchmarks/bench_retarget.py`` (planar3dof) 4 entries rejected 18 goals, 10
+        of which a DirCol re-solve passes (the deformations of the nearest entries push joint 3
+        past its limit); 8 entries accept 8 of those 18.  An entry whose failure no gains or
+        finer pieces can fix (a joint speed beyond the speed or drive limit at a grid point)
+        costs only its check, so the extra entries make most rejects only slightly slower.
     retune : bool
         Try minimax PD re-tuning when a check fails.
     pieces, max_pieces : int
         The check bounds each superimposed interval on ``pieces`` Bernstein pieces and
         re-bounds the failing ones on finer pieces (x4 per round, de Casteljau subdivision of
-        the interval's control points) up to ``max_pieces``.
+        the failing pieces' control points) down to ``1 / max_pieces`` of an interval.
     fallback_pieces : int
         The "more segments" fallback: the same re-bounding up to this many pieces (tighter
         bounds, more computation); ``fallback_pieces <= max_pieces`` switches it off.
@@ -123,7 +128,7 @@ class RetargetSettings:
         the bound's slack; 0.02 rad (about 1 degree) accepts that and nothing more.
     """
 
-    entries: int = 4
+    entries: int = 8
     retune: bool = True
     pieces: int = 2
     max_pieces: int = 64
@@ -369,6 +374,37 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     return ""
 
 
+def _certain_speed_violation(robot, deformed) -> str:
+    """Why no gains and no finer pieces can make this motion pass ("" when that is not certain).
+
+    The exact joint speeds at the grid times (IK and ``J^-1 xd`` of the interval end points)
+    are lower bounds of every per-interval speed bound the check uses, so a speed above the
+    joint speed limit, or above the speed where a speed-dependent torque limit falls below zero
+    (where every torque bound, being positive, exceeds it), fails every re-check.  Re-tuning and
+    more pieces are then skipped (a reject is not made any earlier: other entries are tried).
+    """
+    from .errors import DeformoptError
+
+    ctrl = np.asarray(deformed.ctrl, dtype=float)
+    h = np.diff(deformed.t_grid)[:, None]
+    x = np.concatenate([ctrl[:, 0], ctrl[-1:, 3]])
+    xd = np.concatenate([3.0 * (ctrl[:, 1] - ctrl[:, 0]) / h, 3.0 * (ctrl[-1:, 3] - ctrl[-1:, 2]) / h[-1:]])
+    try:
+        speed = np.abs(robot.inverse_velocity(robot.inverse_kinematics(x, check_limits=False), xd))
+    except DeformoptError:  # unreachable or singular end points: the check's reason stands
+        return ""
+    lim = robot.limits
+    cap = lim.qd_max * (1 + 1e-9)
+    tl = lim.torque
+    if tl.type != "box":
+        cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
+    over = speed > cap
+    if not over.any():
+        return ""
+    k, j = np.argwhere(over)[0]
+    return f"joint {j + 1} moves at {speed[k, j]:.2f} rad/s at t = {deformed.t_grid[k]:.3g} s, beyond {cap[j]:.2f} rad/s (speed or drive limit): no gains or finer pieces can help"
+
+
 def _disturbance(value, mode: str, robot):
     """The :class:`~deformopt.feasibility.DisturbanceBound` from a bound, a number/array or None."""
     from .feasibility import DisturbanceBound
@@ -606,7 +642,10 @@ class Retargeter:
                 spent["check"] += c - b
                 ratio = _worst_ratio(report)
                 kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
-                fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, kin or _describe(report, ratio), time.perf_counter() - b))
+                # A failure that neither re-tuning nor finer pieces can fix goes straight to the next entry.
+                certain = "" if report.accepted else _certain_speed_violation(self.robot, deformed)
+                detail = kin or (f"{_describe(report, ratio)}; {certain}" if certain else _describe(report, ratio))
+                fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, detail, time.perf_counter() - b))
                 if report.accepted and not kin:
                     why = {
                         FallbackKind.DIRECT: "accepted directly",
@@ -616,7 +655,7 @@ class Retargeter:
                     return finish(True, why, deformed, self.gains, report, idx)
                 if best is None or ratio < best[0]:
                     best = (ratio, idx, report, fallbacks[-1].detail)
-                if kin:  # torque-feasible but kinematically not: gains cannot help, another entry may
+                if kin or certain:  # gains or pieces cannot help; another entry may
                     break
                 if self.settings.retune:
                     tuned = retune(checker, deformed, report=report)
