@@ -191,6 +191,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: Threads over which a large batch of pieces is evaluated (DEFORMOPT_THREADS; default: up to
+#: 2 of the machine's cores; 1 evaluates serially).
+_THREADS = max(1, int(os.environ.get("DEFORMOPT_THREADS", min(2, os.cpu_count() or 1))))
+
 #: Names of the torque-bound terms, in the order of :attr:`FeasibilityReport.terms`.
 TERMS = ("inertial", "feedback", "coriolis", "gravity", "friction")
 
@@ -579,7 +583,7 @@ class _Evaluator:
             except Exception as exc:  # no working C compiler: the interpreted function is exact too
                 logger.warning("JIT compilation of %s failed (%s); using the casadi virtual machine", name, exc)
         self._cache: dict = {}
-
+        self._ops = int(self.fun.n_instructions())
         self._fixed = np.zeros(0)
 
     def with_fixed(self, fixed) -> "_Evaluator":
@@ -596,7 +600,11 @@ class _Evaluator:
     def _slot(self, size: int):
         slot = self._cache.get(size)
         if slot is None:
-            fm = self.fun.map(size)
+            # Large batches are split over threads (the rows are independent, so the result does
+            # not depend on it).  Starting the threads costs about as much as 200,000 operations
+            # (measured: 100 SCARA intervals gain nothing, 100 planar ones 25 %).
+            threads = _THREADS > 1 and size * self._ops >= 300_000
+            fm = self.fun.map(size, "thread", _THREADS) if threads else self.fun.map(size)
             buf, run = fm.buffer()
             arg = np.zeros((size, self.n_in))  # (size, n_in) C order = (n_in, size) column-major
             if self._fixed.size:
