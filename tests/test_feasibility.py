@@ -595,6 +595,11 @@ def test_nan_control_points_raise_instead_of_rejecting():
         checker.check(bad)
     with pytest.raises(InputError, match="ctrl"):
         checker.check(SimpleNamespace(**{**vars(bad), "ctrl": ctrl[:-1]}))
+    good = {**vars(bad), "ctrl": np.array(deformed.ctrl)}
+    with pytest.raises(InputError, match="strictly increasing"):  # the compiled route must not take it
+        checker.check(SimpleNamespace(**{**good, "t_grid": deformed.t_grid[::-1].copy()}))
+    with pytest.raises(InputError, match="at least 2 times"):
+        checker.check(SimpleNamespace(t_grid=np.zeros(1), x_range=np.zeros((0, 3, 2)), xd_bound=np.zeros(0), xdd_bound=np.zeros(0), ctrl=np.zeros((0, 4, 3))))
 
 
 @pytest.mark.parametrize("name", ROBOTS)

@@ -2125,7 +2125,7 @@ class FeasibilityChecker:
         full report)."""
         n = self.robot.dof
         h = np.diff(t_grid)
-        if not h.min() > 0:
+        if h.size == 0 or not h.min() > 0:
             return None  # the step-by-step route raises the error
         fused, per_interval = fused
         kk = ctrl.shape[0]
@@ -2205,6 +2205,8 @@ class FeasibilityChecker:
         t_grid = np.asarray(t_grid, float)
         x1 = np.asarray(xd_bound, float)
         x2 = np.asarray(xdd_bound, float)
+        if t_grid.ndim != 1 or t_grid.shape[0] < 2:
+            raise InputError(f"t_grid must be a 1-D grid of at least 2 times (one interval), got shape {t_grid.shape}")
         kk = t_grid.shape[0] - 1
         if x1.shape != (kk,) or x2.shape != (kk,):
             raise InputError(f"xd_bound {x1.shape} and xdd_bound {x2.shape} must have one value per interval of t_grid, ({kk},)")
