@@ -23,7 +23,7 @@ def finite_array(name: str, value, *, shape: tuple | None = None) -> np.ndarray:
         if not ok:
             want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
             raise InputError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # the method: np.all's wrapper costs more than the test here
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise InputError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
     return arr

@@ -562,7 +562,7 @@ class Retargeter:
     def _boundary_speed(self, qd) -> str:
         """Why a boundary state is beyond the joint speed limits ("" if it is not)."""
         over = np.abs(qd) > self.robot.limits.qd_max
-        if not np.any(over):
+        if not over.any():
             return ""
         i, j = np.argwhere(over)[0]
         return (

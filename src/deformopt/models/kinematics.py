@@ -134,7 +134,7 @@ class PlanarChain:
         r_in, r_out = self.reach()
         dist = np.maximum(r - r_out, r_in - r)
         bad = dist > -margin
-        if np.any(bad):
+        if bad.any():
             i = int(np.argmax(dist))
             what = "wrist point" if len(self.task) == 3 else "tool point"
             raise UnreachableError(
@@ -143,7 +143,7 @@ class PlanarChain:
                 f"({max(dist[i], 0.0):.4f} m outside); move the goal inward",
                 distance=max(float(dist[i]), 0.0),
             )
-        c2 = np.clip((r**2 - l[0] ** 2 - l[1] ** 2) / (2 * l[0] * l[1]), -1.0, 1.0)
+        c2 = np.minimum(np.maximum((r**2 - l[0] ** 2 - l[1] ** 2) / (2 * l[0] * l[1]), -1.0), 1.0)  # rounding only
         q2 = self.elbow * np.arccos(c2)
         q1 = np.arctan2(wy, wx) - np.arctan2(l[1] * np.sin(q2), l[0] + l[1] * np.cos(q2))
         q1 = (q1 + np.pi) % (2 * np.pi) - np.pi

@@ -470,7 +470,7 @@ class Robot:
         if check_limits:
             lo, hi = self.limits.q_min, self.limits.q_max
             bad = (q < lo - 1e-12) | (q > hi + 1e-12)
-            if np.any(bad):
+            if bad.any():
                 i, j = np.argwhere(bad)[0]
                 raise UnreachableError(
                     f"pose {np.array2string(xb[i], precision=4)} needs q{j + 1} = {q[i, j]:.4f} rad on the "
@@ -511,7 +511,7 @@ class Robot:
         xdb, s2 = as_batch("xd", xd, self.dof)
         n = max(qb.shape[0], xdb.shape[0])
         s = np.abs(np.sin(qb[:, 1]))
-        if np.any(s < min_sin_q2):
+        if (s < min_sin_q2).any():
             i = int(np.argmin(s))
             raise SingularityError(f"configuration {i} (q2 = {qb[i, 1]:.3g} rad) is singular; move away from q2 = 0 or pi")
         J = np.broadcast_to(self.kinematics.jacobian_np(qb), (n, self.dof, self.dof))
