@@ -18,7 +18,7 @@ import numpy as np
 
 from deformopt import collocation
 from deformopt.errors import DeformoptError, InputError
-from deformopt.retarget import FallbackKind, Retargeter
+from deformopt.retarget import FallbackKind, Retargeter, RetargetSettings
 from deformopt.simulate import Disturbance
 
 from _timing import percentiles
@@ -54,14 +54,8 @@ def _dircol_check(rt, start, goal, goal_vel, duration, cons, warm=None):
         return None, False
     if res.status.name != "CONVERGED":
         return res, False
-    from deformopt.lte import SplineDeformer
-
-    from deformopt.retarget import _kinematic_violation
-
-    d = SplineDeformer(res.t, res.x, res.xd, segments=1, xd_bound=res.xd_bound, xdd_bound=res.xdd_bound).deform(res.x[0], res.x[-1])
-    # the same check as retarget's: torque bound (finest pieces) and joint limits / speeds
-    report = (rt.refined_checker or rt.checker).check(d)
-    return res, bool(report.accepted) and not _kinematic_violation(rt.robot, d, report, rt.settings.joint_tolerance)
+    _, report, kin = rt.check_optimum(res)  # the same check as retarget's, on the finest pieces
+    return res, bool(report.accepted) and not kin
 
 
 def rows(quick: bool) -> list[dict]:
@@ -135,6 +129,18 @@ def rows(quick: bool) -> list[dict]:
         sample = [item for item in rejected if item[2].entry is not None][: 6 if quick else 30]
         missed = sum(_dircol_check(rt, case["start"], g, gv, float(rt.library[r.entry].duration), cons)[1] for g, gv, r in sample)
         out.append({"name": f"{name}: missed opportunities (rejected, DirCol passes)", "value": 100.0 * missed / max(len(sample), 1), "unit": "%", "note": f"{missed} of {len(sample)} rejected goals re-solved"})
+        # The opt-in re-solve fallback on the same rejected goals.
+        t0 = time.perf_counter()
+        rs = Retargeter(rt.library, settings=RetargetSettings(resolve=True))
+        build = time.perf_counter() - t0
+        got, took = 0, []
+        for g, gv, _ in sample:
+            t0 = time.perf_counter()
+            got += int(rs(case["start"], g, goal_vel=gv).accepted)
+            took.append(time.perf_counter() - t0)
+        if took:
+            out.append({"name": f"{name}: opt-in DirCol re-solve on those rejected goals: accepted", "value": 100.0 * got / len(took), "unit": "%",
+                        "note": f"{got} of {len(took)}; median {np.median(took) * 1e3:.0f} ms per call; NLP built in {build:.1f} s"})
         # False accepts: closed loop under the assumed disturbance class.
         false, sims = 0, 0
         for g, gv, r in accepted[: 6 if quick else 40]:

@@ -315,3 +315,23 @@ def test_min_time_along_the_thesis_circle_matches_the_published_time(robots):
     assert res.duration == pytest.approx(3.683, rel=0.01)
     lo, hi = robots["scara"].torque_limits(res.qd)
     assert np.all(res.tau <= hi + 1e-3) and np.all(res.tau >= lo - 1e-3)
+
+
+def test_joint_margin_keeps_the_plan_inside_the_limits(robots):
+    """The paper-like goal with a goal velocity rides joint 3's lower limit; a margin moves the
+    whole plan (grid points and centres) inside by it, at some cost; bad margins raise."""
+    r = robots["planar3dof"]
+    lim = r.limits
+    goal, goal_vel = np.array([-0.23, 0.56, 0.64]), np.array([-0.2, 0.2, 0.0])
+    free = co.solve(r, PAPER_START, goal, goal_vel=goal_vel, duration=1.0, N=24)
+    margin = 0.04
+    res = co.solve(r, PAPER_START, goal, goal_vel=goal_vel, duration=1.0, N=24, constraints=co.Constraints(joint_margin=margin))
+    assert free.ok and res.ok
+    assert free.q.min(axis=0)[2] < lim.q_min[2] + margin  # the limit is active without the margin
+    ts = np.concatenate([res.t, 0.5 * (res.t[:-1] + res.t[1:])])
+    q = res.sample(ts).q
+    assert np.all(q >= lim.q_min + margin - 1e-6) and np.all(q <= lim.q_max - margin + 1e-6)
+    assert res.cost >= free.cost - 1e-9
+    for bad in (-0.01, 0.6, float("nan")):
+        with pytest.raises(InputError, match="joint_margin"):
+            co.Constraints(joint_margin=bad)

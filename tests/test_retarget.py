@@ -113,6 +113,23 @@ def test_next_entry_fallback(planar):
     _assert_sound_in_closed_loop(res, seeds=(0,))
 
 
+def test_opt_in_dircol_resolve_after_the_entries(planar):
+    """With one entry allowed, its deformation crosses joint 3's limit; the opt-in re-solve
+    (planned inside the limits by a margin) passes the same check, and is sound in closed loop."""
+    request = (PAPER_START, PAPER_GOAL, None, [-0.2, 0.2, 0.0])
+    plain = Retargeter(planar.library, settings=RetargetSettings(entries=1))(*request)
+    assert not plain.accepted and "joint 3" in plain.reason
+    assert all(f.kind is not FallbackKind.RESOLVE for f in plain.fallbacks)  # off by default
+    res = Retargeter(planar.library, settings=RetargetSettings(entries=1, resolve=True))(*request)
+    assert res.accepted and res.fallbacks[-1].kind is FallbackKind.RESOLVE and res.entry is None
+    assert "re-solve" in res.reason and res.timings.resolve > 0
+    lim = planar.robot.limits
+    q = res.report.joint_range
+    assert np.all(q[..., 0] >= lim.q_min - planar.settings.joint_tolerance) and np.all(q[..., 1] <= lim.q_max + planar.settings.joint_tolerance)
+    np.testing.assert_allclose(res.x[[0, -1]], [PAPER_START, PAPER_GOAL], atol=1e-6)
+    _assert_sound_in_closed_loop(res, seeds=(0,))
+
+
 def test_goal_beyond_the_speed_limits_is_rejected_at_once(planar):
     # The paper's deformed goal velocity needs qd2 = -6.05 rad/s at that pose (limit 5 rad/s).
     res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53, 0.66, 0.03])

@@ -219,6 +219,11 @@ class Constraints:
         ``[0, 1)``; an NLP parameter, so it may be changed per solve.
     joint_limits : bool
         Enforce ``q_min <= q <= q_max`` at grid points and centres.
+    joint_margin : float, rad
+        Plan that far inside the joint limits, at every point including the boundary states
+        (a boundary state inside the margin makes the problem infeasible): a trajectory that
+        rides a limit between its collocation points crosses it slightly, and a sound range
+        bound of it crosses it more.
     velocity_limits : bool
         Enforce ``|qd| <= qd_max``.
     singularity_margin : float, rad
@@ -234,6 +239,7 @@ class Constraints:
 
     torque_reserve: float = 0.0
     joint_limits: bool = True
+    joint_margin: float = 0.0
     velocity_limits: bool = True
     singularity_margin: float = 0.05
     obstacles: tuple = ()
@@ -247,6 +253,8 @@ class Constraints:
             raise InputError(f"torque_reserve must be in [0, 1), got {self.torque_reserve}")
         if not 0 < self.min_duration < self.max_duration:
             raise InputError(f"need 0 < min_duration < max_duration, got {self.min_duration}, {self.max_duration}")
+        if not (np.isfinite(self.joint_margin) and 0 <= self.joint_margin < 0.5):
+            raise InputError(f"joint_margin must be in [0, 0.5) rad, got {self.joint_margin}")
         if not 0 <= self.singularity_margin < 1.5:
             raise InputError(f"singularity_margin must be in [0, 1.5) rad, got {self.singularity_margin}")
         obs = tuple(o if isinstance(o, Disc) else Disc(**o) for o in self.obstacles)
@@ -267,6 +275,10 @@ class Constraints:
         for k in ("workspace_lower", "workspace_upper"):
             if d[k] is not None:
                 d[k] = list(d[k])
+        # Fields added after libraries were shipped are written only when set, so the task keys
+        # (hashes of this dict) of existing libraries stay the same.
+        if d["joint_margin"] == 0.0:
+            del d["joint_margin"]
         return {k: v for k, v in d.items() if v is not None}
 
 
@@ -523,8 +535,8 @@ def robot_system(robot, constraints: Constraints | None = None) -> SecondOrderSy
     fwd = ca.Function("forward", [q, qd, qdd], [fns.fk(q), J @ qd, J @ qdd + fns.jdot_qd(q, qd)], ["z", "zd", "zdd"], ["y", "yd", "ydd"])
     lim = robot.limits
     big = np.full(n, np.inf)
-    z_lo = lim.q_min.copy() if c.joint_limits else -big
-    z_hi = lim.q_max.copy() if c.joint_limits else big.copy()
+    z_lo = lim.q_min + c.joint_margin if c.joint_limits else -big
+    z_hi = lim.q_max - c.joint_margin if c.joint_limits else big.copy()
     # The elbow branch: q2 strictly on its side (the margin also keeps J invertible).
     m = max(c.singularity_margin, 1e-6)
     if robot.kinematics.elbow > 0:

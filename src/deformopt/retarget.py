@@ -50,6 +50,7 @@ class FallbackKind(enum.Enum):
     RETUNE = "retune"  # minimax re-tuning of the PD gains
     SEGMENTS = "segments"  # more segments: failing intervals re-bounded on finer pieces
     NEXT_ENTRY = "next_entry"  # another library entry
+    RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
 
 
 @dataclass(frozen=True)
@@ -85,10 +86,11 @@ class Timings:
     deform: float = 0.0
     check: float = 0.0
     retune: float = 0.0
+    resolve: float = 0.0
     total: float = 0.0
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("validate", "query", "deform", "check", "retune", "total")}
+        return {k: getattr(self, k) for k in ("validate", "query", "deform", "check", "retune", "resolve", "total")}
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,13 @@ class RetargetSettings:
         Torque-bound form of the checker (per-joint rows, or the paper's all-joint norms).
     scope : {"segment", "cells", "region"}
         Where the checker's robot constants come from (per-interval joint boxes: tightest).
+    resolve : bool
+        After every entry failed, solve DirCol for the requested states (the library's grid
+        size, minimum energy, its torque reserve), warm-started from the nearest entry, and
+        check the optimum like any deformation: 10-100 ms more for such requests, and the
+        NLP is built when the retargeter is (1-2 s).  Off by default (the pipeline of method.md
+        section 7 rejects there): with 8 entries it turns 3 of the 10 planar3dof rejects of
+        the benchmark grid into accepts.
     joint_tolerance : float, rad
         How far the *bound* of a joint's range may pass its position limit.  Library
         trajectories ride on active joint limits (collocation enforces them at the nodes and
@@ -137,6 +146,7 @@ class RetargetSettings:
     form: str = "per_joint"
     scope: str = "segment"
     joint_tolerance: float = 0.02
+    resolve: bool = False
 
     def __post_init__(self):
         if int(self.entries) < 1:
@@ -168,7 +178,9 @@ class RetargetResult:
     report : deformopt.feasibility.FeasibilityReport or None
         The report of the accepted check, or of the attempt that came closest when rejected.
     entry : int or None
-        Index of the library entry used (or the closest one tried, when rejected).
+        Index of the library entry used (or the closest one tried, when rejected); None when
+        the motion is a DirCol re-solve (``RetargetSettings.resolve``) or the request was
+        rejected before any entry was tried.
     fallbacks : tuple of Fallback
         Every attempt, in order.
     timings : Timings
@@ -490,6 +502,7 @@ class Retargeter:
         self.checker = checker(st.max_pieces)
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
+        self._resolver = self._build_resolver() if st.resolve else None
         self.setup_time = time.perf_counter() - t0
         log.info("retargeter for %s ready in %.3f s (%d entries)", self.robot.name, self.setup_time, len(self.library))
 
@@ -518,6 +531,35 @@ class Retargeter:
                 raise LibraryError(f"library {self.library.path}: stored robot constants are unreadable ({exc}); recompute them with: deformopt constants ROBOT --library LIBRARY") from exc
         log.warning("library %s stores no robot constants; computing them over its region (once per process; store them with: deformopt constants %s --library %s)", self.library.path, self.robot.name, self.library.path)
         return feasibility.compute_constants(self.robot, region=self.library.region)
+
+    def _build_resolver(self):
+        """The DirCol problem of the opt-in re-solve: the library's grid and torque reserve."""
+        from .collocation import CollocationProblem, Constraints
+
+        spec = self.library.manifest.get("spec", {}) if isinstance(self.library.manifest, dict) else {}
+        n_grid = int(spec.get("N", self.library[int(np.flatnonzero(self.library.converged)[0])].N))
+        reserve = float(spec.get("constraints", {}).get("torque_reserve", 0.0))
+        # Inside the joint limits by twice the tolerance the range check allows: the optimum
+        # rides its active limits, and a range bound of it must not cross them by more.
+        cons = Constraints(torque_reserve=reserve, joint_margin=2.0 * self.settings.joint_tolerance)
+        return CollocationProblem(self.robot, n_grid, cost="energy", constraints=cons)
+
+    def check_optimum(self, optimum):
+        """Check a DirCol optimum like a deformation: ``(DeformedTrajectory, report, kinematic
+        reason or "")``, with the finest checker.
+
+        Parameters
+        ----------
+        optimum : deformopt.collocation.TrajectoryResult
+            A converged solution for this robot.
+        """
+        from .lte import SplineDeformer
+
+        d = SplineDeformer(optimum.t, optimum.x, optimum.xd, segments=1, xd_bound=optimum.xd_bound, xdd_bound=optimum.xdd_bound)
+        deformed = d.deform(optimum.x[0], optimum.x[-1])  # no change: the optimum itself, with its bounds
+        report = (self.refined_checker or self.checker).check(deformed)
+        kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
+        return deformed, report, kin
 
     def deformer(self, entry: int):
         """The cached :class:`~deformopt.lte.SplineDeformer` of a library entry (one cubic segment:
@@ -604,7 +646,7 @@ class Retargeter:
             raise LibraryError(f"library {self.library.path} has no converged entry to deform")
         fallbacks = []
         best = None  # (worst ratio, entry, report, detail) of the attempt that came closest
-        spent = {"deform": 0.0, "check": 0.0, "retune": 0.0}
+        spent = {"deform": 0.0, "check": 0.0, "retune": 0.0, "resolve": 0.0}
 
         def finish(accepted, reason, deformed, gains, report, entry):
             total = time.perf_counter() - t_start
@@ -673,6 +715,22 @@ class Retargeter:
                         best = (ratio_t, idx, tr, detail)
         if too_fast:
             return finish(False, too_fast, None, self.gains, None, None)
+        if self._resolver is not None:
+            a = time.perf_counter()
+            near = candidates[0][0]
+            entry = self.library[near]
+            optimum = self._resolver.solve(start, goal, start_vel, goal_vel, duration or entry.duration, warm=entry if entry.cost_name == "energy" else None)
+            if optimum.ok:
+                deformed, report, kin = self.check_optimum(optimum)
+                ratio = _worst_ratio(report)
+                ok = bool(report.accepted and not kin)
+                fallbacks.append(Fallback(FallbackKind.RESOLVE, near, self.settings.fallback_pieces, ok, ratio, kin or _describe(report, ratio), time.perf_counter() - a))
+                spent["resolve"] = time.perf_counter() - a
+                if ok:
+                    return finish(True, f"accepted: a DirCol re-solve warm-started from entry {near} passes the check", deformed, self.gains, report, None)
+            else:
+                fallbacks.append(Fallback(FallbackKind.RESOLVE, near, 0, False, math.inf, f"DirCol re-solve did not converge ({optimum.status.name})", time.perf_counter() - a))
+                spent["resolve"] = time.perf_counter() - a
         ratio, idx, report, detail = best
         reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts); closest: entry {idx}, {detail}"
         return finish(False, reason, None, self.gains, report, idx)

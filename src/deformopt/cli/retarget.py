@@ -19,10 +19,10 @@ def _vector(text: str | None, name: str):
         raise InputError(f"--{name} must be comma-separated numbers like 0.1,0.4,0.7, got {text!r}") from None
 
 
-def _retargeter(robot: str, library: str | None, mode: str, disturbance):
-    from ..retarget import Retargeter
+def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False):
+    from ..retarget import Retargeter, RetargetSettings
 
-    return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance)
+    return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance, settings=RetargetSettings(resolve=resolve))
 
 
 def _retarget(args) -> int:
@@ -34,7 +34,7 @@ def _retarget(args) -> int:
         if robot.home is None:
             raise InputError(f"robot {robot.name!r} has no home pose; give --start")
         start = robot.home
-    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"))
+    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve)
     res = rt(start, _vector(args.goal, "goal"), _vector(args.start_vel, "start-vel"), _vector(args.goal_vel, "goal-vel"), args.duration)
     if args.json:
         print(json.dumps(res.to_dict(samples=args.samples), indent=2))
@@ -70,6 +70,7 @@ def register(sub) -> None:
     p.add_argument("--library", help="path to a library (default the shipped one)")
     p.add_argument("--mode", choices=("linf", "paper"), default="linf", help="tracking-error bound (default linf)")
     p.add_argument("--disturbance", help="disturbance bound: per joint rad/s^2 (linf) or d (paper)")
+    p.add_argument("--resolve", action="store_true", help="when no library entry passes, re-solve DirCol (warm) and check that")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--samples", action="store_true", help="include the sampled trajectory in the JSON")
     p.add_argument("--csv", help="write the sampled trajectory to this CSV file")
