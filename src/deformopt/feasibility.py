@@ -553,7 +553,9 @@ class _Evaluator:
     function over a fixed batch size and binds preallocated numpy buffers with
     :meth:`casadi.Function.buffer` (zero-copy), and optionally JIT-compiles it with the
     system C compiler (``jit=True``; falls back to the virtual machine when no compiler
-    works).  Not thread-safe: one evaluator per thread.
+    works).  Not thread-safe: one evaluator per thread.  :meth:`with_fixed` makes a copy with
+    buffers of its own; an evaluator's fixed inputs are never changed in place, because a
+    ``copy.copy`` of a checker (the gain tuner's) shares its evaluators.
     """
 
     #: Rows per call of a mapped function: larger inputs run in chunks (a map's set-up grows
