@@ -1130,22 +1130,35 @@ def _piece_function(robot) -> ca.Function:
     return ca.Function("piece_bounds", [z], [out], {"cse": True})
 
 
+#: The gain-dependent fixed inputs of :func:`_fused_function`, in order (each dof values but
+#: the constants' inflation row); :meth:`FeasibilityChecker._fused_fixed` writes them.
+_CORE_FIXED = ("e", "ed", "u", "infl", "visc", "coul", "gain", "la", "lb", "lc")
+
+
+def _core_fixed_size(n: int) -> int:
+    """Length of the gain-dependent fixed part of :func:`_fused_function`'s input."""
+    return (len(_CORE_FIXED) - 1) * n + 5 + 3 * n
+
+
+def _core_fixed_parts(fixed, n: int) -> dict:
+    """The gain-dependent fixed inputs (a sequence of SX scalars) by name (:data:`_CORE_FIXED`)."""
+    out, o = {}, 0
+    for name in _CORE_FIXED:
+        m = 5 + 3 * n if name == "infl" else n
+        out[name] = [fixed[o + i] for i in range(m)]
+        o += m
+    return out
+
+
 def _core_terms(robot, row, fixed):
     """Torque bounds of one piece from its kernel row (SX scalars; see :func:`_fused_function`)."""
     n = robot.dof
     nc = 5 + 3 * n
     cols = _columns(n)
     lay = _piece_layout(n)
-    o = 0
-
-    def take(m):
-        nonlocal o
-        vals = [fixed[o + i] for i in range(m)]
-        o += m
-        return vals
-
-    e, ed, u, infl = take(n), take(n), take(n), take(nc)
-    visc, coul, gain, la, lb, lc = (take(n) for _ in range(6))
+    f = _core_fixed_parts(fixed, n)
+    e, ed, u, infl = f["e"], f["ed"], f["u"], f["infl"]
+    visc, coul, gain, la, lb, lc = f["visc"], f["coul"], f["gain"], f["la"], f["lb"], f["lc"]
     r0 = lay["rows"].start
     rows = row[r0 : r0 + nc]
     qd = row[lay["qd"]]
@@ -1173,11 +1186,6 @@ def _core_terms(robot, row, fixed):
         limit.append(ca.fmin(la[i], lb[i] - lc[i] * sp) if robot.limits.torque.type != "box" else la[i])
         speed.append(sp)
     return terms, bound, limit, speed
-
-
-#: Size of the gain-dependent fixed part of :func:`_fused_function`'s input.
-def _core_fixed_size(n: int) -> int:
-    return 3 * n + (5 + 3 * n) + 6 * n
 
 
 def _fused_function(robot) -> ca.Function:
@@ -1250,11 +1258,9 @@ def _interval_function(robot, pieces: int) -> ca.Function:
                 best_t[t][i] = ca.if_else(take, out[1 + t * n + i], best_t[t][i])
             speed[i] = ca.fmax(speed[i], out[o + 2 * n + i])
         q = [ca.fmax(a, out[o + 3 * n + j]) for j, a in enumerate(q)]
-    # The limit at the interval's speed bound (fixed layout of _fused_function: kernel part,
-    # then e, ed, u (dof each), the inflation row, viscous, Coulomb, gain, la, lb, lc).
-    nc = 5 + 3 * n
-    base = n_fixed - _core_fixed_size(n) + 3 * n + nc + 3 * n
-    la, lb, lc = ([fixed[base + k * n + i] for i in range(n)] for k in range(3))
+    # The limit at the interval's speed bound (the gain-dependent part follows the kernel's).
+    core = _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n)
+    la, lb, lc = core["la"], core["lb"], core["lc"]
     if robot.limits.torque.type != "box":
         limit = [ca.fmin(la[i], lb[i] - lc[i] * speed[i]) for i in range(n)]
     else:
@@ -1891,9 +1897,6 @@ class FeasibilityChecker:
         if int(max_subdivide) != max_subdivide or max_subdivide < self.subdivide:
             raise InputError(f"max_subdivide must be an integer >= subdivide = {self.subdivide}, got {max_subdivide!r}")
         self.max_subdivide = int(max_subdivide)
-        edges = np.arange(self.subdivide + 1) / self.subdivide
-        self._restrict = restriction_matrices(3, edges[:-1], edges[1:])  # (S, 4, 4)
-        self._restrict_flat = np.ascontiguousarray(self._restrict.reshape(-1, 4))  # (S * 4, 4)
         if initial_error is None:
             self._e0 = None
         else:
@@ -1943,7 +1946,7 @@ class FeasibilityChecker:
         else:
             lim = (self._tau_max, np.zeros(n), np.zeros(n))
         eb = self.errors
-        parts = (eb.e, eb.ed, eb.u, self._infl, self._v, self._k, self._gain) + lim
+        parts = (eb.e, eb.ed, eb.u, self._infl, self._v, self._k, self._gain) + lim  # the order of _CORE_FIXED
         core = np.concatenate([np.broadcast_to(np.asarray(a, float), (np.size(a),)) for a in parts])
         return np.concatenate([self._kernel_fixed, core])
 
@@ -2051,16 +2054,20 @@ class FeasibilityChecker:
 
         return per_piece.rows(p, fill).copy()
 
-    def _split(self, ctrl, h, parts: int):
-        """Every piece (P, 4, dim), (P,) cut into ``parts`` equal pieces (de Casteljau as one
-        matrix product), piece by piece in order."""
+    def _cut(self, ctrl, parts: int) -> np.ndarray:
+        """Cubic pieces (P, 4, dim) cut into ``parts`` equal pieces each, (P, parts, 4, dim): de
+        Casteljau as one product with a cached matrix."""
         flat = self._split_cache.get(parts)
         if flat is None:
             edges = np.arange(parts + 1) / parts
             flat = np.ascontiguousarray(restriction_matrices(3, edges[:-1], edges[1:]).reshape(-1, 4))
             self._split_cache[parts] = flat
-        p, _, d = ctrl.shape
-        return (flat @ ctrl).reshape(p * parts, 4, d), np.repeat(h / parts, parts)
+        return (flat @ ctrl).reshape(ctrl.shape[0], parts, 4, ctrl.shape[2])
+
+    def _split(self, ctrl, h, parts: int):
+        """:meth:`_cut` flattened, piece by piece in order, with the pieces' durations (P parts,)."""
+        sub = self._cut(ctrl, parts)
+        return sub.reshape(-1, 4, ctrl.shape[2]), np.repeat(h / parts, parts)
 
     def _reduce_leaves(self, iv: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-interval rows from pieces of any widths, as :func:`_interval_function` reduces
@@ -2142,8 +2149,7 @@ class FeasibilityChecker:
             if out is None:
                 return None
         o = 1 + 5 * n
-        terms = out[:, 1 : 1 + 5 * n].reshape(kk, 5, n).transpose(1, 0, 2)
-        o = 1 + 5 * n
+        terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
         q_range = np.stack([-out[:, o + 3 * n : o + 4 * n], out[:, o + 4 * n :]], axis=-1)
         return self._new_report(
             FeasibilityStatus.ACCEPTED, _ACCEPTED, t_grid, out[:, o : o + n], out[:, o + n : o + 2 * n], terms,
@@ -2178,7 +2184,7 @@ class FeasibilityChecker:
             # Plain ranges only (no control points): sound, without the refined kinematic bound.
             return x_range, None
         if self.subdivide > 1:
-            sub = np.einsum("sij,kjd->ksid", self._restrict, np.asarray(ctrl, float))  # (K, S, 4, dim)
+            sub = self._cut(np.asarray(ctrl, float), self.subdivide)
             return np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1), sub
         return x_range, (None if ctrl is None else np.asarray(ctrl, float)[:, None])
 
@@ -2192,9 +2198,7 @@ class FeasibilityChecker:
         if ctrl is not None and self._kernel is not None:
             # The fused kernel needs only the control points (it bounds the ranges itself).
             t_grid, ctrl, x1, x2 = self._validated_ctrl(deformed.t_grid, ctrl, deformed.xd_bound, deformed.xdd_bound)
-            kk, n = ctrl.shape[0], self.robot.dof
-            sub = (self._restrict_flat @ ctrl).reshape(kk, self.subdivide, 4, n)
-            prep = self._finish(t_grid, *self._kernel_rows(sub, np.diff(t_grid)), x1, x2)
+            prep = self._finish(t_grid, *self._kernel_rows(self._cut(ctrl, self.subdivide), np.diff(t_grid)), x1, x2)
         else:
             x_range, sub = self._pieces(deformed)
             t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
@@ -2489,8 +2493,7 @@ class FeasibilityChecker:
             if idx.size == 0:
                 break
             pieces = min(pieces * 4, self.max_subdivide)
-            edges = np.arange(pieces + 1) / pieces
-            sub = np.einsum("sij,kjd->ksid", restriction_matrices(3, edges[:-1], edges[1:]), ctrl[idx])
+            sub = self._cut(ctrl[idx], pieces)
             xr = np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1)
             rows_i, outside_i, kin_i = self._rows(xr, np.diff(prep.t_grid)[idx], sub if self.scope == "segment" else None)
             rows = prep.rows.copy()

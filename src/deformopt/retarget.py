@@ -125,11 +125,12 @@ class RetargetSettings:
         Where the checker's robot constants come from (per-interval joint boxes: tightest).
     resolve : bool
         After every entry failed, solve DirCol for the requested states (the library's grid
-        size, minimum energy, its torque reserve), warm-started from the nearest entry, and
-        check the optimum like any deformation: 10-100 ms more for such requests, and the
-        NLP is built when the retargeter is (1-2 s).  Off by default (the pipeline of method.md
-        section 7 rejects there): with 8 entries it turns 3 of the 10 planar3dof rejects of
-        the benchmark grid into accepts.
+        size, minimum energy, its torque reserve, ``2 joint_tolerance`` inside the joint
+        limits), warm-started from the nearest entry, and check the optimum like any
+        deformation (:meth:`Retargeter.check_optimum`): 0.1-0.3 s more for such requests, and
+        the NLP is built with the retargeter (0.4-4 s).  Off by default (the pipeline of
+        method.md section 7 rejects there): on the benchmark grid it accepts 6 of the 10
+        planar3dof rejects (0 of the 30 SCARA ones, which are too fast for its drives).
     joint_tolerance : float, rad
         How far the *bound* of a joint's range may pass its position limit.  Library
         trajectories ride on active joint limits (collocation enforces them at the nodes and
