@@ -61,9 +61,9 @@ def _dircol_check(rt, start, goal, goal_vel, duration, cons, warm=None):
 def rows(quick: bool) -> list[dict]:
     out = []
     for name, case in CASES.items():
-        rt = Retargeter(name)
+        rt = Retargeter(name, settings=RetargetSettings(warm=False))
         t0 = time.perf_counter()
-        rt.warm()  # every entry's deformer now, so no timed call pays for building one
+        rt.warm()  # every entry's deformer (what the default settings do at construction)
         out.append({"name": f"{name}: Retargeter.warm() (deformers of all entries)", "value": (time.perf_counter() - t0) * 1e3, "unit": "ms",
                     "note": f"{len(rt.library)} entries; without it the first call to an entry builds its deformer"})
         call = lambda: rt(case["start"], case["goal"], goal_vel=case["goal_vel"])  # noqa: E731

@@ -131,6 +131,10 @@ class RetargetSettings:
         the NLP is built with the retargeter (0.4-4 s).  Off by default (the pipeline of
         method.md section 7 rejects there): on the benchmark grid it accepts 6 of the 10
         planar3dof rejects (0 of the 30 SCARA ones, which are too fast for its drives).
+    warm : bool
+        Build every converged entry's deformer with the retargeter (about 2 ms an entry, 0.3-0.4
+        s for the shipped libraries), so that no online call pays for one; False builds them on
+        first use.
     joint_tolerance : float, rad
         How far the *bound* of a joint's range may pass its position limit.  Library
         trajectories ride on active joint limits (collocation enforces them at the nodes and
@@ -148,6 +152,7 @@ class RetargetSettings:
     scope: str = "segment"
     joint_tolerance: float = 0.02
     resolve: bool = False
+    warm: bool = True
 
     def __post_init__(self):
         if int(self.entries) < 1:
@@ -504,6 +509,8 @@ class Retargeter:
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
         self._resolver = self._build_resolver() if st.resolve else None
+        if st.warm:
+            self.warm()
         self.setup_time = time.perf_counter() - t0
         log.info("retargeter for %s ready in %.3f s (%d entries)", self.robot.name, self.setup_time, len(self.library))
 
@@ -575,7 +582,8 @@ class Retargeter:
         return d
 
     def warm(self) -> None:
-        """Precompute the one-segment deformers of every entry (optional; first calls are then fast too)."""
+        """Precompute the one-segment deformers of every entry (done by the constructor unless
+        ``RetargetSettings(warm=False)``)."""
         for i in range(len(self.library)):
             if self.library[i].status.name == "CONVERGED":
                 self.deformer(i)
