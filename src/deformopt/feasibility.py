@@ -2045,14 +2045,20 @@ class FeasibilityChecker:
 
     def _leaf_rows(self, per_piece, ctrl, h):
         """Per-piece rows (P, width) of pieces with control points (P, 4, dim) and durations (P,)."""
-        n = self.robot.dof
-        p = ctrl.shape[0]
+        return self._eval_pieces(per_piece, ctrl.reshape(ctrl.shape[0], -1), h).copy()
+
+    @staticmethod
+    def _eval_pieces(evaluator, ctrl_rows, h):
+        """Any of the per-piece graphs on control points (P, 4 dim) row-major and durations
+        (P,), the inputs every one of them starts with; the output is a view of the buffer
+        when it fits one (valid until the next call)."""
+        width = ctrl_rows.shape[1]
 
         def fill(z):
-            z[:, : 4 * n] = ctrl.reshape(p, 4 * n)
-            z[:, 4 * n] = h
+            z[:, :width] = ctrl_rows
+            z[:, width] = h
 
-        return per_piece.rows(p, fill).copy()
+        return evaluator.rows(ctrl_rows.shape[0], fill)
 
     def _cut(self, ctrl, parts: int) -> np.ndarray:
         """Cubic pieces (P, 4, dim) cut into ``parts`` equal pieces each, (P, parts, 4, dim): de
@@ -2138,12 +2144,7 @@ class FeasibilityChecker:
             return None  # the step-by-step route raises the error
         fused, per_interval = fused
         kk = ctrl.shape[0]
-
-        def fill(z):
-            z[:, : 4 * n] = ctrl.reshape(kk, 4 * n)
-            z[:, 4 * n] = h
-
-        out = per_interval.rows(kk, fill).copy()
+        out = self._eval_pieces(per_interval, ctrl.reshape(kk, 4 * n), h).copy()
         if (out[:, 0] > 0).any():
             out = self._refine_pieces(fused, ctrl, h, out)
             if out is None:
@@ -2311,22 +2312,10 @@ class FeasibilityChecker:
         """:meth:`_rows` from control points (K, S, 4, dim) with the fused kernel (one call)."""
         kk, ns = ctrl.shape[:2]
         n = self.robot.dof
-        out = self._run_kernel(ctrl.reshape(kk * ns, 4 * n), np.repeat(h / ns, ns))
+        out = self._eval_pieces(self._kernel, ctrl.reshape(kk * ns, 4 * n), np.repeat(h / ns, ns))
         if ns > 1:
             out = out.reshape(kk, ns, -1).max(axis=1)  # NaN (unreachable / singular piece) propagates
         return self._unpack(out)
-
-    def _run_kernel(self, ctrl_rows, h):
-        """The fused kernel on pieces: control points (P, 4 dim) row-major and durations (P,);
-        returns (P, layout size) (a view of the buffer when it fits one, valid until the next
-        call)."""
-        n = self.robot.dof
-
-        def fill(z):
-            z[:, : 4 * n] = ctrl_rows
-            z[:, 4 * n] = h
-
-        return self._kernel.rows(ctrl_rows.shape[0], fill)
 
     def _unpack(self, out):
         """Kernel rows (K, layout size) -> (constants rows, outside, kinematic bounds)."""

@@ -729,17 +729,15 @@ class Retargeter:
             near = candidates[0][0]
             entry = self.library[near]
             optimum = self._resolver.solve(start, goal, start_vel, goal_vel, duration or entry.duration, warm=entry if entry.cost_name == "energy" else None)
+            ok, ratio, pieces, detail = False, math.inf, 0, f"DirCol re-solve did not converge ({optimum.status.name})"
             if optimum.ok:
                 deformed, report, kin = self.check_optimum(optimum)
-                ratio = _worst_ratio(report)
-                ok = bool(report.accepted and not kin)
-                fallbacks.append(Fallback(FallbackKind.RESOLVE, near, self.settings.fallback_pieces, ok, ratio, kin or _describe(report, ratio), time.perf_counter() - a))
-                spent["resolve"] = time.perf_counter() - a
-                if ok:
-                    return finish(True, f"accepted: a DirCol re-solve warm-started from entry {near} passes the check", deformed, self.gains, report, None)
-            else:
-                fallbacks.append(Fallback(FallbackKind.RESOLVE, near, 0, False, math.inf, f"DirCol re-solve did not converge ({optimum.status.name})", time.perf_counter() - a))
-                spent["resolve"] = time.perf_counter() - a
+                ratio, pieces = _worst_ratio(report), (self.refined_checker or self.checker).max_subdivide
+                ok, detail = bool(report.accepted and not kin), kin or _describe(report, ratio)
+            spent["resolve"] = time.perf_counter() - a
+            fallbacks.append(Fallback(FallbackKind.RESOLVE, near, pieces, ok, ratio, detail, spent["resolve"]))
+            if ok:
+                return finish(True, f"accepted: a DirCol re-solve warm-started from entry {near} passes the check", deformed, self.gains, report, None)
         ratio, idx, report, detail = best
         reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts); closest: entry {idx}, {detail}"
         return finish(False, reason, None, self.gains, report, idx)
