@@ -739,7 +739,8 @@ class Retargeter:
             if ok:
                 return finish(True, f"accepted: a DirCol re-solve warm-started from entry {near} passes the check", deformed, self.gains, report, None)
         ratio, idx, report, detail = best
-        reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts); closest: entry {idx}, {detail}"
+        resolved = "; nor does the DirCol re-solve pass" if self._resolver is not None else ""
+        reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts){resolved}; closest: entry {idx}, {detail}"
         return finish(False, reason, None, self.gains, report, idx)
 
 
