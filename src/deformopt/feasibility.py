@@ -168,6 +168,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from . import _native
 from ._validate import finite_array
 from .bernstein import restriction_matrices
 from .errors import InputError, RobotDescriptionError
@@ -549,12 +550,14 @@ class _Evaluator:
     """Batched evaluation of a one-input SX function on rows ``q`` (N, n_in) -> (N, n_out).
 
     The check calls the model at a few hundred joint boxes per motion; casadi's generic call
-    spends most of its time converting numpy <-> DM.  This evaluator maps the (densified)
-    function over a fixed batch size and binds preallocated numpy buffers with
-    :meth:`casadi.Function.buffer` (zero-copy), and optionally JIT-compiles it with the
-    system C compiler (``jit=True``; falls back to the virtual machine when no compiler
-    works).  Not thread-safe: one evaluator per thread.  :meth:`with_fixed` makes a copy with
-    buffers of its own; an evaluator's fixed inputs are never changed in place, because a
+    spends most of its time converting numpy <-> DM.  This evaluator binds preallocated numpy
+    buffers of a fixed batch size to compiled code.  With ``jit=True`` the backend is, in order
+    of preference, :mod:`deformopt._native` (the graph compiled for 4 rows per AVX2
+    instruction, 3-5x faster than casadi's JIT on this check), casadi's JIT (the mapped
+    function compiled with the system C compiler, buffers bound zero-copy with
+    :meth:`casadi.Function.buffer`), and casadi's virtual machine; :attr:`backend` names the
+    one in use.  Not thread-safe: one evaluator per thread.  :meth:`with_fixed` makes a copy
+    with buffers of its own; an evaluator's fixed inputs are never changed in place, because a
     ``copy.copy`` of a checker (the gain tuner's) shares its evaluators.
     """
 
@@ -570,8 +573,14 @@ class _Evaluator:
         name = fun.name() + "_dense"
         flat = ca.vec(out.T)  # row-major, as numpy reshapes it
         self.fun = ca.Function(name, x, [flat])
-        self.jit = False
-        if jit:
+        self.backend = "vm"
+        # Kernels by the number of varying inputs (the rest are fixed, see with_fixed), shared
+        # by the copies; compiled on first use, cached on disk by _native.
+        self._code = _native.one_row_code(self.fun) if jit else None
+        self._natives: "dict | None" = None if self._code is None else {}
+        if self._natives is not None:
+            self.backend = "simd"
+        elif jit:
             try:
                 import atexit
                 import shutil
@@ -581,12 +590,17 @@ class _Evaluator:
                 atexit.register(shutil.rmtree, folder, True)
                 opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": ["-O1"], "directory": folder, "cleanup": False}}
                 self.fun = ca.Function(name + "_jit", x, [flat], opts)
-                self.jit = True
+                self.backend = "jit"
             except Exception as exc:  # no working C compiler: the interpreted function is exact too
                 logger.warning("JIT compilation of %s failed (%s); using the casadi virtual machine", name, exc)
         self._cache: dict = {}
         self._ops = int(self.fun.n_instructions())
         self._fixed = np.zeros(0)
+
+    @property
+    def jit(self) -> bool:
+        """Whether the function runs as compiled code."""
+        return self.backend != "vm"
 
     def with_fixed(self, fixed) -> "_Evaluator":
         """The same compiled function with the trailing inputs of every row fixed to ``fixed``.
@@ -597,26 +611,74 @@ class _Evaluator:
         other = copy.copy(self)
         other._fixed = np.asarray(fixed, float).ravel().copy()
         other._cache = {}
+        other._kernel()  # compile now, not in the first (timed, online) call
         return other
+
+    def _kernel(self) -> "_native.RowKernel | None":
+        """The SIMD kernel for this copy's split into varying and fixed inputs, or None."""
+        if self._natives is None:
+            return None
+        n_vars = self.n_in - self._fixed.size
+        if n_vars not in self._natives:
+            self._natives[n_vars] = _native.compile_rows(self.fun, n_vars, self._code)
+            if self._natives[n_vars] is None:
+                logger.warning("%s runs in casadi's virtual machine (the SIMD kernel failed)", self.fun.name())
+        return self._natives[n_vars]
 
     def _slot(self, size: int):
         slot = self._cache.get(size)
         if slot is None:
-            # Large batches are split over threads (the rows are independent, so the result does
-            # not depend on it).  Starting the threads costs about as much as 200,000 operations
-            # (measured: 100 SCARA intervals gain nothing, 100 planar ones 25 %).
-            threads = _THREADS > 1 and size * self._ops >= 300_000
-            fm = self.fun.map(size, "thread", _THREADS) if threads else self.fun.map(size)
-            buf, run = fm.buffer()
-            arg = np.zeros((size, self.n_in))  # (size, n_in) C order = (n_in, size) column-major
-            if self._fixed.size:
-                arg[:, self.n_in - self._fixed.size :] = self._fixed
-            res = np.zeros((size, self.n_out))
-            buf.set_arg(0, memoryview(arg.reshape(-1)))
-            buf.set_res(0, memoryview(res.reshape(-1)))
-            slot = (buf, run, arg, res, fm)
+            kernel = self._kernel()
+            if kernel is not None:
+                slot = self._native_slot(kernel, size)
+            else:
+                # Large batches are split over threads (the rows are independent, so the result
+                # does not depend on it).  Starting the threads costs about as much as 200,000
+                # operations (measured: 100 SCARA intervals gain nothing, 100 planar ones 25 %).
+                threads = _THREADS > 1 and size * self._ops >= 300_000
+                fm = self.fun.map(size, "thread", _THREADS) if threads else self.fun.map(size)
+                buf, run = fm.buffer()
+                arg = np.zeros((size, self.n_in))  # (size, n_in) C order = (n_in, size) column-major
+                if self._fixed.size:
+                    arg[:, self.n_in - self._fixed.size :] = self._fixed
+                res = np.zeros((size, self.n_out))
+                buf.set_arg(0, memoryview(arg.reshape(-1)))
+                buf.set_res(0, memoryview(res.reshape(-1)))
+                slot = (buf, run, arg, res, fm)
             self._cache[size] = slot
         return slot
+
+    def _native_slot(self, kernel, size: int):
+        """Buffers of the casadi layout for the SIMD kernel (``size`` is a multiple of 8)."""
+        arg = np.zeros((size, self.n_in))
+        if self._fixed.size:
+            arg[:, self.n_in - self._fixed.size :] = self._fixed
+        res = np.zeros((size, self.n_out))
+        call, n_vars, n_in, n_out = kernel.call, kernel.n_vars, self.n_in, self.n_out
+        xp, yp = arg.ctypes.data, res.ctypes.data
+        pp = xp + 8 * n_vars  # the fixed inputs of the first row
+
+        def run():
+            call(size, xp, n_in, pp, yp, n_out)
+
+        return ((xp, pp, yp), run, arg, res, None)
+
+    def grid_rows(self, ctrl: np.ndarray, t_grid: np.ndarray):
+        """Rows of a piece graph (inputs: control points, duration, fixed) for the intervals of
+        ``t_grid`` (K + 1,) with control points ``ctrl`` (K, 4, dim), filled, validated and
+        evaluated in one compiled call: ``(code, rows)`` with ``code`` 1 (not finite), 2 (grid
+        not increasing; rows not evaluated), 4 (some row's first output > 0) or 0, and ``rows``
+        a view of the buffer (valid until the next call); None without the SIMD kernel (or for
+        more than one chunk of rows)."""
+        kernel = self._kernel()
+        n = ctrl.shape[0]
+        if kernel is None or n > self._CHUNK:
+            return None
+        (xp, pp, yp), _, _, res, _ = self._slot(self._size(n))
+        ctrl = np.ascontiguousarray(ctrl, float)
+        t_grid = np.ascontiguousarray(t_grid, float)
+        code = kernel.pieces(n, ctrl.ctypes.data, ctrl.size // max(n, 1), t_grid.ctypes.data, xp, self.n_in, pp, yp, self.n_out)
+        return code, res[:n]
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
@@ -2022,9 +2084,7 @@ class FeasibilityChecker:
         if fused is not None:
             t_grid = np.asarray(deformed.t_grid, float)
             ctrl = np.asarray(ctrl, float)
-            # One scalar test for the whole input on the hot path (NaN or inf anywhere makes the
-            # sum non-finite); the step-by-step route below names what is wrong.
-            if ctrl.shape == (t_grid.shape[0] - 1, 4, self.robot.dof) and math.isfinite(ctrl.sum() + t_grid.sum()):
+            if t_grid.ndim == 1 and ctrl.shape == (t_grid.shape[0] - 1, 4, self.robot.dof):
                 rep = self._fused_check(fused, t_grid, ctrl, t_start)
                 if rep is not None:
                     return rep
@@ -2139,19 +2199,31 @@ class FeasibilityChecker:
         still fails (the caller then takes the step-by-step route, which writes the reject's
         full report)."""
         n = self.robot.dof
-        h = np.diff(t_grid)
-        if h.size == 0 or not h.min() > 0:
-            return None  # the step-by-step route raises the error
         fused, per_interval = fused
         kk = ctrl.shape[0]
-        out = self._eval_pieces(per_interval, ctrl.reshape(kk, 4 * n), h).copy()
-        if (out[:, 0] > 0).any():
-            out = self._refine_pieces(fused, ctrl, h, out)
+        first = per_interval.grid_rows(ctrl, t_grid)
+        if first is not None:
+            code, rows = first
+            if code & 3:
+                return None  # not finite or not increasing: the step-by-step route names it
+            out = rows.copy()
+            failing = code == 4
+        else:
+            # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
+            h = np.diff(t_grid)
+            if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
+                return None
+            out = self._eval_pieces(per_interval, ctrl.reshape(kk, 4 * n), h).copy()
+            failing = (out[:, 0] > 0).any()
+        if failing:
+            out = self._refine_pieces(fused, ctrl, np.diff(t_grid), out)
             if out is None:
                 return None
         o = 1 + 5 * n
         terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
-        q_range = np.stack([-out[:, o + 3 * n : o + 4 * n], out[:, o + 4 * n :]], axis=-1)
+        # The kernel's (-q_lo, q_hi) as (K, dof, 2) ranges: a view of ``out``, which the report owns.
+        np.negative(out[:, o + 3 * n : o + 4 * n], out=out[:, o + 3 * n : o + 4 * n])
+        q_range = out[:, o + 3 * n :].reshape(kk, 2, n).transpose(0, 2, 1)
         return self._new_report(
             FeasibilityStatus.ACCEPTED, _ACCEPTED, t_grid, out[:, o : o + n], out[:, o + n : o + 2 * n], terms,
             out[:, o + 2 * n : o + 3 * n], t_start, None, q_range,
