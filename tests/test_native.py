@@ -1,0 +1,119 @@
+"""The SIMD backend (deformopt._native) computes what casadi computes, and falls back cleanly."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from deformopt import _native
+from deformopt import feasibility as F
+
+needs_simd = pytest.mark.skipif(not _native.available(), reason="no AVX2/FMA or no C compiler on this machine")
+
+
+def _casadi_rows(fun, z):
+    return np.asarray(fun(z.T)).T
+
+
+@needs_simd
+def test_every_statement_kind_matches_casadi():
+    x = ca.SX.sym("x", 4)
+    a, b, c, d = (x[i] for i in range(4))
+    outs = [
+        a * b + c - d / (1 + b * b), -a, 2.0 * a, a**2, ca.fmax(a, b), ca.fmin(c, d), ca.fabs(d),
+        ca.if_else(a > b, c, d), ca.if_else(a < b, c, 0), a <= b, ca.logic_not(a < c),
+        ca.logic_and(a > 0, b > 0), ca.logic_or(a > 0, b > 0), ca.sqrt(ca.fabs(a)), ca.floor(3 * b), ca.ceil(3 * b),
+        ca.sin(a), ca.cos(b), ca.acos(ca.fmin(ca.fmax(c, -1), 1)), ca.atan2(a, d), ca.sin(a) * ca.cos(a),
+    ]
+    fun = ca.Function("every_kind", [x], [ca.vertcat(*outs)])
+    kernel = _native.compile_rows(fun, 4)
+    assert kernel is not None
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-2, 2, (64, 4))
+    z[5, 1] = np.nan  # fmin/fmax keep the number, the rest propagate NaN as C does
+    z[6] = [0.0, -0.0, 0.0, 1.0]
+    y = np.zeros((64, len(outs)))
+    kernel.call(64, z.ctypes.data, 4, 0, y.ctypes.data, len(outs))
+    ref = _casadi_rows(fun, z)
+    assert np.array_equal(np.isnan(y), np.isnan(ref))
+    ok = ~np.isnan(ref)
+    # libmvec's sin/cos/acos/atan2 are within 4 ulp of libm; everything else is the same IEEE operation
+    np.testing.assert_allclose(y[ok], ref[ok], rtol=1e-14, atol=1e-15)
+
+
+@needs_simd
+def test_fixed_inputs_come_from_p():
+    x = ca.SX.sym("x", 3)
+    fun = ca.Function("fixed", [x], [ca.vertcat(x[0] * x[2], x[1] + x[2])])
+    kernel = _native.compile_rows(fun, 2)
+    z = np.arange(16, dtype=float).reshape(8, 2)
+    p = np.array([10.0])
+    y = np.zeros((8, 2))
+    kernel.call(8, z.ctypes.data, 2, p.ctypes.data, y.ctypes.data, 2)
+    np.testing.assert_array_equal(y, np.stack([z[:, 0] * 10, z[:, 1] + 10], axis=1))
+
+
+@needs_simd
+def test_pieces_entry_fills_validates_and_flags():
+    x = ca.SX.sym("x", 3)  # (ctrl0, ctrl1, h)
+    fun = ca.Function("flag", [x], [ca.vertcat(x[0] + x[1] - 1.0, x[2])])
+    kernel = _native.compile_rows(fun, 3)
+    xbuf, ybuf = np.zeros((8, 3)), np.zeros((8, 2))
+    t = np.array([0.0, 0.5, 1.5, 1.75, 3.0, 3.5])
+
+    def run(ctrl, t):
+        return kernel.pieces(len(t) - 1, ctrl.ctypes.data, 2, t.ctypes.data, xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 2)
+
+    ctrl = np.zeros((5, 2))
+    assert run(ctrl, t) == 0
+    np.testing.assert_array_equal(ybuf[:5, 1], np.diff(t))
+    np.testing.assert_array_equal(ybuf[:5, 0], -1.0)
+    ctrl[3] = [1.0, 0.5]
+    assert run(ctrl, t) == 4  # a row's first output > 0
+    ctrl[3, 0] = np.nan
+    assert run(ctrl, t) == 1
+    assert run(np.zeros((5, 2)), np.array([0.0, 0.5, 0.5, 1.0, 2.0, 3.0])) == 2
+    assert run(np.zeros((5, 2)), np.array([0.0, 0.5, np.inf, 1.0, 2.0, 3.0])) == 1
+
+
+def test_unknown_statement_is_refused():
+    with pytest.raises(_native.Unsupported, match="no vector form"):
+        _native.translate("  a0=tanh(a1);", 1)
+
+
+def test_switched_off_falls_back_to_casadi(monkeypatch):
+    monkeypatch.setattr(_native, "_AVAILABLE", False)
+    x = ca.SX.sym("x", 2)
+    ev = F._Evaluator(ca.Function("off", [x], [ca.sin(x[0]) + x[1]]), jit=False)
+    assert ev.backend == "vm"
+    assert _native.compile_rows(ca.Function("off2", [x], [x[0]]), 2) is None
+    z = np.array([[0.5, 1.0], [1.0, 2.0]])
+    np.testing.assert_allclose(ev(z)[:, 0], np.sin(z[:, 0]) + z[:, 1])
+
+
+@needs_simd
+@pytest.mark.parametrize("name", ["planar3dof", "scara"])
+def test_check_graph_matches_casadi_on_real_pieces(name):
+    """The whole per-interval check graph, SIMD against casadi's virtual machine, on the rows
+    of real deformations (reachable, mostly passing) and on perturbed ones (failing, NaN)."""
+    from test_feasibility import deform, robot_and_constants
+
+    robot, constants = robot_and_constants(name)
+    checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
+    simd = checker._fused_evaluator()[1]
+    assert simd.backend == "simd"
+    vm = F._Evaluator(F._interval_function(robot, 2), jit=False).with_fixed(simd._fixed)
+    rng = np.random.default_rng(3)
+    n = robot.dof
+    rows = []
+    for _ in range(3):
+        deformed = deform(name, rng.uniform(-0.04, 0.04, n), rng.uniform(-0.1, 0.1, n))
+        z = np.concatenate([deformed.ctrl.reshape(-1, 4 * n), np.diff(deformed.t_grid)[:, None]], axis=1)
+        rows += [z, z * rng.uniform(0.8, 1.25, z.shape)]
+    z = np.concatenate(rows)
+    a, b = simd(z), vm(z)
+    assert np.isfinite(b).all(axis=1).mean() > 0.3 and (b[:, 0] == 0).any() and (b[:, 0] > 0).any()
+    assert np.array_equal(np.isnan(a), np.isnan(b))
+    ok = ~np.isnan(b)
+    np.testing.assert_allclose(a[ok], b[ok], rtol=1e-9, atol=1e-9)
