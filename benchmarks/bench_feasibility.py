@@ -93,7 +93,8 @@ def conservatism(name: str, count: int, seed: int = 0) -> dict:
     variants = {
         "paper all-joint, region constants": FeasibilityChecker(robot, constants, kp, kv, dist, form="paper", scope="region"),
         "per-joint, region constants": FeasibilityChecker(robot, constants, kp, kv, dist, form="per_joint", scope="region"),
-        "per-joint, per-segment constants": FeasibilityChecker(robot, constants, kp, kv, dist, form="per_joint", scope="segment"),
+        "per-joint, per-segment constants (default, one-piece screen)": FeasibilityChecker(robot, constants, kp, kv, dist, form="per_joint", scope="segment"),
+        "per-joint, per-segment constants, no screen (tightest)": FeasibilityChecker(robot, constants, kp, kv, dist, form="per_joint", scope="segment", screen=False),
     }
     rng = np.random.default_rng(seed)
     ratios = {k: [] for k in variants}
@@ -134,10 +135,10 @@ def rows(quick: bool) -> list[dict]:
         t0 = time.perf_counter()
         first = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
         out.append(dict(name=f"{name}: checker construction incl. JIT compile", value=time.perf_counter() - t0, unit="s",
-                        goal="bounded (CI: < 15 min total)", note=f"jit={first._kernel.jit}; once per robot and process"))
-        for scope, subdivide in (("segment", 2), ("segment", 4), ("segment", 1), ("cells", 1), ("region", 1)):
+                        goal="bounded (CI: < 15 min total)", note=f"backend={first._kernel.backend}; once per robot and process (kernels cached on disk)"))
+        for scope, subdivide, screen in (("segment", 2, True), ("segment", 2, False), ("segment", 4, True), ("segment", 1, True), ("cells", 1, True), ("region", 1, True)):
             checker = FeasibilityChecker(
-                robot, constants, robot.gains.kp, robot.gains.kv, dist, scope=scope, subdivide=subdivide, max_subdivide=subdivide
+                robot, constants, robot.gains.kp, robot.gains.kv, dist, scope=scope, subdivide=subdivide, max_subdivide=subdivide, screen=screen
             )
             state = {"i": 0}
 
@@ -148,7 +149,7 @@ def rows(quick: bool) -> list[dict]:
             p = percentiles(call, repeat=reps, warmup=3)
             out.append(
                 dict(
-                    name=f"{name}: check, scope={scope}, subdivide={subdivide}{' (default)' if (scope, subdivide) == ('segment', 2) else ''} (K={k})",
+                    name=f"{name}: check, scope={scope}, subdivide={subdivide}{'' if screen else ', no screen'}{' (default)' if (scope, subdivide, screen) == ('segment', 2, True) else ''} (K={k})",
                     value=p["p50"] * 1e6, unit="us p50", goal="<= 100 us",
                     note=f"p99 {p['p99'] * 1e6:.0f} us; accepted {sum(checker.check(t).accepted for t in trajs)}/{len(trajs)}",
                 )

@@ -350,11 +350,35 @@ def test_nominal_motion_is_accepted_and_sound_in_every_form(name):
 
 
 @pytest.mark.parametrize("name", ROBOTS)
+def test_the_screen_changes_no_verdict_and_only_loosens_where_it_passed(name):
+    """The one-piece first pass: same verdicts as 2 pieces everywhere, bounds at least the
+    2-piece ones, and the joint ranges of the intervals it passed inside the joint limits."""
+    robot, constants = robot_and_constants(name)
+    dist = DisturbanceBound.from_robot(robot)
+    screened = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
+    plain = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, screen=False)
+    rng = np.random.default_rng(5)
+    n = robot.dof
+    verdicts = set()
+    for vel in np.linspace(0.0, 1.5, 12):
+        deformed = deform(name, rng.uniform(-0.08, 0.08, n), rng.uniform(-vel, vel, n), 2)
+        a, b = screened.check(deformed), plain.check(deformed)
+        assert a.accepted == b.accepted
+        verdicts.add(a.accepted)
+        if a.accepted:
+            assert np.all(a.bound >= b.bound * (1 - 1e-9) - 1e-12)
+            assert np.all(a.joint_range[..., 0] >= robot.limits.q_min - 1e-12)
+            assert np.all(a.joint_range[..., 1] <= robot.limits.q_max + 1e-12)
+    assert verdicts == {True, False}
+
+
+@pytest.mark.parametrize("name", ROBOTS)
 def test_per_joint_form_is_never_looser_than_the_paper_form(name):
     robot, constants = robot_and_constants(name)
     deformed = deform(name, np.r_[0.05, -0.03, 0.2][: robot.dof], 0.05 * np.ones(robot.dof), 2)
     for dist in (DisturbanceBound.linf(robot.disturbance.linf), DisturbanceBound.paper(0.05)):
-        pj = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="per_joint").check(deformed)
+        # (screen=False: both forms at 2 pieces per interval; the screen would report one-piece bounds)
+        pj = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="per_joint", screen=False).check(deformed)
         pa = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, form="paper").check(deformed)
         assert np.all(pj.bound <= pa.bound + 1e-9)
 
@@ -494,7 +518,7 @@ def test_initial_error_is_covered_in_closed_loop():
     dist = DisturbanceBound.linf(robot.disturbance.linf)
     checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, initial_error=(e0, ed0))
     report = checker.check(deformed)
-    plain = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist).check(deformed)
+    plain = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist, screen=False).check(deformed)
     assert report.accepted
     # The initial error raises the first intervals' bounds and has decayed by the end.
     assert report.bound[0].sum() > plain.bound[0].sum()

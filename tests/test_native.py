@@ -63,7 +63,7 @@ def test_pieces_entry_fills_validates_and_flags():
     t = np.array([0.0, 0.5, 1.5, 1.75, 3.0, 3.5])
 
     def run(ctrl, t):
-        return kernel.pieces(len(t) - 1, ctrl.ctypes.data, 2, t.ctypes.data, xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 2)
+        return kernel.pieces(len(t) - 1, np.ascontiguousarray(ctrl), 2, np.ascontiguousarray(t), xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 2)
 
     ctrl = np.zeros((5, 2))
     assert run(ctrl, t) == 0
@@ -75,6 +75,20 @@ def test_pieces_entry_fills_validates_and_flags():
     assert run(ctrl, t) == 1
     assert run(np.zeros((5, 2)), np.array([0.0, 0.5, 0.5, 1.0, 2.0, 3.0])) == 2
     assert run(np.zeros((5, 2)), np.array([0.0, 0.5, np.inf, 1.0, 2.0, 3.0])) == 1
+    # a grid shorter than the rows is refused, not read past
+    assert kernel.pieces(5, np.zeros((5, 2)), 2, t[:4].copy(), xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 2) == 2
+
+
+def test_pieces_without_the_extension_uses_ctypes(monkeypatch):
+    if not _native.available():
+        pytest.skip("no SIMD kernels on this machine")
+    monkeypatch.setattr(_native, "_CALL_PIECES", False)
+    x = ca.SX.sym("x", 3)
+    kernel = _native.compile_rows(ca.Function("flag_ctypes", [x], [x[0] + x[1] + x[2]]), 3)
+    xbuf, ybuf = np.zeros((4, 3)), np.zeros((4, 1))
+    code = kernel.pieces(2, np.ones((2, 2)), 2, np.array([0.0, 1.0, 3.0]), xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 1)
+    assert code == 4
+    np.testing.assert_array_equal(ybuf[:2, 0], [3.0, 4.0])
 
 
 def test_unknown_statement_is_refused():

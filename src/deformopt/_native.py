@@ -276,7 +276,8 @@ def _compiler_id(cc: str) -> str:
 
 class RowKernel:
     """A compiled kernel ``call(n, x, sx, p, y, sy)`` on row-major float64 arrays, and its
-    entry point for piece graphs ``pieces(n, ctrl, nc, t, x, sx, p, y, sy)`` (see _PIECES).
+    entry point for piece graphs ``pieces(n, ctrl, nc, t, x, sx, p, y, sy)`` (see _PIECES;
+    ``ctrl`` and ``t`` are C-contiguous float64 arrays, the rest as for ``call``).
 
     ``n`` rows (a multiple of :data:`LANES`; rows beyond are not touched), row ``i`` of the
     varying inputs at ``x + i sx`` (its first ``n_vars`` entries are read), the fixed inputs
@@ -297,7 +298,109 @@ class RowKernel:
         fp.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
                        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
         fp.restype = ctypes.c_int
-        self.pieces = fp
+        caller = _call_pieces()
+        if caller:
+            address = ctypes.cast(fp, ctypes.c_void_p).value
+            self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: caller(address, n, ctrl, nc, t, x, sx, p, y, sy)
+        else:
+            self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: fp(n, ctrl.ctypes.data, nc, t.ctypes.data, x, sx, p, y, sy)
+
+
+# A CPython extension that calls a kernel's ``pieces`` entry: ctypes spends about 3 us per
+# ndarray getting its address (``array.ctypes.data``), which the buffer protocol does in
+# nanoseconds.  Built (and cached) like the kernels; without Python's headers, ctypes is used.
+_CALLER = r"""
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+typedef int (*pieces_fn)(long, const double*, long, const double*, double*, long, const double*, double*, long);
+/* call_pieces(fn, n, ctrl, nc, t, x, sx, p, y, sy): fn, x, p, y are addresses, ctrl and t
+   C-contiguous float64 buffers */
+static PyObject* call_pieces(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
+{
+  if (nargs != 10) { PyErr_SetString(PyExc_TypeError, "call_pieces takes 10 arguments"); return NULL; }
+  pieces_fn fn = (pieces_fn)PyLong_AsVoidPtr(args[0]);
+  long n = PyLong_AsLong(args[1]);
+  long nc = PyLong_AsLong(args[3]);
+  double* x = (double*)PyLong_AsVoidPtr(args[5]);
+  long sx = PyLong_AsLong(args[6]);
+  const double* p = (const double*)PyLong_AsVoidPtr(args[7]);
+  double* y = (double*)PyLong_AsVoidPtr(args[8]);
+  long sy = PyLong_AsLong(args[9]);
+  if (PyErr_Occurred()) return NULL;
+  Py_buffer c, t;
+  if (PyObject_GetBuffer(args[2], &c, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+  if (PyObject_GetBuffer(args[4], &t, PyBUF_C_CONTIGUOUS) < 0) { PyBuffer_Release(&c); return NULL; }
+  int code = 2;  /* too short a buffer is a bad grid */
+  if (n >= 0 && c.len >= (Py_ssize_t)(n * nc * sizeof(double)) && t.len >= (Py_ssize_t)((n + 1) * sizeof(double)))
+    code = fn(n, (const double*)c.buf, nc, (const double*)t.buf, x, sx, p, y, sy);
+  PyBuffer_Release(&c);
+  PyBuffer_Release(&t);
+  return PyLong_FromLong(code);
+}
+static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "MODNAME", NULL, -1, methods};
+PyMODINIT_FUNC PyInit_MODNAME(void) { return PyModule_Create(&module); }
+"""
+
+_CALL_PIECES = None
+
+
+def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str, ...]" = ("-lmvec", "-lm")) -> "pathlib.Path | None":
+    """Compile ``src`` to a shared object in the cache (once per source, flags and compiler)."""
+    cc = _compiler()
+    flags = (*_FLAGS, *extra)
+    key = hashlib.sha256("\n".join([src, " ".join(flags), _compiler_id(cc)]).encode()).hexdigest()[:24]
+    folder = _cache_dir()
+    so = folder / f"{stem}_{key}.so"
+    if so.exists():
+        return so
+    fd, tmp_c = tempfile.mkstemp(suffix=".c", dir=folder)
+    tmp_so = tmp_c[:-2] + ".so"
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(src)
+        done = subprocess.run([cc, *flags, "-o", tmp_so, tmp_c, *libs], capture_output=True, text=True, timeout=600)
+        if done.returncode != 0:
+            logger.warning("%s did not compile; using casadi or ctypes (%s)", stem, done.stderr.strip()[:500])
+            return None
+        os.replace(tmp_so, so)  # atomic: a parallel process sees the old state or the whole file
+        return so
+    except (OSError, subprocess.SubprocessError) as exc:
+        logger.warning("%s not built (%s)", stem, exc)
+        return None
+    finally:
+        for leftover in (tmp_c, tmp_so):
+            try:
+                os.unlink(leftover)
+            except OSError:
+                pass
+
+
+def _call_pieces():
+    """The extension's ``call_pieces``, or False where it cannot be built."""
+    global _CALL_PIECES
+    if _CALL_PIECES is None:
+        _CALL_PIECES = False
+        import importlib.machinery
+        import importlib.util
+        import sysconfig
+
+        name = "_deformopt_call_" + platform.python_version().replace(".", "_")
+        include = sysconfig.get_paths().get("include")
+        if include and (pathlib.Path(include) / "Python.h").exists():
+            so = _build(_CALLER.replace("MODNAME", name), name, (f"-I{include}",), ())
+            if so is not None:
+                try:
+                    loader = importlib.machinery.ExtensionFileLoader(name, str(so))
+                    spec = importlib.util.spec_from_file_location(name, str(so), loader=loader)
+                    module = importlib.util.module_from_spec(spec)
+                    loader.exec_module(module)
+                    _CALL_PIECES = module.call_pieces
+                except (ImportError, OSError) as exc:
+                    logger.info("the kernel caller did not load (%s); using ctypes", exc)
+    return _CALL_PIECES
+
+
 
 
 def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None) -> "RowKernel | None":
@@ -311,30 +414,9 @@ def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None) -> "R
     except (Unsupported, ValueError, RuntimeError) as exc:
         logger.info("no SIMD kernel for %s: %s", fun.name(), exc)
         return None
-    cc = _compiler()
-    key = hashlib.sha256("\n".join([src, " ".join(_FLAGS), _compiler_id(cc)]).encode()).hexdigest()[:24]
-    folder = _cache_dir()
-    so = folder / f"{fun.name()}_{key}.so"
-    if not so.exists():
-        fd, tmp_c = tempfile.mkstemp(suffix=".c", dir=folder)
-        tmp_so = tmp_c[:-2] + ".so"
-        try:
-            with os.fdopen(fd, "w") as fh:
-                fh.write(src)
-            done = subprocess.run([cc, *_FLAGS, "-o", tmp_so, tmp_c, "-lmvec", "-lm"], capture_output=True, text=True, timeout=600)
-            if done.returncode != 0:
-                logger.warning("SIMD kernel %s did not compile; using casadi (%s)", fun.name(), done.stderr.strip()[:500])
-                return None
-            os.replace(tmp_so, so)  # atomic: a parallel process sees the old state or the whole file
-        except (OSError, subprocess.SubprocessError) as exc:
-            logger.warning("SIMD kernel %s not built (%s); using casadi", fun.name(), exc)
-            return None
-        finally:
-            for leftover in (tmp_c, tmp_so):
-                try:
-                    os.unlink(leftover)
-                except OSError:
-                    pass
+    so = _build(src, fun.name())
+    if so is None:
+        return None
     try:
         return RowKernel(so, n_vars, int(fun.size1_out(0)) * int(fun.size2_out(0)))
     except OSError as exc:

@@ -677,7 +677,7 @@ class _Evaluator:
         (xp, pp, yp), _, _, res, _ = self._slot(self._size(n))
         ctrl = np.ascontiguousarray(ctrl, float)
         t_grid = np.ascontiguousarray(t_grid, float)
-        code = kernel.pieces(n, ctrl.ctypes.data, ctrl.size // max(n, 1), t_grid.ctypes.data, xp, self.n_in, pp, yp, self.n_out)
+        code = kernel.pieces(n, ctrl, ctrl.size // max(n, 1), t_grid, xp, self.n_in, pp, yp, self.n_out)
         return code, res[:n]
 
     def batch(self, n: int):
@@ -1333,6 +1333,27 @@ def _interval_function(robot, pieces: int) -> ca.Function:
     return ca.Function("interval_check", [z], [out], {"cse": True})
 
 
+def _screen_function(robot) -> ca.Function:
+    """:func:`_fused_function` on a whole interval (one piece), with ``fail`` also set where
+    the joint range is not inside the joint limits.
+
+    The compiled check's first pass: an interval that passes it is proven feasible with its
+    one-piece bound, and its joint range already clears the limits, so the 2-piece bounds (and
+    ranges) that :attr:`FeasibilityChecker.subdivide` asks for are computed only for the
+    intervals it flags.  The input is that of :func:`_interval_function`.
+    """
+    n = robot.dof
+    piece = _fused_function(robot)
+    z = ca.SX.sym("z", int(piece.size1_in(0)))
+    out = piece(z)
+    o = 1 + 5 * n
+    flag = out[0]
+    for j in range(n):
+        flag = ca.fmax(flag, ca.logic_not(out[o + 3 * n + j] <= -float(robot.limits.q_min[j])))
+        flag = ca.fmax(flag, ca.logic_not(out[o + 4 * n + j] <= float(robot.limits.q_max[j])))
+    return ca.Function("screen_check", [z], [ca.vertcat(flag, out[1:])], {"cse": True})
+
+
 @dataclass(frozen=True, eq=False)
 class RobotConstants:
     """Proven upper bounds of the robot's matrices over a task region, globally and per cell.
@@ -1901,6 +1922,12 @@ class FeasibilityChecker:
         4x finer pieces (only the pieces that still fail, on the compiled route), repeatedly
         down to ``1 / max_subdivide`` of the interval, before the verdict (needs
         ``deformed.ctrl``; ``max_subdivide = subdivide`` switches it off).
+    screen : bool
+        On the compiled route, bound every interval on one piece first and compute the
+        ``subdivide``-piece bounds only where that fails or the joint range touches the joint
+        limits (:func:`_screen_function`).  The verdict is the same; the report then holds the
+        one-piece bound (sound, a few per cent looser) where it sufficed, at about 60 % of the
+        cost.  ``False`` gives the tightest bounds everywhere.
 
     Raises
     ------
@@ -1923,6 +1950,7 @@ class FeasibilityChecker:
         sigma_tol: float = 1e-6,
         subdivide: int = 2,
         max_subdivide: int = 64,
+        screen: bool = True,
     ):
         n = robot.dof
         if not isinstance(constants, RobotConstants):
@@ -1959,6 +1987,7 @@ class FeasibilityChecker:
         if int(max_subdivide) != max_subdivide or max_subdivide < self.subdivide:
             raise InputError(f"max_subdivide must be an integer >= subdivide = {self.subdivide}, got {max_subdivide!r}")
         self.max_subdivide = int(max_subdivide)
+        self.screen = bool(screen)
         if initial_error is None:
             self._e0 = None
         else:
@@ -2014,7 +2043,8 @@ class FeasibilityChecker:
 
     def _fused_evaluator(self) -> "tuple[_Evaluator, _Evaluator] | None":
         """The compiled whole check (per-joint form, own gains, no initial error) per piece
-        and per interval of ``subdivide`` pieces, or None."""
+        and per interval of ``subdivide`` pieces, or None (the first-pass screen, see
+        :func:`_screen_function`, is ``self._fused[2]``)."""
         if self.form != "per_joint" or self._e0 is not None or self._kernel is None:
             return None
         if self._fused is None:
@@ -2023,6 +2053,7 @@ class FeasibilityChecker:
             for key, build in (
                 (("fused", self.robot.fingerprint()), lambda: _fused_function(self.robot)),
                 (("interval", self.subdivide, self.robot.fingerprint()), lambda: _interval_function(self.robot, self.subdivide)),
+                (("screen", self.robot.fingerprint()), lambda: _screen_function(self.robot)),
             ):
                 if key not in _ENTRY_CACHE:
                     t0 = time.perf_counter()
@@ -2030,7 +2061,7 @@ class FeasibilityChecker:
                     logger.info("compiled check %s of %s built in %.2f s", key[0], self.robot.name, time.perf_counter() - t0)
                 pair.append(_ENTRY_CACHE[key].with_fixed(fixed))
             self._fused = tuple(pair)
-        return self._fused
+        return self._fused[:2]
 
     def error_envelope(self, t_grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bounds of ``|e_i|``, ``|ed_i|`` and ``|u_i|`` on every interval of ``t_grid``.
@@ -2201,22 +2232,30 @@ class FeasibilityChecker:
         n = self.robot.dof
         fused, per_interval = fused
         kk = ctrl.shape[0]
-        first = per_interval.grid_rows(ctrl, t_grid)
+        screen = self._fused[2] if self.screen and self.subdivide > 1 else per_interval
+        h = None
+        first = screen.grid_rows(ctrl, t_grid)
         if first is not None:
             code, rows = first
             if code & 3:
                 return None  # not finite or not increasing: the step-by-step route names it
             out = rows.copy()
-            failing = code == 4
+            flagged = code == 4
         else:
             # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
             h = np.diff(t_grid)
             if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
                 return None
-            out = self._eval_pieces(per_interval, ctrl.reshape(kk, 4 * n), h).copy()
-            failing = (out[:, 0] > 0).any()
-        if failing:
-            out = self._refine_pieces(fused, ctrl, np.diff(t_grid), out)
+            out = self._eval_pieces(screen, ctrl.reshape(kk, 4 * n), h).copy()
+            flagged = (out[:, 0] > 0).any()
+        if flagged and screen is not per_interval:
+            # The flagged intervals at ``subdivide`` pieces, as without the screen.
+            h = np.diff(t_grid) if h is None else h
+            idx = np.flatnonzero(out[:, 0] > 0)
+            out[idx] = self._eval_pieces(per_interval, ctrl[idx].reshape(idx.size, 4 * n), h[idx])
+            flagged = (out[:, 0] > 0).any()
+        if flagged:
+            out = self._refine_pieces(fused, ctrl, np.diff(t_grid) if h is None else h, out)
             if out is None:
                 return None
         o = 1 + 5 * n
