@@ -11,7 +11,9 @@ Before/after the fused JIT kernel (same machine and load, 2 cores, p50; old = co
 planar3dof check 5.7 ms -> 0.92 ms, scara 3.9 ms -> 0.61 ms; deform + check 5.8 -> 1.0 ms and
 4.0 -> 0.68 ms; a failing planar3dof check (paper mode) 63 -> 6.4 ms; re-tune reusing the check
 16.2 -> 10.7 ms (scara 5.7 -> 4.1 ms), from scratch 79 -> 11.7 ms (scara 9.4 -> 4.6 ms).
-The 100 us / 200 us goals are not met: the kernel costs ~3 us per piece (200 pieces).
+The 100 us / 200 us goals were not met then: the kernel cost ~3 us per piece (200 pieces).
+With the AVX2 kernels (deformopt._native) and the one-piece screen the check is 86 us
+(planar3dof) and 58 us (scara) at K = 100 (2026-12-13, same machine).
 * Conservatism: ratio of the bound to the simulated worst-case commanded torque, per
   superimposed interval, over random accepted deformations of a rest-to-rest stand-in motion,
   each simulated under five disturbances inside the ``linf`` class (constant +-delta,
@@ -130,11 +132,12 @@ def rows(quick: bool) -> list[dict]:
         trajs = [deformer.deform(x[0], g) for g in goals]
         k = trajs[0].t_grid.size - 1
         dist = DisturbanceBound.linf(robot.disturbance.linf)
-        # One-off JIT compile of the fused kernel (happens at the first checker construction).
+        # One-off compile of the check's graphs (at the first checker construction; the SIMD
+        # kernels are then cached on disk, so this is mostly loading them).
         feasibility._ENTRY_CACHE.clear()
         t0 = time.perf_counter()
         first = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
-        out.append(dict(name=f"{name}: checker construction incl. JIT compile", value=time.perf_counter() - t0, unit="s",
+        out.append(dict(name=f"{name}: checker construction incl. kernel build/load", value=time.perf_counter() - t0, unit="s",
                         goal="bounded (CI: < 15 min total)", note=f"backend={first._kernel.backend}; once per robot and process (kernels cached on disk)"))
         for scope, subdivide, screen in (("segment", 2, True), ("segment", 2, False), ("segment", 4, True), ("segment", 1, True), ("cells", 1, True), ("region", 1, True)):
             checker = FeasibilityChecker(
