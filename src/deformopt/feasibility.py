@@ -638,22 +638,24 @@ class _Evaluator:
                 threads = _THREADS > 1 and size * self._ops >= 300_000
                 fm = self.fun.map(size, "thread", _THREADS) if threads else self.fun.map(size)
                 buf, run = fm.buffer()
-                arg = np.zeros((size, self.n_in))  # (size, n_in) C order = (n_in, size) column-major
-                if self._fixed.size:
-                    arg[:, self.n_in - self._fixed.size :] = self._fixed
-                res = np.zeros((size, self.n_out))
+                arg, res = self._buffers(size)
                 buf.set_arg(0, memoryview(arg.reshape(-1)))
                 buf.set_res(0, memoryview(res.reshape(-1)))
                 slot = (buf, run, arg, res, fm)
             self._cache[size] = slot
         return slot
 
-    def _native_slot(self, kernel, size: int):
-        """Buffers of the casadi layout for the SIMD kernel (``size`` is a multiple of 8)."""
+    def _buffers(self, size: int):
+        """Input rows (size, n_in) with the fixed part written, and output rows (size, n_out);
+        C order, i.e. the (n_in, size) column-major layout casadi's mapped buffers expect."""
         arg = np.zeros((size, self.n_in))
         if self._fixed.size:
             arg[:, self.n_in - self._fixed.size :] = self._fixed
-        res = np.zeros((size, self.n_out))
+        return arg, np.zeros((size, self.n_out))
+
+    def _native_slot(self, kernel, size: int):
+        """The same buffers for the SIMD kernel (``size`` is a multiple of 8)."""
+        arg, res = self._buffers(size)
         call, n_vars, n_in, n_out = kernel.call, kernel.n_vars, self.n_in, self.n_out
         xp, yp = arg.ctypes.data, res.ctypes.data
         pp = xp + 8 * n_vars  # the fixed inputs of the first row
@@ -1926,8 +1928,8 @@ class FeasibilityChecker:
         On the compiled route, bound every interval on one piece first and compute the
         ``subdivide``-piece bounds only where that fails or the joint range touches the joint
         limits (:func:`_screen_function`).  The verdict is the same; the report then holds the
-        one-piece bound (sound, a few per cent looser) where it sufficed, at about 60 % of the
-        cost.  ``False`` gives the tightest bounds everywhere.
+        one-piece bound (sound; measured a median 2-4 %, at most 11 % looser) where it
+        sufficed, at 65-75 % of the cost.  ``False`` gives the tightest bounds everywhere.
 
     Raises
     ------
@@ -2049,7 +2051,7 @@ class FeasibilityChecker:
             return None
         if self._fused is None:
             fixed = self._fused_fixed()
-            pair = []
+            evaluators = []
             for key, build in (
                 (("fused", self.robot.fingerprint()), lambda: _fused_function(self.robot)),
                 (("interval", self.subdivide, self.robot.fingerprint()), lambda: _interval_function(self.robot, self.subdivide)),
@@ -2059,8 +2061,8 @@ class FeasibilityChecker:
                     t0 = time.perf_counter()
                     _ENTRY_CACHE[key] = _Evaluator(build(), jit=_JIT)
                     logger.info("compiled check %s of %s built in %.2f s", key[0], self.robot.name, time.perf_counter() - t0)
-                pair.append(_ENTRY_CACHE[key].with_fixed(fixed))
-            self._fused = tuple(pair)
+                evaluators.append(_ENTRY_CACHE[key].with_fixed(fixed))
+            self._fused = tuple(evaluators)
         return self._fused[:2]
 
     def error_envelope(self, t_grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
