@@ -31,6 +31,7 @@ and broadcast.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import logging
 import os
@@ -247,6 +248,7 @@ def _compiler() -> "str | None":
     return shutil.which(cc)
 
 
+@functools.lru_cache(maxsize=None)  # one probe per process, not one per kernel
 def _cache_dir() -> pathlib.Path:
     env = os.environ.get("DEFORMOPT_CACHE_DIR")
     if env:
@@ -267,6 +269,7 @@ def _cache_dir() -> pathlib.Path:
         return fallback
 
 
+@functools.lru_cache(maxsize=None)  # one `cc --version` per process, not one per kernel
 def _compiler_id(cc: str) -> str:
     try:
         return subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout.splitlines()[0]
