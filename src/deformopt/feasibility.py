@@ -2175,12 +2175,18 @@ class FeasibilityChecker:
         o = 1 + 5 * n
         order = np.argsort(iv, kind="stable")
         iv, rows = iv[order], rows[order]
-        starts = np.flatnonzero(np.r_[True, iv[1:] != iv[:-1]])
-        ends = np.r_[starts[1:], iv.size] - 1
+        first = np.empty(iv.size, dtype=bool)
+        first[0] = True
+        np.not_equal(iv[1:], iv[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
         out = np.maximum.reduceat(rows, starts, axis=0)
-        for j in range(n):  # the terms of each interval's worst piece, joint by joint
-            worst = np.lexsort((rows[:, o + j], iv))[ends]
-            out[:, self._term_cols[:, j]] = rows[worst][:, self._term_cols[:, j]]
+        # Each interval's worst piece per joint: the last of its pieces whose bound is the
+        # interval's max (a NaN bound, which the max propagates, is the worst), all joints at once.
+        bound = rows[:, o : o + n]
+        top = out[:, o : o + n][np.cumsum(first) - 1]
+        hit = (bound == top) | (np.isnan(bound) & np.isnan(top))
+        worst = np.maximum.reduceat(np.where(hit, np.arange(iv.size)[:, None], -1), starts, axis=0)  # (intervals, n)
+        out[:, self._term_cols] = rows[worst[:, None, :], self._term_cols[None]]
         return iv[starts], self._interval_verdict(out)
 
     def _refine_pieces(self, per_piece, ctrl, h, out):
