@@ -138,10 +138,11 @@ def test_goal_beyond_the_speed_limits_is_rejected_at_once(planar):
 
 
 def test_too_violent_goal_is_rejected_with_the_dominant_term(planar):
-    # Inside the speed limits but too fast for the library's durations.
-    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53 * 0.8, 0.66 * 0.8, 0.03 * 0.8])
+    # Inside the speed limits (0.8x the paper's goal velocity is a library entry's) but in 0.3 s,
+    # faster than the library's fastest entries (0.5 s): the torque bound is far over the limit.
+    res = planar(PAPER_START, PAPER_GOAL, goal_vel=[-0.53 * 0.8, 0.66 * 0.8, 0.03 * 0.8], duration=0.3)
     assert not res.accepted
-    assert res.reason.startswith("rejected") and ("dominant term" in res.reason or "joint" in res.reason)
+    assert res.reason.startswith("rejected") and "dominant term: inertial" in res.reason
     # a reject carries nothing that could be executed
     assert res.trajectory is None and res.t is None and res.q is None and res.x is None
     for call in (lambda: res.evaluate([0.0]), lambda: res.simulate(), lambda: res.to_csv("x.csv"), lambda: res.torque_bound_at([0.0])):
