@@ -224,6 +224,7 @@ class Library:
         self.keys = [m["key"] for m in metas]
         self._jm = joint_map(robot) if robot is not None else None
         self._cache: dict = {}
+        self._tables: dict = {}  # query tables by cost name (see _query_table)
         self.extras = self._read_extras()
         self._ok = np.array([Status(m["status"]).ok for m in metas], dtype=bool)
         d = lambda k: np.array([a[k] for a in arrays]).reshape(len(arrays), -1)  # noqa: E731
@@ -298,26 +299,46 @@ class Library:
         dim = self._bnd["start"].shape[1] if self._bnd else 0
         from ._validate import finite_array
 
-        zero = np.zeros(dim)
-        values = {"start": start, "goal": goal, "start_vel": zero if start_vel is None else start_vel, "goal_vel": zero if goal_vel is None else goal_vel}
+        zero = self._zero_state
+        values = (start, goal, zero if start_vel is None else start_vel, zero if goal_vel is None else goal_vel)
         try:  # one conversion and one finiteness test on the online path
-            query = np.array(list(values.values()), dtype=float).ravel()
+            query = np.array(values, dtype=float).ravel()
             ok = query.shape == (4 * dim,) and math.isfinite(query.sum())
         except (TypeError, ValueError):
             ok = False
         if not ok:  # name the culprit
-            for name, value in values.items():
+            for name, value in zip(("start", "goal", "start_vel", "goal_vel"), values):
                 finite_array(name, value, shape=(dim,))
         if int(k) != k or k < 1:
             raise InputError(f"k must be a positive integer, got {k!r}")
-        scaled, scale = self._scaled_boundaries
-        d2 = np.square(scaled - query / scale).sum(axis=1)
-        mask = self._ok
-        if cost_name is not None:
-            mask = mask & np.array([m["cost_name"] == cost_name for m in self._metas])
-        idx = np.flatnonzero(mask)
-        order = idx[np.argsort(d2[idx], kind="stable")][: int(k)]
-        return [(int(i), float(np.sqrt(d2[i]))) for i in order]
+        idx, table = self._query_table(cost_name)
+        query /= self._scaled_boundaries[1]
+        d2 = np.square(table - query).sum(axis=1)
+        k = int(k)
+        if k < d2.size:
+            # The k smallest without sorting all entries: every entry at most as far as the
+            # k-th (ties included), then a stable sort of those, so ties keep index order.
+            kth = np.partition(d2, k - 1)[k - 1]
+            near = np.flatnonzero(d2 <= kth)
+            near = near[np.argsort(d2[near], kind="stable")][:k]
+        else:
+            near = np.argsort(d2, kind="stable")
+        return list(zip(idx[near].tolist(), np.sqrt(d2[near]).tolist()))
+
+    @functools.cached_property
+    def _zero_state(self) -> np.ndarray:
+        return np.zeros(self._bnd["start"].shape[1] if self._bnd else 0)
+
+    def _query_table(self, cost_name: "str | None") -> tuple[np.ndarray, np.ndarray]:
+        """The entries a query may return, (n,) indices, and their scaled boundary rows (n, 4 dim)."""
+        got = self._tables.get(cost_name)
+        if got is None:
+            mask = self._ok
+            if cost_name is not None:
+                mask = mask & np.array([m["cost_name"] == cost_name for m in self._metas], dtype=bool)
+            idx = np.flatnonzero(mask)
+            got = self._tables[cost_name] = (idx, np.ascontiguousarray(self._scaled_boundaries[0][idx]))
+        return got
 
     # ---- extras ----------------------------------------------------------------------------
     def _read_extras(self) -> dict:
