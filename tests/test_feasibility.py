@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import deformopt
+from deformopt import feasibility as F
 from deformopt.errors import InputError
 from deformopt.feasibility import (
     TERMS,
@@ -370,6 +371,44 @@ def test_the_screen_changes_no_verdict_and_only_loosens_where_it_passed(name):
             assert np.all(a.joint_range[..., 0] >= robot.limits.q_min - 1e-12)
             assert np.all(a.joint_range[..., 1] <= robot.limits.q_max + 1e-12)
     assert verdicts == {True, False}
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("max_subdivide", [64, 256])
+def test_compiled_refinement_equals_the_numpy_route(name, max_subdivide, monkeypatch):
+    """The refinement of failing intervals in one compiled call (_Evaluator.refine) gives the
+    reports of the round-by-round numpy route: the same verdicts and reasons, the same worst
+    pieces' terms; the numbers differ only by the de Casteljau sums' rounding (numpy's matmul
+    may use FMA).  Both finishing refinements and ones that give up must occur."""
+    from deformopt import _native
+
+    if not _native.available():
+        pytest.skip("no SIMD kernels on this machine")
+    robot, constants = robot_and_constants(name)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), max_subdivide=max_subdivide)
+    rng = np.random.default_rng(7)
+    n = robot.dof
+    native = F._Evaluator.refine
+    codes = []
+
+    def spy(self, *args):
+        got = native(self, *args)
+        codes.append(None if got is None else got[0])
+        return got
+
+    for vel in np.linspace(0.0, 3.0, 30):
+        deformed = deform(name, rng.uniform(-0.1, 0.1, n), rng.uniform(-vel, vel, n), 2)
+        monkeypatch.setattr(F._Evaluator, "refine", spy)
+        a = checker.check(deformed)
+        monkeypatch.setattr(F._Evaluator, "refine", lambda self, *args: None)
+        b = checker.check(deformed)
+        assert (a.accepted, a.reason) == (b.accepted, b.reason)
+        for field in ("bound", "limit", "terms", "joint_speed", "joint_range"):
+            x, y = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
+            assert np.array_equal(np.isnan(x), np.isnan(y))
+            np.testing.assert_allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-8, atol=1e-12)
+        np.testing.assert_array_equal(a.dominant, b.dominant)
+    assert {0, 1} <= set(codes)  # refinements that finished and ones that gave up
 
 
 @pytest.mark.parametrize("name", ROBOTS)

@@ -131,3 +131,30 @@ def test_check_graph_matches_casadi_on_real_pieces(name):
     assert np.array_equal(np.isnan(a), np.isnan(b))
     ok = ~np.isnan(b)
     np.testing.assert_allclose(a[ok], b[ok], rtol=1e-9, atol=1e-9)
+
+
+@needs_simd
+def test_refine_without_the_extension_uses_ctypes(monkeypatch):
+    """The refinement entry point through ctypes gives what the CPython caller gives."""
+    from test_feasibility import deform, robot_and_constants
+
+    robot, constants = robot_and_constants("scara")
+    checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
+    per_piece = checker._fused_evaluator()[0]
+    kernel = per_piece._kernel()
+    deformed = deform("scara", np.array([0.05, -0.05]), np.array([1.5, -1.5]), 2)
+    ctrl, h = np.ascontiguousarray(deformed.ctrl), np.diff(deformed.t_grid)
+    plan = checker._refine_plan(8)
+    runs = []
+    for caller in (True, False):
+        if not caller:
+            monkeypatch.setattr(_native, "_CALL_PIECES", False)
+        k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
+        out = np.full((ctrl.shape[0], kernel.n_out), -1.0)
+        runs.append((k.refine(ctrl.shape[0], ctrl, h, out, 8, 64, plan, per_piece._fixed_at, robot.dof), out))
+    assert runs[0][0] == runs[1][0]
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    # too short a buffer is refused by the caller (code 3: the numpy route), not read past
+    monkeypatch.setattr(_native, "_CALL_PIECES", None)
+    k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
+    assert k.refine(ctrl.shape[0], ctrl[:-1].copy(), h, np.empty((ctrl.shape[0], kernel.n_out)), 8, 64, plan, per_piece._fixed_at, robot.dof) == 3

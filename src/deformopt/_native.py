@@ -105,6 +105,132 @@ int pieces(long n, const double* restrict ctrl, long nc, const double* restrict 
 }
 """
 
+# The adaptive refinement of failing intervals (FeasibilityChecker._refine_pieces) for piece
+# graphs whose varying inputs are exactly a piece's control points and its duration: the
+# round-by-round splitting, evaluation and reduction in one call, without the per-round numpy
+# work (which cost as much as the rows themselves on motions near the torque limits).
+_REFINE = r"""
+#include <stdlib.h>
+/* Split piece c (4 control points of nd values, row-major) into `parts` pieces with the
+   de Casteljau matrix S ((parts*4) x 4, row-major); writes parts*4*nd values to `to`. */
+static void cut(const double* restrict c, long nd, long parts, const double* restrict S, double* restrict to)
+{
+  for (long r = 0; r < 4 * parts; ++r)
+    for (long d = 0; d < nd; ++d) {
+      double v = S[4 * r] * c[d];
+      v += S[4 * r + 1] * c[nd + d];
+      v += S[4 * r + 2] * c[2 * nd + d];
+      v += S[4 * r + 3] * c[3 * nd + d];
+      to[r * nd + d] = v;
+    }
+}
+/* Fold a passing piece's row into its interval's row: the maximum of every column (NaN wins, as
+   numpy's maximum), except that the columns of joint j's terms (tj[c] == j) come from the last
+   piece whose bound of joint j is the interval's maximum (a NaN bound is the maximum). */
+static void fold(double* restrict acc, const double* restrict row, int first, const double* restrict tj, long dof, long o)
+{
+  if (first) { for (long c = 0; c < NOUT; ++c) acc[c] = row[c]; return; }
+  int upd[64];
+  for (long j = 0; j < dof; ++j) {
+    double b = row[o + j], a = acc[o + j];
+    upd[j] = isnan(b) || (!isnan(a) && b >= a);
+  }
+  for (long c = 0; c < NOUT; ++c) {
+    long j = (long)tj[c];
+    if (j >= 0) { if (upd[j]) acc[c] = row[c]; }
+    else acc[c] = (isnan(acc[c]) || isnan(row[c])) ? NAN : (row[c] > acc[c] ? row[c] : acc[c]);
+  }
+}
+/* Intervals i < ni (control points ctrl + i*NC, duration h[i]) cut into m0 pieces; every piece
+   whose first output is > 0 is cut into min(4, max_sub / width) pieces again, down to 1/max_sub
+   of its interval; each interval's row (out + i*NOUT) folds its passing pieces in the order of
+   the rounds.  plan holds the de Casteljau matrices for m0, 2, 3 and 4 parts and the joint of
+   every column (tj, -1 for none); p the fixed inputs.  Returns 0, 1 when a piece still fails
+   at the finest width or its last cut improved its bound/limit ratio by less than its excess
+   (the caller then writes the reject step by step), 3 when out of memory. */
+int refine(long ni, const double* restrict ctrl, const double* restrict h, double* restrict out,
+           long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof)
+{
+  const long nd = NC / 4, o = 1 + 5 * dof, chunk = 256;
+  const double* S[5] = {0, 0, plan + 16 * m0, plan + 16 * m0 + 32, plan + 16 * m0 + 80};
+  const double* tj = plan + 16 * m0 + 144;
+  if (dof > 64 || ni <= 0) return 3;
+  int code = 0;
+  long np_ = ni * m0, width = m0, has_parent = 0;
+  double* pc = malloc(sizeof(double) * np_ * NC);
+  double* ph = malloc(sizeof(double) * np_);
+  double* par = malloc(sizeof(double) * np_);
+  long* piv = malloc(sizeof(long) * np_);
+  double* x = malloc(sizeof(double) * chunk * NV);
+  double* y = malloc(sizeof(double) * chunk * NOUT);
+  char* seen = calloc(ni, 1);
+  double* ratio = 0;
+  long* badi = 0;
+  if (!pc || !ph || !par || !piv || !x || !y || !seen) { code = 3; goto done; }
+  for (long i = 0; i < ni; ++i) {
+    cut(ctrl + i * NC, nd, m0, plan, pc + i * m0 * NC);
+    for (long a = 0; a < m0; ++a) { ph[i * m0 + a] = h[i] / m0; piv[i * m0 + a] = i; }
+  }
+  while (np_ > 0) {
+    ratio = malloc(sizeof(double) * np_);
+    badi = malloc(sizeof(long) * np_);
+    if (!ratio || !badi) { code = 3; goto done; }
+    long nbad = 0;
+    for (long s = 0; s < np_; s += chunk) {
+      long m = np_ - s < chunk ? np_ - s : chunk;
+      for (long r = 0; r < m; ++r) {
+        for (long j = 0; j < NC; ++j) x[r * NV + j] = pc[(s + r) * NC + j];
+        x[r * NV + NC] = ph[s + r];
+      }
+      long mm = (m + 3) / 4 * 4;
+      for (long r = m; r < mm; ++r) for (long j = 0; j < NV; ++j) x[r * NV + j] = x[(m - 1) * NV + j];
+      rows(mm, x, NV, p, y, NOUT);
+      for (long r = 0; r < m; ++r) {
+        const double* row = y + r * NOUT;
+        long i = piv[s + r];
+        if (row[0] > 0) {
+          double q = -INFINITY; int nan_ = 0;
+          for (long j = 0; j < dof; ++j) { double v = row[o + j] / row[o + dof + j]; if (isnan(v)) nan_ = 1; else if (v > q) q = v; }
+          if (nan_) q = INFINITY;
+          if (has_parent && isfinite(q) && q - 1.0 > par[s + r] - q) { code = 1; goto done; }
+          ratio[nbad] = q;
+          badi[nbad++] = s + r;
+        } else {
+          fold(out + i * NOUT, row, !seen[i], tj, dof, o);
+          seen[i] = 1;
+        }
+      }
+    }
+    if (nbad == 0) break;
+    long split = max_sub / width < 4 ? max_sub / width : 4;
+    if (split < 2) { code = 1; goto done; }
+    width *= split;
+    long nn = nbad * split;
+    double* pc2 = malloc(sizeof(double) * nn * NC);
+    double* ph2 = malloc(sizeof(double) * nn);
+    double* par2 = malloc(sizeof(double) * nn);
+    long* piv2 = malloc(sizeof(long) * nn);
+    if (!pc2 || !ph2 || !par2 || !piv2) { free(pc2); free(ph2); free(par2); free(piv2); code = 3; goto done; }
+    for (long b = 0; b < nbad; ++b) {
+      long k = badi[b];
+      cut(pc + k * NC, nd, split, S[split], pc2 + b * split * NC);
+      for (long a = 0; a < split; ++a) {
+        ph2[b * split + a] = ph[k] / split;
+        par2[b * split + a] = ratio[b];
+        piv2[b * split + a] = piv[k];
+      }
+    }
+    free(pc); free(ph); free(par); free(piv); free(ratio); free(badi);
+    ratio = 0; badi = 0;
+    pc = pc2; ph = ph2; par = par2; piv = piv2; np_ = nn; has_parent = 1;
+  }
+  for (long i = 0; i < ni; ++i) if (!seen[i]) code = 3;  /* cannot happen: every piece passed */
+done:
+  free(pc); free(ph); free(par); free(piv); free(x); free(y); free(seen); free(ratio); free(badi);
+  return code;
+}
+"""
+
 _A = r"(a\d+)"
 # One casadi statement each (SX code generation writes one operation per statement).
 _RULES = [
@@ -192,6 +318,10 @@ def source(fun: ca.Function, n_vars: int, code: "str | None" = None) -> str:
     if fun.n_in() != 1 or fun.n_out() != 1 or not fun.is_a("SXFunction"):
         raise Unsupported("only one-input, one-output SX functions are translated")
     body = translate(_one_row_body(fun) if code is None else code, n_vars)
+    n_out = int(fun.size1_out(0)) * int(fun.size2_out(0))
+    # Piece graphs (varying inputs: 4 control points of some dimension and a duration) also
+    # get the refinement entry point.
+    refine = f"#define NV {n_vars}\n#define NC {n_vars - 1}\n#define NOUT {n_out}\n" + _REFINE if n_vars > 1 and (n_vars - 1) % 4 == 0 else ""
     return (
         _HEAD
         + "static inline void block(const double* restrict x, long sx, const double* restrict p, double* restrict y, long sy)\n{\n"
@@ -200,6 +330,7 @@ def source(fun: ca.Function, n_vars: int, code: "str | None" = None) -> str:
         + "void rows(long n, const double* restrict x, long sx, const double* restrict p, double* restrict y, long sy)\n{\n"
         + "  for (long i = 0; i + 4 <= n; i += 4) block(x + i * sx, sx, p, y + i * sy, sy);\n}\n"
         + _PIECES
+        + refine
     )
 
 
@@ -307,6 +438,21 @@ class RowKernel:
             self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: caller(address, n, ctrl, nc, t, x, sx, p, y, sy)
         else:
             self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: fp(n, ctrl.ctypes.data, nc, t.ctypes.data, x, sx, p, y, sy)
+        self.refine = None
+        if hasattr(self._lib, "refine"):
+            fr = self._lib.refine
+            fr.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long,
+                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
+            fr.restype = ctypes.c_int
+            nc = n_vars - 1
+            if caller:
+                at = ctypes.cast(fr, ctypes.c_void_p).value  # not `address`: the lambda above holds that name
+                refine = _CALLER_MODULE.call_refine
+                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof: refine(
+                    at, ni, ctrl, h, out, m0, max_sub, plan, p, dof, nc, n_out)
+            else:
+                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof: fr(
+                    ni, ctrl.ctypes.data, h.ctypes.data, out.ctypes.data, m0, max_sub, plan.ctypes.data, p, dof)
 
 
 # A CPython extension that calls a kernel's ``pieces`` entry: ctypes spends about 3 us per
@@ -340,12 +486,42 @@ static PyObject* call_pieces(PyObject* self, PyObject* const* args, Py_ssize_t n
   PyBuffer_Release(&t);
   return PyLong_FromLong(code);
 }
-static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
+typedef int (*refine_fn)(long, const double*, const double*, double*, long, long, const double*, const double*, long);
+/* call_refine(fn, ni, ctrl, h, out, m0, max_sub, plan, p, dof, nc, n_out): fn and p are
+   addresses; ctrl, h, plan C-contiguous float64 buffers, out a writable one; nc and n_out
+   only size the buffers */
+static PyObject* call_refine(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
+{
+  if (nargs != 12) { PyErr_SetString(PyExc_TypeError, "call_refine takes 12 arguments"); return NULL; }
+  refine_fn fn = (refine_fn)PyLong_AsVoidPtr(args[0]);
+  long ni = PyLong_AsLong(args[1]);
+  long m0 = PyLong_AsLong(args[5]);
+  long max_sub = PyLong_AsLong(args[6]);
+  const double* p = (const double*)PyLong_AsVoidPtr(args[8]);
+  long dof = PyLong_AsLong(args[9]);
+  long nc = PyLong_AsLong(args[10]);
+  long n_out = PyLong_AsLong(args[11]);
+  if (PyErr_Occurred()) return NULL;
+  Py_buffer b[4];
+  int flags[4] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS};
+  int which[4] = {2, 3, 4, 7};
+  for (int k = 0; k < 4; ++k)
+    if (PyObject_GetBuffer(args[which[k]], &b[k], flags[k]) < 0) { while (k--) PyBuffer_Release(&b[k]); return NULL; }
+  int code = 3;  /* too short a buffer: the caller takes its own route */
+  if (ni > 0 && m0 > 0 && b[0].len >= (Py_ssize_t)(ni * nc * sizeof(double)) && b[1].len >= (Py_ssize_t)(ni * sizeof(double))
+      && b[2].len >= (Py_ssize_t)(ni * n_out * sizeof(double)) && b[3].len >= (Py_ssize_t)((16 * m0 + 144 + n_out) * sizeof(double)))
+    code = fn(ni, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, m0, max_sub, (const double*)b[3].buf, p, dof);
+  for (int k = 0; k < 4; ++k) PyBuffer_Release(&b[k]);
+  return PyLong_FromLong(code);
+}
+static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""},
+                                {"call_refine", (PyCFunction)(void(*)(void))call_refine, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "MODNAME", NULL, -1, methods};
 PyMODINIT_FUNC PyInit_MODNAME(void) { return PyModule_Create(&module); }
 """
 
 _CALL_PIECES = None
+_CALLER_MODULE = None
 
 
 def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str, ...]" = ("-lmvec", "-lm")) -> "pathlib.Path | None":
@@ -381,7 +557,7 @@ def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str,
 
 def _call_pieces():
     """The extension's ``call_pieces``, or False where it cannot be built."""
-    global _CALL_PIECES
+    global _CALL_PIECES, _CALLER_MODULE
     if _CALL_PIECES is None:
         _CALL_PIECES = False
         import importlib.machinery
@@ -398,7 +574,7 @@ def _call_pieces():
                     spec = importlib.util.spec_from_file_location(name, str(so), loader=loader)
                     module = importlib.util.module_from_spec(spec)
                     loader.exec_module(module)
-                    _CALL_PIECES = module.call_pieces
+                    _CALL_PIECES, _CALLER_MODULE = module.call_pieces, module
                 except (ImportError, OSError) as exc:
                     logger.info("the kernel caller did not load (%s); using ctypes", exc)
     return _CALL_PIECES

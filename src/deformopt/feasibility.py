@@ -596,6 +596,7 @@ class _Evaluator:
         self._cache: dict = {}
         self._ops = int(self.fun.n_instructions())
         self._fixed = np.zeros(0)
+        self._fixed_at = self._fixed.ctypes.data  # the fixed inputs' address, for the kernels
 
     @property
     def jit(self) -> bool:
@@ -610,6 +611,7 @@ class _Evaluator:
         """
         other = copy.copy(self)
         other._fixed = np.asarray(fixed, float).ravel().copy()
+        other._fixed_at = other._fixed.ctypes.data
         other._cache = {}
         other._kernel()  # compile now, not in the first (timed, online) call
         return other
@@ -681,6 +683,20 @@ class _Evaluator:
         t_grid = np.ascontiguousarray(t_grid, float)
         code = kernel.pieces(n, ctrl, ctrl.size // max(n, 1), t_grid, xp, self.n_in, pp, yp, self.n_out)
         return code, res[:n]
+
+    def refine(self, ctrl: np.ndarray, h: np.ndarray, m0: int, max_sub: int, plan: np.ndarray, dof: int):
+        """The adaptive refinement of :meth:`FeasibilityChecker._refine_pieces` in one compiled
+        call, for a piece graph whose varying inputs are a piece's control points and duration:
+        intervals with control points ``ctrl`` (I, 4, dim) C-contiguous and durations ``h``
+        (I,), ``plan`` the checker's de Casteljau matrices and term columns.  ``(code, rows)``
+        with ``code`` 0 (``rows`` (I, n_out): each interval's pieces reduced), 1 (some piece
+        cannot be refined far enough) or 3 (not done: use the numpy route); None without the
+        SIMD kernel."""
+        kernel = self._kernel()
+        if kernel is None or kernel.refine is None or kernel.n_vars != ctrl[0].size + 1:
+            return None
+        out = np.empty((ctrl.shape[0], self.n_out))
+        return kernel.refine(ctrl.shape[0], ctrl, h, out, m0, max_sub, plan, self._fixed_at, dof), out
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
@@ -2163,6 +2179,20 @@ class FeasibilityChecker:
             self._split_cache[parts] = flat
         return (flat @ ctrl).reshape(ctrl.shape[0], parts, 4, ctrl.shape[2])
 
+    def _refine_plan(self, m0: int) -> np.ndarray:
+        """What the compiled refinement needs besides the pieces: the de Casteljau matrices of
+        :meth:`_cut` for ``m0``, 2, 3 and 4 parts, and for every output column the joint whose
+        worst piece it is taken from (-1: the maximum over the pieces)."""
+        plan = self._split_cache.get(("plan", m0))
+        if plan is None:
+            for parts in (m0, 2, 3, 4):
+                self._cut(np.zeros((1, 4, 1)), parts)  # fills the matrix cache
+            joint = np.full(self._fused[0].n_out, -1.0)
+            joint[self._term_cols] = np.arange(self.robot.dof)[None, :]
+            plan = np.concatenate([self._split_cache[m].ravel() for m in (m0, 2, 3, 4)] + [joint])
+            self._split_cache[("plan", m0)] = plan
+        return plan
+
     def _split(self, ctrl, h, parts: int):
         """:meth:`_cut` flattened, piece by piece in order, with the pieces' durations (P parts,)."""
         sub = self._cut(ctrl, parts)
@@ -2205,6 +2235,12 @@ class FeasibilityChecker:
         m = 4 * self.subdivide
         if m > self.max_subdivide:
             return None
+        native = per_piece.refine(np.ascontiguousarray(ctrl[idx]), np.ascontiguousarray(h[idx]), m, self.max_subdivide, self._refine_plan(m), n)
+        if native is not None and native[0] != 3:
+            if native[0]:
+                return None
+            out[idx] = self._interval_verdict(native[1])
+            return None if (out[:, 0] > 0).any() else out
         iv = np.repeat(idx, m)
         pc, ph = self._split(ctrl[idx], h[idx], m)
         width = m  # pieces per interval at the current depth
