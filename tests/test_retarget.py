@@ -223,3 +223,37 @@ def test_cli_retarget_json(capsys):
     rc = main(["retarget", "planar3dof", "--goal", "-0.23,0.56,0.64", "--goal-vel", "-0.53,0.66,0.03", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 1 and not out["accepted"] and out["goal"] == [-0.23, 0.56, 0.64]
+
+
+@pytest.mark.parametrize("which", ["planar", "scara"])
+def test_the_compiled_front_agrees_with_the_numpy_ik(which, request):
+    """The request's joint states from the one compiled call equal robot.inverse_kinematics /
+    inverse_velocity; every pose it does not flag is one the numpy route accepts, and it
+    flags (sending the request down the numpy route, which raises) every pose that route
+    refuses: outside the workspace, outside the joint limits, singular."""
+    from deformopt.errors import DeformoptError
+
+    rt = request.getfixturevalue(which)
+    robot, reg = rt.robot, rt.library.region
+    rng = np.random.default_rng(11)
+    seen = {"passed": 0, "flagged": 0}
+    for _ in range(1500):
+        poses = rng.uniform(reg.x_min - 0.3, reg.x_max + 0.3, (2, robot.task_dim))
+        vel = rng.normal(0.0, 0.3, (2, robot.task_dim)) * (rng.uniform() < 0.5)
+        states = np.vstack([poses, vel])
+        got = rt._joint_states(states)
+        try:
+            q = robot.inverse_kinematics(poses)
+            qd = robot.inverse_velocity(q, vel) if vel.any() else np.zeros_like(q)
+        except DeformoptError:
+            assert got is None, states
+            seen["flagged"] += 1
+            continue
+        if got is not None:
+            seen["passed"] += 1
+            np.testing.assert_allclose(got[:2], q, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(got[2:], qd, rtol=1e-12, atol=1e-12)
+    assert seen["passed"] > 300 and seen["flagged"] > 300
+    # A stretched arm (sin q2 = 0) at rest is fine for the numpy route, so the flag only reroutes it.
+    stretched = robot.forward_kinematics(np.zeros(robot.dof))
+    assert rt._joint_states(np.vstack([stretched, stretched, np.zeros((2, robot.task_dim))])) is None

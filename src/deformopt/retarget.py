@@ -508,6 +508,7 @@ class Retargeter:
         self.checker = checker(st.max_pieces)
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
+        self._front = _front_evaluator(self.robot, feasibility)
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
             self.warm()
@@ -588,6 +589,21 @@ class Retargeter:
             if self.library[i].status.name == "CONVERGED":
                 self.deformer(i)
 
+    def _joint_states(self, states: np.ndarray) -> "np.ndarray | None":
+        """Joint positions and speeds (4, dof: q_start, q_goal, qd_start, qd_goal) of the
+        boundary states (4, dim: start, goal, start_vel, goal_vel) from the
+        compiled front (:func:`_front_function`), or None when it flags a pose (outside the
+        workspace or the joint limits, near a singularity, or not finite); the numpy route
+        then decides, and raises with the details."""
+        z, run, res = self._front.batch(1)
+        z[0] = states.ravel()
+        run()
+        row = res[0]
+        n = self.robot.dof
+        if row[4 * n] != 0 or not math.isfinite(row.sum()):
+            return None
+        return row[: 4 * n].reshape(4, n)
+
     def _validate(self, start, goal, start_vel, goal_vel, duration):
         dim = self.robot.task_dim
         zero = np.zeros(dim)
@@ -604,9 +620,13 @@ class Retargeter:
             raise InputError(f"start, goal, start_vel and goal_vel must be finite vectors of shape ({dim},)")
         if duration is not None and not (np.isfinite(duration) and duration > 0):
             raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
-        # Reachability (with joint limits) of both ends before any work; raises UnreachableError.
+        # Reachability (with joint limits) of both ends before any work: one compiled call, and
+        # where it flags a pose the numpy route, which raises UnreachableError naming it.
+        joint = self._joint_states(states)
+        if joint is not None:
+            return states[0], states[1], states[2], states[3], joint[2:].copy()
         q = self.robot.inverse_kinematics(states[:2])
-        # At rest (the common request) the joint speeds are zero: no Jacobian solve needed.
+        # At rest the joint speeds are zero: no Jacobian solve (none raises at a singular pose).
         qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, self.robot.dof))
         return states[0], states[1], states[2], states[3], qd
 
@@ -742,6 +762,47 @@ class Retargeter:
         resolved = "; nor does the DirCol re-solve pass" if self._resolver is not None else ""
         reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts){resolved}; closest: entry {idx}, {detail}"
         return finish(False, reason, None, self.gains, report, idx)
+
+
+def _front_function(robot):
+    """The request's boundary states (start, goal, start_vel, goal_vel: one row of 4 dim) to
+    ``(q_start, q_goal, qd_start, qd_goal, flag)`` as one casadi graph: the closed-form IK (q1
+    wrapped into [-pi, pi) as :meth:`PlanarChain.inverse` does), ``qd = J^-1 xd``, and ``flag``
+    nonzero where a joint is outside its limits or ``|sin q2|`` is below the singularity
+    threshold; outside the workspace the IK is NaN.  Its numbers equal the numpy route's up to
+    libm rounding; a flagged or non-finite row sends the request down the numpy route."""
+    import casadi as ca
+
+    from .models.robot import IK_LIMIT_SLACK, MIN_SIN_Q2
+
+    n, dim = robot.dof, robot.task_dim
+    z = ca.SX.sym("z", 4 * dim)
+    parts = [z[i * dim : (i + 1) * dim] for i in range(4)]
+    lo, hi = robot.limits.q_min, robot.limits.q_max
+    qs, qds, flag = [], [], 0
+    for x, xd in ((parts[0], parts[2]), (parts[1], parts[3])):
+        q = robot.kinematics.inverse_symbolic(x, wrap=True)
+        qd = ca.solve(robot.functions.jacobian(q), xd)
+        for j in range(n):
+            flag = flag + (q[j] < lo[j] - IK_LIMIT_SLACK) + (q[j] > hi[j] + IK_LIMIT_SLACK)
+        flag = flag + (ca.fabs(ca.sin(q[1])) < MIN_SIN_Q2)
+        qs.append(q)
+        qds.append(qd)
+    return ca.Function("request_front", [z], [ca.vertcat(*qs, *qds, flag)], ["states"], ["joint"])
+
+
+_FRONTS: dict = {}
+
+
+def _front_evaluator(robot, feasibility):
+    """:func:`_front_function` compiled (once per robot model and process), as a copy with
+    buffers of its own (one per retargeter: an evaluator is not thread-safe)."""
+    key = robot.fingerprint()
+    if key not in _FRONTS:
+        _FRONTS[key] = feasibility._Evaluator(_front_function(robot), jit=True)
+    front = _FRONTS[key].with_fixed(np.zeros(0))
+    front.batch(1)  # the buffers now, not in the first call
+    return front
 
 
 @functools.lru_cache(maxsize=4)

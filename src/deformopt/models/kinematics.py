@@ -69,8 +69,10 @@ class PlanarChain:
             return ca.vertcat(tip, ca.sum1(q))
         return tip
 
-    def inverse_symbolic(self, x):
-        """Closed-form IK as a casadi expression (for optimisers; no reachability check)."""
+    def inverse_symbolic(self, x, *, wrap: bool = False):
+        """Closed-form IK as a casadi expression (for optimisers; no reachability check; NaN
+        outside the workspace).  ``wrap=True`` puts q1 into [-pi, pi) as :meth:`inverse` does
+        (for the online checks; the optimisers' graphs keep the smooth, unwrapped angle)."""
         l = self.link_lengths
         if len(self.task) == 3:
             wx = x[0] - l[2] * ca.cos(x[2])
@@ -80,6 +82,9 @@ class PlanarChain:
         c2 = (wx**2 + wy**2 - l[0] ** 2 - l[1] ** 2) / (2 * l[0] * l[1])
         q2 = self.elbow * ca.acos(c2)
         q1 = ca.atan2(wy, wx) - ca.atan2(l[1] * ca.sin(q2), l[0] + l[1] * ca.cos(q2))
+        if wrap:
+            q1 = q1 + ca.pi
+            q1 = q1 - 2 * ca.pi * ca.floor(q1 / (2 * ca.pi)) - ca.pi
         if len(self.task) == 3:
             return ca.vertcat(q1, q2, x[2] - q1 - q2)
         return ca.vertcat(q1, q2)

@@ -36,6 +36,11 @@ log = logging.getLogger(__name__)
 # Common-subexpression elimination shrinks the Christoffel-symbol graphs by ~40 %.
 _OPTS = {"cse": True}
 
+#: Rounding slack (rad) of the IK's joint-limit test.
+IK_LIMIT_SLACK = 1e-12
+#: ``|sin q2|`` below which :meth:`Robot.inverse_velocity` calls a pose singular.
+MIN_SIN_Q2 = 1e-6
+
 
 @dataclass(frozen=True, eq=False)
 class TorqueLimits:
@@ -469,7 +474,7 @@ class Robot:
         q = self.kinematics.inverse(xb)
         if check_limits:
             lo, hi = self.limits.q_min, self.limits.q_max
-            bad = (q < lo - 1e-12) | (q > hi + 1e-12)
+            bad = (q < lo - IK_LIMIT_SLACK) | (q > hi + IK_LIMIT_SLACK)
             if bad.any():
                 i, j = np.argwhere(bad)[0]
                 raise UnreachableError(
@@ -499,7 +504,7 @@ class Robot:
         out = self.kinematics.jdot_qd_np(*np.broadcast_arrays(qb, qdb))
         return out[0] if s1 and s2 else out
 
-    def inverse_velocity(self, q, xd, *, min_sin_q2: float = 1e-6):
+    def inverse_velocity(self, q, xd, *, min_sin_q2: float = MIN_SIN_Q2):
         """Joint velocity ``qd = J^-1 xd`` (rad/s).
 
         Raises
