@@ -311,10 +311,13 @@ class Library:
                 finite_array(name, value, shape=(dim,))
         if int(k) != k or k < 1:
             raise InputError(f"k must be a positive integer, got {k!r}")
+        return self._nearest(query, int(k), cost_name)
+
+    def _nearest(self, query: np.ndarray, k: int, cost_name: "str | None" = None) -> list[tuple[int, float]]:
+        """:meth:`nearest` of boundary states already validated: ``query`` (4 dim,) finite,
+        start, goal, start_vel, goal_vel (not modified), ``k >= 1``."""
         idx, table = self._query_table(cost_name)
-        query /= self._scaled_boundaries[1]
-        d2 = np.square(table - query).sum(axis=1)
-        k = int(k)
+        d2 = np.square(table - query / self._scaled_boundaries[1]).sum(axis=1)
         if k < d2.size:
             # The k smallest without sorting all entries: every entry at most as far as the
             # k-th (ties included), then a stable sort of those, so ties keep index order.

@@ -365,7 +365,10 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     lim = robot.limits
     speed = np.asarray(report.joint_speed, dtype=float)
     q_box = getattr(report, "joint_range", None)
-    over = speed > lim.qd_max * (1 + 1e-9)
+    cap = lim.qd_max * (1 + 1e-9)
+    if q_box is not None and (speed <= cap).all() and (q_box[..., 0] >= lim.q_min - tol).all() and (q_box[..., 1] <= lim.q_max + tol).all():
+        return ""  # the common case, in a few comparisons (a NaN fails them: the details below)
+    over = speed > cap
     if over.any():
         k, j = np.argwhere(over)[np.argmax((speed / lim.qd_max)[over])]
         return (
@@ -669,7 +672,8 @@ class Retargeter:
         start, goal, start_vel, goal_vel, qd = self._validate(start, goal, start_vel, goal_vel, duration)
         t_val = time.perf_counter()
         too_fast = self._boundary_speed(qd)
-        candidates = [] if too_fast else self.library.nearest(start, goal, start_vel, goal_vel, k=self.settings.entries)
+        # (the states were validated above: the library's query without its own validation)
+        candidates = [] if too_fast else self.library._nearest(np.concatenate([start, goal, start_vel, goal_vel]), self.settings.entries)
         t_query = time.perf_counter()
         if not candidates and not too_fast:
             raise LibraryError(f"library {self.library.path} has no converged entry to deform")
@@ -718,11 +722,12 @@ class Retargeter:
                 detail = kin or (f"{_describe(report, ratio)}; {certain}" if certain else _describe(report, ratio))
                 fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, detail, time.perf_counter() - b))
                 if report.accepted and not kin:
-                    why = {
-                        FallbackKind.DIRECT: "accepted directly",
-                        FallbackKind.SEGMENTS: f"accepted after re-bounding the failing intervals on up to {pieces} pieces",
-                        FallbackKind.NEXT_ENTRY: f"accepted with library entry {idx} (rank {rank + 1} of the nearest)",
-                    }[kind]
+                    if kind is FallbackKind.DIRECT:
+                        why = "accepted directly"
+                    elif kind is FallbackKind.SEGMENTS:
+                        why = f"accepted after re-bounding the failing intervals on up to {pieces} pieces"
+                    else:
+                        why = f"accepted with library entry {idx} (rank {rank + 1} of the nearest)"
                     return finish(True, why, deformed, self.gains, report, idx)
                 if best is None or ratio < best[0]:
                     best = (ratio, idx, report, fallbacks[-1].detail)
