@@ -151,7 +151,7 @@ def test_refine_without_the_extension_uses_ctypes(monkeypatch):
             monkeypatch.setattr(_native, "_CALL_PIECES", False)
         k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
         out = np.full((ctrl.shape[0], kernel.n_out), -1.0)
-        runs.append((k.refine(ctrl.shape[0], ctrl, h, out, 8, 64, plan, per_piece._fixed_at, robot.dof), out))
+        runs.append((k.refine(ctrl.shape[0], ctrl, h, out, 8, 64, plan, per_piece._fixed_at, robot.dof, 2 if caller else 1), out))
     assert runs[0][0] == runs[1][0]
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     # too short a buffer is refused by the caller (code 3: the numpy route), not read past

@@ -149,9 +149,9 @@ static void fold(double* restrict acc, const double* restrict row, int first, co
    at the finest width or its last cut improved its bound/limit ratio by less than its excess
    (the caller then writes the reject step by step), 3 when out of memory. */
 int refine(long ni, const double* restrict ctrl, const double* restrict h, double* restrict out,
-           long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof)
+           long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads)
 {
-  const long nd = NC / 4, o = 1 + 5 * dof, chunk = 256;
+  const long nd = NC / 4, o = 1 + 5 * dof;
   const double* S[5] = {0, 0, plan + 16 * m0, plan + 16 * m0 + 32, plan + 16 * m0 + 80};
   const double* tj = plan + 16 * m0 + 144;
   if (dof > 64 || ni <= 0) return 3;
@@ -161,46 +161,50 @@ int refine(long ni, const double* restrict ctrl, const double* restrict h, doubl
   double* ph = malloc(sizeof(double) * np_);
   double* par = malloc(sizeof(double) * np_);
   long* piv = malloc(sizeof(long) * np_);
-  double* x = malloc(sizeof(double) * chunk * NV);
-  double* y = malloc(sizeof(double) * chunk * NOUT);
+  double* x = 0;
+  double* y = 0;
   char* seen = calloc(ni, 1);
   double* ratio = 0;
   long* badi = 0;
-  if (!pc || !ph || !par || !piv || !x || !y || !seen) { code = 3; goto done; }
+  if (!pc || !ph || !par || !piv || !seen) { code = 3; goto done; }
   for (long i = 0; i < ni; ++i) {
     cut(ctrl + i * NC, nd, m0, plan, pc + i * m0 * NC);
     for (long a = 0; a < m0; ++a) { ph[i * m0 + a] = h[i] / m0; piv[i * m0 + a] = i; }
   }
   while (np_ > 0) {
+    long mm = (np_ + 3) / 4 * 4;
     ratio = malloc(sizeof(double) * np_);
     badi = malloc(sizeof(long) * np_);
-    if (!ratio || !badi) { code = 3; goto done; }
+    x = malloc(sizeof(double) * mm * NV);
+    y = malloc(sizeof(double) * mm * NOUT);
+    if (!ratio || !badi || !x || !y) { code = 3; goto done; }
+    for (long r = 0; r < np_; ++r) {
+      for (long j = 0; j < NC; ++j) x[r * NV + j] = pc[r * NC + j];
+      x[r * NV + NC] = ph[r];
+    }
+    for (long r = np_; r < mm; ++r) for (long j = 0; j < NV; ++j) x[r * NV + j] = x[(np_ - 1) * NV + j];
+    /* The rows are independent: the blocks of a large round go to `threads` threads (the
+       same numbers either way); the fold below stays in order. */
+    #pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1 && mm >= 64)
+    for (long b = 0; b < mm / 4; ++b) block(x + 4 * b * NV, NV, p, y + 4 * b * NOUT, NOUT);
     long nbad = 0;
-    for (long s = 0; s < np_; s += chunk) {
-      long m = np_ - s < chunk ? np_ - s : chunk;
-      for (long r = 0; r < m; ++r) {
-        for (long j = 0; j < NC; ++j) x[r * NV + j] = pc[(s + r) * NC + j];
-        x[r * NV + NC] = ph[s + r];
-      }
-      long mm = (m + 3) / 4 * 4;
-      for (long r = m; r < mm; ++r) for (long j = 0; j < NV; ++j) x[r * NV + j] = x[(m - 1) * NV + j];
-      rows(mm, x, NV, p, y, NOUT);
-      for (long r = 0; r < m; ++r) {
-        const double* row = y + r * NOUT;
-        long i = piv[s + r];
-        if (row[0] > 0) {
-          double q = -INFINITY; int nan_ = 0;
-          for (long j = 0; j < dof; ++j) { double v = row[o + j] / row[o + dof + j]; if (isnan(v)) nan_ = 1; else if (v > q) q = v; }
-          if (nan_) q = INFINITY;
-          if (has_parent && isfinite(q) && q - 1.0 > par[s + r] - q) { code = 1; goto done; }
-          ratio[nbad] = q;
-          badi[nbad++] = s + r;
-        } else {
-          fold(out + i * NOUT, row, !seen[i], tj, dof, o);
-          seen[i] = 1;
-        }
+    for (long r = 0; r < np_; ++r) {
+      const double* row = y + r * NOUT;
+      long i = piv[r];
+      if (row[0] > 0) {
+        double q = -INFINITY; int nan_ = 0;
+        for (long j = 0; j < dof; ++j) { double v = row[o + j] / row[o + dof + j]; if (isnan(v)) nan_ = 1; else if (v > q) q = v; }
+        if (nan_) q = INFINITY;
+        if (has_parent && isfinite(q) && q - 1.0 > par[r] - q) { code = 1; goto done; }
+        ratio[nbad] = q;
+        badi[nbad++] = r;
+      } else {
+        fold(out + i * NOUT, row, !seen[i], tj, dof, o);
+        seen[i] = 1;
       }
     }
+    free(x); free(y);
+    x = 0; y = 0;
     if (nbad == 0) break;
     long split = max_sub / width < 4 ? max_sub / width : 4;
     if (split < 2) { code = 1; goto done; }
@@ -400,6 +404,21 @@ def _cache_dir() -> pathlib.Path:
         return fallback
 
 
+@functools.lru_cache(maxsize=None)
+def _openmp() -> bool:
+    """Whether the compiler builds and links OpenMP code (the refinement's large rounds then
+    run on several threads; without it the pragma is ignored and they run on one)."""
+    cc = _compiler()
+    try:
+        with tempfile.TemporaryDirectory(prefix="deformopt_omp_") as tmp:
+            c = pathlib.Path(tmp) / "omp.c"
+            c.write_text("#include <omp.h>\nint f(void) { return omp_get_max_threads(); }\n")
+            done = subprocess.run([cc, *_FLAGS, "-fopenmp", "-o", str(c.with_suffix(".so")), str(c)], capture_output=True, timeout=60)
+        return done.returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
 @functools.lru_cache(maxsize=None)  # one `cc --version` per process, not one per kernel
 def _compiler_id(cc: str) -> str:
     try:
@@ -442,17 +461,17 @@ class RowKernel:
         if hasattr(self._lib, "refine"):
             fr = self._lib.refine
             fr.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long,
-                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
+                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
             fr.restype = ctypes.c_int
             nc = n_vars - 1
             if caller:
                 at = ctypes.cast(fr, ctypes.c_void_p).value  # not `address`: the lambda above holds that name
                 refine = _CALLER_MODULE.call_refine
-                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof: refine(
-                    at, ni, ctrl, h, out, m0, max_sub, plan, p, dof, nc, n_out)
+                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads=1: refine(
+                    at, ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads, nc, n_out)
             else:
-                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof: fr(
-                    ni, ctrl.ctypes.data, h.ctypes.data, out.ctypes.data, m0, max_sub, plan.ctypes.data, p, dof)
+                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads=1: fr(
+                    ni, ctrl.ctypes.data, h.ctypes.data, out.ctypes.data, m0, max_sub, plan.ctypes.data, p, dof, threads)
 
 
 # A CPython extension that calls a kernel's ``pieces`` entry: ctypes spends about 3 us per
@@ -486,21 +505,22 @@ static PyObject* call_pieces(PyObject* self, PyObject* const* args, Py_ssize_t n
   PyBuffer_Release(&t);
   return PyLong_FromLong(code);
 }
-typedef int (*refine_fn)(long, const double*, const double*, double*, long, long, const double*, const double*, long);
-/* call_refine(fn, ni, ctrl, h, out, m0, max_sub, plan, p, dof, nc, n_out): fn and p are
+typedef int (*refine_fn)(long, const double*, const double*, double*, long, long, const double*, const double*, long, long);
+/* call_refine(fn, ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads, nc, n_out): fn and p are
    addresses; ctrl, h, plan C-contiguous float64 buffers, out a writable one; nc and n_out
    only size the buffers */
 static PyObject* call_refine(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
 {
-  if (nargs != 12) { PyErr_SetString(PyExc_TypeError, "call_refine takes 12 arguments"); return NULL; }
+  if (nargs != 13) { PyErr_SetString(PyExc_TypeError, "call_refine takes 13 arguments"); return NULL; }
   refine_fn fn = (refine_fn)PyLong_AsVoidPtr(args[0]);
   long ni = PyLong_AsLong(args[1]);
   long m0 = PyLong_AsLong(args[5]);
   long max_sub = PyLong_AsLong(args[6]);
   const double* p = (const double*)PyLong_AsVoidPtr(args[8]);
   long dof = PyLong_AsLong(args[9]);
-  long nc = PyLong_AsLong(args[10]);
-  long n_out = PyLong_AsLong(args[11]);
+  long threads = PyLong_AsLong(args[10]);
+  long nc = PyLong_AsLong(args[11]);
+  long n_out = PyLong_AsLong(args[12]);
   if (PyErr_Occurred()) return NULL;
   Py_buffer b[4];
   int flags[4] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS};
@@ -510,7 +530,7 @@ static PyObject* call_refine(PyObject* self, PyObject* const* args, Py_ssize_t n
   int code = 3;  /* too short a buffer: the caller takes its own route */
   if (ni > 0 && m0 > 0 && b[0].len >= (Py_ssize_t)(ni * nc * sizeof(double)) && b[1].len >= (Py_ssize_t)(ni * sizeof(double))
       && b[2].len >= (Py_ssize_t)(ni * n_out * sizeof(double)) && b[3].len >= (Py_ssize_t)((16 * m0 + 144 + n_out) * sizeof(double)))
-    code = fn(ni, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, m0, max_sub, (const double*)b[3].buf, p, dof);
+    code = fn(ni, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, m0, max_sub, (const double*)b[3].buf, p, dof, threads);
   for (int k = 0; k < 4; ++k) PyBuffer_Release(&b[k]);
   return PyLong_FromLong(code);
 }
@@ -593,7 +613,7 @@ def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None) -> "R
     except (Unsupported, ValueError, RuntimeError) as exc:
         logger.info("no SIMD kernel for %s: %s", fun.name(), exc)
         return None
-    so = _build(src, fun.name())
+    so = _build(src, fun.name(), ("-fopenmp",) if _openmp() else ())
     if so is None:
         return None
     try:

@@ -696,7 +696,7 @@ class _Evaluator:
         if kernel is None or kernel.refine is None or kernel.n_vars != ctrl[0].size + 1:
             return None
         out = np.empty((ctrl.shape[0], self.n_out))
-        return kernel.refine(ctrl.shape[0], ctrl, h, out, m0, max_sub, plan, self._fixed_at, dof), out
+        return kernel.refine(ctrl.shape[0], ctrl, h, out, m0, max_sub, plan, self._fixed_at, dof, _THREADS), out
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
