@@ -230,16 +230,17 @@ def test_the_compiled_front_agrees_with_the_numpy_ik(which, request):
     """The request's joint states from the one compiled call equal robot.inverse_kinematics /
     inverse_velocity; every pose it does not flag is one the numpy route accepts, and it
     flags (sending the request down the numpy route, which raises) every pose that route
-    refuses: outside the workspace, outside the joint limits, singular."""
+    refuses: outside the workspace, outside the joint limits, singular; and its speed flag is
+    the boundary speed test's verdict."""
     from deformopt.errors import DeformoptError
 
     rt = request.getfixturevalue(which)
     robot, reg = rt.robot, rt.library.region
     rng = np.random.default_rng(11)
-    seen = {"passed": 0, "flagged": 0}
+    seen = {"passed": 0, "flagged": 0, "fast": 0}
     for _ in range(1500):
         poses = rng.uniform(reg.x_min - 0.3, reg.x_max + 0.3, (2, robot.task_dim))
-        vel = rng.normal(0.0, 0.3, (2, robot.task_dim)) * (rng.uniform() < 0.5)
+        vel = rng.normal(0.0, rng.choice([0.3, 3.0]), (2, robot.task_dim)) * (rng.uniform() < 0.5)
         states = np.vstack([poses, vel])
         got = rt._joint_states(states)
         try:
@@ -251,9 +252,12 @@ def test_the_compiled_front_agrees_with_the_numpy_ik(which, request):
             continue
         if got is not None:
             seen["passed"] += 1
-            np.testing.assert_allclose(got[:2], q, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(got[2:], qd, rtol=1e-12, atol=1e-12)
-    assert seen["passed"] > 300 and seen["flagged"] > 300
+            n = robot.dof
+            np.testing.assert_allclose(got[: 2 * n].reshape(2, n), q, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(got[2 * n : 4 * n].reshape(2, n), qd, rtol=1e-12, atol=1e-12)
+            assert (got[4 * n + 1] != 0) == bool((np.abs(qd) > robot.limits.qd_max).any())
+            seen["fast"] += got[4 * n + 1] != 0
+    assert seen["passed"] > 300 and seen["flagged"] > 300 and seen["fast"] > 20
     # A stretched arm (sin q2 = 0) at rest is fine for the numpy route, so the flag only reroutes it.
     stretched = robot.forward_kinematics(np.zeros(robot.dof))
     assert rt._joint_states(np.vstack([stretched, stretched, np.zeros((2, robot.task_dim))])) is None

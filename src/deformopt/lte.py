@@ -1055,6 +1055,10 @@ def _stack_rows(parent: np.ndarray, h_parent: np.ndarray, index: np.ndarray, u0:
     return np.concatenate([pos, vel, acc, acc[:, -1:]], axis=1)
 
 
+#: Rows (start, goal, start_vel, goal_vel) -> the deformation's order (start, v0, goal, v1).
+_DEFORM_ORDER = np.array([0, 2, 1, 3])
+
+
 class SplineDeformer:
     """The spline deformation of one optimal trajectory, with everything call-independent precomputed.
 
@@ -1167,7 +1171,7 @@ class SplineDeformer:
 
     def deform(self, start, goal, start_vel=None, goal_vel=None, *, via=None, duration=None) -> DeformedTrajectory:
         """Deform to new boundary values; see :func:`spline_deformation` for the parameters."""
-        dim, k = self.dim, self._k
+        dim = self.dim
         sigma = 1.0
         if duration is not None:
             if not (np.isfinite(duration) and duration > 0):
@@ -1188,6 +1192,22 @@ class SplineDeformer:
                 if value is not None:
                     finite_array(name, value, shape=(dim,))
             raise InputError(f"start, goal, start_vel, goal_vel must be finite vectors of shape ({dim},)")
+        return self._deform(r, sigma, via)
+
+    def deform_states(self, states: np.ndarray, duration=None) -> DeformedTrajectory:
+        """:meth:`deform` for boundary states the caller has validated: ``states`` (4, dim)
+        finite rows start, goal, start_vel, goal_vel (output time), ``duration`` None or a
+        positive number of seconds (the online path's entry: no second validation)."""
+        sigma = 1.0 if duration is None else float(duration) / (self.t_opt[-1] - self.t_opt[0])
+        r = states.take(_DEFORM_ORDER, axis=0)
+        if sigma != 1.0:
+            r[1::2] *= sigma
+        return self._deform(r, sigma, None)
+
+    def _deform(self, r: np.ndarray, sigma: float, via) -> DeformedTrajectory:
+        """The deformation for validated inputs ``r`` (4, dim; rows start, start velocity, goal,
+        goal velocity in the optimal time; overwritten) at time scale ``sigma``."""
+        dim, k = self.dim, self._k
         r -= self._base
         if via is not None:
             if self.segments < 2:

@@ -352,6 +352,13 @@ def _describe(report, ratio: float) -> str:
     return f"{report.reason} (max bound/limit {ratio:.2f})" if math.isfinite(ratio) else report.reason
 
 
+@functools.lru_cache(maxsize=16)
+def _joint_thresholds(robot, tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The speed cap (rounding allowance included) and the joint range limits with ``tol``."""
+    lim = robot.limits
+    return lim.qd_max * (1 + 1e-9), lim.q_min - tol, lim.q_max + tol
+
+
 def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     """Why the deformed motion breaks a joint position or speed limit ("" when it does not).
 
@@ -365,8 +372,8 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     lim = robot.limits
     speed = np.asarray(report.joint_speed, dtype=float)
     q_box = getattr(report, "joint_range", None)
-    cap = lim.qd_max * (1 + 1e-9)
-    if q_box is not None and (speed <= cap).all() and (q_box[..., 0] >= lim.q_min - tol).all() and (q_box[..., 1] <= lim.q_max + tol).all():
+    cap, q_lo, q_hi = _joint_thresholds(robot, tol)
+    if q_box is not None and (speed <= cap).all() and (q_box[..., 0] >= q_lo).all() and (q_box[..., 1] <= q_hi).all():
         return ""  # the common case, in a few comparisons (a NaN fails them: the details below)
     over = speed > cap
     if over.any():
@@ -385,7 +392,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
         k = int(np.argmin(reach))
         return f"interval {k} leaves the workspace"
     lo, hi = q_box[..., 0], q_box[..., 1]
-    bad = (lo < lim.q_min - tol) | (hi > lim.q_max + tol)
+    bad = (lo < q_lo) | (hi > q_hi)
     if bad.any():
         k, j = np.argwhere(bad)[0]
         return (
@@ -593,9 +600,9 @@ class Retargeter:
                 self.deformer(i)
 
     def _joint_states(self, states: np.ndarray) -> "np.ndarray | None":
-        """Joint positions and speeds (4, dof: q_start, q_goal, qd_start, qd_goal) of the
-        boundary states (4, dim: start, goal, start_vel, goal_vel) from the
-        compiled front (:func:`_front_function`), or None when it flags a pose (outside the
+        """The row of the compiled front (:func:`_front_function`: q_start, q_goal, qd_start,
+        qd_goal, flag, fast) for the boundary states (4, dim: start, goal, start_vel,
+        goal_vel), a view valid until the next call, or None when it flags a pose (outside the
         workspace or the joint limits, near a singularity, or not finite); the numpy route
         then decides, and raises with the details."""
         z, run, res = self._front.batch(1)
@@ -605,7 +612,7 @@ class Retargeter:
         n = self.robot.dof
         if row[4 * n] != 0 or not math.isfinite(row.sum()):
             return None
-        return row[: 4 * n].reshape(4, n)
+        return row
 
     def _validate(self, start, goal, start_vel, goal_vel, duration):
         dim = self.robot.task_dim
@@ -625,13 +632,15 @@ class Retargeter:
             raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
         # Reachability (with joint limits) of both ends before any work: one compiled call, and
         # where it flags a pose the numpy route, which raises UnreachableError naming it.
+        n = self.robot.dof
         joint = self._joint_states(states)
         if joint is not None:
-            return states[0], states[1], states[2], states[3], joint[2:].copy()
+            qd = joint[2 * n : 4 * n].reshape(2, n).copy()
+            return states, qd, "" if joint[4 * n + 1] == 0 else self._boundary_speed(qd)
         q = self.robot.inverse_kinematics(states[:2])
         # At rest the joint speeds are zero: no Jacobian solve (none raises at a singular pose).
-        qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, self.robot.dof))
-        return states[0], states[1], states[2], states[3], qd
+        qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, n))
+        return states, qd, self._boundary_speed(qd)
 
     def _boundary_speed(self, qd) -> str:
         """Why a boundary state is beyond the joint speed limits ("" if it is not)."""
@@ -669,11 +678,11 @@ class Retargeter:
         from .tuning import retune
 
         t_start = time.perf_counter()
-        start, goal, start_vel, goal_vel, qd = self._validate(start, goal, start_vel, goal_vel, duration)
+        states, _qd, too_fast = self._validate(start, goal, start_vel, goal_vel, duration)
+        start, goal, start_vel, goal_vel = states
         t_val = time.perf_counter()
-        too_fast = self._boundary_speed(qd)
         # (the states were validated above: the library's query without its own validation)
-        candidates = [] if too_fast else self.library._nearest(np.concatenate([start, goal, start_vel, goal_vel]), self.settings.entries)
+        candidates = [] if too_fast else self.library._nearest(states.ravel(), self.settings.entries)
         t_query = time.perf_counter()
         if not candidates and not too_fast:
             raise LibraryError(f"library {self.library.path} has no converged entry to deform")
@@ -707,7 +716,7 @@ class Retargeter:
             steps.append((FallbackKind.SEGMENTS, self.refined_checker, self.settings.fallback_pieces))
         for rank, (idx, _dist) in enumerate(candidates):
             a = time.perf_counter()
-            deformed = self.deformer(idx).deform(start, goal, start_vel, goal_vel, duration=duration)
+            deformed = self.deformer(idx).deform_states(states, duration)
             spent["deform"] += time.perf_counter() - a
             for si, (step, checker, pieces) in enumerate(steps):
                 kind = FallbackKind.NEXT_ENTRY if (step is FallbackKind.DIRECT and rank > 0) else step
@@ -771,10 +780,11 @@ class Retargeter:
 
 def _front_function(robot):
     """The request's boundary states (start, goal, start_vel, goal_vel: one row of 4 dim) to
-    ``(q_start, q_goal, qd_start, qd_goal, flag)`` as one casadi graph: the closed-form IK (q1
+    ``(q_start, q_goal, qd_start, qd_goal, flag, fast)`` as one casadi graph: the closed-form IK (q1
     wrapped into [-pi, pi) as :meth:`PlanarChain.inverse` does), ``qd = J^-1 xd``, and ``flag``
     nonzero where a joint is outside its limits or ``|sin q2|`` is below the singularity
-    threshold; outside the workspace the IK is NaN.  Its numbers equal the numpy route's up to
+    threshold, and ``fast`` nonzero where a boundary joint speed exceeds its limit; outside the
+    workspace the IK is NaN.  Its numbers equal the numpy route's up to
     libm rounding; a flagged or non-finite row sends the request down the numpy route."""
     import casadi as ca
 
@@ -793,7 +803,8 @@ def _front_function(robot):
         flag = flag + (ca.fabs(ca.sin(q[1])) < MIN_SIN_Q2)
         qs.append(q)
         qds.append(qd)
-    return ca.Function("request_front", [z], [ca.vertcat(*qs, *qds, flag)], ["states"], ["joint"])
+    fast = sum(ca.fabs(qd[j]) > robot.limits.qd_max[j] for qd in qds for j in range(n))
+    return ca.Function("request_front", [z], [ca.vertcat(*qs, *qds, flag, fast)], ["states"], ["joint"])
 
 
 _FRONTS: dict = {}
