@@ -374,41 +374,61 @@ def test_the_screen_changes_no_verdict_and_only_loosens_where_it_passed(name):
 
 
 @pytest.mark.parametrize("name", ROBOTS)
-@pytest.mark.parametrize("max_subdivide", [64, 256])
-def test_compiled_refinement_equals_the_numpy_route(name, max_subdivide, monkeypatch):
-    """The refinement of failing intervals in one compiled call (_Evaluator.refine) gives the
-    reports of the round-by-round numpy route: the same verdicts and reasons, the same worst
-    pieces' terms; the numbers differ only by the de Casteljau sums' rounding (numpy's matmul
-    may use FMA).  Both finishing refinements and ones that give up must occur."""
+@pytest.mark.parametrize("max_subdivide, screen", [(64, True), (256, True), (64, False)])
+def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen, monkeypatch):
+    """The whole first pass in one compiled call (_Evaluator.check_all: screen, flagged
+    intervals, refinement, verdict) gives the reports of the stage-by-stage route with numpy
+    in between: the same verdicts, reasons and worst pieces; the numbers differ only by the de
+    Casteljau sums' rounding (numpy's matmul may use FMA).  Refinements that finish and ones
+    that give up must both occur."""
     from deformopt import _native
 
     if not _native.available():
         pytest.skip("no SIMD kernels on this machine")
     robot, constants = robot_and_constants(name)
-    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), max_subdivide=max_subdivide)
+    checker = FeasibilityChecker(
+        robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), max_subdivide=max_subdivide, screen=screen
+    )
     rng = np.random.default_rng(7)
     n = robot.dof
-    native = F._Evaluator.refine
-    codes = []
+    refine = FeasibilityChecker._refine_pieces
+    outcomes = set()
 
     def spy(self, *args):
-        got = native(self, *args)
-        codes.append(None if got is None else got[0])
+        got = refine(self, *args)
+        outcomes.add(got is not None)
         return got
 
-    for vel in np.linspace(0.0, 3.0, 30):
-        deformed = deform(name, rng.uniform(-0.1, 0.1, n), rng.uniform(-vel, vel, n), 2)
-        monkeypatch.setattr(F._Evaluator, "refine", spy)
+    verdict = FeasibilityChecker._interval_verdict
+    flipped = []
+
+    def spy_verdict(self, out):
+        before = out[:, 0] <= 0
+        got = verdict(self, out)
+        flipped.append(bool((before & (got[:, 0] > 0)).any()))
+        return got
+
+    requests = [(rng.uniform(-0.1, 0.1, n), rng.uniform(-vel, vel, n)) for vel in np.linspace(0.0, 3.0, 30)]
+    if name == "scara":
+        # Every piece passes, but the interval's largest bound exceeds the speed-dependent limit
+        # at the interval's largest speed: only the reduction's verdict rejects it.
+        requests.append((np.array([0.0538, -0.0865]), np.array([-0.0347, -0.609])))
+    for offset, goal_vel in requests:
+        deformed = deform(name, offset, goal_vel, 2)
         a = checker.check(deformed)
-        monkeypatch.setattr(F._Evaluator, "refine", lambda self, *args: None)
-        b = checker.check(deformed)
+        with monkeypatch.context() as m:
+            m.setattr(F._Evaluator, "check_all", lambda self, *args: None)
+            m.setattr(FeasibilityChecker, "_refine_pieces", spy)
+            m.setattr(FeasibilityChecker, "_interval_verdict", spy_verdict)
+            b = checker.check(deformed)
         assert (a.accepted, a.reason) == (b.accepted, b.reason)
         for field in ("bound", "limit", "terms", "joint_speed", "joint_range"):
             x, y = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
             assert np.array_equal(np.isnan(x), np.isnan(y))
             np.testing.assert_allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-8, atol=1e-12)
         np.testing.assert_array_equal(a.dominant, b.dominant)
-    assert {0, 1} <= set(codes)  # refinements that finished and ones that gave up
+    assert outcomes == {True, False}  # refinements that finished and ones that gave up
+    assert any(flipped) == (name == "scara")  # a box limit cannot flip: every piece passed it
 
 
 @pytest.mark.parametrize("name", ROBOTS)

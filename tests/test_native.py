@@ -134,27 +134,29 @@ def test_check_graph_matches_casadi_on_real_pieces(name):
 
 
 @needs_simd
-def test_refine_without_the_extension_uses_ctypes(monkeypatch):
-    """The refinement entry point through ctypes gives what the CPython caller gives."""
+def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
+    """check_all through ctypes gives what the CPython caller gives, and the caller refuses
+    too short a buffer."""
     from test_feasibility import deform, robot_and_constants
 
     robot, constants = robot_and_constants("scara")
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
-    per_piece = checker._fused_evaluator()[0]
+    per_piece, per_interval = checker._fused_evaluator()
+    screen = checker._fused[2]
+    deformed = deform("scara", np.array([0.05, -0.05]), np.array([0.8, -0.8]), 2)
+    ctrl, t = np.ascontiguousarray(deformed.ctrl), np.ascontiguousarray(deformed.t_grid)
     kernel = per_piece._kernel()
-    deformed = deform("scara", np.array([0.05, -0.05]), np.array([1.5, -1.5]), 2)
-    ctrl, h = np.ascontiguousarray(deformed.ctrl), np.diff(deformed.t_grid)
-    plan = checker._refine_plan(8)
+    args = (screen._kernel().rows_at, screen._fixed_at, per_interval._kernel().rows_at, per_interval._fixed_at, 1, 8, 64,
+            checker._refine_plan(8), per_piece._fixed_at, robot.dof, 1, checker._torque_curve)
     runs = []
     for caller in (True, False):
         if not caller:
             monkeypatch.setattr(_native, "_CALL_PIECES", False)
         k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
         out = np.full((ctrl.shape[0], kernel.n_out), -1.0)
-        runs.append((k.refine(ctrl.shape[0], ctrl, h, out, 8, 64, plan, per_piece._fixed_at, robot.dof, 2 if caller else 1), out))
-    assert runs[0][0] == runs[1][0]
+        runs.append((k.check_all(ctrl.shape[0], ctrl, t, out, *args), out))
+    assert runs[0][0] == runs[1][0] and runs[0][0] in (0, 5)
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
-    # too short a buffer is refused by the caller (code 3: the numpy route), not read past
     monkeypatch.setattr(_native, "_CALL_PIECES", None)
     k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
-    assert k.refine(ctrl.shape[0], ctrl[:-1].copy(), h, np.empty((ctrl.shape[0], kernel.n_out)), 8, 64, plan, per_piece._fixed_at, robot.dof) == 3
+    assert k.check_all(ctrl.shape[0], ctrl, t[:-1].copy(), np.empty((ctrl.shape[0], kernel.n_out)), *args) == 2

@@ -105,10 +105,11 @@ int pieces(long n, const double* restrict ctrl, long nc, const double* restrict 
 }
 """
 
-# The adaptive refinement of failing intervals (FeasibilityChecker._refine_pieces) for piece
-# graphs whose varying inputs are exactly a piece's control points and its duration: the
-# round-by-round splitting, evaluation and reduction in one call, without the per-round numpy
-# work (which cost as much as the rows themselves on motions near the torque limits).
+# The check's first pass (FeasibilityChecker._fused_check) for piece graphs whose varying
+# inputs are exactly a piece's control points and its duration: the screen, the flagged
+# intervals on their pieces, and the adaptive refinement of the failing ones (splitting,
+# evaluation and reduction round by round) in one call, without the numpy work in between
+# (which cost as much as the rows themselves on motions near the torque limits).
 _REFINE = r"""
 #include <stdlib.h>
 /* Split piece c (4 control points of nd values, row-major) into `parts` pieces with the
@@ -148,7 +149,7 @@ static void fold(double* restrict acc, const double* restrict row, int first, co
    every column (tj, -1 for none); p the fixed inputs.  Returns 0, 1 when a piece still fails
    at the finest width or its last cut improved its bound/limit ratio by less than its excess
    (the caller then writes the reject step by step), 3 when out of memory. */
-int refine(long ni, const double* restrict ctrl, const double* restrict h, double* restrict out,
+static int refine(long ni, const double* restrict ctrl, const double* restrict h, double* restrict out,
            long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads)
 {
   const long nd = NC / 4, o = 1 + 5 * dof;
@@ -231,6 +232,96 @@ int refine(long ni, const double* restrict ctrl, const double* restrict h, doubl
   for (long i = 0; i < ni; ++i) if (!seen[i]) code = 3;  /* cannot happen: every piece passed */
 done:
   free(pc); free(ph); free(par); free(piv); free(x); free(y); free(seen); free(ratio); free(badi);
+  return code;
+}
+
+typedef void (*rows_fn)(long, const double*, long, const double*, double*, long);
+
+/* Rows of the intervals `idx` (ni of them, control points ctrl + idx[i]*NC, durations h) through
+   `f` with fixed inputs `pf`, written to out + idx[i]*NOUT.  Returns 3 when out of memory. */
+static int interval_rows(rows_fn f, const double* pf, long ni, const long* idx, const double* ctrl, const double* h, double* out)
+{
+  long mm = (ni + 3) / 4 * 4;
+  double* x = malloc(sizeof(double) * mm * NV);
+  double* y = malloc(sizeof(double) * mm * NOUT);
+  if (!x || !y) { free(x); free(y); return 3; }
+  for (long r = 0; r < mm; ++r) {
+    long i = idx[r < ni ? r : ni - 1];
+    for (long j = 0; j < NC; ++j) x[r * NV + j] = ctrl[i * NC + j];
+    x[r * NV + NC] = h[i];
+  }
+  f(mm, x, NV, pf, y, NOUT);
+  for (long r = 0; r < ni; ++r) for (long c = 0; c < NOUT; ++c) out[idx[r] * NOUT + c] = y[r * NOUT + c];
+  free(x); free(y);
+  return 0;
+}
+
+/* The compiled check's whole first pass (FeasibilityChecker._fused_check): K intervals with
+   control points ctrl (K x NC) on the grid t (K + 1); every interval through `screen` (fixed
+   inputs ps); when two_pass, the flagged ones through `interval` (pi); the ones still failing
+   refined (refine(), this kernel, fixed inputs p), their reduced rows given the interval verdict
+   (the limit at the speed bound when lim holds peak, stall, slope per joint; fail where a bound
+   exceeds its limit).  out (K x NOUT) gets every interval's row.  Returns 1 (not finite), 2
+   (grid not increasing or too short), 3 (out of memory: the caller's own route), 5 (an
+   interval fails: the caller writes the reject step by step), or 0 (every interval passes). */
+int check_all(long K, const double* restrict ctrl, const double* restrict t, double* restrict out,
+              rows_fn screen, const double* ps, rows_fn interval, const double* pi, long two_pass,
+              long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads,
+              const double* lim)
+{
+  if (K <= 0) return 2;
+  const long o = 1 + 5 * dof;
+  int bad = 0;
+  double* h = malloc(sizeof(double) * K);
+  long* idx = malloc(sizeof(long) * K);
+  double* acc = 0;
+  double* sub = 0;
+  int code = 0;
+  if (!h || !idx) { code = 3; goto done; }
+  for (long i = 0; i < K; ++i) {
+    for (long j = 0; j < NC; ++j) if (!isfinite(ctrl[i * NC + j])) bad |= 1;
+    if (!isfinite(t[i]) || !isfinite(t[i + 1])) bad |= 1;
+    else if (!(t[i + 1] - t[i] > 0)) bad |= 2;
+    h[i] = t[i + 1] - t[i];
+  }
+  if (bad) { code = bad & 1 ? 1 : 2; goto done; }
+  for (long i = 0; i < K; ++i) idx[i] = i;
+  if ((code = interval_rows(screen, ps, K, idx, ctrl, h, out))) goto done;
+  long nf = 0;
+  for (long i = 0; i < K; ++i) if (out[i * NOUT] > 0) idx[nf++] = i;
+  if (nf && two_pass) {
+    if ((code = interval_rows(interval, pi, nf, idx, ctrl, h, out))) goto done;
+    long m = 0;
+    for (long r = 0; r < nf; ++r) if (out[idx[r] * NOUT] > 0) idx[m++] = idx[r];
+    nf = m;
+  }
+  if (!nf) goto done;
+  if (m0 > max_sub) { code = 5; goto done; }
+  acc = malloc(sizeof(double) * nf * NOUT);
+  sub = malloc(sizeof(double) * nf * (NC + 1));
+  if (!acc || !sub) { code = 3; goto done; }
+  for (long r = 0; r < nf; ++r) {
+    for (long j = 0; j < NC; ++j) sub[r * NC + j] = ctrl[idx[r] * NC + j];
+    sub[nf * NC + r] = h[idx[r]];
+  }
+  int rc = refine(nf, sub, sub + nf * NC, acc, m0, max_sub, plan, p, dof, threads);
+  if (rc) { code = rc == 1 ? 5 : rc; goto done; }
+  for (long r = 0; r < nf; ++r) {
+    double* row = acc + r * NOUT;
+    int over = 0;
+    for (long j = 0; j < dof; ++j) {
+      if (lim) {
+        double v = lim[dof + j] - lim[2 * dof + j] * row[o + 2 * dof + j];
+        row[o + dof + j] = (isnan(v) || v < lim[j]) ? v : lim[j];
+      }
+      if (!(row[o + j] <= row[o + dof + j])) over = 1;
+    }
+    if (!isnan(row[0]) && over > row[0]) row[0] = over;
+    if (row[0] > 0) code = 5;
+    for (long c = 0; c < NOUT; ++c) out[idx[r] * NOUT + c] = row[c];
+  }
+done:
+  free(h); free(idx); free(acc); free(sub);
   return code;
 }
 """
@@ -324,7 +415,7 @@ def source(fun: ca.Function, n_vars: int, code: "str | None" = None) -> str:
     body = translate(_one_row_body(fun) if code is None else code, n_vars)
     n_out = int(fun.size1_out(0)) * int(fun.size2_out(0))
     # Piece graphs (varying inputs: 4 control points of some dimension and a duration) also
-    # get the refinement entry point.
+    # get the first pass's entry point.
     refine = f"#define NV {n_vars}\n#define NC {n_vars - 1}\n#define NOUT {n_out}\n" + _REFINE if n_vars > 1 and (n_vars - 1) % 4 == 0 else ""
     return (
         _HEAD
@@ -436,6 +527,10 @@ class RowKernel:
     varying inputs at ``x + i sx`` (its first ``n_vars`` entries are read), the fixed inputs
     at ``p`` (``n_in - n_vars`` entries), row ``i`` of the output at ``y + i sy``; the
     pointers are addresses (``array.ctypes.data``) and the strides counts of doubles.
+
+    Piece graphs (varying inputs: control points and a duration) also have ``check_all`` (see
+    _REFINE: the whole first pass of the check through this and two other kernels, given by
+    their :attr:`rows_at`, with the refinement of failing intervals); None for other graphs.
     """
 
     def __init__(self, path: pathlib.Path, n_vars: int, n_out: int):
@@ -457,21 +552,25 @@ class RowKernel:
             self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: caller(address, n, ctrl, nc, t, x, sx, p, y, sy)
         else:
             self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: fp(n, ctrl.ctypes.data, nc, t.ctypes.data, x, sx, p, y, sy)
-        self.refine = None
-        if hasattr(self._lib, "refine"):
-            fr = self._lib.refine
-            fr.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long,
-                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
-            fr.restype = ctypes.c_int
+        #: The address of ``rows`` (what another kernel's ``check_all`` calls).
+        self.rows_at = ctypes.cast(fn, ctypes.c_void_p).value
+        self.check_all = None
+        if hasattr(self._lib, "check_all"):
             nc = n_vars - 1
+            fc = self._lib.check_all
+            fc.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_void_p,
+                           ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p]
+            fc.restype = ctypes.c_int
             if caller:
-                at = ctypes.cast(fr, ctypes.c_void_p).value  # not `address`: the lambda above holds that name
-                refine = _CALLER_MODULE.call_refine
-                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads=1: refine(
-                    at, ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads, nc, n_out)
+                at = ctypes.cast(fc, ctypes.c_void_p).value  # not `address`: the lambda above holds that name
+                check = _CALLER_MODULE.call_check
+                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim: check(
+                    at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out)
             else:
-                self.refine = lambda ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads=1: fr(
-                    ni, ctrl.ctypes.data, h.ctypes.data, out.ctypes.data, m0, max_sub, plan.ctypes.data, p, dof, threads)
+                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim: fc(
+                    K, ctrl.ctypes.data, t.ctypes.data, out.ctypes.data, screen, ps, interval, pi, two_pass, m0, max_sub,
+                    plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None)
 
 
 # A CPython extension that calls a kernel's ``pieces`` entry: ctypes spends about 3 us per
@@ -505,37 +604,45 @@ static PyObject* call_pieces(PyObject* self, PyObject* const* args, Py_ssize_t n
   PyBuffer_Release(&t);
   return PyLong_FromLong(code);
 }
-typedef int (*refine_fn)(long, const double*, const double*, double*, long, long, const double*, const double*, long, long);
-/* call_refine(fn, ni, ctrl, h, out, m0, max_sub, plan, p, dof, threads, nc, n_out): fn and p are
-   addresses; ctrl, h, plan C-contiguous float64 buffers, out a writable one; nc and n_out
-   only size the buffers */
-static PyObject* call_refine(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
+typedef int (*check_fn)(long, const double*, const double*, double*, void*, const double*, void*, const double*, long,
+                        long, long, const double*, const double*, long, long, const double*);
+/* call_check(fn, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof,
+   threads, lim, nc, n_out): fn, screen, ps, interval, pi, p are addresses; ctrl, t, plan, lim
+   C-contiguous float64 buffers (lim empty: a box torque limit), out a writable one */
+static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
 {
-  if (nargs != 13) { PyErr_SetString(PyExc_TypeError, "call_refine takes 13 arguments"); return NULL; }
-  refine_fn fn = (refine_fn)PyLong_AsVoidPtr(args[0]);
-  long ni = PyLong_AsLong(args[1]);
-  long m0 = PyLong_AsLong(args[5]);
-  long max_sub = PyLong_AsLong(args[6]);
-  const double* p = (const double*)PyLong_AsVoidPtr(args[8]);
-  long dof = PyLong_AsLong(args[9]);
-  long threads = PyLong_AsLong(args[10]);
-  long nc = PyLong_AsLong(args[11]);
-  long n_out = PyLong_AsLong(args[12]);
+  if (nargs != 19) { PyErr_SetString(PyExc_TypeError, "call_check takes 19 arguments"); return NULL; }
+  check_fn fn = (check_fn)PyLong_AsVoidPtr(args[0]);
+  long K = PyLong_AsLong(args[1]);
+  void* screen = PyLong_AsVoidPtr(args[5]);
+  const double* ps = (const double*)PyLong_AsVoidPtr(args[6]);
+  void* interval = PyLong_AsVoidPtr(args[7]);
+  const double* pi = (const double*)PyLong_AsVoidPtr(args[8]);
+  long two_pass = PyLong_AsLong(args[9]);
+  long m0 = PyLong_AsLong(args[10]);
+  long max_sub = PyLong_AsLong(args[11]);
+  const double* p = (const double*)PyLong_AsVoidPtr(args[13]);
+  long dof = PyLong_AsLong(args[14]);
+  long threads = PyLong_AsLong(args[15]);
+  long nc = PyLong_AsLong(args[17]);
+  long n_out = PyLong_AsLong(args[18]);
   if (PyErr_Occurred()) return NULL;
-  Py_buffer b[4];
-  int flags[4] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS};
-  int which[4] = {2, 3, 4, 7};
-  for (int k = 0; k < 4; ++k)
+  Py_buffer b[5];
+  int flags[5] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS};
+  int which[5] = {2, 3, 4, 12, 16};
+  for (int k = 0; k < 5; ++k)
     if (PyObject_GetBuffer(args[which[k]], &b[k], flags[k]) < 0) { while (k--) PyBuffer_Release(&b[k]); return NULL; }
-  int code = 3;  /* too short a buffer: the caller takes its own route */
-  if (ni > 0 && m0 > 0 && b[0].len >= (Py_ssize_t)(ni * nc * sizeof(double)) && b[1].len >= (Py_ssize_t)(ni * sizeof(double))
-      && b[2].len >= (Py_ssize_t)(ni * n_out * sizeof(double)) && b[3].len >= (Py_ssize_t)((16 * m0 + 144 + n_out) * sizeof(double)))
-    code = fn(ni, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, m0, max_sub, (const double*)b[3].buf, p, dof, threads);
-  for (int k = 0; k < 4; ++k) PyBuffer_Release(&b[k]);
+  int code = 2;  /* too short a buffer: refused, not read past */
+  if (K > 0 && m0 > 0 && b[0].len >= (Py_ssize_t)(K * nc * sizeof(double)) && b[1].len >= (Py_ssize_t)((K + 1) * sizeof(double))
+      && b[2].len >= (Py_ssize_t)(K * n_out * sizeof(double)) && b[3].len >= (Py_ssize_t)((16 * m0 + 144 + n_out) * sizeof(double))
+      && (b[4].len == 0 || b[4].len >= (Py_ssize_t)(3 * dof * sizeof(double))))
+    code = fn(K, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, screen, ps, interval, pi, two_pass,
+              m0, max_sub, (const double*)b[3].buf, p, dof, threads, b[4].len ? (const double*)b[4].buf : NULL);
+  for (int k = 0; k < 5; ++k) PyBuffer_Release(&b[k]);
   return PyLong_FromLong(code);
 }
 static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""},
-                                {"call_refine", (PyCFunction)(void(*)(void))call_refine, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
+                                {"call_check", (PyCFunction)(void(*)(void))call_check, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "MODNAME", NULL, -1, methods};
 PyMODINIT_FUNC PyInit_MODNAME(void) { return PyModule_Create(&module); }
 """

@@ -131,10 +131,13 @@ Lipschitz margins, refined kinematic bounds) is one scalar casadi graph
 (:func:`_piece_function`), mapped over the pieces and JIT-compiled.  For the per-joint form
 at the checker's gains the torque bounds are compiled into the same graph
 (:func:`_fused_function`; :func:`_interval_function` cuts an interval into its ``subdivide``
-pieces and reduces them inside the graph), so a check that accepts is one call (about 1.2 us
-per piece on the SCARA and 2.5 us on the planar arm on a 2-core VM, 2 pieces per interval by
-default) plus a dozen numpy operations, and one more call per refinement round, in which only
-the pieces that still fail are cut again (:meth:`FeasibilityChecker._refine_pieces`).  The
+pieces and reduces them inside the graph).  The first pass screens every interval as one
+piece (:func:`_screen_function`), takes the flagged ones at ``subdivide`` pieces, and refines
+those that still fail: only the pieces that still fail are cut again
+(:meth:`FeasibilityChecker._refine_pieces`).  With the SIMD kernels (:mod:`deformopt._native`)
+that whole pass is one compiled call (about 0.25 us per piece on the SCARA and 0.5 us on the
+planar arm on a 2-core VM; large refinement rounds on ``DEFORMOPT_THREADS`` threads); on
+casadi's JIT it is one call per stage and numpy in between, with the same reports.  The
 bound of a piece uses the piece's own kinematic bounds, so it is never looser than the
 step-by-step route (which takes the maxima over the interval's pieces first).  A check that
 fails there is redone step by step (numpy arithmetic on the kernel's rows), which also writes
@@ -684,19 +687,24 @@ class _Evaluator:
         code = kernel.pieces(n, ctrl, ctrl.size // max(n, 1), t_grid, xp, self.n_in, pp, yp, self.n_out)
         return code, res[:n]
 
-    def refine(self, ctrl: np.ndarray, h: np.ndarray, m0: int, max_sub: int, plan: np.ndarray, dof: int):
-        """The adaptive refinement of :meth:`FeasibilityChecker._refine_pieces` in one compiled
-        call, for a piece graph whose varying inputs are a piece's control points and duration:
-        intervals with control points ``ctrl`` (I, 4, dim) C-contiguous and durations ``h``
-        (I,), ``plan`` the checker's de Casteljau matrices and term columns.  ``(code, rows)``
-        with ``code`` 0 (``rows`` (I, n_out): each interval's pieces reduced), 1 (some piece
-        cannot be refined far enough) or 3 (not done: use the numpy route); None without the
-        SIMD kernel."""
-        kernel = self._kernel()
-        if kernel is None or kernel.refine is None or kernel.n_vars != ctrl[0].size + 1:
+    def check_all(self, ctrl: np.ndarray, t_grid: np.ndarray, screen: "_Evaluator", interval: "_Evaluator", two_pass: bool,
+                  m0: int, max_sub: int, plan: np.ndarray, dof: int, lim: np.ndarray):
+        """The compiled check's whole first pass in one call (see :meth:`FeasibilityChecker._fused_check`):
+        this evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
+        (``two_pass`` False: the screen is the interval graph itself), ``lim`` the speed-dependent
+        torque limit's (peak, stall, slope) or empty.  ``(code, rows)`` with ``code`` 0 (every
+        interval passes; ``rows`` (K, n_out)), 1 (not finite), 2 (grid not increasing), 5 (some
+        interval fails) or 3 (not done: use the numpy route); None without the SIMD kernels."""
+        n = ctrl.shape[0]
+        if n == 0:
             return None
-        out = np.empty((ctrl.shape[0], self.n_out))
-        return kernel.refine(ctrl.shape[0], ctrl, h, out, m0, max_sub, plan, self._fixed_at, dof, _THREADS), out
+        kernel, ks, ki = self._kernel(), screen._kernel(), interval._kernel()
+        if kernel is None or ks is None or ki is None or kernel.check_all is None or kernel.n_vars != ctrl[0].size + 1:
+            return None
+        out = np.empty((n, self.n_out))
+        code = kernel.check_all(n, ctrl, t_grid, out, ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, int(two_pass),
+                                m0, max_sub, plan, self._fixed_at, dof, _THREADS, lim)
+        return code, out
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
@@ -2015,8 +2023,10 @@ class FeasibilityChecker:
         self._speed_dep = tl.type != "box"
         if self._speed_dep:
             self._peak, self._stall, self._slope = (np.asarray(a, float) for a in (tl.peak, tl.stall, tl.slope))
+            self._torque_curve = np.concatenate([self._peak, self._stall, self._slope])  # for the compiled verdict
         else:
             self._tau_max = np.asarray(tl.max, float)
+            self._torque_curve = np.zeros(0)
         self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
         self._cols = _columns(n)
         self._layout = _piece_layout(n)
@@ -2235,12 +2245,6 @@ class FeasibilityChecker:
         m = 4 * self.subdivide
         if m > self.max_subdivide:
             return None
-        native = per_piece.refine(np.ascontiguousarray(ctrl[idx]), np.ascontiguousarray(h[idx]), m, self.max_subdivide, self._refine_plan(m), n)
-        if native is not None and native[0] != 3:
-            if native[0]:
-                return None
-            out[idx] = self._interval_verdict(native[1])
-            return None if (out[:, 0] > 0).any() else out
         iv = np.repeat(idx, m)
         pc, ph = self._split(ctrl[idx], h[idx], m)
         width = m  # pieces per interval at the current depth
@@ -2269,15 +2273,25 @@ class FeasibilityChecker:
         return None if (out[:, 0] > 0).any() else out
 
     def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
-        """The compiled check: every interval on ``subdivide`` pieces in one call, then the
-        failing ones refined piece by piece (:meth:`_refine_pieces`); None when some interval
-        still fails (the caller then takes the step-by-step route, which writes the reject's
-        full report)."""
+        """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
+        the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
+        SIMD kernels (:meth:`_Evaluator.check_all`), else stage by stage with numpy in between;
+        None when some interval still fails (the caller then takes the step-by-step route,
+        which writes the reject's full report)."""
         n = self.robot.dof
         fused, per_interval = fused
         kk = ctrl.shape[0]
         screen = self._fused[2] if self.screen and self.subdivide > 1 else per_interval
         h = None
+        m0 = 4 * self.subdivide
+        whole = fused.check_all(
+            np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid), screen, per_interval, screen is not per_interval,
+            m0, self.max_subdivide, self._refine_plan(m0), n, self._torque_curve,
+        )
+        if whole is not None and whole[0] != 3:
+            if whole[0]:
+                return None  # not finite, not increasing, or failing: the step-by-step route names it
+            return self._accepted_report(whole[1], t_grid, t_start)
         first = screen.grid_rows(ctrl, t_grid)
         if first is not None:
             code, rows = first
@@ -2302,6 +2316,13 @@ class FeasibilityChecker:
             out = self._refine_pieces(fused, ctrl, np.diff(t_grid) if h is None else h, out)
             if out is None:
                 return None
+        return self._accepted_report(out, t_grid, t_start)
+
+    def _accepted_report(self, out: np.ndarray, t_grid, t_start) -> FeasibilityReport:
+        """The report of a check whose every interval passed, from its rows ``out`` (K, width),
+        which it takes over (its arrays are views of them)."""
+        n = self.robot.dof
+        kk = out.shape[0]
         o = 1 + 5 * n
         terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
         # The kernel's (-q_lo, q_hi) as (K, dof, 2) ranges: a view of ``out``, which the report owns.
