@@ -8,6 +8,7 @@ per-interval bound.  Any violation is a false accept, i.e. a bug.
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -401,6 +402,7 @@ def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen,
 
     verdict = FeasibilityChecker._interval_verdict
     flipped = []
+    inside_seen = set()
 
     def spy_verdict(self, out):
         before = out[:, 0] <= 0
@@ -427,7 +429,14 @@ def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen,
             assert np.array_equal(np.isnan(x), np.isnan(y))
             np.testing.assert_allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-8, atol=1e-12)
         np.testing.assert_array_equal(a.dominant, b.dominant)
+        if a.accepted:  # the extremes computed with the rows
+            assert b.extremes is None and math.isclose(a.worst_ratio, b.worst_ratio, rel_tol=1e-8)
+            lim = robot.limits
+            inside = (b.joint_speed <= lim.qd_max * (1 + 1e-9)).all() and (b.joint_range[..., 0] >= lim.q_min).all() and (b.joint_range[..., 1] <= lim.q_max).all()
+            assert a.extremes[1] == inside
+            inside_seen.add(bool(inside))
     assert outcomes == {True, False}  # refinements that finished and ones that gave up
+    assert inside_seen == ({True, False} if name == "planar3dof" else {True})  # (planar: joint 3 near its limit)
     assert any(flipped) == (name == "scara")  # a box limit cannot flip: every piece passed it
 
 

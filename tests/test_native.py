@@ -143,20 +143,22 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
     per_piece, per_interval = checker._fused_evaluator()
     screen = checker._fused[2]
-    deformed = deform("scara", np.array([0.05, -0.05]), np.array([0.8, -0.8]), 2)
+    deformed = deform("scara", np.array([0.05, -0.05]), np.array([0.6, -0.6]), 2)  # passes, 9 intervals flagged
     ctrl, t = np.ascontiguousarray(deformed.ctrl), np.ascontiguousarray(deformed.t_grid)
     kernel = per_piece._kernel()
     args = (screen._kernel().rows_at, screen._fixed_at, per_interval._kernel().rows_at, per_interval._fixed_at, 1, 8, 64,
-            checker._refine_plan(8), per_piece._fixed_at, robot.dof, 1, checker._torque_curve)
+            checker._refine_plan(8), per_piece._fixed_at, robot.dof, 1, checker._torque_curve, checker._joint_limits)
     runs = []
     for caller in (True, False):
         if not caller:
             monkeypatch.setattr(_native, "_CALL_PIECES", False)
         k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
-        out = np.full((ctrl.shape[0], kernel.n_out), -1.0)
-        runs.append((k.check_all(ctrl.shape[0], ctrl, t, out, *args), out))
-    assert runs[0][0] == runs[1][0] and runs[0][0] in (0, 5)
+        out, info = np.full((ctrl.shape[0], kernel.n_out), -1.0), np.full(2, -1.0)
+        runs.append((k.check_all(ctrl.shape[0], ctrl, t, out, *args, info), out, info))
+    assert runs[0][0] == runs[1][0] == 0  # this motion passes: info is written
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    np.testing.assert_array_equal(runs[0][2], runs[1][2])
+    assert 0 < runs[0][2][0] < 1 and runs[0][2][1] in (0.0, 1.0)
     monkeypatch.setattr(_native, "_CALL_PIECES", None)
     k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
-    assert k.check_all(ctrl.shape[0], ctrl, t[:-1].copy(), np.empty((ctrl.shape[0], kernel.n_out)), *args) == 2
+    assert k.check_all(ctrl.shape[0], ctrl, t[:-1].copy(), np.empty((ctrl.shape[0], kernel.n_out)), *args, np.empty(2)) == 2

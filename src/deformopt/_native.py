@@ -261,13 +261,16 @@ static int interval_rows(rows_fn f, const double* pf, long ni, const long* idx, 
    inputs ps); when two_pass, the flagged ones through `interval` (pi); the ones still failing
    refined (refine(), this kernel, fixed inputs p), their reduced rows given the interval verdict
    (the limit at the speed bound when lim holds peak, stall, slope per joint; fail where a bound
-   exceeds its limit).  out (K x NOUT) gets every interval's row.  Returns 1 (not finite), 2
-   (grid not increasing or too short), 3 (out of memory: the caller's own route), 5 (an
-   interval fails: the caller writes the reject step by step), or 0 (every interval passes). */
+   exceeds its limit).  out (K x NOUT) gets every interval's row.  When every interval passes,
+   info gets the largest bound/limit (inf where a limit is not positive or a value NaN) and
+   1.0 when every joint speed bound is <= jl[j] and every joint range inside [jl[dof + j],
+   jl[2 dof + j]] (else 0.0).  Returns 1 (not finite), 2 (grid not increasing or too short),
+   3 (out of memory: the caller's own route), 5 (an interval fails: the caller writes the
+   reject step by step), or 0 (every interval passes). */
 int check_all(long K, const double* restrict ctrl, const double* restrict t, double* restrict out,
               rows_fn screen, const double* ps, rows_fn interval, const double* pi, long two_pass,
               long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads,
-              const double* lim)
+              const double* lim, const double* restrict jl, double* restrict info)
 {
   if (K <= 0) return 2;
   const long o = 1 + 5 * dof;
@@ -321,6 +324,22 @@ int check_all(long K, const double* restrict ctrl, const double* restrict t, dou
     for (long c = 0; c < NOUT; ++c) out[idx[r] * NOUT + c] = row[c];
   }
 done:
+  if (code == 0) {
+    double worst = -INFINITY, within = 1.0;
+    for (long k = 0; k < K; ++k) {
+      const double* row = out + k * NOUT;
+      for (long j = 0; j < dof; ++j) {
+        double b = row[o + j], l = row[o + dof + j];
+        double q = l > 0 ? b / l : INFINITY;
+        if (isnan(q)) q = INFINITY;
+        if (q > worst) worst = q;
+        /* the kernel's columns hold -q_lo and q_hi */
+        if (!(row[o + 2 * dof + j] <= jl[j]) || !(-row[o + 3 * dof + j] >= jl[dof + j]) || !(row[o + 4 * dof + j] <= jl[2 * dof + j])) within = 0.0;
+      }
+    }
+    info[0] = worst;
+    info[1] = within;
+  }
   free(h); free(idx); free(acc); free(sub);
   return code;
 }
@@ -560,17 +579,17 @@ class RowKernel:
             fc = self._lib.check_all
             fc.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                            ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_void_p,
-                           ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p]
+                           ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
             fc.restype = ctypes.c_int
             if caller:
                 at = ctypes.cast(fc, ctypes.c_void_p).value  # not `address`: the lambda above holds that name
                 check = _CALLER_MODULE.call_check
-                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim: check(
-                    at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out)
+                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl, info: check(
+                    at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out, jl, info)
             else:
-                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim: fc(
+                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl, info: fc(
                     K, ctrl.ctypes.data, t.ctypes.data, out.ctypes.data, screen, ps, interval, pi, two_pass, m0, max_sub,
-                    plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None)
+                    plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None, jl.ctypes.data, info.ctypes.data)
 
 
 # A CPython extension that calls a kernel's ``pieces`` entry: ctypes spends about 3 us per
@@ -605,13 +624,14 @@ static PyObject* call_pieces(PyObject* self, PyObject* const* args, Py_ssize_t n
   return PyLong_FromLong(code);
 }
 typedef int (*check_fn)(long, const double*, const double*, double*, void*, const double*, void*, const double*, long,
-                        long, long, const double*, const double*, long, long, const double*);
+                        long, long, const double*, const double*, long, long, const double*, const double*, double*);
 /* call_check(fn, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof,
-   threads, lim, nc, n_out): fn, screen, ps, interval, pi, p are addresses; ctrl, t, plan, lim
-   C-contiguous float64 buffers (lim empty: a box torque limit), out a writable one */
+   threads, lim, nc, n_out, jl, info): fn, screen, ps, interval, pi, p are addresses; ctrl, t,
+   plan, lim, jl C-contiguous float64 buffers (lim empty: a box torque limit), out and info
+   writable ones */
 static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
 {
-  if (nargs != 19) { PyErr_SetString(PyExc_TypeError, "call_check takes 19 arguments"); return NULL; }
+  if (nargs != 21) { PyErr_SetString(PyExc_TypeError, "call_check takes 21 arguments"); return NULL; }
   check_fn fn = (check_fn)PyLong_AsVoidPtr(args[0]);
   long K = PyLong_AsLong(args[1]);
   void* screen = PyLong_AsVoidPtr(args[5]);
@@ -627,18 +647,21 @@ static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t na
   long nc = PyLong_AsLong(args[17]);
   long n_out = PyLong_AsLong(args[18]);
   if (PyErr_Occurred()) return NULL;
-  Py_buffer b[5];
-  int flags[5] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS};
-  int which[5] = {2, 3, 4, 12, 16};
-  for (int k = 0; k < 5; ++k)
+  Py_buffer b[7];
+  int flags[7] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS,
+                  PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE};
+  int which[7] = {2, 3, 4, 12, 16, 19, 20};
+  for (int k = 0; k < 7; ++k)
     if (PyObject_GetBuffer(args[which[k]], &b[k], flags[k]) < 0) { while (k--) PyBuffer_Release(&b[k]); return NULL; }
   int code = 2;  /* too short a buffer: refused, not read past */
   if (K > 0 && m0 > 0 && b[0].len >= (Py_ssize_t)(K * nc * sizeof(double)) && b[1].len >= (Py_ssize_t)((K + 1) * sizeof(double))
       && b[2].len >= (Py_ssize_t)(K * n_out * sizeof(double)) && b[3].len >= (Py_ssize_t)((16 * m0 + 144 + n_out) * sizeof(double))
-      && (b[4].len == 0 || b[4].len >= (Py_ssize_t)(3 * dof * sizeof(double))))
+      && (b[4].len == 0 || b[4].len >= (Py_ssize_t)(3 * dof * sizeof(double))) && b[5].len >= (Py_ssize_t)(3 * dof * sizeof(double))
+      && b[6].len >= (Py_ssize_t)(2 * sizeof(double)))
     code = fn(K, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, screen, ps, interval, pi, two_pass,
-              m0, max_sub, (const double*)b[3].buf, p, dof, threads, b[4].len ? (const double*)b[4].buf : NULL);
-  for (int k = 0; k < 5; ++k) PyBuffer_Release(&b[k]);
+              m0, max_sub, (const double*)b[3].buf, p, dof, threads, b[4].len ? (const double*)b[4].buf : NULL,
+              (const double*)b[5].buf, (double*)b[6].buf);
+  for (int k = 0; k < 7; ++k) PyBuffer_Release(&b[k]);
   return PyLong_FromLong(code);
 }
 static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""},

@@ -688,13 +688,15 @@ class _Evaluator:
         return code, res[:n]
 
     def check_all(self, ctrl: np.ndarray, t_grid: np.ndarray, screen: "_Evaluator", interval: "_Evaluator", two_pass: bool,
-                  m0: int, max_sub: int, plan: np.ndarray, dof: int, lim: np.ndarray):
+                  m0: int, max_sub: int, plan: np.ndarray, dof: int, lim: np.ndarray, joint_limits: np.ndarray):
         """The compiled check's whole first pass in one call (see :meth:`FeasibilityChecker._fused_check`):
         this evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
         (``two_pass`` False: the screen is the interval graph itself), ``lim`` the speed-dependent
-        torque limit's (peak, stall, slope) or empty.  ``(code, rows)`` with ``code`` 0 (every
-        interval passes; ``rows`` (K, n_out)), 1 (not finite), 2 (grid not increasing), 5 (some
-        interval fails) or 3 (not done: use the numpy route); None without the SIMD kernels."""
+        torque limit's (peak, stall, slope) or empty, ``joint_limits`` (speed cap, q_lo, q_hi) per
+        joint.  ``(code, rows, info)`` with ``code`` 0 (every interval passes; ``rows`` (K,
+        n_out); ``info`` the worst bound/limit and 1.0 when every speed bound and joint range is
+        inside ``joint_limits``), 1 (not finite), 2 (grid not increasing), 5 (some interval
+        fails) or 3 (not done: use the numpy route); None without the SIMD kernels."""
         n = ctrl.shape[0]
         if n == 0:
             return None
@@ -702,9 +704,10 @@ class _Evaluator:
         if kernel is None or ks is None or ki is None or kernel.check_all is None or kernel.n_vars != ctrl[0].size + 1:
             return None
         out = np.empty((n, self.n_out))
+        info = np.empty(2)
         code = kernel.check_all(n, ctrl, t_grid, out, ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, int(two_pass),
-                                m0, max_sub, plan, self._fixed_at, dof, _THREADS, lim)
-        return code, out
+                                m0, max_sub, plan, self._fixed_at, dof, _THREADS, lim, joint_limits, info)
+        return code, out, info
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
@@ -1807,6 +1810,11 @@ class FeasibilityReport:
         A sound range of every joint angle on every interval (rad, shifted by multiples of
         2 pi towards the middle of the joint limits), from the kernel's interval IK; None on
         the paths without the kernel.
+    extremes : (float, bool) or None
+        Computed with the rows by the compiled check: :attr:`worst_ratio`, and whether every
+        joint speed bound is within the speed limit (up to a 1e-9 rounding allowance) and every
+        :attr:`joint_range` within the position limits widened by the checker's
+        ``joint_tolerance``.  None on the other routes.
     """
 
     status: FeasibilityStatus
@@ -1825,6 +1833,7 @@ class FeasibilityReport:
     check_time: float = 0.0
     prepared: object = field(default=None, repr=False, compare=False)
     joint_range: np.ndarray | None = field(default=None, repr=False, compare=False)
+    extremes: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def accepted(self) -> bool:
@@ -1841,6 +1850,15 @@ class FeasibilityReport:
         """``bound / limit`` (K, dof); feasible where <= 1."""
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(self.limit > 0, self.bound / self.limit, np.inf)
+
+    @property
+    def worst_ratio(self) -> float:
+        """The largest :attr:`normalised` value (inf where a limit is not positive, a value NaN,
+        or there is no interval): below 1 on every interval of an accepted report."""
+        if self.extremes is not None:
+            return self.extremes[0]
+        ratio = self.normalised
+        return float(np.max(np.where(np.isnan(ratio), np.inf, ratio))) if ratio.size else math.inf
 
     @property
     def dominant(self) -> np.ndarray:
@@ -1954,6 +1972,9 @@ class FeasibilityChecker:
         limits (:func:`_screen_function`).  The verdict is the same; the report then holds the
         one-piece bound (sound; measured a median 2-4 %, at most 11 % looser) where it
         sufficed, at 65-75 % of the cost.  ``False`` gives the tightest bounds everywhere.
+    joint_tolerance : float
+        rad by which a joint range may leave the position limits in the compiled route's
+        :attr:`FeasibilityReport.extremes` (the check's verdict is about torque only).
 
     Raises
     ------
@@ -1977,6 +1998,7 @@ class FeasibilityChecker:
         subdivide: int = 2,
         max_subdivide: int = 64,
         screen: bool = True,
+        joint_tolerance: float = 0.0,
     ):
         n = robot.dof
         if not isinstance(constants, RobotConstants):
@@ -2027,6 +2049,10 @@ class FeasibilityChecker:
         else:
             self._tau_max = np.asarray(tl.max, float)
             self._torque_curve = np.zeros(0)
+        if not (math.isfinite(joint_tolerance) and joint_tolerance >= 0):
+            raise InputError(f"joint_tolerance must be a finite number >= 0 (rad), got {joint_tolerance!r}")
+        lim = robot.limits
+        self._joint_limits = np.concatenate([lim.qd_max * (1 + 1e-9), lim.q_min - joint_tolerance, lim.q_max + joint_tolerance])
         self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
         self._cols = _columns(n)
         self._layout = _piece_layout(n)
@@ -2286,12 +2312,12 @@ class FeasibilityChecker:
         m0 = 4 * self.subdivide
         whole = fused.check_all(
             np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid), screen, per_interval, screen is not per_interval,
-            m0, self.max_subdivide, self._refine_plan(m0), n, self._torque_curve,
+            m0, self.max_subdivide, self._refine_plan(m0), n, self._torque_curve, self._joint_limits,
         )
         if whole is not None and whole[0] != 3:
             if whole[0]:
                 return None  # not finite, not increasing, or failing: the step-by-step route names it
-            return self._accepted_report(whole[1], t_grid, t_start)
+            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])))
         first = screen.grid_rows(ctrl, t_grid)
         if first is not None:
             code, rows = first
@@ -2318,9 +2344,9 @@ class FeasibilityChecker:
                 return None
         return self._accepted_report(out, t_grid, t_start)
 
-    def _accepted_report(self, out: np.ndarray, t_grid, t_start) -> FeasibilityReport:
+    def _accepted_report(self, out: np.ndarray, t_grid, t_start, extremes=None) -> FeasibilityReport:
         """The report of a check whose every interval passed, from its rows ``out`` (K, width),
-        which it takes over (its arrays are views of them)."""
+        which it takes over (its arrays are views of them); ``extremes`` as in the report."""
         n = self.robot.dof
         kk = out.shape[0]
         o = 1 + 5 * n
@@ -2330,10 +2356,10 @@ class FeasibilityChecker:
         q_range = out[:, o + 3 * n :].reshape(kk, 2, n).transpose(0, 2, 1)
         return self._new_report(
             FeasibilityStatus.ACCEPTED, _ACCEPTED, t_grid, out[:, o : o + n], out[:, o + n : o + 2 * n], terms,
-            out[:, o + 2 * n : o + 3 * n], t_start, None, q_range,
+            out[:, o + 2 * n : o + 3 * n], t_start, None, q_range, extremes,
         )
 
-    def _new_report(self, status, reason, t_grid, bound, limit, terms, speed, t_start, prep, q_range) -> FeasibilityReport:
+    def _new_report(self, status, reason, t_grid, bound, limit, terms, speed, t_start, prep, q_range, extremes=None) -> FeasibilityReport:
         return FeasibilityReport(
             status=status,
             reason=reason,
@@ -2351,6 +2377,7 @@ class FeasibilityChecker:
             check_time=time.perf_counter() - t_start,
             prepared=prep,
             joint_range=q_range,
+            extremes=extremes,
         )
 
     def _pieces(self, deformed):

@@ -335,18 +335,6 @@ def _report_dict(rep) -> dict:
     }
 
 
-def _worst_ratio(report) -> float:
-    """Largest bound / limit over the report's intervals and joints (inf where unbounded)."""
-    if report.bound.size == 0:
-        return math.inf
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = float(np.max(report.bound / report.limit))
-    if math.isfinite(r) and r >= 0:  # every limit positive (the usual case): one division
-        return r
-    ratio = np.asarray(report.normalised, dtype=float)
-    return float(np.max(np.where(np.isnan(ratio), np.inf, ratio)))
-
-
 def _describe(report, ratio: float) -> str:
     """One line: the checker's reason, with the worst bound/limit ratio."""
     return f"{report.reason} (max bound/limit {ratio:.2f})" if math.isfinite(ratio) else report.reason
@@ -369,12 +357,15 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     """
     from .feasibility import interval_ik
 
+    extremes = getattr(report, "extremes", None)
+    if extremes is not None and extremes[1]:
+        # The compiled check found every bound inside the limits (its checker has this
+        # retargeter's joint tolerance): the common case costs nothing here.
+        return ""
     lim = robot.limits
     speed = np.asarray(report.joint_speed, dtype=float)
     q_box = getattr(report, "joint_range", None)
     cap, q_lo, q_hi = _joint_thresholds(robot, tol)
-    if q_box is not None and (speed <= cap).all() and (q_box[..., 0] >= q_lo).all() and (q_box[..., 1] <= q_hi).all():
-        return ""  # the common case, in a few comparisons (a NaN fails them: the details below)
     over = speed > cap
     if over.any():
         k, j = np.argwhere(over)[np.argmax((speed / lim.qd_max)[over])]
@@ -511,7 +502,8 @@ class Retargeter:
 
         def checker(max_pieces):
             return feasibility.FeasibilityChecker(
-                self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance, form=st.form, scope=st.scope, subdivide=st.pieces, max_subdivide=max_pieces
+                self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance, form=st.form, scope=st.scope, subdivide=st.pieces,
+                max_subdivide=max_pieces, joint_tolerance=st.joint_tolerance,
             )
 
         # The "more segments" fallback is the same check with a finer refinement limit.
@@ -724,7 +716,7 @@ class Retargeter:
                 report = checker.check(deformed)
                 c = time.perf_counter()
                 spent["check"] += c - b
-                ratio = _worst_ratio(report)
+                ratio = report.worst_ratio
                 kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
                 # A failure that neither re-tuning nor finer pieces can fix goes straight to the next entry.
                 certain = "" if report.accepted else _certain_speed_violation(self.robot, deformed)
@@ -749,7 +741,7 @@ class Retargeter:
                     tr = tuned.report
                     kin = _kinematic_violation(self.robot, deformed, tr, self.settings.joint_tolerance) if tuned.feasible else ""
                     ok = bool(tuned.feasible) and not kin
-                    ratio_t = _worst_ratio(tr) if tr is not None else math.inf
+                    ratio_t = tr.worst_ratio if tr is not None else math.inf
                     detail = kin or (_describe(tr, ratio_t) if tr is not None else str(tuned.status.value))
                     fallbacks.append(Fallback(FallbackKind.RETUNE, idx, pieces, ok, ratio_t, detail, d - c))
                     if ok:
@@ -766,7 +758,7 @@ class Retargeter:
             ok, ratio, pieces, detail = False, math.inf, 0, f"DirCol re-solve did not converge ({optimum.status.name})"
             if optimum.ok:
                 deformed, report, kin = self.check_optimum(optimum)
-                ratio, pieces = _worst_ratio(report), (self.refined_checker or self.checker).max_subdivide
+                ratio, pieces = report.worst_ratio, (self.refined_checker or self.checker).max_subdivide
                 ok, detail = bool(report.accepted and not kin), kin or _describe(report, ratio)
             spent["resolve"] = time.perf_counter() - a
             fallbacks.append(Fallback(FallbackKind.RESOLVE, near, pieces, ok, ratio, detail, spent["resolve"]))
