@@ -250,7 +250,14 @@ def test_shipped_planar_library_holds_the_paper_example():
     np.testing.assert_allclose(e.goal, [-0.23, 0.56, 0.64])
 
 
-def test_nearest_matches_the_documented_scaled_distance():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_nearest_matches_the_documented_scaled_distance(compiled, monkeypatch):
+    from deformopt import _native
+
+    if compiled and _native.helpers() is None:
+        pytest.skip("no compiled helpers on this machine")
+    if not compiled:
+        monkeypatch.setattr(_native, "helpers", lambda: None)
     lib = L.load("scara")
     Ls, V = lib.distance_scales
     rng = np.random.default_rng(5)
@@ -266,3 +273,20 @@ def test_nearest_matches_the_documented_scaled_distance():
     hits = lib.nearest(start, goal, None, gv, k=6)
     assert [h[0] for h in hits] == [i for _, i in brute[:6]]
     np.testing.assert_allclose([h[1] for h in hits], [d for d, _ in brute[:6]], rtol=1e-12)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_nearest_orders_ties_by_entry_index(compiled, monkeypatch):
+    """The shipped planar library holds the paper's example twice (distance 0 from it): the
+    query returns the lower index first, on either route."""
+    from deformopt import _native
+
+    if compiled and _native.helpers() is None:
+        pytest.skip("no compiled helpers on this machine")
+    if not compiled:
+        monkeypatch.setattr(_native, "helpers", lambda: None)
+    lib = L.load("planar3dof")
+    hits = lib.nearest(np.array([0.0, 0.30, np.pi / 4]), np.array([-0.23, 0.56, 0.64]), k=4)
+    zero = [i for i, d in hits if d == 0.0]
+    assert len(zero) >= 2 and zero == sorted(zero) and [i for i, _ in hits[: len(zero)]] == zero
+    assert all(a[1] <= b[1] for a, b in zip(hits, hits[1:]))

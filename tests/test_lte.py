@@ -227,6 +227,32 @@ def test_deformer_precomputation_is_reusable():
     np.testing.assert_array_equal(a.ctrl, b.ctrl)
 
 
+@pytest.mark.parametrize("segments", [1, 3])
+def test_compiled_deformation_equals_the_numpy_products(segments, monkeypatch):
+    """The one-call deformation (deformopt._native.helpers().deform) gives the numpy products'
+    control points, bounds and hulls up to their summation order; deform_states (the online
+    entry, validated states) gives deform's trajectory."""
+    from deformopt import _native
+
+    if _native.helpers() is None:
+        pytest.skip("no compiled helpers on this machine")
+    t, x, xd, _ = library_entry()
+    sd = SplineDeformer(t, x, xd, segments=segments)
+    rng = np.random.default_rng(4)
+    for duration in (None, 1.7):
+        start, goal = x[0] + rng.normal(0, 0.05, 3), x[-1] + rng.normal(0, 0.05, 3)
+        v0, v1 = rng.normal(0, 0.3, 3), rng.normal(0, 0.3, 3)
+        a = sd.deform(start, goal, v0, v1, duration=duration)
+        b = sd.deform_states(np.array([start, goal, v0, v1]), duration)
+        with monkeypatch.context() as m:
+            m.setattr(_native, "helpers", lambda: None)
+            c = sd.deform(start, goal, v0, v1, duration=duration)
+        for field in ("ctrl", "xd_bound", "xdd_bound", "x_range", "xd_bound_axis", "t_grid"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+            np.testing.assert_allclose(getattr(a, field), getattr(c, field), rtol=1e-12, atol=1e-14)
+        assert a.ctrl.flags.c_contiguous
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

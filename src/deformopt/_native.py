@@ -46,7 +46,7 @@ import casadi as ca
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["compile_rows", "one_row_code", "RowKernel", "available", "LANES"]
+__all__ = ["compile_rows", "one_row_code", "RowKernel", "available", "helpers", "LANES"]
 
 #: Rows per vector: the kernel processes ``n`` rows rounded up to a multiple of this.
 LANES = 4
@@ -598,6 +598,8 @@ class RowKernel:
 _CALLER = r"""
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <math.h>
+#include <stdlib.h>
 typedef int (*pieces_fn)(long, const double*, long, const double*, double*, long, const double*, double*, long);
 /* call_pieces(fn, n, ctrl, nc, t, x, sx, p, y, sy): fn, x, p, y are addresses, ctrl and t
    C-contiguous float64 buffers */
@@ -664,7 +666,100 @@ static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t na
   for (int k = 0; k < 7; ++k) PyBuffer_Release(&b[k]);
   return PyLong_FromLong(code);
 }
+/* nearest(table, idx, query, scale, k): the k rows of table (E x m) nearest to query / scale
+   (m) in squared distance, ties in row order, as [(idx[row], distance), ...] (idx: E int64) */
+static PyObject* nearest(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
+{
+  if (nargs != 5) { PyErr_SetString(PyExc_TypeError, "nearest takes 5 arguments"); return NULL; }
+  long k = PyLong_AsLong(args[4]);
+  if (PyErr_Occurred()) return NULL;
+  Py_buffer b[4];
+  for (int i = 0; i < 4; ++i)
+    if (PyObject_GetBuffer(args[i], &b[i], PyBUF_C_CONTIGUOUS) < 0) { while (i--) PyBuffer_Release(&b[i]); return NULL; }
+  PyObject* result = NULL;
+  long E = (long)(b[1].len / sizeof(long long)), m = (long)(b[2].len / sizeof(double));
+  double* q = NULL; double* bd = NULL; long* bi = NULL;
+  if (k < 1 || m < 1 || b[0].len != (Py_ssize_t)(E * m * sizeof(double)) || b[3].len != b[2].len) {
+    PyErr_SetString(PyExc_ValueError, "nearest: inconsistent buffer sizes");
+    goto out;
+  }
+  q = malloc(sizeof(double) * m); bd = malloc(sizeof(double) * (k + 1)); bi = malloc(sizeof(long) * (k + 1));
+  if (!q || !bd || !bi) { PyErr_NoMemory(); goto out; }
+  const double* t = (const double*)b[0].buf;
+  const long long* idx = (const long long*)b[1].buf;
+  for (long j = 0; j < m; ++j) q[j] = ((const double*)b[2].buf)[j] / ((const double*)b[3].buf)[j];
+  long n = 0;
+  for (long e = 0; e < E; ++e) {
+    double d2 = 0.0;
+    for (long j = 0; j < m; ++j) { double v = t[e * m + j] - q[j]; d2 += v * v; }
+    if (n == k && !(d2 < bd[n - 1])) continue;  /* not nearer than the k-th (ties keep the earlier) */
+    long at = n < k ? n : k - 1;
+    while (at > 0 && d2 < bd[at - 1]) { bd[at] = bd[at - 1]; bi[at] = bi[at - 1]; --at; }
+    bd[at] = d2; bi[at] = e;
+    if (n < k) ++n;
+  }
+  result = PyList_New(n);
+  for (long i = 0; result && i < n; ++i) {
+    PyObject* pair = Py_BuildValue("(Ld)", idx[bi[i]], sqrt(bd[i]));
+    if (!pair) { Py_CLEAR(result); break; }
+    PyList_SET_ITEM(result, i, pair);
+  }
+out:
+  free(q); free(bd); free(bi);
+  for (int i = 0; i < 4; ++i) PyBuffer_Release(&b[i]);
+  return result;
+}
+/* (r^T M)[d, c] for r (4 x dim) and M (4 x w), summed in row order */
+static inline double rt_m(const double* r, long dim, long d, const double* M, long w, long c)
+{
+  double s = r[d] * M[c];
+  for (long i = 1; i < 4; ++i) s += r[i * dim + d] * M[i * w + c];
+  return s;
+}
+/* deform(r, der, pos, opt_pos, dd, online, ctrl): the one-segment deformation's products
+   (lte.SplineDeformer._deform): r (4 x dim), der (4 x 6K), pos (4 x 4K), opt_pos (dim x 4 x K)
+   -> dd (dim x 6K) = r^T der, online (2 x K) = sqrt(max over the 3 control points of the sum
+   over dim of dd^2), ctrl (K x 4 x dim) = (r^T pos + opt_pos) per interval */
+static PyObject* deform(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
+{
+  if (nargs != 7) { PyErr_SetString(PyExc_TypeError, "deform takes 7 arguments"); return NULL; }
+  Py_buffer b[7];
+  for (int i = 0; i < 7; ++i)
+    if (PyObject_GetBuffer(args[i], &b[i], i < 4 ? PyBUF_C_CONTIGUOUS : PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) { while (i--) PyBuffer_Release(&b[i]); return NULL; }
+  long dim = (long)(b[0].len / sizeof(double)) / 4, K = (long)(b[5].len / sizeof(double)) / 2;
+  int ok = dim > 0 && K > 0 && b[1].len == (Py_ssize_t)(4 * 6 * K * sizeof(double)) && b[2].len == (Py_ssize_t)(4 * 4 * K * sizeof(double))
+           && b[3].len == (Py_ssize_t)(dim * 4 * K * sizeof(double)) && b[4].len == (Py_ssize_t)(dim * 6 * K * sizeof(double))
+           && b[6].len == (Py_ssize_t)(K * 4 * dim * sizeof(double));
+  if (ok) {
+    const double *r = b[0].buf, *der = b[1].buf, *pos = b[2].buf, *opt = b[3].buf;
+    double *dd = b[4].buf, *online = b[5].buf, *ctrl = b[6].buf;
+    long w = 6 * K, v = 4 * K;
+    for (long d = 0; d < dim; ++d)
+      for (long c = 0; c < w; ++c) dd[d * w + c] = rt_m(r, dim, d, der, w, c);
+    for (long a = 0; a < 2; ++a)
+      for (long kk = 0; kk < K; ++kk) {
+        double best = -INFINITY;
+        for (long c = 0; c < 3; ++c) {
+          long col = (3 * a + c) * K + kk;
+          double s = dd[col] * dd[col];
+          for (long d = 1; d < dim; ++d) s += dd[d * w + col] * dd[d * w + col];
+          if (s > best || isnan(s)) best = s;
+        }
+        online[a * K + kk] = sqrt(best);
+      }
+    for (long d = 0; d < dim; ++d)
+      for (long c = 0; c < v; ++c) {
+        long j = c / K, kk = c % K;
+        ctrl[(kk * 4 + j) * dim + d] = rt_m(r, dim, d, pos, v, c) + opt[d * v + c];
+      }
+  } else PyErr_SetString(PyExc_ValueError, "deform: inconsistent buffer sizes");
+  for (int i = 0; i < 7; ++i) PyBuffer_Release(&b[i]);
+  if (!ok) return NULL;
+  Py_RETURN_NONE;
+}
 static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""},
+                                {"nearest", (PyCFunction)(void(*)(void))nearest, METH_FASTCALL, ""},
+                                {"deform", (PyCFunction)(void(*)(void))deform, METH_FASTCALL, ""},
                                 {"call_check", (PyCFunction)(void(*)(void))call_check, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "MODNAME", NULL, -1, methods};
 PyMODINIT_FUNC PyInit_MODNAME(void) { return PyModule_Create(&module); }
@@ -717,7 +812,7 @@ def _call_pieces():
         name = "_deformopt_call_" + platform.python_version().replace(".", "_")
         include = sysconfig.get_paths().get("include")
         if include and (pathlib.Path(include) / "Python.h").exists():
-            so = _build(_CALLER.replace("MODNAME", name), name, (f"-I{include}",), ())
+            so = _build(_CALLER.replace("MODNAME", name), name, (f"-I{include}",), ("-lm",))
             if so is not None:
                 try:
                     loader = importlib.machinery.ExtensionFileLoader(name, str(so))
@@ -730,6 +825,14 @@ def _call_pieces():
     return _CALL_PIECES
 
 
+
+
+def helpers():
+    """The extension's helpers for the online path, or None where it cannot be built (or
+    :func:`available` is False): ``nearest(table, idx, query, scale, k)`` (the library query)
+    and ``deform(r, der, pos, opt_pos, dd, online, ctrl)`` (the one-segment deformation's
+    products); see their comments in the C source.  Callers keep a numpy route for None."""
+    return _CALLER_MODULE if available() and _call_pieces() else None
 
 
 def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None) -> "RowKernel | None":

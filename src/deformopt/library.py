@@ -53,6 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _native
 from .collocation import Constraints, Cost, SolverSettings, SolverState, Status, TrajectoryResult, joint_map
 from .errors import InputError, LibraryError
 
@@ -317,6 +318,9 @@ class Library:
         """:meth:`nearest` of boundary states already validated: ``query`` (4 dim,) finite,
         start, goal, start_vel, goal_vel (not modified), ``k >= 1``."""
         idx, table = self._query_table(cost_name)
+        fast = _native.helpers()
+        if fast is not None:  # the same selection in one compiled call
+            return fast.nearest(table, idx, query, self._scaled_boundaries[1], k)
         d2 = np.square(table - query / self._scaled_boundaries[1]).sum(axis=1)
         if k < d2.size:
             # The k smallest without sorting all entries: every entry at most as far as the

@@ -65,6 +65,7 @@ import osqp
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from . import _native
 from ._validate import finite_array, increasing_grid
 from .bernstein import (
     derivative_control_points,
@@ -1214,8 +1215,14 @@ class SplineDeformer:
                 raise InputError("via points sit at the interior knots: use segments >= 2 to pass via points")
             r = np.vstack([r, finite_array("via", via, shape=(self.segments - 1, dim)) - self._x_at_knots])
         der, pos, seg = self._maps[via is not None]
-        dd = (r.T @ der).reshape(dim, 6, k)  # the spline's velocity and acceleration rows
-        online = np.sqrt(np.maximum.reduce(np.square(dd).sum(axis=0).reshape(2, 3, k), axis=1))
+        fast = _native.helpers() if via is None else None
+        ctrl = None
+        if fast is not None:  # the products below and the control points in one compiled call
+            dd, online, ctrl = np.empty((dim, 6, k)), np.empty((2, k)), np.empty((k, 4, dim))
+            fast.deform(r, der, pos, self._opt_pos, dd, online, ctrl)
+        else:
+            dd = (r.T @ der).reshape(dim, 6, k)  # the spline's velocity and acceleration rows
+            online = np.sqrt(np.maximum.reduce(np.square(dd).sum(axis=0).reshape(2, 3, k), axis=1))
         offline = self._off
         t_grid, knots = self.grid.t, self.knots
         if sigma != 1.0:
@@ -1224,7 +1231,7 @@ class SplineDeformer:
             t_grid = t_grid[0] + sigma * (t_grid - t_grid[0])
             knots = knots[0] + sigma * (knots - knots[0])
         total = offline + online
-        return DeformedTrajectory(
+        out = DeformedTrajectory(
             t_grid=t_grid,
             knots=knots,
             time_scale=sigma,
@@ -1241,6 +1248,10 @@ class SplineDeformer:
             _segment_map=seg,
             _inputs=r,
         )
+        if ctrl is not None:  # the lazy control points, already computed
+            out.__dict__["ctrl"] = ctrl
+            out.__dict__["_pos"] = ctrl.transpose(2, 1, 0)
+        return out
 
 
 def spline_deformation(
