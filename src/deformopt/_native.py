@@ -666,6 +666,22 @@ static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t na
   for (int k = 0; k < 7; ++k) PyBuffer_Release(&b[k]);
   return PyLong_FromLong(code);
 }
+typedef void (*rows_t)(long, const double*, long, const double*, double*, long);
+/* call_rows(fn, n, x, sx, p, y, sy): a kernel's rows() on addresses (ctypes takes ~3 us) */
+static PyObject* call_rows(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
+{
+  if (nargs != 7) { PyErr_SetString(PyExc_TypeError, "call_rows takes 7 arguments"); return NULL; }
+  rows_t fn = (rows_t)PyLong_AsVoidPtr(args[0]);
+  long n = PyLong_AsLong(args[1]);
+  const double* x = (const double*)PyLong_AsVoidPtr(args[2]);
+  long sx = PyLong_AsLong(args[3]);
+  const double* p = (const double*)PyLong_AsVoidPtr(args[4]);
+  double* y = (double*)PyLong_AsVoidPtr(args[5]);
+  long sy = PyLong_AsLong(args[6]);
+  if (PyErr_Occurred()) return NULL;
+  fn(n, x, sx, p, y, sy);
+  Py_RETURN_NONE;
+}
 /* nearest(table, idx, query, scale, k): the k rows of table (E x m) nearest to query / scale
    (m) in squared distance, ties in row order, as [(idx[row], distance), ...] (idx: E int64) */
 static PyObject* nearest(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
@@ -758,6 +774,7 @@ static PyObject* deform(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
   Py_RETURN_NONE;
 }
 static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""},
+                                {"call_rows", (PyCFunction)(void(*)(void))call_rows, METH_FASTCALL, ""},
                                 {"nearest", (PyCFunction)(void(*)(void))nearest, METH_FASTCALL, ""},
                                 {"deform", (PyCFunction)(void(*)(void))deform, METH_FASTCALL, ""},
                                 {"call_check", (PyCFunction)(void(*)(void))call_check, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};

@@ -664,9 +664,16 @@ class _Evaluator:
         call, n_vars, n_in, n_out = kernel.call, kernel.n_vars, self.n_in, self.n_out
         xp, yp = arg.ctypes.data, res.ctypes.data
         pp = xp + 8 * n_vars  # the fixed inputs of the first row
+        fast = _native.helpers()
+        if fast is not None:  # the extension's caller: ctypes takes ~3 us a call
+            rows, at = fast.call_rows, kernel.rows_at
 
-        def run():
-            call(size, xp, n_in, pp, yp, n_out)
+            def run():
+                rows(at, size, xp, n_in, pp, yp, n_out)
+        else:
+
+            def run():
+                call(size, xp, n_in, pp, yp, n_out)
 
         return ((xp, pp, yp), run, arg, res, None)
 

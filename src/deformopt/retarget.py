@@ -511,6 +511,7 @@ class Retargeter:
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
         self._front = _front_evaluator(self.robot, feasibility)
+        self._zero = np.zeros(self.robot.task_dim)  # a boundary velocity left out (read only)
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
             self.warm()
@@ -607,8 +608,10 @@ class Retargeter:
         return row
 
     def _validate(self, start, goal, start_vel, goal_vel, duration):
-        dim = self.robot.task_dim
-        zero = np.zeros(dim)
+        """The boundary states (4, dim), finite and reachable (else InputError /
+        UnreachableError), and why a boundary speed is beyond the limits ("" if none is)."""
+        zero = self._zero
+        dim = zero.size
         try:
             # One conversion and one finiteness check on the hot path; the slow path names the culprit.
             states = np.array([start, goal, zero if start_vel is None else start_vel, zero if goal_vel is None else goal_vel], dtype=float)
@@ -627,12 +630,11 @@ class Retargeter:
         n = self.robot.dof
         joint = self._joint_states(states)
         if joint is not None:
-            qd = joint[2 * n : 4 * n].reshape(2, n).copy()
-            return states, qd, "" if joint[4 * n + 1] == 0 else self._boundary_speed(qd)
+            return states, "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
         q = self.robot.inverse_kinematics(states[:2])
         # At rest the joint speeds are zero: no Jacobian solve (none raises at a singular pose).
         qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, n))
-        return states, qd, self._boundary_speed(qd)
+        return states, self._boundary_speed(qd)
 
     def _boundary_speed(self, qd) -> str:
         """Why a boundary state is beyond the joint speed limits ("" if it is not)."""
@@ -670,7 +672,7 @@ class Retargeter:
         from .tuning import retune
 
         t_start = time.perf_counter()
-        states, _qd, too_fast = self._validate(start, goal, start_vel, goal_vel, duration)
+        states, too_fast = self._validate(start, goal, start_vel, goal_vel, duration)
         start, goal, start_vel, goal_vel = states
         t_val = time.perf_counter()
         # (the states were validated above: the library's query without its own validation)
