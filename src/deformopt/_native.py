@@ -262,7 +262,7 @@ static int interval_rows(rows_fn f, const double* pf, long ni, const long* idx, 
    refined (refine(), this kernel, fixed inputs p), their reduced rows given the interval verdict
    (the limit at the speed bound when lim holds peak, stall, slope per joint; fail where a bound
    exceeds its limit).  out (K x NOUT) gets every interval's row.  When every interval passes,
-   info gets the largest bound/limit (inf where a limit is not positive or a value NaN) and
+   the columns of -q_lo are negated (q_lo, as the report holds them), and info gets the largest bound/limit (inf where a limit is not positive or a value NaN) and
    1.0 when every joint speed bound is <= jl[j] and every joint range inside [jl[dof + j],
    jl[2 dof + j]] (else 0.0).  Returns 1 (not finite), 2 (grid not increasing or too short),
    3 (out of memory: the caller's own route), 5 (an interval fails: the caller writes the
@@ -339,6 +339,8 @@ done:
     }
     info[0] = worst;
     info[1] = within;
+    for (long k = 0; k < K; ++k)  /* the report's q_lo (the kernel's rows hold -q_lo) */
+      for (long j = 0; j < dof; ++j) out[k * NOUT + o + 3 * dof + j] = -out[k * NOUT + o + 3 * dof + j];
   }
   free(h); free(idx); free(acc); free(sub);
   return code;

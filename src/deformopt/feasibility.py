@@ -2324,7 +2324,7 @@ class FeasibilityChecker:
         if whole is not None and whole[0] != 3:
             if whole[0]:
                 return None  # not finite, not increasing, or failing: the step-by-step route names it
-            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])))
+            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True)
         first = screen.grid_rows(ctrl, t_grid)
         if first is not None:
             code, rows = first
@@ -2351,15 +2351,17 @@ class FeasibilityChecker:
                 return None
         return self._accepted_report(out, t_grid, t_start)
 
-    def _accepted_report(self, out: np.ndarray, t_grid, t_start, extremes=None) -> FeasibilityReport:
+    def _accepted_report(self, out: np.ndarray, t_grid, t_start, extremes=None, negated: bool = False) -> FeasibilityReport:
         """The report of a check whose every interval passed, from its rows ``out`` (K, width),
-        which it takes over (its arrays are views of them); ``extremes`` as in the report."""
+        which it takes over (its arrays are views of them); ``extremes`` as in the report;
+        ``negated``: the kernel's -q_lo columns already hold q_lo."""
         n = self.robot.dof
         kk = out.shape[0]
         o = 1 + 5 * n
         terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
         # The kernel's (-q_lo, q_hi) as (K, dof, 2) ranges: a view of ``out``, which the report owns.
-        np.negative(out[:, o + 3 * n : o + 4 * n], out=out[:, o + 3 * n : o + 4 * n])
+        if not negated:
+            np.negative(out[:, o + 3 * n : o + 4 * n], out=out[:, o + 3 * n : o + 4 * n])
         q_range = out[:, o + 3 * n :].reshape(kk, 2, n).transpose(0, 2, 1)
         return self._new_report(
             FeasibilityStatus.ACCEPTED, _ACCEPTED, t_grid, out[:, o : o + n], out[:, o + n : o + 2 * n], terms,

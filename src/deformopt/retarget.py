@@ -355,8 +355,6 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     Bezier control points), compared with the limits up to the 2 pi ambiguity of the angles
     (the limits span less than 2 pi, so at most one shift can fit).
     """
-    from .feasibility import interval_ik
-
     extremes = getattr(report, "extremes", None)
     if extremes is not None and extremes[1]:
         # The compiled check found every bound inside the limits (its checker has this
@@ -374,6 +372,8 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
             f"([{deformed.t_grid[k]:.3g}, {deformed.t_grid[k + 1]:.3g}] s); ask for a slower goal velocity or a longer duration"
         )
     if q_box is None:  # a check without the kernel: interval IK of the whole intervals
+        from .feasibility import interval_ik
+
         q_box, reach = interval_ik(robot, deformed.x_range)
         mid = 0.5 * (lim.q_min + lim.q_max)
         q_box = q_box + (2 * np.pi * np.round((mid - q_box.mean(axis=-1)) / (2 * np.pi)))[..., None]
@@ -576,10 +576,10 @@ class Retargeter:
     def deformer(self, entry: int):
         """The cached :class:`~deformopt.lte.SplineDeformer` of a library entry (one cubic segment:
         the LTE solution for boundary constraints)."""
-        from .lte import SplineDeformer
-
         d = self._deformers.get(entry)
         if d is None:
+            from .lte import SplineDeformer
+
             e = self.library[entry]
             d = SplineDeformer(e.t, e.x, e.xd, e.xdd, segments=1, xd_bound=e.xd_bound, xdd_bound=e.xdd_bound)
             self._deformers[entry] = d
@@ -669,8 +669,6 @@ class Retargeter:
         InputError, UnreachableError, SingularityError
             Malformed or unreachable requests, before any work.
         """
-        from .tuning import retune
-
         t_start = time.perf_counter()
         states, too_fast = self._validate(start, goal, start_vel, goal_vel, duration)
         start, goal, start_vel, goal_vel = states
@@ -737,6 +735,8 @@ class Retargeter:
                 if kin or certain:  # gains or pieces cannot help; another entry may
                     break
                 if self.settings.retune:
+                    from .tuning import retune
+
                     tuned = retune(checker, deformed, report=report)
                     d = time.perf_counter()
                     spent["retune"] += d - c
