@@ -162,6 +162,14 @@ def test_bad_input_raises_before_any_work(planar):
     assert exc.value.distance > 0.5
     with pytest.raises(InputError, match="duration"):
         planar(PAPER_START, PAPER_GOAL, duration=-1.0)
+    # non-finite velocities are input errors, not speed rejects, however the compiled front sees them
+    for bad in ([np.inf, 0.0, 0.0], [0.0, -np.inf, 0.0], [np.nan, 0.0, 0.0]):
+        with pytest.raises(InputError, match="goal_vel"):
+            planar(PAPER_START, PAPER_GOAL, goal_vel=bad)
+        with pytest.raises(InputError, match="start_vel"):
+            planar(PAPER_START, PAPER_GOAL, start_vel=bad)
+    with pytest.raises(InputError, match="goal"):
+        planar(PAPER_START, [np.inf, 0.5, 0.6])
     with pytest.raises(InputError):
         Retargeter("planar3dof", disturbance=[-1.0, 1.0, 1.0])
     with pytest.raises(InputError):

@@ -511,6 +511,7 @@ class Retargeter:
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
         self._front = _front_evaluator(self.robot, feasibility)
+        self._front_slot = self._front.batch(1)  # (input row, run, output row): views of its buffers
         self._zero = np.zeros(self.robot.task_dim)  # a boundary velocity left out (read only)
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
@@ -598,26 +599,30 @@ class Retargeter:
         goal_vel), a view valid until the next call, or None when it flags a pose (outside the
         workspace or the joint limits, near a singularity, or not finite); the numpy route
         then decides, and raises with the details."""
-        z, run, res = self._front.batch(1)
+        z, run, res = self._front_slot
         z[0] = states.ravel()
         run()
         row = res[0]
-        n = self.robot.dof
-        if row[4 * n] != 0 or not math.isfinite(row.sum()):
-            return None
-        return row
+        return None if row[4 * self.robot.dof] != 0 else row
 
     def _validate(self, start, goal, start_vel, goal_vel, duration):
         """The boundary states (4, dim), finite and reachable (else InputError /
         UnreachableError), and why a boundary speed is beyond the limits ("" if none is)."""
         zero = self._zero
         dim = zero.size
+        n = self.robot.dof
         try:
-            # One conversion and one finiteness check on the hot path; the slow path names the culprit.
             states = np.array([start, goal, zero if start_vel is None else start_vel, zero if goal_vel is None else goal_vel], dtype=float)
-            ok = states.shape == (4, dim) and math.isfinite(states.sum())
+            ok = states.shape == (4, dim)
         except (TypeError, ValueError):
             ok = False
+        if ok and duration is None:
+            # The hot path: one conversion and one compiled call, whose flag also covers NaN
+            # and inf; anything it flags takes the checks below, which name the culprit.
+            joint = self._joint_states(states)
+            if joint is not None:
+                return states, "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
+        ok = ok and math.isfinite(states.sum())
         if not ok:
             for name, value in (("start", start), ("goal", goal), ("start_vel", start_vel), ("goal_vel", goal_vel)):
                 if value is not None:
@@ -627,7 +632,6 @@ class Retargeter:
             raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
         # Reachability (with joint limits) of both ends before any work: one compiled call, and
         # where it flags a pose the numpy route, which raises UnreachableError naming it.
-        n = self.robot.dof
         joint = self._joint_states(states)
         if joint is not None:
             return states, "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
@@ -777,8 +781,8 @@ def _front_function(robot):
     ``(q_start, q_goal, qd_start, qd_goal, flag, fast)`` as one casadi graph: the closed-form IK (q1
     wrapped into [-pi, pi) as :meth:`PlanarChain.inverse` does), ``qd = J^-1 xd``, and ``flag``
     nonzero where a joint is outside its limits or ``|sin q2|`` is below the singularity
-    threshold, and ``fast`` nonzero where a boundary joint speed exceeds its limit; outside the
-    workspace the IK is NaN.  Its numbers equal the numpy route's up to
+    threshold or a value is not finite, and ``fast`` nonzero where a boundary joint speed exceeds
+    its limit; outside the workspace the IK is NaN.  Its numbers equal the numpy route's up to
     libm rounding; a flagged or non-finite row sends the request down the numpy route."""
     import casadi as ca
 
@@ -798,6 +802,9 @@ def _front_function(robot):
         qs.append(q)
         qds.append(qd)
     fast = sum(ca.fabs(qd[j]) > robot.limits.qd_max[j] for qd in qds for j in range(n))
+    # A NaN or infinite input or result (a NaN fails the comparison) is flagged too, so the
+    # caller tests one number.
+    flag = flag + ca.logic_not(ca.fabs(ca.sum1(ca.vertcat(*qs, *qds))) <= 1e300)
     return ca.Function("request_front", [z], [ca.vertcat(*qs, *qds, flag, fast)], ["states"], ["joint"])
 
 
@@ -810,9 +817,7 @@ def _front_evaluator(robot, feasibility):
     key = robot.fingerprint()
     if key not in _FRONTS:
         _FRONTS[key] = feasibility._Evaluator(_front_function(robot), jit=True)
-    front = _FRONTS[key].with_fixed(np.zeros(0))
-    front.batch(1)  # the buffers now, not in the first call
-    return front
+    return _FRONTS[key].with_fixed(np.zeros(0))
 
 
 @functools.lru_cache(maxsize=4)
