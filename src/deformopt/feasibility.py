@@ -1861,7 +1861,7 @@ class FeasibilityReport:
     @property
     def worst_ratio(self) -> float:
         """The largest :attr:`normalised` value (inf where a limit is not positive, a value NaN,
-        or there is no interval): below 1 on every interval of an accepted report."""
+        or there is no interval): at most 1 for an accepted report."""
         if self.extremes is not None:
             return self.extremes[0]
         ratio = self.normalised
