@@ -26,6 +26,12 @@ Data layout: inputs and outputs are row-major ``(rows, n_in)`` / ``(rows, n_out)
 casadi's mapped buffers, so callers fill and read either backend the same way; the trailing
 inputs that are the same for every row (gains, limits, constants) are read once, from ``p``,
 and broadcast.
+
+Besides ``rows``, the kernels of piece graphs carry the check's whole first pass
+(``check_all``: screen, flagged intervals, adaptive refinement, verdict), and a small CPython
+extension (:func:`helpers`) calls them without ctypes' per-call cost and holds the online
+path's other loops (the library query, the deformation's products).  Each has a numpy
+counterpart that tests compare it with.
 """
 
 from __future__ import annotations
