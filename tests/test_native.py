@@ -54,43 +54,6 @@ def test_fixed_inputs_come_from_p():
     np.testing.assert_array_equal(y, np.stack([z[:, 0] * 10, z[:, 1] + 10], axis=1))
 
 
-@needs_simd
-def test_pieces_entry_fills_validates_and_flags():
-    x = ca.SX.sym("x", 3)  # (ctrl0, ctrl1, h)
-    fun = ca.Function("flag", [x], [ca.vertcat(x[0] + x[1] - 1.0, x[2])])
-    kernel = _native.compile_rows(fun, 3)
-    xbuf, ybuf = np.zeros((8, 3)), np.zeros((8, 2))
-    t = np.array([0.0, 0.5, 1.5, 1.75, 3.0, 3.5])
-
-    def run(ctrl, t):
-        return kernel.pieces(len(t) - 1, np.ascontiguousarray(ctrl), 2, np.ascontiguousarray(t), xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 2)
-
-    ctrl = np.zeros((5, 2))
-    assert run(ctrl, t) == 0
-    np.testing.assert_array_equal(ybuf[:5, 1], np.diff(t))
-    np.testing.assert_array_equal(ybuf[:5, 0], -1.0)
-    ctrl[3] = [1.0, 0.5]
-    assert run(ctrl, t) == 4  # a row's first output > 0
-    ctrl[3, 0] = np.nan
-    assert run(ctrl, t) == 1
-    assert run(np.zeros((5, 2)), np.array([0.0, 0.5, 0.5, 1.0, 2.0, 3.0])) == 2
-    assert run(np.zeros((5, 2)), np.array([0.0, 0.5, np.inf, 1.0, 2.0, 3.0])) == 1
-    # a grid shorter than the rows is refused, not read past
-    assert kernel.pieces(5, np.zeros((5, 2)), 2, t[:4].copy(), xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 2) == 2
-
-
-def test_pieces_without_the_extension_uses_ctypes(monkeypatch):
-    if not _native.available():
-        pytest.skip("no SIMD kernels on this machine")
-    monkeypatch.setattr(_native, "_CALL_PIECES", False)
-    x = ca.SX.sym("x", 3)
-    kernel = _native.compile_rows(ca.Function("flag_ctypes", [x], [x[0] + x[1] + x[2]]), 3)
-    xbuf, ybuf = np.zeros((4, 3)), np.zeros((4, 1))
-    code = kernel.pieces(2, np.ones((2, 2)), 2, np.array([0.0, 1.0, 3.0]), xbuf.ctypes.data, 3, 0, ybuf.ctypes.data, 1)
-    assert code == 4
-    np.testing.assert_array_equal(ybuf[:2, 0], [3.0, 4.0])
-
-
 def test_unknown_statement_is_refused():
     with pytest.raises(_native.Unsupported, match="no vector form"):
         _native.translate("  a0=tanh(a1);", 1)
@@ -135,8 +98,9 @@ def test_check_graph_matches_casadi_on_real_pieces(name):
 
 @needs_simd
 def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
-    """check_all through ctypes gives what the CPython caller gives, and the caller refuses
-    too short a buffer."""
+    """check_all through ctypes gives what the CPython caller gives; the caller refuses too
+    short a buffer, and check_all refuses input that is not finite or a grid that does not
+    increase before it evaluates anything."""
     from test_feasibility import deform, robot_and_constants
 
     robot, constants = robot_and_constants("scara")
@@ -151,7 +115,7 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
     runs = []
     for caller in (True, False):
         if not caller:
-            monkeypatch.setattr(_native, "_CALL_PIECES", False)
+            monkeypatch.setattr(_native, "_EXTENSION", False)
         k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
         out, info = np.full((ctrl.shape[0], kernel.n_out), -1.0), np.full(2, -1.0)
         runs.append((k.check_all(ctrl.shape[0], ctrl, t, out, *args, info), out, info))
@@ -159,6 +123,15 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     np.testing.assert_array_equal(runs[0][2], runs[1][2])
     assert 0 < runs[0][2][0] < 1 and runs[0][2][1] in (0.0, 1.0)
-    monkeypatch.setattr(_native, "_CALL_PIECES", None)
+    monkeypatch.setattr(_native, "_EXTENSION", None)
     k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
     assert k.check_all(ctrl.shape[0], ctrl, t[:-1].copy(), np.empty((ctrl.shape[0], kernel.n_out)), *args, np.empty(2)) == 2
+    # its own input checks: not finite (1) before a grid that does not increase (2), nothing evaluated
+    bad = ctrl.copy()
+    bad[3, 1, 0] = np.nan
+    out = np.full((ctrl.shape[0], kernel.n_out), -7.0)
+    assert k.check_all(ctrl.shape[0], bad, t, out, *args, np.empty(2)) == 1 and (out == -7.0).all()
+    assert k.check_all(ctrl.shape[0], ctrl, t[::-1].copy(), out, *args, np.empty(2)) == 2
+    inf_t = t.copy()
+    inf_t[5] = np.inf
+    assert k.check_all(ctrl.shape[0], ctrl, inf_t, out, *args, np.empty(2)) == 1 and (out == -7.0).all()

@@ -79,38 +79,6 @@ static inline v4d vfmax(v4d x, v4d y) { return sel((x > y) | (y != y), x, y); }
 static inline v4d vfabs(v4d x) { return (v4d)((v4i)x & ~(v4i)((v4d){-0., -0., -0., -0.})); }
 """
 
-# The entry point for piece graphs, whose inputs start with a piece's control points (nc
-# values) and its duration: rows are filled from the control points and a time grid and
-# checked in the same pass, which saves the online check a dozen numpy calls.
-_PIECES = r"""
-/* Rows i < n get ctrl[i*nc .. i*nc+nc-1] and t[i+1] - t[i] as their first nc + 1 inputs; rows
-   n .. m-1 (m = n rounded up to 4) repeat row n-1.  Returns 1 when a control point or time is
-   not finite, 2 when t is not strictly increasing (nothing is evaluated then), else 4 when the
-   first output of some row i < n is > 0, else 0. */
-int pieces(long n, const double* restrict ctrl, long nc, const double* restrict t,
-           double* restrict x, long sx, const double* restrict p, double* restrict y, long sy)
-{
-  int bad = 0;
-  if (n <= 0) return 2;
-  for (long i = 0; i < n; ++i) {
-    const double* c = ctrl + i * nc;
-    double* r = x + i * sx;
-    for (long j = 0; j < nc; ++j) { r[j] = c[j]; if (!isfinite(c[j])) bad |= 1; }
-    double h = t[i + 1] - t[i];
-    if (!isfinite(t[i]) || !isfinite(t[i + 1])) bad |= 1;
-    else if (!(h > 0)) bad |= 2;
-    r[nc] = h;
-  }
-  if (bad) return bad & 1 ? 1 : 2;
-  long m = (n + 3) / 4 * 4;
-  for (long i = n; i < m; ++i)
-    for (long j = 0; j <= nc; ++j) x[i * sx + j] = x[(n - 1) * sx + j];
-  rows(m, x, sx, p, y, sy);
-  for (long i = 0; i < n; ++i) if (y[i * sy] > 0) return 4;
-  return 0;
-}
-"""
-
 # The check's first pass (FeasibilityChecker._fused_check) for piece graphs whose varying
 # inputs are exactly a piece's control points and its duration: the screen, the flagged
 # intervals on their pieces, and the adaptive refinement of the failing ones (splitting,
@@ -451,7 +419,6 @@ def source(fun: ca.Function, n_vars: int, code: "str | None" = None) -> str:
         + "\n}\n"
         + "void rows(long n, const double* restrict x, long sx, const double* restrict p, double* restrict y, long sy)\n{\n"
         + "  for (long i = 0; i + 4 <= n; i += 4) block(x + i * sx, sx, p, y + i * sy, sy);\n}\n"
-        + _PIECES
         + refine
     )
 
@@ -546,9 +513,7 @@ def _compiler_id(cc: str) -> str:
 
 
 class RowKernel:
-    """A compiled kernel ``call(n, x, sx, p, y, sy)`` on row-major float64 arrays, and its
-    entry point for piece graphs ``pieces(n, ctrl, nc, t, x, sx, p, y, sy)`` (see _PIECES;
-    ``ctrl`` and ``t`` are C-contiguous float64 arrays, the rest as for ``call``).
+    """A compiled kernel ``call(n, x, sx, p, y, sy)`` on row-major float64 arrays.
 
     ``n`` rows (a multiple of :data:`LANES`; rows beyond are not touched), row ``i`` of the
     varying inputs at ``x + i sx`` (its first ``n_vars`` entries are read), the fixed inputs
@@ -569,16 +534,6 @@ class RowKernel:
         fn.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
         fn.restype = None
         self.call = fn
-        fp = self._lib.pieces
-        fp.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
-                       ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
-        fp.restype = ctypes.c_int
-        caller = _call_pieces()
-        if caller:
-            address = ctypes.cast(fp, ctypes.c_void_p).value
-            self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: caller(address, n, ctrl, nc, t, x, sx, p, y, sy)
-        else:
-            self.pieces = lambda n, ctrl, nc, t, x, sx, p, y, sy: fp(n, ctrl.ctypes.data, nc, t.ctypes.data, x, sx, p, y, sy)
         #: The address of ``rows`` (what another kernel's ``check_all`` calls).
         self.rows_at = ctypes.cast(fn, ctypes.c_void_p).value
         self.check_all = None
@@ -589,9 +544,10 @@ class RowKernel:
                            ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_void_p,
                            ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
             fc.restype = ctypes.c_int
-            if caller:
-                at = ctypes.cast(fc, ctypes.c_void_p).value  # not `address`: the lambda above holds that name
-                check = _CALLER_MODULE.call_check
+            extension = _extension()
+            if extension:
+                at = ctypes.cast(fc, ctypes.c_void_p).value
+                check = extension.call_check
                 self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl, info: check(
                     at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out, jl, info)
             else:
@@ -600,39 +556,15 @@ class RowKernel:
                     plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None, jl.ctypes.data, info.ctypes.data)
 
 
-# A CPython extension that calls a kernel's ``pieces`` entry: ctypes spends about 3 us per
-# ndarray getting its address (``array.ctypes.data``), which the buffer protocol does in
-# nanoseconds.  Built (and cached) like the kernels; without Python's headers, ctypes is used.
+# A CPython extension that calls the kernels (ctypes spends about 3 us a call, and as much per
+# ndarray getting its address, which the buffer protocol does in nanoseconds) and holds the
+# online path's other small loops.  Built (and cached) like the kernels; without Python's
+# headers, ctypes and numpy are used.
 _CALLER = r"""
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
 #include <stdlib.h>
-typedef int (*pieces_fn)(long, const double*, long, const double*, double*, long, const double*, double*, long);
-/* call_pieces(fn, n, ctrl, nc, t, x, sx, p, y, sy): fn, x, p, y are addresses, ctrl and t
-   C-contiguous float64 buffers */
-static PyObject* call_pieces(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
-{
-  if (nargs != 10) { PyErr_SetString(PyExc_TypeError, "call_pieces takes 10 arguments"); return NULL; }
-  pieces_fn fn = (pieces_fn)PyLong_AsVoidPtr(args[0]);
-  long n = PyLong_AsLong(args[1]);
-  long nc = PyLong_AsLong(args[3]);
-  double* x = (double*)PyLong_AsVoidPtr(args[5]);
-  long sx = PyLong_AsLong(args[6]);
-  const double* p = (const double*)PyLong_AsVoidPtr(args[7]);
-  double* y = (double*)PyLong_AsVoidPtr(args[8]);
-  long sy = PyLong_AsLong(args[9]);
-  if (PyErr_Occurred()) return NULL;
-  Py_buffer c, t;
-  if (PyObject_GetBuffer(args[2], &c, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-  if (PyObject_GetBuffer(args[4], &t, PyBUF_C_CONTIGUOUS) < 0) { PyBuffer_Release(&c); return NULL; }
-  int code = 2;  /* too short a buffer is a bad grid */
-  if (n >= 0 && c.len >= (Py_ssize_t)(n * nc * sizeof(double)) && t.len >= (Py_ssize_t)((n + 1) * sizeof(double)))
-    code = fn(n, (const double*)c.buf, nc, (const double*)t.buf, x, sx, p, y, sy);
-  PyBuffer_Release(&c);
-  PyBuffer_Release(&t);
-  return PyLong_FromLong(code);
-}
 typedef int (*check_fn)(long, const double*, const double*, double*, void*, const double*, void*, const double*, long,
                         long, long, const double*, const double*, long, long, const double*, const double*, double*);
 /* call_check(fn, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof,
@@ -781,8 +713,7 @@ static PyObject* deform(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
   if (!ok) return NULL;
   Py_RETURN_NONE;
 }
-static PyMethodDef methods[] = {{"call_pieces", (PyCFunction)(void(*)(void))call_pieces, METH_FASTCALL, ""},
-                                {"call_rows", (PyCFunction)(void(*)(void))call_rows, METH_FASTCALL, ""},
+static PyMethodDef methods[] = {{"call_rows", (PyCFunction)(void(*)(void))call_rows, METH_FASTCALL, ""},
                                 {"nearest", (PyCFunction)(void(*)(void))nearest, METH_FASTCALL, ""},
                                 {"deform", (PyCFunction)(void(*)(void))deform, METH_FASTCALL, ""},
                                 {"call_check", (PyCFunction)(void(*)(void))call_check, METH_FASTCALL, ""}, {NULL, NULL, 0, NULL}};
@@ -790,8 +721,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "MODNAME", NULL, -1, 
 PyMODINIT_FUNC PyInit_MODNAME(void) { return PyModule_Create(&module); }
 """
 
-_CALL_PIECES = None
-_CALLER_MODULE = None
+_EXTENSION = None  # the loaded module, False where it cannot be built, None before the first try
 
 
 def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str, ...]" = ("-lmvec", "-lm")) -> "pathlib.Path | None":
@@ -825,11 +755,11 @@ def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str,
                 pass
 
 
-def _call_pieces():
-    """The extension's ``call_pieces``, or False where it cannot be built."""
-    global _CALL_PIECES, _CALLER_MODULE
-    if _CALL_PIECES is None:
-        _CALL_PIECES = False
+def _extension():
+    """The CPython extension (:data:`_CALLER`), or False where it cannot be built."""
+    global _EXTENSION
+    if _EXTENSION is None:
+        _EXTENSION = False
         import importlib.machinery
         import importlib.util
         import sysconfig
@@ -844,12 +774,10 @@ def _call_pieces():
                     spec = importlib.util.spec_from_file_location(name, str(so), loader=loader)
                     module = importlib.util.module_from_spec(spec)
                     loader.exec_module(module)
-                    _CALL_PIECES, _CALLER_MODULE = module.call_pieces, module
+                    _EXTENSION = module
                 except (ImportError, OSError) as exc:
                     logger.info("the kernel caller did not load (%s); using ctypes", exc)
-    return _CALL_PIECES
-
-
+    return _EXTENSION
 
 
 def helpers():
@@ -857,7 +785,7 @@ def helpers():
     :func:`available` is False): ``nearest(table, idx, query, scale, k)`` (the library query)
     and ``deform(r, der, pos, opt_pos, dd, online, ctrl)`` (the one-segment deformation's
     products); see their comments in the C source.  Callers keep a numpy route for None."""
-    return _CALLER_MODULE if available() and _call_pieces() else None
+    return (available() and _extension()) or None
 
 
 def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None) -> "RowKernel | None":

@@ -677,23 +677,6 @@ class _Evaluator:
 
         return ((xp, pp, yp), run, arg, res, None)
 
-    def grid_rows(self, ctrl: np.ndarray, t_grid: np.ndarray):
-        """Rows of a piece graph (inputs: control points, duration, fixed) for the intervals of
-        ``t_grid`` (K + 1,) with control points ``ctrl`` (K, 4, dim), filled, validated and
-        evaluated in one compiled call: ``(code, rows)`` with ``code`` 1 (not finite), 2 (grid
-        not increasing; rows not evaluated), 4 (some row's first output > 0) or 0, and ``rows``
-        a view of the buffer (valid until the next call); None without the SIMD kernel (or for
-        more than one chunk of rows)."""
-        kernel = self._kernel()
-        n = ctrl.shape[0]
-        if kernel is None or n > self._CHUNK:
-            return None
-        (xp, pp, yp), _, _, res, _ = self._slot(self._size(n))
-        ctrl = np.ascontiguousarray(ctrl, float)
-        t_grid = np.ascontiguousarray(t_grid, float)
-        code = kernel.pieces(n, ctrl, ctrl.size // max(n, 1), t_grid, xp, self.n_in, pp, yp, self.n_out)
-        return code, res[:n]
-
     def check_all(self, ctrl: np.ndarray, t_grid: np.ndarray, screen: "_Evaluator", interval: "_Evaluator", two_pass: bool,
                   m0: int, max_sub: int, plan: np.ndarray, dof: int, lim: np.ndarray, joint_limits: np.ndarray):
         """The compiled check's whole first pass in one call (see :meth:`FeasibilityChecker._fused_check`):
@@ -2315,7 +2298,6 @@ class FeasibilityChecker:
         fused, per_interval = fused
         kk = ctrl.shape[0]
         screen = self._fused[2] if self.screen and self.subdivide > 1 else per_interval
-        h = None
         m0 = 4 * self.subdivide
         whole = fused.check_all(
             np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid), screen, per_interval, screen is not per_interval,
@@ -2325,28 +2307,19 @@ class FeasibilityChecker:
             if whole[0]:
                 return None  # not finite, not increasing, or failing: the step-by-step route names it
             return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True)
-        first = screen.grid_rows(ctrl, t_grid)
-        if first is not None:
-            code, rows = first
-            if code & 3:
-                return None  # not finite or not increasing: the step-by-step route names it
-            out = rows.copy()
-            flagged = code == 4
-        else:
-            # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
-            h = np.diff(t_grid)
-            if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
-                return None
-            out = self._eval_pieces(screen, ctrl.reshape(kk, 4 * n), h).copy()
-            flagged = (out[:, 0] > 0).any()
+        # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
+        h = np.diff(t_grid)
+        if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
+            return None
+        out = self._eval_pieces(screen, ctrl.reshape(kk, 4 * n), h).copy()
+        flagged = (out[:, 0] > 0).any()
         if flagged and screen is not per_interval:
             # The flagged intervals at ``subdivide`` pieces, as without the screen.
-            h = np.diff(t_grid) if h is None else h
             idx = np.flatnonzero(out[:, 0] > 0)
             out[idx] = self._eval_pieces(per_interval, ctrl[idx].reshape(idx.size, 4 * n), h[idx])
             flagged = (out[:, 0] > 0).any()
         if flagged:
-            out = self._refine_pieces(fused, ctrl, np.diff(t_grid) if h is None else h, out)
+            out = self._refine_pieces(fused, ctrl, h, out)
             if out is None:
                 return None
         return self._accepted_report(out, t_grid, t_start)
