@@ -178,6 +178,7 @@ from .errors import InputError, RobotDescriptionError
 
 __all__ = [
     "TERMS",
+    "joint_limit_thresholds",
     "DisturbanceMode",
     "DisturbanceBound",
     "ErrorBounds",
@@ -1903,6 +1904,13 @@ _ENTRY_CACHE: dict = {}
 _JIT = os.environ.get("DEFORMOPT_JIT", "1") != "0"
 
 
+def joint_limit_thresholds(limits, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What a joint speed bound and a joint range are compared with: the speed limit with a
+    1e-9 relative rounding allowance (rad/s), and the position limits widened by ``tol`` (rad),
+    each (dof,)."""
+    return limits.qd_max * (1 + 1e-9), limits.q_min - tol, limits.q_max + tol
+
+
 def _kernel_for(robot) -> _Evaluator:
     """The fused per-piece kernel of the robot (:func:`_piece_function`), cached, JIT-compiled when possible."""
     key = ("kernel", robot.fingerprint())
@@ -2041,8 +2049,7 @@ class FeasibilityChecker:
             self._torque_curve = np.zeros(0)
         if not (math.isfinite(joint_tolerance) and joint_tolerance >= 0):
             raise InputError(f"joint_tolerance must be a finite number >= 0 (rad), got {joint_tolerance!r}")
-        lim = robot.limits
-        self._joint_limits = np.concatenate([lim.qd_max * (1 + 1e-9), lim.q_min - joint_tolerance, lim.q_max + joint_tolerance])
+        self._joint_limits = np.concatenate(joint_limit_thresholds(robot.limits, joint_tolerance))
         self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
         self._cols = _columns(n)
         self._layout = _piece_layout(n)

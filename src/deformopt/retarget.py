@@ -342,9 +342,10 @@ def _describe(report, ratio: float) -> str:
 
 @functools.lru_cache(maxsize=16)
 def _joint_thresholds(robot, tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The speed cap (rounding allowance included) and the joint range limits with ``tol``."""
-    lim = robot.limits
-    return lim.qd_max * (1 + 1e-9), lim.q_min - tol, lim.q_max + tol
+    """:func:`deformopt.feasibility.joint_limit_thresholds` of the robot, once per tolerance."""
+    from .feasibility import joint_limit_thresholds
+
+    return joint_limit_thresholds(robot.limits, tol)
 
 
 def _kinematic_violation(robot, deformed, report, tol: float) -> str:
@@ -413,7 +414,7 @@ def _certain_speed_violation(robot, deformed) -> str:
     except DeformoptError:  # unreachable or singular end points: the check's reason stands
         return ""
     lim = robot.limits
-    cap = lim.qd_max * (1 + 1e-9)
+    cap = _joint_thresholds(robot, 0.0)[0]
     tl = lim.torque
     if tl.type != "box":
         cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
