@@ -617,23 +617,17 @@ class Retargeter:
             ok = states.shape == (4, dim)
         except (TypeError, ValueError):
             ok = False
-        if ok and duration is None:
-            # The hot path: one conversion and one compiled call, whose flag also covers NaN
-            # and inf; anything it flags takes the checks below, which name the culprit.
-            joint = self._joint_states(states)
-            if joint is not None:
-                return states, "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
-        ok = ok and math.isfinite(states.sum())
-        if not ok:
+        # One compiled call for both ends' IK, joint speeds and limits; its flag also covers
+        # NaN and inf.  Whatever it flags takes the checks below, which name the culprit: the
+        # finiteness of every state, then the numpy IK, which raises UnreachableError.
+        joint = self._joint_states(states) if ok else None
+        if joint is None and not (ok and math.isfinite(states.sum())):
             for name, value in (("start", start), ("goal", goal), ("start_vel", start_vel), ("goal_vel", goal_vel)):
                 if value is not None:
                     finite_array(name, value, shape=(dim,))
             raise InputError(f"start, goal, start_vel and goal_vel must be finite vectors of shape ({dim},)")
         if duration is not None and not (np.isfinite(duration) and duration > 0):
             raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
-        # Reachability (with joint limits) of both ends before any work: one compiled call, and
-        # where it flags a pose the numpy route, which raises UnreachableError naming it.
-        joint = self._joint_states(states)
         if joint is not None:
             return states, "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
         q = self.robot.inverse_kinematics(states[:2])
