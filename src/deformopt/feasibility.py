@@ -172,6 +172,7 @@ import casadi as ca
 import numpy as np
 
 from . import _native
+from ._records import fast_init
 from ._validate import finite_array
 from .bernstein import restriction_matrices
 from .errors import InputError, RobotDescriptionError
@@ -1770,6 +1771,7 @@ class FeasibilityReport:
     ----------
     status : FeasibilityStatus
     reason : str
+@fast_init
         Human-readable explanation (which segment and joint, which term dominates).
     t_grid : numpy.ndarray, shape (K + 1,)
         Superimposed grid (s).

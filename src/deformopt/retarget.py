@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._records import fast_init
 from ._validate import finite_array
 from .errors import InputError, LibraryError
 from .models import Robot, load_robot
@@ -53,6 +54,7 @@ class FallbackKind(enum.Enum):
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
 
 
+@fast_init
 @dataclass(frozen=True)
 class Fallback:
     """One attempt of the pipeline and its outcome."""
@@ -77,6 +79,7 @@ class GainSet:
         return {"kp": [float(v) for v in self.kp], "kv": [float(v) for v in self.kv]}
 
 
+@fast_init
 @dataclass(frozen=True)
 class Timings:
     """Where the time of one call went (s)."""
@@ -165,6 +168,7 @@ class RetargetSettings:
             raise InputError(f"joint_tolerance must be >= 0 rad, got {self.joint_tolerance}")
 
 
+@fast_init
 @dataclass(frozen=True, eq=False)
 class RetargetResult:
     """The outcome of one retarget call.
