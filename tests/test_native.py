@@ -98,7 +98,7 @@ def test_check_graph_matches_casadi_on_real_pieces(name):
 
 @needs_simd
 def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
-    """check_all through ctypes gives what the CPython caller gives; the caller refuses too
+    """check_all (bound with RowKernel.bind_check) through ctypes gives what the CPython caller gives; the caller refuses too
     short a buffer, and check_all refuses input that is not finite or a grid that does not
     increase before it evaluates anything."""
     from test_feasibility import deform, robot_and_constants
@@ -116,22 +116,22 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
     for caller in (True, False):
         if not caller:
             monkeypatch.setattr(_native, "_EXTENSION", False)
-        k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
+        check = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out).bind_check(*args)
         out, info = np.full((ctrl.shape[0], kernel.n_out), -1.0), np.full(2, -1.0)
-        runs.append((k.check_all(ctrl.shape[0], ctrl, t, out, *args, info), out, info))
+        runs.append((check(ctrl.shape[0], ctrl, t, out, info), out, info))
     assert runs[0][0] == runs[1][0] == 0  # this motion passes: info is written
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     np.testing.assert_array_equal(runs[0][2], runs[1][2])
     assert 0 < runs[0][2][0] < 1 and runs[0][2][1] in (0.0, 1.0)
     monkeypatch.setattr(_native, "_EXTENSION", None)
-    k = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out)
-    assert k.check_all(ctrl.shape[0], ctrl, t[:-1].copy(), np.empty((ctrl.shape[0], kernel.n_out)), *args, np.empty(2)) == 2
+    check = _native.RowKernel(kernel.path, kernel.n_vars, kernel.n_out).bind_check(*args)
+    assert check(ctrl.shape[0], ctrl, t[:-1].copy(), np.empty((ctrl.shape[0], kernel.n_out)), np.empty(2)) == 2
     # its own input checks: not finite (1) before a grid that does not increase (2), nothing evaluated
     bad = ctrl.copy()
     bad[3, 1, 0] = np.nan
     out = np.full((ctrl.shape[0], kernel.n_out), -7.0)
-    assert k.check_all(ctrl.shape[0], bad, t, out, *args, np.empty(2)) == 1 and (out == -7.0).all()
-    assert k.check_all(ctrl.shape[0], ctrl, t[::-1].copy(), out, *args, np.empty(2)) == 2
+    assert check(ctrl.shape[0], bad, t, out, np.empty(2)) == 1 and (out == -7.0).all()
+    assert check(ctrl.shape[0], ctrl, t[::-1].copy(), out, np.empty(2)) == 2
     inf_t = t.copy()
     inf_t[5] = np.inf
-    assert k.check_all(ctrl.shape[0], ctrl, inf_t, out, *args, np.empty(2)) == 1 and (out == -7.0).all()
+    assert check(ctrl.shape[0], ctrl, inf_t, out, np.empty(2)) == 1 and (out == -7.0).all()

@@ -522,7 +522,7 @@ class RowKernel:
 
     Piece graphs (varying inputs: control points and a duration) also have ``check_all`` (see
     _REFINE: the whole first pass of the check through this and two other kernels, given by
-    their :attr:`rows_at`, with the refinement of failing intervals); None for other graphs.
+    their :attr:`rows_at`, with the refinement of failing intervals): :meth:`bind_check`.
     """
 
     def __init__(self, path: pathlib.Path, n_vars: int, n_out: int):
@@ -536,24 +536,39 @@ class RowKernel:
         self.call = fn
         #: The address of ``rows`` (what another kernel's ``check_all`` calls).
         self.rows_at = ctypes.cast(fn, ctypes.c_void_p).value
-        self.check_all = None
+        self._check = None
         if hasattr(self._lib, "check_all"):
-            nc = n_vars - 1
             fc = self._lib.check_all
             fc.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                            ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_void_p,
                            ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
             fc.restype = ctypes.c_int
-            extension = _extension()
-            if extension:
-                at = ctypes.cast(fc, ctypes.c_void_p).value
-                check = extension.call_check
-                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl, info: check(
-                    at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out, jl, info)
-            else:
-                self.check_all = lambda K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl, info: fc(
-                    K, ctrl.ctypes.data, t.ctypes.data, out.ctypes.data, screen, ps, interval, pi, two_pass, m0, max_sub,
-                    plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None, jl.ctypes.data, info.ctypes.data)
+            self._check = fc
+
+    @property
+    def has_check(self) -> bool:
+        """Whether this kernel has ``check_all`` (piece graphs do)."""
+        return self._check is not None
+
+    def bind_check(self, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl):
+        """``check_all`` with everything but the motion bound once: ``run(K, ctrl, t, out,
+        info) -> code``.  ``screen`` and ``interval`` are the other kernels' :attr:`rows_at`,
+        ``ps``, ``pi`` and ``p`` the fixed inputs' addresses of the three kernels, ``plan``,
+        ``lim`` (empty: a box torque limit) and ``jl`` float64 arrays (kept alive by ``run``);
+        ``ctrl`` (K, 4, dim) and ``t`` (K + 1,) C-contiguous float64, ``out`` (K, n_out) and
+        ``info`` (2,) writable ones."""
+        fc = self._check
+        if fc is None:
+            raise ValueError(f"{self.path.name} has no check_all (not a piece graph)")
+        two_pass, m0, max_sub, dof, threads = int(two_pass), int(m0), int(max_sub), int(dof), int(threads)
+        extension = _extension()
+        if extension:
+            check, at, nc, n_out = extension.call_check, ctypes.cast(fc, ctypes.c_void_p).value, self.n_vars - 1, self.n_out
+            return lambda K, ctrl, t, out, info: check(
+                at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out, jl, info)
+        return lambda K, ctrl, t, out, info: fc(
+            K, ctrl.ctypes.data, t.ctypes.data, out.ctypes.data, screen, ps, interval, pi, two_pass, m0, max_sub,
+            plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None, jl.ctypes.data, info.ctypes.data)
 
 
 # A CPython extension that calls the kernels (ctypes spends about 3 us a call, and as much per

@@ -679,27 +679,35 @@ class _Evaluator:
 
         return ((xp, pp, yp), run, arg, res, None)
 
-    def check_all(self, ctrl: np.ndarray, t_grid: np.ndarray, screen: "_Evaluator", interval: "_Evaluator", two_pass: bool,
-                  m0: int, max_sub: int, plan: np.ndarray, dof: int, lim: np.ndarray, joint_limits: np.ndarray):
-        """The compiled check's whole first pass in one call (see :meth:`FeasibilityChecker._fused_check`):
-        this evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
-        (``two_pass`` False: the screen is the interval graph itself), ``lim`` the speed-dependent
-        torque limit's (peak, stall, slope) or empty, ``joint_limits`` (speed cap, q_lo, q_hi) per
-        joint.  ``(code, rows, info)`` with ``code`` 0 (every interval passes; ``rows`` (K,
-        n_out); ``info`` the worst bound/limit and 1.0 when every speed bound and joint range is
-        inside ``joint_limits``), 1 (not finite), 2 (grid not increasing), 5 (some interval
-        fails) or 3 (not done: use the numpy route); None without the SIMD kernels."""
-        n = ctrl.shape[0]
-        if n == 0:
-            return None
+    def bind_check(self, screen: "_Evaluator", interval: "_Evaluator", two_pass: bool, m0: int, max_sub: int,
+                   plan: np.ndarray, dof: int, lim: np.ndarray, joint_limits: np.ndarray):
+        """The compiled check's whole first pass (see :meth:`FeasibilityChecker._fused_check`)
+        with everything but the motion bound once: ``run(ctrl, t_grid) -> (code, rows, info)``
+        for C-contiguous control points (K, 4, dof) and grid (K + 1,); None without the SIMD
+        kernels.
+
+        This evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
+        (``two_pass`` False: the screen is the interval graph itself), ``lim`` the
+        speed-dependent torque limit's (peak, stall, slope) or empty, ``joint_limits`` (speed
+        cap, q_lo, q_hi) per joint.  ``code`` is 0 (every interval passes; ``rows`` (K, n_out);
+        ``info`` the worst bound/limit and 1.0 when every speed bound and joint range is inside
+        ``joint_limits``), 1 (not finite), 2 (no interval, or a grid that does not increase), 5
+        (some interval fails) or 3 (not done: use the numpy route)."""
         kernel, ks, ki = self._kernel(), screen._kernel(), interval._kernel()
-        if kernel is None or ks is None or ki is None or kernel.check_all is None or kernel.n_vars != ctrl[0].size + 1:
+        if kernel is None or ks is None or ki is None or not kernel.has_check or kernel.n_vars != 4 * dof + 1:
             return None
-        out = np.empty((n, self.n_out))
-        info = np.empty(2)
-        code = kernel.check_all(n, ctrl, t_grid, out, ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, int(two_pass),
-                                m0, max_sub, plan, self._fixed_at, dof, _THREADS, lim, joint_limits, info)
-        return code, out, info
+        call = kernel.bind_check(ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, two_pass, m0, max_sub, plan,
+                                 self._fixed_at, dof, _THREADS, lim, joint_limits)
+        n_out = self.n_out
+
+        def run(ctrl, t_grid):
+            n = ctrl.shape[0]
+            out, info = np.empty((n, n_out)), np.empty(2)
+            return call(n, ctrl, t_grid, out, info), out, info
+
+        # The call holds the addresses of the three evaluators' fixed inputs: keep them alive.
+        run.fixed = (self._fixed, screen._fixed, interval._fixed)
+        return run
 
     def batch(self, n: int):
         """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
@@ -1763,6 +1771,7 @@ class FeasibilityStatus(enum.Enum):
     OUTSIDE_REGION = "outside the region of the robot constants"
 
 
+@fast_init
 @dataclass(frozen=True, eq=False)
 class FeasibilityReport:
     """Verdict of the torque-feasibility check on the superimposed grid.
@@ -1771,7 +1780,6 @@ class FeasibilityReport:
     ----------
     status : FeasibilityStatus
     reason : str
-@fast_init
         Human-readable explanation (which segment and joint, which term dominates).
     t_grid : numpy.ndarray, shape (K + 1,)
         Superimposed grid (s).
@@ -2057,6 +2065,7 @@ class FeasibilityChecker:
         self._layout = _piece_layout(n)
         self._kernel = None
         self._fused = None
+        self._bound_check = None  # (key, run) of _first_pass
         self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
         self._split_cache: dict = {}
         if scope == "segment":
@@ -2300,18 +2309,15 @@ class FeasibilityChecker:
     def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
         """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
         the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
-        SIMD kernels (:meth:`_Evaluator.check_all`), else stage by stage with numpy in between;
-        None when some interval still fails (the caller then takes the step-by-step route,
-        which writes the reject's full report)."""
+        SIMD kernels (:meth:`_first_pass`), else stage by stage with numpy in between; None
+        when some interval still fails (the caller then takes the step-by-step route, which
+        writes the reject's full report)."""
         n = self.robot.dof
         fused, per_interval = fused
         kk = ctrl.shape[0]
         screen = self._fused[2] if self.screen and self.subdivide > 1 else per_interval
-        m0 = 4 * self.subdivide
-        whole = fused.check_all(
-            np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid), screen, per_interval, screen is not per_interval,
-            m0, self.max_subdivide, self._refine_plan(m0), n, self._torque_curve, self._joint_limits,
-        )
+        run = self._first_pass()
+        whole = None if run is None else run(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
         if whole is not None and whole[0] != 3:
             if whole[0]:
                 return None  # not finite, not increasing, or failing: the step-by-step route names it
@@ -2332,6 +2338,20 @@ class FeasibilityChecker:
             if out is None:
                 return None
         return self._accepted_report(out, t_grid, t_start)
+
+    def _first_pass(self):
+        """:meth:`_Evaluator.bind_check` for this checker's evaluators and settings, bound once
+        (again after :meth:`set_gains`, which replaces the evaluators), or None."""
+        key = (self._fused, self.screen, self.subdivide, self.max_subdivide)
+        bound = self._bound_check
+        if bound is None or bound[0] != key:
+            fused, per_interval, screen = self._fused
+            screen = screen if self.screen and self.subdivide > 1 else per_interval
+            m0 = 4 * self.subdivide
+            run = fused.bind_check(screen, per_interval, screen is not per_interval, m0, self.max_subdivide,
+                                   self._refine_plan(m0), self.robot.dof, self._torque_curve, self._joint_limits)
+            bound = self._bound_check = (key, run)
+        return bound[1]
 
     def _accepted_report(self, out: np.ndarray, t_grid, t_start, extremes=None, negated: bool = False) -> FeasibilityReport:
         """The report of a check whose every interval passed, from its rows ``out`` (K, width),
