@@ -741,3 +741,28 @@ def test_one_call_check_is_the_step_by_step_arithmetic(name):
                 assert report.joint_range.shape == (deformed.n_intervals, n, 2)
             elif report.accepted:
                 assert np.all(bound <= limit)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_set_gains_rebinds_the_compiled_check(name):
+    """The compiled first pass is bound once per checker; set_gains must rebind it: the check
+    then equals a new checker's at those gains, and a copy's new gains (the gain tuner's) do
+    not leak into the original."""
+    import copy
+
+    robot, constants = robot_and_constants(name)
+    dist = DisturbanceBound.from_robot(robot)
+    kp, kv = robot.gains.kp, robot.gains.kv
+    checker = FeasibilityChecker(robot, constants, kp, kv, dist)
+    deformed = deform(name, np.full(robot.dof, 0.05), np.full(robot.dof, 0.3), 2)
+    before = checker.check(deformed)
+    soft = (0.5 * np.asarray(kp), 2 * np.sqrt(0.5 * np.asarray(kp)))  # critically damped
+    other = copy.copy(checker)
+    other.set_gains(*soft)
+    fresh = FeasibilityChecker(robot, constants, *soft, dist).check(deformed)
+    after = other.check(deformed)
+    assert not np.allclose(fresh.bound, before.bound)  # the gains matter to this motion
+    np.testing.assert_array_equal(after.bound, fresh.bound)
+    np.testing.assert_array_equal(checker.check(deformed).bound, before.bound)
+    checker.set_gains(*soft)
+    np.testing.assert_array_equal(checker.check(deformed).bound, fresh.bound)
