@@ -754,13 +754,14 @@ def test_set_gains_rebinds_the_compiled_check(name):
     dist = DisturbanceBound.from_robot(robot)
     kp, kv = robot.gains.kp, robot.gains.kv
     checker = FeasibilityChecker(robot, constants, kp, kv, dist)
-    deformed = deform(name, np.full(robot.dof, 0.05), np.full(robot.dof, 0.3), 2)
+    deformed = deform(name, np.full(robot.dof, 0.02), np.full(robot.dof, 0.1), 2)
     before = checker.check(deformed)
     soft = (0.5 * np.asarray(kp), 2 * np.sqrt(0.5 * np.asarray(kp)))  # critically damped
     other = copy.copy(checker)
     other.set_gains(*soft)
     fresh = FeasibilityChecker(robot, constants, *soft, dist).check(deformed)
     after = other.check(deformed)
+    assert before.accepted and fresh.accepted  # the compiled route's reports (a reject takes the numpy route)
     assert not np.allclose(fresh.bound, before.bound)  # the gains matter to this motion
     np.testing.assert_array_equal(after.bound, fresh.bound)
     np.testing.assert_array_equal(checker.check(deformed).bound, before.bound)
