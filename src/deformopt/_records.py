@@ -31,14 +31,14 @@ def fast_init(cls):
     if "__slots__" in cls.__dict__:
         raise TypeError(f"{cls.__name__}: fast_init writes the instance __dict__ (no __slots__)")
     fields = dataclasses.fields(cls)
+    names = [f.name for f in fields]
     if any(not f.init for f in fields):
         raise TypeError(f"{cls.__name__}: fields with init=False are not supported by fast_init")
-    expected = [p for p in inspect.signature(cls.__init__).parameters][1:]
-    if expected != [f.name for f in fields]:  # e.g. InitVar pseudo-fields
+    expected = list(inspect.signature(cls.__init__).parameters)[1:]
+    if expected != names:  # e.g. InitVar pseudo-fields
         raise TypeError(f"{cls.__name__}: its __init__ takes {expected}, not its fields; fast_init does not support that")
     # The generated code's own names (self, its dict, the sentinel, defaults, factories)
     # get a prefix no field name starts with, so that no field can shadow them.
-    names = [f.name for f in fields]
     pre = "_fi"
     while any(n.startswith(pre) for n in names):
         pre += "_"
