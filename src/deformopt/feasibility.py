@@ -2312,16 +2312,16 @@ class FeasibilityChecker:
         SIMD kernels (:meth:`_first_pass`), else stage by stage with numpy in between; None
         when some interval still fails (the caller then takes the step-by-step route, which
         writes the reject's full report)."""
-        n = self.robot.dof
-        fused, per_interval = fused
-        kk = ctrl.shape[0]
-        screen = self._fused[2] if self.screen and self.subdivide > 1 else per_interval
         run = self._first_pass()
         whole = None if run is None else run(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
         if whole is not None and whole[0] != 3:
             if whole[0]:
                 return None  # not finite, not increasing, or failing: the step-by-step route names it
             return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True)
+        n = self.robot.dof
+        fused, per_interval = fused
+        kk = ctrl.shape[0]
+        screen = self._screen_evaluator()
         # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
         h = np.diff(t_grid)
         if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
@@ -2339,14 +2339,19 @@ class FeasibilityChecker:
                 return None
         return self._accepted_report(out, t_grid, t_start)
 
+    def _screen_evaluator(self) -> "_Evaluator":
+        """The first pass's graph: the one-piece screen, or the interval graph itself when the
+        screen is off (or ``subdivide`` is 1, where the two are the same bound)."""
+        return self._fused[2] if self.screen and self.subdivide > 1 else self._fused[1]
+
     def _first_pass(self):
         """:meth:`_Evaluator.bind_check` for this checker's evaluators and settings, bound once
         (again after :meth:`set_gains`, which replaces the evaluators), or None."""
         key = (self._fused, self.screen, self.subdivide, self.max_subdivide)
         bound = self._bound_check
         if bound is None or bound[0] != key:
-            fused, per_interval, screen = self._fused
-            screen = screen if self.screen and self.subdivide > 1 else per_interval
+            fused, per_interval, _ = self._fused
+            screen = self._screen_evaluator()
             m0 = 4 * self.subdivide
             run = fused.bind_check(screen, per_interval, screen is not per_interval, m0, self.max_subdivide,
                                    self._refine_plan(m0), self.robot.dof, self._torque_curve, self._joint_limits)
