@@ -163,3 +163,43 @@ def test_two_hidden_effects_are_found_one_after_the_other(robot_name, hidden):
     assert len(rms) == 3 and np.all(rms[2] <= 1.5 * both.noise_floor), both.table()
     assert np.max(rms[0] / both.noise_floor) > np.max(rms[1] / both.noise_floor) > np.max(rms[2] / both.noise_floor)
     assert diagnose(both.robot, mlog).verdict == "none"
+
+
+def test_score_covariance_matches_the_analytic_answers():
+    """White noise: the OLS covariance s^2 (A^T A)^-1.  AR(1) noise (rho = 0.8): the long-run
+    variance sigma^2 / (1 - rho)^2 / T of a mean, which the white-noise formula understates
+    nine-fold.  Interleaved joints (two rows per sample) are grouped per sample."""
+    from deformopt.validation.diagnose import _score_covariance
+
+    rng = np.random.default_rng(3)
+    T = 40_000
+    ones = np.ones((T, 1))
+    white = rng.normal(size=T)
+    cov = _score_covariance(ones, white - white.mean(), 1)
+    assert cov[0, 0] == pytest.approx(np.var(white) / T, rel=0.1)
+    rho, e = 0.8, np.zeros(T)
+    shocks = rng.normal(size=T)
+    for t in range(1, T):
+        e[t] = rho * e[t - 1] + shocks[t]
+    cov = _score_covariance(ones, e - e.mean(), 1)
+    assert cov[0, 0] == pytest.approx(1.0 / (1.0 - rho) ** 2 / T, rel=0.25)
+    # Two joints sharing one AR(1) series, interleaved: the estimate of a common offset has
+    # the variance of the series' mean (not half of it, as independent rows would give).
+    rows = np.repeat(e, 2)
+    cov2 = _score_covariance(np.ones((2 * T, 1)), rows - rows.mean(), 2)
+    assert cov2[0, 0] == pytest.approx(cov[0, 0], rel=1e-9)
+
+
+def test_reported_uncertainties_cover_the_true_parameters():
+    """Over ten simulated logs, the error of the fitted friction coefficients has an RMS of
+    about one reported standard deviation: not far above (the Coulomb coefficient was at 2.3
+    before the sandwich covariance), not far below (an inflated uncertainty)."""
+    robot = load_robot("scara")
+    for effect, coefficient in (("coulomb_friction", [3.0, 1.5]), ("viscous_friction", [4.0, 2.0])):
+        z = []
+        for seed in range(10):
+            mlog = simulate_log(robot, {effect: {"coefficient": coefficient}}, LogSettings(duration=DURATION, velocities=True, seed=100 + seed))
+            res = fit(robot, mlog, add=[effect])
+            z.append((res.parameters[effect]["coefficient"] - coefficient) / res.uncertainty[effect]["coefficient"])
+        rms = np.sqrt(np.mean(np.square(z), axis=0))
+        assert np.all((rms > 0.5) & (rms < 1.6)), (effect, rms)
