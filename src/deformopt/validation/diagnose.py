@@ -432,13 +432,12 @@ def _linear_fit(ctx: Context, Y: np.ndarray, rows: np.ndarray, lb, ub, target=No
     ub = np.broadcast_to(np.asarray(ub, float), theta.shape)[ok] * scale[ok]
     sol = lsq_linear(As, b, bounds=(lb, ub), method="bvls" if As.shape[1] <= 8 else "trf")
     theta[ok] = sol.x / scale[ok]
-    cov = _score_covariance(As, b - As @ sol.x, Y.shape[1])
-    std[ok] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / scale[ok]
+    std[ok] = _std_errors(As, b - As @ sol.x, Y.shape[1]) / scale[ok]
     return theta, std
 
 
-def _nonlinear_std(jac: np.ndarray, res: np.ndarray, per_sample: int = 1) -> np.ndarray:
-    """Standard deviations of a nonlinear least-squares estimate (:func:`_score_covariance`)."""
+def _std_errors(jac: np.ndarray, res: np.ndarray, per_sample: int = 1) -> np.ndarray:
+    """Standard deviations of a (linear or nonlinear) least-squares estimate (:func:`_score_covariance`)."""
     return np.sqrt(np.maximum(np.diag(_score_covariance(jac, res, per_sample)), 0.0))
 
 
@@ -533,7 +532,7 @@ def fit_payload(ctx: Context, rows: np.ndarray) -> FitOutcome:
 
     sol = least_squares(fun, [m0, *o0], bounds=([0.0, -reach, -reach], [np.inf, reach, reach]), x_scale=[max(m0, 1e-3), 0.05, 0.05])
     m, ox, oy = sol.x
-    std = _nonlinear_std(sol.jac, sol.fun, r.dof)  # rows: samples x joints
+    std = _std_errors(sol.jac, sol.fun, r.dof)  # rows: samples x joints
     corr = m * (basis[..., 0] + ox * basis[..., 1] + oy * basis[..., 2] + (ox * ox + oy * oy) * basis[..., 3]) - existing
     return FitOutcome({"mass": float(m), "offset": np.array([ox, oy])}, {"mass": float(std[0]), "offset": std[1:3]}, corr, 3)
 
@@ -568,7 +567,7 @@ def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
 
         sol = least_squares(fun, [best[1], best[2]], bounds=([0.0, v_lo], [np.inf, v_hi]), x_scale=[max(best[1], 1e-3), best[2]])
         amp[j], vel[j] = sol.x
-        s_amp[j], s_vel[j] = _nonlinear_std(sol.jac, sol.fun)
+        s_amp[j], s_vel[j] = _std_errors(sol.jac, sol.fun)
         corr[:, j] = amp[j] * np.exp(-((qd[:, j] / vel[j]) ** 2)) * np.sign(qd[:, j]) / g[j]
     return FitOutcome({"amplitude": amp, "velocity": vel}, {"amplitude": s_amp, "velocity": s_vel}, corr - existing, 2 * n)
 
@@ -623,7 +622,7 @@ def fit_delay(ctx: Context, rows: np.ndarray) -> FitOutcome:
 
         sol = least_squares(fun, [guess], bounds=([0.0], [_MAX_DELAY]), x_scale=[1e-3], diff_step=[1e-4])
         delay[j] = sol.x[0]
-        std[j] = _nonlinear_std(sol.jac, sol.fun)[0]
+        std[j] = _std_errors(sol.jac, sol.fun)[0]
         corr[:, j] = shifted_j(delay[j]) - ctx.predicted[:, j]
     return FitOutcome({"delay": delay}, {"delay": std}, corr, n)
 
