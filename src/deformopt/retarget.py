@@ -36,7 +36,7 @@ import numpy as np
 
 from ._records import fast_init
 from ._validate import finite_array
-from .errors import InputError, LibraryError
+from .errors import DeformoptError, InputError, LibraryError
 from .models import Robot, load_robot
 
 __all__ = ["Retargeter", "RetargetResult", "RetargetSettings", "Fallback", "FallbackKind", "GainSet", "Timings", "retarget"]
@@ -407,8 +407,6 @@ def _certain_speed_violation(robot, deformed) -> str:
     (where every torque bound, being positive, exceeds it), fails every re-check.  Re-tuning and
     more pieces are then skipped (a reject is not made any earlier: other entries are tried).
     """
-    from .errors import DeformoptError
-
     ctrl = np.asarray(deformed.ctrl, dtype=float)
     h = np.diff(deformed.t_grid)[:, None]
     x = np.concatenate([ctrl[:, 0], ctrl[-1:, 3]])
@@ -526,9 +524,7 @@ class Retargeter:
 
     def _check_same_arm(self) -> None:
         """A model update may change dynamics, not the arm: same kinematics and limits."""
-        from .models import load_robot as _load
-
-        built = _load(self.library.robot_name)
+        built = load_robot(self.library.robot_name)
         mine, theirs = self.robot.to_dict(), built.to_dict()
         for key in ("dof", "kinematics", "limits"):
             if mine[key] != theirs[key]:
