@@ -39,7 +39,7 @@ def test_shipped_robots_load_with_method_numbers():
     s = deformopt.load_robot("scara")
     assert s.dof == 2 and s.limits.torque.type == "speed_dependent"
     assert s.rigid_body.h11 == 37.9687 and s.rigid_body.h22 == 17.2015
-    assert deformopt.shipped_robots() == ["planar3dof", "scara"]
+    assert deformopt.shipped_robots() == ["double_pendulum", "planar3dof", "scara"]
 
 
 def test_load_by_path_equals_load_by_name():
@@ -270,7 +270,7 @@ def test_with_and_without_effect_return_new_models(robot):
 
 
 def test_repo_robot_files_are_the_shipped_ones():
-    assert sorted(p.name for p in robots_dir().glob("*.toml")) == ["planar3dof.toml", "scara.toml"]
+    assert sorted(p.name for p in robots_dir().glob("*.toml")) == ["double_pendulum.toml", "planar3dof.toml", "scara.toml"]
     assert pathlib.Path(deformopt.load_robot("scara").source).parent == robots_dir()
 
 

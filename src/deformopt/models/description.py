@@ -12,10 +12,12 @@ from __future__ import annotations
 import pathlib
 import sys
 
+import casadi as ca
 import numpy as np
 
 from ..errors import RobotDescriptionError
-from .effects import make_effect
+from ._keys import reject_unknown_keys
+from .effects import EFFECTS, make_effect
 from .kinematics import PlanarChain
 from .rigid_body import LinkChain, LumpedScara
 from .robot import DisturbanceDefaults, Gains, Limits, Robot, TorqueLimits
@@ -138,10 +140,30 @@ class _Reader:
         return arr
 
 
+#: Keys of each table of a description (``rigid_body`` and ``limits.torque`` depend on their type).
+_TOP_KEYS = ("name", "description", "dof", "gravity", "home", "kinematics", "rigid_body", "limits", "control", "disturbance", "effects")
+_KINEMATICS_KEYS = ("type", "link_lengths", "task", "task_units", "elbow")
+_RIGID_BODY_KEYS = {"links": ("type", "mass", "com", "inertia", "inertia_about"), "lumped_scara": ("type",) + LumpedScara.fields}
+_LIMITS_KEYS = ("q_min", "q_max", "qd_max", "torque")
+_TORQUE_KEYS = {"box": ("type", "max"), "speed_dependent": ("type", "peak", "stall", "slope")}
+_CONTROL_KEYS = ("kp", "kv", "kp_min", "kp_max")
+_DISTURBANCE_KEYS = ("linf", "paper")
+
+#: Samples per joint of the grid over which ``M`` must be positive definite (joints 2.. only:
+#: a planar chain's ``M`` does not depend on ``q1``).
+_PD_GRID = {2: 721, 3: 61}
+
+
 def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
-    """Build and validate a :class:`Robot` from a parsed description."""
+    """Build and validate a :class:`Robot` from a parsed description.
+
+    Every table is checked for unknown keys (an error suggesting the closest valid key), every
+    value for its type, length, sign and finiteness, and the complete mass matrix (rigid body
+    plus effects) for positive definiteness over the joint range.
+    """
     where = pathlib.Path(source).name if source not in ("", "<dict>") else source
     r = _Reader(where)
+    reject_unknown_keys(raw, _TOP_KEYS, f"{where}:", "top-level key")
     name = r.get(raw, "name", "name")
     if not isinstance(name, str) or not name:
         raise r.err("name", f"must be a non-empty string, got {name!r}")
@@ -151,6 +173,7 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
     gravity = r.vector(raw, "gravity", "gravity", 2)
 
     kin_t = r.table(raw, "kinematics", "kinematics")
+    reject_unknown_keys(kin_t, _KINEMATICS_KEYS, f"{where}: kinematics")
     if r.get(kin_t, "type", "kinematics.type") != "planar_serial":
         raise r.err("kinematics.type", f"only 'planar_serial' is supported, got {kin_t.get('type')!r}")
     lengths = r.vector(kin_t, "link_lengths", "kinematics.link_lengths", dof, positive=True)
@@ -168,13 +191,22 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
 
     rb_t = r.table(raw, "rigid_body", "rigid_body")
     rb_type = r.get(rb_t, "type", "rigid_body.type")
+    if rb_type not in _RIGID_BODY_KEYS:
+        raise r.err("rigid_body.type", f"must be 'links' or 'lumped_scara', got {rb_type!r}")
+    reject_unknown_keys(rb_t, _RIGID_BODY_KEYS[rb_type], f"{where}: rigid_body")
     if rb_type == "links":
+        about = r.get(rb_t, "inertia_about", "rigid_body.inertia_about", default="com")
+        if about not in LinkChain.INERTIA_ABOUT:
+            raise r.err("rigid_body.inertia_about", f"must be 'com' (inertia about each link's COM) or 'joint' (about its joint axis), got {about!r}")
         rigid = LinkChain(
             mass=r.vector(rb_t, "mass", "rigid_body.mass", dof, positive=True),
             com=r.vector(rb_t, "com", "rigid_body.com", dof, nonnegative=True),
-            inertia=r.vector(rb_t, "inertia", "rigid_body.inertia", dof, nonnegative=True),
+            # A joint-axis inertia may be below m r^2 for identified base parameters; the
+            # positive-definiteness check of M below is what guards such a description.
+            inertia=r.vector(rb_t, "inertia", "rigid_body.inertia", dof, nonnegative=about == "com", positive=about == "joint"),
+            inertia_about=about,
         )
-    elif rb_type == "lumped_scara":
+    else:
         if dof != 2:
             raise r.err("rigid_body.type", "'lumped_scara' needs dof = 2")
         vals = {k: r.number(rb_t, k, f"rigid_body.{k}") for k in LumpedScara.fields}
@@ -182,16 +214,9 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
             if vals[k] <= 0:
                 raise r.err(f"rigid_body.{k}", f"must be > 0 (a diagonal inertia), got {vals[k]}")
         rigid = LumpedScara(**vals)
-        # M must be positive definite at every q2: check on a dense grid of q2.
-        q2 = np.linspace(-np.pi, np.pi, 721)
-        m11 = vals["h11"] + vals["g11"] * np.cos(q2) + vals["h1"] * np.sin(q2)
-        m12 = vals["h12"] + vals["g12"] * np.cos(q2) + vals["g2"] * np.sin(q2)
-        if np.any(m11 <= 0) or np.any(m11 * vals["h22"] - m12**2 <= 0):
-            raise r.err("rigid_body", "the lumped parameters give a mass matrix that is not positive definite")
-    else:
-        raise r.err("rigid_body.type", f"must be 'links' or 'lumped_scara', got {rb_type!r}")
 
     lim_t = r.table(raw, "limits", "limits")
+    reject_unknown_keys(lim_t, _LIMITS_KEYS, f"{where}: limits")
     q_min = r.vector(lim_t, "q_min", "limits.q_min", dof)
     q_max = r.vector(lim_t, "q_max", "limits.q_max", dof)
     if np.any(q_min >= q_max):
@@ -199,20 +224,22 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
     qd_max = r.vector(lim_t, "qd_max", "limits.qd_max", dof, positive=True)
     tq_t = r.table(lim_t, "torque", "limits.torque")
     tq_type = r.get(tq_t, "type", "limits.torque.type")
+    if tq_type not in _TORQUE_KEYS:
+        raise r.err("limits.torque.type", f"must be 'box' or 'speed_dependent', got {tq_type!r}")
+    reject_unknown_keys(tq_t, _TORQUE_KEYS[tq_type], f"{where}: limits.torque")
     if tq_type == "box":
         torque = TorqueLimits("box", max=r.vector(tq_t, "max", "limits.torque.max", dof, positive=True))
-    elif tq_type == "speed_dependent":
+    else:
         torque = TorqueLimits(
             "speed_dependent",
             peak=r.vector(tq_t, "peak", "limits.torque.peak", dof, positive=True),
             stall=r.vector(tq_t, "stall", "limits.torque.stall", dof, positive=True),
             slope=r.vector(tq_t, "slope", "limits.torque.slope", dof, nonnegative=True),
         )
-    else:
-        raise r.err("limits.torque.type", f"must be 'box' or 'speed_dependent', got {tq_type!r}")
     limits = Limits(q_min, q_max, qd_max, torque)
 
     c_t = r.table(raw, "control", "control")
+    reject_unknown_keys(c_t, _CONTROL_KEYS, f"{where}: control")
     kp = r.vector(c_t, "kp", "control.kp", dof, positive=True)
     kv = r.vector(c_t, "kv", "control.kv", dof, positive=True)
     kp_min = r.vector(c_t, "kp_min", "control.kp_min", dof, positive=True, default=list(kp / 10))
@@ -222,6 +249,7 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
     gains = Gains(kp, kv, kp_min, kp_max)
 
     d_t = r.table(raw, "disturbance", "disturbance")
+    reject_unknown_keys(d_t, _DISTURBANCE_KEYS, f"{where}: disturbance")
     disturbance = DisturbanceDefaults(
         linf=r.vector(d_t, "linf", "disturbance.linf", dof, nonnegative=True),
         paper=r.number(d_t, "paper", "disturbance.paper", nonnegative=True),
@@ -230,6 +258,7 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
     eff_t = raw.get("effects", {})
     if not isinstance(eff_t, dict):
         raise r.err("effects", "must be a table of effect tables")
+    reject_unknown_keys(eff_t, EFFECTS, f"{where}: effects", "effect")
     effects = []
     for ename, params in eff_t.items():
         if not isinstance(params, dict):
@@ -238,11 +267,7 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
 
     home = r.vector(raw, "home", "home", dof, default=None) if "home" in raw else None
 
-    known = {"name", "description", "dof", "gravity", "kinematics", "rigid_body", "limits", "control", "disturbance", "effects", "home"}
-    extra = set(raw) - known
-    if extra:
-        raise r.err(", ".join(sorted(extra)), f"unknown top-level field(s); expected {sorted(known)}")
-    return Robot(
+    robot = Robot(
         name=name,
         dof=dof,
         description=str(raw.get("description", "")),
@@ -256,3 +281,35 @@ def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
         home=home,
         source=source,
     )
+    _check_positive_definite(robot, r)
+    return robot
+
+
+def _check_positive_definite(robot: Robot, r: _Reader) -> None:
+    """Raise unless the complete ``M(q)`` is positive definite on a grid over the joint range.
+
+    ``M`` of a planar chain depends on the relative angles ``q2..`` only, so ``q1`` is held at 0.
+    The grid has :data:`_PD_GRID` samples per joint (about 0.5° steps for two joints, 61 x 61
+    for three, to keep loading fast); ``M`` is smooth in ``q``, so a model that passes has no
+    region of indefinite ``M`` wider than a grid step inside the limits.
+    """
+    n = robot.dof
+    axes = [np.zeros(1)] + [np.linspace(lo, hi, _PD_GRID[n]) for lo, hi in zip(robot.limits.q_min[1:], robot.limits.q_max[1:])]
+    grid = np.stack([a.ravel() for a in np.meshgrid(*axes, indexing="ij")], axis=1)  # (K, dof)
+    q = ca.SX.sym("q", n)
+    M, _ = robot.inertia_terms(q)
+    fn = ca.Function("M", [q], [M]).map(grid.shape[0])
+    Ms = np.asarray(fn(grid.T), dtype=float).reshape(n, grid.shape[0], n).transpose(1, 0, 2)
+    eig = np.linalg.eigvalsh(Ms)[:, 0]
+    k = int(np.argmin(eig))
+    if eig[k] <= 0:
+        hint = (
+            "; with inertia_about = 'joint' each inertia is about the joint axis (a COM inertia plus m r^2), so check you did not give COM inertias"
+            if getattr(robot.rigid_body, "inertia_about", "com") == "joint"
+            else ""
+        )
+        raise r.err(
+            "rigid_body",
+            f"the mass matrix (rigid body plus effects) is not positive definite at q = {np.array2string(grid[k], precision=3)} rad "
+            f"(smallest eigenvalue {eig[k]:.3g} kg m^2); change the inertia parameters{hint}",
+        )

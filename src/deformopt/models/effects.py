@@ -18,7 +18,10 @@ then exposes their regressor ``Y(q, qd, qdd)`` with ``tau_effect = Y @ theta`` (
 Coulomb friction uses ``sign(qd)`` wherever deformopt evaluates the model numerically
 (simulation, inverse dynamics, regression).  Optimisers need derivatives; for them the model is
 built with ``smooth=True`` and ``sign(qd)`` becomes ``tanh(qd / COULOMB_SMOOTHING)`` with
-``COULOMB_SMOOTHING = 0.01 rad/s`` (below 1 % error for ``|qd| > 0.03 rad/s``).
+``COULOMB_SMOOTHING = 0.01 rad/s`` (below 1 % error for ``|qd| > 0.03 rad/s``).  A description
+may instead give the friction law a smooth shape of its own, ``smoothing = v > 0`` (rad/s):
+``coefficient * (2/pi) atan(qd / v)`` (the form models identified with ``cf atan(qd / v)`` are
+published in: ``coefficient = cf pi/2``); that one law is then used everywhere, optimisers included.
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ from typing import ClassVar
 
 import casadi as ca
 import numpy as np
+
+from ..errors import RobotDescriptionError
+from ._keys import reject_unknown_keys
 
 __all__ = [
     "COULOMB_SMOOTHING",
@@ -68,6 +74,9 @@ class Effect:
     nonnegative: ClassVar[tuple] = ()
     positive: ClassVar[tuple] = ()
     linear_params: ClassVar[tuple] = ()
+    #: Optional parameters left out of :meth:`to_dict` while at their default (so descriptions
+    #: and library fingerprints written before the parameter existed do not change).
+    omit_default: ClassVar[tuple] = ()
     doc: ClassVar[str] = ""
 
     # ---- contributions; ``p`` maps parameter names to numbers or casadi symbols -----------------
@@ -91,6 +100,8 @@ class Effect:
     def to_dict(self) -> dict:
         out = {}
         for k, v in self.values().items():
+            if k in self.omit_default and np.all(np.asarray(v) == np.asarray(self.defaults[k])):
+                continue
             out[k] = float(v) if np.ndim(v) == 0 else [float(x) for x in np.ravel(v)]
         return out
 
@@ -149,17 +160,28 @@ class ViscousFriction(Effect):
 
 @dataclass(frozen=True, eq=False)
 class CoulombFriction(Effect):
-    """Coulomb friction ``F_i = coefficient_i * sign(qd_i)`` (tanh-smoothed for optimisers)."""
+    """Coulomb friction ``F_i = coefficient_i * s_i(qd_i)``, ``|F_i| <= coefficient_i``.
+
+    ``s_i = sign(qd_i)`` (tanh-smoothed for optimisers) when ``smoothing_i = 0`` (the default);
+    ``s_i = (2/pi) atan(qd_i / smoothing_i)`` when ``smoothing_i > 0`` (rad/s), a smooth law used
+    as it is everywhere.  ``coefficient`` is the level at speed in either case.
+    """
 
     coefficient: np.ndarray
+    smoothing: np.ndarray
     name: ClassVar[str] = "coulomb_friction"
-    params: ClassVar[dict] = {"coefficient": "joint"}
-    units: ClassVar[dict] = {"coefficient": "N m"}
-    nonnegative: ClassVar[tuple] = ("coefficient",)
+    params: ClassVar[dict] = {"coefficient": "joint", "smoothing": "joint"}
+    units: ClassVar[dict] = {"coefficient": "N m", "smoothing": "rad/s"}
+    defaults: ClassVar[dict] = {"smoothing": 0.0}
+    nonnegative: ClassVar[tuple] = ("coefficient", "smoothing")
     linear_params: ClassVar[tuple] = ("coefficient",)
+    omit_default: ClassVar[tuple] = ("smoothing",)
 
     def friction(self, p, qd, smooth):
-        return p["coefficient"] * _sign(qd, smooth)
+        # smoothing is never identified (not linear), so it is a number here, chosen per joint.
+        width = np.broadcast_to(np.asarray(p["smoothing"], dtype=float), (qd.shape[0],))
+        shape = [(2 / np.pi) * ca.atan(qd[i] / w) if w > 0 else _sign(qd[i], smooth) for i, w in enumerate(width)]
+        return p["coefficient"] * ca.vertcat(*shape)
 
 
 @dataclass(frozen=True, eq=False)
@@ -282,18 +304,12 @@ def make_effect(name: str, dof: int, params: dict, *, where: str = "") -> Effect
     RobotDescriptionError
         Unknown effect or parameter, wrong length, NaN, negative friction, ...
     """
-    from ..errors import RobotDescriptionError
-
     where = where or f"effect {name!r}"
     if name not in EFFECTS:
         raise RobotDescriptionError(f"{where}: unknown effect {name!r}; known effects: {', '.join(sorted(EFFECTS))}")
     cls = EFFECTS[name]
     by_key = {toml_key(name, k): k for k in cls.params}
-    unknown = set(params) - set(by_key)
-    if unknown:
-        raise RobotDescriptionError(
-            f"{where}: unknown parameter(s) {sorted(unknown)} for effect {name!r}; expected {sorted(by_key)}"
-        )
+    reject_unknown_keys(params, by_key, where, f"parameter of effect {name!r}")
     values = {}
     for key, attr in by_key.items():
         kind = cls.params[attr]

@@ -609,18 +609,29 @@ class Robot:
         e = np.asarray(fn(qb.T, qdb.T), dtype=float).ravel()
         return float(e[0]) if single else e
 
+    def inertia_terms(self, q):
+        """Mass matrix ``M(q')`` and potential energy ``V(q')`` of the rigid body, armature and
+        payload as casadi expressions of the measured angles ``q`` (``q' = q + offset``).
+
+        Cheaper than :attr:`functions` (no Christoffel symbols): the description loader checks
+        ``M`` with it and :meth:`energy` is built from it.
+        """
+        kin = self.kinematics
+        s = ca.SX.sym("s", self.dof)  # the terms differentiate w.r.t. a plain symbol; q' goes in after
+        M = self.rigid_body.mass_matrix(s, kin)
+        V = self.rigid_body.potential(s, kin, self.gravity)
+        for e in self.effects:
+            m = e.mass(e.values(), s, kin)
+            M = M + m if m is not None else M
+            v = e.potential(e.values(), s, kin, self.gravity)
+            V = V + v if v is not None else V
+        qt = q + ca.DM(self.effect("joint_offset").offset) if self.has_effect("joint_offset") else q
+        return ca.substitute(M, s, qt), ca.substitute(ca.SX(V), s, qt)
+
     @functools.cached_property
     def _energy_function(self) -> ca.Function:
         q, qd = ca.SX.sym("q", self.dof), ca.SX.sym("qd", self.dof)
-        kin = self.kinematics
-        qt = q + ca.DM(self.effect("joint_offset").offset) if self.has_effect("joint_offset") else q
-        M = self.rigid_body.mass_matrix(qt, kin)
-        V = self.rigid_body.potential(qt, kin, self.gravity)
-        for e in self.effects:
-            m = e.mass(e.values(), qt, kin)
-            M = M + m if m is not None else M
-            v = e.potential(e.values(), qt, kin, self.gravity)
-            V = V + v if v is not None else V
+        M, V = self.inertia_terms(q)
         return ca.Function("energy", [q, qd], [0.5 * ca.dot(qd, M @ qd) + V], ["q", "qd"], ["E"])
 
     def link_points(self, q) -> np.ndarray:
