@@ -75,6 +75,103 @@ def test_invalid_descriptions_name_file_and_field(tmp_path, edit, field):
     assert "bad.toml" in str(exc.value) and field in str(exc.value)
 
 
+@pytest.mark.parametrize(
+    "robot_name, edit, key, suggestion",
+    [
+        ("scara", ("kp_max = [2500.0, 2500.0]", "kp_mx = [2500.0, 2500.0]"), "control.kp_mx", "kp_max"),
+        ("planar3dof", ("gravity = [0.0, -9.81]", "gravty = [0.0, -9.81]\ngravity = [0.0, -9.81]"), "gravty", "gravity"),
+        ("planar3dof", ('elbow = "positive"', 'elbow = "positive"\nelbw = "negative"'), "kinematics.elbw", "elbow"),
+        ("planar3dof", ("com = [0.175, 0.15, 0.06]", "com = [0.175, 0.15, 0.06]\ninertia_abot = 'com'"), "rigid_body.inertia_abot", "inertia_about"),
+        ("scara", ("slope = [984.987, 984.987]", "slpe = [984.987, 984.987]"), "limits.torque.slpe", "slope"),
+        ("planar3dof", ("q_min = [-2.9, -2.9, -2.9]", "qmin = [-2.9, -2.9, -2.9]"), "limits.qmin", "q_min"),
+        ("planar3dof", ("linf = [2.0, 2.0, 2.0]", "lnf = [2.0, 2.0, 2.0]"), "disturbance.lnf", "linf"),
+        ("planar3dof", ("[effects.viscous_friction]", "[effects.viscous_frictoin]"), "effects.viscous_frictoin", "viscous_friction"),
+        ("double_pendulum", ("smoothing = [0.01, 0.01]", "smoothng = [0.01, 0.01]"), "effects.coulomb_friction.smoothng", "smoothing"),
+    ],
+)
+def test_unknown_keys_are_errors_suggesting_the_closest_key(tmp_path, robot_name, edit, key, suggestion):
+    text = (robots_dir() / f"{robot_name}.toml").read_text()
+    assert edit[0] in text
+    with pytest.raises(RobotDescriptionError) as exc:
+        deformopt.load_robot(_write(tmp_path, text.replace(edit[0], edit[1])))
+    msg = str(exc.value)
+    assert msg.startswith(f"bad.toml: {key}: unknown") and f"did you mean {suggestion!r}?" in msg, msg
+
+
+def test_an_unknown_key_far_from_any_lists_the_valid_ones(tmp_path):
+    text = (robots_dir() / "scara.toml").read_text().replace("kv = [20.0, 20.0]", "kv = [20.0, 20.0]\nzzz = 1")
+    with pytest.raises(RobotDescriptionError, match=r"control\.zzz: unknown key; \(valid: kp, kp_max, kp_min, kv\)"):
+        deformopt.load_robot(_write(tmp_path, text))
+
+
+@pytest.mark.parametrize("name", deformopt.shipped_robots())
+def test_every_shipped_robot_loads_and_round_trips(name, tmp_path, rng):
+    robot = deformopt.load_robot(name)
+    back = deformopt.load_robot(robot.save(tmp_path / f"{name}.toml"))
+    assert back.fingerprint() == robot.fingerprint() and back.to_dict() == robot.to_dict()
+    q = random_configurations(robot, rng, 20)
+    qd = rng.normal(0, 1, q.shape)
+    np.testing.assert_array_equal(back.inverse_dynamics(q, qd, qd), robot.inverse_dynamics(q, qd, qd))
+
+
+def _joint_axis_form(robot):
+    """The same links written with inertias about the joint axes (parallel-axis theorem)."""
+    d = robot.to_dict()
+    rb = robot.rigid_body
+    d["rigid_body"]["inertia"] = [float(v) for v in rb.inertia + rb.mass * rb.com**2]
+    d["rigid_body"]["inertia_about"] = "joint"
+    return deformopt.models.robot_from_dict(d)
+
+
+def test_inertia_about_joint_and_com_describe_the_same_model(rng):
+    com = deformopt.load_robot("planar3dof")
+    joint = _joint_axis_form(com)
+    assert joint.rigid_body.inertia_about == "joint" and joint.fingerprint() != com.fingerprint()
+    q = random_configurations(com, rng, 50)
+    qd, qdd = rng.normal(0, 3, q.shape), rng.normal(0, 10, q.shape)
+    np.testing.assert_allclose(joint.mass_matrix(q), com.mass_matrix(q), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(joint.coriolis(q, qd), com.coriolis(q, qd), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(joint.gravity_torque(q), com.gravity_torque(q), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(joint.inverse_dynamics(q, qd, qdd), com.inverse_dynamics(q, qd, qdd), rtol=0, atol=1e-12)
+
+
+def test_com_inertias_must_be_nonnegative_but_joint_axis_ones_only_need_a_definite_mass_matrix(tmp_path):
+    text = (robots_dir() / "double_pendulum.toml").read_text()
+    assert 'inertia_about = "joint"' in text
+    # the identified I2 is below m2 r2^2: as a COM inertia that is negative and refused ...
+    dp = deformopt.load_robot("double_pendulum")
+    com_text = text.replace('inertia_about = "joint"', 'inertia_about = "com"')
+    com_text = com_text.replace("inertia = [0.042111626356002546, 0.05065804846339772]", "inertia = " + str([float(v) for v in dp.rigid_body.com_inertia]))
+    with pytest.raises(RobotDescriptionError, match=r"bad\.toml: rigid_body\.inertia: must be >= 0"):
+        deformopt.load_robot(_write(tmp_path, com_text))
+    # ... while a joint-axis inertia so small that M is indefinite somewhere in the joint range is refused
+    bad = text.replace("inertia = [0.042111626356002546, 0.05065804846339772]", "inertia = [0.042111626356002546, 0.001]")
+    with pytest.raises(RobotDescriptionError, match=r"bad\.toml: rigid_body: the mass matrix .* not positive definite at q = .*inertia_about = 'joint'"):
+        deformopt.load_robot(_write(tmp_path, bad))
+
+
+def test_optional_keys_at_their_default_are_not_written():
+    # descriptions written before inertia_about and Coulomb smoothing existed keep their fingerprints
+    planar = deformopt.load_robot("planar3dof")
+    assert "inertia_about" not in planar.to_dict()["rigid_body"]
+    sharp = planar.with_effect("coulomb_friction", coefficient=0.2)
+    assert sharp.to_dict()["effects"]["coulomb_friction"] == {"coefficient": [0.2] * 3}
+    smooth = planar.with_effect("coulomb_friction", coefficient=0.2, smoothing=0.01)
+    assert smooth.to_dict()["effects"]["coulomb_friction"]["smoothing"] == [0.01] * 3
+    assert smooth.fingerprint() != sharp.fingerprint()
+
+
+def test_coulomb_smoothing_is_the_atan_law(robot):
+    r = robot.with_effect("coulomb_friction", coefficient=0.8, smoothing=0.05)
+    qd = np.outer([-2.0, -0.05, -1e-3, 0.0, 1e-3, 0.05, 2.0], np.ones(robot.dof))
+    expected = 0.8 * (2 / np.pi) * np.arctan(qd / 0.05)
+    np.testing.assert_allclose(r.friction(qd) - robot.friction(qd), expected, rtol=1e-12, atol=1e-15)
+    # the same law in the optimisers' model; |F| stays below the coefficient (the checker's bound)
+    smooth = np.asarray(r.smooth_functions.F(qd.T)).T - np.asarray(robot.smooth_functions.F(qd.T)).T
+    np.testing.assert_allclose(smooth, expected, rtol=1e-12, atol=1e-15)
+    assert np.all(np.abs(expected) < 0.8)
+
+
 def test_unknown_robot_and_broken_toml(tmp_path):
     with pytest.raises(RobotDescriptionError, match="shipped robots"):
         deformopt.load_robot("no_such_robot")
