@@ -2,9 +2,10 @@
 
 A description holds every number of a robot (method.md §2): kinematics, rigid body, limits,
 default PD gains, default disturbance bounds and the list of effects.  :func:`load_robot`
-accepts a shipped robot's name (``"planar3dof"``, ``"scara"``) or a path to any description.
-Every problem is reported as :class:`~deformopt.errors.RobotDescriptionError` naming the file
-and the field, e.g. ``scara.toml: rigid_body.h11: missing``.
+accepts a shipped robot's name (``"planar3dof"``, ``"scara"``, ``"double_pendulum"``) or a path
+to any description.  Every problem is reported as :class:`~deformopt.errors.RobotDescriptionError`
+naming the file and the field, e.g. ``scara.toml: rigid_body.h11: missing``; an unknown key also
+gets the closest valid one, e.g. ``scara.toml: control.kp_mx: unknown key; did you mean 'kp_max'?``.
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ def load_robot(name_or_path) -> Robot:
     Parameters
     ----------
     name_or_path : str or path-like
-        ``"planar3dof"``, ``"scara"`` or a path to a robot description.
+        A shipped robot's name (``"planar3dof"``, ``"scara"``, ``"double_pendulum"``; see
+        :func:`shipped_robots`) or a path to a robot description.
 
     Raises
     ------

@@ -186,7 +186,7 @@ class Robot:
     ----------
     name : str
     dof : int
-        Number of joints (= task-space dimension for both shipped robots).
+        Number of joints (= task-space dimension for every shipped robot).
     kinematics : PlanarChain
     rigid_body : LinkChain or LumpedScara
     effects : tuple of Effect
