@@ -154,6 +154,9 @@ _DISTURBANCE_KEYS = ("linf", "paper")
 #: Samples per joint of the grid over which ``M`` must be positive definite (joints 2.. only:
 #: a planar chain's ``M`` does not depend on ``q1``).
 _PD_GRID = {2: 721, 3: 61}
+#: Fingerprints of the models whose ``M`` passed (the check costs tens of ms; the fingerprint
+#: covers every number it depends on, so loading the same description again skips it).
+_PD_PASSED: set[str] = set()
 
 
 def robot_from_dict(raw: dict, *, source: str = "<dict>") -> Robot:
@@ -295,6 +298,9 @@ def _check_positive_definite(robot: Robot, r: _Reader) -> None:
     for three, to keep loading fast); ``M`` is smooth in ``q``, so a model that passes has no
     region of indefinite ``M`` wider than a grid step inside the limits.
     """
+    key = robot.fingerprint()
+    if key in _PD_PASSED:
+        return
     n = robot.dof
     axes = [np.zeros(1)] + [np.linspace(lo, hi, _PD_GRID[n]) for lo, hi in zip(robot.limits.q_min[1:], robot.limits.q_max[1:])]
     grid = np.stack([a.ravel() for a in np.meshgrid(*axes, indexing="ij")], axis=1)  # (K, dof)
@@ -315,3 +321,4 @@ def _check_positive_definite(robot: Robot, r: _Reader) -> None:
             f"the mass matrix (rigid body plus effects) is not positive definite at q = {np.array2string(grid[k], precision=3)} rad "
             f"(smallest eigenvalue {eig[k]:.3g} kg m^2); change the inertia parameters{hint}",
         )
+    _PD_PASSED.add(key)
