@@ -304,12 +304,12 @@ def make_effect(name: str, dof: int, params: dict, *, where: str = "") -> Effect
     RobotDescriptionError
         Unknown effect or parameter, wrong length, NaN, negative friction, ...
     """
-    where = where or f"effect {name!r}"
+    where = where or f"effects.{name}"
     if name not in EFFECTS:
         raise RobotDescriptionError(f"{where}: unknown effect {name!r}; known effects: {', '.join(sorted(EFFECTS))}")
     cls = EFFECTS[name]
     by_key = {toml_key(name, k): k for k in cls.params}
-    reject_unknown_keys(params, by_key, where, f"parameter of effect {name!r}")
+    reject_unknown_keys(params, by_key, where, "parameter")
     values = {}
     for key, attr in by_key.items():
         kind = cls.params[attr]
