@@ -15,6 +15,13 @@ from deformopt.models.description import robots_dir
 from conftest import random_configurations
 
 
+@pytest.fixture(params=deformopt.shipped_robots())
+def robot(request):
+    """Every shipped robot, the double pendulum too (these model tests are cheap; the suite-wide
+    fixture of conftest.py stays at two robots to keep the slower modules' time)."""
+    return deformopt.load_robot(request.param)
+
+
 def _full_robot(robot, rng):
     """The robot with every algebraic effect of the vocabulary switched on (random parameters)."""
     n = robot.dof
@@ -161,7 +168,13 @@ def test_optional_keys_at_their_default_are_not_written():
     assert smooth.fingerprint() != sharp.fingerprint()
 
 
+def _without_coulomb(robot):
+    """The robot without Coulomb friction (the double pendulum ships with it)."""
+    return robot.without_effect("coulomb_friction") if robot.has_effect("coulomb_friction") else robot
+
+
 def test_coulomb_smoothing_is_the_atan_law(robot):
+    robot = _without_coulomb(robot)
     r = robot.with_effect("coulomb_friction", coefficient=0.8, smoothing=0.05)
     qd = np.outer([-2.0, -0.05, -1e-3, 0.0, 1e-3, 0.05, 2.0], np.ones(robot.dof))
     expected = 0.8 * (2 / np.pi) * np.arctan(qd / 0.05)
@@ -281,6 +294,7 @@ def test_every_regressor_times_parameters_is_the_effect_torque(robot, rng):
 
 
 def test_coulomb_sign_and_smooth_approximation(robot):
+    robot = _without_coulomb(robot)
     r = robot.with_effect("coulomb_friction", coefficient=1.0)
     qd = np.array([[0.5] * robot.dof, [-0.5] * robot.dof, [0.0] * robot.dof])
     np.testing.assert_allclose(r.friction(qd)[:, 0] - robot.friction(qd)[:, 0], [1, -1, 0], atol=1e-12)
@@ -351,6 +365,7 @@ def test_nan_and_shape_errors(robot, bad):
 
 
 def test_with_and_without_effect_return_new_models(robot):
+    robot = _without_coulomb(robot)
     r2 = robot.with_effect("coulomb_friction", coefficient=0.3)
     assert "coulomb_friction" in r2.effect_names and "coulomb_friction" not in robot.effect_names
     r3 = r2.with_effect("coulomb_friction", coefficient=0.5)
