@@ -99,12 +99,25 @@ def test_rebuild_reuses_everything_and_extras_roundtrip(built, tmp_path):
     rep = L.build(L.read_spec(json.loads((out / "manifest.json").read_text())["spec"]), out, progress=False)
     assert rep.built == 0 and rep.reused == 5
     lib = L.load(out)
-    lib.write_extra("constants", {"m": [1.0, 2.0], "note": "test"})
-    assert L.load(out).extras["constants"] == {"m": [1.0, 2.0], "note": "test"}
+    lib.write_extra("notes", {"m": [1.0, 2.0], "note": "test"})
+    assert L.load(out).extras["notes"] == {"m": [1.0, 2.0], "note": "test"}
     with pytest.raises(InputError):
         lib.write_extra("../evil", {})
     with pytest.raises(InputError):
         lib.write_extra("x", {"a": object()})
+    with pytest.raises(InputError, match="robot-constants"):  # the constants must be a constants record
+        lib.write_extra("constants", {"m": [1.0, 2.0]})
+    # Every extra is checksummed like the entries: an edit is refused.
+    (out / "extras" / "notes.json").write_text(json.dumps({"m": [1.0, 2.5], "note": "test"}))
+    with pytest.raises(LibraryError, match="notes.json fails its checksum"):
+        L.load(out)
+    L.stamp(out)  # vouch for it as it is now
+    assert L.load(out).extras["notes"]["m"] == [1.0, 2.5]
+    (out / "extras" / "notes.json").unlink()
+    with pytest.raises(LibraryError, match="notes.json is in the manifest but missing"):
+        L.load(out)
+    assert L.stamp(out) == {}
+    assert L.load(out).extras == {}
 
 
 def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
@@ -290,3 +303,189 @@ def test_nearest_orders_ties_by_entry_index(compiled, monkeypatch):
     zero = [i for i, d in hits if d == 0.0]
     assert len(zero) >= 2 and zero == sorted(zero) and [i for i, _ in hits[: len(zero)]] == zero
     assert all(a[1] <= b[1] for a, b in zip(hits, hits[1:]))
+
+
+# ---- tampering, interrupts, locks (issue 18) ---------------------------------------------------
+def _shipped_copy(name: str, dst: pathlib.Path) -> pathlib.Path:
+    import shutil
+
+    src = L.load(name).path
+    dst.mkdir()
+    for f in ("manifest.json", "library.npz"):
+        shutil.copy(src / f, dst / f)
+    shutil.copytree(src / "extras", dst / "extras")
+    return dst
+
+
+def _edit_constants(folder: pathlib.Path, edit) -> None:
+    path = folder / "extras" / "constants.json"
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+def _scaled_table(factor: float):
+    import base64
+
+    def edit(data):
+        table = np.frombuffer(base64.b64decode(data["table_float32_b64"]), dtype=np.float32) * np.float32(factor)
+        data["table_float32_b64"] = base64.b64encode(table.astype(np.float32).tobytes()).decode()
+    return edit
+
+
+def _flip_base64(data):
+    s = data["table_float32_b64"]
+    i = len(s) // 3
+    data["table_float32_b64"] = s[:i] + ("A" if s[i] != "A" else "B") + s[i + 1:]
+
+
+@pytest.mark.parametrize("name, edit", [
+    ("scaled", _scaled_table(0.3)),
+    ("zero_lipschitz", lambda d: d.update(lipschitz=np.zeros_like(np.array(d["lipschitz"])).tolist())),
+    ("flipped_base64", _flip_base64),
+    ("nan_minv", lambda d: d.update(minv=float("nan"))),
+])
+def test_tampered_constants_fail_their_checksum(tmp_path, name, edit):
+    lib_dir = _shipped_copy("planar3dof", tmp_path / name)
+    L.load(lib_dir)  # the untouched copy loads
+    _edit_constants(lib_dir, edit)
+    with pytest.raises(LibraryError, match="constants.json fails its checksum"):
+        L.load(lib_dir)
+    with pytest.raises(LibraryError, match="constants.json fails its checksum"):
+        deformopt.Retargeter(lib_dir)
+
+
+@pytest.mark.parametrize("field, edit", [
+    ("minv", lambda d: d.update(minv=float("nan"))),
+    ("minv", lambda d: d.update(minv=-1.0)),
+    ("viscous", lambda d: d.update(viscous=[0.05, -0.01, 0.02])),
+    ("lipschitz", lambda d: d.update(lipschitz=(-np.array(d["lipschitz"])).tolist())),
+    ("gain", lambda d: d.update(gain=[1.0, float("inf"), 1.0])),
+    ("table", _scaled_table(-1.0)),
+    ("task_box", lambda d: d.update(task_box=[[1.0, 0.0], [0.0, 1.0], [0.0, 1.0]])),
+])
+def test_invalid_constants_are_refused_naming_the_field_even_when_stamped(tmp_path, field, edit):
+    lib_dir = _shipped_copy("planar3dof", tmp_path / "lib")
+    _edit_constants(lib_dir, edit)
+    with pytest.raises(LibraryError, match=f"'{field}'"):
+        L.stamp(lib_dir)  # stamping refuses to vouch for them
+    man = json.loads((lib_dir / "manifest.json").read_text())
+    raw = (lib_dir / "extras" / "constants.json").read_bytes()
+    import hashlib
+
+    man["extras"]["constants"] = hashlib.sha256(raw).hexdigest()  # a checksum that matches the bad file
+    (lib_dir / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(LibraryError, match=f"'{field}'"):
+        L.load(lib_dir)
+
+
+def test_unstamped_constants_are_refused_until_stamped(tmp_path):
+    lib_dir = _shipped_copy("scara", tmp_path / "old")
+    man = json.loads((lib_dir / "manifest.json").read_text())
+    del man["extras"]  # a manifest written before extras were checksummed
+    (lib_dir / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(LibraryError, match="no checksum.*library-stamp"):
+        L.load(lib_dir)
+    stamps = L.stamp(lib_dir)
+    assert stamps == L.load("scara").manifest["extras"]
+    assert L.load(lib_dir).extras["constants"] == L.load("scara").extras["constants"]
+    # Constants of another robot description are refused even with a matching checksum.
+    _edit_constants(lib_dir, lambda d: d.update(fingerprint="0" * 64))
+    with pytest.raises(LibraryError, match="another robot description"):
+        L.stamp(lib_dir)
+
+
+def test_lock_names_its_holder_and_a_second_build_waits(tmp_path):
+    import socket
+    import threading
+
+    out = tmp_path / "locked"
+    spec = small_spec(n_goals=1, N=8)
+    with L._folder_lock(out, purpose="build-library"):
+        t0 = time.perf_counter()
+        with pytest.raises(LibraryError, match=rf"pid {os.getpid()} on host {socket.gethostname()}, build-library since"):
+            L.build(spec, out, progress=False, wait=0.3)
+        assert time.perf_counter() - t0 >= 0.3  # it waited before giving up
+        with pytest.raises(LibraryError, match="locked"):
+            L.stamp(out)
+    assert not (out / L.LOCK_NAME).exists()  # released and removed
+    held = threading.Event()
+
+    def hold():
+        with L._folder_lock(out):
+            held.set()
+            time.sleep(0.5)
+
+    th = threading.Thread(target=hold)
+    th.start()
+    held.wait(5)
+    t0 = time.perf_counter()
+    rep = L.build(spec, out, progress=False, wait=30)  # waits for the holder, then builds
+    th.join()
+    assert time.perf_counter() - t0 >= 0.3 and rep.status is L.BuildStatus.COMPLETE and rep.built == 1
+
+
+def test_resume_keeps_temporary_files_of_live_processes(tmp_path):
+    out = tmp_path / "tmpfiles"
+    spec = small_spec(n_goals=1, N=8)
+    L.build(spec, out, progress=False)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
+        live_tmp = out / "entries" / f".e-x.npz.{other.pid}.abcd1234.tmp"
+        dead_tmp = out / "entries" / f".e-y.npz.{dead}.abcd1234.tmp"
+        live_tmp.write_bytes(b"in progress")
+        dead_tmp.write_bytes(b"left over")
+        rep = L.build(spec, out, progress=False)
+        assert rep.reused == 1
+        assert live_tmp.exists() and not dead_tmp.exists()
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_sigint_mid_build_then_resume_equals_an_uninterrupted_build(tmp_path, caplog):
+    """Ctrl-C in `deformopt build-library`: the running solve finishes, nothing interrupted is
+    stored, the exit code is 130, the library is marked partial, and a resume completes it."""
+    spec = small_spec(n_goals=8, chunk=1, N=20)
+    spec["group"][0]["cost"] = "time"  # cold solves of tens of ms: the signal lands inside IPOPT
+    spec_path = tmp_path / "spec.json"
+    spec_path.write_text(json.dumps(spec))
+    toml = tmp_path / "spec.toml"
+    import tomli_w
+
+    toml.write_text(tomli_w.dumps(spec))
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "-m", "deformopt", "build-library", "planar3dof", "--spec", str(toml), "--out", str(out),
+                             "--no-progress", "--no-constants"], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if (out / "entries").is_dir() and len(list((out / "entries").glob("*.npz"))) >= 2:
+                break
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err.splitlines()[-1]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["total"] == 8
+    stored = manifest["entries"]
+    assert 2 <= len(stored) < 8
+    assert all(r["message"] not in ("NonIpopt_Exception_Thrown", "User_Requested_Stop") for r in stored), stored
+    assert all(r["status"] == "converged" for r in stored)
+    with caplog.at_level("WARNING", logger="deformopt.library"):
+        partial = L.load(out)
+    assert not partial.complete and "partial" in caplog.text and len(partial) == len(stored)
+    rep = L.build(spec, out, progress=False)
+    assert rep.status is L.BuildStatus.COMPLETE and rep.reused == len(stored) and rep.built == 8 - len(stored)
+    whole = L.build(spec, tmp_path / "whole", progress=False)
+    assert whole.built == 8
+    a, b = L.load(out), L.load(tmp_path / "whole")
+    assert a.complete and a.keys == b.keys
+    for ea, eb in zip(a, b):
+        assert ea.status == eb.status and ea.message == eb.message
+        for f in ("t", "x", "q", "qd", "tau", "xd_bound", "q_range"):
+            np.testing.assert_array_equal(getattr(ea, f), getattr(eb, f))

@@ -41,6 +41,8 @@ import dataclasses
 import enum
 import hashlib
 import logging
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -99,6 +101,33 @@ _IPOPT_STATUS = {
     "Maximum_CpuTime_Exceeded": Status.TIME_LIMIT,
     "Maximum_WallTime_Exceeded": Status.TIME_LIMIT,
 }
+
+
+def _call_ipopt(solver, args: dict) -> dict:
+    """``solver(**args)``, but a Ctrl-C during the solve raises :class:`KeyboardInterrupt`.
+
+    casadi checks for Ctrl-C in IPOPT's iteration callback: Python's default handler raises
+    there, IPOPT catches it and returns ``NonIpopt_Exception_Thrown`` as if the solve had failed,
+    and the interrupt is lost.  Under the default handler (main thread only) this records the
+    signal and raises afterwards, so an interrupted solve never becomes a result.  Any other
+    handler (e.g. a library build's, which lets the solve finish) is left alone.
+    """
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return solver(**args)
+    hit = []
+
+    def handler(signum, frame):
+        hit.append(signum)
+        signal.default_int_handler(signum, frame)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        sol = solver(**args)
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if hit:
+        raise KeyboardInterrupt("IPOPT solve interrupted")
+    return sol
 
 
 # --------------------------------------------------------------------------------------------
@@ -1201,7 +1230,7 @@ class CollocationProblem:
             kind = "near" if np.max(np.abs(change)) <= self.settings.near_distance else "warm"
         solver = self._solver(kind)  # (building a warm instance is not solve time)
         t1 = time.perf_counter()
-        sol = solver(**args)
+        sol = _call_ipopt(solver, args)
         stats = solver.stats()
         iters = int(stats.get("iter_count", -1))
         if use_warm and not stats.get("success", False):
@@ -1210,7 +1239,7 @@ class CollocationProblem:
             args = {k: v for k, v in args.items() if k not in ("x0", "lam_x0", "lam_g0")}
             args["x0"] = np.clip(self._guess(start, goal, v0, v1, duration), lbx, ubx)
             solver = self._solver("cold")
-            sol = solver(**args)
+            sol = _call_ipopt(solver, args)
             stats = solver.stats()
             iters += int(stats.get("iter_count", 0))
         wall = time.perf_counter() - t1

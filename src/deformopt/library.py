@@ -9,13 +9,21 @@ A library is a folder::
     DIR/entries/KEY.npz     one file per entry (written during a build; may be deleted after
                             packing, e.g. for the shipped libraries)
     DIR/extras/NAME.json    JSON data other stages store beside the library (robot constants)
+    DIR/.build.lock         held by the process building into (or stamping) the folder
 
 Everything is ``.npz`` (read with ``allow_pickle=False``) and JSON: no pickle.  Each write goes
 to a temporary file in the same folder and is renamed into place (``os.replace``), so a build
 killed at any moment leaves only complete files behind; the manifest is rewritten after every
-batch of entries, and a restarted build skips the entries it finds (resumable).  Loading checks
-the robot fingerprint and every entry's checksum and raises :class:`~deformopt.errors.LibraryError`
-naming the entry and the reason.
+batch of entries, and a restarted build skips the entries it finds (resumable).  SIGINT and
+SIGTERM stop a build after the running solves and mark the manifest partial (see :func:`build`).
+
+Loading checks the robot fingerprint, every entry's checksum and status, and the SHA-256 of every
+``extras/*.json`` recorded in the manifest's ``extras`` table (:meth:`Library.write_extra` and
+:func:`stamp` record them); the robot constants must also be finite, non-negative and of the
+library's robot, because the torque proof rests on them.  A failure raises
+:class:`~deformopt.errors.LibraryError` naming the entry or file and what to do.  An extra
+without a checksum (a library written before they existed) is refused too, with the command that
+stamps it.  A partial library loads, with a logged warning (:attr:`Library.complete`).
 
 Each entry is a :class:`~deformopt.collocation.TrajectoryResult` including the per-interval
 bounds of method.md §4 (``xd_bound``, ``xdd_bound`` and their per-axis versions), and the
@@ -38,6 +46,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import enum
 import functools
 import hashlib
 import json
@@ -45,6 +54,9 @@ import logging
 import math
 import os
 import pathlib
+import re
+import signal
+import socket
 import sys
 import tempfile
 import threading
@@ -68,6 +80,8 @@ __all__ = [
     "BuildSpec",
     "Task",
     "BuildReport",
+    "BuildStatus",
+    "stamp",
     "load",
     "build",
     "read_spec",
@@ -94,9 +108,13 @@ _META = ("key", "status", "duration", "cost", "cost_name", "iterations", "solve_
 # files
 # --------------------------------------------------------------------------------------------
 def _atomic_write(path: pathlib.Path, write) -> None:
-    """Write through ``write(fileobj)`` to a temp file beside ``path``, fsync, rename into place."""
+    """Write through ``write(fileobj)`` to a temp file beside ``path``, fsync, rename into place.
+
+    The temp file's name carries this process's id (``.NAME.PID.XXXX.tmp``), so a cleanup can
+    tell the leftovers of a dead process from another live process's write in progress.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -110,8 +128,124 @@ def _atomic_write(path: pathlib.Path, write) -> None:
         raise
 
 
-def _write_json(path: pathlib.Path, data) -> None:
-    _atomic_write(path, lambda f: f.write((json.dumps(data, indent=1, sort_keys=True) + "\n").encode()))
+def _write_json(path: pathlib.Path, data) -> bytes:
+    """Write ``data`` as JSON (atomic); returns the bytes written (what a checksum covers)."""
+    raw = (json.dumps(data, indent=1, sort_keys=True) + "\n").encode()
+    _atomic_write(path, lambda f: f.write(raw))
+    return raw
+
+
+_TMP_PID = re.compile(r"\.(\d+)\.[^.]*\.tmp$")
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this host (``kill(pid, 0)``; a permission error means it does)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_dead_temporaries(folder: pathlib.Path) -> None:
+    """Delete the ``.*.tmp`` leftovers of killed writes in ``folder``, never a live process's.
+
+    The writer's process id is in the name (:func:`_atomic_write`).  A name without one was
+    written by an older deformopt; it is deleted, because the caller holds the folder's build
+    lock (:func:`_folder_lock`), so no build is writing into the folder.
+    """
+    for p in folder.glob(".*.tmp"):
+        m = _TMP_PID.search(p.name)
+        pid = int(m.group(1)) if m else None
+        if pid is not None and pid != os.getpid() and _pid_alive(pid):
+            log.debug("keeping %s: process %d is writing it", p, pid)
+            continue
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+
+
+LOCK_NAME = ".build.lock"
+
+
+def _lock_holder(path: pathlib.Path) -> str:
+    """Who holds a folder lock, from the lock file's JSON (pid, host, since, purpose)."""
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+        return f"pid {info['pid']} on host {info['host']}, {info['purpose']} since {info['since']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "a process that has not yet written its name"
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: pathlib.Path, *, wait: float = 0.0, purpose: str = "build"):
+    """Hold the exclusive lock of a library folder (``DIR/.build.lock``) for the ``with`` block.
+
+    An advisory ``flock`` on the lock file: the kernel releases it when its holder exits, even
+    when killed, so a lock is never stale (a killed holder only leaves the file behind).  The
+    file holds the holder's pid, host, start time and purpose for the message another process
+    gets.  The holder deletes it on release; a waiter that then gets the lock of the deleted
+    file sees that the path no longer names it and tries again.  On systems without ``fcntl``
+    no lock is taken.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The library folder (created).
+    wait : float, s
+        How long to wait for another holder to finish before giving up.
+    purpose : str
+        What the holder does (shown to a process that waits).
+
+    Raises
+    ------
+    LibraryError
+        Another process still holds the lock after ``wait`` seconds (the message says who).
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        log.warning("no file locking on this system: do not build into %s from two processes at once", folder)
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_NAME
+    deadline = time.monotonic() + max(float(wait), 0.0)
+    told = False
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            if time.monotonic() >= deadline:
+                raise LibraryError(
+                    f"library folder {folder} is locked by {_lock_holder(path)}; wait for it to finish "
+                    f"(or let this one wait: --wait SECONDS / wait=SECONDS)"
+                ) from None
+            if not told:
+                log.warning("library folder %s is locked by %s; waiting up to %.0f s", folder, _lock_holder(path), wait)
+                told = True
+            time.sleep(min(0.2, max(deadline - time.monotonic(), 0.0)))
+            continue
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # the lock of a file its holder deleted on release: take the new one
+    try:
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "purpose": purpose,
+                "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # while still holding it (see above)
+        os.close(fd)  # releases the flock
 
 
 def entry_checksum(arrays: dict) -> str:
@@ -349,28 +483,216 @@ class Library:
 
     # ---- extras ----------------------------------------------------------------------------
     def _read_extras(self) -> dict:
-        out = {}
-        folder = self.path / "extras"
-        if folder.is_dir():
-            for p in sorted(folder.glob("*.json")):
-                try:
-                    out[p.stem] = json.loads(p.read_text(encoding="utf-8"))
-                except (OSError, ValueError) as exc:
-                    raise LibraryError(f"extra {p.name} of library {self.path} is unreadable: {exc}") from None
-        return out
+        """``extras/*.json``, each verified against its SHA-256 in ``manifest["extras"]``."""
+        return _verified_extras(self.path, self.manifest)
 
-    def write_extra(self, name: str, data: dict) -> pathlib.Path:
-        """Store a JSON-serialisable dict as ``extras/NAME.json`` (atomic) and in :attr:`extras`."""
+    @property
+    def complete(self) -> bool:
+        """Whether the build that wrote the library finished (``False``: interrupted, resume it).
+
+        Manifests written before builds recorded it count as complete when they hold the
+        library's region, which only the final manifest of a build did.
+        """
+        done = self.manifest.get("complete")
+        return bool(done) if done is not None else self.manifest.get("region") is not None
+
+    def write_extra(self, name: str, data: dict, *, wait: float = 0.0) -> pathlib.Path:
+        """Store a JSON-serialisable dict as ``extras/NAME.json`` and stamp its checksum.
+
+        The file is written atomically, then its SHA-256 is recorded in the manifest (under the
+        folder's build lock), so :func:`load` refuses it when it is later modified.  An extra
+        named ``"constants"`` must be a valid robot-constants record of the library's robot
+        (finite, non-negative bounds).
+
+        Parameters
+        ----------
+        name : str
+            Letters, digits, ``-`` and ``_``.
+        data : dict
+        wait : float, s
+            How long to wait for a build that holds the folder's lock.
+
+        Raises
+        ------
+        InputError
+            A bad name, data that is not JSON-serialisable, or invalid robot constants.
+        LibraryError
+            Another process holds the folder's lock after ``wait`` seconds.
+        """
         if not name or not all(c.isalnum() or c in "-_" for c in name):
             raise InputError(f"extra name must be letters, digits, '-' or '_', got {name!r}")
         try:
-            json.dumps(data)
+            json.dumps(data, allow_nan=False)
         except (TypeError, ValueError) as exc:
-            raise InputError(f"extra {name!r} is not JSON-serialisable: {exc}") from None
+            raise InputError(f"extra {name!r} is not JSON-serialisable (NaN and infinity are not JSON either): {exc}") from None
+        if name == "constants":
+            try:
+                _check_constants(data, self.robot_fingerprint, f"constants for library {self.path}")
+            except LibraryError as exc:
+                raise InputError(str(exc)) from None
         path = self.path / "extras" / f"{name}.json"
-        _write_json(path, data)
-        self.extras[name] = json.loads(json.dumps(data))
+        with _folder_lock(self.path, wait=wait, purpose=f"write extras/{name}.json"):
+            raw = _write_json(path, data)
+            self.manifest = _stamp_manifest(self.path, {name: hashlib.sha256(raw).hexdigest()})
+        self.extras[name] = json.loads(raw)
         return path
+
+
+def _verified_extras(folder: pathlib.Path, manifest: dict) -> dict:
+    """Read ``folder/extras/*.json`` and check each against its SHA-256 in the manifest.
+
+    Every extra must be stamped (the robot constants are part of the torque proof, so a file
+    nobody vouched for is refused, not trusted), a stamped extra must exist, and the constants
+    must be a valid record of the library's robot (:func:`_check_constants`).
+    """
+    stamps = manifest.get("extras") or {}
+    if not isinstance(stamps, dict):
+        raise LibraryError(f"manifest of library {folder}: 'extras' must map names to SHA-256 checksums; re-stamp it: deformopt library-stamp {folder}")
+    edir = folder / "extras"
+    files = {q.stem: q for q in sorted(edir.glob("*.json"))} if edir.is_dir() else {}
+    missing = sorted(set(stamps) - set(files))
+    if missing:
+        raise LibraryError(f"library {folder}: extras/{missing[0]}.json is in the manifest but missing; restore it, or drop it "
+                           f"from the manifest with: deformopt library-stamp {folder}")
+    out = {}
+    for name, f in files.items():
+        try:
+            raw = f.read_bytes()
+        except OSError as exc:
+            raise LibraryError(f"extra {f.name} of library {folder} is unreadable: {exc}") from None
+        want = stamps.get(name)
+        if want is None:
+            raise LibraryError(
+                f"library {folder}: extras/{f.name} has no checksum in the manifest (written by an older deformopt, or "
+                f"by hand); recompute it (constants: deformopt constants ROBOT --library {folder}), or, if you trust the "
+                f"file as it is, stamp it: deformopt library-stamp {folder}"
+            )
+        if hashlib.sha256(raw).hexdigest() != want:
+            raise LibraryError(
+                f"library {folder}: extras/{f.name} fails its checksum (the file was modified or corrupted); recompute it "
+                f"(constants: deformopt constants ROBOT --library {folder})"
+            )
+        try:
+            data = json.loads(raw.decode("utf-8"))
+        except ValueError as exc:
+            raise LibraryError(f"extra {f.name} of library {folder} is unreadable: {exc}") from None
+        if name == "constants":
+            _check_constants(data, manifest.get("robot_fingerprint"), f"library {folder}: extras/{f.name}")
+        out[name] = data
+    return out
+
+
+def _check_constants(data, fingerprint: str, where: str):
+    """The robot constants of a library, decoded and checked: a bound that is NaN, infinite or
+    negative would make the torque proof wrong, so it is refused, naming the field.
+
+    Returns the :class:`~deformopt.feasibility.RobotConstants`; raises :class:`LibraryError`.
+    """
+    from .feasibility import RobotConstants
+
+    if not isinstance(data, dict):
+        raise LibraryError(f"{where}: robot constants must be a JSON object, got {type(data).__name__}")
+    try:
+        c = RobotConstants.from_dict(data)
+    except InputError as exc:
+        raise LibraryError(f"{where}: {exc}; recompute them with: deformopt constants ROBOT --library LIBRARY") from None
+    if c.fingerprint != fingerprint:
+        raise LibraryError(f"{where}: the constants are of another robot description (fingerprint {c.fingerprint[:12]}..., "
+                           f"the library's {str(fingerprint)[:12]}...); recompute them with: deformopt constants ROBOT --library LIBRARY")
+
+    def refuse(field: str, problem: str):
+        raise LibraryError(f"{where}: robot constant {field!r} {problem}; the constants bound the torque proof, so they "
+                           "are refused: recompute them with: deformopt constants ROBOT --library LIBRARY")
+
+    n_col = c.table.shape[-1] if c.table.ndim else 0
+    if c.table.shape != (*c.cells, n_col):
+        refuse("table", f"has shape {c.table.shape}, inconsistent with cells {c.cells}")
+    box = c.task_box
+    if box.shape != (len(c.cells), 2) or not np.all(np.isfinite(box)) or np.any(box[:, 1] <= box[:, 0]):
+        refuse("task_box", f"must be finite (lower, upper) rows with lower < upper, got {box.tolist()}")
+    # (field, value, expected shape, whether zero is refused too)
+    for field, value, shape, strict in (("minv", c.minv, (), True), ("gain", c.gain, (c.dof,), True),
+                                        ("lipschitz", c.lipschitz, (n_col, c.dof), False),
+                                        ("viscous", c.viscous, (c.dof,), False), ("coulomb", c.coulomb, (c.dof,), False)):
+        a = np.asarray(value, float)
+        if a.shape != shape:
+            refuse(field, f"has shape {a.shape}, expected {shape}")
+        if not np.all(np.isfinite(a)):
+            refuse(field, f"is not finite ({a.tolist()})")
+        if np.any(a <= 0 if strict else a < 0):
+            refuse(field, f"must be {'positive' if strict else 'non-negative'}, got {a.tolist()}")
+    rows = c.table.reshape(-1, n_col)
+    unreachable = np.isnan(rows).all(axis=1)  # cells where no pose is reachable are NaN rows by design
+    kept = rows[~unreachable]
+    if not np.all(np.isfinite(kept)):
+        refuse("table", "holds NaN or infinite bounds in reachable cells")
+    # Column 0 is -sigma_min (either sign); every other column is an upper bound of a norm.
+    if kept.size and np.any(kept[:, 1:] < 0):
+        refuse("table", f"holds negative bounds (column {1 + int(np.argmin(kept[:, 1:].min(axis=0)))})")
+    return c
+
+
+def _stamp_manifest(folder: pathlib.Path, stamps: dict, *, replace: bool = False) -> dict:
+    """Record extras' SHA-256 checksums in ``folder/manifest.json`` (atomic rewrite); the caller
+    holds the folder's lock.  ``replace`` drops the stamps not in ``stamps``."""
+    mpath = folder / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise LibraryError(f"manifest of library {folder} is unreadable: {exc}") from None
+    extras = {} if replace else dict(manifest.get("extras") or {})
+    extras.update(stamps)
+    manifest["extras"] = dict(sorted(extras.items()))
+    _write_json(mpath, manifest)
+    return manifest
+
+
+def stamp(path, *, wait: float = 0.0) -> dict:
+    """Vouch for a library's extras as they are: record the SHA-256 of every ``extras/*.json``.
+
+    For extras (re)computed outside :meth:`Library.write_extra`, and for libraries written
+    before extras were checksummed.  :func:`load` refuses an extra without a checksum, or one
+    that fails it.  Stamping checks the robot constants first (finite, non-negative, of the
+    library's robot), but it cannot know whether someone edited them: stamp only files you
+    trust, or recompute them (``deformopt constants ROBOT --library DIR`` stamps by itself).
+
+    Parameters
+    ----------
+    path : path-like
+        The library folder.
+    wait : float, s
+        How long to wait for a build that holds the folder's lock.
+
+    Returns
+    -------
+    dict
+        ``{name: sha256}`` as now recorded (extras whose file is gone are dropped).
+
+    Raises
+    ------
+    LibraryError
+        No manifest, invalid constants, or the folder is locked by a build.
+    """
+    folder = pathlib.Path(path)
+    with _folder_lock(folder, wait=wait, purpose="stamp extras"):
+        edir = folder / "extras"
+        stamps = {}
+        try:
+            manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise LibraryError(f"no readable library manifest in {folder}: {exc}") from None
+        for f in sorted(edir.glob("*.json")) if edir.is_dir() else []:
+            raw = f.read_bytes()
+            if f.stem == "constants":
+                try:
+                    data = json.loads(raw.decode("utf-8"))
+                except ValueError as exc:
+                    raise LibraryError(f"library {folder}: extras/{f.name} is unreadable: {exc}") from None
+                _check_constants(data, manifest.get("robot_fingerprint"), f"library {folder}: extras/{f.name}")
+            stamps[f.stem] = hashlib.sha256(raw).hexdigest()
+        _stamp_manifest(folder, stamps, replace=True)
+    log.info("library %s: stamped %s", folder, ", ".join(sorted(stamps)) or "no extras")
+    return stamps
 
 
 def _region(metas: list, arrays: list) -> LibraryRegion | None:
@@ -405,8 +727,12 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
     Raises
     ------
     LibraryError
-        Missing or unreadable manifest, another robot, or an entry that is missing, corrupt,
-        truncated or fails its checksum (the message names the entry).
+        Missing or unreadable manifest (or one without ``robot_name``), another robot, an entry
+        that is missing, corrupt, truncated, fails its checksum or has an unknown status (the
+        message names the entry), or an extra that is unstamped, fails its checksum, or holds
+        invalid robot constants (the message names the field).
+
+    A partial library (an interrupted build) loads, with a logged warning.
     """
     p = pathlib.Path(str(path_or_robot_name))
     if not (p / "manifest.json").exists() and not p.is_absolute() and len(p.parts) == 1:
@@ -420,8 +746,11 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
         raise LibraryError(f"no library at {p}: {mpath.name} is missing (build one with `deformopt build-library`)") from None
     except (OSError, ValueError) as exc:
         raise LibraryError(f"manifest of library {p} is unreadable: {exc}") from None
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise LibraryError(f"{mpath} is not a deformopt library of format version {FORMAT_VERSION}")
+    for k in ("robot_name", "robot_fingerprint"):
+        if not isinstance(manifest.get(k), str) or not manifest[k]:
+            raise LibraryError(f"manifest of library {p} lacks {k!r} (a string); rebuild the library")
     if robot is None:
         from .models import load_robot
 
@@ -451,8 +780,17 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
             metas.append({k: rec[k] for k in _META})
         except KeyError as exc:
             raise LibraryError(f"library {p}: the manifest record of entry {key} lacks {exc}; rebuild that entry") from None
+        try:
+            Status(rec["status"])
+        except ValueError:
+            known = ", ".join(s.value for s in Status)
+            raise LibraryError(f"library {p}: entry {key} has an unknown status {rec['status']!r} (known: {known}); rebuild that entry") from None
         arrays.append(arr)
-    return Library(p, manifest, metas, arrays, robot)
+    lib = Library(p, manifest, metas, arrays, robot)
+    if not lib.complete:
+        log.warning("library %s is partial: its build stopped after %d of %s trajectories; finish it by running the same "
+                    "`deformopt build-library ... --out %s` again", p, len(lib), manifest.get("total", "?"), p)
+    return lib
 
 
 # --------------------------------------------------------------------------------------------
@@ -685,6 +1023,13 @@ def read_spec(spec, *, robot=None) -> BuildSpec:
 # --------------------------------------------------------------------------------------------
 # building
 # --------------------------------------------------------------------------------------------
+class BuildStatus(enum.Enum):
+    """How a build ended."""
+
+    COMPLETE = "complete"  # every trajectory of the spec is in the library (converged or not)
+    INTERRUPTED = "interrupted"  # stopped by SIGINT/SIGTERM: the library is partial, build again to resume
+
+
 @dataclass(frozen=True)
 class BuildReport:
     """What a build did.
@@ -703,6 +1048,8 @@ class BuildReport:
     skipped : int
         Boundary states the spec asked for that cannot be planned.
     wall_time : float, s
+    status : BuildStatus
+        ``INTERRUPTED`` when a signal stopped the build; ``built`` then counts what it stored.
     """
 
     path: pathlib.Path
@@ -712,6 +1059,7 @@ class BuildReport:
     failed: int
     skipped: int
     wall_time: float
+    status: BuildStatus = BuildStatus.COMPLETE
 
 
 def _order_chain(tasks: list) -> list:
@@ -751,12 +1099,80 @@ def _chunks(spec: BuildSpec, todo: list) -> list:
 # Problem caches per thread: dask workers may run several tasks in threads of one process.
 _LOCAL = threading.local()
 
+# A stop request (SIGINT or SIGTERM during a build): the signal handlers only set a flag, so the
+# running IPOPT solve finishes normally (casadi's interrupt check calls the Python handler, which
+# returns), and the build stops before the next solve.  Pool workers also watch _SHARED_STOP, a
+# multiprocessing event the parent sets when it was the one signalled.
+_STOP = threading.Event()
+_SHARED_STOP = None
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# What IPOPT returns for a solve that an exception (e.g. a KeyboardInterrupt raised in casadi's
+# callback by deformopt < 0.2) cut short: entries with these messages are solved again on resume.
+_INTERRUPTED = ("NonIpopt_Exception_Thrown", "User_Requested_Stop")
+
+
+def _stop_requested() -> bool:
+    return _STOP.is_set() or (_SHARED_STOP is not None and _SHARED_STOP.is_set())
+
+
+def _on_stop_signal(signum, frame) -> None:
+    if not _STOP.is_set():
+        log.warning("%s received: finishing the running solves, then stopping (build again to resume)", signal.Signals(signum).name)
+    _STOP.set()
+
+
+def _on_stop_signal_quietly(signum, frame) -> None:  # in pool workers: the parent says it once
+    _STOP.set()
+
+
+def _worker_init(shared) -> None:
+    """Initialise a pool worker: stop requests reach it by signal or through ``shared``."""
+    global _SHARED_STOP
+    _SHARED_STOP = shared
+    _STOP.clear()
+    for sig in _STOP_SIGNALS:
+        signal.signal(sig, _on_stop_signal_quietly)
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """SIGINT and SIGTERM request a stop for the ``with`` block (main thread only: elsewhere
+    Python delivers no signals, and the caller's handlers stay)."""
+    _STOP.clear()
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {sig: signal.signal(sig, _on_stop_signal) for sig in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def _signals_ignored():
+    """Ignore SIGINT/SIGTERM while pool workers are spawned: they inherit the ignored disposition
+    (Python then installs no KeyboardInterrupt handler) until :func:`_worker_init` installs the
+    stop handlers, so a Ctrl-C cannot kill a worker while it imports.  A signal arriving in this
+    window (the submit loop, milliseconds) is lost."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
 
 def _solve_chunk(robot_desc: dict, N: int, constraints: dict, solver: dict, tasks: list, warm_free_time: bool,
                  store_solver_state: bool = True) -> list:
     """Solve ``tasks`` (dicts) in order, each warm-started from its converged predecessor.
 
-    Runs in worker processes (local pool or dask): takes and returns plain data only.
+    Runs in worker processes (local pool or dask): takes and returns plain data only.  After a
+    stop request it returns the tasks solved so far (the rest are solved on resume).
     """
     from .collocation import CollocationProblem
     from .models import robot_from_dict
@@ -769,6 +1185,8 @@ def _solve_chunk(robot_desc: dict, N: int, constraints: dict, solver: dict, task
     out, prev = [], None
     robot = None
     for t in tasks:
+        if _stop_requested():
+            break
         cost = Cost(**t["cost"])
         key = (json.dumps(robot_desc, sort_keys=True), N, cost.structure, cons.structure, sett)
         prob = cache.get(key)
@@ -796,22 +1214,30 @@ def _existing(folder: pathlib.Path, manifest: dict | None, wanted: set) -> dict:
             for k, arr in packed.items():
                 if k in wanted and k in recs and entry_checksum(arr) == recs[k]["checksum"]:
                     found[k] = ({m: recs[k][m] for m in _META}, arr)
-        except LibraryError as exc:
+        except (LibraryError, KeyError, TypeError) as exc:
             log.warning("ignoring the packed file of %s (%s); its entries are rebuilt", folder, exc)
     edir = folder / "entries"
     if edir.is_dir():
-        for p in edir.glob(".*.tmp"):
-            p.unlink()  # leftovers of a killed write
+        _remove_dead_temporaries(edir)
         for p in edir.glob("*.npz"):
             if p.stem in wanted and p.stem not in found:
                 try:
                     found[p.stem] = _read_entry(p)
                 except LibraryError as exc:
                     log.warning("rebuilding entry %s: %s", p.stem, exc)
+    cut = sorted(k for k, (meta, _) in found.items() if meta.get("message") in _INTERRUPTED)
+    if cut:
+        log.warning("%s: %d entries were cut short by an interrupt (e.g. %s, %s); solving them again", folder, len(cut),
+                    cut[0], found[cut[0]][0]["message"])
+        for k in cut:
+            del found[k]
     return found
 
 
-def _write_manifest(folder: pathlib.Path, spec: BuildSpec, robot, entries: dict, order: list, packed: str | None, region) -> dict:
+def _write_manifest(folder: pathlib.Path, spec: BuildSpec, robot, entries: dict, order: list, packed: str | None, region,
+                    *, complete: bool, extras: dict) -> dict:
+    """Write ``manifest.json``: ``complete`` is False until the build has every entry of the
+    spec; ``extras`` are the checksums of ``extras/*.json`` (carried over from the last manifest)."""
     from . import __version__
 
     records = []
@@ -839,6 +1265,9 @@ def _write_manifest(folder: pathlib.Path, spec: BuildSpec, robot, entries: dict,
         "packed": packed,
         "region": region.to_dict() if region is not None else None,
         "skipped": [{"group": g, "reason": r} for g, r in spec.skipped],
+        "complete": bool(complete),
+        "total": len(order),
+        "extras": dict(sorted(extras.items())),
         "entries": records,
     }
     _write_json(folder / "manifest.json", manifest)
@@ -865,8 +1294,18 @@ def _single_threaded_children():
 
 
 def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: str | None = None,
-          progress: bool = True, keep_entries: bool = True, robot=None) -> BuildReport:
+          progress: bool = True, keep_entries: bool = True, robot=None, wait: float = 0.0) -> BuildReport:
     """Build (or finish building) a library.
+
+    Interrupts: SIGINT (Ctrl-C) or SIGTERM stop the build after the running solves (in every
+    local worker); their entries are stored, nothing half-solved ever is, the manifest is marked
+    partial (``"complete": false``; :func:`load` warns) and the report says ``INTERRUPTED``.
+    Running the same build again resumes it.  With ``executor="dask"`` the work items not yet
+    finished are cancelled instead (their entries are solved on resume).  Signals are only
+    handled when ``build`` runs in the main thread.
+
+    Only one process builds into a folder at a time (a lock file, ``DIR/.build.lock``, which
+    names its holder); a second one waits up to ``wait`` seconds, then raises.
 
     Parameters
     ----------
@@ -886,13 +1325,18 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
         Keep ``entries/*.npz`` after packing (``False`` leaves only ``library.npz``).
     robot : Robot, optional
         Overrides the spec's robot (it must have the same name).
+    wait : float, s
+        How long to wait for another process that holds the folder's lock.
 
     Returns
     -------
     BuildReport
-    """
-    from tqdm import tqdm
 
+    Raises
+    ------
+    LibraryError
+        The folder holds another robot's library, or another process holds its lock.
+    """
     from .models import load_robot
 
     t0 = time.perf_counter()
@@ -908,12 +1352,26 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
     if int(workers) != workers or workers < 1:
         raise InputError(f"workers must be a positive integer, got {workers!r}")
     folder = pathlib.Path(out)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"--out {folder} is a file, not a library folder")
     folder.mkdir(parents=True, exist_ok=True)
+    with _folder_lock(folder, wait=wait, purpose="build-library"), _stop_on_signals():
+        report = _build_locked(spec, folder, robot, workers, executor, scheduler, progress, keep_entries)
+    return dataclasses.replace(report, wall_time=time.perf_counter() - t0)
+
+
+def _build_locked(spec: BuildSpec, folder: pathlib.Path, robot, workers: int, executor: str, scheduler,
+                  progress: bool, keep_entries: bool) -> BuildReport:
+    """:func:`build` once the folder is locked and the stop signals are handled."""
+    from tqdm import tqdm
+
     manifest = None
     if (folder / "manifest.json").exists():
         try:
             manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
         except ValueError:
+            manifest = None
+        if not isinstance(manifest, dict):
             manifest = None
         if manifest and manifest.get("robot_fingerprint") != robot.fingerprint():
             raise LibraryError(
@@ -925,6 +1383,8 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
     reused = len(entries)
     todo = [t for t in spec.tasks if t.key not in entries]
     packed = manifest.get("packed") if manifest and manifest.get("packed") and (folder / manifest["packed"]).exists() else None
+    # The extras (robot constants) stay vouched for: they cover the robot, which is unchanged.
+    extras = dict(manifest.get("extras") or {}) if manifest and isinstance(manifest.get("extras"), dict) else {}
     log.info("library %s: %d trajectories, %d already built, %d to solve", folder, len(order), reused, len(todo))
 
     chunks = _chunks(spec, todo)
@@ -933,6 +1393,9 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
     bar = tqdm(total=len(todo), desc=f"build {robot.name}", unit="traj", disable=not progress, file=sys.stderr)
     last_manifest = time.perf_counter()
 
+    def write_manifest(packed_file, region, complete):
+        return _write_manifest(folder, spec, robot, entries, order, packed_file, region, complete=complete, extras=extras)
+
     def record(items):
         nonlocal last_manifest
         for meta, arr in items:
@@ -940,43 +1403,65 @@ def build(spec, out, *, workers: int = 1, executor: str = "process", scheduler: 
             entries[meta["key"]] = (meta, arr)
         bar.update(len(items))
         if time.perf_counter() - last_manifest > 2.0:
-            _write_manifest(folder, spec, robot, entries, order, packed, None)
+            write_manifest(packed, None, False)
             last_manifest = time.perf_counter()
 
     payloads = [[dataclasses.asdict(t) for t in c] for c in chunks]
+    args = (desc, spec.N, cons, sett)
     try:
         if executor == "dask":
             from dask.distributed import Client, as_completed
 
             with Client(scheduler, timeout="30s") as client:
-                futs = [client.submit(_solve_chunk, desc, spec.N, cons, sett, p, spec.warm_free_time, spec.store_solver_state, pure=False) for p in payloads]
+                futs = [client.submit(_solve_chunk, *args, p, spec.warm_free_time, spec.store_solver_state, pure=False) for p in payloads]
                 for fut in as_completed(futs):
                     record(fut.result())
+                    if _stop_requested():
+                        client.cancel([f for f in futs if not f.done()])
+                        break
         elif workers == 1:
             for p in payloads:
-                record(_solve_chunk(desc, spec.N, cons, sett, p, spec.warm_free_time, spec.store_solver_state))
+                if _stop_requested():
+                    break
+                record(_solve_chunk(*args, p, spec.warm_free_time, spec.store_solver_state))
         else:
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")  # casadi objects must not be forked mid-use
-            with _single_threaded_children(), concurrent.futures.ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
-                futs = [pool.submit(_solve_chunk, desc, spec.N, cons, sett, p, spec.warm_free_time, spec.store_solver_state) for p in payloads]
-                for fut in concurrent.futures.as_completed(futs):
-                    record(fut.result())
+            shared = ctx.Event()
+            with _single_threaded_children(), concurrent.futures.ProcessPoolExecutor(
+                    max_workers=int(workers), mp_context=ctx, initializer=_worker_init, initargs=(shared,)) as pool:
+                with _signals_ignored():  # the workers are spawned here
+                    pending = {pool.submit(_solve_chunk, *args, p, spec.warm_free_time, spec.store_solver_state) for p in payloads}
+                while pending:
+                    done, pending = concurrent.futures.wait(pending, timeout=0.25, return_when=concurrent.futures.FIRST_COMPLETED)
+                    for fut in done:
+                        if not fut.cancelled():
+                            record(fut.result())
+                    if _stop_requested() and not shared.is_set():
+                        shared.set()  # workers finish their running solve and return what they have
+                        for fut in pending:
+                            fut.cancel()
     finally:
         bar.close()
-        _write_manifest(folder, spec, robot, entries, order, packed, None)
+        write_manifest(packed, None, False)
 
     keys = [k for k in order if k in entries]
+    failed = sum(1 for k in keys if not Status(entries[k][0]["status"]).ok)
+    built = len(keys) - reused
+    if len(keys) < len(order):
+        log.warning("library %s: interrupted with %d of %d trajectories built; run the same build again to resume",
+                    folder, len(keys), len(order))
+        return BuildReport(path=folder, total=len(order), built=built, reused=reused, failed=failed,
+                           skipped=len(spec.skipped), wall_time=0.0, status=BuildStatus.INTERRUPTED)
     packed = _pack(folder, keys, [entries[k][1] for k in keys])
     region = _region([entries[k][0] for k in keys], [entries[k][1] for k in keys])
-    _write_manifest(folder, spec, robot, entries, order, packed, region)
+    write_manifest(packed, region, True)
     if not keep_entries and (folder / "entries").is_dir():
         for p in (folder / "entries").glob("*.npz"):
             p.unlink()
-        (folder / "entries").rmdir()
-    failed = sum(1 for k in keys if not Status(entries[k][0]["status"]).ok)
-    wall = time.perf_counter() - t0
-    log.info("library %s: %d entries (%d failed) in %.1f s", folder, len(keys), failed, wall)
-    return BuildReport(path=folder, total=len(order), built=len(todo), reused=reused, failed=failed,
-                       skipped=len(spec.skipped), wall_time=wall)
+        with contextlib.suppress(OSError):  # a leftover temporary file of another process may remain
+            (folder / "entries").rmdir()
+    log.info("library %s: %d entries (%d failed)", folder, len(keys), failed)
+    return BuildReport(path=folder, total=len(order), built=built, reused=reused, failed=failed,
+                       skipped=len(spec.skipped), wall_time=0.0)

@@ -1,8 +1,9 @@
-"""``deformopt build-library``, ``deformopt library-info`` and ``deformopt solve``."""
+"""``deformopt build-library``, ``library-info``, ``library-stamp`` and ``solve``."""
 
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 
@@ -17,18 +18,21 @@ def _floats(text: str, name: str) -> list:
 
 
 def _build(args) -> int:
-    from ..library import build
-    from ..models import load_robot
-
     from ..errors import InputError
-    from ..library import read_spec
+    from ..library import BuildStatus, build, read_spec
+    from ..models import load_robot
+    from . import EXIT_INTERRUPTED
 
     robot = load_robot(args.robot)
     spec = read_spec(args.spec, robot=robot)
     if load_robot(spec.robot).name != robot.name:
         raise InputError(f"the spec {args.spec} is for robot {spec.robot!r}, not {robot.name!r}")
     rep = build(spec, args.out, workers=args.workers, executor=args.executor, scheduler=args.scheduler,
-                progress=not args.no_progress, keep_entries=not args.pack_only, robot=robot)
+                progress=not args.no_progress, keep_entries=not args.pack_only, robot=robot, wait=args.wait)
+    if rep.status is BuildStatus.INTERRUPTED:
+        print(f"deformopt build-library: interrupted: {rep.reused + rep.built} of {rep.total} trajectories in {rep.path} "
+              "(a partial library); run the same command again to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(f"{rep.path}: {rep.total} trajectories ({rep.built} solved now, {rep.reused} reused, {rep.failed} not converged, "
           f"{rep.skipped} requested states skipped) in {rep.wall_time:.1f} s")
     if not args.no_constants:
@@ -49,6 +53,9 @@ def _info(args) -> int:
     lib = load(args.library)
     ok = lib.converged
     print(repr(lib))
+    if not lib.complete:
+        print(f"  PARTIAL: its build was interrupted after {len(lib)} of {lib.manifest.get('total', '?')} trajectories; "
+              "run the same build-library command again to finish it")
     print(f"  robot fingerprint {lib.robot_fingerprint[:16]}..., built by deformopt {lib.manifest.get('deformopt_version')}")
     costs = {}
     for m, good in zip(lib.records, ok):
@@ -62,7 +69,18 @@ def _info(args) -> int:
         print(f"  task box: {np.round(r.x_min, 3).tolist()} .. {np.round(r.x_max, 3).tolist()}")
         print(f"  joint box: {np.round(r.q_min, 3).tolist()} .. {np.round(r.q_max, 3).tolist()} rad")
     if lib.extras:
-        print(f"  extras: {', '.join(sorted(lib.extras))}")
+        print(f"  extras (checksums verified): {', '.join(sorted(lib.extras))}")
+    return 0
+
+
+def _stamp(args) -> int:
+    from ..library import stamp
+
+    stamps = stamp(args.library, wait=args.wait)
+    for name, digest in stamps.items():
+        print(f"{args.library}: extras/{name}.json stamped (sha256 {digest[:16]}...)")
+    if not stamps:
+        print(f"{args.library}: no extras to stamp")
     return 0
 
 
@@ -83,7 +101,7 @@ def _solve(args) -> int:
     if args.json:
         summary.update({k: getattr(res, k).tolist() for k in ("t", "x", "xd", "xdd", "q", "qd", "qdd", "tau")})
     print(json.dumps(summary, indent=1))
-    return 0 if res.ok else 3
+    return 0 if res.ok else 1  # 1: no converged optimum (the answer is no; see deformopt.cli)
 
 
 def register(sub) -> None:
@@ -97,11 +115,18 @@ def register(sub) -> None:
     p.add_argument("--pack-only", action="store_true", help="keep only the packed library.npz (drop entries/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-constants", action="store_true", help="do not compute the feasibility check's robot constants for the library")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="wait this long for another build that holds the folder's lock (default: fail at once, naming it)")
     p.set_defaults(func=_build)
 
     p = sub.add_parser("library-info", help="summary of a trajectory library")
     p.add_argument("library", help="library folder or shipped robot name")
     p.set_defaults(func=_info)
+
+    p = sub.add_parser("library-stamp", help="record the checksums of a library's extras (e.g. robot constants) you trust")
+    p.add_argument("library", help="library folder")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS", help="wait this long for a build that holds the folder's lock")
+    p.set_defaults(func=_stamp)
 
     p = sub.add_parser("solve", help="solve one optimal trajectory and print a summary (JSON)")
     p.add_argument("robot")
