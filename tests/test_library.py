@@ -447,8 +447,8 @@ def test_resume_keeps_temporary_files_of_live_processes(tmp_path):
 def test_sigint_mid_build_then_resume_equals_an_uninterrupted_build(tmp_path, caplog):
     """Ctrl-C in `deformopt build-library`: the running solve finishes, nothing interrupted is
     stored, the exit code is 130, the library is marked partial, and a resume completes it."""
-    spec = small_spec(n_goals=8, chunk=1, N=20)
-    spec["group"][0]["cost"] = "time"  # cold solves of tens of ms: the signal lands inside IPOPT
+    spec = small_spec(n_goals=6, chunk=1, N=14)
+    spec["group"][0]["cost"] = "time"  # cold solves of tens of ms: the signal most likely lands inside IPOPT
     spec_path = tmp_path / "spec.json"
     spec_path.write_text(json.dumps(spec))
     toml = tmp_path / "spec.toml"
@@ -471,21 +471,36 @@ def test_sigint_mid_build_then_resume_equals_an_uninterrupted_build(tmp_path, ca
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err.splitlines()[-1]
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["complete"] is False and manifest["total"] == 8
+    assert manifest["complete"] is False and manifest["total"] == 6
     stored = manifest["entries"]
-    assert 2 <= len(stored) < 8
+    assert 2 <= len(stored) < 6
     assert all(r["message"] not in ("NonIpopt_Exception_Thrown", "User_Requested_Stop") for r in stored), stored
     assert all(r["status"] == "converged" for r in stored)
     with caplog.at_level("WARNING", logger="deformopt.library"):
         partial = L.load(out)
     assert not partial.complete and "partial" in caplog.text and len(partial) == len(stored)
     rep = L.build(spec, out, progress=False)
-    assert rep.status is L.BuildStatus.COMPLETE and rep.reused == len(stored) and rep.built == 8 - len(stored)
+    assert rep.status is L.BuildStatus.COMPLETE and rep.reused == len(stored) and rep.built == 6 - len(stored)
     whole = L.build(spec, tmp_path / "whole", progress=False)
-    assert whole.built == 8
+    assert whole.built == 6
     a, b = L.load(out), L.load(tmp_path / "whole")
     assert a.complete and a.keys == b.keys
     for ea, eb in zip(a, b):
         assert ea.status == eb.status and ea.message == eb.message
         for f in ("t", "x", "q", "qd", "tau", "xd_bound", "q_range"):
             np.testing.assert_array_equal(getattr(ea, f), getattr(eb, f))
+
+
+def test_builds_in_one_process_use_their_own_constraint_values(tmp_path):
+    """Two builds that differ only in the torque reserve (a parameter, not the NLP's structure)
+    each solve with their own: a per-process problem cache must not hand one the other's."""
+    robot = deformopt.load_robot("planar3dof")
+    for reserve in (0.0, 0.3):
+        spec = small_spec(n_goals=2, N=8)
+        spec["constraints"] = {"torque_reserve": reserve}
+        L.build(spec, tmp_path / f"r{reserve}", progress=False)
+        for e in L.load(tmp_path / f"r{reserve}"):
+            assert e.ok and e.torque_reserve == reserve
+            lo, hi = robot.torque_limits(e.qd)
+            tol = 1e-6 * robot.limits.torque.magnitude
+            assert np.all(e.tau <= (1 - reserve) * hi + tol) and np.all(e.tau >= (1 - reserve) * lo - tol)

@@ -763,7 +763,19 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
     records = manifest.get("entries")
     if not isinstance(records, list) or not all(isinstance(r, dict) and "key" in r and "checksum" in r for r in records):
         raise LibraryError(f"manifest of library {p} has no valid entry list; rebuild the library")
-    metas, arrays = [], []
+    metas = []
+    for rec in records:  # the manifest's own fields first: they cost nothing to check
+        key = rec["key"]
+        try:
+            metas.append({k: rec[k] for k in _META})
+        except KeyError as exc:
+            raise LibraryError(f"library {p}: the manifest record of entry {key} lacks {exc}; rebuild that entry") from None
+        try:
+            Status(rec["status"])
+        except ValueError:
+            known = ", ".join(s.value for s in Status)
+            raise LibraryError(f"library {p}: entry {key} has an unknown status {rec['status']!r} (known: {known}); rebuild that entry") from None
+    arrays = []
     packed = _read_pack(p, manifest) if manifest.get("packed") else {}
     for rec in records:
         key = rec["key"]
@@ -776,15 +788,6 @@ def load(path_or_robot_name, *, robot=None, check_robot: bool = True) -> Library
             _, arr = _read_entry(f)  # its scalars are in the manifest record
         if entry_checksum(arr) != rec["checksum"]:
             raise LibraryError(f"library {p}: entry {key} fails its checksum (the file was modified or corrupted); rebuild that entry")
-        try:
-            metas.append({k: rec[k] for k in _META})
-        except KeyError as exc:
-            raise LibraryError(f"library {p}: the manifest record of entry {key} lacks {exc}; rebuild that entry") from None
-        try:
-            Status(rec["status"])
-        except ValueError:
-            known = ", ".join(s.value for s in Status)
-            raise LibraryError(f"library {p}: entry {key} has an unknown status {rec['status']!r} (known: {known}); rebuild that entry") from None
         arrays.append(arr)
     lib = Library(p, manifest, metas, arrays, robot)
     if not lib.complete:
@@ -1188,7 +1191,9 @@ def _solve_chunk(robot_desc: dict, N: int, constraints: dict, solver: dict, task
         if _stop_requested():
             break
         cost = Cost(**t["cost"])
-        key = (json.dumps(robot_desc, sort_keys=True), N, cost.structure, cons.structure, sett)
+        # The whole constraint set, not only its structure: a cached problem solves with its own
+        # values (e.g. the torque reserve) unless told otherwise.
+        key = (json.dumps(robot_desc, sort_keys=True), N, cost.structure, json.dumps(constraints, sort_keys=True), sett)
         prob = cache.get(key)
         if prob is None:
             robot = robot or robot_from_dict(robot_desc)
@@ -1434,7 +1439,8 @@ def _build_locked(spec: BuildSpec, folder: pathlib.Path, robot, workers: int, ex
                 with _signals_ignored():  # the workers are spawned here
                     pending = {pool.submit(_solve_chunk, *args, p, spec.warm_free_time, spec.store_solver_state) for p in payloads}
                 while pending:
-                    done, pending = concurrent.futures.wait(pending, timeout=0.25, return_when=concurrent.futures.FIRST_COMPLETED)
+                    # A short timeout: a stop request reaches the workers within 50 ms.
+                    done, pending = concurrent.futures.wait(pending, timeout=0.05, return_when=concurrent.futures.FIRST_COMPLETED)
                     for fut in done:
                         if not fut.cancelled():
                             record(fut.result())
