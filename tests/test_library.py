@@ -113,11 +113,9 @@ def test_rebuild_reuses_everything_and_extras_roundtrip(built, tmp_path):
         L.load(out)
     L.stamp(out)  # vouch for it as it is now
     assert L.load(out).extras["notes"]["m"] == [1.0, 2.5]
-    (out / "extras" / "notes.json").unlink()
-    with pytest.raises(LibraryError, match="notes.json is in the manifest but missing"):
-        L.load(out)
-    assert L.stamp(out) == {}
+    (out / "extras" / "notes.json").unlink()  # deleting an extra is how a refused one is replaced
     assert L.load(out).extras == {}
+    assert L.stamp(out) == {} and L.load(out).manifest["extras"] == {}
 
 
 def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
@@ -393,6 +391,16 @@ def test_unstamped_constants_are_refused_until_stamped(tmp_path):
     _edit_constants(lib_dir, lambda d: d.update(fingerprint="0" * 64))
     with pytest.raises(LibraryError, match="another robot description"):
         L.stamp(lib_dir)
+    with pytest.raises(LibraryError, match="fails its checksum") as err:
+        L.load(lib_dir)
+    # The way out the message gives: delete the file, recompute (which stamps).
+    assert "delete" in str(err.value) and "deformopt constants ROBOT --library" in str(err.value)
+    (lib_dir / "extras" / "constants.json").unlink()
+    from deformopt.cli import main
+
+    assert main(["constants", "scara", "--library", str(lib_dir)]) == 0
+    lib = L.load(lib_dir)
+    assert lib.extras["constants"]["fingerprint"] == lib.robot_fingerprint
 
 
 def test_lock_names_its_holder_and_a_second_build_waits(tmp_path):

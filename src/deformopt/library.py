@@ -527,7 +527,7 @@ class Library:
             raise InputError(f"extra {name!r} is not JSON-serialisable (NaN and infinity are not JSON either): {exc}") from None
         if name == "constants":
             try:
-                _check_constants(data, self.robot_fingerprint, f"constants for library {self.path}")
+                _check_constants(data, self.robot_fingerprint, self.path)
             except LibraryError as exc:
                 raise InputError(str(exc)) from None
         path = self.path / "extras" / f"{name}.json"
@@ -538,22 +538,29 @@ class Library:
         return path
 
 
+def _recompute_hint(folder, name: str = "constants") -> str:
+    """How to replace a refused extra (the recompute command loads the library, so the bad file goes first)."""
+    if name != "constants":
+        return f"delete {folder}/extras/{name}.json and write it again"
+    return f"delete {folder}/extras/constants.json and recompute them: deformopt constants ROBOT --library {folder}"
+
+
 def _verified_extras(folder: pathlib.Path, manifest: dict) -> dict:
     """Read ``folder/extras/*.json`` and check each against its SHA-256 in the manifest.
 
     Every extra must be stamped (the robot constants are part of the torque proof, so a file
-    nobody vouched for is refused, not trusted), a stamped extra must exist, and the constants
-    must be a valid record of the library's robot (:func:`_check_constants`).
+    nobody vouched for is refused, not trusted), and the constants must be a valid record of
+    the library's robot (:func:`_check_constants`).  A stamped extra whose file was deleted is
+    only a warning: without stored constants the retargeter computes them afresh (sound), and
+    deleting a refused file is how it is replaced.
     """
     stamps = manifest.get("extras") or {}
     if not isinstance(stamps, dict):
         raise LibraryError(f"manifest of library {folder}: 'extras' must map names to SHA-256 checksums; re-stamp it: deformopt library-stamp {folder}")
     edir = folder / "extras"
     files = {q.stem: q for q in sorted(edir.glob("*.json"))} if edir.is_dir() else {}
-    missing = sorted(set(stamps) - set(files))
-    if missing:
-        raise LibraryError(f"library {folder}: extras/{missing[0]}.json is in the manifest but missing; restore it, or drop it "
-                           f"from the manifest with: deformopt library-stamp {folder}")
+    for name in sorted(set(stamps) - set(files)):
+        log.warning("library %s: extras/%s.json is in the manifest but missing (deleted?); loading without it", folder, name)
     out = {}
     for name, f in files.items():
         try:
@@ -564,45 +571,44 @@ def _verified_extras(folder: pathlib.Path, manifest: dict) -> dict:
         if want is None:
             raise LibraryError(
                 f"library {folder}: extras/{f.name} has no checksum in the manifest (written by an older deformopt, or "
-                f"by hand); recompute it (constants: deformopt constants ROBOT --library {folder}), or, if you trust the "
-                f"file as it is, stamp it: deformopt library-stamp {folder}"
+                f"by hand); if you trust the file as it is, stamp it: deformopt library-stamp {folder}; else "
+                f"{_recompute_hint(folder, name)}"
             )
         if hashlib.sha256(raw).hexdigest() != want:
-            raise LibraryError(
-                f"library {folder}: extras/{f.name} fails its checksum (the file was modified or corrupted); recompute it "
-                f"(constants: deformopt constants ROBOT --library {folder})"
-            )
+            raise LibraryError(f"library {folder}: extras/{f.name} fails its checksum (the file was modified or corrupted); "
+                               f"{_recompute_hint(folder, name)}")
         try:
             data = json.loads(raw.decode("utf-8"))
         except ValueError as exc:
             raise LibraryError(f"extra {f.name} of library {folder} is unreadable: {exc}") from None
         if name == "constants":
-            _check_constants(data, manifest.get("robot_fingerprint"), f"library {folder}: extras/{f.name}")
+            _check_constants(data, manifest.get("robot_fingerprint"), folder)
         out[name] = data
     return out
 
 
-def _check_constants(data, fingerprint: str, where: str):
-    """The robot constants of a library, decoded and checked: a bound that is NaN, infinite or
-    negative would make the torque proof wrong, so it is refused, naming the field.
+def _check_constants(data, fingerprint: str, folder):
+    """The robot constants of the library in ``folder``, decoded and checked: a bound that is
+    NaN, infinite or negative would make the torque proof wrong, so it is refused, naming the field.
 
     Returns the :class:`~deformopt.feasibility.RobotConstants`; raises :class:`LibraryError`.
     """
     from .feasibility import RobotConstants
 
+    where = f"library {folder}: extras/constants.json"
     if not isinstance(data, dict):
         raise LibraryError(f"{where}: robot constants must be a JSON object, got {type(data).__name__}")
     try:
         c = RobotConstants.from_dict(data)
     except InputError as exc:
-        raise LibraryError(f"{where}: {exc}; recompute them with: deformopt constants ROBOT --library LIBRARY") from None
+        raise LibraryError(f"{where}: {exc}; {_recompute_hint(folder)}") from None
     if c.fingerprint != fingerprint:
         raise LibraryError(f"{where}: the constants are of another robot description (fingerprint {c.fingerprint[:12]}..., "
-                           f"the library's {str(fingerprint)[:12]}...); recompute them with: deformopt constants ROBOT --library LIBRARY")
+                           f"the library's {str(fingerprint)[:12]}...); {_recompute_hint(folder)}")
 
     def refuse(field: str, problem: str):
         raise LibraryError(f"{where}: robot constant {field!r} {problem}; the constants bound the torque proof, so they "
-                           "are refused: recompute them with: deformopt constants ROBOT --library LIBRARY")
+                           f"are refused: {_recompute_hint(folder)}")
 
     n_col = c.table.shape[-1] if c.table.ndim else 0
     if c.table.shape != (*c.cells, n_col):
@@ -654,7 +660,8 @@ def stamp(path, *, wait: float = 0.0) -> dict:
     before extras were checksummed.  :func:`load` refuses an extra without a checksum, or one
     that fails it.  Stamping checks the robot constants first (finite, non-negative, of the
     library's robot), but it cannot know whether someone edited them: stamp only files you
-    trust, or recompute them (``deformopt constants ROBOT --library DIR`` stamps by itself).
+    trust, or recompute them (``deformopt constants ROBOT --library DIR`` stamps by itself, once
+    a refused file is deleted).
 
     Parameters
     ----------
@@ -688,7 +695,7 @@ def stamp(path, *, wait: float = 0.0) -> dict:
                     data = json.loads(raw.decode("utf-8"))
                 except ValueError as exc:
                     raise LibraryError(f"library {folder}: extras/{f.name} is unreadable: {exc}") from None
-                _check_constants(data, manifest.get("robot_fingerprint"), f"library {folder}: extras/{f.name}")
+                _check_constants(data, manifest.get("robot_fingerprint"), folder)
             stamps[f.stem] = hashlib.sha256(raw).hexdigest()
         _stamp_manifest(folder, stamps, replace=True)
     log.info("library %s: stamped %s", folder, ", ".join(sorted(stamps)) or "no extras")
