@@ -512,3 +512,19 @@ def test_builds_in_one_process_use_their_own_constraint_values(tmp_path):
             lo, hi = robot.torque_limits(e.qd)
             tol = 1e-6 * robot.limits.torque.magnitude
             assert np.all(e.tau <= (1 - reserve) * hi + tol) and np.all(e.tau >= (1 - reserve) * lo - tol)
+
+
+def test_resume_solves_again_entries_an_old_interrupt_cut_short(tmp_path, caplog):
+    """deformopt < 0.2 stored a Ctrl-C'd solve as solver_error / NonIpopt_Exception_Thrown and
+    reused it on resume, losing its coverage for good: a resume now solves it again."""
+    out = tmp_path / "poisoned"
+    spec = small_spec(n_goals=2, N=8)
+    L.build(spec, out, progress=False)
+    man = json.loads((out / "manifest.json").read_text())
+    man["entries"][1].update(status="solver_error", message="NonIpopt_Exception_Thrown")
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / "entries" / f"{man['entries'][1]['key']}.npz").unlink()  # only the packed copy (and its poisoned record) remain
+    with caplog.at_level("WARNING", logger="deformopt.library"):
+        rep = L.build(spec, out, progress=False)
+    assert rep.reused == 1 and rep.built == 1 and "cut short by an interrupt" in caplog.text
+    assert all(e.ok for e in L.load(out))

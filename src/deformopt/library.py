@@ -82,6 +82,7 @@ __all__ = [
     "BuildReport",
     "BuildStatus",
     "stamp",
+    "LOCK_NAME",
     "load",
     "build",
     "read_spec",
