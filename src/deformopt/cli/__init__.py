@@ -7,7 +7,8 @@ Exit codes, for every subcommand (:func:`main` enforces them):
 
 * ``0`` -- done (``retarget``: the motion is accepted);
 * ``1`` -- done, and the answer is no: ``retarget`` rejected the motion, ``solve`` found no
-  converged optimum.  Nothing else exits with 1, so a script may read it as "rejected";
+  converged optimum, ``demo`` saw a simulated torque leave its proven bound.  Nothing else
+  exits with 1, so a script may read it as "rejected";
 * ``2`` -- the command could not run: bad arguments, a file that is missing, unreadable or a
   folder, a corrupt library, an unknown robot, or an internal error;
 * ``130`` -- interrupted (Ctrl-C / SIGINT, or SIGTERM during ``build-library``, which stops
