@@ -487,8 +487,15 @@ def test_sigint_mid_build_then_resume_equals_an_uninterrupted_build(tmp_path, ca
     with caplog.at_level("WARNING", logger="deformopt.library"):
         partial = L.load(out)
     assert not partial.complete and "partial" in caplog.text and len(partial) == len(stored)
+    # retarget on it warns too (constants of the same robot, from the shipped library, spare computing them)
+    partial.write_extra("constants", L.load("planar3dof").extras["constants"])
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        rt = deformopt.Retargeter(out)
+    assert len(rt.library) == len(stored) and "is partial" in caplog.text
     rep = L.build(spec, out, progress=False)
     assert rep.status is L.BuildStatus.COMPLETE and rep.reused == len(stored) and rep.built == 6 - len(stored)
+    assert L.load(out).extras["constants"] == L.load("planar3dof").extras["constants"]  # kept, still stamped
     whole = L.build(spec, tmp_path / "whole", progress=False)
     assert whole.built == 6
     a, b = L.load(out), L.load(tmp_path / "whole")
