@@ -137,30 +137,20 @@ def test_library_info_names_the_bad_entry_and_field(tmp_path, capsys):
 def test_a_bug_exits_2_not_1_and_debug_shows_the_traceback(monkeypatch, capsys):
     from deformopt.cli import robots
 
-    def broken(args):
+    def broken():
         raise TypeError("something deep")
 
-    def interrupted(args):
+    def interrupted():
         raise KeyboardInterrupt
 
-    real = cli.build_parser
-
-    def parser_with(func):
-        def build():
-            p = real()
-            p._subparsers._group_actions[0].choices["robots"].set_defaults(func=func)
-            return p
-        return build
-
-    assert robots  # the subcommand patched below
-    monkeypatch.setattr(cli, "build_parser", parser_with(broken))
+    monkeypatch.setattr(robots, "shipped_robots", broken)  # what `deformopt robots` calls first
     assert cli.main(["robots"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.count("\n") == 1 and "internal error: TypeError: something deep" in err
     assert cli.main(["robots", "--debug"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" in err and "TypeError: something deep" in err
-    monkeypatch.setattr(cli, "build_parser", parser_with(interrupted))
+    monkeypatch.setattr(robots, "shipped_robots", interrupted)
     assert cli.main(["robots"]) == 130
     assert capsys.readouterr().err == "deformopt robots: interrupted\n"
 
