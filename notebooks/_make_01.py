@@ -11,11 +11,19 @@ md, code = nb.md, nb.code
 md(r"""
 # 01 — Quick start: retarget a stored optimal trajectory, check it, simulate it
 
+**The question.** A robot is asked, online, to move from a start to a goal that no stored motion
+matches exactly. Can we give it a near-optimal motion within milliseconds, *and* know before it
+moves that its drives will never be asked for more torque than they have?
+
 `deformopt` ships a library of optimal trajectories per robot (`precomputed/`).  Online,
 `Retargeter` picks the nearest entry to the requested boundary states, bends it with the
 closed-form Laplacian trajectory editing (translation + cubic Bernstein spline), bounds the
 torque the computed-torque + PD controller will command on every interval, and accepts or
 rejects the motion *before* the robot moves.
+
+We retarget the paper's example on the planar 3-DOF arm, look at the proven torque bounds
+against a closed-loop simulation (figure 1), see which harder requests are rejected and why, and
+end with a SCARA whose torque limits fall with speed (figure 2).
 """)
 code(r"""
 import math
@@ -62,6 +70,11 @@ md(r"""
 
 The plant is the model plus a joint-acceleration disturbance inside the assumed class
 ($|w_i| \le \delta_i$).  The commanded torque must stay below the per-interval bound.
+
+**What to look at in the figure.** Left: the tool path (blue) from the start (square) to the goal
+(star), with the arm drawn at a few instants. Right, one panel per joint: the torque the
+controller commanded in the simulation (blue), the proven bound on every interval (orange steps,
+plus and minus) and the drive's limit (dashed).
 """)
 code(r"""
 log = res.simulate(seed=0)
@@ -70,6 +83,12 @@ print("max |tau| / bound per joint:", ratio.max(axis=0).round(3), "-> inside the
 fig = plot_retarget(res, log, title="paper example, goal at rest")
 """)
 md(r"""
+**What it shows.** The blue curves stay inside the orange steps, and the orange steps stay inside
+the dashed limits (joint 1 comes closest, as the summary above says): the motion was accepted
+because the bound fits under the limit on every interval, and the simulation, one disturbance
+drawn from the class, respects the bound.  The gap between blue and orange is the price of a bound that holds for *every* disturbance in the
+class, not only for this run.
+
 ## The paper's goal velocity, and what the pipeline does with harder requests
 
 With this project's link data the paper's goal velocity $(-0.53, 0.66, 0.03)$ needs
@@ -89,6 +108,14 @@ md(r"""
 ## A SCARA retarget with its speed-dependent torque limits
 
 Too fast in the library's 2 s, accepted when we allow 2.5 s.
+
+**What to look at.** The same figure for the SCARA (the accepted 2.5 s motion): the dashed limit
+of joint 1 is not constant, because the drive's torque limit falls with joint speed (method.md,
+the thesis's SCARA).  The check compares each interval's bound with the limit at the
+interval's joint-speed bound (the fastest the joint can turn there, tracking error included);
+the 2 s version was rejected on exactly that (joint 1's
+speed-dependent limit, in the reason printed below).  At 2.5 s the bound stays under the limit
+also where the limit dips.
 """)
 code(r"""
 rs = Retargeter("scara")

@@ -25,8 +25,6 @@ the gains do.
 """)
 
 code(r"""
-import matplotlib
-matplotlib.use("Agg")
 import numpy as np
 import deformopt
 from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants, interval_maxima

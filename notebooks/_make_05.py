@@ -30,8 +30,6 @@ The same steps on the command line: `deformopt simulate planar3dof --hidden payl
 """)
 
 code(r"""
-import matplotlib
-matplotlib.use("Agg")
 import tempfile, pathlib
 import numpy as np
 import deformopt

@@ -157,6 +157,6 @@ def plot_subdivision(ctrl, order: int = 1, levels: int = 7, duration: float = 1.
     ref = gaps[keep][0] * (pieces[keep][0] / pieces[keep]) ** 2
     ax.loglog(pieces[keep], ref, "k:", label="h^2 reference")
     ax.set_xlabel("pieces per segment (de Casteljau)")
-    ax.set_ylabel("gap")
+    ax.set_ylabel("bound - true sup [" + ("units", "units/s", f"units/s^{order}")[min(order, 2)] + "]")
     ax.legend(fontsize=8)
     return fig

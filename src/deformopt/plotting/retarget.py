@@ -26,7 +26,8 @@ def plot_retarget(result, sim_log=None, *, title: str | None = None):
     """
     robot = result.robot
     n = robot.dof
-    fig, axes = plt.subplots(1, n + 1, figsize=(4.2 * (n + 1), 3.6), constrained_layout=True)
+    # 3 in per panel: four panels (a 3-joint arm) stay 12 in wide, readable on a laptop screen
+    fig, axes = plt.subplots(1, n + 1, figsize=(3.0 * (n + 1), 3.2), constrained_layout=True)
     ax = axes[0]
     if result.accepted:
         ax.plot(result.x[:, 0], result.x[:, 1], "C0-", lw=2, label="deformed")
