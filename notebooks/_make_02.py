@@ -8,6 +8,10 @@ md, code = nb.md, nb.code
 md("""
 # 02 — Offline: optimal trajectories and the trajectory library
 
+**The question.** What does the online stage start from? Which optimal motions does the library
+hold, how different are they for different costs, how do they use the torque the drives have, and
+which part of the workspace does the shipped library cover?
+
 The offline stage (method.md §3) computes optimal task-space trajectories by Hermite–Simpson
 direct collocation solved with IPOPT, and stores many of them — for a grid of boundary states
 and several costs — in a **library** that the online stage deforms.
@@ -53,17 +57,31 @@ for cost in ["energy", "torque_rate", "jerk", "time"]:
     print(f"{cost:12s} {r.status.name:10s} T = {r.duration:.3f} s  int tau^2 dt = {energy:8.2f}  "
           f"max|tau| = {np.abs(r.tau).max(axis=0).round(2)}  {r.iterations} iterations, {1e3 * r.solve_time:.0f} ms")
 """)
+md("""
+**What to look at.** Left: the four tool paths between the same start (square) and goal (star);
+the dots are the collocation grid points. Right: the tool speed along each motion against time.
+""")
 code("""
 fig = plots.plot_trajectories(results)
 """)
 md("""
-The minimum-energy trajectory has the smallest $\\int \\tau^2 dt$ of the fixed-duration ones;
-minimum time is far faster and rides the (reserved) torque limits:
+**What it shows.** Same boundary states, four different motions: the cost decides the path, not
+only the timing. The three fixed-duration motions take 1 s and move gently; minimum time
+(red) is over in a fraction of that and reaches a much higher tool speed. The minimum-energy
+trajectory has the smallest $\\int \\tau^2 dt$ of the fixed-duration ones (printed above).
+
+**What to look at next.** The minimum-time torques per joint (blue, the collocation
+interpolant) against the drive limit (solid) and the planning limit with the 10 % reserve
+(dotted):
 """)
 code("""
 fig = plots.plot_torques(robot, results["time"])
 """)
 md("""
+**What it shows.** Bang-bang: every joint spends much of the motion on the dotted planning
+limit, switching sides a few times. The solid line is never reached: the reserve is left for the
+feedback and for the online deformation, whose torque the check of notebook 04 bounds.
+
 **Warm starts.** The NLP's boundary states, duration and cost weights are parameters, so a
 neighbouring result (same problem) starts IPOPT from its primal *and* dual solution:
 """)
@@ -105,7 +123,11 @@ md("""
 The shipped library (`precomputed/planar3dof/`, built from `precomputed/planar3dof.spec.toml`)
 covers goals around the paper's example and its deformed goal $(-0.23, 0.56, 0.64)$ with
 several goal velocities and costs. Each entry stores its per-interval offline bounds
-(method.md §4), so the online check never recomputes them:
+(method.md §4), so the online check never recomputes them.
+
+**What to look at.** Every stored goal in the task plane, coloured by cost, with its goal
+velocity as an arrow (scaled by 1/5); crosses mark entries whose solve did not converge; squares
+are the starts; the dashed box is the task region the library claims to cover.
 """)
 code("""
 shipped = lib.load("planar3dof")
@@ -117,12 +139,21 @@ print(f"nearest to the deformed goal: entry {i} ({e.cost_name}), goal {e.goal}, 
 print("sup ||xd|| per interval (first 5):", e.xd_bound[:5].round(3))
 """)
 md("""
+**What it shows.** The goals form a regular grid over the task box, most of them minimum-energy
+motions, a few minimum-time and torque-rate ones near the paper's goals, from a handful of
+starts; the arrows show the goal velocities stored with them. A request inside the dashed box has stored
+neighbours; the crossed entries did not converge and are never used (`Library.nearest` ranks
+converged entries only).
+
 ## 3. Path-constrained minimum time (SCARA)
 
 `min_time_along_path` fixes the path (a C2 spline through waypoints) and finds the fastest
 rest-to-rest motion along it under the SCARA's speed-dependent torque limits
 $\\max(-309.42, -1146 - 984.987\\,\\dot q_i) \\le \\tau_i \\le \\min(309.42, 1146 - 984.987\\,\\dot q_i)$.
-The duration converges as N grows:
+The duration converges as N grows.
+
+**What to look at.** The torques of the N = 40 solution (blue) against the speed-dependent limits
+(black, moving with the joint speed), then the arm along the path.
 """)
 code("""
 scara = deformopt.load_robot("scara")
@@ -131,6 +162,13 @@ path = {n: co.min_time_along_path(scara, waypoints, N=n) for n in (10, 20, 40)}
 for n, r in path.items():
     print(f"N = {n:3d}: {r.status.name}, t_f = {r.duration:.4f} s ({r.iterations} iterations)")
 fig = plots.plot_torques(scara, path[40])
+""")
+md("""
+**What it shows.** Time-optimal along a fixed path: joint 1 accelerates on its limit, follows
+the limit down as its speed grows until the drive has almost no torque left (near 1.16 rad/s,
+see `robots/scara.toml`), cruises there, and brakes on the other limit. The speed dependence,
+not the peak torque, sets the duration. Joint 2 never binds. The arm sweeps the path once, with the dashed line
+the commanded path:
 """)
 code("""
 fig = plots.plot_arm(scara, path[40], frames=6)

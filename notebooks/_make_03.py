@@ -10,12 +10,19 @@ md, code = nb.md, nb.code
 md(r"""
 # 03 — Online deformation: Laplacian trajectory editing and the Bernstein spline
 
+**The question.** A stored optimal motion ends at the wrong place. How do we bend it to the new
+boundary states in microseconds, keep what made it good, and know *in advance*, without
+sampling, how fast and how hard the bent motion can be on every interval? The torque check of
+notebook 04 needs exactly these velocity and acceleration bounds.
+
 A stored optimal trajectory is moved to new boundary conditions online (method.md section 4):
 
 * **discrete LTE** keeps the acceleration profile of the samples in the least-squares sense and meets new boundary positions and velocities;
 * its continuous limit is closed-form: the optimal trajectory **plus a cubic Bernstein spline** built from the changes of boundary position and velocity;
 * the spline's **control points bound** its velocity and acceleration on every interval of the **superimposed grid** (P20), which the torque-feasibility check (notebook 04) consumes.
 
+Eight figures: the bent paths, via points, the grid the check works on, the control polygon,
+the bounds against the true curves, how subdivision tightens them, and the QP with an obstacle.
 This notebook runs headless in CI on small settings.
 """)
 code(r"""
@@ -68,6 +75,8 @@ md(r"""
 ## Deform to a new goal
 
 The paper's deformed goal `(-0.23, 0.56, 0.64 rad)` with velocity `(-0.53, 0.66, 0.03)`, start unchanged. The deformation keeps the optimal trajectory's duration ("motion time is reduced to fit the time of the optimal trajectory"); `duration=` rescales time uniformly.
+
+**What to look at.** The tool path in the `(x, y)` plane: the stored optimum (dashed), bent to the new goal in the stored 1.6 s (blue) and stretched to 2.4 s (orange); the dots are the start and the goal.
 """)
 code(r"""
 goal = np.array([-0.23, 0.56, 0.64])
@@ -86,6 +95,13 @@ fine = spline_deformation(t_opt, x_opt, xd_opt, start=x_opt[0], goal=x_opt[-1]) 
 fig = plot_paths(fine.evaluate(ts)[0], {"deformed (1 segment)": one, "deformed, duration 2.4 s": slow})
 """)
 md(r"""
+**What it shows.** Both deformed paths leave the start tangent to the optimum (the change starts
+with zero position and velocity) and bend smoothly to the new goal, arriving with the requested
+velocity (errors printed above, at rounding level).  Stretching the time changes the path, not
+only the timing: the spline's inner control points sit `T dv / 3` from its ends (see the control
+polygon below), so over a longer duration `T` the same change of velocity pulls the path
+further out.
+
 With via points at the interior knots the spline becomes a clamped cubic spline, C2 at the knots:
 """)
 code(r"""
@@ -93,12 +109,19 @@ via = np.array([[0.02, 0.42, 0.75], [-0.12, 0.52, 0.7]])
 with_via = spline_deformation(t_opt, x_opt, xd_opt, start=x_opt[0], goal=goal, goal_vel=goal_vel, segments=3, via=via)
 print("via errors", np.abs(with_via.evaluate(with_via.knots[1:-1])[0] - via).max())
 fig = plot_paths(fine.evaluate(ts)[0], {"no via": three, "through 2 via points": with_via})
-fig = plot_spline(with_via, names=["x", "y", "phi"])
+fig = plot_spline(with_via, names=["x [m]", "y [m]", "phi [rad]"])
+""")
+md(r"""
+**What to look at.** First figure: the path without and with the two via points. Second: the
+deformation $D(t)$ added to each coordinate (blue) with the control polygon of each of its three
+cubic segments (red); grey lines are the knots.  The curve passes through the polygon's end
+points at the knots and stays inside the polygon's convex hull in between; that convex-hull
+property is what the bounds below rest on.
 """)
 md(r"""
 ## The superimposed grid (paper Fig. 3)
 
-The checker works on the union of the optimal trajectory's collocation grid and the deformation's segment knots; on each of its intervals `x` is cubic, `xd` quadratic and `xdd` linear.
+The checker works on the union of the optimal trajectory's collocation grid and the deformation's segment knots; on each of its intervals `x` is cubic, `xd` quadratic and `xdd` linear.  **What to look at:** the three rows of ticks; the bottom row is the union of the two above.
 """)
 code(r"""
 g = superimposed_grid(t_opt, three.knots)
@@ -107,20 +130,23 @@ fig, ax = plt.subplots(figsize=(8, 1.6), constrained_layout=True)
 ax.eventplot([t_opt, three.knots, g.t], lineoffsets=[2, 1, 0], colors=["k", "C3", "C0"], linelengths=0.6)
 ax.set_yticks([2, 1, 0], ["optimal grid", "LTE knots", "superimposed"])
 ax.set_xlabel("t [s]")
+ax.set_title("the grid the torque check works on");
 """)
 md(r"""
 ## The control polygon of the spline deformation
 
-For one segment of length `T` the control points are `a0 = dp0, a1 = dp0 + T dv0/3, a2 = dp1 - T dv1/3, a3 = dp1`.
+For one segment of length `T` the control points are `a0 = dp0, a1 = dp0 + T dv0/3, a2 = dp1 - T dv1/3, a3 = dp1`.  **What to look at:** with zero changes at the start (`dp0 = dv0 = 0`) the first two control points coincide at zero; the last two encode the change of goal position and velocity.
 """)
 code(r"""
 print(one.spline_ctrl[0])
-fig = plot_spline(one, names=["x", "y", "phi"])
+fig = plot_spline(one, names=["x [m]", "y [m]", "phi [rad]"])
 """)
 md(r"""
 ## Bounds against the true curves
 
 Per superimposed interval: the offline bound of the optimal trajectory plus the control-point bound (P20) of the spline restricted (de Casteljau) to that interval. Every bound must lie above the true norm.
+
+**What to look at.** The true norm of the velocity (left) and acceleration (right) of the deformed motion (black), the total bound per interval (orange steps) and its offline part, the stored optimum's own bound (green dashed). The task coordinates mix metres and radians, so the norms are in "units" (m or rad) per second.
 """)
 code(r"""
 fig = plot_bounds(one)
@@ -136,9 +162,15 @@ sup_ax = np.abs(xd).reshape(tt.shape + (3,)).max(axis=1)
 print("median relative slack of the per-axis velocity bounds: %.3f" % np.median(one.xd_bound_axis / np.maximum(sup_ax, 1e-12) - 1))
 """)
 md(r"""
+**What it shows.** Orange is above black on every interval (the printed minimum margins are
+positive): the bounds are sound.  They are not tight for the norm, because the sum of two
+separate bounds (optimum + spline) ignores that the two can partly cancel; the per-axis bounds
+from the combined control points are much tighter (the last line).
+""")
+md(r"""
 ## Subdivision tightens the control-point bound
 
-Bounding the whole spline segment at once (as P20 does per segment) is loose; cutting it by de Casteljau into `2^j` pieces closes the gap to the true sup like `h^2`.
+Bounding the whole spline segment at once (as P20 does per segment) is loose; cutting it by de Casteljau into `2^j` pieces closes the gap to the true sup like `h^2`.  **What to look at:** log-log, the gap between the control-point bound of the velocity and its true maximum against the number of pieces, with an `h^2` line for reference.  **What it shows:** the points follow the reference, a slope of -2: each doubling of the pieces cuts the gap about fourfold, which is why the pipeline's "more segments" fallback (up to 256 pieces) can rescue a motion whose bound was only just too loose.
 """)
 code(r"""
 ctrl = one.spline_ctrl[0]
@@ -176,6 +208,8 @@ md(r"""
 ## Inequality-constrained LTE (OSQP)
 
 A goal approached from above (`y` velocity -0.5 at the goal) makes the LTE overshoot in `y`; a half-plane obstacle `y <= 0.50` and a workspace box cut it. The QP is set up once and re-solved with warm starts as the goal moves. An unreachable goal gives status `INFEASIBLE`, not an exception.
+
+**What to look at.** The path of the optimum (dashed), of the free LTE (blue) and of the LTE with the constraints (orange); the red band is the obstacle.  **What it shows:** the free LTE enters the obstacle to come down onto the goal; the constrained one runs along the obstacle's edge and keeps the LTE's shape elsewhere.
 """)
 code(r"""
 n = 120
@@ -200,7 +234,8 @@ ax.plot(free.positions[:, 0], free.positions[:, 1], "C0", label="LTE")
 ax.plot(res.positions[:, 0], res.positions[:, 1], "C1", lw=2, label="LTE + obstacle (OSQP)")
 ax.axhline(0.50, color="C3", lw=1)
 ax.fill_between([-0.3, 0.3], 0.50, 0.56, color="C3", alpha=0.15)
-ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8)
+ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.set_title("LTE with an obstacle y <= 0.50 m")
+ax.legend(fontsize=8);
 """)
 
 nb.write("03_deformation.ipynb")

@@ -11,6 +11,10 @@ md, code = nb.md, nb.code
 md(r"""
 # 04 — Torque feasibility of a deformed trajectory, proven in closed loop
 
+**The question.** A deformed motion is about to be sent to the robot. Will the torque the
+controller commands stay within the drives' limits on the whole motion, whatever disturbance (in
+a stated class) the arm meets, and if not, where, why, and can other PD gains fix it?
+
 Before a deformed trajectory is executed, `deformopt.feasibility` bounds the torque the
 computed-torque + PD controller will command on every interval of the superimposed grid,
 for *any* disturbance in a stated class, and compares it with the limits (paper theorem
@@ -75,7 +79,10 @@ The verdict comes with the bound, the limit and the dominant term for every inte
 joint (`report.bound`, `report.limit`, `report.margin`, `report.dominant`).  Here the last
 intervals fail: the paper's goal velocity needs more than 7 rad/s at the elbow with the link
 data deformopt uses, above the joint-speed limits too, and near the goal the inertial term
-dominates.  The last rows:
+dominates.  The last rows, then the figure.
+
+**What to look at.** The bound of joint 2 on every interval, stacked by the term it is made of
+(inertial, feedback, Coriolis, gravity, friction), against the joint's torque limit (black line).
 """)
 
 code(r"""
@@ -87,6 +94,10 @@ fig = plot_terms(report, joint=1)
 """)
 
 md(r"""
+**What it shows.** For most of the motion the bound sits well below the limit; only the last
+intervals cross it, and the tall blue (inertial) blocks there show why: the motion must
+accelerate the arm into the fast goal state.  Gravity is a steady share, feedback a thin one.
+
 ### What re-tuning does
 
 With the amplitude-bounded disturbance every bound falls with `kp` (the feedback effort to
@@ -118,9 +129,12 @@ md(r"""
 
 The soundness claim, made visible: the plant is the model plus a worst-case bang-bang
 disturbance `w = -delta` (aligned with the error impulse response, which is positive); the
-simulated commanded torque stays below the per-interval bound.  Dashed: the paper's
-all-joint bound (one scalar against every joint's limit) and the per-joint bound with
-constants over the whole region instead of per interval.
+simulated commanded torque stays below the per-interval bound.
+
+**What to look at.** One panel per joint, logarithmic torque axis: the per-joint bound per
+interval (blue steps), the paper's all-joint bound (green dashed: one scalar compared with every
+joint's limit), the limit (black) and the simulated `|tau|` under the worst of the disturbances
+tried (orange).  The dip of the orange curve is where the torque changes sign.
 """)
 
 code(r"""
@@ -144,12 +158,21 @@ fig = plot_bounds(report_slow, simulated=first_log.tau_cmd, sim_t=first_log.t, r
 """)
 
 md(r"""
+**What it shows.** Orange stays under blue everywhere (printed above: never above the bound) and
+blue under black: the slow motion is proven feasible.  The paper's single scalar bound is looser
+than the per-joint one on joints 2 and 3, and on the weak wrist (joint 3) it exceeds the limit:
+bounding each joint separately is what accepts this motion.
+
 ## What the disturbance bound and the gains do
 
 `linf` mode: the error and its rate shrink with `kp`, the feedback effort does not, so a
 larger disturbance bound raises every bound by about `m_i * 1.27 delta`.  `paper` mode (an
 energy bound `||tau_d||_2 <= d`): the feedback term grows like `kp^(1/4)` while the errors
 shrink — a genuine trade-off, which is where the minimax re-tuning earns its keep.
+
+**What to look at.** The largest bound/limit ratio over the motion (1 is the limit; the dotted
+line) against the disturbance bound (first figure) and against a scale on the paper's gains
+(second figure).
 """)
 
 code(r"""
@@ -158,28 +181,45 @@ lin = [np.nanmax(FeasibilityChecker(robot, constants, kp, kv, DisturbanceBound.l
 scales = np.array([0.1, 0.3, 1.0, 3.0, 7.0])
 pap = [np.nanmax(FeasibilityChecker(robot, constants, kp * s, 2 * np.sqrt(kp * s), DisturbanceBound.paper(0.2)).check(slow).normalised) for s in scales]
 fig = plot_normalised({"linf: vs delta [rad/s^2]": (deltas, lin)}, xlabel="disturbance bound delta [rad/s^2]", title="amplitude-bounded disturbance")
-fig = plot_normalised({"paper, d = 0.2: vs kp / kp_paper": (scales, pap)}, xlabel="gain scale", title="energy-bounded disturbance")
+fig = plot_normalised({"paper, d = 0.2: vs kp / kp_paper": (scales, pap)}, xlabel="gain scale kp / kp_paper (kv = 2 sqrt(kp))", title="energy-bounded disturbance")
+""")
+
+md(r"""
+**What it shows.** First figure: the ratio grows with `delta`, slowly while the motion's own
+torque dominates, then in proportion once the disturbance does; above about `delta = 8 rad/s^2`
+this motion is no longer proven safe.  Second figure: with an energy bound the ratio *grows*
+with the gains (the feedback term grows like `kp^(1/4)`), the opposite of the amplitude-bounded
+case: stiffer is not safer, and the best gains depend on the motion and the bound, which is
+what the re-tuning below searches.
 """)
 
 md(r"""
 ## Re-tuning in action
 
-In paper mode with `d = 0.05 N m s^1/2`, the largest allowed gains make the motion infeasible
-(the feedback term); the minimax search finds gains in range that make it feasible, and the
-closed loop with them stays below the new bounds.
+In paper mode with `d = 0.1 N m s^1/2`, the largest allowed gains make the motion infeasible
+(the feedback term); the minimax search looks for gains in range that make it feasible, and we
+run the closed loop with them against the new bounds.
 """)
 
 code(r"""
-dist = DisturbanceBound.paper(0.05)
+dist = DisturbanceBound.paper(0.1)
 hi = robot.gains.kp_max
 stiff = FeasibilityChecker(robot, constants, hi, 2 * np.sqrt(hi), dist)
 before = stiff.check(slow)
 print("at kp_max:", before.status.name, f"(max bound/limit {np.nanmax(before.normalised):.2f})")
 res = retune(stiff, slow, report=before)
-print("retune:", res.status.name, "kp =", np.round(res.kp, 1), f"max bound/limit {res.objective:.2f}", f"({res.elapsed * 1e3:.1f} ms, {res.evaluations} gain vectors)")
+print("retune:", res.status.name, "kp =", np.round(res.kp, 1), f"max bound/limit {np.nanmax(res.report.normalised):.2f}", f"({res.elapsed * 1e3:.1f} ms, {res.evaluations} gain vectors)")
 log = simulate(robot, ref, kp=res.kp, kv=res.kv, disturbance=Disturbance.energy(constants.minv * dist.bound, slow.duration, seed=3, hold=0.02))
 sim = interval_maxima(res.report.t_grid, log.t, log.tau_cmd)
 print("closed loop at the tuned gains above the bound:", bool(np.any(sim > res.report.bound)))
+""")
+
+md(r"""
+**What it shows.** Under an energy-bounded disturbance, much softer gains (all three joints) lower
+the feedback share of the bound enough to bring the motion under the limits, and the simulated
+closed loop at those gains stays under the new bounds.  Together with the amplitude-bounded case
+above: which gains are safest depends on the disturbance class, which is why the class is part
+of the robot description and of every verdict.
 """)
 
 nb.write("04_feasibility.ipynb")

@@ -11,6 +11,11 @@ md, code = nb.md, nb.code
 md(r"""
 # 05 — Model against measurements: see where it fails, learn what is missing, add it
 
+**The question.** The torque check is only as good as the model behind it. Given a log from the
+arm, does the model explain the measured torques? If not, which physical effect is missing, and
+once it is added, how much does the honest disturbance bound shrink, and which motions does that
+let through?
+
 A robot model is a sum of named effects (method.md §8).  Here the "real" arm is the planar 3R
 arm carrying a **payload the model does not know about**: 0.5 kg at 3 cm beyond the tool.  We
 
@@ -52,6 +57,10 @@ estimated with a zero-phase Savitzky–Golay filter whose window follows from th
 the noise, see `deformopt.validation.log`).
 
 ## 1. Where the nominal model fails
+
+**What to look at.** Per joint, the residual (measured torque minus the model's) over time, with
+the green band of plus/minus three noise standard deviations; red shading marks where the
+residual is outside the band.
 """)
 
 code(r"""
@@ -61,8 +70,11 @@ fig = plot_residual_time(before)
 """)
 
 md(r"""
-The residual is far outside the noise band on every joint, all the time, and it is not white:
-the model misses something large.  The views against velocity, its sign, acceleration and pose
+**What it shows.** The residual is far outside the noise band on every joint, nearly all the
+time, and it is not white: the model misses something large.
+
+**What to look at next.** The same residual plotted, per joint (rows), against the quantity each
+effect depends on (columns).  The views against velocity, its sign, acceleration and pose
 are where each effect shows itself: Coulomb friction as a step at `sign(qd)`, viscous friction
 as a line against `qd`, an inertia error as a line against `qdd`, gravity on an unknown mass or
 a joint offset as a pattern over the pose.  Here there is no step and no single line: the
@@ -93,8 +105,11 @@ md(r"""
 ## 3. Add it and watch the error fall
 
 `fit` adds the effect, identifies its parameters (physically bounded: mass >= 0, friction >= 0,
-inertia > 0) and re-identifies the linear effects the model already has.  The ledger gives the
-held-out RMS per joint after each step; the dotted lines are the noise floors.
+inertia > 0) and re-identifies the linear effects the model already has.
+
+**What to look at.** The ledger: the held-out residual RMS per joint (log scale) for the nominal
+model and after adding the diagnosed effect; the dotted lines are the noise floors, the dashed
+ones 1.5 times them.
 """)
 
 code(r"""
@@ -102,6 +117,12 @@ result = fit(robot, mlog, add=[diag.verdict])
 print(result.table())
 print("payload truth:", hidden["payload"])
 fig = plot_ledger(result)
+""")
+
+md(r"""
+**What it shows.** Adding the payload takes every joint's error from up to a few newton-metres down to its
+noise floor (within the 1.5x band): nothing the log can see is left to explain, which the
+comparison and the diagnosis of the fitted model confirm:
 """)
 
 code(r"""
