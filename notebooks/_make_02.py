@@ -140,7 +140,7 @@ print("sup ||xd|| per interval (first 5):", e.xd_bound[:5].round(3))
 """)
 md("""
 **What it shows.** The goals form a regular grid over the task box, most of them minimum-energy
-motions, a few minimum-time and torque-rate ones near the paper's goals, from a handful of
+motions, some minimum-time and torque-rate ones (the legend counts them), from a handful of
 starts; the arrows show the goal velocities stored with them. A request inside the dashed box has stored
 neighbours; the crossed entries did not converge and are never used (`Library.nearest` ranks
 converged entries only).

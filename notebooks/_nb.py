@@ -13,7 +13,9 @@ folder, so a new ``_make_NN.py`` is covered without editing the test):
   writes nothing and fails when the stored notebook's cells differ from the generator's.
 * Draw with a ``deformopt.plotting`` ``plot_*`` function or with ``matplotlib.pyplot``
   (``plt.subplots``, ``plt.figure``). Jupyter's inline backend shows every pyplot figure when the
-  cell ends, also when it is assigned (``fig = plot_x(...)``). Never call ``matplotlib.use(...)``
+  cell ends, also when it is assigned (``fig = plot_x(...)``); do not also ``display`` it (it
+  would show twice), and end a cell whose last line returns an artist with ``;``
+  (``ax.legend();``) so that no ``<matplotlib...>`` text is stored. Never call ``matplotlib.use(...)``
   or ``%matplotlib`` with another backend (``Agg`` draws and throws the picture away), never
   ``plt.close`` a figure you want shown, and call ``display(fig)`` for a figure made without
   pyplot (``matplotlib.figure.Figure(...)``).
@@ -249,6 +251,10 @@ def check_images(nb) -> list[str]:
         if have < need:
             first = nb.cells[i].source.strip().splitlines()[0][:60] if nb.cells[i].source.strip() else ""
             problems.append(f"cell {i} ({first!r}) draws {need} figure(s) but shows {have} image(s)")
+    for i, cell in enumerate(nb.cells):
+        pngs = [o["data"]["image/png"] for o in cell.get("outputs", []) if "image/png" in o.get("data", {})]
+        if len(set(pngs)) < len(pngs):
+            problems.append(f"cell {i} shows the same image twice (a pyplot figure also passed to display)")
     if not any(cell_images(nb)):
         problems.append("the notebook holds no image output")
     wide = [w for w in image_widths(nb) if w > MAX_WIDTH_PX]

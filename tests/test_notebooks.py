@@ -80,24 +80,26 @@ def test_notebook_executes_and_shows_its_claims(name):
 
 
 def test_the_image_check_catches_hidden_figures():
-    """A closed figure, a figure made without pyplot and a non-inline backend each fail the check."""
+    """A closed figure, a figure made without pyplot and not displayed, a pyplot figure displayed
+    twice and a non-inline backend each fail the check; a shown figure passes."""
     nb = nbformat.v4.new_notebook(
         cells=[
             nbformat.v4.new_code_cell("import matplotlib.pyplot as plt\nfig, ax = plt.subplots(figsize=(2, 2))\nax.plot([0, 1], [0, 1])"),
             nbformat.v4.new_code_cell("fig, ax = plt.subplots(figsize=(2, 2))\nplt.close(fig)"),
             nbformat.v4.new_code_cell("from matplotlib.figure import Figure\nf = Figure(figsize=(2, 2))\nf.subplots().plot([0, 1])"),
             nbformat.v4.new_code_cell("g = Figure(figsize=(2, 2))\ng.subplots().plot([0, 1])\ndisplay(g)"),
+            nbformat.v4.new_code_cell("fig, ax = plt.subplots(figsize=(2, 2))\ndisplay(fig)"),
             nbformat.v4.new_code_cell("import matplotlib\nmatplotlib.use('Agg')"),
             nbformat.v4.new_code_cell("fig = plt.figure(figsize=(2, 2))"),
         ],
         metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}},
     )
     _nb.execute(nb, timeout=60)
-    assert _nb.figure_sites(nb) == [1, 1, 1, 1, 0, 1]
+    assert _nb.figure_sites(nb) == [1, 1, 1, 1, 1, 0, 1]
     # the inline backend shows a pyplot figure at the end of its cell, and a displayed Figure
     assert _nb.cell_images(nb)[0] == 1 and _nb.cell_images(nb)[3] == 1
     problems = _nb.check_images(nb)
-    assert [p.split(" ")[1] for p in problems] == ["4", "1", "2", "5"], problems
+    assert [p.split(" ")[1] for p in problems] == ["5", "1", "2", "6", "4"], problems
 
 
 def test_algorithm_modules_never_import_matplotlib():
