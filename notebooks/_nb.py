@@ -54,8 +54,9 @@ __all__ = [
 ]
 
 FOLDER = pathlib.Path(__file__).resolve().parent
-# Seconds one cell may run (the slowest cells build a small library or search 300 retarget requests).
-CELL_TIMEOUT = 600
+# Seconds one cell may run: the slowest (a search over retarget requests in 05) takes about a
+# minute on a loaded 2-core machine; a hung cell must not eat the CI budget.
+CELL_TIMEOUT = 300
 # Widest stored image, px: a 12 in figure at 100 dpi, which a laptop screen shows unscaled.
 MAX_WIDTH_PX = 1300
 # Source fragments that hide every figure of a notebook (a non-inline backend).
