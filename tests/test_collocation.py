@@ -256,7 +256,7 @@ def test_min_time_along_path_converges_and_stays_on_path(robots, name):
         wp = np.array([PAPER_START, [0.1, 0.42, 0.7], PAPER_GOAL])
     else:
         wp = np.array([SCARA_START, [0.6, 0.6], SCARA_GOAL])
-    res = {N: co.min_time_along_path(r, wp, N=N) for N in (12, 24, 48)}
+    res = {N: co.min_time_along_path(r, wp, N=N, method="collocation") for N in (12, 24, 48)}
     assert all(v.ok for v in res.values())
     d = [res[N].duration for N in (12, 24, 48)]
     assert abs(d[1] - d[2]) < abs(d[0] - d[2]) + 1e-9
@@ -310,7 +310,7 @@ def test_min_time_along_the_thesis_circle_matches_the_published_time(robots):
     t_f is 3.683 s (PMP shooting after Bobrow et al.; 3.727 s by the thesis's dynamic programming)."""
     s = np.linspace(0, 2 * np.pi, 25)
     wp = np.column_stack([0.55 - np.sqrt(0.125) * np.cos(s), 0.55 + np.sqrt(0.125) * np.sin(s)])
-    res = co.min_time_along_path(robots["scara"], wp, N=50, velocity_limits=False)
+    res = co.min_time_along_path(robots["scara"], wp, N=50, velocity_limits=False, method="collocation")
     assert res.ok
     assert res.duration == pytest.approx(3.683, rel=0.01)
     lo, hi = robots["scara"].torque_limits(res.qd)

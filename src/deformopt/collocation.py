@@ -49,7 +49,7 @@ import numpy as np
 
 from ._validate import finite_array
 from .bernstein import hermite_to_bezier, quadratic_abs_max
-from .errors import InputError, SingularityError, UnreachableError
+from .errors import InfeasibleGoal, InputError, SingularityError, UnreachableError
 
 __all__ = [
     "Status",
@@ -89,6 +89,13 @@ class Status(enum.Enum):
     def ok(self) -> bool:
         """Whether the solution can be used (converged or acceptable)."""
         return self in (Status.CONVERGED, Status.ACCEPTABLE)
+
+    @classmethod
+    def from_ipopt(cls, stats: dict) -> "Status":
+        """The status of an IPOPT run from casadi's ``solver.stats()`` (a usable status only
+        when IPOPT also reports success)."""
+        status = _IPOPT_STATUS.get(stats.get("return_status", "unknown"), cls.SOLVER_ERROR)
+        return status if stats.get("success", False) or not status.ok else cls.SOLVER_ERROR
 
 
 _IPOPT_STATUS = {
@@ -1215,9 +1222,7 @@ class CollocationProblem:
             iters += int(stats.get("iter_count", 0))
         wall = time.perf_counter() - t1
         ret = stats.get("return_status", "unknown")
-        status = _IPOPT_STATUS.get(ret, Status.SOLVER_ERROR)
-        if not stats.get("success", False) and status.ok:
-            status = Status.SOLVER_ERROR
+        status = Status.from_ipopt(stats)
         xv = np.asarray(sol["x"], float).ravel()
         state = SolverState(self.key, xv, np.asarray(sol["lam_x"], float).ravel(), np.asarray(sol["lam_g"], float).ravel())
         if not np.all(np.isfinite(xv)):
@@ -1313,80 +1318,118 @@ def solve(robot, start, goal, *, start_vel=None, goal_vel=None, cost="energy", d
 # --------------------------------------------------------------------------------------------
 # path-constrained minimum time
 # --------------------------------------------------------------------------------------------
-def _path_spline(waypoints: np.ndarray):
-    """A C2 cubic spline through ``waypoints`` in chord-length parametrisation, as casadi SX of ``s``."""
-    from scipy.interpolate import CubicSpline
-
-    seg = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-    if np.any(seg <= 1e-9):
-        raise InputError("waypoints must be distinct (two consecutive waypoints coincide)")
-    knots = np.concatenate([[0.0], np.cumsum(seg)])
-    spline = CubicSpline(knots, waypoints, axis=0, bc_type="natural")
+def _path_spline(path):
+    """The cubic spline of a :class:`~deformopt.path.GeometricPath` as casadi SX of ``s``."""
+    knots, coef = path.knots, path.spline.c
     s = ca.SX.sym("s")
     expr = None
     # Nested if_else from the last piece down: piece k covers [knots[k], knots[k+1]).
-    for k in range(len(seg) - 1, -1, -1):
-        c = spline.c[:, k, :]  # (4, dim), highest power first
+    for k in range(len(knots) - 2, -1, -1):
+        c = coef[:, k, :]  # (4, dim), highest power first
         ds = s - knots[k]
         poly = ca.DM(c[3]) + ds * (ca.DM(c[2]) + ds * (ca.DM(c[1]) + ds * ca.DM(c[0])))
         expr = poly if expr is None else ca.if_else(s < knots[k + 1], poly, expr)
-    return s, expr, spline, float(knots[-1])
+    return s, expr
 
 
-def min_time_along_path(robot, waypoints, *, N: int = 60, torque_reserve: float = 0.0,
-                        settings: SolverSettings | None = None, velocity_limits: bool = True) -> TrajectoryResult:
-    """Minimum-time motion from rest to rest along a fixed task-space path under the torque limits.
+def min_time_along_path(robot, waypoints, *, N: int | None = None, torque_reserve: float = 0.0, settings=None,
+                        velocity_limits: bool = True, space: str = "task", start_speed: float = 0.0, end_speed: float = 0.0,
+                        qdd_max=None, method: str = "grid") -> TrajectoryResult:
+    """Minimum-time motion along a fixed path through ``waypoints`` under the robot's limits.
 
-    The path is the natural C2 cubic spline through ``waypoints`` in chord-length
-    parametrisation ``x = p(s)``, ``s in [0, S]``.  The collocation core runs on the path
-    coordinate ``y = s`` with the path dynamics ``tau = ID(p(s), p'(s) sd, p'(s) sdd + p''(s) sd^2)``
-    (TOPP-style), with the robot's torque limits (speed-dependent ones included), joint speed
-    limits and the torque reserve.
+    The path is the natural C2 cubic spline through the waypoints in chord-length
+    parametrisation, ``s in [0, S]`` (:class:`deformopt.path.GeometricPath`).
 
     Parameters
     ----------
     robot : Robot or str
     waypoints : (K, dim) array
-        At least 2 task poses; every point of the spline must be reachable.
-    N : int
-        Grid intervals of the time discretisation.
+        At least 2 task poses (``space="task"``) or joint angles (``space="joint"``).
+    N : int, optional
+        ``method="grid"``: intervals of the grid of the path coordinate (default
+        ``PathSettings().grid``, 1000).  ``method="collocation"``: intervals of the time grid
+        (default 60).
     torque_reserve : float
-        Fraction of the limits held back.
-    settings : SolverSettings, optional
+        Fraction of the torque limits held back.
+    settings : PathSettings or SolverSettings, optional
+        The numerics of the chosen method.
     velocity_limits : bool
         Also enforce the joint speed limits.
+    space : {"task", "joint"}
+    start_speed, end_speed : float
+        Path speed at the ends (path units/s; 0: at rest).
+    qdd_max : (dof,) array, optional
+        Joint acceleration limits, rad/s^2 (grid method only).
+    method : {"grid", "collocation"}
+        ``"grid"`` (default, :func:`deformopt.path.time_optimal`): the convex path-coordinate
+        form on a fixed grid of ``s``; its cost does not depend on the number of waypoints,
+        and the result is sampled at the controller rate and checked there.  ``"collocation"``:
+        Hermite–Simpson collocation of the path coordinate in time with the spline inside the
+        NLP (its cost grows with the waypoints; task-space waypoints only; kept for friction
+        laws beyond viscous and Coulomb, which the grid method rejects).
 
     Returns
     -------
     TrajectoryResult
-        On a uniform time grid, with the task-space values ``x = p(s)``, ``xd``, ``xdd`` at the
-        grid points (``start``/``goal`` the first and last waypoints, both at rest).
+        ``method="grid"``: at the controller rate (``PathSettings.rate_hz``), ``tau`` the
+        robot's inverse dynamics at the samples.  ``"collocation"``: on the uniform time grid.
+
+    Raises
+    ------
+    InfeasibleGoal
+        The grid method found no speed profile (e.g. an end speed too high to stop within the
+        path).
 
     Notes
     -----
-    The duration converges as ``N`` grows.  On the thesis's SCARA circle (§2.5.1, published
-    time-optimal ``t_f = 3.683 s`` by PMP shooting, 3.727 s by its dynamic programming) it gives
-    3.660, 3.678, 3.6755, 3.6757 s for N = 25, 50, 100, 200 (``benchmarks/bench_collocation.py``,
-    ``tests/test_collocation.py``).  Along a path the one path acceleration cannot make every
-    joint torque linear, so the controls here are piecewise quadratic (``linear_controls=False``);
-    torque switches are resolved to one grid interval.
+    On the thesis's SCARA circle (§2.5.1, published time-optimal ``t_f = 3.683 s`` by PMP
+    shooting, 3.727 s by its dynamic programming) the grid method gives 3.6896, 3.6829, 3.6796,
+    3.6778 s for grids of 250, 500, 1000, 2000 intervals (first-order convergence from above:
+    every grid's answer holds the limits); the collocation route gives 3.660, 3.678, 3.6755,
+    3.6757 s for N = 25, 50, 100, 200 time intervals.
     """
+    from .path import GeometricPath, PathSettings, time_optimal  # path builds on this module
+
+    if method == "grid":
+        if settings is not None and not isinstance(settings, PathSettings):
+            raise InputError(f"method='grid' takes PathSettings, got {type(settings).__name__}")
+        sett = settings or PathSettings()
+        if N is not None:
+            sett = dataclasses.replace(sett, grid=N)
+        res = time_optimal(robot, GeometricPath.through(waypoints, space), start_speed=start_speed, end_speed=end_speed,
+                           torque_reserve=torque_reserve, velocity_limits=velocity_limits, qdd_max=qdd_max, settings=sett)
+        if res.trajectory is None:
+            raise InfeasibleGoal(f"no motion along the path: {res.message}")
+        return res.trajectory
+    if method != "collocation":
+        raise InputError(f"method must be 'grid' or 'collocation', got {method!r}")
+    if space != "task" or qdd_max is not None:
+        raise InputError("method='collocation' takes task-space waypoints without qdd_max; use method='grid'")
+    if settings is not None and not isinstance(settings, SolverSettings):
+        raise InputError(f"method='collocation' takes SolverSettings, got {type(settings).__name__}")
+    return _min_time_collocation(robot, GeometricPath.through(waypoints, "task"), 60 if N is None else N, torque_reserve,
+                                 settings, velocity_limits, float(start_speed), float(end_speed))
+
+
+def _min_time_collocation(robot, path, N, torque_reserve, settings, velocity_limits, v0, v1) -> TrajectoryResult:
+    """The collocation route: the collocation core on ``y = s`` with the path dynamics
+    ``tau = ID(p(s), p'(s) sd, p'(s) sdd + p''(s) sd^2)`` (TOPP-style), the torque limits
+    (speed-dependent ones included), joint speed limits and the torque reserve.  Along a path
+    the one path acceleration cannot make every joint torque linear, so the controls are
+    piecewise quadratic (``linear_controls=False``); torque switches are resolved to one grid
+    interval."""
     if isinstance(robot, str):
         from .models import load_robot
 
         robot = load_robot(robot)
-    wp = finite_array("waypoints", waypoints)
+    wp = path.waypoints
     dim = robot.task_dim
-    if wp.ndim != 2 or wp.shape[1] != dim or wp.shape[0] < 2:
-        raise InputError(f"waypoints must have shape (K, {dim}) with K >= 2, got {wp.shape}")
-    s, p_expr, spline, S = _path_spline(wp)
-    # Reachability of the whole path before IPOPT (dense check; the IK raises UnreachableError).
-    dense = spline(np.linspace(0, S, 40 * (len(wp) - 1) + 1))
-    qs = robot.inverse_kinematics(dense)
-    margin = Constraints().singularity_margin
-    el = robot.kinematics.elbow * qs[:, 1]
-    if np.any(el < margin) or np.any(el > np.pi - margin):
-        raise SingularityError("the path passes within 0.05 rad of an elbow singularity; move the waypoints inward")
+    if wp.shape[1] != dim:
+        raise InputError(f"waypoints must have shape (K, {dim}), got {wp.shape}")
+    s, p_expr = _path_spline(path)
+    S = path.length
+    # Reachability of the whole path before IPOPT (dense check: UnreachableError, SingularityError).
+    path.joint(robot, np.linspace(0, S, 40 * (len(wp) - 1) + 1))
     sd, sdd = ca.SX.sym("sd"), ca.SX.sym("sdd")
     dp = ca.jacobian(p_expr, s)
     ddp = ca.jacobian(dp, s)
@@ -1413,7 +1456,7 @@ def min_time_along_path(robot, waypoints, *, N: int = 60, torque_reserve: float 
     prob = CollocationProblem(system, N, cost="time", settings=settings)
     # A slow initial guess (about 3 s per metre of path): feasible torques, IPOPT shortens it.
     T0 = max(0.5, 3.0 * S)
-    raw = prob.solve([0.0], [S], [0.0], [0.0], T0, torque_reserve=torque_reserve)
+    raw = prob.solve([0.0], [S], [v0], [v1], T0, torque_reserve=torque_reserve)
     sv, sdv = raw.x[:, 0], raw.xd[:, 0]
     sddv = raw.xdd[:, 0]
     pfun = ca.Function("p", [s], [p_expr, dp, ddp])
@@ -1426,8 +1469,8 @@ def min_time_along_path(robot, waypoints, *, N: int = 60, torque_reserve: float 
     q, qd, qdd = jm(X, Xd, Xdd) if ok else (X, Xd, Xdd)
     b = hermite_interval_bounds(raw.t, X, Xd)
     return dataclasses.replace(
-        raw, x=X, xd=Xd, xdd=Xdd, q=q, qd=qd, qdd=qdd, start=wp[0].copy(), goal=wp[-1].copy(), start_vel=np.zeros(dim),
-        goal_vel=np.zeros(dim), xd_bound=b.xd_norm, xdd_bound=b.xdd_norm, xd_bound_axis=b.xd_axis, xdd_bound_axis=b.xdd_axis,
+        raw, x=X, xd=Xd, xdd=Xdd, q=q, qd=qd, qdd=qdd, start=wp[0].copy(), goal=wp[-1].copy(), start_vel=Xd[0].copy(),
+        goal_vel=Xd[-1].copy(), xd_bound=b.xd_norm, xdd_bound=b.xdd_norm, xd_bound_axis=b.xd_axis, xdd_bound_axis=b.xdd_axis,
         q_range=_q_range(jm, raw.t, X, Xd) if ok else raw.q_range, cost_name="time_along_path", joint_map=jm, xdd_centre=None,
         solver_state=None,
     )
