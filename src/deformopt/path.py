@@ -192,7 +192,7 @@ class PathSettings:
     grid: int = 1000
     rate_hz: float = 1000.0
     limit_tol: float = 1e-6
-    refine_rounds: int = 4
+    refine_rounds: int = 8
     tol: float = 1e-9
     max_iter: int = 500
     max_wall_time: float = 60.0
@@ -219,10 +219,14 @@ class PathSettings:
             "print_time": False,
             "error_on_fail": False,
             "calc_lam_p": False,
+            # No relaxation of the bounds: b >= 0 holds strictly at every iterate (sqrt(b) is evaluated).
+            "ipopt.bound_relax_factor": 0.0,
         }
         if warm:
             # A re-solve after tightening a few rows: the previous primal-dual point is near optimal.
-            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-7, "ipopt.mu_strategy": "monotone",
+            # Measured (grid 1000): mu_init 1e-9 needs 5-6 iterations per re-solve on the thesis
+            # circle and the planar arm's path, 1e-7 needs 8-12 and 1e-6 up to 18.
+            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-9, "ipopt.mu_strategy": "monotone",
                          "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
                          "ipopt.warm_start_slack_bound_push": 1e-9})
         return opts
@@ -470,18 +474,21 @@ def _guess(rows: _Rows) -> np.ndarray:
 # checks
 # --------------------------------------------------------------------------------------------
 def _excess(robot, q, qd, qdd, tau, lim):
-    """Per point and joint: torque, speed and acceleration excess over the limits (relative to
-    each limit's magnitude), from the robot's own torque limits."""
+    """Per point and joint, the excess over each side of each limit, relative to the limit's
+    magnitude, from the robot's own torque limits: ``(tau over hi, tau under lo, |qd| over
+    qd_max, qdd over qdd_max, qdd under -qdd_max)``, each (M, dof) (``-inf`` where a limit is off)."""
     lo, hi = robot.torque_limits(qd)
     k = 1.0 - lim.reserve
-    e_tau = np.maximum(tau - k * hi, k * lo - tau) / robot.limits.torque.magnitude
-    e_qd = (np.abs(qd) - robot.limits.qd_max) / robot.limits.qd_max if lim.velocity else np.full_like(qd, -np.inf)
-    e_qdd = (np.abs(qdd) - lim.qdd_max) / lim.qdd_max if lim.qdd_max is not None else np.full_like(qdd, -np.inf)
-    return e_tau, e_qd, e_qdd
+    mag = robot.limits.torque.magnitude
+    off = np.full_like(qd, -np.inf)
+    e_qd = (np.abs(qd) - robot.limits.qd_max) / robot.limits.qd_max if lim.velocity else off
+    if lim.qdd_max is None:
+        return (tau - k * hi) / mag, (k * lo - tau) / mag, e_qd, off, off
+    return (tau - k * hi) / mag, (k * lo - tau) / mag, e_qd, (qdd - lim.qdd_max) / lim.qdd_max, (-lim.qdd_max - qdd) / lim.qdd_max
 
 
-def _summary(e_tau, e_qd, e_qdd) -> LimitCheck:
-    return LimitCheck(float(e_tau.max()), float(e_qd.max()), float(e_qdd.max()), int(e_tau.shape[0]))
+def _summary(e) -> LimitCheck:
+    return LimitCheck(float(np.maximum(e[0], e[1]).max()), float(e[2].max()), float(np.maximum(e[3], e[4]).max()), int(e[0].shape[0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -523,7 +530,7 @@ def time_optimal(robot, path, *, start_speed: float = 0.0, end_speed: float = 0.
     The limits are checked with the robot's own inverse dynamics and torque limits at every
     grid point (with the acceleration before and after it), at every controller sample, and at
     ``s_k + (1/4, 1/2, 3/4) ds`` inside every grid interval (where the torque between grid
-    points bulges most).  Rows of intervals with a point over a limit are tightened by the
+    points bulges most).  Rows of intervals with a point over a limit are tightened by twice the
     excess (cumulatively) and the problem is re-solved from its solution, at most
     ``settings.refine_rounds`` times.
     """
@@ -558,7 +565,8 @@ def time_optimal(robot, path, *, start_speed: float = 0.0, end_speed: float = 0.
     nlp = _nlp(N, R, settings)
     p = np.concatenate([[b0, bN, ds], rows.A.ravel(order="F"), rows.C.ravel(order="F"), rows.D.ravel(order="F")])
     ubx = rows.bmax[1:-1].copy()
-    shrink = np.zeros((N, R))  # tightening of the rows of each interval (both ends), row units
+    # Tightening of the upper and the lower bound of the rows of each interval (both ends), row units.
+    shrink = np.zeros((2, N, R))
     tol = settings.limit_tol
     # The rows hold half the tolerance back, so that the exact check after the solve passes
     # with IPOPT's own constraint tolerance.
@@ -568,14 +576,25 @@ def time_optimal(robot, path, *, start_speed: float = 0.0, end_speed: float = 0.
     iterations, solve_time, rounds = 0, 0.0, 0
     inner = np.array([0.25, 0.5, 0.75])
     while True:
-        lbg = np.concatenate([(rows.lo[j] + margin + shrink).ravel(order="F") for j in (slice(0, N), slice(1, N + 1))])
-        ubg = np.concatenate([(rows.hi[j] - margin - shrink).ravel(order="F") for j in (slice(0, N), slice(1, N + 1))])
+        lbg = np.concatenate([(rows.lo[j] + margin + shrink[1]).ravel(order="F") for j in (slice(0, N), slice(1, N + 1))])
+        ubg = np.concatenate([(rows.hi[j] - margin - shrink[0]).ravel(order="F") for j in (slice(0, N), slice(1, N + 1))])
+        if np.any(lbg > ubg):
+            status, stats = Status.SOLVER_ERROR, {"return_status": "tightened rows left no room: the grid is too coarse"}
+            break
         t1 = time.perf_counter()
         sol = solver(**args, lbg=lbg, ubg=ubg)
         solve_time += time.perf_counter() - t1
         stats = solver.stats()
         iterations += int(stats.get("iter_count", 0))
         status = Status.from_ipopt(stats)
+        if not status.ok and solver is nlp.warm:  # the tightened problem from scratch
+            log.debug("warm re-solve failed (%s); solving cold", stats.get("return_status"))
+            t1 = time.perf_counter()
+            sol = nlp.cold(x0=np.minimum(_guess(rows), 0.9 * ubx), p=p, lbx=0.0, ubx=ubx, lbg=lbg, ubg=ubg)
+            solve_time += time.perf_counter() - t1
+            stats = nlp.cold.stats()
+            iterations += int(stats.get("iter_count", 0))
+            status = Status.from_ipopt(stats)
         b = np.concatenate([[b0], np.asarray(sol["x"], float).ravel(), [bN]])
         if not status.ok or not np.all(np.isfinite(b)) or b.min() < -1e-12 * max(1.0, b.max()):
             return _failed(robot, path, status, stats, s_grid, iterations, rounds, solve_time, t_start)
@@ -587,8 +606,8 @@ def time_optimal(robot, path, *, start_speed: float = 0.0, end_speed: float = 0.
         s_in = (s_grid[:-1, None] + ds * inner[None, :]).ravel()
         probes = [samples, prof.at_s(s_in, np.repeat(np.arange(N), inner.size))]
         e = [_excess(robot, *_joint_state(robot, path, st)[:4], lim) for st in probes]
-        sample_check = _summary(*e[0])
-        inner_check = _summary(*e[1])
+        sample_check = _summary(e[0])
+        inner_check = _summary(e[1])
         done = sample_check.ok(tol) and grid_check.ok(tol) and inner_check.ok(tol)
         if done or rounds >= settings.refine_rounds:
             break
@@ -666,24 +685,27 @@ def _task_state(robot, path, state):
 
 
 def _tighten(shrink, ubx, rows: _Rows, probes, excesses, b, tol, N):
-    """Tighten (in place) the rows of every interval with a point over a torque or acceleration
-    limit by the excess plus the tolerance, and the speed bounds at the ends of intervals with a
-    point over a speed limit by the relative excess; return the count of such points and ``ubx``."""
+    """Tighten (in place) the bound on the exceeded side of the rows of every interval with a
+    point over a torque or acceleration limit, by twice the excess plus the tolerance (tightening
+    by the excess alone left a quarter of it after each round on coarse grids; twice removes it
+    in one or two), and the speed bounds at the ends of intervals with a point over a speed limit
+    by the relative excess; return the count of such points and ``ubx``."""
     over = 0
     full = np.concatenate([[np.inf], ubx, [np.inf]])
     n_joint = int(rows.joint.max()) + 1
-    for (_, _, _, k), (e_tau, e_qd, e_qdd) in zip(probes, excesses):
-        for kind, e in ((rows.torque, e_tau), (~rows.torque, e_qdd)):
-            i, j = np.nonzero(e > -0.5 * tol)  # (point, joint) pairs over the limit
-            if kind.any() and i.size:
-                over += i.size
-                worst = np.zeros((N, n_joint))
-                np.maximum.at(worst, (k[i], j), e[i, j] + tol)
-                shrink += np.where(kind[None, :], worst[:, rows.joint], 0.0) * rows.mag[None, :]
-        bad = np.flatnonzero((e_qd > -0.5 * tol).any(axis=1))
+    for (_, _, _, k), e in zip(probes, excesses):
+        for side in (0, 1):  # the upper bound, the lower bound
+            for kind, ex in ((rows.torque, e[side]), (~rows.torque, e[3 + side])):
+                i, j = np.nonzero(ex > -0.5 * tol)  # (point, joint) pairs over the limit
+                if kind.any() and i.size:
+                    over += i.size
+                    worst = np.zeros((N, n_joint))
+                    np.maximum.at(worst, (k[i], j), 2.0 * ex[i, j] + tol)
+                    shrink[side] += np.where(kind[None, :], worst[:, rows.joint], 0.0) * rows.mag[None, :]
+        bad = np.flatnonzero((e[2] > -0.5 * tol).any(axis=1))
         over += bad.size
         for i in bad:
-            f = (1.0 - 2.0 * tol) / (1.0 + max(float(e_qd[i].max()), 0.0))
+            f = (1.0 - 2.0 * tol) / (1.0 + max(float(e[2][i].max()), 0.0))
             for j in (k[i], k[i] + 1):
                 full[j] = min(full[j], b[j] * f * f)
     return over, full[1:-1]
@@ -703,7 +725,7 @@ def _grid_check(robot, q, dq, ddq, prof: _Profile, lim: _Limits) -> LimitCheck:
         qd = dq[j] * prof.v[j, None]
         qdd = dq[j] * prof.a[:, None] + ddq[j] * (prof.v[j] ** 2)[:, None]
         parts.append(_excess(robot, q[j], qd, qdd, robot.inverse_dynamics(q[j], qd, qdd), lim))
-    return _summary(*(np.concatenate([p[i] for p in parts]) for i in range(3)))
+    return _summary([np.concatenate([p[i] for p in parts]) for i in range(5)])
 
 
 def _failed(robot, path, status, stats, s_grid, iterations, rounds, solve_time, t_start) -> PathResult:
