@@ -4,8 +4,9 @@ Rows (all measured in one run, side by side):
 
 * the thesis circle (SCARA, speed-dependent limits) through 61 and 1,000 waypoints: duration,
   wall and CPU time of ``deformopt.path.time_optimal`` (grid of 1,000 intervals);
-* scaling: wall time against 100 / 1,000 / 10,000 waypoints (the plot is written to
-  ``docs/path_scaling.png``, or ``out/path_scaling.png`` with ``--quick``);
+* scaling: wall and CPU time against 100 / 1,000 / 10,000 waypoints (the plot, of CPU time,
+  which a shared machine inflates less than wall time, is written to ``docs/path_scaling.png``,
+  or ``out/path_scaling.png`` with ``--quick``);
 * TOPP-RA (``pip install deformopt[compare]``) on the same paths with box torque limits (the
   SCARA with its peak torque only, the planar arm without its viscous friction, which TOPP-RA's
   torque constraint cannot express): durations, wall times, TOPP-RA's converged duration on a
@@ -136,20 +137,23 @@ def _scaling_rows(quick: bool) -> tuple[list[dict], dict, dict]:
     ks = (100, 1000, 10000)
     grid = [_median_run(lambda k=k: P.time_optimal(scara, thesis_circle(k)), 1 if quick else 3) for k in ks]
     counts["deformopt path grid (1000), speed-dependent limits"] = ks
-    walls["deformopt path grid (1000), speed-dependent limits"] = [g[1] for g in grid]
+    walls["deformopt path grid (1000), speed-dependent limits"] = [g[2] for g in grid]
     for k, (r, wall, cpu) in zip(ks, grid):
         rows.append({"name": f"scaling: deformopt grid 1000, {k} waypoints", "value": wall, "unit": "s", "goal": "flat",
                      "note": f"CPU {cpu:.3f} s; T = {r.duration:.5f} s"})
     gb = [_median_run(lambda k=k: P.time_optimal(box, thesis_circle(k), velocity_limits=False), 1 if quick else 3) for k in ks]
     counts["deformopt path grid (1000), peak torque only"] = ks
-    walls["deformopt path grid (1000), peak torque only"] = [g[1] for g in gb]
+    walls["deformopt path grid (1000), peak torque only"] = [g[2] for g in gb]
+    for k, (r, wall, cpu) in zip(ks, gb):
+        rows.append({"name": f"scaling: deformopt grid 1000 (peak only), {k} waypoints", "value": wall, "unit": "s", "goal": "",
+                     "note": f"CPU {cpu:.3f} s; T = {r.duration:.5f} s"})
     run = _toppra(box, P.GeometricPath.through(thesis_circle(100)), 1000)
     if run is not None:
         tp = []
         for k in ks:
             run = _toppra(box, P.GeometricPath.through(thesis_circle(k)), 1000)
             (traj, _), wall, cpu = _median_run(run, 1 if quick else 3)
-            tp.append(wall)
+            tp.append(cpu)
             rows.append({"name": f"scaling: TOPP-RA grid 1000 (peak only), {k} waypoints", "value": wall, "unit": "s", "goal": "",
                          "note": f"CPU {cpu:.3f} s; T = {traj.duration:.5f} s"})
         counts["TOPP-RA grid 1000, peak torque only"] = ks
@@ -158,7 +162,7 @@ def _scaling_rows(quick: bool) -> tuple[list[dict], dict, dict]:
     col = [_timed(lambda k=k: co.min_time_along_path(scara, thesis_circle(k), N=100, velocity_limits=False, method="collocation"))
            for k in kc]
     counts["deformopt collocation route (N = 100)"] = kc
-    walls["deformopt collocation route (N = 100)"] = [c[1] for c in col]
+    walls["deformopt collocation route (N = 100)"] = [c[2] for c in col]
     for k, (r, wall, cpu) in zip(kc, col):
         rows.append({"name": f"scaling: collocation route N=100, {k} waypoints", "value": wall, "unit": "s", "goal": "",
                      "note": f"{r.status.name}, T = {r.duration:.5f} s (incl. NLP build: the spline is inside it)"})
@@ -208,7 +212,7 @@ def rows(quick: bool) -> list[dict]:
 
     target = ROOT / ("out" if quick else "docs") / "path_scaling.png"
     target.parent.mkdir(exist_ok=True)
-    fig = plot_scaling(counts, walls, title="minimum time along the thesis circle (one run, shared 2-core machine)")
+    fig = plot_scaling(counts, walls, ylabel="CPU time [s]", title="minimum time along the thesis circle")
     fig.savefig(target, dpi=110)
     out += scaling
     out.append({"name": "scaling plot", "value": float("nan"), "unit": "", "goal": "", "note": str(target.relative_to(ROOT))})

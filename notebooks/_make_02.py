@@ -127,7 +127,7 @@ The duration converges as N grows:
 code("""
 scara = deformopt.load_robot("scara")
 waypoints = np.array([[0.8, 0.3], [0.6, 0.6], [0.2, 0.9]])
-path = {n: co.min_time_along_path(scara, waypoints, N=n) for n in (10, 20, 40)}
+path = {n: co.min_time_along_path(scara, waypoints, N=n, method="collocation") for n in (10, 20, 40)}
 for n, r in path.items():
     print(f"N = {n:3d}: {r.status.name}, t_f = {r.duration:.4f} s ({r.iterations} iterations)")
 fig = plots.plot_torques(scara, path[40])
@@ -145,8 +145,76 @@ code("""
 s = np.linspace(0, 2 * np.pi, 25)
 circle = np.column_stack([0.55 - np.sqrt(0.125) * np.cos(s), 0.55 + np.sqrt(0.125) * np.sin(s)])
 for n in (25, 50):
-    r = co.min_time_along_path(scara, circle, N=n, velocity_limits=False)
+    r = co.min_time_along_path(scara, circle, N=n, velocity_limits=False, method="collocation")
     print(f"N = {n}: {r.status.name}, t_f = {r.duration:.4f} s (published 3.683 s)")
+""")
+
+# ---- section 4 (issue 17): a dense path, side by side with TOPP-RA -------------------------------
+md("""
+## 4. A dense path: 1,000 waypoints, and TOPP-RA side by side
+
+A path from CAD comes as many waypoints. `deformopt.path.time_optimal` (the default route of
+`min_time_along_path`) puts the squared path speed $b = \\dot s^2$ on a fixed grid of the path
+coordinate; the path's geometry is needed only at the grid points, so the cost does not depend
+on the number of waypoints. Every limit is imposed at both ends of every grid interval, and the
+result is sampled at the controller rate (1 kHz) and checked there with the robot's own inverse
+dynamics. The thesis circle through 1,000 waypoints:
+""")
+code("""
+from deformopt import path as tp
+from deformopt.plotting import path as path_plots
+
+dense = np.column_stack([0.55 - np.sqrt(0.125) * np.cos(np.linspace(0, 2 * np.pi, 1000)),
+                         0.55 + np.sqrt(0.125) * np.sin(np.linspace(0, 2 * np.pi, 1000))])
+plan = tp.time_optimal(scara, dense)
+print(f"{plan.status.name}: t_f = {plan.duration:.4f} s (published 3.683 s), {plan.iterations} IPOPT iterations, "
+      f"{plan.rounds} refinement round(s), {plan.wall_time:.2f} s wall")
+print(f"largest relative torque excess: grid points {plan.grid_check.torque:.1e}, 1 kHz samples {plan.sample_check.torque:.1e}")
+print(f"trajectory: {plan.trajectory.t.size} samples at 1 kHz, tau from the inverse dynamics")
+fig = path_plots.plot_path_profile(plan)
+""")
+md("""
+TOPP-RA (`pip install deformopt[compare]`) cannot express the SCARA's speed-dependent limit, so
+the comparison uses the SCARA with its peak torque only, on the same path (TOPP-RA gets the
+path's joint geometry through deformopt's IK) and the same grid:
+""")
+code("""
+import time
+from deformopt.models import robot_from_dict
+
+try:
+    import toppra
+    import toppra.algorithm as talgo
+    import toppra.constraint as tcon
+    from toppra.interpolator import AbstractGeometricPath
+except ImportError:
+    toppra = None
+    print("toppra is not installed (pip install deformopt[compare]): the comparison is skipped")
+
+if toppra is not None:
+    d = scara.to_dict()
+    d["limits"]["torque"] = {"type": "box", "max": [309.42, 309.42]}
+    peak_only = robot_from_dict(d, source="scara, peak torque only")
+    geometry = tp.GeometricPath.through(dense)
+
+    class JointPath(AbstractGeometricPath):
+        def __call__(self, ss, order=0):
+            out = geometry.joint(peak_only, np.atleast_1d(np.asarray(ss, float)))[order]
+            return out[0] if np.ndim(ss) == 0 else out
+        dof = property(lambda self: 2)
+        path_interval = property(lambda self: np.array([0.0, geometry.length]))
+        waypoints = property(lambda self: None)
+
+    tau_fn = peak_only.functions.tau
+    t0 = time.perf_counter()
+    pc = tcon.JointTorqueConstraint(lambda q, qd, qdd: np.asarray(tau_fn(q, qd, qdd)).ravel(), np.array([[-309.42, 309.42]] * 2),
+                                    np.zeros(2), discretization_scheme=tcon.DiscretizationType.Interpolation)
+    inst = talgo.TOPPRA([pc], JointPath(), gridpoints=np.linspace(0, geometry.length, 1001), solver_wrapper="seidel")
+    traj = inst.compute_trajectory(0, 0)
+    t_toppra = time.perf_counter() - t0
+    ours = tp.time_optimal(peak_only, geometry, velocity_limits=False)
+    print(f"peak torque only: deformopt {ours.duration:.4f} s in {ours.wall_time:.2f} s, TOPP-RA {traj.duration:.4f} s in {t_toppra:.2f} s")
+    fig = path_plots.plot_path_profile(ours, others={"TOPP-RA": (inst.problem_data.gridpoints, inst.problem_data.sd_vec)})
 """)
 
 nb.write("02_offline_library.ipynb")

@@ -47,16 +47,16 @@ def plot_path_profile(result, *, others: dict | None = None):
     return fig
 
 
-def plot_scaling(counts, walls: dict, *, title: str = "minimum time along the thesis circle"):
-    """Wall time against the number of waypoints, one line per method (log-log).
+def plot_scaling(counts, walls: dict, *, ylabel: str = "wall time [s]", title: str = "minimum time along a path"):
+    """Time against the number of waypoints, one line per method (log-log).
 
     Parameters
     ----------
     counts : dict of str -> (M,) array
         Waypoint counts of each method.
     walls : dict of str -> (M,) array
-        Wall times (s) of each method at those counts.
-    title : str
+        Times (s) of each method at those counts.
+    ylabel, title : str
 
     Returns
     -------
@@ -66,7 +66,7 @@ def plot_scaling(counts, walls: dict, *, title: str = "minimum time along the th
     for n, (label, w) in enumerate(walls.items()):
         ax.loglog(np.asarray(counts[label]), np.asarray(w), "o-", color=f"C{n}", lw=2, label=label)
     ax.set_xlabel("waypoints")
-    ax.set_ylabel("wall time [s]")
+    ax.set_ylabel(ylabel)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title)
