@@ -113,6 +113,10 @@ def test_straight_line_with_box_limits_is_bang_bang():
     v_peak = np.sqrt(v0**2 + 2 * alpha * (L - v0**2 / (2 * alpha)) / 2)
     assert res.ok and res.duration == pytest.approx((v_peak - v0) / alpha + v_peak / alpha, rel=1e-6)
     assert res.trajectory.qd[0, 0] == pytest.approx(v0)
+    # and the same reversed in time: from rest into the end speed v0
+    rev = P.time_optimal(r, path, end_speed=v0, velocity_limits=False, settings=P.PathSettings(grid=200))
+    assert rev.ok and rev.duration == pytest.approx(res.duration, rel=1e-6)
+    assert rev.trajectory.qd[-1, 0] == pytest.approx(v0)
 
 
 def test_end_speeds_and_bad_input(scara):

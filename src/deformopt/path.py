@@ -209,6 +209,7 @@ class PathSettings:
             raise InputError(f"PathSettings.refine_rounds must be a non-negative integer, got {self.refine_rounds!r}")
 
     def ipopt_options(self, warm: bool) -> dict:
+        """casadi ``nlpsol`` options of the first solve, or of a re-solve after tightening (``warm``)."""
         opts = {
             "ipopt.tol": self.tol,
             "ipopt.max_iter": int(self.max_iter),
@@ -374,7 +375,7 @@ _NLPS: dict = {}
 
 
 def _nlp(N: int, R: int, settings: PathSettings) -> _GridNLP:
-    key = (N, R, dataclasses.replace(settings, grid=2, rate_hz=1.0, limit_tol=1e-6, refine_rounds=0))
+    key = (N, R, settings.tol, settings.max_iter, settings.max_wall_time, settings.print_level)  # what the solvers depend on
     if key not in _NLPS:
         t0 = time.perf_counter()
         _NLPS[key] = _GridNLP(N, R, settings)
