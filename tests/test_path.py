@@ -64,8 +64,10 @@ def test_limits_hold_at_every_grid_point_and_on_dense_resampling(scara, circles)
     assert np.diff(tr.t)[:-1] == pytest.approx(1e-3)
     np.testing.assert_allclose(tr.tau, scara.inverse_dynamics(tr.q, tr.qd, tr.qdd), atol=1e-9)
     np.testing.assert_allclose(tr.x, scara.forward_kinematics(tr.q), atol=1e-12)
-    dist = np.min(np.linalg.norm(tr.x[:, None, :] - res.path.evaluate(np.linspace(0, res.path.length, 20001))[0][None], axis=2), axis=1)
-    assert dist.max() < 1e-4  # on the path
+    # on the thesis circle (the spline through 1,000 of its points), start and end at rest
+    radius = np.linalg.norm(m.x - [0.55, 0.55], axis=1)
+    assert np.abs(radius - np.sqrt(0.125)).max() < 1e-6
+    assert np.abs(tr.xd[[0, -1]]).max() < 1e-9
 
 
 def test_inactive_limits_change_nothing(scara):
