@@ -28,9 +28,10 @@ Each row is imposed at **both ends** of every interval, with that interval's acc
 (TOPP-RA's "interpolation" discretisation): at every grid point the limits hold with the
 acceleration before and the one after it.  That is the proof at the grid points, and it is
 checked again after the solve with the robot's own inverse dynamics and torque limits.  Between
-grid points the torque is not linear in ``s``; the result is sampled at the controller rate, each
-sample checked against the limits, and where a sample exceeds a limit the rows of its interval
-are tightened by the excess and the problem solved again (warm), until every sample holds.
+grid points the torque is not linear in ``s``: the motion is evaluated at every controller
+sample and at three points inside every grid interval, each checked against the limits, and
+where a point exceeds a limit the exceeded side of its interval's rows is tightened by twice
+the excess and the problem solved again (warm), until every point holds.
 
 Without friction linear in speed and with box limits, ``D = 0``: the rows are linear in ``b``
 and the objective ``sum 2 ds / (sqrt(b_k) + sqrt(b_{k+1}))`` is convex, so IPOPT's local
