@@ -14,7 +14,9 @@ from deformopt import LogFormatError, load_robot  # noqa: E402
 from deformopt.cli import main  # noqa: E402
 from deformopt.cli.validation import parse_hidden  # noqa: E402
 from deformopt.errors import InputError  # noqa: E402
+from deformopt.models import EFFECTS  # noqa: E402
 from deformopt.validation.compare import DELTA_SMOOTHING  # noqa: E402
+from deformopt.validation.diagnose import CANDIDATES  # noqa: E402
 from deformopt.validation import MeasurementLog, MotionState, ResidualStatus, compare, disturbance_bound, fourier_excitation, read_log  # noqa: E402
 
 
@@ -111,7 +113,9 @@ def test_cli_simulate_diagnose_fit_contract(tmp_path, capsys):
     assert out["robot"] == "scara" and out["dof"] == 2 and out["verdict"] == "coulomb_friction"
     assert len(out["rms_before"]) == len(out["noise_floor"]) == 2
     scores = [c["score"] for c in out["ranking"]]
-    assert scores == sorted(scores, reverse=True) and len(scores) == 8
+    # every candidate is ranked: the effect vocabulary plus the two added by issue 14
+    assert scores == sorted(scores, reverse=True) and [c["effect"] for c in out["ranking"]] and {c["effect"] for c in out["ranking"]} == set(CANDIDATES)
+    assert set(EFFECTS) < set(CANDIDATES)
     for c in out["ranking"]:
         assert set(c) >= {"effect", "joints", "parameters", "rms_after", "score", "significant"}
         assert all(1 <= j <= 2 for j in c["joints"]) and isinstance(c["significant"], bool) and len(c["rms_after"]) == 2

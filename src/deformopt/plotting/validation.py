@@ -16,7 +16,17 @@ matplotlib.use(matplotlib.get_backend())  # never force a GUI backend; Agg in he
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_residual_time", "plot_residual_views", "plot_ledger", "save_comparison_plots", "save_ledger_plot"]
+__all__ = [
+    "plot_before_after",
+    "plot_ledger",
+    "plot_log",
+    "plot_residual_time",
+    "plot_residual_views",
+    "plot_torque_spectrum",
+    "save_before_after_plot",
+    "save_comparison_plots",
+    "save_ledger_plot",
+]
 
 _MAX_POINTS = 4000  # scatter plots are subsampled to stay light
 
@@ -131,3 +141,93 @@ def save_ledger_plot(result, folder) -> pathlib.Path:
     fig.savefig(folder / "ledger.png", dpi=110)
     plt.close(fig)
     return folder / "ledger.png"
+
+
+def plot_before_after(before, after, *, labels=("before", "after")):
+    """Residual vs time per joint of two models on one log (e.g. nominal and fitted, on a run
+    the fit did not use), with each one's RMS and the noise floor band.
+
+    Parameters
+    ----------
+    before, after : deformopt.validation.ComparisonReport
+        Of the same log.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    dof = before.residual.shape[1]
+    fig, axes = plt.subplots(dof, 1, figsize=(8, 1.9 * dof + 0.6), sharex=True, constrained_layout=True, squeeze=False)
+    for j, ax in enumerate(axes[:, 0]):
+        for rep, label, color in ((before, labels[0], "C3"), (after, labels[1], "C0")):
+            ax.plot(rep.t, rep.residual[:, j], lw=0.6, color=color, label=f"{label} ({rep.robot}): rms {rep.rms[j]:.3g} N m")
+        f = 3.0 * after.noise_floor[j]
+        ax.axhspan(-f, f, color="C2", alpha=0.2, label="+-3 noise floor")
+        ax.set_ylabel(f"r{j + 1} [N m]")
+        ax.legend(loc="upper right", fontsize=7)
+    axes[0, 0].set_title("residual on the log, before and after")
+    axes[-1, 0].set_xlabel("t [s]")
+    return fig
+
+
+def save_before_after_plot(before, after, folder) -> pathlib.Path:
+    """Write ``before_after.png`` (:func:`plot_before_after`) into ``folder`` (created)."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fig = plot_before_after(before, after)
+    fig.savefig(folder / "before_after.png", dpi=110)
+    plt.close(fig)
+    return folder / "before_after.png"
+
+
+def plot_log(mlog):
+    """Positions and torques of a measurement log against time (one row per joint).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    dof = mlog.dof
+    fig, axes = plt.subplots(dof, 2, figsize=(11, 1.9 * dof + 0.6), sharex=True, constrained_layout=True, squeeze=False)
+    for j in range(dof):
+        axes[j, 0].plot(mlog.t, mlog.q[:, j], lw=0.7)
+        axes[j, 0].set_ylabel(f"q{j + 1} [rad]")
+        axes[j, 1].plot(mlog.t, mlog.tau[:, j], lw=0.4, color="C1")
+        axes[j, 1].set_ylabel(f"tau{j + 1} [N m]")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    axes[0, 0].set_title("joint positions")
+    axes[0, 1].set_title("logged torques")
+    return fig
+
+
+def plot_torque_spectrum(mlog, report):
+    """The logged torque's power spectral density per joint, with the low-pass cutoff (the motion
+    band's edge) and the noise level outside the band that sets the noise floor.
+
+    Parameters
+    ----------
+    mlog : deformopt.validation.MeasurementLog
+    report : deformopt.validation.ComparisonReport
+        Of ``mlog`` (its ``cutoff``; 0 for the raw-rate method, then no band is drawn).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from ..validation.signal import periodogram, psd_level
+
+    rate = 1.0 / mlog.sample_period
+    f, S = periodogram(mlog.tau, rate)
+    fig, axes = plt.subplots(1, mlog.dof, figsize=(5 * mlog.dof, 3.4), constrained_layout=True, squeeze=False)
+    for j, ax in enumerate(axes[0]):
+        ax.loglog(f[1:], S[1:, j], lw=0.5, color="C1")
+        if report.cutoff:
+            ax.axvspan(f[1], report.cutoff, color="C2", alpha=0.15, label=f"motion band (cutoff {report.cutoff:.3g} Hz)")
+            level = psd_level(mlog.tau, rate, report.cutoff, 4 * report.cutoff)[j]
+            ax.hlines(level, report.cutoff, 4 * report.cutoff, color="C3", lw=2, label=f"noise level {level:.2g} (N m)^2/Hz")
+        ax.set_xlabel("f [Hz]")
+        ax.set_ylabel(f"PSD tau{j + 1} [(N m)^2/Hz]")
+        ax.legend(fontsize=7)
+    axes[0, 0].set_title("logged torque spectrum")
+    return fig

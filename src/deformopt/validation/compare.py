@@ -51,11 +51,11 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_coeffs
 
 from ..models.robot import Robot
-from ._model import Prepared, disturbance_samples, gain_of, predict, prepare
-from .log import POLYORDER, MeasurementLog
+from ._model import Prepared, disturbance_samples, gain_of, noise_floor, predict, prepare
+from .log import MeasurementLog
+from .signal import SignalSettings
 
 __all__ = [
     "DELTA_MARGIN",
@@ -114,12 +114,15 @@ class CompareSettings:
         Shorter excursions are not reported.
     max_lag : int
         Autocorrelation lags (samples).
+    signal : SignalSettings
+        The low-pass applied to both sides (:mod:`deformopt.validation.signal`).
     """
 
     band: float = 3.0
     smoothing: float = 0.02
     min_duration: float = 0.01
     max_lag: int = 200
+    signal: SignalSettings = SignalSettings()
 
 
 @dataclass(frozen=True)
@@ -198,6 +201,8 @@ class ComparisonReport:
         ``M^-1 (gain r_s)`` with ``r_s`` the smoothed residual (module docstring).
     delta : (dof,) array, rad/s^2
         The joint-acceleration disturbance bound.
+    cutoff : float, Hz
+        The low-pass applied to both torques (0: the raw-rate method).
     """
 
     robot: str
@@ -218,10 +223,33 @@ class ComparisonReport:
     whiteness: Whiteness
     disturbance: np.ndarray
     delta: np.ndarray
+    cutoff: float = 0.0
+
+    def to_json(self) -> dict:
+        """The ``deformopt compare --json`` object (issue 14 contract; strict JSON, N m and s)."""
+        num = lambda v: [float(x) if np.isfinite(x) else None for x in np.ravel(v)]  # noqa: E731
+        return {
+            "robot": self.robot,
+            "dof": int(self.rms.size),
+            "n_samples": int(self.t.size),
+            "rms": num(self.rms),
+            "noise_floor": num(self.noise_floor),
+            "nrmse": num(self.nrmse),
+            "status": self.status.name.lower(),
+            "windows": [
+                {"joint": w.joint, "t_start": w.t_start, "t_end": w.t_end, "peak": w.peak, "states": [s.name.lower() for s in w.states]}
+                for w in self.windows
+            ],
+            "lowpass_hz": float(self.cutoff) if self.cutoff else None,
+            "delta": num(self.delta),
+            "white": [bool(x) for x in self.whiteness.white],
+        }
 
     def summary(self) -> str:
         """A short text report (what ``deformopt compare`` prints)."""
         lines = [f"model {self.robot!r} on {self.t.size} samples ({self.t[-1] - self.t[0]:.2f} s)"]
+        if self.cutoff:
+            lines.append(f"torque and motion low-passed at {self.cutoff:.3g} Hz (zero phase, from the motion band); noise floor from the torque outside it")
         lines.append("joint  rms [N m]  nrmse   noise floor  rms/floor  white  delta [rad/s^2]")
         for j in range(self.rms.size):
             lines.append(
@@ -240,24 +268,6 @@ class ComparisonReport:
 
 
 # ------------------------------------------------------------------------------------------------
-def noise_floor(robot: Robot, data: Prepared, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(floor, white part, derivative part)`` per joint (N m); see the module docstring."""
-    d2 = np.diff(residual, n=2, axis=0)
-    white = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) / 0.6745 / np.sqrt(6.0)
-    der = data.derivatives
-    if der.qdd_logged:
-        deriv = np.zeros(robot.dof)
-    else:
-        dt = data.sample_period
-        var_qdd = np.array(
-            [der.position_noise[i] ** 2 * float(np.sum(savgol_coeffs(2 * m + 1, POLYORDER, deriv=2, delta=dt) ** 2)) for i, m in enumerate(der.half_width)]
-        )
-        step = max(1, data.n // 2000)  # the mean of M^2 over a subsample is plenty
-        M2 = np.mean(robot.mass_matrix(data.q[::step]) ** 2, axis=0)
-        deriv = np.sqrt(M2 @ var_qdd) / gain_of(robot)
-    return np.sqrt(white**2 + deriv**2), white, deriv
-
-
 def disturbance_bound(w: np.ndarray) -> np.ndarray:
     """``(1 + DELTA_MARGIN) * quantile(|w|, DELTA_QUANTILE)`` per joint, rad/s^2."""
     return (1.0 + DELTA_MARGIN) * np.quantile(np.abs(w), DELTA_QUANTILE, axis=0)
@@ -327,8 +337,10 @@ def _windows(data: Prepared, residual: np.ndarray, floor: np.ndarray, settings: 
 
 
 def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSettings()) -> ComparisonReport:
-    """:func:`compare` on an already prepared log."""
-    predicted = predict(robot, data)
+    """:func:`compare` on an already prepared log (statistics on its :attr:`~Prepared.core` samples)."""
+    first_lag = int(np.ceil(data.lowpass.rate / data.lowpass.cutoff)) if data.lowpass is not None else None
+    predicted = predict(robot, data)[data.core]
+    data = data.rows(data.core)
     residual = data.tau - predicted
     rms = np.sqrt(np.mean(residual**2, axis=0))
     spread = np.std(data.tau, axis=0)
@@ -336,7 +348,8 @@ def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSe
     floor, white, deriv = noise_floor(robot, data, residual)
     k = max(1, int(round(DELTA_SMOOTHING / float(np.median(np.diff(data.t))))))
     w = disturbance_samples(robot, data, _moving_average(residual, k))
-    first_lag = int(np.ceil((2 * np.max(data.derivatives.half_width) + 1) / data.stride)) if not data.derivatives.qdd_logged else 1
+    if first_lag is None:
+        first_lag = int(np.ceil((2 * np.max(data.derivatives.half_width) + 1) / data.stride)) if not data.derivatives.qdd_logged else 1
     return ComparisonReport(
         robot=robot.name,
         status=ResidualStatus.AT_NOISE_FLOOR if np.all(rms <= FLOOR_FACTOR * floor) else ResidualStatus.ABOVE_NOISE_FLOOR,
@@ -356,6 +369,7 @@ def evaluate(robot: Robot, data: Prepared, settings: CompareSettings = CompareSe
         whiteness=_whiteness(residual, first_lag, settings.max_lag),
         disturbance=w,
         delta=disturbance_bound(w),
+        cutoff=data.cutoff,
     )
 
 
@@ -379,4 +393,4 @@ def compare(robot: Robot, log: MeasurementLog, settings: CompareSettings = Compa
     LogFormatError
         The log's dof differs from the robot's, or it is too short for the derivative filter.
     """
-    return evaluate(robot, prepare(robot, log), settings)
+    return evaluate(robot, prepare(robot, log, signal=settings.signal), settings)

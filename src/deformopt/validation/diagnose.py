@@ -80,11 +80,16 @@ from scipy.optimize import least_squares, lsq_linear
 from ..errors import InputError
 from ..models.effects import EFFECTS
 from ..models.robot import Robot
-from ._model import Prepared, delay_of, gain_of, lead, predict, prepare, shift
+from .inertial import INERTIAL, PARAMETER_NAMES, base_columns, inertial_regressor
+from ._model import Prepared, delay_of, gain_of, lead, noise_floor, predict, prepare, shift
 from .compare import ComparisonReport, CompareSettings, evaluate
 from .log import MeasurementLog
+from .signal import SignalSettings
 
 __all__ = [
+    "CANDIDATES",
+    "COMPOSITES",
+    "FRICTION",
     "SEPARATING_MOTION",
     "Candidate",
     "Confounded",
@@ -96,6 +101,8 @@ __all__ = [
     "diagnose",
     "held_out_rms",
     "moving_mask",
+    "search_bounds",
+    "split_parameters",
 ]
 
 logger = logging.getLogger(__name__)
@@ -123,6 +130,7 @@ SEPARATING_MOTION = {
 class DiagnosisStatus(enum.Enum):
     EFFECT_MISSING = "effect missing"
     MODEL_FITS = "model fits"
+    NOT_EXPLAINED = "the vocabulary does not explain the residual"
 
 
 @dataclass(frozen=True)
@@ -143,6 +151,8 @@ class DiagnoseSettings:
         Candidates (default: the whole vocabulary).
     refit_linear : bool
         Re-identify the linear effects already in the model with every candidate.
+    signal : SignalSettings
+        The low-pass applied to both sides (:mod:`deformopt.validation.signal`).
     """
 
     blocks: int = 8
@@ -151,13 +161,14 @@ class DiagnoseSettings:
     confound: float = 0.9
     effects: tuple | None = None
     refit_linear: bool = True
+    signal: SignalSettings = SignalSettings()
 
     def __post_init__(self):
         if int(self.blocks) < 2 or int(self.blocks) % 2:
             raise InputError(f"blocks must be an even number >= 2, got {self.blocks}")
-        unknown = set(self.effects or ()) - set(EFFECTS)
+        unknown = set(self.effects or ()) - set(CANDIDATES)
         if unknown:
-            raise InputError(f"unknown effect(s) {sorted(unknown)}; known: {sorted(EFFECTS)}")
+            raise InputError(f"unknown candidate(s) {sorted(unknown)}; known: {list(CANDIDATES)}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,6 +198,9 @@ class Candidate:
         Linear effects already in the model, re-identified with the candidate: effect -> parameters.
     correction : (M, dof) array, N m
         The candidate's torque correction on the held-out samples.
+    at_bound : tuple of str
+        Fitted values on a search bound (:func:`search_bounds`), e.g. ``"gain[1]=5 (search bound 5)"``:
+        such a candidate is never the verdict.
     """
 
     effect: str
@@ -201,9 +215,11 @@ class Candidate:
     n_params: int
     refitted: dict = field(default_factory=dict)
     correction: np.ndarray = field(default=None, repr=False)
+    at_bound: tuple = ()
 
     def to_json(self) -> dict:
         return {
+            "at_bound": list(self.at_bound),
             "effect": self.effect,
             "joints": [int(j) for j in self.joints],
             "parameters": _jsonable(self.parameters),
@@ -286,6 +302,12 @@ class Diagnosis:
                 f"  {c.effect:<18} score {c.score:10.1f}  {'SIGNIFICANT' if c.significant else 'not significant':<15} joints {list(c.joints)}  "
                 f"rms after {', '.join(f'{v:.4g}' for v in c.rms_after)}  [{params}]"
             )
+        for c in self.ranking:
+            if c.significant and c.at_bound:
+                lines.append(f"  {c.effect}: {'; '.join(c.at_bound)}: on its search bound, so not a verdict")
+        if self.status is DiagnosisStatus.NOT_EXPLAINED:
+            lines.append("  no candidate of the vocabulary explains the residual within its search bounds: the model lacks something "
+                         "the vocabulary does not name (check the log's columns and units, the rigid-body description, the torque signal)")
         for c in self.confounded:
             lines.append(f"  confounded: {c.effects[0]} ~ {c.effects[1]} (correlation {c.correlation:.3f}); to separate: {c.separating_motion}")
         return "\n".join(lines)
@@ -327,7 +349,8 @@ class Context:
         return self.mask / self.sigma
 
     def shifted(self, series):
-        return shift(self.data.t, series, self.lead)
+        """A model torque or regressor as the log records it: delayed and filtered like the torque."""
+        return self.data.filter(shift(self.data.t, series, self.lead))
 
     def key(self, name: str) -> tuple:
         """What a regressor of ``name`` depends on besides its own parameters."""
@@ -341,15 +364,13 @@ def moving_mask(data: Prepared, fraction: float = 0.03) -> np.ndarray:
     # 1e-4 rad/s: below any encoder's resolution per second; a joint that never moves has no samples.
     mask = speed > np.maximum(fraction * np.max(speed, axis=0), _MIN_SPEED)
     mask[:, ~np.any(mask, axis=0)] = True  # a joint at rest all along: judge it on every sample
-    return mask
+    return mask & data.core[:, None]  # the low-pass filter's edge samples are in no statistic
 
 
 def context(robot: Robot, data: Prepared, sigma: np.ndarray | None = None, cache: dict | None = None, mask: np.ndarray | None = None) -> Context:
     predicted = predict(robot, data)
     residual = data.tau - predicted
     if sigma is None:
-        from .compare import noise_floor
-
         sigma = noise_floor(robot, data, residual)[0]
     sigma = np.where(sigma > 0, sigma, 1e-12)
     mask = moving_mask(data) if mask is None else mask
@@ -457,6 +478,16 @@ def _current(robot: Robot, name: str, key: str, default: np.ndarray) -> np.ndarr
 LINEAR_EFFECTS = {"viscous_friction": "coefficient", "coulomb_friction": "coefficient", "armature": "inertia"}
 """Effects fitted by bounded linear least squares on their regressors (parameter name)."""
 
+FRICTION = "coulomb_friction+viscous_friction"
+"""The candidate of Coulomb and viscous friction fitted together, per joint."""
+
+COMPOSITES = {FRICTION: ("coulomb_friction", "viscous_friction")}
+"""Candidates made of several linear effects fitted in one problem: name -> effects."""
+
+CANDIDATES = (*EFFECTS, FRICTION, INERTIAL)
+"""Everything :func:`diagnose` tries: the effect vocabulary, friction of both kinds together, and
+the rigid body's inertial parameters (:mod:`deformopt.validation.inertial`)."""
+
 
 def _linear_regressor(ctx: Context, name: str) -> np.ndarray:
     key = ctx.key(name)
@@ -541,7 +572,7 @@ def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
     r = ctx.robot
     n = r.dof
     g = gain_of(r)
-    qd = ctx.shifted(ctx.data.qd)
+    qd = shift(ctx.data.t, ctx.data.qd, ctx.lead)  # the states are not filtered again
     existing = ctx.shifted(r.effect_torque("stribeck_friction", ctx.data.q, ctx.data.qd, ctx.data.qdd)) if r.has_effect("stribeck_friction") else np.zeros_like(qd)
     target = ctx.residual + existing
     amp, vel = np.zeros(n), np.ones(n)
@@ -552,23 +583,28 @@ def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
         v_lo = 0.02 * v_hi
         if v_hi <= _MIN_SPEED or not np.any(ctx.mask[rows, j]):
             continue  # the joint never moves: no friction to see
-        x, y = qd[rows, j], target[rows, j]
+        x, y = qd[:, j], target[rows, j]
         sg = np.sign(x) / g[j]
+        w = ctx.weight[rows, j]
+
+        def curve(v, x=x, sg=sg):  # the Stribeck shape on every sample, filtered like the torque
+            return ctx.data.filter(np.exp(-((x / v) ** 2)) * sg)
+
         best = (np.inf, 0.0, v_hi)
         for v in np.geomspace(v_lo, v_hi, 24):
-            phi = np.exp(-((x / v) ** 2)) * sg
-            a = max(float(np.dot(phi, y) / max(np.dot(phi, phi), 1e-300)), 0.0)
-            cost = float(np.sum((y - a * phi) ** 2))
+            phi = curve(v)[rows] * w
+            a = max(float(np.dot(phi, y * w) / max(np.dot(phi, phi), 1e-300)), 0.0)
+            cost = float(np.sum((y * w - a * phi) ** 2))
             if cost < best[0]:
                 best = (cost, a, v)
 
-        def fun(p, x=x, y=y, sg=sg):
-            return (y - p[0] * np.exp(-((x / p[1]) ** 2)) * sg) * ctx.weight[rows, j]
+        def fun(p, y=y, w=w):
+            return (y - p[0] * curve(p[1])[rows]) * w
 
         sol = least_squares(fun, [best[1], best[2]], bounds=([0.0, v_lo], [np.inf, v_hi]), x_scale=[max(best[1], 1e-3), best[2]])
         amp[j], vel[j] = sol.x
         s_amp[j], s_vel[j] = _std_errors(sol.jac, sol.fun)
-        corr[:, j] = amp[j] * np.exp(-((qd[:, j] / vel[j]) ** 2)) * np.sign(qd[:, j]) / g[j]
+        corr[:, j] = amp[j] * curve(vel[j])
     return FitOutcome({"amplitude": amp, "velocity": vel}, {"amplitude": s_amp, "velocity": s_vel}, corr - existing, 2 * n)
 
 
@@ -603,7 +639,7 @@ def fit_delay(ctx: Context, rows: np.ndarray) -> FitOutcome:
     r = ctx.robot
     n = r.dof
     t = ctx.data.t
-    model = r.inverse_dynamics(ctx.data.q, ctx.data.qd, ctx.data.qdd)
+    model = ctx.data.filter(r.inverse_dynamics(ctx.data.q, ctx.data.qd, ctx.data.qdd))  # filtering commutes with the shift
     rate = np.gradient(model, t, axis=0)
     d0 = delay_of(r)
     delay, std = np.zeros(n), np.full(n, np.nan)
@@ -641,7 +677,82 @@ def fit_candidate(ctx: Context, rows: np.ndarray, name: str) -> FitOutcome:
         return fit_joint_offset(ctx, rows)
     if name == "actuator_delay":
         return fit_delay(ctx, rows)
+    if name in COMPOSITES:
+        outs = fit_linear_group(ctx, rows, COMPOSITES[name])
+        return _merge(outs)
+    if name == INERTIAL:
+        return fit_inertial(ctx, rows)
     raise InputError(f"no fitting method for effect {name!r}")
+
+
+def _merge(outs: dict) -> FitOutcome:
+    """Several linear effects' outcomes as one candidate; parameters keyed ``effect.param``."""
+    params = {f"{e}.{k}": v for e, o in outs.items() for k, v in o.parameters.items()}
+    unc = {f"{e}.{k}": v for e, o in outs.items() for k, v in o.uncertainty.items()}
+    return FitOutcome(params, unc, sum(o.correction for o in outs.values()), sum(o.n_params for o in outs.values()))
+
+
+def split_parameters(parameters: dict) -> dict:
+    """``{"effect.param": v}`` (a composite candidate's parameters) -> ``{effect: {param: v}}``."""
+    out: dict = {}
+    for key, v in parameters.items():
+        effect, _, param = key.partition(".")
+        out.setdefault(effect, {})[param] = v
+    return out
+
+
+def fit_inertial(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    """``inertial_parameters``: the base parameters of the rigid body refitted (linear, unbounded)."""
+    n = ctx.robot.dof
+    key = ctx.key(INERTIAL)
+    if key not in ctx.cache:
+        ctx.cache[key] = ctx.shifted(inertial_regressor(ctx.robot, ctx.data.q, ctx.data.qd, ctx.data.qdd))
+    Y = ctx.cache[key]
+    w = ctx.weight[rows]
+    base = base_columns((Y[rows] * w[:, :, None]).reshape(-1, Y.shape[2]))
+    theta, std = np.zeros(3 * n), np.full(3 * n, np.nan)
+    if base.size:
+        theta[base], std[base] = _linear_fit(ctx, Y[:, :, base], rows, -np.inf, np.inf)
+    params = {k: theta[i * n : (i + 1) * n] for i, k in enumerate(PARAMETER_NAMES)}
+    unc = {k: std[i * n : (i + 1) * n] for i, k in enumerate(PARAMETER_NAMES)}
+    return FitOutcome(params, unc, Y @ theta, int(base.size))
+
+
+def search_bounds(ctx: Context, name: str) -> dict:
+    """The search bounds (not physical ones) of a candidate: ``{param: (lo, hi)}`` (arrays or floats).
+
+    A fitted value on one of these is no verdict: the vocabulary does not explain the residual.
+    """
+    if name == "torque_gain":
+        return {"gain": _GAIN_RANGE}
+    if name == "actuator_delay":
+        return {"delay": (-np.inf, _MAX_DELAY)}
+    if name == "joint_offset":
+        o0 = _current(ctx.robot, "joint_offset", "offset", np.zeros(ctx.robot.dof))
+        return {"offset": (o0 - _MAX_OFFSET, o0 + _MAX_OFFSET)}
+    if name == "payload":
+        reach = float(np.sum(ctx.robot.kinematics.link_lengths))
+        return {"offset": (-reach, reach)}
+    if name == "stribeck_friction":
+        v_hi = 0.5 * np.max(np.abs(ctx.data.qd), axis=0)
+        return {"velocity": (0.02 * v_hi, v_hi)}
+    return {}
+
+
+def _at_bound(ctx: Context, name: str, parameters: dict, joints: tuple) -> tuple:
+    """``"param[j]=value (search bound b)"`` for every fitted value on a search bound (significant joints only)."""
+    out = []
+    for key, (lo, hi) in search_bounds(ctx, name).items():
+        v = np.atleast_1d(np.asarray(parameters[key], float))
+        lo_a, hi_a = (np.broadcast_to(np.asarray(b, float), v.shape) for b in (lo, hi))
+        for i in range(v.size):
+            if key != "offset" or name == "joint_offset":
+                if i + 1 not in joints:
+                    continue  # a joint where the candidate claims nothing
+            for b in (lo_a[i], hi_a[i]):
+                if np.isfinite(b) and abs(v[i] - b) <= 1e-3 * max(abs(b), 1e-3):
+                    out.append(f"{key}[{i + 1}]={v[i]:.4g} (search bound {b:.4g})")
+    return tuple(out)
 
 
 def with_refit(ctx: Context, rows: np.ndarray, name: str, alone: FitOutcome, refit) -> tuple[FitOutcome, dict]:
@@ -651,10 +762,14 @@ def with_refit(ctx: Context, rows: np.ndarray, name: str, alone: FitOutcome, ref
     keeps its fit ``alone`` and they are fitted to what it leaves.  Returns the outcome (its
     correction includes the re-identification) and ``{effect: parameters}`` of the re-identified.
     """
-    refit = [e for e in refit if e != name]
+    parts = COMPOSITES.get(name, (name,))
+    refit = [e for e in refit if e not in parts]
     if name in LINEAR_EFFECTS:
         outs = fit_linear_group(ctx, rows, [name, *refit])
         main = outs.pop(name)
+    elif name in COMPOSITES:
+        outs = fit_linear_group(ctx, rows, [*parts, *refit])
+        main = _merge({e: outs.pop(e) for e in parts})
     else:
         main = alone
         outs = fit_linear_group(ctx, rows, refit, target=ctx.residual - main.correction)
@@ -692,6 +807,7 @@ def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: Diagnose
     joint_sig = (gain > settings.z * se) & (gain > settings.min_gain * ctx.sigma**2)
     joints = tuple(int(j) + 1 for j in np.flatnonzero(joint_sig))
     return Candidate(
+        at_bound=_at_bound(ctx, name, outcome.parameters, joints),
         effect=name,
         joints=joints,
         parameters=outcome.parameters,
@@ -736,14 +852,14 @@ def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings =
     report = evaluate(robot, data, CompareSettings())
     ctx = context(robot, data, report.noise_floor)
     fit_rows, test_rows, sub = split_blocks(data.n, int(settings.blocks))
-    names = settings.effects or tuple(EFFECTS)
+    names = settings.effects or CANDIDATES
     ranking = []
     refit = [e for e in robot.effect_names if e in LINEAR_EFFECTS] if settings.refit_linear else []
     baseline = sum(o.correction for o in fit_linear_group(ctx, fit_rows, refit).values()) if refit else None
     for name in names:
         alone = fit_candidate(ctx, fit_rows, name)
         best = _score(ctx, alone, test_rows, sub, settings, name, {}, None)
-        if refit and not robot.has_effect(name):
+        if refit and not all(robot.has_effect(e) for e in COMPOSITES.get(name, (name,))):
             joint, refitted = with_refit(ctx, fit_rows, name, alone, refit)
             other = _score(ctx, joint, test_rows, sub, settings, name, refitted, baseline)
             if other.score > best.score:
@@ -753,18 +869,52 @@ def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings =
         ranking.append(best)
         logger.debug("candidate %s: score %.1f", name, best.score)
     ranking.sort(key=lambda c: c.score, reverse=True)
-    best = next((c for c in ranking if c.significant), None)
+    confounded = _confounded(ranking, ctx, settings.confound)
+    best = _verdict(ranking, confounded)
+    if best:
+        status = DiagnosisStatus.EFFECT_MISSING
+    elif any(c.significant for c in ranking):
+        status = DiagnosisStatus.NOT_EXPLAINED  # only candidates on a search bound explain anything
+    else:
+        status = DiagnosisStatus.MODEL_FITS
     return Diagnosis(
         robot=robot.name,
         dof=robot.dof,
-        status=DiagnosisStatus.EFFECT_MISSING if best else DiagnosisStatus.MODEL_FITS,
+        status=status,
         verdict=best.effect if best else "none",
         rms_before=held_out_rms(ctx.residual, ctx.mask, test_rows),
         noise_floor=report.noise_floor,
         ranking=tuple(ranking),
-        confounded=_confounded(ranking, ctx, settings.confound),
+        confounded=confounded,
         comparison=report,
     )
+
+
+BIC_MARGIN = 10.0
+"""A score (-dBIC) difference above this is strong evidence for the larger candidate (Kass and Raftery, 1995)."""
+
+
+def _verdict(ranking, confounded) -> Candidate | None:
+    """The best significant candidate with no value on a search bound.
+
+    A composite or ``inertial_parameters`` candidate contains simpler ones as special cases (one
+    friction kind; an armature on the first joint, a payload on the last link); when it is
+    confounded with a significant simpler candidate whose score is within :data:`BIC_MARGIN` of
+    its own, the simpler one is the verdict (the extra parameters explain nothing this log can
+    tell apart).
+    """
+    ok = [c for c in ranking if c.significant and not c.at_bound]
+    if not ok:
+        return None
+    best = ok[0]
+    if best.effect in COMPOSITES or best.effect == INERTIAL:
+        pairs = {frozenset(c.effects) for c in confounded}
+        simpler = [
+            c for c in ok[1:] if c.n_params < best.n_params and frozenset({best.effect, c.effect}) in pairs and best.score - c.score < BIC_MARGIN
+        ]
+        if simpler:
+            best = simpler[0]
+    return best
 
 
 def diagnose(robot: Robot, log: MeasurementLog, settings: DiagnoseSettings = DiagnoseSettings()) -> Diagnosis:
@@ -787,4 +937,4 @@ def diagnose(robot: Robot, log: MeasurementLog, settings: DiagnoseSettings = Dia
     LogFormatError
         The log does not match the robot or is too short.
     """
-    return diagnose_prepared(robot, prepare(robot, log, max_samples=MAX_SAMPLES), settings)
+    return diagnose_prepared(robot, prepare(robot, log, max_samples=MAX_SAMPLES, signal=settings.signal), settings)

@@ -30,10 +30,11 @@ import numpy as np
 from ..errors import InputError
 from ..models.effects import EFFECTS
 from ..models.robot import DisturbanceDefaults, Robot
-from ._model import Prepared, predict, prepare
+from ._model import Prepared, predict, prepare_many
 from .compare import FLOOR_FACTOR, ComparisonReport, CompareSettings, ResidualStatus, evaluate
 from .diagnose import LINEAR_EFFECTS, MAX_SAMPLES, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
 from .log import MeasurementLog
+from .signal import SignalSettings
 
 __all__ = ["FitResult", "FitSettings", "LedgerStep", "fit"]
 
@@ -57,6 +58,8 @@ class FitSettings:
     refit_linear : bool
         Re-identify the linear effects already in the model (viscous, Coulomb, armature) together
         with the added ones (as :func:`~deformopt.validation.diagnose` does).
+    signal : SignalSettings
+        The low-pass applied to both sides (:mod:`deformopt.validation.signal`).
     """
 
     blocks: int = 8
@@ -64,6 +67,7 @@ class FitSettings:
     floor_factor: float = FLOOR_FACTOR
     update_disturbance: bool = True
     refit_linear: bool = True
+    signal: SignalSettings = SignalSettings()
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,6 +124,25 @@ class FitResult:
     before: ComparisonReport = field(repr=False)
     after: ComparisonReport = field(repr=False)
 
+    def to_json(self) -> dict:
+        """The ``deformopt fit --json`` object: fitted effects with one-sigma uncertainties, the
+        held-out RMS before (nominal) and after (last ledger step), the ledger (strict JSON)."""
+        num = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731
+        arr = lambda v: num(v) if np.ndim(v) == 0 else [num(x) for x in np.ravel(v)]  # noqa: E731
+        return {
+            "robot": self.robot.name,
+            "dof": int(self.noise_floor.size),
+            "effects": {e: {k: arr(v) for k, v in p.items()} for e, p in self.parameters.items()},
+            "uncertainty": {e: {k: arr(v) for k, v in p.items()} for e, p in self.uncertainty.items()},
+            "rms_before": arr(self.ledger[0].rms),
+            "rms_after": arr(self.ledger[-1].rms),
+            "noise_floor": arr(self.noise_floor),
+            "status": self.status.name.lower(),
+            "ledger": [{"step": s.label, "rms": arr(s.rms)} for s in self.ledger],
+            "delta_before": arr(self.delta_before),
+            "delta_after": arr(self.delta_after),
+        }
+
     def table(self) -> str:
         """The ledger as text (what ``deformopt fit`` prints)."""
         dof = self.noise_floor.size
@@ -169,14 +192,16 @@ def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows:
     return model, params, unc
 
 
-def fit(robot: Robot, log: MeasurementLog, add, settings: FitSettings = FitSettings()) -> FitResult:
-    """Add effects to a model and identify their parameters from a measurement log.
+def fit(robot: Robot, log, add, settings: FitSettings = FitSettings()) -> FitResult:
+    """Add effects to a model and identify their parameters from one or several measurement logs.
 
     Parameters
     ----------
     robot : Robot
         The current model.
-    log : MeasurementLog
+    log : MeasurementLog or sequence of MeasurementLog
+        Several logs (runs of one robot) are fitted together: filtered alike and joined
+        (:func:`~deformopt.validation._model.prepare_many`); the ledger's blocks then span them all.
     add : sequence of str
         Effects to add (or re-identify), in ledger order, e.g. ``["coulomb_friction"]``.
     settings : FitSettings
@@ -202,12 +227,13 @@ def fit(robot: Robot, log: MeasurementLog, add, settings: FitSettings = FitSetti
     if len(set(add)) != len(add):
         raise InputError(f"each effect once, got {list(add)}")
     DiagnoseSettings(blocks=settings.blocks)  # validates the block count
-    data = prepare(robot, log, max_samples=MAX_SAMPLES)
+    logs = [log] if isinstance(log, MeasurementLog) else list(log)
+    data = prepare_many(robot, logs, max_samples=MAX_SAMPLES, signal=settings.signal)
     before = evaluate(robot, data, CompareSettings())
     sigma = before.noise_floor
     fit_rows, test_rows, _ = split_blocks(data.n, int(settings.blocks))
     mask = moving_mask(data)
-    ledger = [LedgerStep("nominal", (), held_out_rms(before.residual, mask, test_rows), {})]
+    ledger = [LedgerStep("nominal", (), held_out_rms(data.tau - predict(robot, data), mask, test_rows), {})]
     for k in range(len(add)):
         model, params, _ = _fit_effects(robot, data, sigma, add[: k + 1], fit_rows, settings)
         rms = held_out_rms(data.tau - predict(model, data), mask, test_rows)

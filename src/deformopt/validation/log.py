@@ -10,8 +10,25 @@ Format (UTF-8)
 * Optional: ``dq1..dqn`` (rad/s), ``ddq1..ddqn`` (rad/s^2); all of a group or none.
 * Any other column is kept in :attr:`MeasurementLog.extra` and otherwise ignored.
 
-Metadata keys deformopt interprets: ``robot`` (a mismatch with the model is logged as a
-warning) and ``torque_hold``: ``zoh`` (default: each torque sample is held by the drive over the
+Real logs as they come (issue 14)
+---------------------------------
+* Other column names: ``read_log(path, columns={"t": "time", "q": "pos_meas1:2", "tau":
+  "tau_meas1:2"})`` (CLI ``--columns t=time,q=pos_meas1:2,tau=tau_meas1:2``).  A group is a list
+  of names, ``"prefixA:B"`` for ``prefixA .. prefixB``, or ``"a;b"``.  Groups: ``t``, ``q``,
+  ``tau``, ``dq``, ``ddq``; unmapped ones keep the default names.
+* gzip-compressed files (``.gz`` or the gzip magic bytes) and a UTF-8 byte-order mark are read.
+* Exact duplicate rows (a logger writing a sample twice) are dropped; two different rows with one
+  time stamp are an error (which one is right cannot be known).
+* Torque spikes: a sample whose torque leaves the running median (9 samples) by more than
+  :data:`SPIKE_FACTOR` robust standard deviations and by 3 times the 99.9th percentile of all
+  such deviations (current ripple is torque, not a fault), in a run of at most 3 samples, is
+  replaced by that median.  The original values are kept in :attr:`MeasurementLog.cleaning`.
+* Time gaps: a step longer than :data:`GAP_FACTOR` median periods splits the log into segments
+  (:meth:`MeasurementLog.segments`); every stage processes the segments separately.
+* What was done is in :attr:`MeasurementLog.cleaning` (:class:`LogCleaning`) and logged.
+
+Metadata keys deformopt interprets: ``robot`` (a mismatch with the model is an error unless
+``force=True``, then a warning) and ``torque_hold``: ``zoh`` (default: each torque sample is held by the drive over the
 following sample interval, as in a sampled controller) or ``sample`` (the torque is the value at
 the sample instant, e.g. computed from the model).  :mod:`deformopt.validation.compare` uses it.
 
@@ -52,6 +69,7 @@ from __future__ import annotations
 
 import csv
 import enum
+import gzip
 import logging
 import math
 import pathlib
@@ -64,11 +82,17 @@ from scipy.signal import savgol_coeffs, savgol_filter
 from ..errors import LogFormatError
 
 __all__ = [
+    "GAP_FACTOR",
     "POLYORDER",
+    "SPIKE_FACTOR",
     "DerivativeEstimate",
+    "LogCleaning",
     "MeasurementLog",
     "TorqueHold",
     "estimate_derivatives",
+    "parse_columns",
+    "position_noise",
+    "position_spectrum",
     "read_log",
     "write_log",
 ]
@@ -83,6 +107,11 @@ _NOISE_HALF = 8
 _MAX_HALF_SECONDS = 0.1  # s: beyond this the filter would smear the excitation's harmonics
 _MIN_SAMPLES = 16
 _UNIFORM_JITTER = 1e-6
+GAP_FACTOR = 10.0
+"""A time step longer than this many median sample periods is a gap between segments."""
+SPIKE_FACTOR = 12.0
+"""Torque spikes: deviation from the 9-sample running median, in robust standard deviations."""
+_SPIKE_RUN = 3
 _META = re.compile(r"^#\s*([A-Za-z0-9_.\-]+)\s*:\s*(.*?)\s*$")
 
 
@@ -91,6 +120,55 @@ class TorqueHold(enum.Enum):
 
     ZOH = "zoh"  # held by the drive over the following sample interval (sampled control)
     SAMPLE = "sample"  # the value at the sample instant
+
+
+@dataclass(frozen=True, eq=False)
+class LogCleaning:
+    """What :func:`read_log` did to a log's data (nothing is dropped silently).
+
+    Attributes
+    ----------
+    columns : dict of str -> tuple of str
+        Group (``t``, ``q``, ``tau``, ``dq``, ``ddq``) -> the file's column names used.
+    duplicates : tuple of int
+        File lines of exact duplicate rows that were dropped.
+    spikes : tuple of (int, int, float, float)
+        ``(sample, joint (1-based), original torque, replacement)`` per replaced torque sample.
+    gaps : tuple of (float, float)
+        ``(t_before, t_after)`` of every time gap (s); the log is segmented there.
+    max_step : float
+        Largest time step in median sample periods (irregular stamps: > 1).
+    """
+
+    columns: dict = field(default_factory=dict)
+    duplicates: tuple = ()
+    spikes: tuple = ()
+    gaps: tuple = ()
+    max_step: float = 1.0
+
+    def summary(self) -> list[str]:
+        """One line per thing done (empty when the log needed nothing)."""
+        lines = []
+        renamed = {g: c for g, c in self.columns.items() if list(c) != _default_names(g, len(c))}
+        if renamed:
+            lines.append("columns: " + "; ".join(f"{g} = {', '.join(c)}" for g, c in renamed.items()))
+        if self.duplicates:
+            lines.append(f"dropped {len(self.duplicates)} exact duplicate row(s) (first at line {self.duplicates[0]})")
+        if self.spikes:
+            joints = sorted({s[1] for s in self.spikes})
+            lines.append(f"replaced {len(self.spikes)} torque spike sample(s) on joint(s) {joints} by the running median")
+        if self.gaps:
+            lines.append(
+                f"{len(self.gaps)} time gap(s) ({', '.join(f'{a:.3f}-{b:.3f} s' for a, b in self.gaps[:4])}{', ...' if len(self.gaps) > 4 else ''}): "
+                f"processed as {len(self.gaps) + 1} separate segments"
+            )
+        if self.max_step > 1.5:
+            lines.append(f"irregular time stamps: steps up to {self.max_step:.2f} median periods")
+        return lines
+
+
+def _default_names(group: str, n: int) -> list[str]:
+    return ["t"] if group == "t" else [f"{group}{k + 1}" for k in range(n)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,6 +191,8 @@ class MeasurementLog:
         The ``# key: value`` comments.
     source : str
         The file it was read from ("" when built in memory).
+    cleaning : LogCleaning
+        What reading did to the data (duplicates, spikes, gaps, column mapping).
     """
 
     t: np.ndarray
@@ -123,6 +203,7 @@ class MeasurementLog:
     extra: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
     source: str = ""
+    cleaning: LogCleaning = field(default_factory=LogCleaning)
 
     def __post_init__(self):
         t = _as_float("t", self.t)
@@ -182,6 +263,12 @@ class MeasurementLog:
         dt = np.diff(self.t)
         return bool(np.max(np.abs(dt - np.median(dt))) <= _UNIFORM_JITTER * np.median(dt))
 
+    def segments(self) -> list[tuple[int, int]]:
+        """``(start, stop)`` sample ranges between time gaps (steps > :data:`GAP_FACTOR` median periods)."""
+        cut = np.flatnonzero(np.diff(self.t) > GAP_FACTOR * self.sample_period) + 1
+        edges = [0, *cut.tolist(), self.n_samples]
+        return list(zip(edges[:-1], edges[1:]))
+
     @property
     def torque_hold(self) -> TorqueHold:
         """:class:`TorqueHold` from the ``torque_hold`` metadata (default ``ZOH``)."""
@@ -202,6 +289,7 @@ class MeasurementLog:
         return MeasurementLog(
             t=self.t[sl], q=self.q[sl], tau=self.tau[sl], qd=pick(self.qd), qdd=pick(self.qdd),
             extra={k: v[sl] for k, v in self.extra.items()}, metadata=self.metadata, source=self.source,
+            cleaning=self.cleaning,
         )
 
 
@@ -221,32 +309,126 @@ def _joint_columns(header: list[str], prefix: str) -> list[int]:
     return sorted(int(m.group(1)) for h in header if (m := pat.match(h)))
 
 
-def read_log(path, robot=None) -> MeasurementLog:
-    """Read a measurement-log CSV (format in the module docstring).
+_GROUPS = {"q": "q", "tau": "tau", "dq": "qd", "ddq": "qdd"}  # prefix -> MeasurementLog field
+_RANGE = re.compile(r"^(.*?)([0-9]+):([0-9]+)$")
+
+
+def parse_columns(spec) -> dict[str, tuple[str, ...]]:
+    """A column mapping -> ``{group: column names}``.
+
+    Parameters
+    ----------
+    spec : str or mapping
+        ``"t=time,q=pos_meas1:2,dq=vel_meas1:2,tau=tau_meas1:2"`` (the CLI form) or a mapping
+        ``{group: names}`` where ``names`` is a list, ``"prefixA:B"`` (``prefixA .. prefixB``) or
+        ``"a;b"``.  Groups: ``t``, ``q``, ``tau``, ``dq``, ``ddq``.
+
+    Raises
+    ------
+    LogFormatError
+        Unknown group, malformed range, or ``t`` mapped to more than one column.
+    """
+    if isinstance(spec, str):
+        items = {}
+        for part in filter(None, (p.strip() for p in spec.split(","))):
+            key, eq, value = part.partition("=")
+            if not eq or not key.strip() or not value.strip():
+                raise LogFormatError(f"columns {spec!r}: {part!r} is not GROUP=COLUMNS, e.g. q=pos_meas1:2")
+            items[key.strip()] = value.strip()
+        spec = items
+    out = {}
+    for group, names in dict(spec).items():
+        if group not in ("t", *_GROUPS):
+            raise LogFormatError(f"columns: unknown group {group!r}; use t, q, tau, dq, ddq")
+        if isinstance(names, str):
+            m = _RANGE.match(names.strip())
+            if m and ";" not in names:
+                a, b = int(m.group(2)), int(m.group(3))
+                if b < a:
+                    raise LogFormatError(f"columns: {group}={names!r}: the range {a}:{b} is empty")
+                names = [f"{m.group(1)}{k}" for k in range(a, b + 1)]
+            else:
+                names = [n.strip() for n in names.split(";") if n.strip()]
+        names = tuple(str(n) for n in names)
+        if not names or (group == "t" and len(names) != 1):
+            raise LogFormatError(f"columns: {group}={names!r}: give {'one column' if group == 't' else 'one column per joint'}")
+        out[group] = names
+    return out
+
+
+def _read_text(path: pathlib.Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise LogFormatError(f"{path}: no such log file") from None
+    except IsADirectoryError:
+        raise LogFormatError(f"{path}: is a folder, not a log file") from None
+    if raw[:2] == b"\x1f\x8b":
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as exc:
+            raise LogFormatError(f"{path}: a damaged gzip file ({exc})") from None
+    try:
+        return raw.decode("utf-8-sig")  # a byte-order mark is not part of the first column's name
+    except UnicodeDecodeError as exc:
+        raise LogFormatError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def _spikes(tau: np.ndarray) -> tuple[np.ndarray, tuple]:
+    """Torque spikes replaced by the running median (module docstring); returns (tau, records)."""
+    from scipy.ndimage import median_filter
+
+    med = median_filter(tau, size=(9, 1), mode="nearest")
+    dev = tau - med
+    sigma = np.median(np.abs(dev), axis=0) / 0.6745
+    step = np.median(np.abs(np.diff(tau, axis=0)), axis=0)  # quantised torques: MAD can be zero
+    scale = np.maximum(sigma, np.maximum(step, 1e-12 * np.maximum(np.max(np.abs(tau), axis=0), 1e-300)))
+    # Drive current ripple makes short dips that are torque, not faults: a spike must also stand
+    # 3x above the 99.9th percentile of the deviations.
+    limit = np.maximum(SPIKE_FACTOR * scale, 3.0 * np.quantile(np.abs(dev), 0.999, axis=0))
+    out = tau.copy()
+    records = []
+    for j in range(tau.shape[1]):
+        bad = np.abs(dev[:, j]) > limit[j]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], bad.astype(int), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a > _SPIKE_RUN:
+                continue  # a sustained excursion is a torque, not a spike
+            for k in range(a, b):
+                records.append((int(k), j + 1, float(tau[k, j]), float(med[k, j])))
+                out[k, j] = med[k, j]
+    return out, tuple(sorted(records))
+
+
+def read_log(path, robot=None, *, columns=None, force: bool = False) -> MeasurementLog:
+    """Read a measurement-log CSV (format in the module docstring), plain or gzip-compressed.
 
     Parameters
     ----------
     path : str or path-like
     robot : Robot, optional
-        When given, the log must have exactly ``robot.dof`` joints.
+        When given, the log must have exactly ``robot.dof`` joints, and a ``# robot:`` metadata
+        line must name it.
+    columns : str or mapping, optional
+        Other column names (:func:`parse_columns`), e.g. ``"t=time,q=pos_meas1:2,tau=tau_meas1:2"``.
+    force : bool
+        Accept a log whose ``# robot:`` names another robot (a warning instead of an error).
 
     Returns
     -------
     MeasurementLog
+        Its :attr:`~MeasurementLog.cleaning` says what was done to the data.
 
     Raises
     ------
     LogFormatError
         Missing or duplicated columns, ragged rows, non-numeric or NaN cells, non-increasing time,
-        a dof that does not match the robot.  The message names the file line and the column.
+        a dof that does not match the robot, another robot's log.  The message names the file
+        line and the column.
     """
     path = pathlib.Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise LogFormatError(f"{path}: no such log file") from None
-    except UnicodeDecodeError as exc:
-        raise LogFormatError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    mapping = parse_columns(columns) if columns is not None else {}
+    text = _read_text(path)
     lines = text.splitlines()
     metadata: dict[str, str] = {}
     i = 0
@@ -268,20 +450,33 @@ def read_log(path, robot=None) -> MeasurementLog:
         if h in seen:
             raise LogFormatError(f"{where}: column {h!r} appears twice")
         seen.add(h)
-    if "t" not in header:
-        raise LogFormatError(f"{where}: missing required column 't' (time, s)")
-    qk = _joint_columns(header, "q")
-    if not qk:
-        raise LogFormatError(f"{where}: missing required columns q1..qn (joint positions, rad)")
-    dof = max(qk)
+    for group, names in mapping.items():
+        absent = [n for n in names if n not in seen]
+        if absent:
+            raise LogFormatError(f"{where}: columns {group}={','.join(names)}: no column(s) {absent}; the header has {header}")
+    t_name = mapping.get("t", ("t",))[0]
+    if t_name not in header:
+        raise LogFormatError(f"{where}: missing required column 't' (time, s); name another with columns='t=NAME'")
+    if "q" in mapping:
+        dof = len(mapping["q"])
+    else:
+        qk = _joint_columns(header, "q")
+        if not qk:
+            raise LogFormatError(f"{where}: missing required columns q1..qn (joint positions, rad); name others with columns='q=NAME1:N'")
+        dof = max(qk)
     if robot is not None and dof != robot.dof:
         raise LogFormatError(
-            f"{where}: the log has joint columns up to q{dof} but robot {robot.name!r} has {robot.dof} joints; "
+            f"{where}: the log has {dof} joint position columns but robot {robot.name!r} has {robot.dof} joints; "
             f"use the matching robot or columns q1..q{robot.dof}"
         )
-    groups = {"q": "q", "tau": "tau", "dq": "qd", "ddq": "qdd"}
     cols: dict[str, list[int]] = {}
-    for prefix in groups:
+    for prefix in _GROUPS:
+        if prefix in mapping:
+            names = mapping[prefix]
+            if len(names) != dof:
+                raise LogFormatError(f"{where}: columns {prefix}= names {len(names)} columns but the log has {dof} joints")
+            cols[prefix] = [header.index(n) for n in names]
+            continue
         present = _joint_columns(header, prefix)
         if prefix in ("q", "tau") or present:
             want = list(range(1, dof + 1))
@@ -289,7 +484,7 @@ def read_log(path, robot=None) -> MeasurementLog:
             extra = [f"{prefix}{k}" for k in present if k > dof]
             if missing:
                 kind = "required" if prefix in ("q", "tau") else "optional group (all or none)"
-                raise LogFormatError(f"{where}: missing column(s) {missing} ({kind}; the log has {dof} joints)")
+                raise LogFormatError(f"{where}: missing column(s) {missing} ({kind}; the log has {dof} joints); name others with columns='{prefix}=NAME1:{dof}'")
             if extra:
                 raise LogFormatError(f"{where}: column(s) {extra} exceed the {dof} joints given by q1..q{dof}")
             cols[prefix] = [header.index(f"{prefix}{k}") for k in want]
@@ -318,27 +513,50 @@ def read_log(path, robot=None) -> MeasurementLog:
     if np.any(bad):
         k, c = np.argwhere(bad)[0]
         raise LogFormatError(f"{path}:{line_of[k]}: column {header[c]!r} is {data[k, c]} (NaN/inf are not allowed)")
-    t = data[:, header.index("t")]
+    # A logger that wrote a sample twice: the copy carries nothing; drop it and say so.
+    dup = np.flatnonzero(np.all(data[1:] == data[:-1], axis=1)) + 1
+    duplicates = tuple(line_of[k] for k in dup)
+    if dup.size:
+        keep = np.ones(len(body), bool)
+        keep[dup] = False
+        data = data[keep]
+        line_of = [ln for ln, kp in zip(line_of, keep) if kp]
+    t = data[:, header.index(t_name)]
     steps = np.diff(t)
     if np.any(steps <= 0):
         k = int(np.argmax(steps <= 0))
         raise LogFormatError(
             f"{path}:{line_of[k + 1]}: time must be strictly increasing; t = {t[k + 1]} after t = {t[k]} (line {line_of[k]})"
         )
-    used = {header.index("t")} | {c for v in cols.values() for c in v}
+    used = {header.index(t_name)} | {c for v in cols.values() for c in v}
     extra = {header[c]: data[:, c].copy() for c in range(len(header)) if c not in used}
     name = metadata.get("robot")
     if robot is not None and name and name != robot.name:
-        logger.warning("%s: log says robot %r, comparing with model %r", path, name, robot.name)
+        if not force:
+            raise LogFormatError(f"{path}: the log says '# robot: {name}' but the model is {robot.name!r}; use the matching model, or force=True (CLI --force) to compare anyway")
+        logger.warning("%s: log says robot %r, comparing with model %r (forced)", path, name, robot.name)
+    tau, spikes = _spikes(data[:, cols["tau"]])
+    med = float(np.median(steps))
+    gaps = tuple((float(t[k]), float(t[k + 1])) for k in np.flatnonzero(steps > GAP_FACTOR * med))
+    cleaning = LogCleaning(
+        columns={"t": (t_name,), **{p: tuple(header[c] for c in v) for p, v in cols.items()}},
+        duplicates=duplicates,
+        spikes=spikes,
+        gaps=gaps,
+        max_step=float(np.max(steps) / med),
+    )
+    for line in cleaning.summary():
+        logger.info("%s: %s", path, line)
     return MeasurementLog(
         t=t,
         q=data[:, cols["q"]],
-        tau=data[:, cols["tau"]],
+        tau=tau,
         qd=data[:, cols["dq"]] if "dq" in cols else None,
         qdd=data[:, cols["ddq"]] if "ddq" in cols else None,
         extra=extra,
         metadata=metadata,
         source=str(path),
+        cleaning=cleaning,
     )
 
 
@@ -424,7 +642,8 @@ class DerivativeEstimate:
     position_noise: np.ndarray
 
 
-def _position_noise(t: np.ndarray, q: np.ndarray, uniform: bool) -> np.ndarray:
+def position_noise(t: np.ndarray, q: np.ndarray, uniform: bool = True) -> np.ndarray:
+    """Standard deviation (rad) of the position noise per joint, quantisation included (module docstring)."""
     if uniform:
         # 70 = sum of squared binomial(4, k) weights: var(Delta^4 e) = 70 var(e) for white e.  The
         # RMS, not a median: quantisation makes Delta^4 mostly zero at low speed, yet its error is there.
@@ -437,9 +656,8 @@ def _position_noise(t: np.ndarray, q: np.ndarray, uniform: bool) -> np.ndarray:
     return np.sqrt(np.mean(res**2, axis=0) / (1.0 - (POLYORDER + 1) / (2 * m + 1)))
 
 
-def _choose_half_width(q_col: np.ndarray, dt: float) -> int:
-    n = q_col.size
-    max_half = int(max(_MIN_HALF, min((n - 1) // 4, round(_MAX_HALF_SECONDS / dt))))
+def position_spectrum(q_col: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(f, S, S_n)``: the periodogram of one joint's position (module docstring) and its noise level."""
     # The spectrum of q spans ~12 decades from the motion to the encoder noise, more than any
     # taper's side lobes; that of Delta^2 q (the acceleration) does not.  Dividing by the second
     # difference's gain |2 - 2 cos(w dt)|^2 gives back the spectrum of q.
@@ -451,6 +669,13 @@ def _choose_half_width(q_col: np.ndarray, dt: float) -> int:
     spec[0] = 0.0
     # Periodogram bins of white noise are exponential: mean = median / ln 2, P(> 20 mean) = 2e-9.
     noise = float(np.median(spec[f > 0.25 / dt])) / np.log(2.0)  # the top half holds only noise
+    return f, spec, noise
+
+
+def _choose_half_width(q_col: np.ndarray, dt: float) -> int:
+    n = q_col.size
+    max_half = int(max(_MIN_HALF, min((n - 1) // 4, round(_MAX_HALF_SECONDS / dt))))
+    f, spec, noise = position_spectrum(q_col, dt)
     above = spec > 20.0 * noise
     # The motion's band ends at the first 5 bins in a row below the threshold (isolated tones
     # above it, e.g. from quantisation, are noise, not motion).
@@ -502,7 +727,7 @@ def estimate_derivatives(mlog: MeasurementLog, *, half_width: int | None = None)
     DerivativeEstimate
     """
     dt = mlog.sample_period
-    sigma = _position_noise(mlog.t, mlog.q, mlog.uniform)
+    sigma = position_noise(mlog.t, mlog.q, mlog.uniform)
     dof = mlog.dof
     if half_width is not None:
         if int(half_width) < 2 or 2 * int(half_width) + 1 > mlog.n_samples:
