@@ -20,6 +20,8 @@ import pytest
 
 from deformopt import load_robot
 from deformopt.validation import LogSettings, diagnose, fit, plant_with, simulate_log
+from deformopt.models import EFFECTS
+from deformopt.validation.diagnose import CANDIDATES, COMPOSITES
 
 DURATION = 4.0
 
@@ -139,7 +141,7 @@ def test_a_model_that_fits_gets_verdict_none(robot_name, velocities):
     assert not any(c.significant for c in diag.ranking)
     assert np.all(diag.rms_before <= 1.2 * diag.noise_floor)
     out = diag.to_json()
-    assert out["verdict"] == "none" and out["dof"] == robot.dof and len(out["ranking"]) == 8
+    assert out["verdict"] == "none" and out["dof"] == robot.dof and set(EFFECTS) | {"inertial_parameters"} <= {c["effect"] for c in out["ranking"]} <= set(CANDIDATES)
 
 
 @pytest.mark.parametrize(
@@ -153,6 +155,12 @@ def test_two_hidden_effects_are_found_one_after_the_other(robot_name, hidden):
     robot = load_robot(robot_name)
     mlog = simulate_log(robot, hidden, LogSettings(duration=DURATION, seed=5))
     first = diagnose(robot, mlog)
+    if set(COMPOSITES.get(first.verdict, ())) == set(hidden):
+        # Coulomb and viscous friction together, as the data say (issue 14): both at once
+        both = fit(robot, mlog, add=list(hidden))
+        assert np.all(both.ledger[-1].rms <= 1.5 * both.noise_floor), both.table()
+        assert diagnose(both.robot, mlog).verdict == "none"
+        return
     assert first.verdict in hidden
     step1 = fit(robot, mlog, add=[first.verdict])
     second = diagnose(step1.robot, mlog)

@@ -30,7 +30,7 @@ from scipy.signal import filtfilt, savgol_coeffs
 
 from ..errors import LogFormatError
 from ..models.robot import Robot
-from .log import POLYORDER, DerivativeEstimate, MeasurementLog, TorqueHold, estimate_derivatives, position_noise
+from .log import POLYORDER, DerivativeEstimate, MeasurementLog, TorqueHold, derivative_windows, estimate_derivatives, position_noise
 from .signal import Lowpass, SignalSettings, check_cutoff, choose_cutoff, psd_level, to_grid, too_short
 
 logger = logging.getLogger(__name__)
@@ -112,10 +112,11 @@ class Prepared:
 
 
 RAW_FLOOR_LIMIT = 0.25
-"""``lowpass="auto"`` keeps the raw-rate method when its noise floor is below this fraction of the
-torque's standard deviation on every joint (simulator-grade logs: 0.01-0.1 on the shipped
-robots); above it (0.65-1.9 on the real double-pendulum logs: quantised, rippled, differentiated
-at the full rate) the comparison is made in the motion band with the low-pass."""
+"""``lowpass="auto"`` keeps the raw-rate method when the noise that differentiating at the full
+rate puts into the model's torque (:func:`derivative_floor`) is below this fraction of the
+torque's standard deviation on every joint (simulated logs of the shipped robots: at most 0.1);
+above it (0.54-1.8 on the real double-pendulum logs: 16-bit encoders at 500 Hz) the comparison is
+made in the motion band with the low-pass."""
 
 
 def prepare(robot: Robot, mlog: MeasurementLog, *, half_width: int | None = None, max_samples: int | None = None,
@@ -143,12 +144,13 @@ def prepare(robot: Robot, mlog: MeasurementLog, *, half_width: int | None = None
         raise LogFormatError(f"the log has {mlog.dof} joints but robot {robot.name!r} has {robot.dof}; use the matching robot")
     segments = mlog.segments()
     if signal.lowpass == "auto" and len(segments) == 1:
-        raw = prepare(robot, mlog, half_width=half_width, max_samples=max_samples, signal=SignalSettings(lowpass=None))
-        floor = noise_floor(robot, raw, raw.tau - predict(robot, raw))[0]
-        spread = np.std(raw.tau, axis=0)
+        # The raw-rate method's derivative noise, cheaply: does differentiating at the full rate work here?
+        windows, sigma_q = derivative_windows(mlog, half_width, quick=True)
+        floor = np.zeros(mlog.dof) if mlog.qdd is not None else derivative_floor(robot, mlog.q, sigma_q, windows, mlog.sample_period)
+        spread = np.std(mlog.tau, axis=0)
         if np.all(floor < RAW_FLOOR_LIMIT * np.where(spread > 0, spread, np.inf)):
-            return raw
-        logger.info("raw-rate noise floor %s is %.2g of the torque spread: low-pass method", floor.tolist(), float(np.max(floor / spread)))
+            return prepare(robot, mlog, half_width=half_width, max_samples=max_samples, signal=SignalSettings(lowpass=None))
+        logger.info("raw-rate derivative noise %s is %.2g of the torque spread: low-pass method", floor.tolist(), float(np.max(floor / spread)))
     if signal.lowpass is not None:
         return _prepare_lowpass(mlog, max_samples, signal)
     if len(segments) > 1:
@@ -190,10 +192,10 @@ def _prepare_lowpass(mlog: MeasurementLog, max_samples: int | None, signal: Sign
     if not pieces:
         raise too_short(0, 0)
     cutoff = choose_cutoff([p[1] for p in pieces], rate) if signal.lowpass == "auto" else check_cutoff(float(signal.lowpass), rate)
-    # Decimate (after filtering) only while the grid stays 20x faster than the cutoff.
+    # With max_samples (diagnosis, fits) decimate after filtering as far as the grid stays 20x
+    # faster than the cutoff: the filtered signals hold nothing above it, and every fit is cheaper.
     n_all = sum(p[0].size for p in pieces)
-    stride = max(1, int(np.ceil(n_all / max_samples))) if max_samples else 1
-    stride = int(max(1, min(stride, np.floor(rate / (20.0 * cutoff)))))
+    stride = int(max(1, np.floor(rate / (20.0 * cutoff)))) if max_samples else 1
     full = Lowpass(cutoff, rate, ((0, 0),))
     edge = full.edge()
     b, a = full.coefficients
@@ -258,17 +260,19 @@ def noise_floor(robot: Robot, data: Prepared, residual: np.ndarray) -> tuple[np.
     d2 = np.diff(residual, n=2, axis=0)
     white = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) / 0.6745 / np.sqrt(6.0)
     der = data.derivatives
-    if der.qdd_logged:
-        deriv = np.zeros(robot.dof)
-    else:
-        dt = data.sample_period
-        var_qdd = np.array(
-            [der.position_noise[i] ** 2 * float(np.sum(savgol_coeffs(2 * m + 1, POLYORDER, deriv=2, delta=dt) ** 2)) for i, m in enumerate(der.half_width)]
-        )
-        step = max(1, data.n // 2000)  # the mean of M^2 over a subsample is plenty
-        M2 = np.mean(robot.mass_matrix(data.q[::step]) ** 2, axis=0)
-        deriv = np.sqrt(M2 @ var_qdd) / gain_of(robot)
+    deriv = np.zeros(robot.dof) if der.qdd_logged else derivative_floor(robot, data.q, der.position_noise, der.half_width, data.sample_period)
     return np.sqrt(white**2 + deriv**2), white, deriv
+
+
+def derivative_floor(robot: Robot, q: np.ndarray, sigma_q: np.ndarray, half_width: np.ndarray, dt: float) -> np.ndarray:
+    """Position noise through the Savitzky-Golay acceleration and the mass matrix, per joint (N m).
+
+    ``sqrt(sum_i mean(M_ji^2) sigma_q,i^2 sum_k c_k^2) / gain_j`` (:mod:`deformopt.validation.compare`).
+    """
+    var_qdd = np.array([sigma_q[i] ** 2 * float(np.sum(savgol_coeffs(2 * m + 1, POLYORDER, deriv=2, delta=dt) ** 2)) for i, m in enumerate(half_width)])
+    step = max(1, q.shape[0] // 2000)  # the mean of M^2 over a subsample is plenty
+    M2 = np.mean(robot.mass_matrix(q[::step]) ** 2, axis=0)
+    return np.sqrt(M2 @ var_qdd) / gain_of(robot)
 
 
 def prepare_many(robot: Robot, logs, *, max_samples: int | None = None, signal: SignalSettings = SignalSettings()) -> Prepared:

@@ -111,6 +111,7 @@ _MAX_DELAY = 0.1  # s
 _MIN_SPEED = 1e-4  # rad/s
 _MAX_OFFSET = 0.5  # rad
 _GAIN_RANGE = (0.2, 5.0)
+_PAYLOAD_NFEV = 100  # a payload the log lacks leaves its offset flat: the fit would wander
 
 SEPARATING_MOTION = {
     frozenset({"coulomb_friction", "stribeck_friction"}): "slow passes through zero speed (|qd| below and above the Stribeck speed) and some fast ones",
@@ -561,7 +562,9 @@ def fit_payload(ctx: Context, rows: np.ndarray) -> FitOutcome:
         pred = m * (B[..., 0] + ox * B[..., 1] + oy * B[..., 2] + (ox * ox + oy * oy) * B[..., 3])
         return ((T - pred) * w).ravel()
 
-    sol = least_squares(fun, [m0, *o0], bounds=([0.0, -reach, -reach], [np.inf, reach, reach]), x_scale=[max(m0, 1e-3), 0.05, 0.05])
+    # A payload the log does not have leaves the offsets flat (m -> 0): cap the evaluations.
+    sol = least_squares(fun, [m0, *o0], bounds=([0.0, -reach, -reach], [np.inf, reach, reach]), x_scale=[max(m0, 1e-3), 0.05, 0.05], max_nfev=_PAYLOAD_NFEV)
+    logger.debug("payload fit: %d evaluations", sol.nfev)
     m, ox, oy = sol.x
     std = _std_errors(sol.jac, sol.fun, r.dof)  # rows: samples x joints
     corr = m * (basis[..., 0] + ox * basis[..., 1] + oy * basis[..., 2] + (ox * ox + oy * oy) * basis[..., 3]) - existing
@@ -857,6 +860,8 @@ def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings =
     refit = [e for e in robot.effect_names if e in LINEAR_EFFECTS] if settings.refit_linear else []
     baseline = sum(o.correction for o in fit_linear_group(ctx, fit_rows, refit).values()) if refit else None
     for name in names:
+        if name in COMPOSITES and any(robot.has_effect(e) for e in COMPOSITES[name]):
+            continue  # the other part, tried with the present one re-identified (refit_linear), is this candidate
         alone = fit_candidate(ctx, fit_rows, name)
         best = _score(ctx, alone, test_rows, sub, settings, name, {}, None)
         if refit and not all(robot.has_effect(e) for e in COMPOSITES.get(name, (name,))):

@@ -89,6 +89,7 @@ __all__ = [
     "LogCleaning",
     "MeasurementLog",
     "TorqueHold",
+    "derivative_windows",
     "estimate_derivatives",
     "parse_columns",
     "position_noise",
@@ -712,6 +713,26 @@ def _local_poly(t: np.ndarray, y: np.ndarray, m: int, deriv: int) -> np.ndarray:
     return coef[:, deriv] * math.factorial(deriv) / scale**deriv
 
 
+def derivative_windows(mlog: MeasurementLog, half_width: int | None = None, *, quick: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(half_width, position_noise)`` per joint: the Savitzky-Golay half-widths (samples) and ``sigma_q`` (rad).
+
+    ``quick``: ``sigma_q`` of a jittered log from fourth differences of its cubic-spline
+    resampling to the median period (cheaper than the local fits; for a first look).
+    """
+    dt = mlog.sample_period
+    q_grid = mlog.q
+    if not mlog.uniform and (quick or half_width is None):  # the spectrum needs a uniform grid: a cubic spline puts q on one
+        from scipy.interpolate import CubicSpline
+
+        q_grid = CubicSpline(mlog.t, mlog.q, axis=0)(mlog.t[0] + dt * np.arange(mlog.n_samples))
+    sigma = position_noise(mlog.t, q_grid, True) if quick else position_noise(mlog.t, mlog.q, mlog.uniform)
+    if half_width is not None:
+        if int(half_width) < 2 or 2 * int(half_width) + 1 > mlog.n_samples:
+            raise LogFormatError(f"half_width must be in [2, {(mlog.n_samples - 1) // 2}] samples, got {half_width}")
+        return np.full(mlog.dof, int(half_width)), sigma
+    return np.array([_choose_half_width(q_grid[:, j], dt) for j in range(mlog.dof)]), sigma
+
+
 def estimate_derivatives(mlog: MeasurementLog, *, half_width: int | None = None) -> DerivativeEstimate:
     """Velocities and accelerations of a log: logged values where present, else estimated.
 
@@ -727,19 +748,8 @@ def estimate_derivatives(mlog: MeasurementLog, *, half_width: int | None = None)
     DerivativeEstimate
     """
     dt = mlog.sample_period
-    sigma = position_noise(mlog.t, mlog.q, mlog.uniform)
     dof = mlog.dof
-    if half_width is not None:
-        if int(half_width) < 2 or 2 * int(half_width) + 1 > mlog.n_samples:
-            raise LogFormatError(f"half_width must be in [2, {(mlog.n_samples - 1) // 2}] samples, got {half_width}")
-        halves = np.full(dof, int(half_width))
-    else:
-        q_grid = mlog.q
-        if not mlog.uniform:  # the spectrum needs a uniform grid: a cubic spline puts q on one
-            from scipy.interpolate import CubicSpline
-
-            q_grid = CubicSpline(mlog.t, mlog.q, axis=0)(mlog.t[0] + dt * np.arange(mlog.n_samples))
-        halves = np.array([_choose_half_width(q_grid[:, j], dt) for j in range(dof)])
+    halves, sigma = derivative_windows(mlog, half_width)
     qd = np.empty_like(mlog.q)
     qdd = np.empty_like(mlog.q)
     uniform = mlog.uniform
