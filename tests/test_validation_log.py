@@ -172,3 +172,89 @@ def test_window_grows_with_noise():
         np.testing.assert_allclose(est.position_noise, sigma, rtol=0.1)
         halves.append(int(est.half_width[0]))
     assert halves[0] < halves[1] < halves[2]
+
+
+# ------------------------------------------------------------------------------------------------
+# real logs as they come (issue 14, issue 18 item 4)
+# ------------------------------------------------------------------------------------------------
+def _real_style_csv(n=400, dt=0.002, seed=0):
+    """A log with another robot's column names: (header, rows as arrays)."""
+    rng = np.random.default_rng(seed)
+    t = dt * np.arange(n)
+    q, _, _ = _signal(t, 2)
+    tau = np.sin(t[:, None] * [3.0, 5.0]) + 0.01 * rng.standard_normal((n, 2))
+    return ["time", "pos_meas1", "pos_meas2", "tau_meas1", "tau_meas2", "temp"], np.column_stack([t, q, tau, np.full(n, 30.0)])
+
+
+def _write(path, header, data, prefix="", gz=False, bom=False):
+    import gzip
+
+    text = prefix + ",".join(header) + "\n" + "\n".join(",".join("%.17g" % v for v in row) for row in data) + "\n"
+    raw = (b"\xef\xbb\xbf" if bom else b"") + text.encode("utf-8")
+    path.write_bytes(gzip.compress(raw) if gz else raw)
+    return path
+
+
+@pytest.mark.parametrize("gz, bom", [(False, True), (True, False), (True, True)])
+def test_column_mapping_gzip_and_byte_order_mark(tmp_path, gz, bom):
+    header, data = _real_style_csv()
+    path = _write(tmp_path / ("a.csv.gz" if gz else "a.csv"), header, data, gz=gz, bom=bom)
+    for columns in ("t=time,q=pos_meas1:2,tau=tau_meas1:2", {"t": "time", "q": ["pos_meas1", "pos_meas2"], "tau": "tau_meas1;tau_meas2"}):
+        mlog = read_log(path, columns=columns)
+        np.testing.assert_array_equal(mlog.t, data[:, 0])
+        np.testing.assert_array_equal(mlog.q, data[:, 1:3])
+        np.testing.assert_array_equal(mlog.tau, data[:, 3:5])
+        assert list(mlog.extra) == ["temp"] and mlog.cleaning.columns["tau"] == ("tau_meas1", "tau_meas2")
+    # the BOM is not part of the first column's name (issue 18: "missing column 't'")
+    std = _write(tmp_path / "std.csv", ["t", "q1", "q2", "tau1", "tau2"], data[:, :5], bom=True)
+    assert read_log(std).n_samples == data.shape[0]
+    with pytest.raises(LogFormatError, match=r"no column\(s\) \['pos_x1'"):
+        read_log(path, columns="t=time,q=pos_x1:2,tau=tau_meas1:2")
+    with pytest.raises(LogFormatError, match="unknown group 'qq'"):
+        read_log(path, columns="qq=pos_meas1:2")
+    with pytest.raises(LogFormatError, match="missing required column 't'"):
+        read_log(path)
+
+
+def test_duplicate_rows_are_dropped_and_said_but_conflicting_ones_refused(tmp_path):
+    header, data = _real_style_csv()
+    dup = np.insert(data, [10, 200, 200], data[[9, 199, 199]], axis=0)
+    mlog = read_log(_write(tmp_path / "d.csv", header, dup), columns="t=time,q=pos_meas1:2,tau=tau_meas1:2")
+    np.testing.assert_array_equal(mlog.t, data[:, 0])
+    assert len(mlog.cleaning.duplicates) == 3 and any("duplicate" in s for s in mlog.cleaning.summary())
+    bad = dup.copy()
+    bad[10, 3] += 1.0  # same time stamp, another torque: which one is right cannot be known
+    with pytest.raises(LogFormatError, match="strictly increasing"):
+        read_log(_write(tmp_path / "b.csv", header, bad), columns="t=time,q=pos_meas1:2,tau=tau_meas1:2")
+
+
+def test_torque_spikes_are_replaced_and_kept_in_the_report(tmp_path):
+    header, data = _real_style_csv()
+    spiked = data.copy()
+    spiked[[50, 51], 3] += 40.0  # a two-sample glitch
+    spiked[300, 4] -= 25.0
+    spiked[120:140, 3] += 3.0  # a sustained excursion is torque, not a spike
+    mlog = read_log(_write(tmp_path / "s.csv", header, spiked), columns="t=time,q=pos_meas1:2,tau=tau_meas1:2")
+    assert [(k, j) for k, j, _, _ in mlog.cleaning.spikes] == [(50, 1), (51, 1), (300, 2)]
+    assert [orig for _, _, orig, _ in mlog.cleaning.spikes] == [spiked[50, 3], spiked[51, 3], spiked[300, 4]]
+    np.testing.assert_allclose(mlog.tau[[50, 51, 300]], data[[50, 51, 300], 3:5], atol=0.1)
+    np.testing.assert_array_equal(mlog.tau[120:140, 0], spiked[120:140, 3])
+    clean = read_log(_write(tmp_path / "c.csv", header, data), columns="t=time,q=pos_meas1:2,tau=tau_meas1:2")
+    assert clean.cleaning.spikes == ()
+
+
+def test_gaps_segment_the_log(tmp_path):
+    header, data = _real_style_csv(n=3000)
+    gapped = data.copy()
+    gapped[1500:, 0] += 1.0  # a logger pause of 1 s
+    mlog = read_log(_write(tmp_path / "g.csv", header, gapped), columns="t=time,q=pos_meas1:2,tau=tau_meas1:2")
+    assert mlog.segments() == [(0, 1500), (1500, 3000)]
+    assert len(mlog.cleaning.gaps) == 1 and "2 separate segments" in " ".join(mlog.cleaning.summary())
+
+
+def test_robot_metadata_mismatch_is_an_error_unless_forced(tmp_path):
+    path = _csv(tmp_path, "# robot: scara\n" + "\n".join(_good_rows(dof=3)))
+    planar = load_robot("planar3dof")
+    with pytest.raises(LogFormatError, match="force=True"):
+        read_log(path, planar)
+    assert read_log(path, planar, force=True).metadata["robot"] == "scara"

@@ -26,7 +26,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import filtfilt, savgol_coeffs
+from scipy.signal import filtfilt, savgol_coeffs, savgol_filter
 
 from ..errors import LogFormatError
 from ..models.robot import Robot
@@ -199,17 +199,18 @@ def _prepare_lowpass(mlog: MeasurementLog, max_samples: int | None, signal: Sign
     full = Lowpass(cutoff, rate, ((0, 0),))
     edge = full.edge()
     b, a = full.coefficients
+    bs, as_ = Lowpass(min(STATE_FACTOR * cutoff, 0.25 * rate), rate, ((0, 0),)).coefficients
     parts = {k: [] for k in ("t", "q", "qd", "qdd", "tau", "core")}
     spans, psd_w, weight, start = [], 0.0, 0, 0
     for tg, qg, taug, qd_log, qdd_log in pieces:
         dt = float(tg[1] - tg[0])
-        qf = filtfilt(b, a, qg, axis=0)
+        qf = filtfilt(bs, as_, qg, axis=0)  # the states: flat through the motion band (see STATE_FACTOR)
         tauf = filtfilt(b, a, taug, axis=0)
         if qdd_log is not None:  # exact logged states (a model-computed log): filter them alike
             qd, qdd = filtfilt(b, a, qd_log, axis=0), filtfilt(b, a, qdd_log, axis=0)
-        else:
-            qd = np.gradient(qf, dt, axis=0)
-            qdd = np.gradient(qd, dt, axis=0)
+        else:  # 5-point central differences (exact for quartics; error (w dt)^4 / 30 on the band-limited q)
+            qd = savgol_filter(qf, 5, 4, deriv=1, delta=dt, axis=0, mode="interp")
+            qdd = savgol_filter(qf, 5, 4, deriv=2, delta=dt, axis=0, mode="interp")
         psd_w = psd_w + psd_level(taug, rate, cutoff, 4.0 * cutoff) * tg.size
         weight += tg.size
         core = np.zeros(tg.size, bool)
@@ -239,6 +240,12 @@ def _prepare_lowpass(mlog: MeasurementLog, max_samples: int | None, signal: Sign
         derivatives=der, trim=edge, lowpass=lowpass, core=core, torque_psd=psd_w / weight, qdd_noise=qdd_noise, cutoff=cutoff,
     )
 
+
+STATE_FACTOR = 3.0
+"""The states come from ``q`` low-passed at this many cutoffs (at most a quarter of the rate): flat
+through the motion band (the torque's filter droops there: 3 % at half the cutoff, 16 % at the
+band's top), so ``tau_model(states)`` is the model's torque of the motion, which is then filtered
+like the measured torque; the noise this lets into the states is removed by that filter."""
 
 _JOIN_PERIODS = 1000  # joined logs are placed this many sample periods apart (a gap between segments)
 

@@ -20,7 +20,7 @@ Real logs as they come (issue 14)
 * Exact duplicate rows (a logger writing a sample twice) are dropped; two different rows with one
   time stamp are an error (which one is right cannot be known).
 * Torque spikes: a sample whose torque leaves the running median (9 samples) by more than
-  :data:`SPIKE_FACTOR` robust standard deviations and by 3 times the 99.9th percentile of all
+  :data:`SPIKE_FACTOR` robust standard deviations and by 6 times the 99th percentile of all
   such deviations (current ripple is torque, not a fault), in a run of at most 3 samples, is
   replaced by that median.  The original values are kept in :attr:`MeasurementLog.cleaning`.
 * Time gaps: a step longer than :data:`GAP_FACTOR` median periods splits the log into segments
@@ -113,6 +113,7 @@ GAP_FACTOR = 10.0
 SPIKE_FACTOR = 12.0
 """Torque spikes: deviation from the 9-sample running median, in robust standard deviations."""
 _SPIKE_RUN = 3
+_SPIKE_QUANTILE_FACTOR = 6.0
 _META = re.compile(r"^#\s*([A-Za-z0-9_.\-]+)\s*:\s*(.*?)\s*$")
 
 
@@ -385,8 +386,8 @@ def _spikes(tau: np.ndarray) -> tuple[np.ndarray, tuple]:
     step = np.median(np.abs(np.diff(tau, axis=0)), axis=0)  # quantised torques: MAD can be zero
     scale = np.maximum(sigma, np.maximum(step, 1e-12 * np.maximum(np.max(np.abs(tau), axis=0), 1e-300)))
     # Drive current ripple makes short dips that are torque, not faults: a spike must also stand
-    # 3x above the 99.9th percentile of the deviations.
-    limit = np.maximum(SPIKE_FACTOR * scale, 3.0 * np.quantile(np.abs(dev), 0.999, axis=0))
+    # 6x above the 99th percentile of the deviations (the DFKI drives: at most 4x).
+    limit = np.maximum(SPIKE_FACTOR * scale, _SPIKE_QUANTILE_FACTOR * np.quantile(np.abs(dev), 0.99, axis=0))
     out = tau.copy()
     records = []
     for j in range(tau.shape[1]):

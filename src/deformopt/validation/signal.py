@@ -22,9 +22,12 @@ Steps (per segment of the log between time gaps, see :meth:`MeasurementLog.segme
    current ripple at tens of Hz much less).  The cutoff is ``fc = CUTOFF_FACTOR * max_j f_m``
    (1.5, at least :data:`MIN_CUTOFF` Hz and below a fifth of the Nyquist frequency).
 3. Butterworth low-pass of order 3 (:data:`ORDER`), applied forward and backward
-   (``scipy.signal.filtfilt``: zero phase, power response ``|B(f)|^4``) to ``q`` and the torque;
-   ``qd`` and ``qdd`` are the central differences of the filtered ``q`` (their error is
-   ``(2 pi f dt)^2 / 6`` relative, below 1e-3 in the band of a 500 Hz log).
+   (``scipy.signal.filtfilt``: zero phase, power response ``|B(f)|^4``) to the torque, and the
+   same filter at three times the cutoff to ``q`` (:data:`deformopt.validation._model.STATE_FACTOR`:
+   flat in the motion band, where the torque's filter droops, yet free of the encoder noise);
+   ``qd`` and ``qdd`` are 5-point central differences of the filtered ``q`` (exact for quartics;
+   relative error about ``(2 pi f dt)^4 / 30``, below 1e-6 in the band of a 500 Hz log; plain
+   central differences, ``(2 pi f dt)^2 / 6``, bias a 20 N m torque by 0.02 N m).
 4. The model's torque (and every regressor of the diagnosis) is filtered by the same filter on the
    same grid (:meth:`Lowpass.apply`).
 5. The first and last ``EDGE_PERIODS / fc`` seconds of each segment are left out of every
