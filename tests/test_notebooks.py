@@ -36,6 +36,8 @@ EXPECTED = {
         ],
         0,
     ),
+    # the real double pendulum: far above the floor, friction found, the error falls on the other run
+    "06_real_robot": (180, ["status: above the noise floor", "verdict 'coulomb_friction", "the error falls on the other run: True"], 4),
 }
 
 

@@ -32,7 +32,7 @@ from ..models.effects import EFFECTS
 from ..models.robot import DisturbanceDefaults, Robot
 from ._model import Prepared, predict, prepare_many
 from .compare import FLOOR_FACTOR, ComparisonReport, CompareSettings, ResidualStatus, evaluate
-from .diagnose import LINEAR_EFFECTS, MAX_SAMPLES, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
+from .diagnose import COMPOSITES, LINEAR_EFFECTS, MAX_SAMPLES, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
 from .log import MeasurementLog
 from .signal import SignalSettings
 
@@ -203,7 +203,9 @@ def fit(robot: Robot, log, add, settings: FitSettings = FitSettings()) -> FitRes
         Several logs (runs of one robot) are fitted together: filtered alike and joined
         (:func:`~deformopt.validation._model.prepare_many`); the ledger's blocks then span them all.
     add : sequence of str
-        Effects to add (or re-identify), in ledger order, e.g. ``["coulomb_friction"]``.
+        Effects to add (or re-identify), in ledger order, e.g. ``["coulomb_friction"]``; a
+        composite verdict of :func:`~deformopt.validation.diagnose` (``"coulomb_friction+viscous_friction"``)
+        stands for its effects.
     settings : FitSettings
 
     Returns
@@ -218,7 +220,7 @@ def fit(robot: Robot, log, add, settings: FitSettings = FitSettings()) -> FitRes
     LogFormatError
         The log does not match the robot or is too short.
     """
-    add = tuple(add)
+    add = tuple(e for a in add for e in COMPOSITES.get(a, (a,)))  # a diagnosis verdict such as "coulomb_friction+viscous_friction"
     if not add:
         raise InputError("add at least one effect, e.g. add=['coulomb_friction']")
     unknown = [a for a in add if a not in EFFECTS]
