@@ -17,6 +17,14 @@ The RMS residual a *perfect* model would leave on this log, per joint, from two 
 
 ``noise_floor = sqrt(sigma_hf^2 + sigma_deriv^2)``.
 
+That is the raw-rate method.  A real log is usually compared in its motion band instead
+(:mod:`deformopt.validation.signal`, chosen by ``SignalSettings(lowpass="auto")`` when the
+raw-rate derivative noise exceeds a quarter of the torque's spread): both torques are low-passed
+alike, and ``sigma_hf`` is the measured torque's content just above the band, passed through the
+filter; ``sigma_deriv`` the position noise through the filtered acceleration.  ``status`` is "at
+the noise floor" only when every joint's RMS is within :data:`FLOOR_FACTOR` floors, so a residual
+several times the measurement noise is never reported as at the floor.
+
 Where it fails
 --------------
 The residual is smoothed by a centred moving average (``CompareSettings.smoothing``, which only

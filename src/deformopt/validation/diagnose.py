@@ -27,6 +27,24 @@ Stribeck velocity.
 * ``actuator_delay`` — per joint, the model torque shifted in time; ``least_squares`` on the delay
   in ``[0, 0.1]`` s started from the linearised estimate ``<r, dtau/dt> / <dtau/dt, dtau/dt>``.
 
+* ``coulomb_friction+viscous_friction`` (:data:`FRICTION`) — both frictions per joint in one
+  bounded linear problem (tried only when the model has neither: otherwise the missing one is
+  tried with the present one re-identified, which is the same fit).
+* ``inertial_parameters`` — the rigid body's base parameters refitted, linear and unbounded
+  (:mod:`deformopt.validation.inertial`): the nominal model from CAD is often the part that is
+  wrong.  When it (or the composite friction) is confounded with a simpler significant candidate
+  whose score is within :data:`BIC_MARGIN`, the simpler one is the verdict.
+
+Search bounds are not physics (:func:`search_bounds`: a gain in [0.2, 5], delays up to 0.1 s,
+offsets of 0.5 rad, a payload within reach, a Stribeck velocity in [0.01, 0.5] max|qd|).  A
+candidate with a fitted value on one of them, on a joint where it is significant, is never the
+verdict (:attr:`Candidate.at_bound`); when only such candidates explain anything the status is
+:attr:`DiagnosisStatus.NOT_EXPLAINED` and the summary shows the parameter.
+
+With the low-pass method (:mod:`deformopt.validation.signal`) every regressor and correction is
+filtered as the measured torque was (the Stribeck curve and the delayed torque too), and the
+filter's edge samples are masked out of every fit and score.
+
 Every candidate is first fitted alone on the current model's residual.  An effect the model
 already has is a candidate too: its parameters are re-identified.  A new effect is also tried with
 the linear effects already in the model (e.g. a nominal viscous friction, or a Coulomb friction
