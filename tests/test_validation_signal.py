@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from deformopt import LogFormatError, load_robot
-from deformopt.validation import CompareSettings, DiagnoseSettings, MeasurementLog, ResidualStatus, SignalSettings, compare, diagnose, fourier_excitation
+from deformopt.validation import CompareSettings, DiagnoseSettings, MeasurementLog, ResidualStatus, SignalSettings, compare, diagnose, fit, fourier_excitation
 from deformopt.validation.diagnose import DiagnosisStatus
 from deformopt.validation.inertial import inertial_regressor
 from deformopt.validation.signal import Lowpass, motion_band
@@ -93,10 +93,18 @@ def test_wrong_link_masses_are_diagnosed_as_inertial_parameters():
     from deformopt.models.description import robot_from_dict
 
     truth = robot_from_dict(raw)
-    diag = diagnose(nominal, _log(nominal, truth, 0.05, seed=6))
+    mlog = _log(nominal, truth, 0.05, seed=6)
+    diag = diagnose(nominal, mlog)
     assert diag.verdict == "inertial_parameters", diag.summary()
     c = diag.candidate("inertial_parameters")
     assert np.all(c.rms_after < 1.3 * diag.noise_floor)  # the refitted base parameters explain it all
+    # fitted into the description: the base parameters are identified, so the torques (not the
+    # individual masses) of the truth come back
+    result = fit(nominal, mlog, add=["inertial_parameters"])
+    assert np.all(result.ledger[-1].rms < 1.3 * result.noise_floor), result.table()
+    rep = result.after
+    np.testing.assert_allclose(result.robot.inverse_dynamics(rep.q, rep.qd, rep.qdd), truth.inverse_dynamics(rep.q, rep.qd, rep.qdd), atol=0.02 * np.max(np.abs(rep.measured)))
+    assert result.robot.rigid_body.inertia_about == "joint"
 
 
 def test_a_gain_on_its_search_bound_is_no_verdict():

@@ -129,7 +129,7 @@ _MAX_DELAY = 0.1  # s
 _MIN_SPEED = 1e-4  # rad/s
 _MAX_OFFSET = 0.5  # rad
 _GAIN_RANGE = (0.2, 5.0)
-_PAYLOAD_NFEV = 100  # a payload the log lacks leaves its offset flat: the fit would wander
+_PAYLOAD_NFEV = 40  # a payload the log lacks leaves its offset flat: the fit would wander
 
 SEPARATING_MOTION = {
     frozenset({"coulomb_friction", "stribeck_friction"}): "slow passes through zero speed (|qd| below and above the Stribeck speed) and some fast ones",

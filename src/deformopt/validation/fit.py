@@ -33,6 +33,7 @@ from ..models.robot import DisturbanceDefaults, Robot
 from ._model import Prepared, predict, prepare_many
 from .compare import FLOOR_FACTOR, ComparisonReport, CompareSettings, ResidualStatus, evaluate
 from .diagnose import COMPOSITES, LINEAR_EFFECTS, MAX_SAMPLES, DiagnoseSettings, context, fit_candidate, fit_linear_group, held_out_rms, moving_mask, split_blocks
+from .inertial import INERTIAL, with_inertial
 from .log import MeasurementLog
 from .signal import SignalSettings
 
@@ -183,6 +184,12 @@ def _fit_effects(robot: Robot, data: Prepared, sigma: np.ndarray, effects, rows:
         # would let those absorb what the new effects explain.
         for name in other:
             outcome = fit_candidate(context(model, data, sigma, cache), rows, name)
+            if name == INERTIAL:  # a change of the rigid body, accumulated over the sweeps
+                model = with_inertial(model, outcome.parameters)
+                total = params.get(name, {k: 0.0 for k in outcome.parameters})
+                params[name] = {k: total[k] + v for k, v in outcome.parameters.items()}
+                unc[name] = outcome.uncertainty
+                continue
             model = model.with_effect(name, **outcome.parameters)
             params[name], unc[name] = outcome.parameters, outcome.uncertainty
         if linear:
@@ -205,7 +212,8 @@ def fit(robot: Robot, log, add, settings: FitSettings = FitSettings()) -> FitRes
     add : sequence of str
         Effects to add (or re-identify), in ledger order, e.g. ``["coulomb_friction"]``; a
         composite verdict of :func:`~deformopt.validation.diagnose` (``"coulomb_friction+viscous_friction"``)
-        stands for its effects.
+        stands for its effects; ``"inertial_parameters"`` refits the links' base parameters
+        (:func:`~deformopt.validation.inertial.with_inertial`; its parameters are the changes).
     settings : FitSettings
 
     Returns
@@ -223,9 +231,9 @@ def fit(robot: Robot, log, add, settings: FitSettings = FitSettings()) -> FitRes
     add = tuple(e for a in add for e in COMPOSITES.get(a, (a,)))  # a diagnosis verdict such as "coulomb_friction+viscous_friction"
     if not add:
         raise InputError("add at least one effect, e.g. add=['coulomb_friction']")
-    unknown = [a for a in add if a not in EFFECTS]
+    unknown = [a for a in add if a not in EFFECTS and a != INERTIAL]
     if unknown:
-        raise InputError(f"unknown effect(s) {unknown}; known effects: {', '.join(sorted(EFFECTS))}")
+        raise InputError(f"unknown effect(s) {unknown}; known: {', '.join(sorted(EFFECTS))}, {INERTIAL}")
     if len(set(add)) != len(add):
         raise InputError(f"each effect once, got {list(add)}")
     DiagnoseSettings(blocks=settings.blocks)  # validates the block count

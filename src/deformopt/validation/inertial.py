@@ -32,9 +32,11 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import qr
 
+from ..errors import InputError
+from ..models.description import robot_from_dict
 from ..models.robot import Robot
 
-__all__ = ["INERTIAL", "PARAMETER_NAMES", "base_columns", "inertial_regressor"]
+__all__ = ["INERTIAL", "PARAMETER_NAMES", "base_columns", "inertial_regressor", "with_inertial"]
 
 INERTIAL = "inertial_parameters"
 """The candidate's name (not an effect of the model vocabulary: it changes the rigid body)."""
@@ -93,3 +95,29 @@ def base_columns(A: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     d = np.abs(np.diag(R))
     rank = int(np.sum(d > tol * d[0]))
     return np.sort(idx[piv[:rank]])
+
+
+def with_inertial(robot: Robot, changes: dict) -> Robot:
+    """``robot`` with its links' inertial parameters changed by ``changes`` (:data:`PARAMETER_NAMES`).
+
+    The result is written with ``inertia_about = "joint"`` (``J = I + m c^2``), the form base
+    parameters are published in; ``com = h / m``.
+
+    Raises
+    ------
+    InputError
+        The rigid body is not a ``links`` chain, or a refitted mass is not positive (the log does
+        not identify it: fix the description or excite the link).
+    """
+    rb = robot.rigid_body
+    if rb.type != "links":
+        raise InputError(f"inertial_parameters can be fitted into a 'links' rigid body; robot {robot.name!r} has {rb.type!r}")
+    dm, dh, dJ = (np.asarray(changes[k], float) for k in PARAMETER_NAMES)
+    m0, c0 = np.asarray(rb.mass, float), np.asarray(rb.com, float)
+    J0 = np.asarray(rb.inertia, float) + (0.0 if rb.inertia_about == "joint" else m0 * c0**2)
+    m, h, J = m0 + dm, m0 * c0 + dh, J0 + dJ
+    if np.any(m <= 0):
+        raise InputError(f"refitted link masses {m.tolist()} kg are not all positive: the log does not identify them; excite the links or fix the description")
+    raw = robot.to_dict()
+    raw["rigid_body"] = {"type": "links", "mass": m.tolist(), "com": (h / m).tolist(), "inertia": J.tolist(), "inertia_about": "joint"}
+    return robot_from_dict(raw, source="<fitted inertial parameters>")

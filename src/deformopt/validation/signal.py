@@ -46,6 +46,7 @@ the variance the filtered residual of a perfect model has.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -117,8 +118,9 @@ class Lowpass:
     rate: float
     segments: tuple
 
-    @property
+    @functools.cached_property
     def coefficients(self):
+        """``(b, a)`` of the Butterworth filter (computed once per instance)."""
         return butter(ORDER, self.cutoff / (0.5 * self.rate))
 
     def apply(self, series: np.ndarray) -> np.ndarray:
