@@ -115,6 +115,9 @@ def test_diagnose_names_friction_on_the_frictionless_model(build, run):
     for c in diag.ranking:  # a value on a search bound is never the verdict
         if c.at_bound:
             assert c.effect != diag.verdict
+    out = diag.to_json()
+    assert out["status"] == "effect_missing" and out["lowpass_hz"] == pytest.approx(diag.comparison.cutoff)
+    assert all("at_bound" in c for c in out["ranking"])
 
 
 @pytest.mark.parametrize("build", sorted(CROSS))

@@ -127,7 +127,7 @@ def prepare(robot: Robot, mlog: MeasurementLog, *, half_width: int | None = None
     ----------
     robot : Robot
     mlog : MeasurementLog
-    half_width : int, optional
+    half_width : int or (dof,) int array, optional
         Force the raw-rate derivative filter's half-width (samples; raw-rate method only).
     max_samples : int, optional
         Decimate to at most this many samples (default: keep all).
@@ -149,7 +149,7 @@ def prepare(robot: Robot, mlog: MeasurementLog, *, half_width: int | None = None
         floor = np.zeros(mlog.dof) if mlog.qdd is not None else derivative_floor(robot, mlog.q, sigma_q, windows, mlog.sample_period)
         spread = np.std(mlog.tau, axis=0)
         if np.all(floor < RAW_FLOOR_LIMIT * np.where(spread > 0, spread, np.inf)):
-            return prepare(robot, mlog, half_width=half_width, max_samples=max_samples, signal=SignalSettings(lowpass=None))
+            return prepare(robot, mlog, half_width=windows, max_samples=max_samples, signal=SignalSettings(lowpass=None))
         logger.info("raw-rate derivative noise %s is %.2g of the torque spread: low-pass method", floor.tolist(), float(np.max(floor / spread)))
     if signal.lowpass is not None:
         return _prepare_lowpass(mlog, max_samples, signal)

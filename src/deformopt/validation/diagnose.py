@@ -297,8 +297,9 @@ class Diagnosis:
         raise InputError(f"{effect!r} was not a candidate; candidates: {[c.effect for c in self.ranking]}")
 
     def to_json(self) -> dict:
-        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded`` and, per
-        candidate, ``uncertainty`` and ``refitted``); strict JSON: a non-identifiable value is ``null``."""
+        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded``, ``status``
+        (``effect_missing`` / ``model_fits`` / ``not_explained``), ``lowpass_hz`` and, per candidate,
+        ``uncertainty``, ``refitted`` and ``at_bound``); strict JSON: a non-identifiable value is ``null``."""
         return {
             "robot": self.robot,
             "dof": int(self.dof),
@@ -306,6 +307,8 @@ class Diagnosis:
             "noise_floor": [_number(v) for v in self.noise_floor],
             "ranking": [c.to_json() for c in self.ranking],
             "verdict": self.verdict,
+            "status": self.status.name.lower(),
+            "lowpass_hz": float(self.comparison.cutoff) if self.comparison.cutoff else None,
             "confounded": [
                 {"effects": list(c.effects), "correlation": float(c.correlation), "separating_motion": c.separating_motion}
                 for c in self.confounded

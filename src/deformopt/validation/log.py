@@ -714,12 +714,16 @@ def _local_poly(t: np.ndarray, y: np.ndarray, m: int, deriv: int) -> np.ndarray:
     return coef[:, deriv] * math.factorial(deriv) / scale**deriv
 
 
-def derivative_windows(mlog: MeasurementLog, half_width: int | None = None, *, quick: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def derivative_windows(mlog: MeasurementLog, half_width=None, *, quick: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``(half_width, position_noise)`` per joint: the Savitzky-Golay half-widths (samples) and ``sigma_q`` (rad).
 
-    ``quick``: ``sigma_q`` of a jittered log from fourth differences of its cubic-spline
-    resampling to the median period (cheaper than the local fits; for a first look).
+    ``half_width``: an int forces it for every joint, a (dof,) array gives it per joint (already
+    chosen), ``None`` chooses it.  ``quick``: ``sigma_q`` of a jittered log from fourth
+    differences of its cubic-spline resampling to the median period (cheaper than the local fits;
+    for a first look).
     """
+    if half_width is not None and np.ndim(half_width) == 1:
+        return np.asarray(half_width, int), position_noise(mlog.t, mlog.q, mlog.uniform)
     dt = mlog.sample_period
     q_grid = mlog.q
     if not mlog.uniform and (quick or half_width is None):  # the spectrum needs a uniform grid: a cubic spline puts q on one
@@ -734,13 +738,13 @@ def derivative_windows(mlog: MeasurementLog, half_width: int | None = None, *, q
     return np.array([_choose_half_width(q_grid[:, j], dt) for j in range(mlog.dof)]), sigma
 
 
-def estimate_derivatives(mlog: MeasurementLog, *, half_width: int | None = None) -> DerivativeEstimate:
+def estimate_derivatives(mlog: MeasurementLog, *, half_width=None) -> DerivativeEstimate:
     """Velocities and accelerations of a log: logged values where present, else estimated.
 
     Parameters
     ----------
     mlog : MeasurementLog
-    half_width : int, optional
+    half_width : int or (dof,) int array, optional
         Force the Savitzky–Golay half-width (samples); default: chosen per joint from the sample
         period and the position noise (module docstring).
 
