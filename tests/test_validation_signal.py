@@ -118,3 +118,19 @@ def test_a_gain_on_its_search_bound_is_no_verdict():
     if diag.verdict == "none":
         assert diag.status is DiagnosisStatus.NOT_EXPLAINED
         assert "does not explain" in diag.summary() and "gain[1]" in diag.summary()
+
+
+@pytest.mark.parametrize("lowpass", [None, "auto"])
+def test_a_50_ms_delay_is_found(lowpass):
+    """Real sensor timing offsets reach tens of ms (the DFKI drives: 12-34 ms between command and report)."""
+    robot = load_robot("scara")
+    rng = np.random.default_rng(8)
+    t = np.arange(int(8.0 * RATE) + 1) / RATE
+    exc = fourier_excitation(robot)
+    q, _, _ = exc.evaluate(t)
+    ahead = exc.evaluate(t + 0.05)  # the log leads the model by the delay
+    tau = robot.inverse_dynamics(*ahead) + 0.05 * rng.standard_normal(q.shape)
+    mlog = MeasurementLog(t=t, q=np.round(q / 1e-5) * 1e-5, tau=tau, metadata={"torque_hold": "sample"})
+    diag = diagnose(robot, mlog, DiagnoseSettings(signal=SignalSettings(lowpass=lowpass)))
+    assert diag.verdict == "actuator_delay", diag.summary()
+    np.testing.assert_allclose(diag.candidate("actuator_delay").parameters["delay"], 0.05, rtol=0.05)

@@ -458,7 +458,7 @@ def read_log(path, robot=None, *, columns=None, force: bool = False) -> Measurem
             raise LogFormatError(f"{where}: columns {group}={','.join(names)}: no column(s) {absent}; the header has {header}")
     t_name = mapping.get("t", ("t",))[0]
     if t_name not in header:
-        raise LogFormatError(f"{where}: missing required column 't' (time, s); name another with columns='t=NAME'")
+        raise LogFormatError(f"{where}: missing required column 't' (time, s); name another with columns='t=NAME' (CLI --columns t=NAME,q=...,tau=...)")
     if "q" in mapping:
         dof = len(mapping["q"])
     else:
