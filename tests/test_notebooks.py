@@ -37,6 +37,8 @@ CLAIMS = {
         "retarget pipeline, fitted model, measured delta: accepted",
         "fitted model, measured delta:  entry",
     ],
+    # the real double pendulum: far above the floor, friction found, the error falls on the other run
+    "06_real_robot": ["status: above the noise floor", "verdict 'coulomb_friction", "the error falls on the other run: True"],
 }
 
 

@@ -27,6 +27,24 @@ Stribeck velocity.
 * ``actuator_delay`` — per joint, the model torque shifted in time; ``least_squares`` on the delay
   in ``[0, 0.1]`` s started from the linearised estimate ``<r, dtau/dt> / <dtau/dt, dtau/dt>``.
 
+* ``coulomb_friction+viscous_friction`` (:data:`FRICTION`) — both frictions per joint in one
+  bounded linear problem (tried only when the model has neither: otherwise the missing one is
+  tried with the present one re-identified, which is the same fit).
+* ``inertial_parameters`` — the rigid body's base parameters refitted, linear and unbounded
+  (:mod:`deformopt.validation.inertial`): the nominal model from CAD is often the part that is
+  wrong.  When it (or the composite friction) is confounded with a simpler significant candidate
+  whose score is within :data:`BIC_MARGIN`, the simpler one is the verdict.
+
+Search bounds are not physics (:func:`search_bounds`: a gain in [0.2, 5], delays up to 0.1 s,
+offsets of 0.5 rad, a payload within reach, a Stribeck velocity in [0.01, 0.5] max|qd|).  A
+candidate with a fitted value on one of them, on a joint where it is significant, is never the
+verdict (:attr:`Candidate.at_bound`); when only such candidates explain anything the status is
+:attr:`DiagnosisStatus.NOT_EXPLAINED` and the summary shows the parameter.
+
+With the low-pass method (:mod:`deformopt.validation.signal`) every regressor and correction is
+filtered as the measured torque was (the Stribeck curve and the delayed torque too), and the
+filter's edge samples are masked out of every fit and score.
+
 Every candidate is first fitted alone on the current model's residual.  An effect the model
 already has is a candidate too: its parameters are re-identified.  A new effect is also tried with
 the linear effects already in the model (e.g. a nominal viscous friction, or a Coulomb friction
@@ -80,11 +98,16 @@ from scipy.optimize import least_squares, lsq_linear
 from ..errors import InputError
 from ..models.effects import EFFECTS
 from ..models.robot import Robot
-from ._model import Prepared, delay_of, gain_of, lead, predict, prepare, shift
+from .inertial import INERTIAL, PARAMETER_NAMES, base_columns, inertial_regressor
+from ._model import Prepared, delay_of, gain_of, lead, noise_floor, predict, prepare, shift
 from .compare import ComparisonReport, CompareSettings, evaluate
 from .log import MeasurementLog
+from .signal import SignalSettings
 
 __all__ = [
+    "CANDIDATES",
+    "COMPOSITES",
+    "FRICTION",
     "SEPARATING_MOTION",
     "Candidate",
     "Confounded",
@@ -96,6 +119,8 @@ __all__ = [
     "diagnose",
     "held_out_rms",
     "moving_mask",
+    "search_bounds",
+    "split_parameters",
 ]
 
 logger = logging.getLogger(__name__)
@@ -104,6 +129,7 @@ _MAX_DELAY = 0.1  # s
 _MIN_SPEED = 1e-4  # rad/s
 _MAX_OFFSET = 0.5  # rad
 _GAIN_RANGE = (0.2, 5.0)
+_PAYLOAD_NFEV = 40  # a payload the log lacks leaves its offset flat: the fit would wander
 
 SEPARATING_MOTION = {
     frozenset({"coulomb_friction", "stribeck_friction"}): "slow passes through zero speed (|qd| below and above the Stribeck speed) and some fast ones",
@@ -123,6 +149,7 @@ SEPARATING_MOTION = {
 class DiagnosisStatus(enum.Enum):
     EFFECT_MISSING = "effect missing"
     MODEL_FITS = "model fits"
+    NOT_EXPLAINED = "the vocabulary does not explain the residual"
 
 
 @dataclass(frozen=True)
@@ -143,6 +170,8 @@ class DiagnoseSettings:
         Candidates (default: the whole vocabulary).
     refit_linear : bool
         Re-identify the linear effects already in the model with every candidate.
+    signal : SignalSettings
+        The low-pass applied to both sides (:mod:`deformopt.validation.signal`).
     """
 
     blocks: int = 8
@@ -151,13 +180,14 @@ class DiagnoseSettings:
     confound: float = 0.9
     effects: tuple | None = None
     refit_linear: bool = True
+    signal: SignalSettings = SignalSettings()
 
     def __post_init__(self):
         if int(self.blocks) < 2 or int(self.blocks) % 2:
             raise InputError(f"blocks must be an even number >= 2, got {self.blocks}")
-        unknown = set(self.effects or ()) - set(EFFECTS)
+        unknown = set(self.effects or ()) - set(CANDIDATES)
         if unknown:
-            raise InputError(f"unknown effect(s) {sorted(unknown)}; known: {sorted(EFFECTS)}")
+            raise InputError(f"unknown candidate(s) {sorted(unknown)}; known: {list(CANDIDATES)}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,6 +217,9 @@ class Candidate:
         Linear effects already in the model, re-identified with the candidate: effect -> parameters.
     correction : (M, dof) array, N m
         The candidate's torque correction on the held-out samples.
+    at_bound : tuple of str
+        Fitted values on a search bound (:func:`search_bounds`), e.g. ``"gain[1]=5 (search bound 5)"``:
+        such a candidate is never the verdict.
     """
 
     effect: str
@@ -201,9 +234,11 @@ class Candidate:
     n_params: int
     refitted: dict = field(default_factory=dict)
     correction: np.ndarray = field(default=None, repr=False)
+    at_bound: tuple = ()
 
     def to_json(self) -> dict:
         return {
+            "at_bound": list(self.at_bound),
             "effect": self.effect,
             "joints": [int(j) for j in self.joints],
             "parameters": _jsonable(self.parameters),
@@ -262,8 +297,9 @@ class Diagnosis:
         raise InputError(f"{effect!r} was not a candidate; candidates: {[c.effect for c in self.ranking]}")
 
     def to_json(self) -> dict:
-        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded`` and, per
-        candidate, ``uncertainty`` and ``refitted``); strict JSON: a non-identifiable value is ``null``."""
+        """The ``deformopt diagnose --json`` object (issue 7 contract, plus ``confounded``, ``status``
+        (``effect_missing`` / ``model_fits`` / ``not_explained``), ``lowpass_hz`` and, per candidate,
+        ``uncertainty``, ``refitted`` and ``at_bound``); strict JSON: a non-identifiable value is ``null``."""
         return {
             "robot": self.robot,
             "dof": int(self.dof),
@@ -271,6 +307,8 @@ class Diagnosis:
             "noise_floor": [_number(v) for v in self.noise_floor],
             "ranking": [c.to_json() for c in self.ranking],
             "verdict": self.verdict,
+            "status": self.status.name.lower(),
+            "lowpass_hz": float(self.comparison.cutoff) if self.comparison.cutoff else None,
             "confounded": [
                 {"effects": list(c.effects), "correlation": float(c.correlation), "separating_motion": c.separating_motion}
                 for c in self.confounded
@@ -286,6 +324,12 @@ class Diagnosis:
                 f"  {c.effect:<18} score {c.score:10.1f}  {'SIGNIFICANT' if c.significant else 'not significant':<15} joints {list(c.joints)}  "
                 f"rms after {', '.join(f'{v:.4g}' for v in c.rms_after)}  [{params}]"
             )
+        for c in self.ranking:
+            if c.significant and c.at_bound:
+                lines.append(f"  {c.effect}: {'; '.join(c.at_bound)}: on its search bound, so not a verdict")
+        if self.status is DiagnosisStatus.NOT_EXPLAINED:
+            lines.append("  no candidate of the vocabulary explains the residual within its search bounds: the model lacks something "
+                         "the vocabulary does not name (check the log's columns and units, the rigid-body description, the torque signal)")
         for c in self.confounded:
             lines.append(f"  confounded: {c.effects[0]} ~ {c.effects[1]} (correlation {c.correlation:.3f}); to separate: {c.separating_motion}")
         return "\n".join(lines)
@@ -327,7 +371,8 @@ class Context:
         return self.mask / self.sigma
 
     def shifted(self, series):
-        return shift(self.data.t, series, self.lead)
+        """A model torque or regressor as the log records it: delayed and filtered like the torque."""
+        return self.data.filter(shift(self.data.t, series, self.lead))
 
     def key(self, name: str) -> tuple:
         """What a regressor of ``name`` depends on besides its own parameters."""
@@ -341,15 +386,13 @@ def moving_mask(data: Prepared, fraction: float = 0.03) -> np.ndarray:
     # 1e-4 rad/s: below any encoder's resolution per second; a joint that never moves has no samples.
     mask = speed > np.maximum(fraction * np.max(speed, axis=0), _MIN_SPEED)
     mask[:, ~np.any(mask, axis=0)] = True  # a joint at rest all along: judge it on every sample
-    return mask
+    return mask & data.core[:, None]  # the low-pass filter's edge samples are in no statistic
 
 
 def context(robot: Robot, data: Prepared, sigma: np.ndarray | None = None, cache: dict | None = None, mask: np.ndarray | None = None) -> Context:
     predicted = predict(robot, data)
     residual = data.tau - predicted
     if sigma is None:
-        from .compare import noise_floor
-
         sigma = noise_floor(robot, data, residual)[0]
     sigma = np.where(sigma > 0, sigma, 1e-12)
     mask = moving_mask(data) if mask is None else mask
@@ -457,6 +500,16 @@ def _current(robot: Robot, name: str, key: str, default: np.ndarray) -> np.ndarr
 LINEAR_EFFECTS = {"viscous_friction": "coefficient", "coulomb_friction": "coefficient", "armature": "inertia"}
 """Effects fitted by bounded linear least squares on their regressors (parameter name)."""
 
+FRICTION = "coulomb_friction+viscous_friction"
+"""The candidate of Coulomb and viscous friction fitted together, per joint."""
+
+COMPOSITES = {FRICTION: ("coulomb_friction", "viscous_friction")}
+"""Candidates made of several linear effects fitted in one problem: name -> effects."""
+
+CANDIDATES = (*EFFECTS, FRICTION, INERTIAL)
+"""Everything :func:`diagnose` tries: the effect vocabulary, friction of both kinds together, and
+the rigid body's inertial parameters (:mod:`deformopt.validation.inertial`)."""
+
 
 def _linear_regressor(ctx: Context, name: str) -> np.ndarray:
     key = ctx.key(name)
@@ -530,7 +583,9 @@ def fit_payload(ctx: Context, rows: np.ndarray) -> FitOutcome:
         pred = m * (B[..., 0] + ox * B[..., 1] + oy * B[..., 2] + (ox * ox + oy * oy) * B[..., 3])
         return ((T - pred) * w).ravel()
 
-    sol = least_squares(fun, [m0, *o0], bounds=([0.0, -reach, -reach], [np.inf, reach, reach]), x_scale=[max(m0, 1e-3), 0.05, 0.05])
+    # A payload the log does not have leaves the offsets flat (m -> 0): cap the evaluations.
+    sol = least_squares(fun, [m0, *o0], bounds=([0.0, -reach, -reach], [np.inf, reach, reach]), x_scale=[max(m0, 1e-3), 0.05, 0.05], max_nfev=_PAYLOAD_NFEV)
+    logger.debug("payload fit: %d evaluations", sol.nfev)
     m, ox, oy = sol.x
     std = _std_errors(sol.jac, sol.fun, r.dof)  # rows: samples x joints
     corr = m * (basis[..., 0] + ox * basis[..., 1] + oy * basis[..., 2] + (ox * ox + oy * oy) * basis[..., 3]) - existing
@@ -541,7 +596,7 @@ def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
     r = ctx.robot
     n = r.dof
     g = gain_of(r)
-    qd = ctx.shifted(ctx.data.qd)
+    qd = shift(ctx.data.t, ctx.data.qd, ctx.lead)  # the states are not filtered again
     existing = ctx.shifted(r.effect_torque("stribeck_friction", ctx.data.q, ctx.data.qd, ctx.data.qdd)) if r.has_effect("stribeck_friction") else np.zeros_like(qd)
     target = ctx.residual + existing
     amp, vel = np.zeros(n), np.ones(n)
@@ -552,23 +607,28 @@ def fit_stribeck(ctx: Context, rows: np.ndarray) -> FitOutcome:
         v_lo = 0.02 * v_hi
         if v_hi <= _MIN_SPEED or not np.any(ctx.mask[rows, j]):
             continue  # the joint never moves: no friction to see
-        x, y = qd[rows, j], target[rows, j]
+        x, y = qd[:, j], target[rows, j]
         sg = np.sign(x) / g[j]
+        w = ctx.weight[rows, j]
+
+        def curve(v, x=x, sg=sg):  # the Stribeck shape on every sample, filtered like the torque
+            return ctx.data.filter(np.exp(-((x / v) ** 2)) * sg)
+
         best = (np.inf, 0.0, v_hi)
         for v in np.geomspace(v_lo, v_hi, 24):
-            phi = np.exp(-((x / v) ** 2)) * sg
-            a = max(float(np.dot(phi, y) / max(np.dot(phi, phi), 1e-300)), 0.0)
-            cost = float(np.sum((y - a * phi) ** 2))
+            phi = curve(v)[rows] * w
+            a = max(float(np.dot(phi, y * w) / max(np.dot(phi, phi), 1e-300)), 0.0)
+            cost = float(np.sum((y * w - a * phi) ** 2))
             if cost < best[0]:
                 best = (cost, a, v)
 
-        def fun(p, x=x, y=y, sg=sg):
-            return (y - p[0] * np.exp(-((x / p[1]) ** 2)) * sg) * ctx.weight[rows, j]
+        def fun(p, y=y, w=w):
+            return (y - p[0] * curve(p[1])[rows]) * w
 
         sol = least_squares(fun, [best[1], best[2]], bounds=([0.0, v_lo], [np.inf, v_hi]), x_scale=[max(best[1], 1e-3), best[2]])
         amp[j], vel[j] = sol.x
         s_amp[j], s_vel[j] = _std_errors(sol.jac, sol.fun)
-        corr[:, j] = amp[j] * np.exp(-((qd[:, j] / vel[j]) ** 2)) * np.sign(qd[:, j]) / g[j]
+        corr[:, j] = amp[j] * curve(vel[j])
     return FitOutcome({"amplitude": amp, "velocity": vel}, {"amplitude": s_amp, "velocity": s_vel}, corr - existing, 2 * n)
 
 
@@ -603,7 +663,7 @@ def fit_delay(ctx: Context, rows: np.ndarray) -> FitOutcome:
     r = ctx.robot
     n = r.dof
     t = ctx.data.t
-    model = r.inverse_dynamics(ctx.data.q, ctx.data.qd, ctx.data.qdd)
+    model = ctx.data.filter(r.inverse_dynamics(ctx.data.q, ctx.data.qd, ctx.data.qdd))  # filtering commutes with the shift
     rate = np.gradient(model, t, axis=0)
     d0 = delay_of(r)
     delay, std = np.zeros(n), np.full(n, np.nan)
@@ -641,7 +701,82 @@ def fit_candidate(ctx: Context, rows: np.ndarray, name: str) -> FitOutcome:
         return fit_joint_offset(ctx, rows)
     if name == "actuator_delay":
         return fit_delay(ctx, rows)
+    if name in COMPOSITES:
+        outs = fit_linear_group(ctx, rows, COMPOSITES[name])
+        return _merge(outs)
+    if name == INERTIAL:
+        return fit_inertial(ctx, rows)
     raise InputError(f"no fitting method for effect {name!r}")
+
+
+def _merge(outs: dict) -> FitOutcome:
+    """Several linear effects' outcomes as one candidate; parameters keyed ``effect.param``."""
+    params = {f"{e}.{k}": v for e, o in outs.items() for k, v in o.parameters.items()}
+    unc = {f"{e}.{k}": v for e, o in outs.items() for k, v in o.uncertainty.items()}
+    return FitOutcome(params, unc, sum(o.correction for o in outs.values()), sum(o.n_params for o in outs.values()))
+
+
+def split_parameters(parameters: dict) -> dict:
+    """``{"effect.param": v}`` (a composite candidate's parameters) -> ``{effect: {param: v}}``."""
+    out: dict = {}
+    for key, v in parameters.items():
+        effect, _, param = key.partition(".")
+        out.setdefault(effect, {})[param] = v
+    return out
+
+
+def fit_inertial(ctx: Context, rows: np.ndarray) -> FitOutcome:
+    """``inertial_parameters``: the base parameters of the rigid body refitted (linear, unbounded)."""
+    n = ctx.robot.dof
+    key = ctx.key(INERTIAL)
+    if key not in ctx.cache:
+        ctx.cache[key] = ctx.shifted(inertial_regressor(ctx.robot, ctx.data.q, ctx.data.qd, ctx.data.qdd))
+    Y = ctx.cache[key]
+    w = ctx.weight[rows]
+    base = base_columns((Y[rows] * w[:, :, None]).reshape(-1, Y.shape[2]))
+    theta, std = np.zeros(3 * n), np.full(3 * n, np.nan)
+    if base.size:
+        theta[base], std[base] = _linear_fit(ctx, Y[:, :, base], rows, -np.inf, np.inf)
+    params = {k: theta[i * n : (i + 1) * n] for i, k in enumerate(PARAMETER_NAMES)}
+    unc = {k: std[i * n : (i + 1) * n] for i, k in enumerate(PARAMETER_NAMES)}
+    return FitOutcome(params, unc, Y @ theta, int(base.size))
+
+
+def search_bounds(ctx: Context, name: str) -> dict:
+    """The search bounds (not physical ones) of a candidate: ``{param: (lo, hi)}`` (arrays or floats).
+
+    A fitted value on one of these is no verdict: the vocabulary does not explain the residual.
+    """
+    if name == "torque_gain":
+        return {"gain": _GAIN_RANGE}
+    if name == "actuator_delay":
+        return {"delay": (-np.inf, _MAX_DELAY)}
+    if name == "joint_offset":
+        o0 = _current(ctx.robot, "joint_offset", "offset", np.zeros(ctx.robot.dof))
+        return {"offset": (o0 - _MAX_OFFSET, o0 + _MAX_OFFSET)}
+    if name == "payload":
+        reach = float(np.sum(ctx.robot.kinematics.link_lengths))
+        return {"offset": (-reach, reach)}
+    if name == "stribeck_friction":
+        v_hi = 0.5 * np.max(np.abs(ctx.data.qd), axis=0)
+        return {"velocity": (0.02 * v_hi, v_hi)}
+    return {}
+
+
+def _at_bound(ctx: Context, name: str, parameters: dict, joints: tuple) -> tuple:
+    """``"param[j]=value (search bound b)"`` for every fitted value on a search bound (significant joints only)."""
+    out = []
+    for key, (lo, hi) in search_bounds(ctx, name).items():
+        v = np.atleast_1d(np.asarray(parameters[key], float))
+        lo_a, hi_a = (np.broadcast_to(np.asarray(b, float), v.shape) for b in (lo, hi))
+        for i in range(v.size):
+            if key != "offset" or name == "joint_offset":
+                if i + 1 not in joints:
+                    continue  # a joint where the candidate claims nothing
+            for b in (lo_a[i], hi_a[i]):
+                if np.isfinite(b) and abs(v[i] - b) <= 1e-3 * max(abs(b), 1e-3):
+                    out.append(f"{key}[{i + 1}]={v[i]:.4g} (search bound {b:.4g})")
+    return tuple(out)
 
 
 def with_refit(ctx: Context, rows: np.ndarray, name: str, alone: FitOutcome, refit) -> tuple[FitOutcome, dict]:
@@ -651,10 +786,14 @@ def with_refit(ctx: Context, rows: np.ndarray, name: str, alone: FitOutcome, ref
     keeps its fit ``alone`` and they are fitted to what it leaves.  Returns the outcome (its
     correction includes the re-identification) and ``{effect: parameters}`` of the re-identified.
     """
-    refit = [e for e in refit if e != name]
+    parts = COMPOSITES.get(name, (name,))
+    refit = [e for e in refit if e not in parts]
     if name in LINEAR_EFFECTS:
         outs = fit_linear_group(ctx, rows, [name, *refit])
         main = outs.pop(name)
+    elif name in COMPOSITES:
+        outs = fit_linear_group(ctx, rows, [*parts, *refit])
+        main = _merge({e: outs.pop(e) for e in parts})
     else:
         main = alone
         outs = fit_linear_group(ctx, rows, refit, target=ctx.residual - main.correction)
@@ -692,6 +831,7 @@ def _score(ctx: Context, outcome: FitOutcome, test_rows, sub, settings: Diagnose
     joint_sig = (gain > settings.z * se) & (gain > settings.min_gain * ctx.sigma**2)
     joints = tuple(int(j) + 1 for j in np.flatnonzero(joint_sig))
     return Candidate(
+        at_bound=_at_bound(ctx, name, outcome.parameters, joints),
         effect=name,
         joints=joints,
         parameters=outcome.parameters,
@@ -736,14 +876,16 @@ def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings =
     report = evaluate(robot, data, CompareSettings())
     ctx = context(robot, data, report.noise_floor)
     fit_rows, test_rows, sub = split_blocks(data.n, int(settings.blocks))
-    names = settings.effects or tuple(EFFECTS)
+    names = settings.effects or CANDIDATES
     ranking = []
     refit = [e for e in robot.effect_names if e in LINEAR_EFFECTS] if settings.refit_linear else []
     baseline = sum(o.correction for o in fit_linear_group(ctx, fit_rows, refit).values()) if refit else None
     for name in names:
+        if name in COMPOSITES and any(robot.has_effect(e) for e in COMPOSITES[name]):
+            continue  # the other part, tried with the present one re-identified (refit_linear), is this candidate
         alone = fit_candidate(ctx, fit_rows, name)
         best = _score(ctx, alone, test_rows, sub, settings, name, {}, None)
-        if refit and not robot.has_effect(name):
+        if refit and not all(robot.has_effect(e) for e in COMPOSITES.get(name, (name,))):
             joint, refitted = with_refit(ctx, fit_rows, name, alone, refit)
             other = _score(ctx, joint, test_rows, sub, settings, name, refitted, baseline)
             if other.score > best.score:
@@ -753,18 +895,52 @@ def diagnose_prepared(robot: Robot, data: Prepared, settings: DiagnoseSettings =
         ranking.append(best)
         logger.debug("candidate %s: score %.1f", name, best.score)
     ranking.sort(key=lambda c: c.score, reverse=True)
-    best = next((c for c in ranking if c.significant), None)
+    confounded = _confounded(ranking, ctx, settings.confound)
+    best = _verdict(ranking, confounded)
+    if best:
+        status = DiagnosisStatus.EFFECT_MISSING
+    elif any(c.significant for c in ranking):
+        status = DiagnosisStatus.NOT_EXPLAINED  # only candidates on a search bound explain anything
+    else:
+        status = DiagnosisStatus.MODEL_FITS
     return Diagnosis(
         robot=robot.name,
         dof=robot.dof,
-        status=DiagnosisStatus.EFFECT_MISSING if best else DiagnosisStatus.MODEL_FITS,
+        status=status,
         verdict=best.effect if best else "none",
         rms_before=held_out_rms(ctx.residual, ctx.mask, test_rows),
         noise_floor=report.noise_floor,
         ranking=tuple(ranking),
-        confounded=_confounded(ranking, ctx, settings.confound),
+        confounded=confounded,
         comparison=report,
     )
+
+
+BIC_MARGIN = 10.0
+"""A score (-dBIC) difference above this is strong evidence for the larger candidate (Kass and Raftery, 1995)."""
+
+
+def _verdict(ranking, confounded) -> Candidate | None:
+    """The best significant candidate with no value on a search bound.
+
+    A composite or ``inertial_parameters`` candidate contains simpler ones as special cases (one
+    friction kind; an armature on the first joint, a payload on the last link); when it is
+    confounded with a significant simpler candidate whose score is within :data:`BIC_MARGIN` of
+    its own, the simpler one is the verdict (the extra parameters explain nothing this log can
+    tell apart).
+    """
+    ok = [c for c in ranking if c.significant and not c.at_bound]
+    if not ok:
+        return None
+    best = ok[0]
+    if best.effect in COMPOSITES or best.effect == INERTIAL:
+        pairs = {frozenset(c.effects) for c in confounded}
+        simpler = [
+            c for c in ok[1:] if c.n_params < best.n_params and frozenset({best.effect, c.effect}) in pairs and best.score - c.score < BIC_MARGIN
+        ]
+        if simpler:
+            best = simpler[0]
+    return best
 
 
 def diagnose(robot: Robot, log: MeasurementLog, settings: DiagnoseSettings = DiagnoseSettings()) -> Diagnosis:
@@ -787,4 +963,4 @@ def diagnose(robot: Robot, log: MeasurementLog, settings: DiagnoseSettings = Dia
     LogFormatError
         The log does not match the robot or is too short.
     """
-    return diagnose_prepared(robot, prepare(robot, log, max_samples=MAX_SAMPLES), settings)
+    return diagnose_prepared(robot, prepare(robot, log, max_samples=MAX_SAMPLES, signal=settings.signal), settings)
