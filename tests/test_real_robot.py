@@ -6,6 +6,13 @@ What the data support, and so what is asserted:
   frictionless published model leaves 0.15-0.33 N m: far above the floor, on every joint;
 * the published friction removes a part of that (R^2 0.78-0.96 on the driven runs) but not all of
   it (7-17 noise floors remain): the published model is *closer* to the floor, not at it;
+* the published full model is *not* at that floor, and no defensible floor puts it there: on the
+  two runs whose excitation revisits its states (A0_trajectory_00, C1_20230629-143704) the torque
+  measured at revisited states scatters by about the spectral floor (0.001-0.016 N m), while the
+  published model's residual repeats at revisited states: it is a systematic model error, 3-31
+  floors, not noise; refitting the rigid body's base parameters and the friction on top of the
+  published model leaves 7-12 floors in-sample on C1_20230629-143601 and helps the other run by at
+  most 25 %, so the published model is within 1.3x of the best refit there;
 * friction is found; Coulomb and viscous friction trade off at the speeds reached (above
   10 rad/s), so fitted coefficients are checked only for being in a plausible range (the friction
   torque at 5 rad/s within a factor 3 of the published one), and the test that matters is
@@ -18,6 +25,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from deformopt.cli import main
 from deformopt.validation import ResidualStatus, compare, diagnose, fit
@@ -155,3 +163,59 @@ def test_cli_cross_run_workflow_with_json(tmp_path, capsys):
     # another robot's log is refused unless forced
     assert main(["compare", "scara", "--data", b, "--columns", cols]) == 2
     assert "--force" in capsys.readouterr().err
+
+
+# the runs whose excitation revisits its states (nearest revisit at 3-7 % of the state's spread)
+REPEATING = {"A0_trajectory_00": "A.0", "C1_20230629-143704": "C.1"}
+REVISIT_GAP = 0.25  # s: a revisit is at least this far in time (longer than the filter's memory)
+
+
+def _revisit_scatter(rep, series, fraction=0.2):
+    """RMS / sqrt(2) of ``series`` (N, dof) between samples at nearly the same filtered state.
+
+    For every sample its nearest neighbour in (q, qd, qdd) (each scaled by its spread) at least
+    REVISIT_GAP s away; over the closest ``fraction`` of those pairs, half the mean squared
+    difference.  Anything that is a function of the motion (every rigid-body, friction or cogging
+    effect) cancels in the difference; what remains is what does not repeat: the measurement
+    noise as the drive sees it, an estimate independent of the spectral floor.
+    """
+    S = np.hstack([(x - x.mean(0)) / x.std(0) for x in (rep.q, rep.qd, rep.qdd)])
+    dist, idx = cKDTree(S).query(S, k=60)
+    dist = np.where(np.abs(rep.t[idx] - rep.t[:, None]) > REVISIT_GAP, dist, np.inf)
+    pick = np.argmin(dist, axis=1)
+    rows = np.arange(rep.t.size)
+    d, nb = dist[rows, pick], idx[rows, pick]
+    close = np.isfinite(d) & (d <= np.quantile(d[np.isfinite(d)], fraction))
+    return np.sqrt(0.5 * np.mean((series[close] - series[nb[close]]) ** 2, axis=0)), float(np.median(d[close]))
+
+
+@pytest.mark.parametrize("run", sorted(REPEATING))
+def test_published_model_is_far_above_an_honest_floor_and_its_residual_repeats(run):
+    rep = compare(real_model(REPEATING[run]), _log(run))
+    bare = compare(real_model(REPEATING[run], friction=False), _log(run))
+    scatter, dist = _revisit_scatter(rep, rep.measured)
+    assert dist < 0.1  # the motion does revisit its states (else the scatter measures the model, not noise)
+    # the non-repeatable torque is of the spectral floor's order (0.15-2.4 floors measured): the
+    # floor is neither a tuned number nor far too low
+    assert np.all(scatter < 3.5 * rep.noise_floor), (scatter, rep.noise_floor)
+    honest = np.maximum(rep.noise_floor, scatter)
+    # the published model: 3-31 honest floors on these runs, never reported at the floor
+    assert rep.status is ResidualStatus.ABOVE_NOISE_FLOOR and "at the noise floor" not in rep.summary()
+    assert np.all(rep.rms > 2.5 * honest), (rep.rms, honest)
+    # ... and what it leaves repeats where the motion does (4-17 % of its RMS): a model error
+    assert np.all(_revisit_scatter(rep, rep.residual)[0] < 0.35 * rep.rms)
+    assert np.all(rep.rms < 0.85 * bare.rms)  # while well below the frictionless model
+
+
+def test_no_refit_brings_the_published_model_to_the_floor():
+    add = ["inertial_parameters", "coulomb_friction", "viscous_friction"]
+    run, other = CROSS["C.1"]
+    result = _cached(("refit published", run), lambda: fit(real_model("C.1"), _log(run), add=add))
+    held_out = result.ledger[-1].rms
+    assert np.all(held_out < 0.9 * result.ledger[0].rms)  # the refit does explain a part in-sample
+    # measured: held out 11.5 and 6.8 floors, whole log 12 and 8.9
+    assert np.all(held_out > 5 * result.noise_floor) and np.all(result.after.rms > 5 * result.noise_floor), (held_out, result.noise_floor)
+    assert result.status is ResidualStatus.ABOVE_NOISE_FLOOR
+    # on the other run the published model is within 1.3x of the refit (measured 1.12, 1.27)
+    published, refit = compare(real_model("C.1"), _log(other)), compare(result.robot, _log(other))
+    assert np.all(published.rms < 1.4 * refit.rms) and np.all(refit.rms > 10 * refit.noise_floor)
