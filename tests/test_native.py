@@ -8,6 +8,7 @@ import pytest
 
 from deformopt import _native
 from deformopt import feasibility as F
+from deformopt.compiled import RowEvaluator
 
 needs_simd = pytest.mark.skipif(not _native.available(), reason="no AVX2/FMA or no C compiler on this machine")
 
@@ -62,7 +63,7 @@ def test_unknown_statement_is_refused():
 def test_switched_off_falls_back_to_casadi(monkeypatch):
     monkeypatch.setattr(_native, "_AVAILABLE", False)
     x = ca.SX.sym("x", 2)
-    ev = F._Evaluator(ca.Function("off", [x], [ca.sin(x[0]) + x[1]]), jit=False)
+    ev = RowEvaluator(ca.Function("off", [x], [ca.sin(x[0]) + x[1]]), jit=False)
     assert ev.backend == "vm"
     assert _native.compile_rows(ca.Function("off2", [x], [x[0]]), 2) is None
     z = np.array([[0.5, 1.0], [1.0, 2.0]])
@@ -80,7 +81,7 @@ def test_check_graph_matches_casadi_on_real_pieces(name):
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
     simd = checker._fused_evaluator()[1]
     assert simd.backend == "simd"
-    vm = F._Evaluator(F._interval_function(robot, 2), jit=False).with_fixed(simd._fixed)
+    vm = RowEvaluator(F._interval_function(robot, 2), jit=False).with_fixed(simd.fixed)
     rng = np.random.default_rng(3)
     n = robot.dof
     rows = []
@@ -109,8 +110,8 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
     screen = checker._fused[2]
     deformed = deform("scara", np.array([0.05, -0.05]), np.array([0.6, -0.6]), 2)  # passes, 9 intervals flagged
     ctrl, t = np.ascontiguousarray(deformed.ctrl), np.ascontiguousarray(deformed.t_grid)
-    kernel = per_piece._kernel()
-    args = (screen._kernel().rows_at, screen._fixed_at, per_interval._kernel().rows_at, per_interval._fixed_at, 1, 8, 64,
+    kernel = per_piece.kernel()
+    args = (screen.kernel().rows_at, screen._fixed_at, per_interval.kernel().rows_at, per_interval._fixed_at, 1, 8, 64,
             checker._refine_plan(8), per_piece._fixed_at, robot.dof, 1, checker._torque_curve, checker._joint_limits)
     runs = []
     for caller in (True, False):

@@ -159,19 +159,19 @@ must be the controller's model (the disturbance class covers everything else).
 from __future__ import annotations
 
 import base64
-import copy
 import enum
 import functools
 import logging
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
-from . import _native
+from .compiled import RowEvaluator
 from ._records import fast_init
 from ._validate import finite_array
 from .bernstein import restriction_matrices
@@ -196,10 +196,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-#: Threads over which a large batch of pieces is evaluated (DEFORMOPT_THREADS; default: up to
-#: 2 of the machine's cores; 1 evaluates serially).
-_THREADS = max(1, int(os.environ.get("DEFORMOPT_THREADS", min(2, os.cpu_count() or 1))))
 
 #: Names of the torque-bound terms, in the order of :attr:`FeasibilityReport.terms`.
 TERMS = ("inertial", "feedback", "coriolis", "gravity", "friction")
@@ -551,219 +547,6 @@ def _split(values: np.ndarray, n: int):
     return out
 
 
-class _Evaluator:
-    """Batched evaluation of a one-input SX function on rows ``q`` (N, n_in) -> (N, n_out).
-
-    The check calls the model at a few hundred joint boxes per motion; casadi's generic call
-    spends most of its time converting numpy <-> DM.  This evaluator binds preallocated numpy
-    buffers of a fixed batch size to compiled code.  With ``jit=True`` the backend is, in order
-    of preference, :mod:`deformopt._native` (the graph compiled for 4 rows per AVX2
-    instruction, 3-5x faster than casadi's JIT on this check), casadi's JIT (the mapped
-    function compiled with the system C compiler, buffers bound zero-copy with
-    :meth:`casadi.Function.buffer`), and casadi's virtual machine; :attr:`backend` names the
-    one in use.  Not thread-safe: one evaluator per thread.  :meth:`with_fixed` makes a copy
-    with buffers of its own; an evaluator's fixed inputs are never changed in place, because a
-    ``copy.copy`` of a checker (the gain tuner's) shares its evaluators.
-    """
-
-    #: Rows per call of a mapped function: larger inputs run in chunks (a map's set-up grows
-    #: with its size, about 2.5 us a row, so a new large size would be a latency spike).
-    _CHUNK = 256
-
-    def __init__(self, fun: ca.Function, *, jit: bool = False):
-        x = fun.sx_in()
-        out = ca.densify(fun.call(x)[0])
-        self.n_in = int(fun.size1_in(0))
-        self.n_out = int(out.numel())
-        name = fun.name() + "_dense"
-        flat = ca.vec(out.T)  # row-major, as numpy reshapes it
-        self.fun = ca.Function(name, x, [flat])
-        self.backend = "vm"
-        # Kernels by the number of varying inputs (the rest are fixed, see with_fixed), shared
-        # by the copies; compiled on first use, cached on disk by _native.
-        self._code = _native.one_row_code(self.fun) if jit else None
-        self._natives: "dict | None" = None if self._code is None else {}
-        if self._natives is not None:
-            self.backend = "simd"
-        elif jit:
-            try:
-                import atexit
-                import shutil
-                import tempfile
-
-                folder = tempfile.mkdtemp(prefix="deformopt_jit_")
-                atexit.register(shutil.rmtree, folder, True)
-                opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": ["-O1"], "directory": folder, "cleanup": False}}
-                self.fun = ca.Function(name + "_jit", x, [flat], opts)
-                self.backend = "jit"
-            except Exception as exc:  # no working C compiler: the interpreted function is exact too
-                logger.warning("JIT compilation of %s failed (%s); using the casadi virtual machine", name, exc)
-        self._cache: dict = {}
-        self._ops = int(self.fun.n_instructions())
-        self._fixed = np.zeros(0)
-        self._fixed_at = self._fixed.ctypes.data  # the fixed inputs' address, for the kernels
-
-    @property
-    def jit(self) -> bool:
-        """Whether the function runs as compiled code."""
-        return self.backend != "vm"
-
-    def with_fixed(self, fixed) -> "_Evaluator":
-        """The same compiled function with the trailing inputs of every row fixed to ``fixed``.
-
-        The fixed part is written into the (per-copy) buffers once, so a call copies only the
-        varying leading columns.
-        """
-        other = copy.copy(self)
-        other._fixed = np.asarray(fixed, float).ravel().copy()
-        other._fixed_at = other._fixed.ctypes.data
-        other._cache = {}
-        other._kernel()  # compile now, not in the first (timed, online) call
-        return other
-
-    def _kernel(self) -> "_native.RowKernel | None":
-        """The SIMD kernel for this copy's split into varying and fixed inputs, or None."""
-        if self._natives is None:
-            return None
-        n_vars = self.n_in - self._fixed.size
-        if n_vars not in self._natives:
-            self._natives[n_vars] = _native.compile_rows(self.fun, n_vars, self._code)
-            if self._natives[n_vars] is None:
-                logger.warning("%s runs in casadi's virtual machine (the SIMD kernel failed)", self.fun.name())
-        return self._natives[n_vars]
-
-    def _slot(self, size: int):
-        slot = self._cache.get(size)
-        if slot is None:
-            kernel = self._kernel()
-            if kernel is not None:
-                slot = self._native_slot(kernel, size)
-            else:
-                # Large batches are split over threads (the rows are independent, so the result
-                # does not depend on it).  Starting the threads costs about as much as 200,000
-                # operations (measured: 100 SCARA intervals gain nothing, 100 planar ones 25 %).
-                threads = _THREADS > 1 and size * self._ops >= 300_000
-                fm = self.fun.map(size, "thread", _THREADS) if threads else self.fun.map(size)
-                buf, run = fm.buffer()
-                arg, res = self._buffers(size)
-                buf.set_arg(0, memoryview(arg.reshape(-1)))
-                buf.set_res(0, memoryview(res.reshape(-1)))
-                slot = (buf, run, arg, res, fm)
-            self._cache[size] = slot
-        return slot
-
-    def _buffers(self, size: int):
-        """Input rows (size, n_in) with the fixed part written, and output rows (size, n_out);
-        C order, i.e. the (n_in, size) column-major layout casadi's mapped buffers expect."""
-        arg = np.zeros((size, self.n_in))
-        if self._fixed.size:
-            arg[:, self.n_in - self._fixed.size :] = self._fixed
-        return arg, np.zeros((size, self.n_out))
-
-    def _native_slot(self, kernel, size: int):
-        """The same buffers for the SIMD kernel (``size`` is a multiple of 8)."""
-        arg, res = self._buffers(size)
-        call, n_vars, n_in, n_out = kernel.call, kernel.n_vars, self.n_in, self.n_out
-        xp, yp = arg.ctypes.data, res.ctypes.data
-        pp = xp + 8 * n_vars  # the fixed inputs of the first row
-        fast = _native.helpers()
-        if fast is not None:  # the extension's caller: ctypes takes ~3 us a call
-            rows, at = fast.call_rows, kernel.rows_at
-
-            def run():
-                rows(at, size, xp, n_in, pp, yp, n_out)
-        else:
-
-            def run():
-                call(size, xp, n_in, pp, yp, n_out)
-
-        return ((xp, pp, yp), run, arg, res, None)
-
-    def bind_check(self, screen: "_Evaluator", interval: "_Evaluator", two_pass: bool, m0: int, max_sub: int,
-                   plan: np.ndarray, dof: int, lim: np.ndarray, joint_limits: np.ndarray):
-        """The compiled check's whole first pass (see :meth:`FeasibilityChecker._fused_check`)
-        with everything but the motion bound once: ``run(ctrl, t_grid) -> (code, rows, info)``
-        for C-contiguous control points (K, 4, dof) and grid (K + 1,); None without the SIMD
-        kernels.
-
-        This evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
-        (``two_pass`` False: the screen is the interval graph itself), ``lim`` the
-        speed-dependent torque limit's (peak, stall, slope) or empty, ``joint_limits`` (speed
-        cap, q_lo, q_hi) per joint.  ``code`` is 0 (every interval passes; ``rows`` (K, n_out);
-        ``info`` the worst bound/limit and 1.0 when every speed bound and joint range is inside
-        ``joint_limits``), 1 (not finite), 2 (no interval, or a grid that does not increase), 5
-        (some interval fails) or 3 (not done: use the numpy route)."""
-        kernel, ks, ki = self._kernel(), screen._kernel(), interval._kernel()
-        if kernel is None or ks is None or ki is None or not kernel.has_check or kernel.n_vars != 4 * dof + 1:
-            return None
-        call = kernel.bind_check(ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, two_pass, m0, max_sub, plan,
-                                 self._fixed_at, dof, _THREADS, lim, joint_limits)
-        n_out = self.n_out
-
-        def run(ctrl, t_grid):
-            n = ctrl.shape[0]
-            out, info = np.empty((n, n_out)), np.empty(2)
-            return call(n, ctrl, t_grid, out, info), out, info
-
-        # The call holds the addresses of the three evaluators' fixed inputs: keep them alive.
-        run.fixed = (self._fixed, screen._fixed, interval._fixed)
-        return run
-
-    def batch(self, n: int):
-        """(input rows (n, n_in - n_fixed) to fill, run, output rows (n, n_out)): views of the
-        buffers (valid until the next call), for callers that build the input in place;
-        ``n <= _CHUNK``."""
-        if n > self._CHUNK:
-            raise ValueError(f"batch of {n} rows > {self._CHUNK}: use rows() or call the evaluator")
-        _, run, arg, res, _ = self._slot(self._size(n))
-        return arg[:n, : self.n_in - self._fixed.size], run, res[:n]
-
-    def rows(self, n: int, fill) -> np.ndarray:
-        """Evaluate ``n`` rows whose input ``fill(z)`` writes into ``z`` (n, n_in - n_fixed):
-        in place when they fit one chunk (the output is then a view of the buffer, valid until
-        the next call), else chunk by chunk."""
-        if n <= self._CHUNK:
-            z, run, res = self.batch(n)
-            fill(z)
-            run()
-            return res
-        z = np.empty((n, self.n_in - self._fixed.size))
-        fill(z)
-        return self(z)
-
-    @staticmethod
-    def _size(n: int) -> int:
-        """Slot size for ``n <= _CHUNK`` rows: a multiple of 8 (little wasted work, at most 32 slots)."""
-        return max(8, -(-n // 8) * 8)
-
-    def __call__(self, q: np.ndarray) -> np.ndarray:
-        """Rows ``q`` (N, n_in - n_fixed) -> (N, n_out)."""
-        n = q.shape[0]
-        width = self.n_in - self._fixed.size
-        out = np.empty((n, self.n_out))
-        for s in range(0, n, self._CHUNK):
-            m = min(self._CHUNK, n - s)
-            _, run, arg, res, _ = self._slot(self._size(m))
-            arg[:m, :width] = q[s : s + m]
-            run()
-            out[s : s + m] = res[:m]
-        return out
-
-
-def _eval_batched(fun, q: np.ndarray, chunk: int = 20000) -> np.ndarray:
-    """Evaluate ``fun`` at the rows of ``q`` (N, dof); returns (N, n_out) (flattened output)."""
-    if isinstance(fun, _Evaluator):
-        return fun(q)
-    outs = []
-    for s in range(0, q.shape[0], chunk):
-        block = q[s : s + chunk]
-        r = np.asarray(fun(block.T), dtype=float)
-        # casadi concatenates the per-sample outputs (rows, cols) horizontally.
-        nb = block.shape[0]
-        outs.append(r.reshape(r.shape[0], nb, -1).transpose(1, 0, 2).reshape(nb, -1))
-    return np.concatenate(outs, axis=0)
-
-
 def _check_trig_degree(fun: ca.Function, dof: int, rng) -> None:
     """Harmonics >= 2 of every entry along random coordinate lines must vanish (see module doc)."""
     n_pts = 7
@@ -774,7 +557,7 @@ def _check_trig_degree(fun: ca.Function, dof: int, rng) -> None:
         p = np.repeat(base, n_pts, axis=0)
         p[:, j] += np.tile(ang, base.shape[0])
         pts.append(p)
-    vals = _eval_batched(fun, np.concatenate(pts))  # (dof * 4 * n_pts, n_e)
+    vals = fun(np.concatenate(pts))  # (dof * 4 * n_pts, n_e)
     vals = vals.reshape(dof * base.shape[0], n_pts, -1)
     spec = np.abs(np.fft.rfft(vals, axis=1))
     scale = np.maximum(spec.max(axis=(0, 1)), 1e-12 * spec.max() + 1e-300)
@@ -868,7 +651,7 @@ def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: n
     Jacobian at the centre with ``q1 = 0`` (N, dof, dof).
     """
     n = centre.shape[1]
-    M, Gam, G, J, H = _split(_eval_batched(f, centre), n)
+    M, Gam, G, J, H = _split(f(centre), n)
     cols = _columns(n)
     out = np.empty((centre.shape[0], 5 + 3 * n))
     out[:, cols["negsig"]] = -_singular_extremes(J)[0]
@@ -1652,7 +1435,7 @@ def _minv_bound(robot, lip_m: np.ndarray, budget: int = 60000) -> float:
     pts = max(8, int(budget ** (1.0 / max(dep.size, 1))))
     axes = [2 * np.pi * np.arange(pts) / pts if j in dep else np.zeros(1) for j in range(n)]
     q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
-    M = _eval_batched(_Evaluator(robot.functions.M), q).reshape(-1, n, n)
+    M = RowEvaluator(robot.functions.M)(q).reshape(-1, n, n)
     lam_lo = np.linalg.eigvalsh(M)[:, 0].min() - float(np.sum(lip_m[dep])) * np.pi / pts
     if lam_lo <= 0:
         raise RobotDescriptionError(
@@ -1712,7 +1495,7 @@ def compute_constants(
         raise InputError(f"torus_points = {tp} is too coarse for {n} joints; use more than {int(n * np.pi / 0.9) + 1}")
     t0 = time.perf_counter()
     f_sym, df_sym = _entry_functions(robot)
-    f, df = _Evaluator(f_sym), _Evaluator(df_sym)
+    f, df = RowEvaluator(f_sym), RowEvaluator(df_sym)
     _check_trig_degree(f, n, np.random.default_rng(seed))
 
     # Proven Lipschitz constants of every entry (torus grid + Bernstein factor).
@@ -1720,7 +1503,7 @@ def compute_constants(
     qt = np.stack(np.meshgrid(*([grid1] * n), indexing="ij"), axis=-1).reshape(-1, n)
     factor = 1.0 / (1.0 - n * np.pi / tp)  # sum_j h_j / 2 with h = 2 pi / tp
     n_e = int(f_sym.size1_out(0))
-    d_all = _eval_batched(df, qt, chunk=4000).reshape(qt.shape[0], n_e, n)
+    d_all = df(qt).reshape(qt.shape[0], n_e, n)
     lip = _lipschitz_columns(d_all, n, factor)
     minv = _minv_bound(robot, lip[_columns(n)["m"]])
 
@@ -1910,6 +1693,7 @@ _ACCEPTED = "every interval's torque bound is within the limits"
 _FORMS = ("per_joint", "paper")
 _SCOPES = ("segment", "cells", "region")
 _ENTRY_CACHE: dict = {}
+_ENTRY_LOCK = threading.Lock()
 #: JIT-compile the online model evaluation (set DEFORMOPT_JIT=0 to use casadi's interpreter).
 _JIT = os.environ.get("DEFORMOPT_JIT", "1") != "0"
 
@@ -1921,22 +1705,31 @@ def joint_limit_thresholds(limits, tol: float = 0.0) -> tuple[np.ndarray, np.nda
     return limits.qd_max * (1 + 1e-9), limits.q_min - tol, limits.q_max + tol
 
 
-def _kernel_for(robot) -> _Evaluator:
+def _compiled(key: tuple, what: str, robot, build) -> RowEvaluator:
+    """The evaluator of ``build()`` (a casadi Function), built once per ``key`` and process.
+
+    The lock makes concurrent first calls (threads sharing a fresh checker) build it once; the
+    evaluator itself is safe to share (:mod:`deformopt.compiled`).
+    """
+    got = _ENTRY_CACHE.get(key)
+    if got is None:
+        with _ENTRY_LOCK:
+            got = _ENTRY_CACHE.get(key)
+            if got is None:
+                t0 = time.perf_counter()
+                got = _ENTRY_CACHE[key] = RowEvaluator(build(), jit=_JIT)
+                logger.info("%s of %s built in %.2f s (backend %s)", what, robot.name, time.perf_counter() - t0, got.backend)
+    return got
+
+
+def _kernel_for(robot) -> RowEvaluator:
     """The fused per-piece kernel of the robot (:func:`_piece_function`), cached, JIT-compiled when possible."""
-    key = ("kernel", robot.fingerprint())
-    if key not in _ENTRY_CACHE:
-        t0 = time.perf_counter()
-        _ENTRY_CACHE[key] = _Evaluator(_piece_function(robot), jit=_JIT)
-        logger.info("fused feasibility kernel for %s built in %.2f s (jit=%s)", robot.name, time.perf_counter() - t0, _ENTRY_CACHE[key].jit)
-    return _ENTRY_CACHE[key]
+    return _compiled(("kernel", robot.fingerprint()), "fused feasibility kernel", robot, lambda: _piece_function(robot))
 
 
-def _entries_for(robot) -> _Evaluator:
+def _entries_for(robot) -> RowEvaluator:
     """The robot's entry function as a cached (JIT-compiled when possible) batch evaluator."""
-    key = robot.fingerprint()
-    if key not in _ENTRY_CACHE:
-        _ENTRY_CACHE[key] = _Evaluator(_entry_functions(robot)[0], jit=_JIT)
-    return _ENTRY_CACHE[key]
+    return _compiled(("entries", robot.fingerprint()), "entry function", robot, lambda: _entry_functions(robot)[0])
 
 
 class FeasibilityChecker:
@@ -2103,7 +1896,7 @@ class FeasibilityChecker:
         core = np.concatenate([np.broadcast_to(np.asarray(a, float), (np.size(a),)) for a in parts])
         return np.concatenate([self._kernel_fixed, core])
 
-    def _fused_evaluator(self) -> "tuple[_Evaluator, _Evaluator] | None":
+    def _fused_evaluator(self) -> "tuple[RowEvaluator, RowEvaluator] | None":
         """The compiled whole check (per-joint form, own gains, no initial error) per piece
         and per interval of ``subdivide`` pieces, or None (the first-pass screen, see
         :func:`_screen_function`, is ``self._fused[2]``)."""
@@ -2117,11 +1910,7 @@ class FeasibilityChecker:
                 (("interval", self.subdivide, self.robot.fingerprint()), lambda: _interval_function(self.robot, self.subdivide)),
                 (("screen", self.robot.fingerprint()), lambda: _screen_function(self.robot)),
             ):
-                if key not in _ENTRY_CACHE:
-                    t0 = time.perf_counter()
-                    _ENTRY_CACHE[key] = _Evaluator(build(), jit=_JIT)
-                    logger.info("compiled check %s of %s built in %.2f s", key[0], self.robot.name, time.perf_counter() - t0)
-                evaluators.append(_ENTRY_CACHE[key].with_fixed(fixed))
+                evaluators.append(_compiled(key, f"compiled check {key[0]}", self.robot, build).with_fixed(fixed))
             self._fused = tuple(evaluators)
         return self._fused[:2]
 
@@ -2339,13 +2128,13 @@ class FeasibilityChecker:
                 return None
         return self._accepted_report(out, t_grid, t_start)
 
-    def _screen_evaluator(self) -> "_Evaluator":
+    def _screen_evaluator(self) -> "RowEvaluator":
         """The first pass's graph: the one-piece screen, or the interval graph itself when the
         screen is off (or ``subdivide`` is 1, where the two are the same bound)."""
         return self._fused[2] if self.screen and self.subdivide > 1 else self._fused[1]
 
     def _first_pass(self):
-        """:meth:`_Evaluator.bind_check` for this checker's evaluators and settings, bound once
+        """:meth:`RowEvaluator.bind_check` for this checker's evaluators and settings, bound once
         (again after :meth:`set_gains`, which replaces the evaluators), or None."""
         key = (self._fused, self.screen, self.subdivide, self.max_subdivide)
         bound = self._bound_check

@@ -513,8 +513,7 @@ class Retargeter:
         self.checker = checker(st.max_pieces)
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
-        self._front = _front_evaluator(self.robot, feasibility)
-        self._front_slot = self._front.batch(1)  # (input row, run, output row): views of its buffers
+        self._front = _front_evaluator(self.robot)
         self._zero = np.zeros(self.robot.task_dim)  # a boundary velocity left out (read only)
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
@@ -600,7 +599,7 @@ class Retargeter:
         goal_vel), a view valid until the next call, or None when it flags a pose (outside the
         workspace or the joint limits, near a singularity, or not finite); the numpy route
         then decides, and raises with the details."""
-        z, run, res = self._front_slot
+        z, run, res = self._front.batch(1)  # this thread's buffers (a shared retargeter is safe)
         z[0] = states.ravel()
         run()
         row = res[0]
@@ -806,13 +805,15 @@ def _front_function(robot):
 _FRONTS: dict = {}
 
 
-def _front_evaluator(robot, feasibility):
-    """:func:`_front_function` compiled (once per robot model and process), as a copy with
-    buffers of its own (one per retargeter: an evaluator is not thread-safe)."""
+def _front_evaluator(robot):
+    """:func:`_front_function` compiled (once per robot model and process; its buffers are per
+    thread, so retargeters and threads share it)."""
+    from .compiled import RowEvaluator
+
     key = robot.fingerprint()
     if key not in _FRONTS:
-        _FRONTS[key] = feasibility._Evaluator(_front_function(robot), jit=True)
-    return _FRONTS[key].with_fixed(np.zeros(0))
+        _FRONTS[key] = RowEvaluator(_front_function(robot), jit=True)
+    return _FRONTS[key]
 
 
 @functools.lru_cache(maxsize=4)
