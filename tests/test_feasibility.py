@@ -720,7 +720,7 @@ def test_one_call_check_is_the_step_by_step_arithmetic(name):
             z[:, 4 * n] = np.diff(t_grid)
             run()
             np.testing.assert_allclose(res, out, rtol=1e-9, atol=1e-12)
-            step = checker._report(checker.prepare_deformed(deformed, refine=False), 0.0)
+            step = checker.report(checker.prepare_deformed(deformed, refine=False))
             o = 1 + 5 * n
             bound, limit, speed = out[:, o : o + n], out[:, o + n : o + 2 * n], out[:, o + 2 * n : o + 3 * n]
             terms = out[:, 1:o].reshape(-1, 5, n).transpose(1, 0, 2)
@@ -744,12 +744,9 @@ def test_one_call_check_is_the_step_by_step_arithmetic(name):
 
 
 @pytest.mark.parametrize("name", ROBOTS)
-def test_set_gains_rebinds_the_compiled_check(name):
-    """The compiled first pass is bound once per checker; set_gains must rebind it: the check
-    then equals a new checker's at those gains, and a copy's new gains (the gain tuner's) do
-    not leak into the original."""
-    import copy
-
+def test_with_gains_is_a_new_checker_at_those_gains(name):
+    """with_gains gives a checker whose check (the compiled first pass included) equals a new
+    checker's at those gains, and leaves the original's gains and results unchanged."""
     robot, constants = robot_and_constants(name)
     dist = DisturbanceBound.from_robot(robot)
     kp, kv = robot.gains.kp, robot.gains.kv
@@ -757,13 +754,19 @@ def test_set_gains_rebinds_the_compiled_check(name):
     deformed = deform(name, np.full(robot.dof, 0.02), np.full(robot.dof, 0.1), 2)
     before = checker.check(deformed)
     soft = (0.5 * np.asarray(kp), 2 * np.sqrt(0.5 * np.asarray(kp)))  # critically damped
-    other = copy.copy(checker)
-    other.set_gains(*soft)
+    other = checker.with_gains(*soft)
     fresh = FeasibilityChecker(robot, constants, *soft, dist).check(deformed)
     after = other.check(deformed)
     assert before.accepted and fresh.accepted  # the compiled route's reports (a reject takes the numpy route)
     assert not np.allclose(fresh.bound, before.bound)  # the gains matter to this motion
     np.testing.assert_array_equal(after.bound, fresh.bound)
+    np.testing.assert_array_equal(other.kp, soft[0])
+    np.testing.assert_array_equal(checker.kp, kp)
     np.testing.assert_array_equal(checker.check(deformed).bound, before.bound)
-    checker.set_gains(*soft)
-    np.testing.assert_array_equal(checker.check(deformed).bound, fresh.bound)
+    # the batched ratio is the report's worst ratio, candidate by candidate
+    prep = checker.prepare_deformed(deformed)
+    ratios = checker.bound_ratios(prep, np.stack([kp, soft[0]]))
+    assert ratios[0] == pytest.approx(checker.report(prep).worst_ratio, rel=1e-12)
+    assert ratios[1] == pytest.approx(other.report(prep).worst_ratio, rel=1e-12)
+    with pytest.raises(InputError, match="critically damped"):
+        checker.with_gains(kp, 2 * kv)

@@ -15,7 +15,7 @@ from test_feasibility import ROBOTS, _assert_sound, deform, robot_and_constants 
 from deformopt.errors import InputError, TuningError  # noqa: E402
 from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, FeasibilityStatus  # noqa: E402
 from deformopt.simulate import Disturbance  # noqa: E402
-from deformopt.tuning import TuningSettings, TuningStatus, _objective, retune  # noqa: E402
+from deformopt.tuning import TuningSettings, TuningStatus, retune  # noqa: E402
 
 
 def _checker(robot, constants, kp, dist, **kw):
@@ -69,7 +69,7 @@ def test_minimax_is_not_beaten_by_random_gains(name):
     lo, hi = np.log(robot.gains.kp_min), np.log(robot.gains.kp_max)
     samples = np.exp(lo + rng.uniform(0, 1, (200, robot.dof)) * (hi - lo))
     prep = checker.prepare_deformed(deformed)
-    assert res.objective <= _objective(checker, prep, samples).min() * (1 + 1e-3)
+    assert res.objective <= checker.bound_ratios(prep, samples).min() * (1 + 1e-3)
 
 
 def test_no_gains_in_range_is_reported_and_can_raise():
@@ -115,12 +115,13 @@ def test_bad_ranges_raise():
 
 @pytest.mark.parametrize("name", ["planar3dof", "scara"])
 def test_retuning_leaves_the_callers_checker_alone(name):
-    """The tuner works on a copy: the checker it was given checks at its own gains afterwards."""
+    """The tuner never changes the checker it was given (it checks with with_gains' new
+    checkers): that checker checks at its own gains afterwards."""
     robot, constants = robot_and_constants(name)
     checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
     deformed = deform(name, np.zeros(robot.dof))
     before = checker.check(deformed)
-    assert before.accepted and before.prepared is None  # the compiled route, whose buffers a copy shares
+    assert before.accepted and before.prepared is None  # the compiled route, whose compiled code the tuner's checkers share
     tuned = retune(checker, deformed)
     assert tuned.feasible and not np.allclose(tuned.kp, robot.gains.kp)
     after = checker.check(deformed)

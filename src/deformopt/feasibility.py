@@ -159,6 +159,7 @@ must be the controller's model (the disturbance class covers everything else).
 from __future__ import annotations
 
 import base64
+import copy
 import enum
 import functools
 import logging
@@ -176,6 +177,7 @@ from ._records import fast_init
 from ._validate import finite_array
 from .bernstein import restriction_matrices
 from .errors import InputError, RobotDescriptionError
+from .models.effects import BoundRole, bound_part
 
 __all__ = [
     "TERMS",
@@ -692,18 +694,18 @@ def _lipschitz_columns(d_all: np.ndarray, n: int, factor: float) -> np.ndarray:
 
 
 def _friction_params(robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(viscous v, Coulomb + Stribeck k, torque gain) per joint from the model's effects."""
+    """(viscous v, speed-independent friction k, torque gain) per joint, from the parts in the
+    torque bound that the model's effects declare (:func:`deformopt.models.effects.bound_part`,
+    which refuses an effect that declares none or one the proof does not cover)."""
     n = robot.dof
     v, k, gain = np.zeros(n), np.zeros(n), np.ones(n)
     for e in robot.effects:
-        if e.name == "viscous_friction":
-            v = v + np.asarray(e.coefficient, float)
-        elif e.name == "coulomb_friction":
-            k = k + np.asarray(e.coefficient, float)
-        elif e.name == "stribeck_friction":
-            k = k + np.asarray(e.amplitude, float)  # |a exp(-(qd/vs)^2) sign| <= a
-        elif e.name == "torque_gain":
-            gain = np.asarray(e.gain, float)
+        part = bound_part(e)
+        if part.role is BoundRole.FRICTION:
+            v = v + (np.asarray(getattr(e, part.viscous), float) if part.viscous else 0.0)
+            k = k + (np.asarray(getattr(e, part.coulomb), float) if part.coulomb else 0.0)
+        elif part.role is BoundRole.GAIN:
+            gain = gain * np.asarray(getattr(e, part.gain), float)
     return v, k, gain
 
 
@@ -1481,9 +1483,12 @@ def compute_constants(
     RobotDescriptionError
         The model's terms are not trigonometric polynomials of degree <= 1 per joint.
     InputError
-        A malformed region or cell count.
+        A malformed region or cell count, or an effect of the model whose part in the torque
+        bound is undeclared or not covered by the proof (e.g. ``actuator_delay``; see
+        :class:`deformopt.models.effects.BoundRole`).
     """
     n = robot.dof
+    v, k, gain = _friction_params(robot)  # refuses an uncovered effect before seconds of work
     if robot.task_dim != n:
         raise InputError(f"constants need a square Jacobian; robot {robot.name!r} has dof {n}, task dim {robot.task_dim}")
     box = _region_box(robot, region, margin)
@@ -1522,7 +1527,6 @@ def compute_constants(
     if idx.size:
         qb = q_box[idx]
         table[idx] = _box_rows(f, lip, qb.mean(axis=-1), 0.5 * (qb[..., 1] - qb[..., 0]))
-    v, k, gain = _friction_params(robot)
     out = RobotConstants(
         robot_name=robot.name,
         fingerprint=robot.fingerprint(),
@@ -1781,7 +1785,8 @@ class FeasibilityChecker:
     ------
     InputError
         Non-positive or not critically damped gains, a bad disturbance bound, constants of
-        another robot.
+        another robot, or a model with an effect whose part in the torque bound is
+        undeclared or not covered by the proof (:func:`deformopt.models.effects.bound_part`).
     """
 
     def __init__(
@@ -1802,6 +1807,7 @@ class FeasibilityChecker:
         joint_tolerance: float = 0.0,
     ):
         n = robot.dof
+        _friction_params(robot)  # refuses an effect the proof does not cover, before anything else
         if not isinstance(constants, RobotConstants):
             raise InputError("constants must be a RobotConstants (see compute_constants)")
         if constants.fingerprint != robot.fingerprint():
@@ -1849,6 +1855,8 @@ class FeasibilityChecker:
             self._torque_curve = np.concatenate([self._peak, self._stall, self._slope])  # for the compiled verdict
         else:
             self._tau_max = np.asarray(tl.max, float)
+            with np.errstate(divide="ignore"):
+                self._inv_tau_max = np.where(self._tau_max > 0, 1.0 / np.where(self._tau_max > 0, self._tau_max, 1.0), np.inf)
             self._torque_curve = np.zeros(0)
         if not (math.isfinite(joint_tolerance) and joint_tolerance >= 0):
             raise InputError(f"joint_tolerance must be a finite number >= 0 (rad), got {joint_tolerance!r}")
@@ -1857,32 +1865,54 @@ class FeasibilityChecker:
         self._cols = _columns(n)
         self._layout = _piece_layout(n)
         self._kernel = None
-        self._fused = None
-        self._bound_check = None  # (key, run) of _first_pass
         self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
         self._split_cache: dict = {}
         if scope == "segment":
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)
-        self.set_gains(kp, kv)
-        self._fused_evaluator()  # compiled now (once per robot and process), not on the first check
+        self._set_gains(kp, kv)
 
     # ---- gains ---------------------------------------------------------------------------------
-    def set_gains(self, kp, kv) -> None:
-        """Replace the PD gains (recomputes the error bounds and the constants' inflation)."""
-        kp, kv = _check_gains(kp, kv, self.robot.dof)
+    def with_gains(self, kp, kv) -> "FeasibilityChecker":
+        """This checker at other PD gains: a new checker (``self`` is not changed).
+
+        It shares with ``self`` only what is immutable or safe to share (robot, constants,
+        compiled code, idempotent caches); its gain-dependent state (error bounds, inflation,
+        the compiled check's fixed inputs) is its own.  Cheaper than a new
+        :class:`FeasibilityChecker`: nothing is compiled.
+
+        Parameters
+        ----------
+        kp, kv : array_like, shape (dof,)
+            Positive, critically damped gains (1/s^2, 1/s).
+
+        Raises
+        ------
+        InputError
+            Gains that are not positive or not critically damped.
+        """
+        other = copy.copy(self)
+        other._set_gains(kp, kv)
+        return other
+
+    def _set_gains(self, kp, kv) -> None:
+        """The gain-dependent state; only ever called on a checker nobody else holds yet (its
+        constructor and :meth:`with_gains`), so a checker never changes after it is built."""
+        kp, kv = (np.array(a, float) for a in _check_gains(kp, kv, self.robot.dof))  # own copies, read-only
+        kp.flags.writeable = kv.flags.writeable = False
         self.kp, self.kv = kp, kv
-        self._memo = None
+        # The last (prep, core) of _own_core, per thread: threads sharing this checker must
+        # not read each other's.
+        self._memo = threading.local()
         e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, self.constants.minv)
         self.errors = ErrorBounds(e=e, ed=ed, u=u, u_paper=up)
         if self._e0 is None:
             self._infl = self.constants.inflation(e)
         # With an initial error the inflation depends on the grid: computed per check.
-        if getattr(self, "_fused", None) is not None:
-            # New copies, never the buffers in place: a copy.copy of this checker (the gain
-            # tuner's) shares the evaluators, and must not change the original's gains.
-            fixed = self._fused_fixed()
-            self._fused = tuple(ev.with_fixed(fixed) for ev in self._fused)
+        self._fused = None
+        self._bound_check = None
+        if self._fused_evaluator() is not None:
+            self._bound_check = self._bind_first_pass()  # bound once: the online call only runs it
 
     def _fused_fixed(self) -> np.ndarray:
         """The whole fixed input of :func:`_fused_function` at the current gains."""
@@ -2098,7 +2128,7 @@ class FeasibilityChecker:
     def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
         """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
         the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
-        SIMD kernels (:meth:`_first_pass`), else stage by stage with numpy in between; None
+        SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between; None
         when some interval still fails (the caller then takes the step-by-step route, which
         writes the reject's full report)."""
         run = self._first_pass()
@@ -2134,18 +2164,17 @@ class FeasibilityChecker:
         return self._fused[2] if self.screen and self.subdivide > 1 else self._fused[1]
 
     def _first_pass(self):
-        """:meth:`RowEvaluator.bind_check` for this checker's evaluators and settings, bound once
-        (again after :meth:`set_gains`, which replaces the evaluators), or None."""
-        key = (self._fused, self.screen, self.subdivide, self.max_subdivide)
-        bound = self._bound_check
-        if bound is None or bound[0] != key:
-            fused, per_interval, _ = self._fused
-            screen = self._screen_evaluator()
-            m0 = 4 * self.subdivide
-            run = fused.bind_check(screen, per_interval, screen is not per_interval, m0, self.max_subdivide,
-                                   self._refine_plan(m0), self.robot.dof, self._torque_curve, self._joint_limits)
-            bound = self._bound_check = (key, run)
-        return bound[1]
+        """The compiled first pass bound to this checker (``run(ctrl, t_grid)``), or None."""
+        return self._bound_check
+
+    def _bind_first_pass(self):
+        """:meth:`RowEvaluator.bind_check` for this checker's evaluators and settings, or None
+        (bound once per checker, by :meth:`_set_gains`)."""
+        fused, per_interval, _ = self._fused
+        screen = self._screen_evaluator()
+        m0 = 4 * self.subdivide
+        return fused.bind_check(screen, per_interval, screen is not per_interval, m0, self.max_subdivide,
+                                self._refine_plan(m0), self.robot.dof, self._torque_curve, self._joint_limits)
 
     def _accepted_report(self, out: np.ndarray, t_grid, t_start, extremes=None, negated: bool = False) -> FeasibilityReport:
         """The report of a check whose every interval passed, from its rows ``out`` (K, width),
@@ -2512,6 +2541,53 @@ class FeasibilityChecker:
             prep = self._finish(prep.t_grid, rows, outside, kin, prep.x1, prep.x2)
         return prep
 
+    def report(self, prepared: "_Prepared", *, t_start: float | None = None) -> FeasibilityReport:
+        """The report of a prepared check (:meth:`prepare_deformed`, :meth:`refine`) at this
+        checker's gains.
+
+        Parameters
+        ----------
+        prepared : the result of :meth:`prepare_deformed` or :meth:`prepare`
+        t_start : float, optional
+            ``time.perf_counter()`` at which the caller's check started (for
+            :attr:`FeasibilityReport.check_time`); default now.
+        """
+        return self._report(prepared, time.perf_counter() if t_start is None else t_start)
+
+    def bound_ratios(self, prepared: "_Prepared", kp) -> np.ndarray:
+        """The largest ``bound / limit`` over every interval and joint, for a batch of gains.
+
+        The check's own arithmetic (form, disturbance, initial error, speed-dependent limit) on
+        the gain-independent part ``prepared``, vectorised over the candidates: what the gain
+        tuner (:func:`deformopt.tuning.retune`) minimises.
+
+        Parameters
+        ----------
+        prepared : the result of :meth:`prepare_deformed` or :meth:`prepare`
+        kp : array_like, shape (B, dof)
+            Candidate proportional gains (1/s^2), each with ``kv = 2 sqrt(kp)``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (B,)
+            ``max_{k, i} bound / limit`` per candidate; ``inf`` where a bound is not finite
+            (singular or unreachable intervals) or a limit is not positive.  A candidate is
+            feasible exactly when its ratio is ``<= 1``.
+        """
+        kp = np.asarray(kp, float)
+        if kp.ndim != 2 or kp.shape[1] != self.robot.dof or not (kp > 0).all():
+            raise InputError(f"kp must be positive gains of shape (B, {self.robot.dof}), got shape {kp.shape}")
+        _, bound, limit, _ = self._core(prepared, kp, with_terms=False)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if not self._speed_dep:
+                # A box limit does not depend on the gains: multiply by its inverse (inf where the
+                # limit is 0, so any positive bound is infeasible there; NaN -> inf below).
+                ratio = bound * self._inv_tau_max
+            else:
+                ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
+        ratio = ratio.reshape(kp.shape[0], -1)
+        return np.where(np.isnan(ratio), np.inf, ratio).max(axis=1)
+
     def _report(self, prep: "_Prepared", t_start: float) -> FeasibilityReport:
         t_grid, rows, outside, singular = prep.t_grid, prep.rows, prep.outside, prep.singular
         terms, bound, limit, speed = self._own_core(prep)
@@ -2555,11 +2631,11 @@ class FeasibilityChecker:
     def _own_core(self, prep: "_Prepared"):
         """:meth:`_core` at the checker's gains, memoised for the last ``prep`` (the refinement's
         last round and the report need the same numbers)."""
-        memo = self._memo
-        if memo is not None and memo[0] is prep and memo[1] is self.kp:
-            return memo[2]
+        memo = getattr(self._memo, "last", None)
+        if memo is not None and memo[0] is prep:
+            return memo[1]
         out = self._core(prep, self.kp[None], own=True)
-        self._memo = (prep, self.kp, out)
+        self._memo.last = (prep, out)
         return out
 
     def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True, own: bool = False):

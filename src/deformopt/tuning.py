@@ -34,7 +34,6 @@ report is the real check at the returned gains.
 
 from __future__ import annotations
 
-import copy
 import enum
 import logging
 import time
@@ -135,20 +134,6 @@ class TuningResult:
         return self
 
 
-def _objective(checker: FeasibilityChecker, prep, kp: np.ndarray) -> np.ndarray:
-    """``max bound/limit`` for a batch of gains ``kp`` (B, dof) -> (B,)."""
-    _, bound, limit, _ = checker._core(prep, kp, with_terms=False)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if not checker._speed_dep:
-            # A box limit does not depend on the gains: multiply by its inverse (inf where the
-            # limit is 0, so any positive bound is infeasible there; NaN -> inf below).
-            ratio = bound * np.where(checker._tau_max > 0, 1.0 / np.where(checker._tau_max > 0, checker._tau_max, 1.0), np.inf)
-        else:
-            ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
-    ratio = ratio.reshape(kp.shape[0], -1)
-    return np.where(np.isnan(ratio), np.inf, ratio).max(axis=1)
-
-
 def _as_checker(checker_or_parts) -> FeasibilityChecker:
     if isinstance(checker_or_parts, FeasibilityChecker):
         return checker_or_parts
@@ -214,16 +199,14 @@ def retune(
     if not reused and (prep.outside.any() or prep.singular.any()):
         prep = base.refine(prep, deformed)  # finer pieces may clear a near-singular interval
     kp0 = np.clip(base.kp, lo, hi)
-    initial = float(_objective(base, prep, base.kp[None])[0])
+    initial = float(base.bound_ratios(prep, base.kp[None])[0])
     evaluations = 1
-    checker = copy.copy(base)
     if prep.outside.any() or prep.singular.any():
-        checker.set_gains(kp0, 2.0 * np.sqrt(kp0))
-        report = checker._report(prep, t0)
+        report = base.with_gains(kp0, 2.0 * np.sqrt(kp0)).report(prep, t_start=t0)
         return TuningResult(TuningStatus.NOT_APPLICABLE, kp0, 2.0 * np.sqrt(kp0), report, initial, initial, evaluations, time.perf_counter() - t0)
 
     kp = kp0.copy()
-    best = float(_objective(base, prep, kp[None])[0])
+    best = float(base.bound_ratios(prep, kp[None])[0])
     evaluations += 1
     log_lo, log_hi = np.log(lo), np.log(hi)
     for sweep in range(settings.sweeps):
@@ -234,7 +217,7 @@ def retune(
             cand = np.exp(np.linspace(log_lo[i], log_hi[i], settings.grid))
             batch = np.repeat(kp[None], cand.size, axis=0)
             batch[:, i] = cand
-            obj = _objective(base, prep, batch)
+            obj = base.bound_ratios(prep, batch)
             evaluations += cand.size
             j = int(np.argmin(obj))
             if settings.refine:
@@ -242,7 +225,7 @@ def retune(
                 fine = np.exp(np.clip(np.log(cand[j]) + np.linspace(-step, step, settings.refine), log_lo[i], log_hi[i]))
                 fb = np.repeat(kp[None], fine.size, axis=0)
                 fb[:, i] = fine
-                fobj = _objective(base, prep, fb)
+                fobj = base.bound_ratios(prep, fb)
                 evaluations += fine.size
                 if fobj.min() < obj[j]:
                     cand, obj, j = fine, fobj, int(np.argmin(fobj))
@@ -253,9 +236,9 @@ def retune(
         if not start > best * (1.0 + settings.tol):
             break
     kv = 2.0 * np.sqrt(kp)
-    checker.set_gains(kp, kv)
+    checker = base.with_gains(kp, kv)
     # The verdict is the real check at the new gains: refine what fails at them.
-    report = checker._report(checker.refine(prep, deformed), t0)
+    report = checker.report(checker.refine(prep, deformed), t_start=t0)
     status = TuningStatus.FEASIBLE if report.status is FeasibilityStatus.ACCEPTED else TuningStatus.INFEASIBLE
     result = TuningResult(status, kp, kv, report, best, initial, evaluations, time.perf_counter() - t0)
     logger.info("retune: %s, objective %.4g -> %.4g, kp = %s", status.name, initial, best, np.round(kp, 1).tolist())
