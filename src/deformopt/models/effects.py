@@ -12,6 +12,15 @@ joint.  An effect contributes in one (or more) of these ways:
   applied = gain * commanded);
 * a time shift that exists only in time-domain simulation (``actuator_delay``).
 
+Each effect class also declares its part in the torque-feasibility proof
+(:mod:`deformopt.feasibility`) as :attr:`Effect.bound`, a :class:`BoundPart` with a
+:class:`BoundRole`: a friction bound ``|F_i| <= v_i |qd_i| + k_i`` (naming the parameters that
+bound ``v`` and ``k``), a change to the rigid body (it enters ``M``, ``V`` or the angle the
+dynamics see, so the robot constants, computed from the model's own functions, cover it), a
+torque gain (the bound is divided by it), or not covered.  The checker refuses a model with an
+effect that declares no part or one the proof does not cover (:func:`bound_part`).  A new effect
+is one class here, with its ``bound``.
+
 Effects that are linear in (some of) their parameters list them in ``linear_params``; the robot
 then exposes their regressor ``Y(q, qd, qdd)`` with ``tau_effect = Y @ theta`` (identification).
 
@@ -23,6 +32,7 @@ built with ``smooth=True`` and ``sign(qd)`` becomes ``tanh(qd / COULOMB_SMOOTHIN
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -34,6 +44,8 @@ __all__ = [
     "EFFECTS",
     "ActuatorDelay",
     "Armature",
+    "BoundPart",
+    "BoundRole",
     "CoulombFriction",
     "Effect",
     "JointOffset",
@@ -41,6 +53,7 @@ __all__ = [
     "StribeckFriction",
     "TorqueGain",
     "ViscousFriction",
+    "bound_part",
     "make_effect",
 ]
 
@@ -51,6 +64,72 @@ def _sign(qd, smooth: bool):
     return ca.tanh(qd / COULOMB_SMOOTHING) if smooth else ca.sign(qd)
 
 
+class BoundRole(enum.Enum):
+    """How an effect enters the torque bound of the feasibility check."""
+
+    #: ``|F_i(qd)| <= v_i |qd_i| + k_i`` with ``v``, ``k`` from the parameters the part names.
+    FRICTION = "a friction bound"
+    #: Enters ``M(q)``, ``V(q)`` or the joint angle the dynamics see: the robot constants are
+    #: computed from the model's functions, which include it.
+    RIGID_BODY = "a change to the rigid body"
+    #: Applied torque = ``gain`` * commanded: the bound is divided by it.
+    GAIN = "a torque gain"
+    #: No term of the proof accounts for it: a checked model must not have it.
+    NOT_COVERED = "not covered by the proof"
+
+
+@dataclass(frozen=True)
+class BoundPart:
+    """An effect class's declared part in the torque bound.
+
+    Attributes
+    ----------
+    role : BoundRole
+    viscous, coulomb : str or None
+        ``FRICTION`` only: the per-joint parameter that bounds the viscous slope ``v_i``
+        (N m s/rad) and the one that bounds the speed-independent part ``k_i`` (N m); the
+        effect's friction must satisfy ``|F_i| <= v_i |qd_i| + k_i`` for every ``qd``.
+    gain : str or None
+        ``GAIN`` only: the per-joint parameter that multiplies the commanded torque.
+    why : str
+        ``NOT_COVERED`` only: what the proof would need (for the refusal's message).
+    """
+
+    role: BoundRole
+    viscous: str | None = None
+    coulomb: str | None = None
+    gain: str | None = None
+    why: str = ""
+
+
+def bound_part(effect: "Effect") -> BoundPart:
+    """The declared part of ``effect`` in the torque bound, checked.
+
+    Raises
+    ------
+    deformopt.errors.InputError
+        The effect's class declares no :class:`BoundPart`, or one whose role the proof does
+        not cover, or a friction / gain part without its parameters.
+    """
+    from ..errors import InputError
+
+    part = getattr(type(effect), "bound", None)
+    name = effect.name or type(effect).__name__
+    if not isinstance(part, BoundPart):
+        raise InputError(
+            f"effect {name!r} declares no part in the torque bound (class attribute `bound`, a BoundPart); "
+            "the feasibility check cannot tell whether its proof covers it: declare its role in deformopt.models.effects"
+        )
+    if part.role is BoundRole.NOT_COVERED:
+        raise InputError(
+            f"effect {name!r} is not covered by the torque-feasibility proof ({part.why}); check with a model without it "
+            f"(robot.without_effect({name!r})) only if the real loop does not have it, or bound it as a disturbance"
+        )
+    if (part.role is BoundRole.FRICTION and not (part.viscous or part.coulomb)) or (part.role is BoundRole.GAIN and not part.gain):
+        raise InputError(f"effect {name!r} declares role {part.role.name} without the parameters that bound it")
+    return part
+
+
 @dataclass(frozen=True, eq=False)
 class Effect:
     """Base class: an effect with named parameters.
@@ -58,8 +137,11 @@ class Effect:
     Subclasses declare ``name`` (the vocabulary word used in robot descriptions), ``params``
     (parameter name -> ``"joint"`` for one value per joint, ``"scalar"``, or ``"plane"`` for a
     2-vector in the tool frame), ``units``, ``defaults``, ``nonnegative`` / ``positive`` (which
-    parameters must be >= 0 / > 0) and ``linear_params``.
+    parameters must be >= 0 / > 0), ``linear_params``, and ``bound``: their part in the
+    torque-feasibility proof (:class:`BoundPart`; none declared: a checked model is refused).
     """
+
+    bound: ClassVar["BoundPart | None"] = None
 
     name: ClassVar[str] = ""
     params: ClassVar[dict] = {}
@@ -122,6 +204,7 @@ class Armature(Effect):
     """Rotor (armature) inertia reflected to each joint, added to the diagonal of ``M``."""
 
     inertia: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.RIGID_BODY)
     name: ClassVar[str] = "armature"
     params: ClassVar[dict] = {"inertia": "joint"}
     units: ClassVar[dict] = {"inertia": "kg m^2"}
@@ -137,6 +220,7 @@ class ViscousFriction(Effect):
     """Viscous friction ``F_i = coefficient_i * qd_i``."""
 
     coefficient: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.FRICTION, viscous="coefficient")
     name: ClassVar[str] = "viscous_friction"
     params: ClassVar[dict] = {"coefficient": "joint"}
     units: ClassVar[dict] = {"coefficient": "N m s/rad"}
@@ -152,6 +236,7 @@ class CoulombFriction(Effect):
     """Coulomb friction ``F_i = coefficient_i * sign(qd_i)`` (tanh-smoothed for optimisers)."""
 
     coefficient: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.FRICTION, coulomb="coefficient")
     name: ClassVar[str] = "coulomb_friction"
     params: ClassVar[dict] = {"coefficient": "joint"}
     units: ClassVar[dict] = {"coefficient": "N m"}
@@ -174,6 +259,7 @@ class StribeckFriction(Effect):
 
     amplitude: np.ndarray
     velocity: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.FRICTION, coulomb="amplitude")  # |a exp(-(qd/vs)^2) sign| <= a
     name: ClassVar[str] = "stribeck_friction"
     params: ClassVar[dict] = {"amplitude": "joint", "velocity": "joint"}
     units: ClassVar[dict] = {"amplitude": "N m", "velocity": "rad/s"}
@@ -195,6 +281,7 @@ class Payload(Effect):
 
     mass_kg: np.ndarray
     offset: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.RIGID_BODY)
     name: ClassVar[str] = "payload"
     params: ClassVar[dict] = {"mass_kg": "scalar", "offset": "plane"}
     units: ClassVar[dict] = {"mass_kg": "kg", "offset": "m"}
@@ -217,6 +304,7 @@ class JointOffset(Effect):
     """Encoder offsets: the dynamics see ``q_true = q_measured + offset`` (rad)."""
 
     offset: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.RIGID_BODY)  # the model functions see q + offset
     name: ClassVar[str] = "joint_offset"
     params: ClassVar[dict] = {"offset": "joint"}
     units: ClassVar[dict] = {"offset": "rad"}
@@ -227,6 +315,7 @@ class TorqueGain(Effect):
     """Torque-constant error: applied torque = ``gain`` * commanded (or reported) torque."""
 
     gain: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(BoundRole.GAIN, gain="gain")
     name: ClassVar[str] = "torque_gain"
     params: ClassVar[dict] = {"gain": "joint"}
     units: ClassVar[dict] = {"gain": "1"}
@@ -243,6 +332,9 @@ class ActuatorDelay(Effect):
     """
 
     delay: np.ndarray
+    bound: ClassVar[BoundPart] = BoundPart(
+        BoundRole.NOT_COVERED, why="a delayed torque breaks the closed-loop error equation the tracking-error bounds solve"
+    )
     name: ClassVar[str] = "actuator_delay"
     params: ClassVar[dict] = {"delay": "joint"}
     units: ClassVar[dict] = {"delay": "s"}
