@@ -807,10 +807,6 @@ class TrajectoryResult:
             q, qd, qdd = x, xd, xdd
         return TrajectorySample(t=ts, x=x, xd=xd, xdd=xdd, q=q, qd=qd, qdd=qdd, tau=tau)
 
-    def with_joint_map(self, joint_map) -> "TrajectoryResult":
-        """A copy whose :meth:`sample` maps task samples to joints with ``joint_map(x, xd, xdd)``."""
-        return dataclasses.replace(self, joint_map=joint_map)
-
 
 def _hermite_eval(t, x, xd, ts):
     j = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, t.size - 2)

@@ -21,8 +21,11 @@ arrays) or filled once under a lock (the compiled kernels).  The views that :met
 :meth:`rows` return are the calling thread's buffers: valid until that thread's next call with
 the same batch size, never written by another thread.  A process started by ``fork`` inherits
 the parent's evaluators with copies of their buffers (nothing is shared across processes; the
-kernels' shared objects stay mapped), so a forked worker may use them; with ``spawn`` each
-worker builds its own.  asyncio runs coroutines on one thread, and executors run calls on worker
+kernels' shared objects stay mapped), so a forked worker may use them; it runs the check's
+refinement rounds on one thread, because GNU OpenMP's thread pool does not survive ``fork``
+(a child entering a parallel region its parent used would hang).  With ``spawn`` or
+``forkserver`` each worker builds its own (and may use threads).  Do not fork while another
+thread is compiling a kernel (its lock would stay held in the child).  asyncio runs coroutines on one thread, and executors run calls on worker
 threads, so both are covered by the thread rule.
 """
 
@@ -41,13 +44,31 @@ import numpy as np
 
 from . import _native
 
-__all__ = ["RowEvaluator", "THREADS"]
+__all__ = ["RowEvaluator", "THREADS", "JIT_FLAGS"]
 
 logger = logging.getLogger(__name__)
 
 #: Threads over which a large batch of rows is evaluated (DEFORMOPT_THREADS; default: up to 2 of
 #: the machine's cores; 1 evaluates serially).  The result does not depend on it.
 THREADS = max(1, int(os.environ.get("DEFORMOPT_THREADS", min(2, os.cpu_count() or 1))))
+
+#: True in a process forked from the one that imported this module: GNU OpenMP's thread pool
+#: does not survive ``fork`` (a child that enters a parallel region the parent used hangs), so
+#: a forked child runs the check's refinement rounds on one thread.
+_FORKED = False
+
+
+def _after_fork_in_child() -> None:
+    global _FORKED
+    _FORKED = True
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+#: C compiler flags of casadi's JIT, the backend when the SIMD kernels are not available
+#: (DEFORMOPT_JIT_FLAGS, space-separated; ``benchmarks/bench_backends.py`` compares levels).
+JIT_FLAGS = tuple(os.environ.get("DEFORMOPT_JIT_FLAGS", "-O1").split())
 
 
 class RowEvaluator:
@@ -93,7 +114,7 @@ class RowEvaluator:
             try:
                 folder = tempfile.mkdtemp(prefix="deformopt_jit_")
                 atexit.register(shutil.rmtree, folder, True)
-                opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": ["-O1"], "directory": folder, "cleanup": False}}
+                opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_options": {"flags": list(JIT_FLAGS), "directory": folder, "cleanup": False}}
                 self.fun = ca.Function(name + "_jit", x, [flat], opts)
                 self.backend = "jit"
             except Exception as exc:  # no working C compiler: the interpreted function is exact too
@@ -222,14 +243,14 @@ class RowEvaluator:
             return None
         for a in (plan, lim, joint_limits):
             a.flags.writeable = False  # the C code reads them on every call
-        call = kernel.bind_check(ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, two_pass, m0, max_sub, plan,
-                                 self._fixed_at, dof, THREADS, lim, joint_limits)
+        calls = [kernel.bind_check(ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, two_pass, m0, max_sub, plan,
+                                   self._fixed_at, dof, threads, lim, joint_limits) for threads in sorted({THREADS, 1})]
         n_out = self.n_out
 
         def run(ctrl, t_grid):
             n = ctrl.shape[0]
             out, info = np.empty((n, n_out)), np.empty(2)
-            return call(n, ctrl, t_grid, out, info), out, info
+            return calls[0 if _FORKED else -1](n, ctrl, t_grid, out, info), out, info
 
         # The call holds the addresses of the three evaluators' fixed inputs: keep them alive.
         run.fixed = (self._fixed, screen._fixed, interval._fixed, plan, lim, joint_limits)

@@ -173,7 +173,6 @@ import casadi as ca
 import numpy as np
 
 from .compiled import RowEvaluator
-from ._records import fast_init
 from ._validate import finite_array
 from .bernstein import restriction_matrices
 from .errors import InputError, RobotDescriptionError
@@ -1558,8 +1557,7 @@ class FeasibilityStatus(enum.Enum):
     OUTSIDE_REGION = "outside the region of the robot constants"
 
 
-@fast_init
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class FeasibilityReport:
     """Verdict of the torque-feasibility check on the superimposed grid.
 

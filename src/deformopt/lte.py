@@ -66,7 +66,6 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import _native
-from ._records import fast_init
 from ._validate import finite_array, increasing_grid
 from .bernstein import (
     derivative_control_points,
@@ -826,7 +825,6 @@ def _segment_map(m: int, span: float, with_via: bool) -> np.ndarray:
 _POS, _DER = slice(0, 4), slice(4, 10)
 
 
-@fast_init
 @dataclass(frozen=True, eq=False)
 class DeformedTrajectory:
     """A deformed trajectory: piecewise cubic on the superimposed grid, with bounds.

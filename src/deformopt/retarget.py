@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._records import fast_init
 from ._validate import finite_array
 from .errors import DeformoptError, InputError, LibraryError
 from .models import Robot, load_robot
@@ -54,8 +53,7 @@ class FallbackKind(enum.Enum):
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
 
 
-@fast_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Fallback:
     """One attempt of the pipeline and its outcome."""
 
@@ -79,8 +77,7 @@ class GainSet:
         return {"kp": [float(v) for v in self.kp], "kv": [float(v) for v in self.kv]}
 
 
-@fast_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Timings:
     """Where the time of one call went (s)."""
 
@@ -168,7 +165,6 @@ class RetargetSettings:
             raise InputError(f"joint_tolerance must be >= 0 rad, got {self.joint_tolerance}")
 
 
-@fast_init
 @dataclass(frozen=True, eq=False)
 class RetargetResult:
     """The outcome of one retarget call.

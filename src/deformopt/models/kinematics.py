@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..errors import InputError, UnreachableError
+from ..errors import UnreachableError
 
 __all__ = ["PlanarChain"]
 
@@ -155,8 +155,3 @@ class PlanarChain:
         if len(self.task) == 3:
             return np.column_stack([q1, q2, x[:, 2] - q1 - q2])
         return np.column_stack([q1, q2])
-
-
-def check_task_names(task, where: str):
-    if tuple(task) not in (("x", "y"), ("x", "y", "phi")):
-        raise InputError(f"{where}: task must be ['x', 'y'] or ['x', 'y', 'phi'], got {task!r}")
