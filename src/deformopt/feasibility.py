@@ -1785,6 +1785,13 @@ class FeasibilityChecker:
         Non-positive or not critically damped gains, a bad disturbance bound, constants of
         another robot, or a model with an effect whose part in the torque bound is
         undeclared or not covered by the proof (:func:`deformopt.models.effects.bound_part`).
+
+    Notes
+    -----
+    A checker never changes after construction (:meth:`with_gains` returns a new one), and a
+    check keeps its state per call (or per thread: the compiled kernels' buffers, see
+    :mod:`deformopt.compiled`), so one checker may be shared by threads and used in forked
+    processes.
     """
 
     def __init__(

@@ -460,6 +460,12 @@ class Retargeter:
         kinematics and limits are the same.  The stored trajectories are then no longer optimal
         for the model, but every deformation is still checked with *this* model, so an accept
         stays sound; the robot constants are recomputed for it (about a second).
+
+    Notes
+    -----
+    Safe to share between threads (and to use in a ``fork``-ed child): a call keeps its state
+    per call or per thread, and what it shares is immutable or an idempotent cache
+    (``docs/guarantees-threads.md``; ``tests/test_threads.py``).
     """
 
     def __init__(
