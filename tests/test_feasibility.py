@@ -377,7 +377,7 @@ def test_the_screen_changes_no_verdict_and_only_loosens_where_it_passed(name):
 @pytest.mark.parametrize("name", ROBOTS)
 @pytest.mark.parametrize("max_subdivide, screen", [(64, True), (256, True), (64, False)])
 def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen, monkeypatch):
-    """The whole first pass in one compiled call (_Evaluator.bind_check: screen, flagged
+    """The whole first pass in one compiled call (RowEvaluator.bind_check: screen, flagged
     intervals, refinement, verdict) gives the reports of the stage-by-stage route with numpy
     in between: the same verdicts, reasons and worst pieces; the numbers differ only by the de
     Casteljau sums' rounding (numpy's matmul may use FMA).  Refinements that finish and ones
