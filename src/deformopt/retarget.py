@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._records import fast_init
 from ._validate import finite_array
 from .errors import DeformoptError, InputError, LibraryError
 from .models import Robot, load_robot
@@ -54,8 +53,7 @@ class FallbackKind(enum.Enum):
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
 
 
-@fast_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Fallback:
     """One attempt of the pipeline and its outcome."""
 
@@ -79,8 +77,7 @@ class GainSet:
         return {"kp": [float(v) for v in self.kp], "kv": [float(v) for v in self.kv]}
 
 
-@fast_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Timings:
     """Where the time of one call went (s)."""
 
@@ -168,7 +165,6 @@ class RetargetSettings:
             raise InputError(f"joint_tolerance must be >= 0 rad, got {self.joint_tolerance}")
 
 
-@fast_init
 @dataclass(frozen=True, eq=False)
 class RetargetResult:
     """The outcome of one retarget call.
@@ -464,6 +460,12 @@ class Retargeter:
         kinematics and limits are the same.  The stored trajectories are then no longer optimal
         for the model, but every deformation is still checked with *this* model, so an accept
         stays sound; the robot constants are recomputed for it (about a second).
+
+    Notes
+    -----
+    Safe to share between threads (and to use in a ``fork``-ed child): a call keeps its state
+    per call or per thread, and what it shares is immutable or an idempotent cache
+    (``docs/guarantees-threads.md``; ``tests/test_threads.py``).
     """
 
     def __init__(
@@ -513,8 +515,7 @@ class Retargeter:
         self.checker = checker(st.max_pieces)
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
-        self._front = _front_evaluator(self.robot, feasibility)
-        self._front_slot = self._front.batch(1)  # (input row, run, output row): views of its buffers
+        self._front = _front_evaluator(self.robot)
         self._zero = np.zeros(self.robot.task_dim)  # a boundary velocity left out (read only)
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
@@ -600,7 +601,7 @@ class Retargeter:
         goal_vel), a view valid until the next call, or None when it flags a pose (outside the
         workspace or the joint limits, near a singularity, or not finite); the numpy route
         then decides, and raises with the details."""
-        z, run, res = self._front_slot
+        z, run, res = self._front.batch(1)  # this thread's buffers (a shared retargeter is safe)
         z[0] = states.ravel()
         run()
         row = res[0]
@@ -806,13 +807,15 @@ def _front_function(robot):
 _FRONTS: dict = {}
 
 
-def _front_evaluator(robot, feasibility):
-    """:func:`_front_function` compiled (once per robot model and process), as a copy with
-    buffers of its own (one per retargeter: an evaluator is not thread-safe)."""
+def _front_evaluator(robot):
+    """:func:`_front_function` compiled (once per robot model and process; its buffers are per
+    thread, so retargeters and threads share it)."""
+    from .compiled import RowEvaluator
+
     key = robot.fingerprint()
     if key not in _FRONTS:
-        _FRONTS[key] = feasibility._Evaluator(_front_function(robot), jit=True)
-    return _FRONTS[key].with_fixed(np.zeros(0))
+        _FRONTS[key] = RowEvaluator(_front_function(robot), jit=True)
+    return _FRONTS[key]
 
 
 @functools.lru_cache(maxsize=4)
