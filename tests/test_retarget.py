@@ -81,7 +81,9 @@ def test_module_level_retarget_uses_the_shipped_library():
 def test_retune_fallback(planar):
     """Gains far too soft fail the check; the minimax re-tuning finds gains that pass."""
     kp = np.full(3, 5.0)
-    rt = Retargeter(planar.library, gains=GainSet(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1))
+    # Zero error at the start: a robot *held* by these soft gains would start 0.4 rad off
+    # (delta / kp), which no gains can switch from safely (the default "held" contract).
+    rt = Retargeter(planar.library, gains=GainSet(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1, initial_error="zero"))
     res = rt(PAPER_START, PAPER_GOAL)
     kinds = [f.kind for f in res.fallbacks]
     assert kinds[:2] == [FallbackKind.DIRECT, FallbackKind.RETUNE]

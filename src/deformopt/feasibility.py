@@ -184,6 +184,10 @@ __all__ = [
     "DisturbanceBound",
     "ErrorBounds",
     "error_bounds",
+    "OMEGA_DT_MAX",
+    "sampled_ratio",
+    "max_kp_for_rate",
+    "held_loop_rows",
     "RobotConstants",
     "compute_constants",
     "interval_ik",
@@ -333,8 +337,13 @@ def _check_gains(kp, kv, dof: int | None = None) -> tuple[np.ndarray, np.ndarray
     return kp, kv
 
 
-def _forced(kp: np.ndarray, mode: DisturbanceMode, delta, minv: float):
-    """Forced bounds (e, ed, u_direct, u_paper), broadcasting over leading axes of ``kp``."""
+def _forced(kp: np.ndarray, mode: DisturbanceMode, delta, minv: float, dt: float = 0.0):
+    """Forced bounds (e, ed, u_direct, u_paper), broadcasting over leading axes of ``kp``.
+
+    ``dt > 0``: the held (sampled-data) loop's bounds at the controller instants, the
+    continuous-time ones times :func:`sampled_ratio`; ``inf`` where ``omega dt`` exceeds
+    :data:`OMEGA_DT_MAX` (no bound is proven there, so such gains are never accepted).
+    """
     w = np.sqrt(kp)
     if mode is DisturbanceMode.LINF:
         e = delta / kp
@@ -345,10 +354,13 @@ def _forced(kp: np.ndarray, mode: DisturbanceMode, delta, minv: float):
         e = s / np.sqrt(4.0 * w**3)
         ed = s / np.sqrt(4.0 * w)
         u = s * np.sqrt(1.25 * w)
+    if dt > 0:
+        r = np.nan_to_num(sampled_ratio(w * dt, 0 if mode is DisturbanceMode.LINF else 1), nan=np.inf)
+        e, ed, u = e * r[..., 0], ed * r[..., 1], u * r[..., 2]
     return e, ed, u, kp * e + 2.0 * w * ed
 
 
-def error_bounds(kp, kv, disturbance: DisturbanceBound, *, minv: float = 1.0) -> ErrorBounds:
+def error_bounds(kp, kv, disturbance: DisturbanceBound, *, minv: float = 1.0, rate_hz=None) -> ErrorBounds:
     """Tracking-error bounds of the critically damped PD loop under ``disturbance``.
 
     Parameters
@@ -358,15 +370,54 @@ def error_bounds(kp, kv, disturbance: DisturbanceBound, *, minv: float = 1.0) ->
     disturbance : DisturbanceBound
     minv : float
         Upper bound of ``||M^-1||`` (paper mode only; :attr:`RobotConstants.minv`).
+    rate_hz : float, optional
+        Controller rate (Hz) of a zero-order-hold controller: the bounds are then those of the
+        sampled-data loop (module docstring); ``None`` or ``inf``: continuous time.
 
     Returns
     -------
     ErrorBounds
+
+    Raises
+    ------
+    InputError
+        ``sqrt(kp) / rate_hz`` above :data:`OMEGA_DT_MAX` (no bound is proven there).
     """
     kp, kv = _check_gains(kp, kv)
+    dt = _period(rate_hz)
+    _check_omega_dt(kp, dt)
     delta = np.broadcast_to(disturbance.bound, kp.shape) if disturbance.mode is DisturbanceMode.LINF else disturbance.bound
-    e, ed, u, up = _forced(kp, disturbance.mode, delta, float(minv))
+    e, ed, u, up = _forced(kp, disturbance.mode, delta, float(minv), dt)
     return ErrorBounds(e=e, ed=ed, u=u, u_paper=up)
+
+
+def _period(rate_hz) -> float:
+    """Control period (s) of ``rate_hz``; 0.0 for continuous time (``None`` or ``inf``)."""
+    if rate_hz is None:
+        return 0.0
+    try:
+        r = float(rate_hz)
+    except (TypeError, ValueError):
+        raise InputError(f"rate_hz must be a number of Hz (or None for continuous time), got {rate_hz!r}") from None
+    if math.isnan(r) or r <= 0:
+        raise InputError(f"rate_hz must be > 0 Hz (or None / inf for continuous time), got {rate_hz!r}")
+    return 0.0 if math.isinf(r) else 1.0 / r
+
+
+def max_kp_for_rate(rate_hz) -> float:
+    """Largest ``kp`` (1/s^2) whose sampled-data bounds are proven at ``rate_hz``: ``(OMEGA_DT_MAX rate_hz)^2``
+    (``inf`` for continuous time)."""
+    dt = _period(rate_hz)
+    return math.inf if dt == 0 else (OMEGA_DT_MAX / dt) ** 2
+
+
+def _check_omega_dt(kp: np.ndarray, dt: float) -> None:
+    if dt > 0 and np.any(np.sqrt(kp) * dt > OMEGA_DT_MAX):
+        raise InputError(
+            f"kp = {np.round(kp, 1).tolist()} at {1.0 / dt:g} Hz gives omega dt = {np.round(np.sqrt(kp) * dt, 3).tolist()}; "
+            f"the sampled-data torque bounds are proven for omega dt <= {OMEGA_DT_MAX} only: use kp <= "
+            f"{(OMEGA_DT_MAX / dt) ** 2:.4g} or a faster controller"
+        )
 
 
 def _sup_abs_lin_exp(c: float, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -395,6 +446,185 @@ def _initial_terms(t_grid: np.ndarray, kp: np.ndarray, e0: np.ndarray, ed0: np.n
     ed_h = ed0 * s1 + w * e0 * te
     u_h = w * ed0 * _sup_abs_lin_exp(2.0, a, b) + w * w * e0 * s1
     return e_h, ed_h, u_h
+
+
+# ----------------------------------------------------------------------------- sampled-data loop
+
+#: Largest ``omega dt`` (``sqrt(kp) / rate_hz``) for which the sampled-data error bounds are
+#: tabulated.  The held PD loop is stable up to ``omega dt ~ 1`` but its bounds grow fast
+#: beyond 0.5 (the commanded-acceleration bound is 1.16x the continuous one at 0.5, 1.9x at
+#: 0.7, unbounded near 1), and for ``omega dt < 2 - sqrt 2`` both closed-loop poles are real
+#: and positive, which the closed forms below use.
+OMEGA_DT_MAX = 0.5
+
+# Tabulation grid of x = omega dt (log-spaced); below its first point the table's first value
+# is used (the ratios rise monotonically from 1 at x = 0, checked when the table is built).
+_X_GRID = np.geomspace(1e-3, OMEGA_DT_MAX, 400)
+
+
+def _sampled_powers(x: np.ndarray, m: np.ndarray):
+    """``s_m`` and ``det`` of the normalised held loop (``dt = 1``, ``omega = x``).
+
+    The one-period transition of ``z = (e, ed dt)`` under the held PD output is
+    ``Phi = [[1 - x^2/2, 1 - x], [-x^2, 1 - 2x]]`` with real eigenvalues
+    ``l1 > l2 > 0`` (discriminant ``x^3 (2 + x/4)``), so by Cayley-Hamilton
+    ``Phi^m = s_m Phi - det s_{m-1} I`` with ``s_m = (l1^m - l2^m) / (l1 - l2)``, evaluated
+    without cancellation as ``l1^m (-expm1(m log(l2/l1))) / (l1 - l2)``.
+    """
+    tr = 2.0 - 2.0 * x - 0.5 * x * x
+    det = 1.0 - 2.0 * x + 0.5 * x * x
+    sep = x**1.5 * np.sqrt(2.0 + 0.25 * x)
+    l1, l2 = 0.5 * (tr + sep), 0.5 * (tr - sep)
+    with np.errstate(under="ignore"):
+        s = np.exp(m * np.log(l1)) * -np.expm1(m * np.log(l2 / l1)) / sep
+    return s, det, l1
+
+
+def held_loop_rows(c, x, m):
+    """``c^T Phi^m = (a_m, b_m)`` of the held PD loop, normalised to ``dt = 1``.
+
+    Parameters
+    ----------
+    c : pair of array_like
+        Row vector ``(c0, c1)`` acting on ``z = (e, ed dt)`` (broadcast with ``x`` and ``m``).
+    x : array_like
+        ``omega dt`` (``0 < x <= OMEGA_DT_MAX``).
+    m : array_like
+        Number of periods (``>= 0``).
+
+    Returns
+    -------
+    a, b : numpy.ndarray
+        The coefficients of ``e_0`` and ``ed_0 dt`` in ``c^T z_m`` for the unforced loop; a
+        unit joint-acceleration disturbance held over one period enters ``z`` as
+        ``-(1/2, 1) dt^2``.
+    """
+    s, det, _ = _sampled_powers(x, m)
+    s1, _, _ = _sampled_powers(x, m - 1.0)
+    s1 = np.where(m == 0, -1.0 / det, s1)  # s_{-1} = -1/det makes Phi^0 = I
+    c0, c1 = c
+    p00, p01, p10, p11 = 1.0 - 0.5 * x * x, 1.0 - x, -x * x, 1.0 - 2.0 * x
+    a = s * (c0 * p00 + c1 * p10) - det * s1 * c0
+    b = s * (c0 * p01 + c1 * p11) - det * s1 * c1
+    return a, b
+
+
+def _abs_lin_integral(a, b):
+    """``int_0^1 |a s + b| ds`` elementwise (exact)."""
+    full = np.abs(0.5 * a + b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s0 = np.where(a != 0, -b / np.where(a != 0, a, 1.0), -1.0)
+    cross = (s0 > 0) & (s0 < 1)
+    return np.where(cross, 0.5 * (np.abs(b) * s0 + np.abs(a + b) * (1.0 - s0)), full)
+
+
+def _sampled_norms(x: float) -> np.ndarray:
+    """Exact induced norms of the held loop at ``omega dt = x`` (normalised: ``dt = 1``).
+
+    Returns (2, 3): rows L1 (induced L-infinity gain) and L2 (L2 -> L-infinity gain, the
+    kernel's L2 norm), columns ``e_k``, ``ed_k dt``, ``u_k dt^2`` at the sample instants, for a
+    disturbance ``|w| <= 1`` resp. ``||w||_2 <= 1`` of any shape (not only held ones).  The
+    kernel of period ``k - 1 - m`` is ``c^T Phi^m (1 - s, 1)`` on ``s in [0, 1]``; the series is
+    summed to ``M`` terms and its tail bounded with ``|s_m| <= m l1^(m-1)``.
+    """
+    m_count = int(math.ceil(60.0 / x)) + 8
+    m = np.arange(m_count, dtype=float)
+    out = np.empty((2, 3))
+    s, det, l1 = _sampled_powers(np.float64(x), np.float64(m_count))
+    # Tail: ||c^T Phi^m||_1 <= ||c||_1 (|s_m| ||Phi||_inf + det |s_{m-1}|), and
+    # sum_{m >= M} m l^(m-1) = (M l^(M-1) (1 - l) + l^M) / (1 - l)^2.
+    phi_inf = max(abs(1.0 - 0.5 * x * x) + abs(1.0 - x), x * x + abs(1.0 - 2.0 * x))
+    geo = (m_count * l1 ** (m_count - 2) * (1.0 - l1) + l1 ** (m_count - 1)) / (1.0 - l1) ** 2
+    tail_unit = (phi_inf + det) * geo
+    for j, c in enumerate(((1.0, 0.0), (0.0, 1.0), (x * x, 2.0 * x))):
+        a, b = held_loop_rows(np.array(c, dtype=float), np.float64(x), m)
+        tail = (abs(c[0]) + abs(c[1])) * tail_unit  # bounds sum of int |a s + b| <= |a| + |b|
+        out[0, j] = float(np.sum(_abs_lin_integral(a, b))) + tail
+        out[1, j] = math.sqrt(float(np.sum(a * a / 3.0 + a * b + b * b)) + tail * tail)
+    return out
+
+
+@functools.cache
+def _sampled_ratio_table() -> np.ndarray:
+    """(400, 2, 3): sampled / continuous-time error bound on :data:`_X_GRID` (>= 1).
+
+    Continuous-time values in the same normalisation: L1 ``1/x^2, 2/(e x), 1 + 2/e^2``;
+    L2 ``(4 x^3)^-1/2, (4 x)^-1/2, (5 x / 4)^1/2``.
+    """
+    rows = []
+    for x in _X_GRID:
+        cont = np.array([[1.0 / x**2, 2.0 / (_E * x), _U_L1], [(4.0 * x**3) ** -0.5, (4.0 * x) ** -0.5, (1.25 * x) ** 0.5]])
+        rows.append(_sampled_norms(float(x)) / cont)
+    table = np.maximum(np.array(rows), 1.0)  # the sampled loop is never better than the continuous one
+    # Upper envelope between grid points: for x in (x_{j-1}, x_j] use max(R_{j-1}, R_j); a ratio
+    # that rises with x (verified here) is bounded by R_j there.
+    if np.any(np.diff(table, axis=0) < -1e-9):
+        logger.warning("sampled-data error-bound ratios are not monotone in omega dt on the table grid")
+    return np.maximum(table, np.vstack([table[:1], table[:-1]]))
+
+
+def sampled_ratio(x, norm: int) -> np.ndarray:
+    """Factor by which the held loop's error bounds exceed the continuous-time ones.
+
+    Parameters
+    ----------
+    x : array_like
+        ``omega dt = sqrt(kp) / rate_hz`` (any shape), ``0 <= x <= OMEGA_DT_MAX``; 0 means
+        continuous time (factor 1).
+    norm : {0, 1}
+        0: amplitude (``linf``) bounds; 1: energy (``paper``) bounds.
+
+    Returns
+    -------
+    numpy.ndarray, shape ``x.shape + (3,)``
+        Factors for ``|e|``, ``|ed|``, ``|u|`` (each >= 1); NaN where ``x > OMEGA_DT_MAX``.
+    """
+    x = np.asarray(x, dtype=float)
+    table = _sampled_ratio_table()[:, norm, :]
+    j = np.clip(np.searchsorted(_X_GRID, x, side="left"), 0, _X_GRID.size - 1)
+    out = table[j]
+    out = np.where((x == 0)[..., None], 1.0, out)
+    return np.where((x > OMEGA_DT_MAX * (1.0 + 1e-12))[..., None], np.nan, out)
+
+
+def _initial_terms_sampled(t_grid: np.ndarray, kp: np.ndarray, e0: np.ndarray, ed0: np.ndarray, dt: float):
+    """:func:`_initial_terms` for the held loop: per-interval bounds (K, ...) at the controller
+    instants ``t_grid[0] + j dt`` from ``floor`` of an interval's start to ``ceil`` of its end.
+
+    ``|c^T Phi^j z0| <= |a_j| |e0| + |b_j| |ed0| dt`` exactly on the samples up to
+    ``j_cut = 40 / (omega dt)`` (capped at the motion's end); past it the response is below
+    ``||c||_1 (||Phi||_inf + det) j l1^(j-1) ||z0||_inf``, decreasing there, which is used as one
+    constant for every later sample.
+    """
+    kp = np.asarray(kp, dtype=float)
+    if kp.ndim == 3:  # a batch (B, 1, dof) of gains, as the tuner passes it: (B, K, dof) out
+        e0, ed0 = (np.broadcast_to(a, kp.shape)[:, 0, :] for a in (e0, ed0))
+        out = _initial_terms_sampled(t_grid, kp[:, 0, :], e0, ed0, dt)
+        return tuple(np.moveaxis(a, 0, 1) for a in out)
+    x = np.sqrt(kp) * dt
+    e0 = np.abs(np.broadcast_to(e0, kp.shape))
+    v0 = np.abs(np.broadcast_to(ed0, kp.shape)) * dt
+    rel = (t_grid - t_grid[0]) / dt
+    ka = np.floor(rel[:-1] + 1e-9).astype(np.int64)
+    kb = np.ceil(rel[1:] - 1e-9).astype(np.int64)
+    n_last = int(kb[-1])
+    x_min = float(np.min(x))
+    cut = min(n_last, int(math.ceil(40.0 / max(x_min, 1e-6))))
+    j = np.arange(cut + 1, dtype=float).reshape((-1,) + (1,) * x.ndim)
+    outs = []
+    for c in ((1.0, 0.0), (0.0, 1.0), (x * x, 2.0 * x)):
+        a, b = held_loop_rows(c, x, j)
+        v = np.abs(a) * e0 + np.abs(b) * v0  # (cut + 1,) + kp.shape
+        k_lo = np.minimum(ka, cut)
+        peak = np.maximum(np.maximum.reduceat(v, k_lo, axis=0), v[np.minimum(kb, cut)])
+        if cut < n_last:
+            _, det, l1 = _sampled_powers(x, np.float64(cut))
+            phi_inf = np.maximum(np.abs(1.0 - 0.5 * x * x) + np.abs(1.0 - x), x * x + np.abs(1.0 - 2.0 * x))
+            env = (np.abs(c[0]) + np.abs(c[1])) * (phi_inf + det) * cut * l1 ** (cut - 1) * np.maximum(e0, v0)
+            peak = np.where((kb > cut).reshape((-1,) + (1,) * x.ndim), np.maximum(peak, env), peak)
+        outs.append(peak)
+    e_h, v_h, u_h = outs
+    return e_h, v_h / dt, u_h / (dt * dt)
 
 
 # ----------------------------------------------------------------------------- kinematics
@@ -1960,7 +2190,25 @@ class FeasibilityChecker:
         precomputed task-cell table (a gather: fastest, looser); ``"region"`` uses the
         maxima over the whole region (the paper's workspace constants).
     initial_error : tuple of array_like (e0, ed0), optional
-        Initial tracking error (rad, rad/s) at the first grid time; default zero.
+        Per-joint bounds ``|e_i(0)| <= e0_i`` (rad), ``|ed_i(0)| <= ed0_i`` (rad/s) of the
+        tracking error at the first grid time, on top of what ``holding_kp`` implies; default
+        zero.  Its decaying response at the checker's gains is added to the forced bounds.
+    rate_hz : float, optional
+        Rate (Hz) of the zero-order-hold controller that executes the motion (state and
+        reference sampled at its instants, the torque held over each period, as
+        :func:`deformopt.simulate.simulate` models it): the error bounds are then those of the
+        sampled-data loop (module docstring, "Sampled-data controller").  ``None`` or ``inf``:
+        the continuous-time loop.  Gains with ``sqrt(kp) / rate_hz > OMEGA_DT_MAX`` are
+        refused (no bound is proven there).
+    holding_kp : array_like, shape (dof,), optional
+        The robot is held at (or tracks up to) the start by a critically damped PD loop with
+        these gains, under the same disturbance class and at the same rate, unsaturated and
+        long enough for its own start-up transient to have decayed.  At gains equal to
+        ``holding_kp`` this adds nothing (the loop runs on unchanged: its error is the forced
+        response since the start of holding, inside the forced bounds).  At other gains the
+        switch starts from an error inside the holding loop's forced bounds, whose decaying
+        response is added.  ``None``: the error is zero at the start (or ``initial_error``);
+        the caller guarantees it.
     sigma_tol : float
         Intervals whose ``sigma_min`` lower bound is below this are rejected as singular.
     subdivide : int
@@ -2002,6 +2250,8 @@ class FeasibilityChecker:
         form: str = "per_joint",
         scope: str = "segment",
         initial_error=None,
+        rate_hz=None,
+        holding_kp=None,
         sigma_tol: float = 1e-6,
         subdivide: int = 2,
         max_subdivide: int = 64,
@@ -2044,11 +2294,26 @@ class FeasibilityChecker:
             raise InputError(f"max_subdivide must be an integer >= subdivide = {self.subdivide}, got {max_subdivide!r}")
         self.max_subdivide = int(max_subdivide)
         self.screen = bool(screen)
+        self.rate_hz = None if _period(rate_hz) == 0 else float(rate_hz)
+        self._dt = _period(rate_hz)
         if initial_error is None:
-            self._e0 = None
+            self._e0_user = None
         else:
-            e0, ed0 = initial_error
-            self._e0 = (finite_array("e0", e0, shape=(n,)), finite_array("ed0", ed0, shape=(n,)))
+            try:
+                e0, ed0 = initial_error
+            except (TypeError, ValueError):
+                raise InputError("initial_error must be a pair (e0, ed0) of (dof,) bounds in rad and rad/s") from None
+            # A signed error (one known initial state) bounds itself: its magnitudes are used.
+            e0, ed0 = np.abs(finite_array("e0", e0, shape=(n,))), np.abs(finite_array("ed0", ed0, shape=(n,)))
+            self._e0_user = (e0, ed0) if (np.any(e0 > 0) or np.any(ed0 > 0)) else None
+        if holding_kp is None:
+            self._hold = None
+        else:
+            kh, _ = _check_gains(holding_kp, 2.0 * np.sqrt(np.abs(finite_array("holding_kp", holding_kp))), n)
+            _check_omega_dt(kh, self._dt)
+            eh, edh, _, _ = _forced(kh, disturbance.mode, self._delta, constants.minv, self._dt)
+            self._hold = (kh, np.broadcast_to(eh, (n,)).copy(), np.broadcast_to(edh, (n,)).copy())
+        self._e0 = None
         tl = robot.limits.torque
         self._speed_dep = tl.type != "box"
         if self._speed_dep:
@@ -2076,20 +2341,51 @@ class FeasibilityChecker:
 
     # ---- gains ---------------------------------------------------------------------------------
     def set_gains(self, kp, kv) -> None:
-        """Replace the PD gains (recomputes the error bounds and the constants' inflation)."""
+        """Replace the PD gains (recomputes the error bounds and the constants' inflation).
+
+        Raises
+        ------
+        InputError
+            Gains that are not positive and critically damped, or whose ``omega dt`` at the
+            checker's ``rate_hz`` exceeds :data:`OMEGA_DT_MAX`.
+        """
         kp, kv = _check_gains(kp, kv, self.robot.dof)
+        _check_omega_dt(kp, self._dt)
         self.kp, self.kv = kp, kv
         self._memo = None
-        e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, self.constants.minv)
+        e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, self.constants.minv, self._dt)
         self.errors = ErrorBounds(e=e, ed=ed, u=u, u_paper=up)
-        if self._e0 is None:
-            self._infl = self.constants.inflation(e)
+        self._infl = self.constants.inflation(e)
         # With an initial error the inflation depends on the grid: computed per check.
+        self._e0 = self._initial_box(kp)
         if getattr(self, "_fused", None) is not None:
             # New copies, never the buffers in place: a copy.copy of this checker (the gain
             # tuner's) shares the evaluators, and must not change the original's gains.
             fixed = self._fused_fixed()
             self._fused = tuple(ev.with_fixed(fixed) for ev in self._fused)
+
+    def _initial_box(self, kp: np.ndarray):
+        """Bounds ``(e0, ed0)`` (shape of ``kp``: (dof,) or (B, dof)) of the error at the start
+        for gains ``kp``, or None when it is zero for every row (see ``holding_kp``)."""
+        parts = []
+        if self._e0_user is not None:
+            parts.append(self._e0_user)
+        if self._hold is not None:
+            kh, eh, edh = self._hold
+            switched = np.any(kp != kh, axis=-1, keepdims=True)  # same gains: nothing is switched
+            if np.any(switched):
+                parts.append((eh * switched, edh * switched))
+        if not parts:
+            return None
+        e0 = np.broadcast_to(sum(p[0] for p in parts), kp.shape)
+        ed0 = np.broadcast_to(sum(p[1] for p in parts), kp.shape)
+        return e0, ed0
+
+    def _homogeneous(self, t_grid, kp, e0, ed0):
+        """Per-interval bounds of the initial error's response (continuous or held loop)."""
+        if self._dt > 0:
+            return _initial_terms_sampled(t_grid, kp, e0, ed0, self._dt)
+        return _initial_terms(t_grid, kp, e0, ed0)
 
     def _fused_fixed(self) -> np.ndarray:
         """The whole fixed input of :func:`_fused_function` at the current gains."""
@@ -2143,7 +2439,7 @@ class FeasibilityChecker:
         kk = t_grid.size - 1
         e, ed, u = (np.broadcast_to(a, (kk, a.size)).copy() for a in (self.errors.e, self.errors.ed, self.errors.u))
         if self._e0 is not None:
-            eh, edh, uh = _initial_terms(t_grid, self.kp, *self._e0)
+            eh, edh, uh = self._homogeneous(t_grid, self.kp, *self._e0)
             e, ed, u = e + eh, ed + edh, u + uh
         return e, ed, u
 
@@ -2786,13 +3082,16 @@ class FeasibilityChecker:
         if own:
             eb = self.errors
             e, ed, u = eb.e[None, None], eb.ed[None, None], eb.u[None, None]
+            box = self._e0
         else:
-            e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv)  # (B, dof)
+            e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv, self._dt)  # (B, dof)
             e = e[:, None, :]
             ed = ed[:, None, :]
             u = u[:, None, :]
-        if self._e0 is not None:
-            eh, edh, uh = _initial_terms(t_grid, kp[:, None, :], *self._e0)  # broadcast (B, K, dof)
+            box = self._initial_box(kp)
+        if box is not None:
+            e0, ed0 = (np.broadcast_to(a, kp.shape)[:, None, :] for a in box)
+            eh, edh, uh = self._homogeneous(t_grid, kp[:, None, :], e0, ed0)  # broadcast (B, K, dof)
             eh, edh, uh = np.broadcast_arrays(eh, edh, uh)
             e, ed, u = e + eh, ed + edh, u + uh
             infl = c.inflation(e)  # per interval: the initial error decays

@@ -121,7 +121,22 @@ class RetargetSettings:
         (Splitting the *deformation* itself into more spline segments adds nothing here: its
         bound is already taken per superimposed interval on the restricted control points.)
     rate_hz : float
-        Controller rate at which an accepted trajectory is sampled.
+        Rate (Hz) of the zero-order-hold controller that runs the motion: an accepted
+        trajectory is sampled at it, and the torque proof is for that sampled loop (state and
+        reference sampled at its instants, torque held over each period).  Re-tuning keeps
+        ``sqrt(kp) / rate_hz <= feasibility.OMEGA_DT_MAX``.
+    sampled_proof : bool
+        False proves the torque bound for the continuous-time loop instead (a controller much
+        faster than ``rate_hz``; the checker's ``rate_hz=None``).
+    initial_error : "held", "zero" or (e0, ed0)
+        What the check assumes about the tracking error at the start.  ``"held"`` (default):
+        the robot was held at (or tracked up to) the start by PD gains ``holding_kp`` under
+        the same disturbance class and controller rate, unsaturated and long enough for their
+        start-up transient to have decayed; when the result's gains differ from them, the
+        transient of the switch is in the bound.  ``"zero"``: the caller guarantees zero error
+        at the start.  ``(e0, ed0)``: per-joint bounds (rad, rad/s) of ``|e(0)|``, ``|ed(0)|``.
+    holding_kp : array_like, shape (dof,), optional
+        The holding gains of ``"held"``; default the retargeter's gains.
     form : {"per_joint", "paper"}
         Torque-bound form of the checker (per-joint rows, or the paper's all-joint norms).
     scope : {"segment", "cells", "region"}
@@ -151,6 +166,9 @@ class RetargetSettings:
     max_pieces: int = 64
     fallback_pieces: int = 256
     rate_hz: float = 1000.0
+    sampled_proof: bool = True
+    initial_error: object = "held"
+    holding_kp: object = None
     form: str = "per_joint"
     scope: str = "segment"
     joint_tolerance: float = 0.02
@@ -166,6 +184,8 @@ class RetargetSettings:
             raise InputError(f"rate_hz must be > 0, got {self.rate_hz}")
         if not (np.isfinite(self.joint_tolerance) and self.joint_tolerance >= 0):
             raise InputError(f"joint_tolerance must be >= 0 rad, got {self.joint_tolerance}")
+        if isinstance(self.initial_error, str) and self.initial_error not in ("held", "zero"):
+            raise InputError(f"initial_error must be 'held', 'zero' or a pair (e0, ed0) of bounds, got {self.initial_error!r}")
 
 
 @fast_init
@@ -260,23 +280,52 @@ class RetargetResult:
         Parameters
         ----------
         disturbance : deformopt.simulate.Disturbance, optional
-            Default: a random joint-acceleration disturbance at the assumed bound (linf mode),
-            or none (paper mode).
+            Default: :meth:`deformopt.simulate.Disturbance.worst_case` for the interval and
+            joint whose bound comes closest to its limit, at the control instant of that
+            interval where the reference torque is largest, in its direction: the disturbance
+            of the assumed class that drives the (linearised) commanded torque there furthest.
         plant : Robot, optional
             The plant (default: the model itself).
+
+        The controller runs at ``rate_hz`` (zero-order hold) from zero error.
 
         Returns
         -------
         deformopt.simulate.SimulationLog
         """
-        from .simulate import Disturbance, Reference, simulate
+        from .simulate import Disturbance, Reference, SimulationSettings, simulate
 
         if not self.accepted:
             raise InputError(f"this retarget was rejected ({self.reason}); it must not be executed")
-        if disturbance is None and getattr(self.disturbance, "mode", "linf") == "linf":
-            disturbance = Disturbance.bounded(np.asarray(self.disturbance.bound, dtype=float), seed=seed)
+        if disturbance is None:
+            time_, joint, direction = self.closest_to_limit()
+            disturbance = Disturbance.worst_case(self, time_, joint, direction)
         ref = Reference.from_joint(self.t, self.q, self.qd, self.qdd)
-        return simulate(plant or self.robot, ref, controller=self.robot, kp=self.gains.kp, kv=self.gains.kv, disturbance=disturbance)
+        return simulate(plant or self.robot, ref, controller=self.robot, kp=self.gains.kp, kv=self.gains.kv, disturbance=disturbance,
+                        settings=SimulationSettings(dt=1.0 / self.rate_hz))
+
+    def closest_to_limit(self) -> tuple[float, int, float]:
+        """``(time, joint, direction)`` where the report's bound comes closest to its limit.
+
+        The interval and joint of the largest ``bound / limit``; within it, the control
+        instant and direction with the largest linearised commanded torque under
+        :meth:`deformopt.simulate.Disturbance.worst_case`.
+        """
+        from .simulate import linearised_worst_torque
+
+        if not self.accepted:
+            raise InputError(f"this retarget was rejected ({self.reason}); it has no motion")
+        rep = self.report
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.nan_to_num(np.asarray(rep.bound) / np.asarray(rep.limit), nan=np.inf)
+        k, i = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+        grid = self.trajectory.t_grid
+        t = self.t
+        inside = np.flatnonzero((t >= grid[k] - 1e-12) & (t <= grid[k + 1] + 1e-12))
+        if inside.size == 0:
+            inside = np.array([int(np.argmin(np.abs(t - grid[k])))])
+        best = max(((abs(linearised_worst_torque(self, t[j], int(i), d)), float(t[j]), d) for j in inside for d in (1.0, -1.0)))
+        return best[1], int(i), best[2]
 
     def to_dict(self, *, samples: bool = False) -> dict:
         """A JSON-ready summary (what ``deformopt retarget --json`` prints)."""
@@ -503,10 +552,15 @@ class Retargeter:
         self.constants = self._constants(feasibility)
         st = settings
 
+        held = isinstance(st.initial_error, str) and st.initial_error == "held"
+        start_error = None if isinstance(st.initial_error, str) else st.initial_error
+        holding = (self.gains.kp if st.holding_kp is None else st.holding_kp) if held else None
+
         def checker(max_pieces):
             return feasibility.FeasibilityChecker(
                 self.robot, self.constants, self.gains.kp, self.gains.kv, self.disturbance, form=st.form, scope=st.scope, subdivide=st.pieces,
-                max_subdivide=max_pieces, joint_tolerance=st.joint_tolerance,
+                max_subdivide=max_pieces, joint_tolerance=st.joint_tolerance, rate_hz=st.rate_hz if st.sampled_proof else None,
+                initial_error=start_error, holding_kp=holding,
             )
 
         # The "more segments" fallback is the same check with a finer refinement limit.

@@ -30,6 +30,7 @@ import numpy as np
 
 from ._validate import finite_array, increasing_grid
 from .errors import InputError
+from .feasibility import held_loop_rows
 from .models.robot import Robot
 
 __all__ = [
@@ -42,6 +43,7 @@ __all__ = [
     "SimulationSettings",
     "simulate",
     "simulate_open_loop",
+    "linearised_worst_torque",
 ]
 
 log = logging.getLogger(__name__)
@@ -145,6 +147,7 @@ class DisturbanceKind(enum.Enum):
     BANG_BANG = "bang_bang"
     ENERGY = "energy"
     FUNCTION = "function"
+    HELD = "held"
 
 
 @dataclass(frozen=True)
@@ -163,6 +166,8 @@ class Disturbance:
     duration: float = 0.0
     seed: int = 0
     fn: Callable | None = field(default=None, repr=False)
+    values: np.ndarray | None = field(default=None, repr=False)
+    t0: float = 0.0
 
     @classmethod
     def bounded(cls, delta, *, seed: int = 0, hold: float = 0.05) -> "Disturbance":
@@ -200,6 +205,60 @@ class Disturbance:
             raise InputError("Disturbance.function needs a callable fn(t, q, qd) -> w")
         return cls(DisturbanceKind.FUNCTION, fn=fn)
 
+    @classmethod
+    def held(cls, t0: float, period: float, values) -> "Disturbance":
+        """``w(t) = values[j]`` on ``[t0 + j period, t0 + (j + 1) period)``, zero outside (rad/s^2).
+
+        Parameters
+        ----------
+        t0 : float, s
+        period : float, s
+            Usually the control period, so that one value acts over each period.
+        values : array_like, shape (J, dof)
+        """
+        values = finite_array("values", values)
+        if values.ndim != 2:
+            raise InputError(f"values must have shape (J, dof), got {values.shape}")
+        if not (np.isfinite(period) and period > 0):
+            raise InputError(f"period must be > 0 s, got {period}")
+        values = values.copy()
+        values.setflags(write=False)
+        return cls(DisturbanceKind.HELD, values=values, hold=float(period), t0=float(t0))
+
+    @classmethod
+    def worst_case(cls, result, time: float, joint: int, direction: float = 1.0) -> "Disturbance":
+        """The disturbance in the result's class that maximises the linearised commanded torque.
+
+        For the controller the result is run with (zero-order hold at ``result.rate_hz``, the
+        result's gains, zero error at the start), the commanded torque of ``joint`` at the
+        control instant nearest ``time``, linearised about the reference, is
+        ``tau_i = tau_ref,i + sum_j (A_ij e_j + B_ij ed_j)`` with ``A_ij = M_ij kp_j -
+        dID_i/dq_j`` and ``B_ij = M_ij kv_j - dID_i/dqd_j``; each ``(e_j, ed_j)`` at the
+        instant is a sum over the earlier periods of the held loop's kernel times ``w_j``
+        there.  ``linf``: ``w_j = direction delta_j sign(kernel)`` on every period (bang-bang,
+        held per period, as :func:`simulate` applies a disturbance).  ``paper``: the torque
+        disturbance ``tau_d = M w`` aligned with its kernel (Cauchy-Schwarz), scaled to the
+        energy bound ``d``.
+
+        Parameters
+        ----------
+        result : deformopt.retarget.RetargetResult
+            An accepted result (its samples, gains, disturbance bound, robot and rate).
+        time : float, s
+            When the torque should peak (snapped to a control instant of the motion).
+        joint : int
+            0-based joint index.
+        direction : {+1, -1}
+            Maximise (+1) or minimise (-1) the torque.
+
+        Returns
+        -------
+        Disturbance
+            A :meth:`held` disturbance, zero after ``time``.
+        """
+        values, _ = _worst_values(result, time, joint, direction)
+        return cls.held(float(result.t[0]), 1.0 / float(result.rate_hz), values)
+
     def _schedule(self, times: np.ndarray, dof: int) -> np.ndarray | None:
         """Precomputed ``w`` at every control step (all kinds but FUNCTION)."""
         rng = np.random.default_rng(self.seed)
@@ -212,6 +271,11 @@ class Disturbance:
             _check_len("delta", self.delta, dof)
             flips = np.searchsorted(np.asarray(self.switch_times), times, side="right")
             return self.delta * self.signs * np.where(flips % 2 == 0, 1.0, -1.0)[:, None]
+        if self.kind is DisturbanceKind.HELD:
+            _check_len("values' columns", self.values[0], dof)
+            slot = np.floor((times - self.t0) / self.hold + 1e-9).astype(int)
+            inside = (slot >= 0) & (slot < self.values.shape[0])
+            return np.where(inside[:, None], self.values[np.clip(slot, 0, self.values.shape[0] - 1)], 0.0)
         if self.kind is DisturbanceKind.ENERGY:
             slot = np.floor((times - times[0]) / self.hold).astype(int)
             raw = rng.normal(size=(slot.max() + 1, dof))[slot]
@@ -221,6 +285,77 @@ class Disturbance:
             energy = np.sqrt(np.sum(raw**2) * dt)
             return raw * (self.d / energy) if energy > 0 else raw
         return None
+
+
+def _worst_values(result, time: float, joint: int, direction: float):
+    """Per-period values (k + 1, dof) of :meth:`Disturbance.worst_case` and the linearised
+    commanded torque (N m) they give at the control instant ``k`` nearest ``time``."""
+    if not getattr(result, "accepted", False):
+        raise InputError("worst_case needs an accepted retarget result (a rejected one has no motion)")
+    robot = result.robot
+    n = robot.dof
+    if int(joint) != joint or not (0 <= int(joint) < n):
+        raise InputError(f"joint must be an integer in [0, {n}), got {joint!r}")
+    if direction not in (1, -1):
+        raise InputError(f"direction must be +1 or -1, got {direction!r}")
+    t = np.asarray(result.t, dtype=float)
+    dt = 1.0 / float(result.rate_hz)
+    k = int(np.clip(np.round((float(time) - t[0]) / dt), 0, t.size - 1))
+    q, qd, qdd = result.q[k], result.qd[k], result.qdd[k]
+    kernel = _torque_kernel(robot, q, qd, qdd, result.gains.kp, result.gains.kv, dt, k)[int(joint)]
+    mode = getattr(result.disturbance.mode, "value", result.disturbance.mode)
+    if mode == "linf":
+        delta = np.broadcast_to(np.asarray(result.disturbance.bound, dtype=float), (n,))
+        values = direction * delta * np.sign(kernel)  # (k, n): period p = 0 .. k-1
+    elif k == 0:
+        values = np.zeros((0, n))
+    else:
+        # tau_d = M w: tau_d's kernel is M^-T applied to w's, along the reference.
+        minv = np.linalg.inv(robot.mass_matrix(result.q[:k]))
+        kt = np.einsum("pji,pj->pi", minv, kernel)
+        energy = float(np.sqrt(np.sum(kt**2) * dt))
+        tau_d = direction * float(result.disturbance.bound) * kt / energy if energy > 0 else np.zeros_like(kt)
+        values = np.einsum("pij,pj->pi", minv, tau_d)
+    tau = float(robot.inverse_dynamics(q, qd, qdd)[int(joint)] + np.sum(kernel * values))
+    return np.vstack([values, np.zeros((1, n))]), tau
+
+
+def linearised_worst_torque(result, time: float, joint: int, direction: float = 1.0) -> float:
+    """The commanded torque (N m) of ``joint`` at the control instant nearest ``time`` under
+    :meth:`Disturbance.worst_case`, linearised about the reference (what it maximises)."""
+    return _worst_values(result, time, joint, direction)[1]
+
+
+def _torque_kernel(robot: Robot, q, qd, qdd, kp, kv, dt: float, k: int) -> np.ndarray:
+    """(dof, k, dof): the linearised commanded torque of each joint ``i`` at control instant
+    ``k`` per unit held disturbance of joint ``j`` in period ``p = 0 .. k-1``.
+
+    Uses the held loop's transition (:func:`deformopt.feasibility.held_loop_rows`, the one
+    definition of it): the error after ``m`` more periods of a unit held ``w`` is
+    ``-c^T Phi^m (1/2, 1) dt^2`` in the normalised state ``(e, ed dt)``.
+    """
+    n = robot.dof
+    q, qd, qdd = (np.asarray(a, dtype=float) for a in (q, qd, qdd))
+    kp, kv = np.asarray(kp, float), np.asarray(kv, float)
+    h = 1e-6
+    dq = np.empty((n, n))
+    dv = np.empty((n, n))
+    for j in range(n):
+        s = np.zeros(n)
+        s[j] = h
+        dq[:, j] = (robot.inverse_dynamics(q + s, qd, qdd) - robot.inverse_dynamics(q - s, qd, qdd)) / (2 * h)
+        dv[:, j] = (robot.inverse_dynamics(q, qd + s, qdd) - robot.inverse_dynamics(q, qd - s, qdd)) / (2 * h)
+    m = robot.mass_matrix(q)
+    # e = q_ref - q enters tau = ID(q_ref - e, qd_ref - ed, qdd_ref + kp e + kv ed).
+    a_coef = m * kp[None, :] - dq
+    b_coef = m * kv[None, :] - dv
+    x = np.sqrt(kp) * dt
+    lag = np.arange(k - 1, -1, -1, dtype=float)[:, None]  # m = k - 1 - p for period p
+    out = np.empty((n, k, n))
+    for i in range(n):
+        a, b = held_loop_rows((a_coef[i][None, :], b_coef[i][None, :] / dt), x[None, :], lag)
+        out[i] = -(0.5 * a + b) * dt * dt
+    return out
 
 
 def _nonneg(name, value) -> np.ndarray:

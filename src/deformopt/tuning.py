@@ -37,6 +37,7 @@ from __future__ import annotations
 import copy
 import enum
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -44,7 +45,7 @@ import numpy as np
 
 from ._validate import finite_array
 from .errors import InputError, TuningError
-from .feasibility import DisturbanceBound, FeasibilityChecker, FeasibilityReport, FeasibilityStatus
+from .feasibility import OMEGA_DT_MAX, DisturbanceBound, FeasibilityChecker, FeasibilityReport, FeasibilityStatus, max_kp_for_rate
 
 __all__ = ["TuningStatus", "TuningSettings", "TuningResult", "retune"]
 
@@ -113,6 +114,9 @@ class TuningResult:
         Gain vectors evaluated.
     elapsed : float
         Wall time (s).
+    note : str
+        Why the search range was narrowed or the search refused (the controller rate's
+        ``omega dt`` rule), else empty.
     """
 
     status: TuningStatus
@@ -123,6 +127,7 @@ class TuningResult:
     initial_objective: float
     evaluations: int
     elapsed: float
+    note: str = ""
 
     @property
     def feasible(self) -> bool:
@@ -207,6 +212,23 @@ def retune(
     hi = finite_array("kp_max", robot.gains.kp_max if kp_max is None else kp_max, shape=(n,))
     if np.any(lo <= 0) or np.any(hi < lo):
         raise InputError(f"need 0 < kp_min <= kp_max, got kp_min = {lo.tolist()}, kp_max = {hi.tolist()}")
+    # The sampled-data bounds are proven for omega dt <= OMEGA_DT_MAX only: no faster gains.
+    note = ""
+    cap = max_kp_for_rate(base.rate_hz)
+    if np.any(hi > cap):
+        note = (
+            f"kp capped at {cap:.4g} (omega dt <= {OMEGA_DT_MAX} at {base.rate_hz:g} Hz, where the sampled-data "
+            "bounds are proven)"
+        )
+        hi = np.minimum(hi, cap)
+        if np.any(lo > cap):
+            note = (
+                f"refused: kp_min = {lo.tolist()} exceeds {cap:.4g}, the largest kp whose sampled-data bounds are "
+                f"proven at {base.rate_hz:g} Hz (omega dt <= {OMEGA_DT_MAX}); lower kp_min or raise the controller rate"
+            )
+            report = base.check(deformed) if report is None else report
+            return TuningResult(TuningStatus.NOT_APPLICABLE, base.kp, base.kv, report, math.inf, math.inf, 0, time.perf_counter() - t0, note)
+        logger.debug("retune: %s", note)
     # From scratch, the search runs on the unrefined bounds and only the result's failing
     # intervals are refined (refining those of the old gains first would be wasted work).
     reused = report is not None and report.prepared is not None
@@ -220,7 +242,7 @@ def retune(
     if prep.outside.any() or prep.singular.any():
         checker.set_gains(kp0, 2.0 * np.sqrt(kp0))
         report = checker._report(prep, t0)
-        return TuningResult(TuningStatus.NOT_APPLICABLE, kp0, 2.0 * np.sqrt(kp0), report, initial, initial, evaluations, time.perf_counter() - t0)
+        return TuningResult(TuningStatus.NOT_APPLICABLE, kp0, 2.0 * np.sqrt(kp0), report, initial, initial, evaluations, time.perf_counter() - t0, note)
 
     kp = kp0.copy()
     best = float(_objective(base, prep, kp[None])[0])
@@ -257,6 +279,6 @@ def retune(
     # The verdict is the real check at the new gains: refine what fails at them.
     report = checker._report(checker.refine(prep, deformed), t0)
     status = TuningStatus.FEASIBLE if report.status is FeasibilityStatus.ACCEPTED else TuningStatus.INFEASIBLE
-    result = TuningResult(status, kp, kv, report, best, initial, evaluations, time.perf_counter() - t0)
+    result = TuningResult(status, kp, kv, report, best, initial, evaluations, time.perf_counter() - t0, note)
     logger.info("retune: %s, objective %.4g -> %.4g, kp = %s", status.name, initial, best, np.round(kp, 1).tolist())
     return result
