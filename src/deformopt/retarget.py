@@ -274,7 +274,7 @@ class RetargetResult:
         k = np.clip(np.searchsorted(grid, np.asarray(t, dtype=float), side="right") - 1, 0, len(grid) - 2)
         return np.asarray(self.report.bound)[k]
 
-    def simulate(self, *, disturbance=None, plant=None, seed: int = 0):
+    def simulate(self, *, disturbance=None, plant=None, seed: int = 0, initial_error=None):
         """Run the accepted motion in closed loop with the result's gains.
 
         Parameters
@@ -287,7 +287,11 @@ class RetargetResult:
         plant : Robot, optional
             The plant (default: the model itself).
 
-        The controller runs at ``rate_hz`` (zero-order hold) from zero error.
+        initial_error : pair of (dof,) arrays (e, ed), optional
+            The plant starts at ``q(0) - e``, ``qd(0) - ed`` (rad, rad/s); default zero error.
+
+        The controller runs at ``rate_hz`` (zero-order hold).  ``seed`` is kept for callers of
+        the former random default; the worst case does not use it.
 
         Returns
         -------
@@ -301,15 +305,16 @@ class RetargetResult:
             time_, joint, direction = self.closest_to_limit()
             disturbance = Disturbance.worst_case(self, time_, joint, direction)
         ref = Reference.from_joint(self.t, self.q, self.qd, self.qdd)
+        e, ed = (np.zeros(self.robot.dof), np.zeros(self.robot.dof)) if initial_error is None else initial_error
         return simulate(plant or self.robot, ref, controller=self.robot, kp=self.gains.kp, kv=self.gains.kv, disturbance=disturbance,
-                        settings=SimulationSettings(dt=1.0 / self.rate_hz))
+                        settings=SimulationSettings(dt=1.0 / self.rate_hz), q0=self.q[0] - np.asarray(e, float), qd0=self.qd[0] - np.asarray(ed, float))
 
     def closest_to_limit(self) -> tuple[float, int, float]:
         """``(time, joint, direction)`` where the report's bound comes closest to its limit.
 
-        The interval and joint of the largest ``bound / limit``; within it, the control
-        instant and direction with the largest linearised commanded torque under
-        :meth:`deformopt.simulate.Disturbance.worst_case`.
+        The interval and joint of the largest ``bound / limit``; within it, of up to 16 control
+        instants spread over the interval, the instant and direction with the largest
+        linearised commanded torque under :meth:`deformopt.simulate.Disturbance.worst_case`.
         """
         from .simulate import linearised_worst_torque
 
@@ -324,8 +329,14 @@ class RetargetResult:
         inside = np.flatnonzero((t >= grid[k] - 1e-12) & (t <= grid[k + 1] + 1e-12))
         if inside.size == 0:
             inside = np.array([int(np.argmin(np.abs(t - grid[k])))])
-        best = max(((abs(linearised_worst_torque(self, t[j], int(i), d)), float(t[j]), d) for j in inside for d in (1.0, -1.0)))
-        return best[1], int(i), best[2]
+        # At most 16 candidate instants, spread over the interval, its last one included.
+        inside = inside[np.unique(np.round(np.linspace(0, inside.size - 1, min(16, inside.size))).astype(int))]
+        # The worst case is symmetric: tau(-1) - ref = -(tau(+1) - ref), so the larger |tau| is
+        # |ref| + (tau(+1) - ref), in the direction of ref.
+        ref = self.robot.inverse_dynamics(self.q[inside], self.qd[inside], self.qdd[inside])[:, i]
+        gain = np.array([linearised_worst_torque(self, t[j], int(i), 1.0) for j in inside]) - ref
+        j = int(np.argmax(np.abs(ref) + gain))
+        return float(t[inside[j]]), int(i), (1.0 if ref[j] >= 0 else -1.0)
 
     def to_dict(self, *, samples: bool = False) -> dict:
         """A JSON-ready summary (what ``deformopt retarget --json`` prints)."""

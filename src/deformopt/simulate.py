@@ -44,6 +44,10 @@ __all__ = [
     "simulate",
     "simulate_open_loop",
     "linearised_worst_torque",
+    "worst_initial_error",
+    "TorqueRatios",
+    "torque_ratios",
+    "worst_case_ratios",
 ]
 
 log = logging.getLogger(__name__)
@@ -320,10 +324,92 @@ def _worst_values(result, time: float, joint: int, direction: float):
     return np.vstack([values, np.zeros((1, n))]), tau
 
 
+def worst_initial_error(result, time: float, joint: int, direction: float, e0, ed0) -> tuple[np.ndarray, np.ndarray]:
+    """The corner of the initial-error box ``|e(0)| <= e0``, ``|ed(0)| <= ed0`` (rad, rad/s)
+    whose decaying response drives the linearised commanded torque of ``joint`` at the control
+    instant nearest ``time`` furthest in ``direction`` (see :meth:`Disturbance.worst_case`).
+
+    Returns
+    -------
+    e, ed : numpy.ndarray, shape (dof,)
+        Start the plant at ``q_ref(0) - e``, ``qd_ref(0) - ed``.
+    """
+    robot = result.robot
+    n = robot.dof
+    e0 = np.abs(finite_array("e0", e0, shape=(n,)))
+    ed0 = np.abs(finite_array("ed0", ed0, shape=(n,)))
+    dt = 1.0 / float(result.rate_hz)
+    t = np.asarray(result.t, dtype=float)
+    k = int(np.clip(np.round((float(time) - t[0]) / dt), 0, t.size - 1))
+    a_coef, b_coef = _torque_coefficients(robot, result.q[k], result.qd[k], result.qdd[k], result.gains.kp, result.gains.kv)
+    x = np.sqrt(np.asarray(result.gains.kp, float)) * dt
+    a, b = held_loop_rows((a_coef[int(joint)], b_coef[int(joint)] / dt), x, np.float64(k))
+    return direction * np.sign(a) * e0, direction * np.sign(b) * ed0
+
+
+@dataclass(frozen=True)
+class TorqueRatios:
+    """Peak commanded torque of a closed-loop run against the limit and the proven bound.
+
+    Attributes
+    ----------
+    limit : float
+        ``max |tau_cmd| / tau_limit`` over time and joints (the limit at the true speed).
+    bound : float
+        ``max |tau_cmd| / bound`` with the report's per-interval bound.
+    """
+
+    limit: float
+    bound: float
+
+
+def torque_ratios(result, log: "SimulationLog") -> TorqueRatios:
+    """:class:`TorqueRatios` of ``log``, a run of the accepted ``result``."""
+    lo, hi = result.robot.limits.torque.numeric(log.qd_true)
+    tau = log.tau_cmd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lim = np.where(tau >= 0, tau / hi, tau / lo)
+        bnd = np.abs(tau) / result.torque_bound_at(log.t)
+    return TorqueRatios(limit=float(np.nanmax(lim)), bound=float(np.nanmax(bnd)))
+
+
+def worst_case_ratios(result, initial_error=None) -> TorqueRatios:
+    """One adversarial closed-loop run of an accepted result: :class:`TorqueRatios`.
+
+    :meth:`Disturbance.worst_case` for the interval and joint closest to its limit
+    (``result.closest_to_limit()``), from the corner of the initial-error box
+    ``initial_error = (e0, ed0)`` (rad, rad/s; default zero error) that drives that torque
+    furthest (:func:`worst_initial_error`), at the result's rate and gains.
+    """
+    t_peak, joint, direction = result.closest_to_limit()
+    worst = Disturbance.worst_case(result, t_peak, joint, direction)
+    start = None if initial_error is None else worst_initial_error(result, t_peak, joint, direction, *initial_error)
+    return torque_ratios(result, result.simulate(disturbance=worst, initial_error=start))
+
+
 def linearised_worst_torque(result, time: float, joint: int, direction: float = 1.0) -> float:
     """The commanded torque (N m) of ``joint`` at the control instant nearest ``time`` under
     :meth:`Disturbance.worst_case`, linearised about the reference (what it maximises)."""
     return _worst_values(result, time, joint, direction)[1]
+
+
+def _torque_coefficients(robot: Robot, q, qd, qdd, kp, kv):
+    """``A, B`` (dof, dof): the linearised commanded torque ``tau = ID(q - e, qd - ed, qdd +
+    kp e + kv ed) ~ tau_ref + A e + B ed`` at the reference state (central differences)."""
+    n = robot.dof
+    q, qd, qdd = (np.asarray(a, dtype=float) for a in (q, qd, qdd))
+    kp, kv = np.asarray(kp, float), np.asarray(kv, float)
+    h = 1e-6
+    step = h * np.eye(n)
+    zero = np.zeros((n, n))
+    # One batched call: rows q + h e_j, q - h e_j, then the same for qd.
+    qs = np.vstack([q + step, q - step, q + zero, q + zero])
+    vs = np.vstack([qd + zero, qd + zero, qd + step, qd - step])
+    tau = robot.inverse_dynamics(qs, vs, np.broadcast_to(qdd, qs.shape))
+    dq = ((tau[:n] - tau[n : 2 * n]) / (2 * h)).T
+    dv = ((tau[2 * n : 3 * n] - tau[3 * n :]) / (2 * h)).T
+    m = robot.mass_matrix(q)
+    return m * kp[None, :] - dq, m * kv[None, :] - dv
 
 
 def _torque_kernel(robot: Robot, q, qd, qdd, kp, kv, dt: float, k: int) -> np.ndarray:
@@ -335,20 +421,8 @@ def _torque_kernel(robot: Robot, q, qd, qdd, kp, kv, dt: float, k: int) -> np.nd
     ``-c^T Phi^m (1/2, 1) dt^2`` in the normalised state ``(e, ed dt)``.
     """
     n = robot.dof
-    q, qd, qdd = (np.asarray(a, dtype=float) for a in (q, qd, qdd))
-    kp, kv = np.asarray(kp, float), np.asarray(kv, float)
-    h = 1e-6
-    dq = np.empty((n, n))
-    dv = np.empty((n, n))
-    for j in range(n):
-        s = np.zeros(n)
-        s[j] = h
-        dq[:, j] = (robot.inverse_dynamics(q + s, qd, qdd) - robot.inverse_dynamics(q - s, qd, qdd)) / (2 * h)
-        dv[:, j] = (robot.inverse_dynamics(q, qd + s, qdd) - robot.inverse_dynamics(q, qd - s, qdd)) / (2 * h)
-    m = robot.mass_matrix(q)
-    # e = q_ref - q enters tau = ID(q_ref - e, qd_ref - ed, qdd_ref + kp e + kv ed).
-    a_coef = m * kp[None, :] - dq
-    b_coef = m * kv[None, :] - dv
+    kp = np.asarray(kp, float)
+    a_coef, b_coef = _torque_coefficients(robot, q, qd, qdd, kp, kv)
     x = np.sqrt(kp) * dt
     lag = np.arange(k - 1, -1, -1, dtype=float)[:, None]  # m = k - 1 - p for period p
     out = np.empty((n, k, n))
