@@ -140,3 +140,49 @@ def test_bad_inputs(robot, rng):
         SimulationSettings(dt=0)
     with pytest.raises(InputError, match="one value per joint|values"):
         simulate(robot, ref, disturbance=Disturbance.bounded(np.ones(robot.dof + 1)))
+
+
+def test_held_disturbance_acts_per_period(robot, rng):
+    """``Disturbance.held`` applies one value per period from t0, zero outside."""
+    values = rng.uniform(-1, 1, (7, robot.dof))
+    dist = Disturbance.held(0.2, 0.01, values)
+    log = simulate(robot, _rest_to_rest(robot, rng, T=0.5), disturbance=dist)
+    for j in range(7):
+        inside = (log.t >= 0.2 + 0.01 * j + 1e-9) & (log.t < 0.2 + 0.01 * (j + 1) - 1e-9)
+        assert np.all(log.w[inside] == values[j])
+    outside = (log.t < 0.2 - 1e-9) | (log.t >= 0.27 + 1e-9)
+    assert np.all(log.w[outside] == 0.0)
+    with pytest.raises(InputError):
+        Disturbance.held(0.0, 0.0, values)
+
+
+@pytest.fixture(scope="module")
+def scara_result():
+    from deformopt.retarget import Retargeter, RetargetSettings
+
+    rt = Retargeter("scara", disturbance=2.0, settings=RetargetSettings(warm=False))
+    res = rt([0.8, 0.3], [0.2, 0.85])
+    assert res.accepted
+    return res
+
+
+def test_worst_case_beats_random_bang_bang_and_matches_its_linearisation(scara_result):
+    """The worst case maximises the (linearised) commanded torque at its instant: no random
+    held bang-bang disturbance of the same amplitude gets the torque there higher, and the
+    closed loop agrees with the linear prediction (the error is small, the model smooth)."""
+    from deformopt.simulate import linearised_worst_torque
+
+    res = scara_result
+    t_peak, joint, direction = res.closest_to_limit()
+    k = int(round((t_peak - res.t[0]) * res.rate_hz))
+    worst = res.simulate(disturbance=Disturbance.worst_case(res, t_peak, joint, direction)).tau_cmd[k, joint] * direction
+    predicted = linearised_worst_torque(res, t_peak, joint, direction) * direction
+    assert worst == pytest.approx(predicted, rel=2e-3)
+    delta = np.asarray(res.disturbance.bound, float) * np.ones(res.robot.dof)
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        signs = rng.choice([-1.0, 1.0], size=(k + 1, res.robot.dof))
+        log = res.simulate(disturbance=Disturbance.held(float(res.t[0]), 1.0 / res.rate_hz, signs * delta))
+        assert log.tau_cmd[k, joint] * direction < worst
+    # And the proof holds at that instant: the torque stays below the report's bound.
+    assert abs(worst) <= res.torque_bound_at([t_peak])[0, joint]

@@ -147,13 +147,54 @@ evaluation; a few hundred microseconds, but the cells' joint boxes are wide, so 
 and near-singular cells reject).  ``scope="region"`` uses the maxima over the whole region
 (the paper's workspace constants; usable only for regions far from singular poses).
 
+Sampled-data controller (``rate_hz``)
+-------------------------------------
+Users run the controller as a zero-order hold at ``rate_hz``: at the instants ``t_k = t0 +
+k dt`` it samples the state and the reference, computes ``tau_k`` by the formula above and
+holds it over ``[t_k, t_k + dt)`` (:func:`deformopt.simulate.simulate` models exactly this).
+Within a period the plant sees ``qdd = qdd_d(t_k) + u_k + w(t)`` (same model), so with
+``z = (e, ed dt)`` and ``x = omega dt``::
+
+    z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1) w(t_k + s dt) ds,
+    Phi = [[1 - x^2/2, 1 - x], [-x^2, 1 - 2x]]        (kv = 2 omega, kp = omega^2)
+
+and the commanded torque ``tau_k`` uses only ``e_k``, ``ed_k``, ``u_k = kp e_k + kv ed_k``
+and the reference at ``t_k``.  The induced norms from ``w`` (any measurable signal, not only
+held ones) to ``c^T z_k`` are exact sums over the past periods of the kernels
+``c^T Phi^m (1 - s, 1)``: ``sum_m int_0^1 |a_m s + b_m| ds`` (L1; each integral of a linear
+function in closed form) and ``(sum_m int (a_m s + b_m)^2 ds)^1/2`` (L2, paper mode, by
+Cauchy-Schwarz).  ``Phi^m`` has the closed form ``s_m Phi - det s_{m-1} I`` (real poles
+``0 < l2 < l1 < 1`` for ``x < 2 - sqrt 2``); the series is summed to ``60 / x`` terms and
+its tail bounded with ``|s_m| <= m l1^(m-1)``.  Within a period, ``ed(t_k + s dt)`` has the
+norm ``N(c_s) + s`` with ``N(c_s)`` convex in ``s``, so its supremum is at the sample
+instants: the sampled bounds also bound the speeds between them.  The bounds are the
+continuous-time ones times a factor of ``x`` alone (:func:`sampled_ratio`, tabulated on a
+log grid of ``x`` in ``[1e-3, 0.5]`` and taken at the next grid point up; the factors rise
+monotonically, which the table's construction checks): at 1 kHz 1.005 for ``|u|`` and 1.013
+for ``|ed|`` at ``kp = 1369``, 1.008 / 1.018 at ``kp = 2500``, 1.08 / 1.20 at 100 Hz and
+``kp = 1369``.  No bound is proven for ``x > OMEGA_DT_MAX = 0.5`` (the checker refuses such
+gains and :func:`deformopt.tuning.retune` stays below them).  ``rate_hz=None`` (or ``inf``)
+gives the continuous-time loop.  An initial error's response at the sample instants is
+``c^T Phi^k z0``, bounded exactly per interval (:func:`_initial_terms_sampled`).
+
+Initial error and gain switch
+-----------------------------
+``initial_error`` bounds ``|e(0)|``, ``|ed(0)|``; its decaying response is added (triangle
+inequality).  ``holding_kp``: the robot was held (or tracked) up to the start by that PD
+loop under the same disturbance class, unsaturated and long enough for its start-up transient
+to decay.  With unchanged gains nothing is added: the error is the forced response of one
+loop since holding began, inside the forced bounds.  After a switch to other gains the
+start error lies inside the holding loop's forced bounds, whose response at the new gains is
+added.
+
 Limits of the proof
 -------------------
-The error bounds are for the continuous-time loop.  A controller sampled at ``dt`` with a
-zero-order hold adds a relative error of order ``omega dt`` (about 4 % at 1 kHz and
-``kp = 1369``; see the error-bound tests, which use 0.1 ms).  The torque bounds' margins
-absorb it in every closed-loop test at 1 kHz, but it is not part of the proof.  The model
-must be the controller's model (the disturbance class covers everything else).
+Two effects of the sampling are of order ``dt`` and are *not* in the bound; the disturbance
+class must cover them: the change of the reference acceleration within a period (the
+controller holds ``qdd_d(t_k)``), and the change of the plant's ``M^-1 (tau_k - N)`` within a
+period as the state moves.  Both vanish with ``dt`` and are small for the shipped robots
+(README, "Guarantees").  The model must be the controller's model (the disturbance class covers
+everything else).
 """
 
 from __future__ import annotations

@@ -17,11 +17,16 @@ acceleration bounds of the desired motion) is computed once by
 of :mod:`deformopt.feasibility`, which are closed forms in ``omega_i = sqrt(kp_i)``:
 
 * ``linf`` mode: ``|e_i| <= delta_i / kp_i`` and ``|ed_i| <= 2 delta_i / (e omega_i)`` fall,
-  ``|u_i| <= 1.27 delta_i`` is constant: every bound is non-increasing in every ``kp_i``, so
-  without an initial error the optimum is ``kp_max`` (found by the first sweep).
+  ``|u_i| <= 1.27 delta_i`` is constant in continuous time, so there the optimum is
+  ``kp_max``; for a sampled controller (``rate_hz``) ``|u_i|`` grows with ``omega_i dt``
+  (:func:`deformopt.feasibility.sampled_ratio`), a trade-off again.
+* ``omega dt`` rule: the sampled-data bounds are proven for ``sqrt(kp) dt <= OMEGA_DT_MAX``
+  only, so ``kp_max`` is capped at ``(OMEGA_DT_MAX rate_hz)^2``; when even ``kp_min`` is above
+  that the search is refused (``NOT_APPLICABLE``), and :attr:`TuningResult.note` says why.
 * ``paper`` mode: ``|u_i| ~ omega_i^1/2`` grows while ``|e_i|``, ``|ed_i|`` fall: a genuine
   trade-off between the feedback term and the Coriolis / friction / inflation terms.
-* an initial error makes the feedback term grow like ``kp`` in both modes.
+* an initial error, or a switch away from the holding gains, makes the feedback term grow
+  like ``kp`` in both modes.
 
 Joint ``i``'s gain enters the other joints' bounds only through the norms ``||u||`` and
 ``||ed||``, so the search is a coordinate descent: for each joint in turn, all other gains
