@@ -18,7 +18,7 @@ sampled-data bounds) and with the default settings (sampled proof, held start).
 
 from __future__ import annotations
 
-import math
+import logging
 import time
 
 import numpy as np
@@ -29,6 +29,8 @@ from deformopt.retarget import GainSet, Retargeter, RetargetSettings
 from deformopt.simulate import worst_case_ratios
 
 from bench_retarget import CASES, _goal_grid
+
+logger = logging.getLogger("bench_soundness")
 
 ROBOTS = ("planar3dof", "scara")
 MODES = ("linf", "paper")
@@ -96,7 +98,8 @@ def soundness(name: str, mode: str, per_setup: int, seed: int = 0):
             rt = Retargeter(name, gains=GainSet(kp, 2.0 * np.sqrt(kp)), disturbance=bound, mode=mode, settings=st)
             runs, lim, bnd, over = 0, 0.0, 0.0, 0
             tries = 0
-            while runs < per_setup // len(scales) and tries < 6 * per_setup:
+            target = per_setup // len(scales)
+            while runs < target and tries < 3 * target:
                 for s, g in _requests(rt, 1, rng):
                     tries += 1
                     try:
@@ -110,6 +113,7 @@ def soundness(name: str, mode: str, per_setup: int, seed: int = 0):
                     lim, bnd = max(lim, r.limit), max(bnd, r.bound)
                     over += int(r.limit > 1.0 or r.bound > 1.0)
             rows.append((f"{label}, {scale:g}x disturbance", runs, lim, bnd, over))
+            logger.info("%s %s: %s", name, mode, rows[-1])
     return rows
 
 
