@@ -244,3 +244,20 @@ def test_worst_case_harness(case):
         if runs == 2:
             break
     assert runs >= 1, "no accepted motion to test"
+
+
+def test_rate_enters_the_checker_bounds():
+    """``rate_hz=None`` / ``inf`` is the continuous-time loop; a finite rate scales every
+    forced bound by the sampled-data factor of omega dt, in both disturbance modes."""
+    robot = load_robot("planar3dof")
+    constants = Retargeter("planar3dof", settings=RetargetSettings(warm=False)).constants
+    kp = np.asarray(robot.gains.kp, float)
+    for dist, norm in ((DisturbanceBound.linf(2.0), 0), (DisturbanceBound.paper(1.0), 1)):
+        cont = FeasibilityChecker(robot, constants, kp, 2 * np.sqrt(kp), dist, rate_hz=None).errors
+        inf = FeasibilityChecker(robot, constants, kp, 2 * np.sqrt(kp), dist, rate_hz=math.inf).errors
+        slow = FeasibilityChecker(robot, constants, kp, 2 * np.sqrt(kp), dist, rate_hz=100.0).errors
+        r = fz.sampled_ratio(np.sqrt(kp) / 100.0, norm)
+        for a, b, c, j in ((cont.e, inf.e, slow.e, 0), (cont.ed, inf.ed, slow.ed, 1), (cont.u, inf.u, slow.u, 2)):
+            assert np.array_equal(a, b)
+            assert np.allclose(c, a * r[:, j])
+        assert np.all(slow.u > cont.u)
