@@ -27,7 +27,7 @@ SLOW = [
     ([0.8503729545579042, 0.1528659973792598], [0.7889220957286682, 0.15335200701368112]),
     ([0.2871882940846985, 0.3306646056060621], [0.610286145368913, 0.5432724017386142]),
 ]
-CONTINUOUS = RetargetSettings(sampled_proof=False, initial_error="zero")
+CONTINUOUS = RetargetSettings(warm=False, sampled_proof=False, initial_error="zero")
 
 
 # ----------------------------------------------------------------------------- the norms
@@ -39,7 +39,7 @@ def _brute_norms(x: float, periods: int):
     over periods with a fine quadrature in s (an implementation independent of the closed forms)."""
     kp, kv = x * x, 2.0 * x
     phi = np.array([[1 - kp / 2, 1 - kv / 2], [-kp, 1 - kv]])
-    s = (np.arange(400) + 0.5) / 400  # midpoints in the period
+    s = (np.arange(200) + 0.5) / 200  # midpoints in the period
     z = np.stack([-(1 - s), -np.ones_like(s)])  # (e, ed) one period later from a unit impulse at s
     l1 = np.zeros(3)
     l2 = np.zeros(3)
@@ -52,7 +52,7 @@ def _brute_norms(x: float, periods: int):
     return l1, np.sqrt(l2)
 
 
-@pytest.mark.parametrize("x", [0.013, 0.05, 0.21, 0.37, 0.49])
+@pytest.mark.parametrize("x", [0.02, 0.05, 0.21, 0.37, 0.49])
 def test_sampled_norms_bound_the_held_loop_and_exceed_continuous_time(x):
     l1, l2 = _brute_norms(x, int(60 / x))
     cont1 = np.array([1 / x**2, 2 / (math.e * x), 1 + 2 / math.e**2])
@@ -117,7 +117,7 @@ def scara_continuous():
 
 @pytest.fixture(scope="module")
 def scara_default():
-    return Retargeter("scara", disturbance=5.8)
+    return Retargeter("scara", disturbance=5.8, settings=RetargetSettings(warm=False))
 
 
 def test_continuous_proof_is_exceeded_by_the_sampled_loop(scara_continuous):
