@@ -280,18 +280,18 @@ class RetargetResult:
         Parameters
         ----------
         disturbance : deformopt.simulate.Disturbance, optional
-            Default: :meth:`deformopt.simulate.Disturbance.worst_case` for the interval and
-            joint whose bound comes closest to its limit, at the control instant of that
-            interval where the reference torque is largest, in its direction: the disturbance
-            of the assumed class that drives the (linearised) commanded torque there furthest.
+            Default: :meth:`deformopt.simulate.Disturbance.worst_case` at
+            :meth:`closest_to_limit`: the disturbance of the assumed class that drives the
+            (linearised) commanded torque furthest where the bound comes closest to its limit.
         plant : Robot, optional
             The plant (default: the model itself).
-
+        seed : int
+            Unused by the default (deterministic) worst case; kept for existing callers.
         initial_error : pair of (dof,) arrays (e, ed), optional
-            The plant starts at ``q(0) - e``, ``qd(0) - ed`` (rad, rad/s); default zero error.
+            The plant starts at ``q(0) - e``, ``qd(0) - ed`` (rad, rad/s); default zero error
+            (:func:`deformopt.simulate.worst_initial_error` gives the worst corner of a box).
 
-        The controller runs at ``rate_hz`` (zero-order hold).  ``seed`` is kept for callers of
-        the former random default; the worst case does not use it.
+        The controller runs at ``rate_hz`` (zero-order hold, RK4 plant).
 
         Returns
         -------
