@@ -152,7 +152,8 @@ Sampled-data controller (``rate_hz``)
 Users run the controller as a zero-order hold at ``rate_hz``: at the instants ``t_k = t0 +
 k dt`` it samples the state and the reference, computes ``tau_k`` by the formula above and
 holds it over ``[t_k, t_k + dt)`` (:func:`deformopt.simulate.simulate` models exactly this).
-Within a period the plant sees ``qdd = qdd_d(t_k) + u_k + w(t)`` (same model), so with
+Within a period the plant sees ``qdd = qdd_d(t_k) + u_k + w(t)`` (same model; up to the two
+``O(dt)`` effects under "Limits of the proof"), so with
 ``z = (e, ed dt)`` and ``x = omega dt``::
 
     z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1) w(t_k + s dt) ds,
