@@ -809,6 +809,8 @@ class Retargeter:
                     ok = bool(tuned.feasible) and not kin
                     ratio_t = tr.worst_ratio if tr is not None else math.inf
                     detail = kin or (_describe(tr, ratio_t) if tr is not None else str(tuned.status.value))
+                    if tuned.note:  # the omega dt rule capped or refused the search
+                        detail = f"{detail}; {tuned.note}"
                     fallbacks.append(Fallback(FallbackKind.RETUNE, idx, pieces, ok, ratio_t, detail, d - c))
                     if ok:
                         return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, up to {pieces} pieces per interval)", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
