@@ -17,11 +17,16 @@ acceleration bounds of the desired motion) is computed once by
 of :mod:`deformopt.feasibility`, which are closed forms in ``omega_i = sqrt(kp_i)``:
 
 * ``linf`` mode: ``|e_i| <= delta_i / kp_i`` and ``|ed_i| <= 2 delta_i / (e omega_i)`` fall,
-  ``|u_i| <= 1.27 delta_i`` is constant: every bound is non-increasing in every ``kp_i``, so
-  without an initial error the optimum is ``kp_max`` (found by the first sweep).
+  ``|u_i| <= 1.27 delta_i`` is constant in continuous time, so there the optimum is
+  ``kp_max``; for a sampled controller (``rate_hz``) ``|u_i|`` grows with ``omega_i dt``
+  (:func:`deformopt.feasibility.sampled_ratio`), a trade-off again.
+* ``omega dt`` rule: the sampled-data bounds are proven for ``sqrt(kp) dt <= OMEGA_DT_MAX``
+  only, so ``kp_max`` is capped at ``(OMEGA_DT_MAX rate_hz)^2``; when even ``kp_min`` is above
+  that the search is refused (``NOT_APPLICABLE``), and :attr:`TuningResult.note` says why.
 * ``paper`` mode: ``|u_i| ~ omega_i^1/2`` grows while ``|e_i|``, ``|ed_i|`` fall: a genuine
   trade-off between the feedback term and the Coriolis / friction / inflation terms.
-* an initial error makes the feedback term grow like ``kp`` in both modes.
+* an initial error, or a switch away from the holding gains, makes the feedback term grow
+  like ``kp`` in both modes.
 
 Joint ``i``'s gain enters the other joints' bounds only through the norms ``||u||`` and
 ``||ed||``, so the search is a coordinate descent: for each joint in turn, all other gains
@@ -36,6 +41,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -43,7 +49,7 @@ import numpy as np
 
 from ._validate import finite_array
 from .errors import InputError, TuningError
-from .feasibility import DisturbanceBound, FeasibilityChecker, FeasibilityReport, FeasibilityStatus
+from .feasibility import OMEGA_DT_MAX, DisturbanceBound, FeasibilityChecker, FeasibilityReport, FeasibilityStatus, max_kp_for_rate
 
 __all__ = ["TuningStatus", "TuningSettings", "TuningResult", "retune"]
 
@@ -112,6 +118,9 @@ class TuningResult:
         Gain vectors evaluated.
     elapsed : float
         Wall time (s).
+    note : str
+        Why the search range was narrowed or the search refused (the controller rate's
+        ``omega dt`` rule), else empty.
     """
 
     status: TuningStatus
@@ -122,6 +131,7 @@ class TuningResult:
     initial_objective: float
     evaluations: int
     elapsed: float
+    note: str = ""
 
     @property
     def feasible(self) -> bool:
@@ -192,6 +202,23 @@ def retune(
     hi = finite_array("kp_max", robot.gains.kp_max if kp_max is None else kp_max, shape=(n,))
     if np.any(lo <= 0) or np.any(hi < lo):
         raise InputError(f"need 0 < kp_min <= kp_max, got kp_min = {lo.tolist()}, kp_max = {hi.tolist()}")
+    # The sampled-data bounds are proven for omega dt <= OMEGA_DT_MAX only: no faster gains.
+    note = ""
+    cap = max_kp_for_rate(base.rate_hz)
+    if np.any(hi > cap):
+        note = (
+            f"kp capped at {cap:.4g} (omega dt <= {OMEGA_DT_MAX} at {base.rate_hz:g} Hz, where the sampled-data "
+            "bounds are proven)"
+        )
+        hi = np.minimum(hi, cap)
+        if np.any(lo > cap):
+            note = (
+                f"refused: kp_min = {lo.tolist()} exceeds {cap:.4g}, the largest kp whose sampled-data bounds are "
+                f"proven at {base.rate_hz:g} Hz (omega dt <= {OMEGA_DT_MAX}); lower kp_min or raise the controller rate"
+            )
+            report = base.check(deformed) if report is None else report
+            return TuningResult(TuningStatus.NOT_APPLICABLE, base.kp, base.kv, report, math.inf, math.inf, 0, time.perf_counter() - t0, note)
+        logger.debug("retune: %s", note)
     # From scratch, the search runs on the unrefined bounds and only the result's failing
     # intervals are refined (refining those of the old gains first would be wasted work).
     reused = report is not None and report.prepared is not None
@@ -203,7 +230,7 @@ def retune(
     evaluations = 1
     if prep.outside.any() or prep.singular.any():
         report = base.with_gains(kp0, 2.0 * np.sqrt(kp0)).report(prep, t_start=t0)
-        return TuningResult(TuningStatus.NOT_APPLICABLE, kp0, 2.0 * np.sqrt(kp0), report, initial, initial, evaluations, time.perf_counter() - t0)
+        return TuningResult(TuningStatus.NOT_APPLICABLE, kp0, 2.0 * np.sqrt(kp0), report, initial, initial, evaluations, time.perf_counter() - t0, note)
 
     kp = kp0.copy()
     best = float(base.bound_ratios(prep, kp[None])[0])
@@ -240,6 +267,6 @@ def retune(
     # The verdict is the real check at the new gains: refine what fails at them.
     report = checker.report(checker.refine(prep, deformed), t_start=t0)
     status = TuningStatus.FEASIBLE if report.status is FeasibilityStatus.ACCEPTED else TuningStatus.INFEASIBLE
-    result = TuningResult(status, kp, kv, report, best, initial, evaluations, time.perf_counter() - t0)
+    result = TuningResult(status, kp, kv, report, best, initial, evaluations, time.perf_counter() - t0, note)
     logger.info("retune: %s, objective %.4g -> %.4g, kp = %s", status.name, initial, best, np.round(kp, 1).tolist())
     return result
