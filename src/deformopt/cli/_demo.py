@@ -1,6 +1,7 @@
 """The main job on the shipped default (``deformopt demo``).
 
-The paper's example for the planar 3-DOF arm, then a few SCARA retargets: each is deformed
+The paper's example for the planar 3-DOF arm, then a few SCARA retargets, then a few motions of
+the double pendulum (a robot that exists: the DFKI design C.1 with its published model): each is deformed
 from the shipped library, checked, and — when accepted — simulated in closed loop under a
 disturbance at the assumed bound, to show that the commanded torque stays inside the bounds.
 """
@@ -28,6 +29,14 @@ SCARA_GOALS = [
     (np.array([0.8, 0.3]), np.array([-0.45, 0.65]), None, None),
     (np.array([0.8, 0.3]), np.array([-0.45, 0.65]), None, 2.5),
     (np.array([0.3, 0.8]), np.array([0.75, 0.45]), np.array([0.0, 0.2]), None),
+]
+
+# The double pendulum hangs at q = 0 (task x points down); from its home pose (0.47, 0) m to
+# goals on both sides and above the shoulder's horizontal, at rest.
+DOUBLE_PENDULUM_GOALS = [
+    (np.array([0.47, 0.0]), np.array([0.3, 0.3])),
+    (np.array([0.47, 0.0]), np.array([0.1, 0.4])),
+    (np.array([0.47, 0.0]), np.array([-0.2, 0.3])),
 ]
 
 
@@ -96,6 +105,17 @@ def run_demo(out: pathlib.Path, *, simulate: bool = True, stream=None) -> int:
         if sim is not None:
             ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
         plot_retarget(res, sim, title=f"scara retarget {i + 1}").savefig(out / f"scara_{i + 1}.png", dpi=110)
+    _line(stream)
+    _line(stream, "deformopt demo — double_pendulum (the DFKI double pendulum C.1, published model)")
+    rt = Retargeter("double_pendulum")
+    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance.to_dict()}")
+    for i, (start, goal) in enumerate(DOUBLE_PENDULUM_GOALS):
+        res = rt(start, goal)
+        sim = res.simulate() if (simulate and res.accepted) else None
+        _report(stream, f"  {_fmt(start)} -> {_fmt(goal)}, at rest, library duration", res, sim)
+        if sim is not None:
+            ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
+        plot_retarget(res, sim, title=f"double_pendulum retarget {i + 1}").savefig(out / f"double_pendulum_{i + 1}.png", dpi=110)
     _line(stream)
     _line(stream, f"plots written to {out}/")
     return 0 if ok else 1
