@@ -525,7 +525,7 @@ class Retargeter:
     -----
     Safe to share between threads (and to use in a ``fork``-ed child): a call keeps its state
     per call or per thread, and what it shares is immutable or an idempotent cache
-    (``docs/guarantees-threads.md``; ``tests/test_threads.py``).
+    (README "Guarantees"; ``tests/test_threads.py``).
     """
 
     def __init__(
