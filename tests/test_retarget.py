@@ -19,12 +19,13 @@ PAPER_GOAL = np.array([-0.23, 0.56, 0.64])
 
 @pytest.fixture(scope="module")
 def planar():
-    return Retargeter("planar3dof")
+    # No deadline: these tests are about the steps' verdicts, on a machine shared with others.
+    return Retargeter("planar3dof", settings=RetargetSettings(deadline=None))
 
 
 @pytest.fixture(scope="module")
 def scara():
-    return Retargeter("scara")
+    return Retargeter("scara", settings=RetargetSettings(deadline=None))
 
 
 def _assert_sound_in_closed_loop(res, seeds=(0, 1)):
@@ -81,7 +82,7 @@ def test_module_level_retarget_uses_the_shipped_library():
 def test_retune_fallback(planar):
     """Gains far too soft fail the check; the minimax re-tuning finds gains that pass."""
     kp = np.full(3, 5.0)
-    rt = Retargeter(planar.library, gains=GainSet(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1))
+    rt = Retargeter(planar.library, gains=GainSet(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1, order=("direct", "retune"), deadline=None))
     res = rt(PAPER_START, PAPER_GOAL)
     kinds = [f.kind for f in res.fallbacks]
     assert kinds[:2] == [FallbackKind.DIRECT, FallbackKind.RETUNE]
@@ -95,7 +96,7 @@ def test_retune_fallback(planar):
 def test_more_segments_fallback(planar):
     """A disturbance bound at which 64 pieces per interval are not tight enough but 256 are."""
     # (13.5-15.5 rad/s^2 is that window for this entry: 13 passes at 64 pieces, 16 fails at 256.)
-    rt = Retargeter(planar.library, disturbance=[14.5] * 3, settings=RetargetSettings(entries=1, retune=False))
+    rt = Retargeter(planar.library, disturbance=[14.5] * 3, settings=RetargetSettings(entries=1, order=("direct", "segments"), deadline=None))
     res = rt(PAPER_START, PAPER_GOAL)
     assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT, FallbackKind.SEGMENTS]
     assert res.fallbacks[1].worst_ratio < res.fallbacks[0].worst_ratio  # finer pieces never loosen
@@ -117,10 +118,10 @@ def test_opt_in_dircol_resolve_after_the_entries(planar):
     """With one entry allowed, its deformation crosses joint 3's limit; the opt-in re-solve
     (planned inside the limits by a margin) passes the same check, and is sound in closed loop."""
     request = (PAPER_START, PAPER_GOAL, None, [-0.2, 0.2, 0.0])
-    plain = Retargeter(planar.library, settings=RetargetSettings(entries=1))(*request)
+    plain = Retargeter(planar.library, settings=RetargetSettings(entries=1, deadline=None))(*request)
     assert not plain.accepted and "joint 3" in plain.reason
     assert all(f.kind is not FallbackKind.RESOLVE for f in plain.fallbacks)  # off by default
-    res = Retargeter(planar.library, settings=RetargetSettings(entries=1, resolve=True))(*request)
+    res = Retargeter(planar.library, settings=RetargetSettings(entries=1, resolve=True, deadline=None))(*request)
     assert res.accepted and res.fallbacks[-1].kind is FallbackKind.RESOLVE and res.entry is None
     assert "re-solve" in res.reason and res.timings.resolve > 0
     lim = planar.robot.limits
@@ -250,7 +251,7 @@ def test_the_compiled_front_agrees_with_the_numpy_ik(which, request):
         poses = rng.uniform(reg.x_min - 0.3, reg.x_max + 0.3, (2, robot.task_dim))
         vel = rng.normal(0.0, rng.choice([0.3, 3.0]), (2, robot.task_dim)) * (rng.uniform() < 0.5)
         states = np.vstack([poses, vel])
-        got = rt._joint_states(states)
+        got = rt.front.joint_states(states)
         try:
             q = robot.inverse_kinematics(poses)
             qd = robot.inverse_velocity(q, vel) if vel.any() else np.zeros_like(q)
@@ -268,4 +269,4 @@ def test_the_compiled_front_agrees_with_the_numpy_ik(which, request):
     assert seen["passed"] > 300 and seen["flagged"] > 300 and seen["fast"] > 20
     # A stretched arm (sin q2 = 0) at rest is fine for the numpy route, so the flag only reroutes it.
     stretched = robot.forward_kinematics(np.zeros(robot.dof))
-    assert rt._joint_states(np.vstack([stretched, stretched, np.zeros((2, robot.task_dim))])) is None
+    assert rt.front.joint_states(np.vstack([stretched, stretched, np.zeros((2, robot.task_dim))])) is None

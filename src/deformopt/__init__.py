@@ -20,8 +20,9 @@ from .errors import (
 )
 from .models import EFFECTS, Robot, load_robot, shipped_robots
 
-from . import retarget  # the module is callable: deformopt.retarget(robot, start, goal, ...)
-from .retarget import Retargeter, RetargetResult, RetargetSettings
+# deformopt.retarget is the function (it replaces the submodule's attribute); the module's names
+# are imported with ``from deformopt.retarget import ...`` (the module stays in sys.modules).
+from .retarget import Retargeter, RetargetResult, RetargetSettings, retarget
 
 __version__ = "0.1.0"
 

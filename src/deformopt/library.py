@@ -314,6 +314,24 @@ class Library:
             raise InputError(f"k must be a positive integer, got {k!r}")
         return self._nearest(query, int(k), cost_name)
 
+    def nearest_states(self, states: np.ndarray, k: int) -> list[tuple[int, float]]:
+        """:meth:`nearest` for boundary states the caller has already validated (the online
+        path's entry: no second validation).
+
+        Parameters
+        ----------
+        states : (4, dim) float array
+            Finite rows start, goal, start_vel, goal_vel (not modified).
+        k : int
+            How many entries, >= 1.
+
+        Returns
+        -------
+        list of (index, distance)
+            As :meth:`nearest`.
+        """
+        return self._nearest(states.ravel(), k)
+
     def _nearest(self, query: np.ndarray, k: int, cost_name: "str | None" = None) -> list[tuple[int, float]]:
         """:meth:`nearest` of boundary states already validated: ``query`` (4 dim,) finite,
         start, goal, start_vel, goal_vel (not modified), ``k >= 1``."""

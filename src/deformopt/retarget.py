@@ -1,35 +1,46 @@
 """Online retargeting: deform a stored optimal trajectory to new boundary states, check it, move.
 
 :class:`Retargeter` is built once (library loaded, robot constants ready, spline deformers
-cached per library entry and segment count); calling it runs the pipeline of method.md §7:
+cached per library entry and segment count); calling it runs the pipeline of method.md §7 as
+a chain of steps whose order is data (:attr:`RetargetSettings.order`, a tuple of
+:class:`FallbackKind`), run by one short loop:
 
-1. pick the nearest library entries to the requested boundary states
-   (:meth:`deformopt.library.Library.nearest`);
-2. deform the nearest entry with the closed-form LTE spline deformation
-   (:class:`deformopt.lte.SplineDeformer`) and check it segment-wise
-   (:class:`deformopt.feasibility.FeasibilityChecker`);
-3. on failure, in order and each only if needed: minimax re-tuning of the PD gains
-   (:func:`deformopt.tuning.retune`), more segments (the failing intervals re-bounded on
-   finer Bernstein pieces by de Casteljau subdivision: tighter bounds, more computation),
-   the next library entries;
-4. otherwise reject: the motion must not be executed.
+* ``DIRECT``: deform the nearest entry (:meth:`deformopt.library.Library.nearest_states`)
+  with the closed-form LTE spline deformation (:class:`deformopt.lte.SplineDeformer`) and
+  check it segment-wise (:class:`deformopt.feasibility.FeasibilityChecker`);
+* ``NEXT_ENTRY``: the same for the next nearest entries;
+* ``SLOWER``: the shortest time scale ``sigma >= 1`` at which an entry passes (a search over
+  the duration, see :class:`RetargetSettings`);
+* ``SEGMENTS``: the failing intervals re-bounded on finer Bernstein pieces (de Casteljau
+  subdivision: tighter bounds, more computation);
+* ``RETUNE``: minimax re-tuning of the PD gains (:func:`deformopt.tuning.retune`);
+* ``RESOLVE`` (opt-in): a DirCol re-solve warm-started from the nearest entry.
+
+Each step is a sequence of small units (one deformation and check, one re-tuning, one probe of
+the duration); the loop starts a unit only before the deadline (and only if the unit's recent
+worst cost fits in the time left), so a call takes at most its deadline plus one unit.
+Otherwise the request is rejected: the motion must not be executed.
 
 A :class:`RetargetResult` says which of these happened.  An accepted result carries the
 trajectory (task and joint space, evaluable at any time and sampled at the controller rate)
 and the gains to use; a rejected one carries no trajectory at all (its sampled arrays are
-``None``), only the reason, with the term that dominated the torque bound.
+``None``), only the reason, with the term that dominated the torque bound, and the shortest
+feasible duration when one was found (:attr:`RetargetResult.feasible_duration`).
+
+``deformopt.retarget`` (the package attribute) is the function :func:`retarget`; this module's
+names are imported with ``from deformopt.retarget import Retargeter, ...``.
 """
 
 from __future__ import annotations
 
+import collections
 import enum
 import functools
 import logging
 import math
+import numbers
 import pathlib
-import sys
 import time
-import types
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,26 +49,61 @@ from ._records import fast_init
 from ._validate import finite_array
 from .errors import DeformoptError, InputError, LibraryError
 from .models import Robot, load_robot
+from .retarget_front import RequestFront, boundary_states, duration_value, explain_states
 
-__all__ = ["Retargeter", "RetargetResult", "RetargetSettings", "Fallback", "FallbackKind", "GainSet", "Timings", "retarget"]
+__all__ = [
+    "DEFAULT_ORDER",
+    "Fallback",
+    "FallbackKind",
+    "GainSet",
+    "RetargetResult",
+    "RetargetSettings",
+    "RetargetStatus",
+    "Retargeter",
+    "Timings",
+    "retarget",
+]
 
 log = logging.getLogger(__name__)
 
 
 class FallbackKind(enum.Enum):
-    """The steps of the pipeline, in the order they are tried."""
+    """The steps of the pipeline (their order is :attr:`RetargetSettings.order`)."""
 
-    DIRECT = "direct"  # deform the entry and check with the given gains
-    RETUNE = "retune"  # minimax re-tuning of the PD gains
+    DIRECT = "direct"  # deform the nearest entry and check with the given gains
+    NEXT_ENTRY = "next_entry"  # another library entry, at the same duration
+    SLOWER = "slower"  # one probe of the duration search: the entry at sigma x its duration
     SEGMENTS = "segments"  # more segments: failing intervals re-bounded on finer pieces
-    NEXT_ENTRY = "next_entry"  # another library entry
+    RETUNE = "retune"  # minimax re-tuning of the PD gains
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
+
+
+#: The default chain, cheap steps likely to pass first: on the acceptance study of
+#: ``benchmarks/bench_retarget.py`` a next entry's check costs a fraction of a millisecond and
+#: passes most goals the nearest entry fails, a duration probe costs the same and passes most
+#: of the rest (the too-fast goals), while finer pieces and re-tuning cost milliseconds each
+#: and pass few goals the steps before them failed (the README's acceptance table).
+DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY, FallbackKind.SLOWER, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
+
+
+class RetargetStatus(enum.Enum):
+    """The verdict of one retarget call."""
+
+    ACCEPTED = "accepted"  # a checked motion to execute (possibly slower: see time_scale)
+    REJECTED = "rejected"  # the whole chain ran and nothing passed
+    DEADLINE = "deadline"  # the deadline ended the search before anything passed
+    BOUNDARY = "boundary"  # a boundary velocity beyond the joint limits: no motion exists
 
 
 @fast_init
 @dataclass(frozen=True)
 class Fallback:
-    """One attempt of the pipeline and its outcome."""
+    """One attempt of the pipeline and its outcome.
+
+    ``accepted`` says the attempt passed the check (a duration probe may pass and still not be
+    returned, when slowing down is not allowed); ``time_scale`` is the duration the attempt
+    used as a multiple of the requested one (the entry's when no duration was given).
+    """
 
     kind: FallbackKind
     entry: int
@@ -66,6 +112,7 @@ class Fallback:
     worst_ratio: float  # largest bound / limit over segments and joints (< 1 accepts)
     detail: str
     seconds: float
+    time_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -96,12 +143,52 @@ class Timings:
         return {k: getattr(self, k) for k in ("validate", "query", "deform", "check", "retune", "resolve", "total")}
 
 
+def _deadline_value(value, name: str = "deadline") -> float:
+    """A deadline (s): a positive real number, ``math.inf`` for none; None means none too."""
+    if value is None:
+        return math.inf
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) or not float(value) > 0:
+        raise InputError(f"{name} must be a positive number of seconds (math.inf or None for no deadline), got {value!r}")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class RetargetSettings:
     """Settings of the pipeline.
 
     Attributes
     ----------
+    order : tuple of FallbackKind
+        The chain's steps in the order they are tried (strings such as ``"slower"`` are
+        accepted); ``DIRECT`` first, each step at most once.  A step left out is never run.
+        Default :data:`DEFAULT_ORDER`; changing the fallback order means changing this one
+        setting.
+    deadline : float or None, s
+        The search stops when this much time has passed since the call began and returns the
+        motion found so far, or a reject saying that the deadline ended it
+        (:attr:`RetargetStatus.DEADLINE`); a unit of work (one check, one re-tuning, one
+        duration probe) is started only while time is left and when its recent worst cost fits,
+        so the call takes at most the deadline plus one unit.  Default 10 ms: one cycle of a
+        100 Hz planning or supervisory loop, long enough for the direct check, every next
+        entry and a duration search on the shipped libraries.  ``None`` (or ``math.inf``): no
+        deadline.  Per call: ``rt(..., deadline=0.002)``.
+    allow_slower : bool
+        With a requested ``duration``, accept a longer one (up to ``max_duration``) when the
+        requested one is too fast.  Without a requested duration a slower motion is always
+        acceptable (the caller fixed no time), up to ``max_duration`` if given.
+    max_duration : float or None, s
+        The longest duration a slower motion may take (required with ``allow_slower=True``).
+    slower_tolerance : float
+        The duration search stops when the passing time scale is within ``1 + slower_tolerance``
+        of one that fails (or of 1): the returned duration is at most that factor above the
+        shortest passing one, if passing is monotone in the time scale (true of rest-to-rest
+        motions: every torque term but gravity and the feedback term falls with the time
+        scale, and the speed-dependent limits rise).  Default 0.02.
+    max_time_scale : float
+        The library's time scaling honours durations from ``1 / max_time_scale`` of its
+        shortest entry to ``max_time_scale`` times its longest (default 20); a request outside
+        is refused (:class:`~deformopt.errors.InputError`, with the limits), and the duration
+        search goes no further.
     entries : int
         How many nearest library entries may be tried (>= 1).  8 by default: on the acceptance
         grid of ``benchmarks/bench_retarget.py`` (planar3dof) 4 entries rejected 18 goals, 10
@@ -110,13 +197,13 @@ class RetargetSettings:
         finer pieces can fix (a joint speed beyond the speed or drive limit at a grid point)
         costs only its check, so the extra entries make most rejects only slightly slower.
     retune : bool
-        Try minimax PD re-tuning when a check fails.
+        Allow the ``RETUNE`` step (minimax PD re-tuning) where it is in ``order``.
     pieces, max_pieces : int
         The check bounds each superimposed interval on ``pieces`` Bernstein pieces and
         re-bounds the failing ones on finer pieces (x4 per round, de Casteljau subdivision of
         the failing pieces' control points) down to ``1 / max_pieces`` of an interval.
     fallback_pieces : int
-        The "more segments" fallback: the same re-bounding up to this many pieces (tighter
+        The "more segments" step: the same re-bounding up to this many pieces (tighter
         bounds, more computation); ``fallback_pieces <= max_pieces`` switches it off.
         (Splitting the *deformation* itself into more spline segments adds nothing here: its
         bound is already taken per superimposed interval on the restricted control points.)
@@ -127,17 +214,16 @@ class RetargetSettings:
     scope : {"segment", "cells", "region"}
         Where the checker's robot constants come from (per-interval joint boxes: tightest).
     resolve : bool
-        After every entry failed, solve DirCol for the requested states (the library's grid
-        size, minimum energy, its torque reserve, ``2 joint_tolerance`` inside the joint
-        limits), warm-started from the nearest entry, and check the optimum like any
-        deformation (:meth:`Retargeter.check_optimum`): 0.1-0.3 s more for such requests, and
-        the NLP is built with the retargeter (0.4-4 s).  Off by default (the pipeline of
-        method.md section 7 rejects there): on the benchmark grid it accepts 6 of the 10
-        planar3dof rejects (0 of the 30 SCARA ones, which are too fast for its drives).
+        Allow the ``RESOLVE`` step (it builds the NLP with the retargeter, 0.4-4 s): after
+        every entry failed, solve DirCol for the requested states (the library's grid size,
+        minimum energy, its torque reserve, ``2 joint_tolerance`` inside the joint limits),
+        warm-started from the nearest entry, and check the optimum like any deformation
+        (:meth:`Retargeter.check_optimum`).  Off by default (the pipeline of method.md
+        section 7 rejects there); a re-solve takes longer than the default deadline, so use
+        it with a longer one.
     warm : bool
-        Build every converged entry's deformer with the retargeter (about 2 ms an entry, 0.3-0.4
-        s for the shipped libraries), so that no online call pays for one; False builds them on
-        first use.
+        Build every converged entry's deformer with the retargeter (0.3-0.4 s for the shipped
+        libraries), so that no online call pays for one; False builds them on first use.
     joint_tolerance : float, rad
         How far the *bound* of a joint's range may pass its position limit.  Library
         trajectories ride on active joint limits (collocation enforces them at the nodes and
@@ -145,6 +231,12 @@ class RetargetSettings:
         the bound's slack; 0.02 rad (about 1 degree) accepts that and nothing more.
     """
 
+    order: tuple = DEFAULT_ORDER
+    deadline: float | None = 0.010
+    allow_slower: bool = False
+    max_duration: float | None = None
+    slower_tolerance: float = 0.02
+    max_time_scale: float = 20.0
     entries: int = 8
     retune: bool = True
     pieces: int = 2
@@ -158,6 +250,20 @@ class RetargetSettings:
     warm: bool = True
 
     def __post_init__(self):
+        try:
+            order = tuple(FallbackKind(k) if not isinstance(k, FallbackKind) else k for k in self.order)
+        except (TypeError, ValueError):
+            raise InputError(f"order must list steps of {[k.value for k in FallbackKind]}, got {self.order!r}") from None
+        if not order or order[0] is not FallbackKind.DIRECT or len(set(order)) != len(order):
+            raise InputError(f"order must start with 'direct' and name each step at most once, got {[k.value for k in order]}")
+        object.__setattr__(self, "order", order)
+        _deadline_value(self.deadline, "RetargetSettings.deadline")
+        if self.max_duration is not None:
+            duration_value(self.max_duration, "max_duration")
+        if not (isinstance(self.slower_tolerance, numbers.Real) and 0 < self.slower_tolerance <= 0.5):
+            raise InputError(f"slower_tolerance must be in (0, 0.5], got {self.slower_tolerance!r}")
+        if not (isinstance(self.max_time_scale, numbers.Real) and 1 < self.max_time_scale < 1e6):
+            raise InputError(f"max_time_scale must be in (1, 1e6), got {self.max_time_scale!r}")
         if int(self.entries) < 1:
             raise InputError(f"entries must be >= 1, got {self.entries}")
         if int(self.pieces) < 1 or int(self.max_pieces) < int(self.pieces):
@@ -178,7 +284,8 @@ class RetargetResult:
     accepted : bool
         True only if the deformed trajectory passed the torque-feasibility check.
     reason : str
-        Why it was accepted (which step) or rejected (with the dominating term).
+        Why it was accepted (which step) or rejected (with the dominating term; for a deadline,
+        how far the search got).
     trajectory : deformopt.lte.DeformedTrajectory or None
         The accepted task-space trajectory, evaluable at any time; ``None`` when rejected.
     gains : GainSet
@@ -192,10 +299,18 @@ class RetargetResult:
         the motion is a DirCol re-solve (``RetargetSettings.resolve``) or the request was
         rejected before any entry was tried.
     fallbacks : tuple of Fallback
-        Every attempt, in order.
+        Every attempt, in order (each duration probe with its ``time_scale``).
     timings : Timings
     start, goal, start_vel, goal_vel : (dim,) arrays
         The requested boundary states.
+    status : RetargetStatus
+    time_scale : float
+        The accepted motion's duration over the requested one (the entry's when no duration
+        was requested): 1 unless the request was slowed down.
+    feasible_duration : float or None, s
+        The shortest duration found to pass (within ``RetargetSettings.slower_tolerance``),
+        also when it was not accepted (slowing down not allowed, or beyond ``max_duration``);
+        None when no duration search passed or none ran.
     """
 
     accepted: bool
@@ -213,7 +328,9 @@ class RetargetResult:
     goal_vel: np.ndarray
     robot: Robot = field(repr=False)
     rate_hz: float = 1000.0
-
+    status: RetargetStatus = RetargetStatus.REJECTED
+    time_scale: float = 1.0
+    feasible_duration: float | None = None
     @property
     def duration(self) -> float | None:
         return None if self.trajectory is None else self.trajectory.duration
@@ -284,7 +401,10 @@ class RetargetResult:
         out = {
             "robot": self.robot.name,
             "accepted": self.accepted,
+            "status": self.status.value,
             "reason": self.reason,
+            "time_scale": self.time_scale,
+            "feasible_duration": self.feasible_duration,
             "entry": self.entry,
             "duration": self.duration,
             "start": self.start.tolist(),
@@ -295,7 +415,8 @@ class RetargetResult:
             "disturbance": self.disturbance.to_dict() if hasattr(self.disturbance, "to_dict") else str(self.disturbance),
             "report": _report_dict(rep) if rep is not None else None,
             "fallbacks": [
-                {"kind": f.kind.value, "entry": f.entry, "pieces": f.pieces, "accepted": f.accepted, "worst_ratio": f.worst_ratio, "detail": f.detail, "seconds": f.seconds}
+                {"kind": f.kind.value, "entry": f.entry, "pieces": f.pieces, "accepted": f.accepted, "worst_ratio": f.worst_ratio, "detail": f.detail, "seconds": f.seconds,
+                 "time_scale": f.time_scale}
                 for f in self.fallbacks
             ],
             "timings": self.timings.to_dict(),
@@ -352,8 +473,10 @@ def _joint_thresholds(robot, tol: float) -> tuple[np.ndarray, np.ndarray, np.nda
     return joint_limit_thresholds(robot.limits, tol)
 
 
-def _kinematic_violation(robot, deformed, report, tol: float) -> str:
-    """Why the deformed motion breaks a joint position or speed limit ("" when it does not).
+def _kinematic_violation(robot, deformed, report, tol: float) -> tuple[str, bool]:
+    """Why the deformed motion breaks a joint position or speed limit ("" when it does not), and
+    whether a longer duration can help (a speed bound falls with the time scale; the joint
+    range of a rest-to-rest motion does not change with it).
 
     Sound: the joint speed is the checker's per-interval upper bound, and the joint range of
     each interval is the interval IK of the interval's task-space box (the convex hull of its
@@ -364,7 +487,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
     if extremes is not None and extremes[1]:
         # The compiled check found every bound inside the limits (its checker has this
         # retargeter's joint tolerance): the common case costs nothing here.
-        return ""
+        return "", False
     lim = robot.limits
     speed = np.asarray(report.joint_speed, dtype=float)
     q_box = getattr(report, "joint_range", None)
@@ -375,7 +498,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
         return (
             f"joint {j + 1} speed bound {speed[k, j]:.2f} rad/s exceeds its limit {lim.qd_max[j]:.2f} rad/s on interval {k} "
             f"([{deformed.t_grid[k]:.3g}, {deformed.t_grid[k + 1]:.3g}] s); ask for a slower goal velocity or a longer duration"
-        )
+        ), True
     if q_box is None:  # a check without the kernel: interval IK of the whole intervals
         from .feasibility import interval_ik
 
@@ -386,7 +509,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
         reach = np.isfinite(q_box).all(axis=(1, 2))  # NaN where unreachable
     if not reach.all():
         k = int(np.argmin(reach))
-        return f"interval {k} leaves the workspace"
+        return f"interval {k} leaves the workspace", False
     lo, hi = q_box[..., 0], q_box[..., 1]
     bad = (lo < q_lo) | (hi > q_hi)
     if bad.any():
@@ -394,12 +517,14 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> str:
         return (
             f"joint {j + 1} may reach [{lo[k, j]:.2f}, {hi[k, j]:.2f}] rad on interval {k}, outside its limits "
             f"[{lim.q_min[j]:.2f}, {lim.q_max[j]:.2f}] rad"
-        )
-    return ""
+        ), False
+    return "", False
 
 
-def _certain_speed_violation(robot, deformed) -> str:
-    """Why no gains and no finer pieces can make this motion pass ("" when that is not certain).
+def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
+    """Why no gains and no finer pieces can make this motion pass ("" when that is not certain),
+    and the largest exact speed over its cap (> 1 when certain): the time scale below which no
+    slower copy of the motion can pass either, since the speeds fall as ``1 / sigma``.
 
     The exact joint speeds at the grid times (IK and ``J^-1 xd`` of the interval end points)
     are lower bounds of every per-interval speed bound the check uses, so a speed above the
@@ -414,7 +539,7 @@ def _certain_speed_violation(robot, deformed) -> str:
     try:
         speed = np.abs(robot.inverse_velocity(robot.inverse_kinematics(x, check_limits=False), xd))
     except DeformoptError:  # unreachable or singular end points: the check's reason stands
-        return ""
+        return "", 1.0
     lim = robot.limits
     cap = _joint_thresholds(robot, 0.0)[0]
     tl = lim.torque
@@ -422,9 +547,10 @@ def _certain_speed_violation(robot, deformed) -> str:
         cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
     over = speed > cap
     if not over.any():
-        return ""
+        return "", 1.0
     k, j = np.argwhere(over)[0]
-    return f"joint {j + 1} moves at {speed[k, j]:.2f} rad/s at t = {deformed.t_grid[k]:.3g} s, beyond {cap[j]:.2f} rad/s (speed or drive limit): no gains or finer pieces can help"
+    factor = float(np.max(speed / cap))
+    return f"joint {j + 1} moves at {speed[k, j]:.2f} rad/s at t = {deformed.t_grid[k]:.3g} s, beyond {cap[j]:.2f} rad/s (speed or drive limit): no gains or finer pieces can help", factor
 
 
 def _disturbance(value, mode: str, robot):
@@ -513,8 +639,23 @@ class Retargeter:
         self.checker = checker(st.max_pieces)
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
         self._deformers: dict = {}
-        self._front = _front_evaluator(self.robot, feasibility)
-        self._front_slot = self._front.batch(1)  # (input row, run, output row): views of its buffers
+        self.front = RequestFront(self.robot)  # the compiled request front (per-retargeter buffers)
+        # The durations the library's time scaling honours (RetargetSettings.max_time_scale).
+        spans = [float(self.library[i].duration) for i in np.flatnonzero(self.library.converged)]
+        if not spans:
+            raise LibraryError(f"library {self.library.path} has no converged entry to deform")
+        self.duration_range = (min(spans) / st.max_time_scale, max(spans) * st.max_time_scale)
+        # The recent costs (s) of one unit of each step: a unit is started only if the worst of
+        # them fits before the deadline (a spike ages out after 16 units).
+        self._unit_costs = {kind: collections.deque(maxlen=16) for kind in FallbackKind}
+        self._steps = {
+            FallbackKind.DIRECT: self._direct_units,
+            FallbackKind.NEXT_ENTRY: self._next_entry_units,
+            FallbackKind.SLOWER: self._slower_units,
+            FallbackKind.SEGMENTS: self._segments_units,
+            FallbackKind.RETUNE: self._retune_units,
+            FallbackKind.RESOLVE: self._resolve_units,
+        }
         self._zero = np.zeros(self.robot.task_dim)  # a boundary velocity left out (read only)
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
@@ -572,7 +713,7 @@ class Retargeter:
         d = SplineDeformer(optimum.t, optimum.x, optimum.xd, segments=1, xd_bound=optimum.xd_bound, xdd_bound=optimum.xdd_bound)
         deformed = d.deform(optimum.x[0], optimum.x[-1])  # no change: the optimum itself, with its bounds
         report = (self.refined_checker or self.checker).check(deformed)
-        kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
+        kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance)[0] if report.accepted else ""
         return deformed, report, kin
 
     def deformer(self, entry: int):
@@ -594,47 +735,6 @@ class Retargeter:
             if self.library[i].status.name == "CONVERGED":
                 self.deformer(i)
 
-    def _joint_states(self, states: np.ndarray) -> "np.ndarray | None":
-        """The row of the compiled front (:func:`_front_function`: q_start, q_goal, qd_start,
-        qd_goal, flag, fast) for the boundary states (4, dim: start, goal, start_vel,
-        goal_vel), a view valid until the next call, or None when it flags a pose (outside the
-        workspace or the joint limits, near a singularity, or not finite); the numpy route
-        then decides, and raises with the details."""
-        z, run, res = self._front_slot
-        z[0] = states.ravel()
-        run()
-        row = res[0]
-        return None if row[4 * self.robot.dof] != 0 else row
-
-    def _validate(self, start, goal, start_vel, goal_vel, duration):
-        """The boundary states (4, dim), finite and reachable (else InputError /
-        UnreachableError), and why a boundary speed is beyond the limits ("" if none is)."""
-        zero = self._zero
-        dim = zero.size
-        n = self.robot.dof
-        try:
-            states = np.array([start, goal, zero if start_vel is None else start_vel, zero if goal_vel is None else goal_vel], dtype=float)
-            ok = states.shape == (4, dim)
-        except (TypeError, ValueError):
-            ok = False
-        # One compiled call for both ends' IK, joint speeds and limits; its flag also covers
-        # NaN and inf.  Whatever it flags takes the checks below, which name the culprit: the
-        # finiteness of every state, then the numpy IK, which raises UnreachableError.
-        joint = self._joint_states(states) if ok else None
-        if joint is None and not (ok and math.isfinite(states.sum())):
-            for name, value in (("start", start), ("goal", goal), ("start_vel", start_vel), ("goal_vel", goal_vel)):
-                if value is not None:
-                    finite_array(name, value, shape=(dim,))
-            raise InputError(f"start, goal, start_vel and goal_vel must be finite vectors of shape ({dim},)")
-        if duration is not None and not (np.isfinite(duration) and duration > 0):
-            raise InputError(f"duration must be a positive number of seconds, got {duration!r}")
-        if joint is not None:
-            return states, "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
-        q = self.robot.inverse_kinematics(states[:2])
-        # At rest the joint speeds are zero: no Jacobian solve (none raises at a singular pose).
-        qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, n))
-        return states, self._boundary_speed(qd)
-
     def _boundary_speed(self, qd) -> str:
         """Why a boundary state is beyond the joint speed limits ("" if it is not)."""
         over = np.abs(qd) > self.robot.limits.qd_max
@@ -644,20 +744,69 @@ class Retargeter:
         return (
             f"rejected: the {'start' if i == 0 else 'goal'} velocity needs qd{j + 1} = {qd[i, j]:.2f} rad/s at that pose, "
             f"beyond the joint speed limit {self.robot.limits.qd_max[j]:.2f} rad/s (dominant term: joint speed); no motion can "
-            "start or end in this state: ask for a slower boundary velocity"
+            "start or end in this state, at any duration: ask for a slower boundary velocity"
         )
 
-    def __call__(self, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
+    def _begin(self, t_start, values, duration, deadline, allow_slower, max_duration) -> "_Call":
+        """The per-call state for a request, validated (else InputError / UnreachableError /
+        SingularityError), before any library work."""
+        dim, n = self._zero.size, self.robot.dof
+        states = boundary_states(values, self._zero)
+        # One compiled call for both ends' IK, joint speeds and limits; its flag also covers
+        # NaN and inf.  Whatever it flags takes the checks below, which name the culprit.
+        joint = self.front.joint_states(states) if states is not None else None
+        if joint is None and not (states is not None and math.isfinite(states.sum())):
+            explain_states(values, dim)
+        st = self.settings
+        if duration is not None:
+            duration = duration_value(duration)
+            lo, hi = self.duration_range
+            if not lo <= duration <= hi:
+                raise InputError(
+                    f"duration {duration:.6g} s is outside what the library's time scaling honours, [{lo:.4g}, {hi:.4g}] s "
+                    f"(1/{st.max_time_scale:g} of its shortest entry to {st.max_time_scale:g}x its longest; "
+                    "RetargetSettings.max_time_scale): ask for a duration inside, or build a library for such motions"
+                )
+        if allow_slower is None:
+            allow_slower = st.allow_slower
+        elif not isinstance(allow_slower, (bool, np.bool_)):
+            raise InputError(f"allow_slower must be True or False, got {allow_slower!r}")
+        max_duration = st.max_duration if max_duration is None else duration_value(max_duration, "max_duration")
+        if allow_slower and duration is not None and max_duration is None:
+            raise InputError("allow_slower=True needs max_duration (the longest duration you accept, s)")
+        if max_duration is not None and duration is not None and max_duration < duration:
+            raise InputError(f"max_duration {max_duration:g} s is shorter than the requested duration {duration:g} s")
+        limit = st.deadline if deadline is None else deadline
+        call = _Call(states, duration, t_start, t_start + _deadline_value(limit), bool(allow_slower), max_duration)
+        call.deadline = limit
+        if joint is not None:
+            call.too_fast = "" if joint[4 * n + 1] == 0 else self._boundary_speed(joint[2 * n : 4 * n].reshape(2, n).copy())
+        else:
+            q = self.robot.inverse_kinematics(states[:2])
+            # At rest the joint speeds are zero: no Jacobian solve (none raises at a singular pose).
+            qd = self.robot.inverse_velocity(q, states[2:]) if states[2:].any() else np.zeros((2, n))
+            call.too_fast = self._boundary_speed(qd)
+        return call
+
+    def __call__(self, start, goal, start_vel=None, goal_vel=None, duration=None, *, deadline=None, allow_slower=None, max_duration=None) -> RetargetResult:
         """Retarget to new boundary states.
 
         Parameters
         ----------
         start, goal : (dim,) arrays
-            Task poses (m[, rad]).
+            Task poses (m[, rad]); real and finite (complex values and masked arrays are refused).
         start_vel, goal_vel : (dim,) arrays, optional
             Task velocities; default zero (rest).
         duration : float, optional
-            Motion time (s); default: the library entry's.
+            Motion time (s); default: the library entry's (a slower motion is then acceptable).
+            Inside :attr:`duration_range`.
+        deadline : float, optional
+            This call's deadline (s; ``math.inf`` for none); default ``settings.deadline``.
+        allow_slower : bool, optional
+            Accept a longer duration than the requested one (needs ``max_duration``); default
+            ``settings.allow_slower``.
+        max_duration : float, optional
+            The longest duration a slower motion may take (s); default ``settings.max_duration``.
 
         Returns
         -------
@@ -669,150 +818,325 @@ class Retargeter:
             Malformed or unreachable requests, before any work.
         """
         t_start = time.perf_counter()
-        states, too_fast = self._validate(start, goal, start_vel, goal_vel, duration)
-        start, goal, start_vel, goal_vel = states
-        t_val = time.perf_counter()
-        # (the states were validated above: the library's query without its own validation)
-        candidates = [] if too_fast else self.library._nearest(states.ravel(), self.settings.entries)
-        t_query = time.perf_counter()
-        if not candidates and not too_fast:
-            raise LibraryError(f"library {self.library.path} has no converged entry to deform")
-        fallbacks = []
-        best = None  # (worst ratio, entry, report, detail) of the attempt that came closest
-        spent = {"deform": 0.0, "check": 0.0, "retune": 0.0, "resolve": 0.0}
-
-        def finish(accepted, reason, deformed, gains, report, entry):
-            total = time.perf_counter() - t_start
-            timings = Timings(validate=t_val - t_start, query=t_query - t_val, total=total, **spent)
-            return RetargetResult(
-                accepted=accepted,
-                reason=reason,
-                trajectory=deformed if accepted else None,
-                gains=gains,
-                disturbance=self.disturbance,
-                report=report,
-                entry=entry,
-                fallbacks=tuple(fallbacks),
-                timings=timings,
-                start=start,
-                goal=goal,
-                start_vel=start_vel,
-                goal_vel=goal_vel,
-                robot=self.robot,
-                rate_hz=self.settings.rate_hz,
-            )
-
-        steps = [(FallbackKind.DIRECT, self.checker, self.settings.max_pieces)]
-        if self.refined_checker is not None:
-            steps.append((FallbackKind.SEGMENTS, self.refined_checker, self.settings.fallback_pieces))
-        for rank, (idx, _dist) in enumerate(candidates):
-            a = time.perf_counter()
-            deformed = self.deformer(idx).deform_states(states, duration)
-            spent["deform"] += time.perf_counter() - a
-            for si, (step, checker, pieces) in enumerate(steps):
-                kind = FallbackKind.NEXT_ENTRY if (step is FallbackKind.DIRECT and rank > 0) else step
-                b = time.perf_counter()
-                report = checker.check(deformed)
-                c = time.perf_counter()
-                spent["check"] += c - b
-                ratio = report.worst_ratio
-                kin = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance) if report.accepted else ""
-                # A failure that neither re-tuning nor finer pieces can fix goes straight to the next entry.
-                certain = "" if report.accepted else _certain_speed_violation(self.robot, deformed)
-                detail = kin or (f"{_describe(report, ratio)}; {certain}" if certain else _describe(report, ratio))
-                fallbacks.append(Fallback(kind, idx, pieces, bool(report.accepted and not kin), ratio, detail, time.perf_counter() - b))
-                if report.accepted and not kin:
-                    if kind is FallbackKind.DIRECT:
-                        why = "accepted directly"
-                    elif kind is FallbackKind.SEGMENTS:
-                        why = f"accepted after re-bounding the failing intervals on up to {pieces} pieces"
-                    else:
-                        why = f"accepted with library entry {idx} (rank {rank + 1} of the nearest)"
-                    return finish(True, why, deformed, self.gains, report, idx)
-                if best is None or ratio < best[0]:
-                    best = (ratio, idx, report, fallbacks[-1].detail)
-                if kin or certain:  # gains or pieces cannot help; another entry may
+        call = self._begin(t_start, (start, goal, start_vel, goal_vel), duration, deadline, allow_slower, max_duration)
+        call.t_val = time.perf_counter()
+        if call.too_fast:  # no time scale helps: a boundary state itself is beyond the limits
+            call.t_query = call.t_val
+            return self._finish(call, RetargetStatus.BOUNDARY, call.too_fast, None, None, None)
+        call.candidates = self.library.nearest_states(call.states, self.settings.entries)
+        call.t_query = time.perf_counter()
+        costs, steps, end = self._unit_costs, self._steps, call.deadline_at
+        for kind in self.settings.order:
+            recent = costs[kind]
+            for unit in steps[kind](call):
+                now = time.perf_counter()
+                if now >= end:
+                    call.stopped = kind
+                    return self._reject(call)
+                if recent and now + max(recent) > end:  # this step's units do not fit: try the next step's
+                    call.skipped.append(kind)
                     break
-                if self.settings.retune:
-                    from .tuning import retune
+                out = unit()
+                recent.append(time.perf_counter() - now)
+                if out is not None:
+                    return out
+        return self._reject(call)
 
-                    tuned = retune(checker, deformed, report=report)
-                    d = time.perf_counter()
-                    spent["retune"] += d - c
-                    tr = tuned.report
-                    kin = _kinematic_violation(self.robot, deformed, tr, self.settings.joint_tolerance) if tuned.feasible else ""
-                    ok = bool(tuned.feasible) and not kin
-                    ratio_t = tr.worst_ratio if tr is not None else math.inf
-                    detail = kin or (_describe(tr, ratio_t) if tr is not None else str(tuned.status.value))
-                    fallbacks.append(Fallback(FallbackKind.RETUNE, idx, pieces, ok, ratio_t, detail, d - c))
-                    if ok:
-                        return finish(True, f"accepted after re-tuning the PD gains (entry {idx}, up to {pieces} pieces per interval)", deformed, GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)), tr, idx)
-                    if tr is not None and ratio_t < best[0]:
-                        best = (ratio_t, idx, tr, detail)
-        if too_fast:
-            return finish(False, too_fast, None, self.gains, None, None)
-        if self._resolver is not None:
-            a = time.perf_counter()
-            near = candidates[0][0]
-            entry = self.library[near]
-            optimum = self._resolver.solve(start, goal, start_vel, goal_vel, duration or entry.duration, warm=entry if entry.cost_name == "energy" else None)
-            ok, ratio, pieces, detail = False, math.inf, 0, f"DirCol re-solve did not converge ({optimum.status.name})"
-            if optimum.ok:
-                deformed, report, kin = self.check_optimum(optimum)
-                ratio, pieces = report.worst_ratio, (self.refined_checker or self.checker).max_subdivide
-                ok, detail = bool(report.accepted and not kin), kin or _describe(report, ratio)
-            spent["resolve"] = time.perf_counter() - a
-            fallbacks.append(Fallback(FallbackKind.RESOLVE, near, pieces, ok, ratio, detail, spent["resolve"]))
-            if ok:
-                return finish(True, f"accepted: a DirCol re-solve warm-started from entry {near} passes the check", deformed, self.gains, report, None)
-        ratio, idx, report, detail = best
-        resolved = "; nor does the DirCol re-solve pass" if self._resolver is not None else ""
-        reason = f"rejected: no library entry could be deformed to a feasible motion ({len(fallbacks)} attempts){resolved}; closest: entry {idx}, {detail}"
-        return finish(False, reason, None, self.gains, report, idx)
+    # ---- the steps: each yields its units of work (callables: an accepted result or None) ----
+
+    def _direct_units(self, call):
+        yield functools.partial(self._entry_attempt, call, 0, FallbackKind.DIRECT)
+
+    def _next_entry_units(self, call):
+        for rank in range(1, len(call.candidates)):
+            yield functools.partial(self._entry_attempt, call, rank, FallbackKind.NEXT_ENTRY)
+
+    def _segments_units(self, call):
+        if self.refined_checker is not None:
+            for tried in list(call.tried):
+                if tried.fixable:
+                    yield functools.partial(self._refined_attempt, call, tried)
+
+    def _retune_units(self, call):
+        if self.settings.retune:
+            for tried in list(call.tried):
+                if tried.fixable:
+                    yield functools.partial(self._retune_attempt, call, tried)
+
+    def _slower_units(self, call):
+        """The duration search, on the tried entries a longer duration may help, most promising
+        first (the smallest estimated time scale), at most two of them."""
+        st = self.settings
+        targets = sorted((t for t in call.tried if t.slower_helps), key=lambda t: t.estimate)[:2]
+        for tried in targets:
+            base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
+            search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance)
+            while not search.done:
+                yield functools.partial(self._probe, call, tried, base, search)
+            if call.feasible_duration is not None:  # found (and not accepted): another entry is not searched
+                return
+
+    def _resolve_units(self, call):
+        if self._resolver is not None and call.candidates:
+            yield functools.partial(self._resolve_attempt, call)
+
+    # ---- the units ----
+
+    def _entry_duration(self, entry: int) -> float:
+        t = self.deformer(entry).t_opt
+        return float(t[-1] - t[0])
+
+    def _attempt(self, call, kind, idx, deformed, report, pieces, seconds, time_scale=1.0):
+        """Record a check of ``deformed`` (Fallback, closest attempt); ``(passed, detail,
+        kinematic failure a longer duration may fix or not (None), certain-speed factor)``."""
+        ratio = report.worst_ratio
+        if report.accepted:
+            kin, slower_helps = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance)
+            certain, factor = "", 1.0
+        else:
+            kin, slower_helps = "", True
+            # A failure that neither re-tuning nor finer pieces can fix skips those steps.
+            certain, factor = _certain_speed_violation(self.robot, deformed)
+        passed = bool(report.accepted) and not kin
+        detail = kin or (f"{_describe(report, ratio)}; {certain}" if certain else _describe(report, ratio))
+        call.fallbacks.append(Fallback(kind, idx, pieces, passed, ratio, detail, seconds, time_scale))
+        if not passed and (call.best is None or ratio < call.best[0]):
+            call.best = (ratio, idx, report, detail)
+        return passed, bool(kin or certain), slower_helps, factor
+
+    def _entry_attempt(self, call, rank, kind):
+        idx = call.candidates[rank][0]
+        a = time.perf_counter()
+        deformed = self.deformer(idx).deform_states(call.states, call.duration)
+        b = time.perf_counter()
+        report = self.checker.check(deformed)
+        c = time.perf_counter()
+        call.spent_deform += b - a
+        call.spent_check += c - b
+        passed, certain, slower_helps, factor = self._attempt(call, kind, idx, deformed, report, self.settings.max_pieces, c - b)
+        if passed:
+            why = "accepted directly" if kind is FallbackKind.DIRECT else f"accepted with library entry {idx} (rank {rank + 1} of the nearest)"
+            return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, idx)
+        ratio = report.worst_ratio
+        estimate = max(math.sqrt(ratio) if math.isfinite(ratio) and ratio > 0 else 1.0, factor)
+        call.tried.append(_Tried(idx, deformed, report, not certain, slower_helps, estimate))
+        return None
+
+    def _refined_attempt(self, call, tried):
+        b = time.perf_counter()
+        report = self.refined_checker.check(tried.deformed)
+        c = time.perf_counter()
+        call.spent_check += c - b
+        pieces = self.settings.fallback_pieces
+        if self._attempt(call, FallbackKind.SEGMENTS, tried.entry, tried.deformed, report, pieces, c - b)[0]:
+            why = f"accepted after re-bounding the failing intervals on up to {pieces} pieces (entry {tried.entry})"
+            return self._finish(call, RetargetStatus.ACCEPTED, why, tried.deformed, report, tried.entry)
+        return None
+
+    def _retune_attempt(self, call, tried):
+        from .tuning import retune
+
+        c = time.perf_counter()
+        tuned = retune(self.checker, tried.deformed, report=tried.report)
+        d = time.perf_counter()
+        call.spent_retune += d - c
+        tr = tuned.report
+        if tr is None:
+            call.fallbacks.append(Fallback(FallbackKind.RETUNE, tried.entry, self.settings.max_pieces, False, math.inf, str(tuned.status.value), d - c))
+            return None
+        passed = self._attempt(call, FallbackKind.RETUNE, tried.entry, tried.deformed, tr, self.settings.max_pieces, d - c)[0]
+        if passed and tuned.feasible:
+            why = f"accepted after re-tuning the PD gains (entry {tried.entry}, up to {self.settings.max_pieces} pieces per interval)"
+            return self._finish(call, RetargetStatus.ACCEPTED, why, tried.deformed, tr, tried.entry, gains=GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)))
+        return None
+
+    def _probe(self, call, tried, base, search):
+        """One step of the duration search: the entry at ``search.next()`` times ``base``."""
+        sigma = search.next()
+        a = time.perf_counter()
+        deformed = self.deformer(tried.entry).deform_states(call.states, sigma * base)
+        b = time.perf_counter()
+        report = self.checker.check(deformed)
+        c = time.perf_counter()
+        call.spent_deform += b - a
+        call.spent_check += c - b
+        scale = sigma * base / call.duration if call.duration is not None else sigma
+        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, self.settings.max_pieces, c - a, scale)
+        search.update(sigma, passed, report.worst_ratio, deformed, report, stuck=not passed and not slower_helps)
+        if not search.found:
+            return None
+        hi, deformed, report = search.hi, search.hi_deformed, search.hi_report
+        found = hi * base
+        call.feasible_duration = found if call.feasible_duration is None else min(found, call.feasible_duration)
+        call.feasible_entry = tried.entry
+        allowed = (call.duration is None or call.allow_slower) and (call.max_duration is None or found <= call.max_duration)
+        if not allowed:
+            return None
+        ratio = found / call.duration if call.duration is not None else hi
+        of = "the requested duration" if call.duration is not None else f"entry {tried.entry}'s duration"
+        why = (f"accepted slower: {found:.4g} s, {ratio:.3f}x {of} (the shortest passing time scale found, within "
+               f"{100 * self.settings.slower_tolerance:g} %)")
+        return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, tried.entry, time_scale=ratio)
+
+    def _resolve_attempt(self, call):
+        start, goal, start_vel, goal_vel = call.states
+        a = time.perf_counter()
+        near = call.candidates[0][0]
+        entry = self.library[near]
+        optimum = self._resolver.solve(start, goal, start_vel, goal_vel, call.duration or entry.duration, warm=entry if entry.cost_name == "energy" else None)
+        ok, ratio, pieces, detail = False, math.inf, 0, f"DirCol re-solve did not converge ({optimum.status.name})"
+        if optimum.ok:
+            deformed, report, kin = self.check_optimum(optimum)
+            ratio, pieces = report.worst_ratio, (self.refined_checker or self.checker).max_subdivide
+            ok, detail = bool(report.accepted and not kin), kin or _describe(report, ratio)
+        call.spent_resolve = time.perf_counter() - a
+        call.fallbacks.append(Fallback(FallbackKind.RESOLVE, near, pieces, ok, ratio, detail, call.spent_resolve))
+        call.resolved = True
+        if ok:
+            return self._finish(call, RetargetStatus.ACCEPTED, f"accepted: a DirCol re-solve warm-started from entry {near} passes the check", deformed, report, None)
+        return None
+
+    # ---- results ----
+
+    def _finish(self, call, status, reason, deformed, report, entry, *, gains=None, time_scale=1.0) -> RetargetResult:
+        total = time.perf_counter() - call.t_start
+        timings = Timings(
+            validate=call.t_val - call.t_start, query=call.t_query - call.t_val, deform=call.spent_deform, check=call.spent_check,
+            retune=call.spent_retune, resolve=call.spent_resolve, total=total,
+        )
+        start, goal, start_vel, goal_vel = call.states
+        accepted = status is RetargetStatus.ACCEPTED
+        return RetargetResult(
+            accepted=accepted,
+            reason=reason,
+            trajectory=deformed if accepted else None,
+            gains=self.gains if gains is None else gains,
+            disturbance=self.disturbance,
+            report=report,
+            entry=entry,
+            fallbacks=tuple(call.fallbacks),
+            timings=timings,
+            start=start,
+            goal=goal,
+            start_vel=start_vel,
+            goal_vel=goal_vel,
+            robot=self.robot,
+            rate_hz=self.settings.rate_hz,
+            status=status,
+            time_scale=time_scale,
+            feasible_duration=call.feasible_duration,
+        )
+
+    def _reject(self, call) -> RetargetResult:
+        """The reject once the chain ran out or the deadline ended it: how far it got, the
+        closest attempt, and the feasible duration if one was found."""
+        ran = collections.Counter(f.kind for f in call.fallbacks)
+        tried = ", ".join(f"{k.value.replace('_', ' ')} x{ran[k]}" for k in self.settings.order if ran[k])
+        elapsed = (time.perf_counter() - call.t_start) * 1e3
+        parts = []
+        if call.stopped is not None or call.skipped:
+            missing = [k for k in self.settings.order if not ran[k] and k is not call.stopped]
+            stop = [call.stopped.value.replace("_", " ")] if call.stopped is not None else []
+            left = ", ".join(dict.fromkeys(stop + [k.value.replace("_", " ") for k in call.skipped + missing]))
+            status = RetargetStatus.DEADLINE
+            parts.append(
+                f"rejected: the deadline ({call.deadline * 1e3:g} ms) ended the search after {len(call.fallbacks)} attempts in "
+                f"{elapsed:.1f} ms ({tried or 'none'}); not run or not finished: {left or 'none'}; pass a longer deadline to search further"
+            )
+        else:
+            status = RetargetStatus.REJECTED
+            resolved = "; nor does the DirCol re-solve pass" if call.resolved else ""
+            parts.append(f"rejected: no library entry could be deformed to a feasible motion ({len(call.fallbacks)} attempts: {tried}){resolved}")
+        if call.feasible_duration is not None:
+            d = call.feasible_duration
+            if call.duration is not None and not call.allow_slower:
+                parts.append(f"it passes at {d:.4g} s (entry {call.feasible_entry}): pass allow_slower=True with max_duration >= {d:.4g} to accept it")
+            else:
+                parts.append(f"it passes at {d:.4g} s (entry {call.feasible_entry}), beyond max_duration = {call.max_duration:g} s")
+        if call.best is None:
+            return self._finish(call, status, "; ".join(parts), None, None, None)
+        ratio, idx, report, detail = call.best
+        parts.append(f"closest: entry {idx}, {detail}")
+        return self._finish(call, status, "; ".join(parts), None, report, idx)
 
 
-def _front_function(robot):
-    """The request's boundary states (start, goal, start_vel, goal_vel: one row of 4 dim) to
-    ``(q_start, q_goal, qd_start, qd_goal, flag, fast)`` as one casadi graph: the closed-form IK (q1
-    wrapped into [-pi, pi) as :meth:`PlanarChain.inverse` does), ``qd = J^-1 xd``, and ``flag``
-    nonzero where a joint is outside its limits or ``|sin q2|`` is below the singularity
-    threshold or a value is not finite, and ``fast`` nonzero where a boundary joint speed exceeds
-    its limit; outside the workspace the IK is NaN.  Its numbers equal the numpy route's up to
-    libm rounding; a flagged or non-finite row sends the request down the numpy route."""
-    import casadi as ca
+class _Tried:
+    """An entry checked at the requested duration: what the later steps start from."""
 
-    from .models.robot import IK_LIMIT_SLACK, MIN_SIN_Q2
+    __slots__ = ("entry", "deformed", "report", "fixable", "slower_helps", "estimate")
 
-    n, dim = robot.dof, robot.task_dim
-    z = ca.SX.sym("z", 4 * dim)
-    parts = [z[i * dim : (i + 1) * dim] for i in range(4)]
-    lo, hi = robot.limits.q_min, robot.limits.q_max
-    qs, qds, flag = [], [], 0
-    for x, xd in ((parts[0], parts[2]), (parts[1], parts[3])):
-        q = robot.kinematics.inverse_symbolic(x, wrap=True)
-        qd = ca.solve(robot.functions.jacobian(q), xd)
-        for j in range(n):
-            flag = flag + (q[j] < lo[j] - IK_LIMIT_SLACK) + (q[j] > hi[j] + IK_LIMIT_SLACK)
-        flag = flag + (ca.fabs(ca.sin(q[1])) < MIN_SIN_Q2)
-        qs.append(q)
-        qds.append(qd)
-    fast = sum(ca.fabs(qd[j]) > robot.limits.qd_max[j] for qd in qds for j in range(n))
-    # A NaN or infinite input or result (a NaN fails the comparison) is flagged too, so the
-    # caller tests one number.
-    flag = flag + ca.logic_not(ca.fabs(ca.sum1(ca.vertcat(*qs, *qds))) <= 1e300)
-    return ca.Function("request_front", [z], [ca.vertcat(*qs, *qds, flag, fast)], ["states"], ["joint"])
+    def __init__(self, entry, deformed, report, fixable, slower_helps, estimate):
+        self.entry, self.deformed, self.report = entry, deformed, report
+        self.fixable = fixable  # a torque failure finer pieces or other gains may fix
+        self.slower_helps = slower_helps  # not a joint-range failure (which no time scale fixes)
+        self.estimate = estimate  # the time scale the bound's 1 / sigma^2 terms suggest
 
 
-_FRONTS: dict = {}
+class _Call:
+    """The state of one retarget call (the retargeter keeps none of it)."""
+
+    __slots__ = ("states", "duration", "t_start", "deadline_at", "allow_slower", "max_duration", "deadline", "too_fast", "t_val", "t_query",
+                 "candidates", "tried", "fallbacks", "best", "stopped", "skipped", "feasible_duration", "feasible_entry", "resolved",
+                 "spent_deform", "spent_check", "spent_retune", "spent_resolve")
+
+    def __init__(self, states, duration, t_start, deadline_at, allow_slower, max_duration):
+        self.states, self.duration, self.t_start, self.deadline_at = states, duration, t_start, deadline_at
+        self.allow_slower, self.max_duration = allow_slower, max_duration
+        self.candidates, self.tried, self.fallbacks, self.skipped = (), [], [], []
+        self.best = self.stopped = self.feasible_duration = self.feasible_entry = None
+        self.resolved = False
+        self.spent_deform = self.spent_check = self.spent_retune = self.spent_resolve = 0.0
 
 
-def _front_evaluator(robot, feasibility):
-    """:func:`_front_function` compiled (once per robot model and process), as a copy with
-    buffers of its own (one per retargeter: an evaluator is not thread-safe)."""
-    key = robot.fingerprint()
-    if key not in _FRONTS:
-        _FRONTS[key] = feasibility._Evaluator(_front_function(robot), jit=True)
-    return _FRONTS[key].with_fixed(np.zeros(0))
+class _ScaleSearch:
+    """The shortest passing time scale ``sigma`` in ``(1, cap]`` of one entry, given that 1 fails.
+
+    First a bracket: from the estimate (the square root of the worst bound/limit ratio, the
+    inertial and Coriolis terms falling as ``1 / sigma^2``), grown by the same rule until a scale
+    passes.  Then the bracket ``(lo, hi]`` shrinks until ``hi / lo <= 1 + tol``: probes aimed
+    just past the root of ``ratio(sigma) = a + b / sigma^2`` fitted through the bracket's ends
+    (typically two probes), bisection (geometric) whenever that model misses.
+    """
+
+    def __init__(self, ratio: float, estimate: float, cap: float, tol: float):
+        self.lo, self.lo_ratio, self.cap, self.tol = 1.0, ratio, cap, tol
+        self.hi = self.hi_ratio = self.hi_deformed = self.hi_report = None
+        self._next = min(cap, max(estimate * (1.0 + tol), 1.0 + tol))
+        self.done = self.found = cap <= 1.0
+
+    def next(self) -> float:
+        return self._next
+
+    def update(self, sigma, passed, ratio, deformed, report, *, stuck: bool) -> None:
+        if passed:
+            self.hi, self.hi_ratio, self.hi_deformed, self.hi_report = sigma, ratio, deformed, report
+        else:
+            self.lo, self.lo_ratio = sigma, ratio
+        if stuck or (self.hi is None and sigma >= self.cap):
+            self.done = True  # no longer duration helps (a joint range), or none up to the cap
+            return
+        if self.hi is None:
+            grow = math.sqrt(ratio) * (1.0 + self.tol) if math.isfinite(ratio) and ratio > 1 else 2.0
+            self._next = min(self.cap, sigma * max(grow, 1.25))
+            return
+        if self.hi / self.lo <= 1.0 + self.tol:
+            self.done = self.found = True
+            return
+        self._next = self._inside()
+
+    def _inside(self) -> float:
+        lo, hi, eps = self.lo, self.hi, self.tol / 2.5
+        mid = math.sqrt(lo * hi)
+        rl, rh = self.lo_ratio, self.hi_ratio
+        if not (math.isfinite(rl) and math.isfinite(rh) and rl > 1.0 >= rh):
+            return mid
+        b = (rl - rh) / (1.0 / lo**2 - 1.0 / hi**2)
+        a = rl - b / lo**2
+        if b <= 0 or a >= 1.0:
+            return mid
+        root = math.sqrt(b / (1.0 - a))
+        guess = root * (1.0 + eps) if hi / root > (1.0 + eps) ** 1.5 else root / (1.0 + eps)
+        return guess if lo * (1.0 + eps / 4) < guess < hi / (1.0 + eps / 4) else mid
 
 
 @functools.lru_cache(maxsize=4)
@@ -820,24 +1144,15 @@ def _shipped(name: str) -> Retargeter:
     return Retargeter(name)
 
 
-def retarget(robot: str, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
-    """Retarget with a shipped robot's library and default settings (the retargeter is cached).
+def retarget(robot: str, start, goal, start_vel=None, goal_vel=None, duration=None, *, deadline=None, allow_slower=None, max_duration=None) -> RetargetResult:
+    """Retarget with a shipped robot's library and default settings (the retargeter is cached);
+    the package exports it as ``deformopt.retarget(...)``.
 
     Parameters
     ----------
     robot : str
         ``"planar3dof"`` or ``"scara"``.
-    start, goal, start_vel, goal_vel, duration
+    start, goal, start_vel, goal_vel, duration, deadline, allow_slower, max_duration
         As for :meth:`Retargeter.__call__`.
     """
-    return _shipped(str(robot))(start, goal, start_vel, goal_vel, duration)
-
-
-class _CallableModule(types.ModuleType):
-    """``deformopt.retarget`` is both this module and the convenience function."""
-
-    def __call__(self, robot: str, start, goal, start_vel=None, goal_vel=None, duration=None) -> RetargetResult:
-        return retarget(robot, start, goal, start_vel, goal_vel, duration)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+    return _shipped(str(robot))(start, goal, start_vel, goal_vel, duration, deadline=deadline, allow_slower=allow_slower, max_duration=max_duration)
