@@ -1,43 +1,48 @@
-"""retarget(): the accept path against DirCol re-solves, fallback costs, and the acceptance study.
+"""retarget(): the accept path, the fallback chain under its deadline, and the acceptance study
+against a minimum-time oracle.
 
-The acceptance study retargets a grid of goals per robot from a library start and reports
-the fraction accepted directly, after each fallback, and rejected; for (a sample of) the
-rejected goals it solves DirCol for the same boundary states and checks the optimum with the
-same checker (a "missed opportunity" when that passes); every accepted motion (a sample of
-them) is simulated in closed loop under disturbances inside the assumed class, and any
-commanded torque above its proven bound counts as a false accept.
+* The accept path over the grid's direct accepts, timed side by side with another checkout
+  (``DEFORMOPT_BASELINE_SRC``, default ``/work/main/src``) in two subprocesses each.
+* The order study: for the grid goals the nearest entry fails, each fallback step alone after
+  the direct check (no deadline): how many it accepts and what it costs.  The default order
+  (:data:`deformopt.retarget.DEFAULT_ORDER`) puts the steps with the most accepts per
+  millisecond first.
+* The acceptance study at the default deadline, durations free (slowing down allowed): the
+  share accepted directly / after each fallback / after slowing down, the misses, the latency
+  of every call (rejects included; a histogram in ``docs/retarget_latency.png``), and the
+  accepted duration over the oracle's minimum.
+* The oracle: per grid goal a free-time DirCol (minimum time, N = 40, the same joint, speed and
+  torque limits, the torque limits reduced by the check's feedback reserve: the smallest
+  joint's median share of its limit on the demo request; cached on disk).  It is a relaxation
+  of what the check accepts (nominal torques, the least reserve), so its minimum duration is
+  a lower bound and its "feasible" an upper bound of what any checked motion can do.
+* False accepts: closed-loop simulations of accepted motions (slowed ones included) under
+  disturbances inside the assumed class; a commanded torque above its proven bound counts.
 """
 
 from __future__ import annotations
 
-import itertools
+import hashlib
+import json
 import math
+import os
+import pathlib
+import subprocess
+import sys
 import time
 
 import numpy as np
 
 from deformopt import collocation
-from deformopt.errors import DeformoptError, InputError
-from deformopt.retarget import FallbackKind, Retargeter, RetargetSettings
+from deformopt.errors import DeformoptError
+from deformopt.retarget import DEFAULT_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 from deformopt.simulate import Disturbance
 
+from _retarget_grid import CASES, goal_grid
 from _timing import percentiles
 
-CASES = {
-    "planar3dof": dict(start=np.array([0.0, 0.30, math.pi / 4]), goal=np.array([-0.23, 0.56, 0.64]), goal_vel=np.zeros(3)),
-    "scara": dict(start=np.array([0.8, 0.3]), goal=np.array([0.2, 0.85]), goal_vel=np.zeros(2)),
-}
-
-
-def _goal_grid(name: str, quick: bool):
-    if name == "planar3dof":
-        xs, ys = np.linspace(-0.30, 0.30, 4 if quick else 8), np.linspace(0.30, 0.60, 3 if quick else 6)
-        phis = [0.64, math.pi / 4] if quick else [0.5, 0.64, math.pi / 4]
-        vels = [np.zeros(3), np.array([-0.2, 0.2, 0.0])]
-        return [(np.array([x, y, p]), v) for x, y, p, v in itertools.product(xs, ys, phis, vels)]
-    xs, ys = np.linspace(-0.55, 0.9, 5 if quick else 12), np.linspace(0.3, 0.95, 4 if quick else 8)
-    vels = [np.zeros(2), np.array([0.0, 0.2])]
-    return [(np.array([x, y]), v) for x, y, v in itertools.product(xs, ys, vels)]
+HERE = pathlib.Path(__file__).resolve().parent
+FIGURE = HERE.parent / "docs" / "retarget_latency.png"
 
 
 def _constraints(rt):
@@ -46,20 +51,89 @@ def _constraints(rt):
     return collocation.Constraints(torque_reserve=reserve)
 
 
-def _dircol_check(rt, start, goal, goal_vel, duration, cons, warm=None):
-    """Solve DirCol for the boundary states and run the same check on the optimum."""
-    try:
-        res = collocation.solve(rt.robot, start, goal, goal_vel=goal_vel, cost="energy", duration=duration, N=40, constraints=cons, warm=warm)
-    except InputError:  # e.g. a boundary velocity beyond the speed limits: no motion exists
-        return None, False
-    if res.status.name != "CONVERGED":
-        return res, False
-    _, report, kin = rt.check_optimum(res)  # the same check as retarget's, on the finest pieces
-    return res, bool(report.accepted) and not kin
+def _cache_dir() -> pathlib.Path:
+    root = pathlib.Path(os.environ.get("DEFORMOPT_CACHE_DIR", pathlib.Path.home() / ".cache" / "deformopt"))
+    path = root / "oracle"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _reserve(rt) -> float:
+    """The check's feedback reserve as a fraction of the torque limit: the smallest joint's
+    median over the demo request's intervals (the oracle's ``torque_reserve``)."""
+    case = CASES[rt.robot.name]
+    rep = rt(case["start"], case["goal"], goal_vel=case["goal_vel"], deadline=math.inf).report
+    share = np.asarray(rep.terms)[1] / np.asarray(rep.limit)
+    return float(np.min(np.median(share, axis=0)))
+
+
+def _oracle(rt, goals, reserve: float) -> dict:
+    """Minimum duration (s) per goal index, or None where the free-time DirCol finds no motion;
+    cached on disk by robot fingerprint, reserve and goals."""
+    start = CASES[rt.robot.name]["start"]
+    ident = json.dumps([rt.robot.fingerprint(), round(reserve, 6), start.tolist(), [[g.tolist(), v.tolist()] for g, v in goals]])
+    path = _cache_dir() / f"{rt.robot.name}-{hashlib.sha256(ident.encode()).hexdigest()[:16]}.json"
+    if path.exists():
+        return {int(k): v for k, v in json.loads(path.read_text()).items()}
+    cons = collocation.Constraints(torque_reserve=reserve)
+    out = {}
+    for i, (goal, gv) in enumerate(goals):
+        best = None
+        for guess in (1.0, 3.0):  # a second initial duration where the first does not converge
+            try:
+                res = collocation.solve(rt.robot, start, goal, goal_vel=gv, cost="time", duration=guess, N=40, constraints=cons)
+            except DeformoptError:  # a boundary state no motion can have
+                break
+            if res.status.name == "CONVERGED":
+                best = float(res.duration)
+                break
+        out[i] = best
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out))
+    tmp.replace(path)
+    return out
+
+
+def _baseline_accept_path(quick: bool) -> dict:
+    """Per robot: (this code's, the baseline's) grid-accept-path p50 (s), each the better of two
+    subprocess runs, interleaved so both see the same machine."""
+    base = os.environ.get("DEFORMOPT_BASELINE_SRC", "/work/main/src")
+    here = str(HERE.parent / "src")
+    if not pathlib.Path(base).is_dir():
+        return {}
+    got = {}
+    for name in CASES:
+        runs = {here: [], base: []}
+        for _ in range(2):
+            for src in (base, here):
+                env = {**os.environ, "PYTHONPATH": f"{src}{os.pathsep}{HERE}"}
+                cmd = [sys.executable, str(HERE / "_accept_path.py"), name, "quick" if quick else "full"]
+                out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, check=True).stdout.strip().splitlines()[-1]
+                runs[src].append(float(np.median(json.loads(out)["p50s"])))
+        got[name] = (min(runs[here]), min(runs[base]))
+    return got
+
+
+def _order_study(rt, failed: list) -> list:
+    """Each fallback step alone after the direct check, on the goals the direct check fails:
+    (step, accepted, tried, median ms per goal)."""
+    out = []
+    start = CASES[rt.robot.name]["start"]
+    for kind in (k for k in DEFAULT_ORDER if k not in (FallbackKind.DIRECT, FallbackKind.RESOLVE)):
+        alone = Retargeter(rt.library, settings=RetargetSettings(order=(FallbackKind.DIRECT, kind), deadline=None))
+        got, cost = 0, []
+        for goal, gv in failed:
+            r = alone(start, goal, goal_vel=gv)
+            got += int(r.accepted)
+            cost.append(sum(f.seconds for f in r.fallbacks if f.kind is kind))
+        out.append((kind, got, len(failed), float(np.median(cost)) * 1e3 if cost else float("nan")))
+    return out
 
 
 def rows(quick: bool) -> list[dict]:
     out = []
+    latencies = {}
+    deadline = RetargetSettings().deadline
     for name, case in CASES.items():
         rt = Retargeter(name, settings=RetargetSettings(warm=False))
         t0 = time.perf_counter()
@@ -71,10 +145,6 @@ def rows(quick: bool) -> list[dict]:
         assert res.accepted, res.reason
         st = percentiles(call, repeat=30 if quick else 200, warmup=3)
         out.append({"name": f"{name}: accept path (validate, query, deform, check)", "value": st["p50"] * 1e6, "unit": "us", "goal": "p50 <= 200 us", "note": f"p99 {st['p99'] * 1e6:.0f} us (goal <= 1 ms); K = {res.trajectory.n_intervals} intervals"})
-        dd = percentiles(lambda: rt.deformer(res.entry).deform(case["start"], case["goal"], None, case["goal_vel"]), repeat=200, warmup=5)
-        ck = percentiles(lambda: rt.checker.check(res.trajectory), repeat=30 if quick else 100, warmup=3)
-        out.append({"name": f"{name}:   of which deform + bounds", "value": dd["p50"] * 1e6, "unit": "us"})
-        out.append({"name": f"{name}:   of which torque check", "value": ck["p50"] * 1e6, "unit": "us", "goal": "p50 <= 100 us"})
 
         # DirCol re-solves for the same boundary states: cold, and warm from the entry's neighbour.
         cons = _constraints(rt)
@@ -92,62 +162,77 @@ def rows(quick: bool) -> list[dict]:
             collocation.solve(rt.robot, case["start"], case["goal"], goal_vel=case["goal_vel"], cost="energy", duration=dur, N=40, constraints=cons, warm=neighbour)
             warm.append(time.perf_counter() - t0)
         c, w = float(np.median(cold)), float(np.median(warm))
-        out.append({"name": f"{name}: DirCol re-solve, cold (N = 40, same states)", "value": c * 1e3, "unit": "ms"})
-        out.append({"name": f"{name}: DirCol re-solve, warm from the entry's states", "value": w * 1e3, "unit": "ms"})
-        out.append({"name": f"{name}: speed-up of retarget over cold DirCol", "value": c / st["p50"], "unit": "x", "goal": ">= 1000x"})
-        out.append({"name": f"{name}: speed-up of retarget over warm DirCol", "value": w / st["p50"], "unit": "x", "goal": ">= 100x"})
+        out.append({"name": f"{name}: DirCol re-solve, cold / warm (N = 40, same states)", "value": c * 1e3, "unit": "ms", "note": f"warm {w * 1e3:.1f} ms"})
 
-        # The acceptance study.
-        goals = _goal_grid(name, quick)
-        counts = {k: 0 for k in ("direct", "retune", "segments", "next_entry", "rejected")}
-        times = {k: [] for k in counts}
-        accepted, rejected = [], []
-        for goal, gv in goals:
-            try:
-                r = rt(case["start"], goal, goal_vel=gv)
-            except DeformoptError:  # unreachable grid points are not retarget requests
-                continue
-            kind = r.fallbacks[-1].kind.value if r.accepted else "rejected"
-            counts[kind] += 1
-            times[kind].append(r.timings.total)
-            (accepted if r.accepted else rejected).append((goal, gv, r))
-        n = sum(counts.values())
-        # The accept path over the grid (warm caches): every directly accepted goal, timed again.
-        direct = [(g, gv) for g, gv, r in accepted if len(r.fallbacks) == 1][: 30 if quick else None]
-        per_goal = [percentiles(lambda g=g, gv=gv: rt(case["start"], g, goal_vel=gv), repeat=5, warmup=1)["p50"] for g, gv in direct]
-        if per_goal:
-            g50, g99 = np.percentile(per_goal, [50, 99])
-            out.append({"name": f"{name}: accept path over the grid's direct accepts", "value": g50 * 1e6, "unit": "us", "goal": "p50 <= 200 us",
-                        "note": f"p99 {g99 * 1e6:.0f} us (goal <= 1 ms) over {len(per_goal)} goals"})
-            out.append({"name": f"{name}: speed-up over cold / warm DirCol at the grid p50", "value": c / g50, "unit": "x", "goal": ">= 1000x",
-                        "note": f"{w / g50:.0f}x over warm (goal >= 100x)"})
-        for k, v in counts.items():
-            note = f"median {np.median(times[k]) * 1e3:.1f} ms per call" if times[k] else ""
-            out.append({"name": f"{name}: acceptance study ({n} goals): {k.replace('_', ' ')}", "value": 100.0 * v / max(n, 1), "unit": "%", "note": note})
-        # Missed opportunities: does a full DirCol re-solve pass the same check?
-        # (boundary states beyond the speed limits admit no motion at all: not an opportunity)
-        sample = [item for item in rejected if item[2].entry is not None][: 6 if quick else 30]
-        missed = sum(_dircol_check(rt, case["start"], g, gv, float(rt.library[r.entry].duration), cons)[1] for g, gv, r in sample)
-        out.append({"name": f"{name}: missed opportunities (rejected, DirCol passes)", "value": 100.0 * missed / max(len(sample), 1), "unit": "%", "note": f"{missed} of {len(sample)} rejected goals re-solved"})
-        # The opt-in re-solve fallback on the same rejected goals.
+        # The oracle (cached), then the study: a warm-up pass over the grid (first uses of new
+        # batch sizes), then the timed pass at the default deadline, durations free.
+        goals = goal_grid(name, quick)
+        reserve = _reserve(rt)
         t0 = time.perf_counter()
-        rs = Retargeter(rt.library, settings=RetargetSettings(resolve=True))
-        build = time.perf_counter() - t0
-        got, took = 0, []
-        for g, gv, _ in sample:
-            t0 = time.perf_counter()
-            got += int(rs(case["start"], g, goal_vel=gv).accepted)
-            took.append(time.perf_counter() - t0)
-        if took:
-            out.append({"name": f"{name}: opt-in DirCol re-solve on those rejected goals: accepted", "value": 100.0 * got / len(took), "unit": "%",
-                        "note": f"{got} of {len(took)}; median {np.median(took) * 1e3:.0f} ms per call; NLP built in {build:.1f} s"})
-        # False accepts: closed loop under the assumed disturbance class.
+        oracle = _oracle(rt, goals, reserve)
+        out.append({"name": f"{name}: oracle (free-time DirCol per goal, cached)", "value": sum(v is not None for v in oracle.values()), "unit": "goals",
+                    "note": f"feasible of {len(goals)} grid goals; torque reserve {100 * reserve:.1f} % of the limits; {time.perf_counter() - t0:.1f} s"})
+        for _ in range(2):
+            results, lat = {}, []
+            for i, (goal, gv) in enumerate(goals):
+                t0 = time.perf_counter()
+                try:
+                    r = rt(case["start"], goal, goal_vel=gv)
+                except DeformoptError:  # unreachable grid points are not retarget requests
+                    continue
+                lat.append(time.perf_counter() - t0)
+                results[i] = r
+        lat = np.array(lat)
+        latencies[name] = lat
+        p50, p99, mx = np.percentile(lat, [50, 99, 100])
+        out.append({"name": f"{name}: call latency over the grid, rejects included ({len(lat)} calls, deadline {deadline * 1e3:g} ms)", "value": p99 * 1e3, "unit": "ms",
+                    "goal": f"p99 <= {deadline * 1e3 + 1:g} ms", "note": f"p50 {p50 * 1e3:.2f} ms, max {mx * 1e3:.2f} ms (goal <= {deadline * 1e3 + 2:g} ms)"})
+        kinds = {}
+        for r in results.values():
+            k = r.fallbacks[-1].kind.value if r.accepted else r.status.value
+            kinds[k] = kinds.get(k, 0) + 1
+        n = len(results)
+        for k in [k.value for k in DEFAULT_ORDER] + [s.value for s in RetargetStatus if s is not RetargetStatus.ACCEPTED]:
+            if k in kinds:
+                out.append({"name": f"{name}: acceptance study ({n} goals, default settings): {k.replace('_', ' ')}", "value": 100.0 * kinds[k] / n, "unit": "%", "note": f"{kinds[k]} goals"})
+        feasible = [i for i in results if oracle.get(i) is not None]
+        missed = [i for i in feasible if not results[i].accepted]
+        out.append({"name": f"{name}: misses: oracle-feasible goals not accepted", "value": 100.0 * len(missed) / max(len(feasible), 1), "unit": "%", "goal": "<= 2 %",
+                    "note": f"{len(missed)} of {len(feasible)}; {sum(r.accepted and oracle.get(i) is None for i, r in results.items())} accepted where the oracle found none"})
+        slowed = [results[i].duration / oracle[i] for i in feasible if results[i].accepted and results[i].time_scale > 1.0]
+        direct = [results[i].duration / oracle[i] for i in feasible if results[i].accepted and results[i].time_scale == 1.0]
+        if slowed:
+            out.append({"name": f"{name}: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed)), "unit": "x", "goal": "<= 1.3x",
+                        "note": f"{len(slowed)} goals, p90 {np.percentile(slowed, 90):.2f}x; unslowed accepts {np.median(direct):.2f}x" if direct else f"{len(slowed)} goals"})
+        # Without a deadline (what the chain finds given time), for comparison.
+        free = Retargeter(rt.library, settings=RetargetSettings(deadline=None))
+        unbounded = {i: free(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
+        miss_free = [i for i in feasible if not unbounded[i].accepted]
+        lat_free = np.array([r.timings.total for r in unbounded.values()])
+        out.append({"name": f"{name}: the same without a deadline: misses", "value": 100.0 * len(miss_free) / max(len(feasible), 1), "unit": "%",
+                    "note": f"{len(miss_free)} of {len(feasible)}; latency p99 {np.percentile(lat_free, 99) * 1e3:.1f} ms, max {lat_free.max() * 1e3:.1f} ms"})
+        # The order study, on the goals the direct check fails.
+        failed = [goals[i] for i, r in unbounded.items() if r.status is not RetargetStatus.BOUNDARY and not (r.accepted and r.fallbacks[-1].kind is FallbackKind.DIRECT)]
+        for kind, got, tried, ms in _order_study(rt, failed[: 12 if quick else None]):
+            out.append({"name": f"{name}: order study: {kind.value.replace('_', ' ')} alone after a failed direct check", "value": 100.0 * got / max(tried, 1), "unit": "%",
+                        "note": f"{got} of {tried} accepted; median {ms:.2f} ms per goal ({got / max(tried * ms, 1e-9):.3f} accepts per goal-ms)"})
+        # False accepts: closed loop under the assumed disturbance class, slowed motions included.
+        accepted = [r for r in results.values() if r.accepted]
+        sample = sorted(accepted, key=lambda r: -r.time_scale)[: 6 if quick else 40]
         false, sims = 0, 0
-        for g, gv, r in accepted[: 6 if quick else 40]:
+        for r in sample:
             delta = np.asarray(r.disturbance.bound, dtype=float)
             for dist in (Disturbance.bounded(delta, seed=sims), Disturbance.bang_bang(delta)):
                 log = r.simulate(disturbance=dist)
                 sims += 1
                 false += int(np.any(np.abs(log.tau_cmd) > r.torque_bound_at(log.t)))
-        out.append({"name": f"{name}: false accepts in closed loop", "value": false, "unit": "count", "goal": "0", "note": f"{sims} simulations of accepted motions"})
+        out.append({"name": f"{name}: false accepts in closed loop", "value": false, "unit": "count", "goal": "0",
+                    "note": f"{sims} simulations of {len(sample)} accepted motions ({sum(r.time_scale > 1 for r in sample)} slowed)"})
+    for name, (mine, base) in _baseline_accept_path(quick).items():
+        out.append({"name": f"{name}: accept path over the grid's direct accepts, this code / baseline (side by side)", "value": mine / base, "unit": "x", "goal": "<= 1.1x",
+                    "note": f"p50 {mine * 1e6:.0f} / {base * 1e6:.0f} us"})
+    from deformopt.plotting.retarget import plot_latency_histogram
+
+    FIGURE.parent.mkdir(exist_ok=True)
+    plot_latency_histogram(latencies, deadline, title="retarget latency over the acceptance grid (default settings)").savefig(FIGURE, dpi=110)
     return out

@@ -78,12 +78,13 @@ class FallbackKind(enum.Enum):
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
 
 
-#: The default chain, cheap steps likely to pass first: on the acceptance study of
-#: ``benchmarks/bench_retarget.py`` a next entry's check costs a fraction of a millisecond and
-#: passes most goals the nearest entry fails, a duration probe costs the same and passes most
-#: of the rest (the too-fast goals), while finer pieces and re-tuning cost milliseconds each
-#: and pass few goals the steps before them failed (the README's acceptance table).
-DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY, FallbackKind.SLOWER, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
+#: The default chain, the steps with the most accepts per millisecond first, as measured by the
+#: order study of ``benchmarks/bench_retarget.py`` (each step alone after a failed direct check,
+#: README "Retarget online"): the duration search passes most of the goals the nearest entry
+#: fails (all too-fast goals) at the cost of a few checks, the next entries pass most of the
+#: rest (deformations that cross a joint limit), finer pieces and re-tuning pass almost none
+#: and cost the most.
+DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
 
 
 class RetargetStatus(enum.Enum):
@@ -166,9 +167,10 @@ class RetargetSettings:
     deadline : float or None, s
         The search stops when this much time has passed since the call began and returns the
         motion found so far, or a reject saying that the deadline ended it
-        (:attr:`RetargetStatus.DEADLINE`); a unit of work (one check, one re-tuning, one
-        duration probe) is started only while time is left and when its recent worst cost fits,
-        so the call takes at most the deadline plus one unit.  Default 10 ms: one cycle of a
+        (:attr:`RetargetStatus.DEADLINE`).  The direct check always runs; every later unit of
+        work (one check, one re-tuning, one duration probe) is started only while time is left
+        and when the worst of its step's recent unit costs fits, so the call takes at most the
+        longer of the direct check and the deadline plus one unit.  Default 10 ms: one cycle of a
         100 Hz planning or supervisory loop, long enough for the direct check, every next
         entry and a duration search on the shipped libraries.  ``None`` (or ``math.inf``): no
         deadline.  Per call: ``rt(..., deadline=0.002)``.
@@ -184,6 +186,11 @@ class RetargetSettings:
         shortest passing one, if passing is monotone in the time scale (true of rest-to-rest
         motions: every torque term but gravity and the feedback term falls with the time
         scale, and the speed-dependent limits rise).  Default 0.02.
+    search_pieces : int
+        The duration search's probes use the check refined down to ``1 / search_pieces`` of an
+        interval (default 8): a probe that fails costs a fraction of a fully refined failing
+        check, and one that passes is sound all the same (it may end a few per cent above the
+        duration the full refinement would pass).
     max_time_scale : float
         The library's time scaling honours durations from ``1 / max_time_scale`` of its
         shortest entry to ``max_time_scale`` times its longest (default 20); a request outside
@@ -236,6 +243,7 @@ class RetargetSettings:
     allow_slower: bool = False
     max_duration: float | None = None
     slower_tolerance: float = 0.02
+    search_pieces: int = 8
     max_time_scale: float = 20.0
     entries: int = 8
     retune: bool = True
@@ -638,6 +646,7 @@ class Retargeter:
         # The "more segments" fallback is the same check with a finer refinement limit.
         self.checker = checker(st.max_pieces)
         self.refined_checker = checker(st.fallback_pieces) if st.fallback_pieces > st.max_pieces else None
+        self.search_checker = checker(min(max(st.search_pieces, st.pieces), st.max_pieces))
         self._deformers: dict = {}
         self.front = RequestFront(self.robot)  # the compiled request front (per-retargeter buffers)
         # The durations the library's time scaling honours (RetargetSettings.max_time_scale).
@@ -649,7 +658,6 @@ class Retargeter:
         # them fits before the deadline (a spike ages out after 16 units).
         self._unit_costs = {kind: collections.deque(maxlen=16) for kind in FallbackKind}
         self._steps = {
-            FallbackKind.DIRECT: self._direct_units,
             FallbackKind.NEXT_ENTRY: self._next_entry_units,
             FallbackKind.SLOWER: self._slower_units,
             FallbackKind.SEGMENTS: self._segments_units,
@@ -825,8 +833,11 @@ class Retargeter:
             return self._finish(call, RetargetStatus.BOUNDARY, call.too_fast, None, None, None)
         call.candidates = self.library.nearest_states(call.states, self.settings.entries)
         call.t_query = time.perf_counter()
+        out = self._entry_attempt(call, 0, FallbackKind.DIRECT)  # the first unit always runs
+        if out is not None:
+            return out
         costs, steps, end = self._unit_costs, self._steps, call.deadline_at
-        for kind in self.settings.order:
+        for kind in self.settings.order[1:]:
             recent = costs[kind]
             for unit in steps[kind](call):
                 now = time.perf_counter()
@@ -835,6 +846,7 @@ class Retargeter:
                     return self._reject(call)
                 if recent and now + max(recent) > end:  # this step's units do not fit: try the next step's
                     call.skipped.append(kind)
+                    recent.popleft()  # a skip forgets the oldest cost: a spike cannot bar a step for good
                     break
                 out = unit()
                 recent.append(time.perf_counter() - now)
@@ -843,9 +855,6 @@ class Retargeter:
         return self._reject(call)
 
     # ---- the steps: each yields its units of work (callables: an accepted result or None) ----
-
-    def _direct_units(self, call):
-        yield functools.partial(self._entry_attempt, call, 0, FallbackKind.DIRECT)
 
     def _next_entry_units(self, call):
         for rank in range(1, len(call.candidates)):
@@ -918,7 +927,9 @@ class Retargeter:
             why = "accepted directly" if kind is FallbackKind.DIRECT else f"accepted with library entry {idx} (rank {rank + 1} of the nearest)"
             return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, idx)
         ratio = report.worst_ratio
-        estimate = max(math.sqrt(ratio) if math.isfinite(ratio) and ratio > 0 else 1.0, factor)
+        # sqrt(ratio): the inertial and Coriolis terms fall as 1 / sigma^2; a limit already at zero
+        # (ratio inf) gives no estimate but the exact speeds' excess over their caps.
+        estimate = max(math.sqrt(ratio) if math.isfinite(ratio) and ratio > 0 else 1.25, factor)
         call.tried.append(_Tried(idx, deformed, report, not certain, slower_helps, estimate))
         return None
 
@@ -956,12 +967,12 @@ class Retargeter:
         a = time.perf_counter()
         deformed = self.deformer(tried.entry).deform_states(call.states, sigma * base)
         b = time.perf_counter()
-        report = self.checker.check(deformed)
+        report = self.search_checker.check(deformed)
         c = time.perf_counter()
         call.spent_deform += b - a
         call.spent_check += c - b
         scale = sigma * base / call.duration if call.duration is not None else sigma
-        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, self.settings.max_pieces, c - a, scale)
+        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, self.search_checker.max_subdivide, c - a, scale)
         search.update(sigma, passed, report.worst_ratio, deformed, report, stuck=not passed and not slower_helps)
         if not search.found:
             return None
@@ -1102,7 +1113,7 @@ class _ScaleSearch:
         self.lo, self.lo_ratio, self.cap, self.tol = 1.0, ratio, cap, tol
         self.hi = self.hi_ratio = self.hi_deformed = self.hi_report = None
         self._next = min(cap, max(estimate * (1.0 + tol), 1.0 + tol))
-        self.done = self.found = cap <= 1.0
+        self.done, self.found = cap <= 1.0, False  # no room above the requested duration
 
     def next(self) -> float:
         return self._next

@@ -19,10 +19,12 @@ def _vector(text: str | None, name: str):
         raise InputError(f"--{name} must be comma-separated numbers like 0.1,0.4,0.7, got {text!r}") from None
 
 
-def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False):
+def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False, deadline: float | None = None):
     from ..retarget import Retargeter, RetargetSettings
 
-    return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance, settings=RetargetSettings(resolve=resolve))
+    # A re-solve takes longer than the default deadline: with --resolve and no --deadline, none.
+    settings = RetargetSettings(resolve=resolve) if deadline is None and not resolve else RetargetSettings(resolve=resolve, deadline=deadline)
+    return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance, settings=settings)
 
 
 def _retarget(args) -> int:
@@ -34,16 +36,23 @@ def _retarget(args) -> int:
         if robot.home is None:
             raise InputError(f"robot {robot.name!r} has no home pose; give --start")
         start = robot.home
-    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve)
-    res = rt(start, _vector(args.goal, "goal"), _vector(args.start_vel, "start-vel"), _vector(args.goal_vel, "goal-vel"), args.duration)
+    deadline = None if args.deadline is None else args.deadline * 1e-3
+    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve, deadline)
+    res = rt(start, _vector(args.goal, "goal"), _vector(args.start_vel, "start-vel"), _vector(args.goal_vel, "goal-vel"), args.duration,
+             allow_slower=args.allow_slower, max_duration=args.max_duration)
     if args.json:
         print(json.dumps(res.to_dict(samples=args.samples), indent=2))
     else:
         print(f"{robot.name}: {'ACCEPTED' if res.accepted else 'REJECTED'} — {res.reason}")
         print(f"  entry {res.entry}, gains kp = {np.round(res.gains.kp, 1).tolist()}, kv = {np.round(res.gains.kv, 1).tolist()}")
         for f in res.fallbacks:
-            print(f"  {f.kind.value:<10} entry {f.entry:>4} pieces {f.pieces:>3}: {'pass' if f.accepted else 'fail'}  {f.detail}  ({f.seconds * 1e6:.0f} us)")
+            scale = f" x{f.time_scale:.3f}" if f.kind.value == "slower" else ""
+            print(f"  {f.kind.value:<10} entry {f.entry:>4} pieces {f.pieces:>3}{scale}: {'pass' if f.accepted else 'fail'}  {f.detail}  ({f.seconds * 1e6:.0f} us)")
         print(f"  time: {res.timings.total * 1e6:.0f} us (deform {res.timings.deform * 1e6:.0f}, check {res.timings.check * 1e6:.0f}, re-tune {res.timings.retune * 1e6:.0f})")
+        if res.accepted and res.time_scale != 1.0:
+            print(f"  slowed down: {res.duration:.4g} s ({res.time_scale:.3f}x)")
+        if not res.accepted and res.feasible_duration is not None:
+            print(f"  feasible duration: {res.feasible_duration:.4g} s (accept it with --allow-slower --max-duration {res.feasible_duration:.4g})")
     if args.csv and res.accepted:
         res.to_csv(args.csv)
     if args.plot:
@@ -66,7 +75,10 @@ def register(sub) -> None:
     p.add_argument("--goal-vel", help="goal velocity (default rest)")
     p.add_argument("--start", help="start pose (default the robot's home pose)")
     p.add_argument("--start-vel", help="start velocity (default rest)")
-    p.add_argument("--duration", type=float, help="motion time in s (default the library entry's)")
+    p.add_argument("--duration", type=float, help="motion time in s (default the library entry's, and a slower one is accepted when needed)")
+    p.add_argument("--allow-slower", action="store_true", help="with --duration: accept a longer duration up to --max-duration")
+    p.add_argument("--max-duration", type=float, help="the longest duration a slower motion may take, s")
+    p.add_argument("--deadline", type=float, help="answer within this many ms (default 10; the search stops there)")
     p.add_argument("--library", help="path to a library (default the shipped one)")
     p.add_argument("--mode", choices=("linf", "paper"), default="linf", help="tracking-error bound (default linf)")
     p.add_argument("--disturbance", help="disturbance bound: per joint rad/s^2 (linf) or d (paper)")

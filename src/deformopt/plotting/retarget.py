@@ -8,7 +8,7 @@ matplotlib.use(matplotlib.get_backend())  # never force a GUI backend; Agg in he
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_retarget"]
+__all__ = ["plot_latency_histogram", "plot_retarget"]
 
 
 def plot_retarget(result, sim_log=None, *, title: str | None = None):
@@ -60,4 +60,39 @@ def plot_retarget(result, sim_log=None, *, title: str | None = None):
         for j in range(n):
             axes[j + 1].text(0.5, 0.5, "rejected:\nno trajectory", ha="center", va="center", transform=axes[j + 1].transAxes)
             axes[j + 1].set_axis_off()
+    return fig
+
+
+def plot_latency_histogram(latencies: dict, deadline: float, *, title: str | None = None):
+    """Histogram of retarget call latencies per robot, with the deadline and the goals.
+
+    Parameters
+    ----------
+    latencies : dict of str to (M,) array
+        Call latencies (s) per robot name, rejects included.
+    deadline : float, s
+        The deadline the calls ran with (drawn with the goals: deadline + 1 ms for the p99 and
+        deadline + 2 ms for the maximum).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    fig, ax = plt.subplots(figsize=(7.5, 3.8), constrained_layout=True)
+    values = {k: np.asarray(v, dtype=float) * 1e3 for k, v in latencies.items()}
+    top = max([float(v.max()) for v in values.values() if v.size] + [deadline * 1e3 + 3.0])
+    bins = np.logspace(np.log10(0.03), np.log10(top * 1.1), 60)
+    for i, (name, v) in enumerate(values.items()):
+        p99 = np.percentile(v, 99) if v.size else float("nan")
+        ax.hist(v, bins=bins, histtype="step", lw=1.6, color=f"C{i}", label=f"{name}: p50 {np.median(v):.2f}, p99 {p99:.2f}, max {v.max():.2f} ms")
+    d = deadline * 1e3
+    ax.axvline(d, color="k", lw=1.2, label=f"deadline {d:g} ms")
+    ax.axvline(d + 1.0, color="k", ls="--", lw=1, label="p99 goal (deadline + 1 ms)")
+    ax.axvline(d + 2.0, color="k", ls=":", lw=1, label="max goal (deadline + 2 ms)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("call latency [ms] (acceptance grid, rejects included)")
+    ax.set_ylabel("calls")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(title or "retarget latency")
     return fig

@@ -1,0 +1,150 @@
+"""retarget(): the deadline, the duration search (a slower feasible motion) and odd requests."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from deformopt.errors import InputError
+from deformopt.retarget import FallbackKind, Retargeter, RetargetSettings, RetargetStatus
+
+START = np.array([0.8, 0.3])
+TOO_FAST = np.array([-0.55, 0.3])  # the nearest entries' 2 s is too fast for the drives on this long swing
+
+
+@pytest.fixture(scope="module")
+def scara():
+    return Retargeter("scara", settings=RetargetSettings(deadline=None))
+
+
+def _closed_loop_inside_limits(res):
+    delta = np.asarray(res.disturbance.bound, dtype=float)
+    from deformopt.simulate import Disturbance
+
+    for log in (res.simulate(seed=3), res.simulate(disturbance=Disturbance.bang_bang(delta))):
+        assert np.all(np.abs(log.tau_cmd) <= res.torque_bound_at(log.t))
+        lo, hi = res.robot.torque_limits(log.qd_true)
+        assert np.all(log.tau_cmd <= hi + 1e-9) and np.all(log.tau_cmd >= lo - 1e-9)
+        assert not log.saturated.any()
+
+
+def test_a_too_fast_goal_passes_at_the_shortest_time_scale_and_is_sound(scara):
+    at_entry = Retargeter(scara.library, settings=RetargetSettings(order=("direct", "next_entry"), deadline=None))(START, TOO_FAST)
+    assert not at_entry.accepted and at_entry.feasible_duration is None  # no entry passes at its own duration
+    res = scara(START, TOO_FAST)
+    assert res.accepted and res.status is RetargetStatus.ACCEPTED and res.fallbacks[-1].kind is FallbackKind.SLOWER
+    entry_duration = scara.library[res.entry].duration
+    assert res.time_scale > 1.0 and res.duration == pytest.approx(res.time_scale * entry_duration, rel=1e-12)
+    assert res.feasible_duration == pytest.approx(res.duration, rel=1e-12)
+    # Shortest within the tolerance: the same entry at duration / (1 + tol) fails the same check.
+    tol = scara.settings.slower_tolerance
+    states = np.array([START, TOO_FAST, np.zeros(2), np.zeros(2)])
+    shorter = scara.deformer(res.entry).deform_states(states, res.duration / (1.0 + tol))
+    assert not scara.search_checker.check(shorter).accepted
+    again = scara.search_checker.check(scara.deformer(res.entry).deform_states(states, res.duration))
+    assert again.accepted and again.worst_ratio <= 1.0
+    # every time scale tried is recorded, and the accepted one is the smallest that passed
+    probes = [f for f in res.fallbacks if f.kind is FallbackKind.SLOWER]
+    assert len(probes) >= 2 and min(f.time_scale for f in probes if f.accepted) == pytest.approx(res.time_scale)
+    np.testing.assert_allclose(res.x[[0, -1]], [START, TOO_FAST], atol=1e-9)
+    _closed_loop_inside_limits(res)
+
+
+def test_allow_slower_false_never_returns_a_longer_motion(scara):
+    rng = np.random.default_rng(5)
+    reg = scara.library.region
+    seen_feasible = 0
+    for _ in range(25):
+        goal = rng.uniform(reg.x_min, reg.x_max)
+        try:
+            res = scara(START, goal, duration=2.0)
+        except InputError:
+            continue
+        if res.accepted:
+            assert res.duration == pytest.approx(2.0, rel=1e-12) and res.time_scale == 1.0
+        elif res.feasible_duration is not None:
+            seen_feasible += 1
+            assert res.feasible_duration > 2.0 and "allow_slower=True" in res.reason
+    assert seen_feasible >= 1  # the grid has goals too fast at 2 s
+    res = scara(START, TOO_FAST, duration=2.0)
+    assert not res.accepted and res.trajectory is None and res.feasible_duration > 2.0
+    slower = scara(START, TOO_FAST, duration=2.0, allow_slower=True, max_duration=10.0)
+    assert slower.accepted and 2.0 < slower.duration <= 10.0
+    assert slower.duration == pytest.approx(res.feasible_duration, rel=1e-9)
+    capped = scara(START, TOO_FAST, duration=2.0, allow_slower=True, max_duration=2.05)
+    assert not capped.accepted and "beyond max_duration" in capped.reason
+    with pytest.raises(InputError, match="max_duration"):
+        scara(START, TOO_FAST, duration=2.0, allow_slower=True)
+
+
+def test_a_deadline_that_is_hit_gives_a_reject_naming_it(scara):
+    res = scara(START, TOO_FAST, deadline=1e-6)
+    assert not res.accepted and res.status is RetargetStatus.DEADLINE and res.trajectory is None
+    assert "deadline (0.001 ms) ended the search after 1 attempts" in res.reason
+    assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT]  # the direct check always runs
+    assert "slower" in res.reason.split("not run or not finished:")[1]
+    tight = Retargeter(scara.library, settings=RetargetSettings(deadline=1e-6))
+    assert tight(START, TOO_FAST).status is RetargetStatus.DEADLINE  # the settings' deadline
+    assert tight(START, TOO_FAST, deadline=math.inf).accepted  # overridden per call
+
+
+def test_the_order_is_one_setting():
+    with pytest.raises(InputError, match="start with 'direct'"):
+        RetargetSettings(order=("next_entry", "direct"))
+    with pytest.raises(InputError, match="order"):
+        RetargetSettings(order=("direct", "faster"))
+    st = RetargetSettings(order=("direct", "next_entry"))
+    assert st.order == (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY)
+
+
+def test_a_boundary_velocity_beyond_the_limits_is_rejected_at_once_at_any_duration(scara):
+    res = scara(START, [0.2, 0.85], goal_vel=[0.0, 3.0])
+    assert res.status is RetargetStatus.BOUNDARY and res.fallbacks == () and res.feasible_duration is None
+    assert "at any duration" in res.reason
+
+
+@pytest.mark.parametrize("bad", ["1", [1.0], 1 + 0j, np.array([1.0, 2.0]), True, np.bool_(True), float("nan"), 0.0])
+def test_odd_durations_are_input_errors(scara, bad):
+    with pytest.raises(InputError, match="duration"):
+        scara(START, [0.2, 0.85], duration=bad)
+
+
+def test_durations_beyond_the_time_scaling_are_refused_with_the_limit(scara):
+    lo, hi = scara.duration_range
+    assert hi == pytest.approx(scara.settings.max_time_scale * 2.0)  # the shipped SCARA entries take 2 s at most
+    with pytest.raises(InputError, match=f"{hi:.4g}"):
+        scara(START, [0.2, 0.85], duration=1e9)
+    with pytest.raises(InputError, match="outside"):
+        scara(START, [0.2, 0.85], duration=lo / 2)
+    assert scara(START, [0.2, 0.85], duration=np.float32(2.0)).duration == pytest.approx(2.0)
+    assert scara(START, [0.2, 0.85], duration=np.array(2.0)).duration == pytest.approx(2.0)
+
+
+def test_complex_and_masked_goals_are_refused(scara):
+    with pytest.raises(InputError, match="complex"):
+        scara(START, np.array([0.2 + 0.1j, 0.85]))
+    with pytest.raises(InputError, match="complex"):
+        scara(START, [0.2, 0.85], goal_vel=np.array([0j, 0j]))
+    with pytest.raises(InputError, match="masked"):
+        scara(START, np.ma.array([0.2, 0.85], mask=[False, True]))
+    with pytest.raises(InputError, match="masked"):
+        scara(np.ma.array(START), [0.2, 0.85])
+    with pytest.raises(InputError, match="real numbers"):
+        scara(START, ["0.2", "0.85"])
+    res = scara(START, [0, 1])  # integers are real numbers
+    assert res.goal.dtype == float and np.array_equal(res.goal, [0.0, 1.0])
+
+
+def test_cli_reports_the_feasible_duration_and_refuses_huge_durations(capsys):
+    from deformopt.cli import main
+
+    rc = main(["retarget", "scara", "--goal", "-0.55,0.3", "--duration", "2", "--deadline", "60000"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "feasible duration" in out
+    rc = main(["retarget", "scara", "--goal", "-0.55,0.3", "--duration", "2", "--allow-slower", "--max-duration", "10", "--deadline", "60000"])
+    assert rc == 0 and "ACCEPTED" in capsys.readouterr().out
+    rc = main(["retarget", "scara", "--goal", "0.2,0.85", "--duration", "1e9", "--csv", "never.csv"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "time scaling honours" in err
