@@ -118,9 +118,9 @@ _COMPILED: dict = {}
 
 
 class RequestFront:
-    """:func:`front_function` compiled once per robot model and process, bound to buffers of
-    its own (one front per retargeter: the buffers are per-call state, not shareable between
-    threads).
+    """:func:`front_function` compiled once per robot model and process
+    (:class:`deformopt.compiled.RowEvaluator`, whose buffers are per thread: fronts and threads
+    share it safely).
 
     Parameters
     ----------
@@ -128,19 +128,21 @@ class RequestFront:
     """
 
     def __init__(self, robot):
-        from .feasibility import _Evaluator as CompiledFunction  # replaced by the public class of the compiled-function module
+        from .compiled import RowEvaluator
 
         key = robot.fingerprint()
         if key not in _COMPILED:
-            _COMPILED[key] = CompiledFunction(front_function(robot), jit=True)
+            _COMPILED[key] = RowEvaluator(front_function(robot), jit=True)
         self.dof = robot.dof
-        self._in, self._run, self._out = _COMPILED[key].with_fixed(np.zeros(0)).batch(1)
+        self._evaluator = _COMPILED[key]
 
     def joint_states(self, states: np.ndarray) -> "np.ndarray | None":
         """The front's row (q_start, q_goal, qd_start, qd_goal, flag, fast) for the boundary
-        states (4, dim), a view valid until the next call, or None when it flags a pose
-        (outside the workspace or the joint limits, near a singularity, or not finite)."""
-        self._in[0] = states.ravel()
-        self._run()
-        row = self._out[0]
+        states (4, dim), a view of this thread's buffer valid until its next call, or None when
+        it flags a pose (outside the workspace or the joint limits, near a singularity, or not
+        finite)."""
+        z, run, res = self._evaluator.batch(1)  # this thread's buffers (a shared retargeter is safe)
+        z[0] = states.ravel()
+        run()
+        row = res[0]
         return None if row[4 * self.dof] != 0 else row
