@@ -28,7 +28,7 @@ def main(name: str, quick: bool) -> None:
             r = rt(case["start"], goal, goal_vel=gv)
         except DeformoptError:
             continue
-        if r.accepted and len(r.fallbacks) == 1:
+        if r.accepted and r.reason == "accepted directly":  # (the same text in both versions)
             direct.append((goal, gv))
     per_goal = []
     for goal, gv in direct:

@@ -71,7 +71,7 @@ def _oracle(rt, goals, reserve: float) -> dict:
     """Minimum duration (s) per goal index, or None where the free-time DirCol finds no motion;
     cached on disk by robot fingerprint, reserve and goals."""
     start = CASES[rt.robot.name]["start"]
-    ident = json.dumps([rt.robot.fingerprint(), round(reserve, 6), start.tolist(), [[g.tolist(), v.tolist()] for g, v in goals]])
+    ident = json.dumps([rt.robot.fingerprint(), round(reserve, 4), start.tolist(), [[g.tolist(), v.tolist()] for g, v in goals]])
     path = _cache_dir() / f"{rt.robot.name}-{hashlib.sha256(ident.encode()).hexdigest()[:16]}.json"
     if path.exists():
         return {int(k): v for k, v in json.loads(path.read_text()).items()}

@@ -598,6 +598,19 @@ class Retargeter:
         kinematics and limits are the same.  The stored trajectories are then no longer optimal
         for the model, but every deformation is still checked with *this* model, so an accept
         stays sound; the robot constants are recomputed for it (about a second).
+
+    Attributes
+    ----------
+    checker, refined_checker, search_checker : deformopt.feasibility.FeasibilityChecker
+        The check of the entries (``max_pieces``), of the "more segments" step
+        (``fallback_pieces``; None when off) and of the duration probes (``search_pieces``).
+    front : deformopt.retarget_front.RequestFront
+        The compiled request front (both ends' IK, joint speeds and limit flags in one call).
+    duration_range : (float, float), s
+        The durations a request may ask for (``RetargetSettings.max_time_scale``).
+
+    A retargeter keeps no per-call state (the chain's state lives in the call), except the
+    recent unit costs per step that the deadline rule reads.
     """
 
     def __init__(
@@ -656,8 +669,9 @@ class Retargeter:
         self.duration_range = (min(spans) / st.max_time_scale, max(spans) * st.max_time_scale)
         # The recent costs (s) of one unit of each step: a unit is started only if the worst of
         # them fits before the deadline (a spike ages out after 16 units).
-        self._unit_costs = {kind: collections.deque(maxlen=16) for kind in FallbackKind}
+        self._unit_costs = {(kind, full): collections.deque(maxlen=16) for kind in FallbackKind for full in (False, True)}
         self._steps = {
+            FallbackKind.DIRECT: self._direct_units,
             FallbackKind.NEXT_ENTRY: self._next_entry_units,
             FallbackKind.SLOWER: self._slower_units,
             FallbackKind.SEGMENTS: self._segments_units,
@@ -837,9 +851,9 @@ class Retargeter:
         if out is not None:
             return out
         costs, steps, end = self._unit_costs, self._steps, call.deadline_at
-        for kind in self.settings.order[1:]:
-            recent = costs[kind]
-            for unit in steps[kind](call):
+        for kind in self.settings.order:
+            for key, unit in steps[kind](call):
+                recent = costs[key]
                 now = time.perf_counter()
                 if now >= end:
                     call.stopped = kind
@@ -856,21 +870,33 @@ class Retargeter:
 
     # ---- the steps: each yields its units of work (callables: an accepted result or None) ----
 
+    # (Each unit comes with the key of its cost record: the step, and whether it is a fully
+    # refined check, which costs far more than the others when it fails.)
+
+    def _direct_units(self, call):
+        """The nearest entry's fully refined check, when its coarse check (the call's first
+        unit) failed on a torque bound that finer pieces may bring under the limit."""
+        if call.tried and call.tried[0].needs_full:
+            yield (FallbackKind.DIRECT, True), functools.partial(self._full_attempt, call, call.tried[0], FallbackKind.DIRECT)
+
     def _next_entry_units(self, call):
         for rank in range(1, len(call.candidates)):
-            yield functools.partial(self._entry_attempt, call, rank, FallbackKind.NEXT_ENTRY)
+            yield (FallbackKind.NEXT_ENTRY, False), functools.partial(self._entry_attempt, call, rank, FallbackKind.NEXT_ENTRY)
+            tried = call.tried[-1] if call.tried else None
+            if tried is not None and tried.needs_full and tried.entry == call.candidates[rank][0]:
+                yield (FallbackKind.NEXT_ENTRY, True), functools.partial(self._full_attempt, call, tried, FallbackKind.NEXT_ENTRY)
 
     def _segments_units(self, call):
         if self.refined_checker is not None:
             for tried in list(call.tried):
                 if tried.fixable:
-                    yield functools.partial(self._refined_attempt, call, tried)
+                    yield (FallbackKind.SEGMENTS, True), functools.partial(self._refined_attempt, call, tried)
 
     def _retune_units(self, call):
         if self.settings.retune:
             for tried in list(call.tried):
                 if tried.fixable:
-                    yield functools.partial(self._retune_attempt, call, tried)
+                    yield (FallbackKind.RETUNE, False), functools.partial(self._retune_attempt, call, tried)
 
     def _slower_units(self, call):
         """The duration search, on the tried entries a longer duration may help, most promising
@@ -881,13 +907,13 @@ class Retargeter:
             base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
             search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance)
             while not search.done:
-                yield functools.partial(self._probe, call, tried, base, search)
+                yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search)
             if call.feasible_duration is not None:  # found (and not accepted): another entry is not searched
                 return
 
     def _resolve_units(self, call):
         if self._resolver is not None and call.candidates:
-            yield functools.partial(self._resolve_attempt, call)
+            yield (FallbackKind.RESOLVE, True), functools.partial(self._resolve_attempt, call)
 
     # ---- the units ----
 
@@ -896,8 +922,9 @@ class Retargeter:
         return float(t[-1] - t[0])
 
     def _attempt(self, call, kind, idx, deformed, report, pieces, seconds, time_scale=1.0):
-        """Record a check of ``deformed`` (Fallback, closest attempt); ``(passed, detail,
-        kinematic failure a longer duration may fix or not (None), certain-speed factor)``."""
+        """Record a check of ``deformed`` (its Fallback, and the closest attempt so far):
+        ``(passed, whether no gains or finer pieces can fix it, whether a longer duration may,
+        the exact speeds' largest excess over their caps)``."""
         ratio = report.worst_ratio
         if report.accepted:
             kin, slower_helps = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance)
@@ -914,24 +941,48 @@ class Retargeter:
         return passed, bool(kin or certain), slower_helps, factor
 
     def _entry_attempt(self, call, rank, kind):
+        """Deform entry ``rank`` of the nearest and check it, first refined down to
+        ``search_pieces`` only: a motion passing there passes the full check with the same
+        computation (the refinement stops where every interval passes), and a motion failing
+        there costs a fraction of a fully refined failing check; the full check is a unit of its
+        own (:meth:`_full_attempt`), run when finer pieces may still help and time is left."""
         idx = call.candidates[rank][0]
         a = time.perf_counter()
         deformed = self.deformer(idx).deform_states(call.states, call.duration)
         b = time.perf_counter()
-        report = self.checker.check(deformed)
+        checker = self.search_checker
+        report = checker.check(deformed)
         c = time.perf_counter()
         call.spent_deform += b - a
         call.spent_check += c - b
-        passed, certain, slower_helps, factor = self._attempt(call, kind, idx, deformed, report, self.settings.max_pieces, c - b)
+        passed, certain, slower_helps, factor = self._attempt(call, kind, idx, deformed, report, checker.max_subdivide, c - b)
         if passed:
-            why = "accepted directly" if kind is FallbackKind.DIRECT else f"accepted with library entry {idx} (rank {rank + 1} of the nearest)"
-            return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, idx)
-        ratio = report.worst_ratio
-        # sqrt(ratio): the inertial and Coriolis terms fall as 1 / sigma^2; a limit already at zero
-        # (ratio inf) gives no estimate but the exact speeds' excess over their caps.
-        estimate = max(math.sqrt(ratio) if math.isfinite(ratio) and ratio > 0 else 1.25, factor)
-        call.tried.append(_Tried(idx, deformed, report, not certain, slower_helps, estimate))
+            return self._accepted_entry(call, kind, rank, idx, deformed, report)
+        tried = _Tried(idx, rank, deformed, report, not certain, slower_helps, _estimate(report.worst_ratio, factor))
+        # Only a torque failure can change with finer pieces (a joint-range failure of a motion
+        # within its torque limits is the full check's verdict too: no interval is refined).
+        tried.needs_full = checker is not self.checker and not certain and not report.accepted
+        tried.full = checker is self.checker
+        call.tried.append(tried)
         return None
+
+    def _full_attempt(self, call, tried, kind):
+        """The fully refined check (``max_pieces``) of an entry whose coarse check failed."""
+        b = time.perf_counter()
+        report = self.checker.check(tried.deformed)
+        c = time.perf_counter()
+        call.spent_check += c - b
+        passed, certain, slower_helps, factor = self._attempt(call, kind, tried.entry, tried.deformed, report, self.settings.max_pieces, c - b)
+        if passed:
+            return self._accepted_entry(call, kind, tried.rank, tried.entry, tried.deformed, report)
+        tried.report, tried.full, tried.needs_full = report, True, False
+        tried.fixable, tried.slower_helps = not certain, slower_helps
+        tried.estimate = _estimate(report.worst_ratio, factor)
+        return None
+
+    def _accepted_entry(self, call, kind, rank, idx, deformed, report):
+        why = "accepted directly" if kind is FallbackKind.DIRECT else f"accepted with library entry {idx} (rank {rank + 1} of the nearest)"
+        return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, idx)
 
     def _refined_attempt(self, call, tried):
         b = time.perf_counter()
@@ -948,7 +999,7 @@ class Retargeter:
         from .tuning import retune
 
         c = time.perf_counter()
-        tuned = retune(self.checker, tried.deformed, report=tried.report)
+        tuned = retune(self.checker, tried.deformed, report=tried.report if tried.full else None)
         d = time.perf_counter()
         call.spent_retune += d - c
         tr = tuned.report
@@ -1071,16 +1122,25 @@ class Retargeter:
         return self._finish(call, status, "; ".join(parts), None, report, idx)
 
 
+def _estimate(ratio: float, factor: float) -> float:
+    """The time scale a failed check suggests: ``sqrt(ratio)``, as the inertial and Coriolis
+    terms fall as ``1 / sigma^2``; a limit already at zero (ratio inf) gives no estimate but
+    the exact speeds' excess ``factor`` over their caps."""
+    return max(math.sqrt(ratio) if math.isfinite(ratio) and ratio > 0 else 1.25, factor)
+
+
 class _Tried:
     """An entry checked at the requested duration: what the later steps start from."""
 
-    __slots__ = ("entry", "deformed", "report", "fixable", "slower_helps", "estimate")
+    __slots__ = ("entry", "rank", "deformed", "report", "fixable", "slower_helps", "estimate", "needs_full", "full")
 
-    def __init__(self, entry, deformed, report, fixable, slower_helps, estimate):
-        self.entry, self.deformed, self.report = entry, deformed, report
+    def __init__(self, entry, rank, deformed, report, fixable, slower_helps, estimate):
+        self.entry, self.rank, self.deformed, self.report = entry, rank, deformed, report
         self.fixable = fixable  # a torque failure finer pieces or other gains may fix
         self.slower_helps = slower_helps  # not a joint-range failure (which no time scale fixes)
         self.estimate = estimate  # the time scale the bound's 1 / sigma^2 terms suggest
+        self.needs_full = False  # failed the coarse check where the full one may pass
+        self.full = False  # the report is the fully refined check's
 
 
 class _Call:
