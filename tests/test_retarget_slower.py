@@ -148,3 +148,24 @@ def test_cli_reports_the_feasible_duration_and_refuses_huge_durations(capsys):
     rc = main(["retarget", "scara", "--goal", "0.2,0.85", "--duration", "1e9", "--csv", "never.csv"])
     err = capsys.readouterr().err
     assert rc == 2 and "time scaling honours" in err
+
+
+def test_a_coarse_pass_is_the_full_checks_verdict_and_bounds(scara):
+    """The entry checks run refined to search_pieces first; where that passes, the fully refined
+    check gives the same bounds (its refinement stops where every interval passes)."""
+    rng = np.random.default_rng(2)
+    reg = scara.library.region
+    compared = 0
+    for _ in range(30):
+        states = np.array([START, rng.uniform(reg.x_min, reg.x_max), np.zeros(2), np.zeros(2)])
+        try:
+            entry = scara.library.nearest_states(states, 1)[0][0]
+            deformed = scara.deformer(entry).deform_states(states, None)
+        except InputError:
+            continue
+        coarse = scara.search_checker.check(deformed)
+        if coarse.accepted:
+            full = scara.checker.check(deformed)
+            assert full.accepted and np.array_equal(coarse.bound, full.bound, equal_nan=True)
+            compared += 1
+    assert compared >= 5
