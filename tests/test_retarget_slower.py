@@ -38,12 +38,16 @@ def test_a_too_fast_goal_passes_at_the_shortest_time_scale_and_is_sound(scara):
     entry_duration = scara.library[res.entry].duration
     assert res.time_scale > 1.0 and res.duration == pytest.approx(res.time_scale * entry_duration, rel=1e-12)
     assert res.feasible_duration == pytest.approx(res.duration, rel=1e-12)
-    # Shortest within the tolerance: the same entry at duration / (1 + tol) fails the same check.
+    # Shortest within the tolerance: a probe of the same entry within (1 + tol) below it fails
+    # the same (fully refined) check, and re-checking that scale fails again.
     tol = scara.settings.slower_tolerance
     states = np.array([START, TOO_FAST, np.zeros(2), np.zeros(2)])
-    shorter = scara.deformer(res.entry).deform_states(states, res.duration / (1.0 + tol))
-    assert not scara.search_checker.check(shorter).accepted
-    again = scara.search_checker.check(scara.deformer(res.entry).deform_states(states, res.duration))
+    full = scara.checker.max_subdivide
+    below = [f.time_scale for f in res.fallbacks if f.kind is FallbackKind.SLOWER and f.entry == res.entry and not f.accepted and f.pieces == full and f.time_scale < res.time_scale]
+    assert below and res.time_scale / max(below) <= 1.0 + tol
+    shorter = scara.deformer(res.entry).deform_states(states, max(below) * entry_duration)
+    assert not scara.checker.check(shorter).accepted
+    again = scara.checker.check(scara.deformer(res.entry).deform_states(states, res.duration))
     assert again.accepted and again.worst_ratio <= 1.0
     # every time scale tried is recorded, and the accepted one is the smallest that passed
     probes = [f for f in res.fallbacks if f.kind is FallbackKind.SLOWER]

@@ -182,10 +182,11 @@ class RetargetSettings:
         The longest duration a slower motion may take (required with ``allow_slower=True``).
     slower_tolerance : float
         The duration search stops when the passing time scale is within ``1 + slower_tolerance``
-        of one that fails (or of 1): the returned duration is at most that factor above the
-        shortest passing one, if passing is monotone in the time scale (true of rest-to-rest
-        motions: every torque term but gravity and the feedback term falls with the time
-        scale, and the speed-dependent limits rise).  Default 0.02.
+        of one that fails the same check (or of 1).  The torque bound of a rest-to-rest motion
+        falls with the time scale (every term but gravity and the feedback term does, and the
+        speed-dependent limits rise), but the check's verdict is not exactly monotone in it
+        (its refinement adapts to the motion), so a passing scale may exist below a failing
+        one: the result is the bracket's end, not a global minimum.  Default 0.02.
     search_pieces : int
         The duration search's probes use the check refined down to ``1 / search_pieces`` of an
         interval (default 8): a probe that fails costs a fraction of a fully refined failing
@@ -900,16 +901,27 @@ class Retargeter:
 
     def _slower_units(self, call):
         """The duration search, on the tried entries a longer duration may help, most promising
-        first (the smallest estimated time scale), at most two of them."""
+        first (the smallest estimated time scale), at most two of them: first with the probes'
+        coarse check, then, between 1 and the coarse result, with the fully refined check (which
+        may pass a little sooner)."""
         st = self.settings
         targets = sorted((t for t in call.tried if t.slower_helps), key=lambda t: t.estimate)[:2]
         for tried in targets:
             base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
             search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance)
             while not search.done:
-                yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search)
-            if call.feasible_duration is not None:  # found (and not accepted): another entry is not searched
-                return
+                yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
+            if not search.found:
+                continue
+            self._found_slower(call, tried, base, search)
+            if self.search_checker is not self.checker:
+                fine = search.within(1.0, tried.report.worst_ratio if tried.full else math.inf)
+                while not fine.done:
+                    yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
+                if fine.found:
+                    self._found_slower(call, tried, base, fine)
+            yield (FallbackKind.SLOWER, False), functools.partial(self._slower_result, call)
+            return  # found (and not accepted): another entry is not searched
 
     def _resolve_units(self, call):
         if self._resolver is not None and call.candidates:
@@ -1012,33 +1024,43 @@ class Retargeter:
             return self._finish(call, RetargetStatus.ACCEPTED, why, tried.deformed, tr, tried.entry, gains=GainSet(np.asarray(tuned.kp), np.asarray(tuned.kv)))
         return None
 
-    def _probe(self, call, tried, base, search):
+    def _probe(self, call, tried, base, search, checker):
         """One step of the duration search: the entry at ``search.next()`` times ``base``."""
         sigma = search.next()
         a = time.perf_counter()
         deformed = self.deformer(tried.entry).deform_states(call.states, sigma * base)
         b = time.perf_counter()
-        report = self.search_checker.check(deformed)
+        report = checker.check(deformed)
         c = time.perf_counter()
         call.spent_deform += b - a
         call.spent_check += c - b
         scale = sigma * base / call.duration if call.duration is not None else sigma
-        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, self.search_checker.max_subdivide, c - a, scale)
+        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, checker.max_subdivide, c - a, scale)
         search.update(sigma, passed, report.worst_ratio, deformed, report, stuck=not passed and not slower_helps)
-        if not search.found:
+        return None
+
+    def _found_slower(self, call, tried, base, search) -> None:
+        """Keep the shortest passing duration found so far (the call's feasible duration)."""
+        found = search.hi * base
+        if call.feasible_duration is None or found < call.feasible_duration:
+            call.feasible_duration, call.feasible_entry = found, tried.entry
+            call.slower = (found, tried.entry, search.hi_deformed, search.hi_report, search.hi)
+
+    def _slower_result(self, call) -> "RetargetResult | None":
+        """The slower motion found, accepted when the request allows it (else None)."""
+        if call.slower is None:
             return None
-        hi, deformed, report = search.hi, search.hi_deformed, search.hi_report
-        found = hi * base
-        call.feasible_duration = found if call.feasible_duration is None else min(found, call.feasible_duration)
-        call.feasible_entry = tried.entry
+        found, entry, deformed, report, hi = call.slower
         allowed = (call.duration is None or call.allow_slower) and (call.max_duration is None or found <= call.max_duration)
         if not allowed:
             return None
         ratio = found / call.duration if call.duration is not None else hi
-        of = "the requested duration" if call.duration is not None else f"entry {tried.entry}'s duration"
+        of = "the requested duration" if call.duration is not None else f"entry {entry}'s duration"
         why = (f"accepted slower: {found:.4g} s, {ratio:.3f}x {of} (the shortest passing time scale found, within "
                f"{100 * self.settings.slower_tolerance:g} %)")
-        return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, tried.entry, time_scale=ratio)
+        if call.stopped is not None or call.skipped:
+            why += "; the deadline ended the search before the last refinement"
+        return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, entry, time_scale=ratio)
 
     def _resolve_attempt(self, call):
         start, goal, start_vel, goal_vel = call.states
@@ -1092,6 +1114,9 @@ class Retargeter:
     def _reject(self, call) -> RetargetResult:
         """The reject once the chain ran out or the deadline ended it: how far it got, the
         closest attempt, and the feasible duration if one was found."""
+        found = self._slower_result(call)  # a slower motion found before the deadline stands
+        if found is not None:
+            return found
         ran = collections.Counter(f.kind for f in call.fallbacks)
         tried = ", ".join(f"{k.value.replace('_', ' ')} x{ran[k]}" for k in self.settings.order if ran[k])
         elapsed = (time.perf_counter() - call.t_start) * 1e3
@@ -1147,14 +1172,14 @@ class _Call:
     """The state of one retarget call (the retargeter keeps none of it)."""
 
     __slots__ = ("states", "duration", "t_start", "deadline_at", "allow_slower", "max_duration", "deadline", "too_fast", "t_val", "t_query",
-                 "candidates", "tried", "fallbacks", "best", "stopped", "skipped", "feasible_duration", "feasible_entry", "resolved",
+                 "candidates", "tried", "fallbacks", "best", "stopped", "skipped", "feasible_duration", "feasible_entry", "resolved", "slower",
                  "spent_deform", "spent_check", "spent_retune", "spent_resolve")
 
     def __init__(self, states, duration, t_start, deadline_at, allow_slower, max_duration):
         self.states, self.duration, self.t_start, self.deadline_at = states, duration, t_start, deadline_at
         self.allow_slower, self.max_duration = allow_slower, max_duration
         self.candidates, self.tried, self.fallbacks, self.skipped = (), [], [], []
-        self.best = self.stopped = self.feasible_duration = self.feasible_entry = None
+        self.best = self.stopped = self.feasible_duration = self.feasible_entry = self.slower = None
         self.resolved = False
         self.spent_deform = self.spent_check = self.spent_retune = self.spent_resolve = 0.0
 
@@ -1166,17 +1191,30 @@ class _ScaleSearch:
     inertial and Coriolis terms falling as ``1 / sigma^2``), grown by the same rule until a scale
     passes.  Then the bracket ``(lo, hi]`` shrinks until ``hi / lo <= 1 + tol``: probes aimed
     just past the root of ``ratio(sigma) = a + b / sigma^2`` fitted through the bracket's ends
-    (typically two probes), bisection (geometric) whenever that model misses.
+    (typically two probes), bisection (geometric) whenever that model misses or a model step
+    does not halve the bracket.
     """
 
     def __init__(self, ratio: float, estimate: float, cap: float, tol: float):
         self.lo, self.lo_ratio, self.cap, self.tol = 1.0, ratio, cap, tol
         self.hi = self.hi_ratio = self.hi_deformed = self.hi_report = None
         self._next = min(cap, max(estimate * (1.0 + tol), 1.0 + tol))
+        self._width = None  # log(hi / lo) before the last probe inside the bracket
         self.done, self.found = cap <= 1.0, False  # no room above the requested duration
 
     def next(self) -> float:
         return self._next
+
+    def within(self, lo: float, lo_ratio: float) -> "_ScaleSearch":
+        """A search of ``(lo, hi]`` for this search's passing ``hi`` (kept), e.g. with a finer
+        check, which passes wherever this one's check did."""
+        other = _ScaleSearch(lo_ratio, 1.0, self.cap, self.tol)
+        other.lo, other.lo_ratio = lo, lo_ratio
+        other.hi, other.hi_ratio, other.hi_deformed, other.hi_report = self.hi, self.hi_ratio, self.hi_deformed, self.hi_report
+        other.done = other.found = other.hi / other.lo <= 1.0 + other.tol
+        if not other.done:
+            other._next = other._inside()
+        return other
 
     def update(self, sigma, passed, ratio, deformed, report, *, stuck: bool) -> None:
         if passed:
@@ -1193,7 +1231,12 @@ class _ScaleSearch:
         if self.hi / self.lo <= 1.0 + self.tol:
             self.done = self.found = True
             return
-        self._next = self._inside()
+        # A model step that did not halve the bracket (in log sigma) is followed by a bisection:
+        # the ratio is not smooth in sigma (the refinement adapts), so the model may creep.
+        width = math.log(self.hi / self.lo)
+        bisect = self._width is not None and width > 0.5 * self._width
+        self._width = width
+        self._next = math.sqrt(self.lo * self.hi) if bisect else self._inside()
 
     def _inside(self) -> float:
         lo, hi, eps = self.lo, self.hi, self.tol / 2.5
