@@ -167,9 +167,10 @@ class RetargetSettings:
     deadline : float or None, s
         The search stops when this much time has passed since the call began and returns the
         motion found so far, or a reject saying that the deadline ended it
-        (:attr:`RetargetStatus.DEADLINE`).  The direct check always runs; every later unit of
-        work (one check, one re-tuning, one duration probe) is started only while time is left
-        and when the worst of its step's recent unit costs fits, so the call takes at most the
+        (:attr:`RetargetStatus.DEADLINE`).  The direct check always runs to its verdict (a
+        deadline never turns away a motion the direct check accepts); every later unit of work
+        (one check, one re-tuning, one duration probe) is started only while time is left and
+        when the worst of its step's recent unit costs fits, so the call takes at most the
         longer of the direct check and the deadline plus one unit.  Default 10 ms: one cycle of a
         100 Hz planning or supervisory loop, long enough for the direct check, every next
         entry and a duration search on the shipped libraries.  ``None`` (or ``math.inf``): no
@@ -848,7 +849,11 @@ class Retargeter:
             return self._finish(call, RetargetStatus.BOUNDARY, call.too_fast, None, None, None)
         call.candidates = self.library.nearest_states(call.states, self.settings.entries)
         call.t_query = time.perf_counter()
-        out = self._entry_attempt(call, 0, FallbackKind.DIRECT)  # the first unit always runs
+        # The direct check always runs to its verdict (coarse, then fully refined where finer
+        # pieces may help): a deadline never turns away what the direct check accepts.
+        out = self._entry_attempt(call, 0, FallbackKind.DIRECT)
+        if out is None and call.tried and call.tried[0].needs_full:
+            out = self._full_attempt(call, call.tried[0], FallbackKind.DIRECT)
         if out is not None:
             return out
         costs, steps, end = self._unit_costs, self._steps, call.deadline_at
@@ -875,10 +880,8 @@ class Retargeter:
     # refined check, which costs far more than the others when it fails.)
 
     def _direct_units(self, call):
-        """The nearest entry's fully refined check, when its coarse check (the call's first
-        unit) failed on a torque bound that finer pieces may bring under the limit."""
-        if call.tried and call.tried[0].needs_full:
-            yield (FallbackKind.DIRECT, True), functools.partial(self._full_attempt, call, call.tried[0], FallbackKind.DIRECT)
+        """Nothing left: the direct check ran before the loop (always, to its verdict)."""
+        return ()
 
     def _next_entry_units(self, call):
         for rank in range(1, len(call.candidates)):
