@@ -116,7 +116,7 @@ def _baseline_accept_path(quick: bool) -> dict:
 
 def _order_study(rt, failed: list) -> list:
     """Each fallback step alone after the direct check, on the goals the direct check fails:
-    (step, accepted, tried, median ms per goal)."""
+    (step, accepted, tried, mean ms per goal)."""
     out = []
     start = CASES[rt.robot.name]["start"]
     for kind in (k for k in DEFAULT_ORDER if k not in (FallbackKind.DIRECT, FallbackKind.RESOLVE)):
@@ -126,7 +126,7 @@ def _order_study(rt, failed: list) -> list:
             r = alone(start, goal, goal_vel=gv)
             got += int(r.accepted)
             cost.append(sum(f.seconds for f in r.fallbacks if f.kind is kind))
-        out.append((kind, got, len(failed), float(np.median(cost)) * 1e3 if cost else float("nan")))
+        out.append((kind, got, len(failed), float(np.mean(cost)) * 1e3 if cost else float("nan")))
     return out
 
 
@@ -215,7 +215,7 @@ def rows(quick: bool) -> list[dict]:
         failed = [goals[i] for i, r in unbounded.items() if r.status is not RetargetStatus.BOUNDARY and not (r.accepted and r.fallbacks[-1].kind is FallbackKind.DIRECT)]
         for kind, got, tried, ms in _order_study(rt, failed[: 12 if quick else None]):
             out.append({"name": f"{name}: order study: {kind.value.replace('_', ' ')} alone after a failed direct check", "value": 100.0 * got / max(tried, 1), "unit": "%",
-                        "note": f"{got} of {tried} accepted; median {ms:.2f} ms per goal ({got / max(tried * ms, 1e-9):.3f} accepts per goal-ms)"})
+                        "note": f"{got} of {tried} accepted; mean {ms:.2f} ms per goal ({got / max(tried * ms, 1e-9):.3f} accepts per goal-ms)"})
         # False accepts: closed loop under the assumed disturbance class, slowed motions included.
         accepted = [r for r in results.values() if r.accepted]
         sample = sorted(accepted, key=lambda r: -r.time_scale)[: 6 if quick else 40]
