@@ -211,6 +211,10 @@ def rows(quick: bool) -> list[dict]:
         lat_free = np.array([r.timings.total for r in unbounded.values()])
         out.append({"name": f"{name}: the same without a deadline: misses", "value": 100.0 * len(miss_free) / max(len(feasible), 1), "unit": "%",
                     "note": f"{len(miss_free)} of {len(feasible)}; latency p99 {np.percentile(lat_free, 99) * 1e3:.1f} ms, max {lat_free.max() * 1e3:.1f} ms"})
+        slowed_free = [unbounded[i].duration / oracle[i] for i in feasible if unbounded[i].accepted and unbounded[i].time_scale > 1.0]
+        if slowed_free:
+            out.append({"name": f"{name}: the same without a deadline: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed_free)),
+                        "unit": "x", "goal": "<= 1.3x", "note": f"{len(slowed_free)} goals slowed, p90 {np.percentile(slowed_free, 90):.2f}x"})
         # The order study, on the goals the direct check fails.
         failed = [goals[i] for i, r in unbounded.items() if r.status is not RetargetStatus.BOUNDARY and not (r.accepted and r.fallbacks[-1].kind is FallbackKind.DIRECT)]
         for kind, got, tried, ms in _order_study(rt, failed[: 12 if quick else None]):

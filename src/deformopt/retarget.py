@@ -80,11 +80,11 @@ class FallbackKind(enum.Enum):
 
 #: The default chain, the steps with the most accepts per millisecond first, as measured by the
 #: order study of ``benchmarks/bench_retarget.py`` (each step alone after a failed direct check,
-#: README "Retarget online"): the duration search passes most of the goals the nearest entry
-#: fails (all too-fast goals) at the cost of a few checks, the next entries pass most of the
-#: rest (deformations that cross a joint limit), finer pieces and re-tuning pass almost none
-#: and cost the most.
-DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
+#: on both robots' grid goals the direct check fails; README "Retarget online"): the next
+#: entries (most of the planar arm's failures: deformations that cross a joint limit), then the
+#: duration search (most of the SCARA's: too fast for its drives), then finer pieces, then
+#: re-tuning (few accepts each, at several milliseconds a unit).
+DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY, FallbackKind.SLOWER, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
 
 
 class RetargetStatus(enum.Enum):
