@@ -221,8 +221,8 @@ def rows(quick: bool) -> list[dict]:
             out.append({"name": f"{name}: order study: {kind.value.replace('_', ' ')} alone after a failed direct check", "value": 100.0 * got / max(tried, 1), "unit": "%",
                         "note": f"{got} of {tried} accepted; mean {ms:.2f} ms per goal ({got / max(tried * ms, 1e-9):.3f} accepts per goal-ms)"})
         # False accepts: closed loop under the assumed disturbance class, slowed motions included.
-        accepted = [r for r in results.values() if r.accepted]
-        sample = sorted(accepted, key=lambda r: -r.time_scale)[: 6 if quick else 40]
+        accepted = [r for r in list(results.values()) + list(unbounded.values()) if r.accepted]
+        sample = sorted(accepted, key=lambda r: -r.time_scale)[: 6 if quick else 40]  # slowed motions first
         false, sims = 0, 0
         for r in sample:
             delta = np.asarray(r.disturbance.bound, dtype=float)

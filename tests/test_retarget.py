@@ -85,10 +85,9 @@ def test_retune_fallback(planar):
     rt = Retargeter(planar.library, gains=GainSet(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1, order=("direct", "retune"), deadline=None))
     res = rt(PAPER_START, PAPER_GOAL)
     kinds = [f.kind for f in res.fallbacks]
-    # the direct check (coarse, then fully refined), then the re-tuning
-    assert kinds == [FallbackKind.DIRECT, FallbackKind.DIRECT, FallbackKind.RETUNE]
-    assert [f.pieces for f in res.fallbacks[:2]] == [rt.search_checker.max_subdivide, rt.checker.max_subdivide]
-    assert not res.fallbacks[1].accepted and res.accepted and res.fallbacks[-1].kind is FallbackKind.RETUNE
+    assert kinds == [FallbackKind.DIRECT, FallbackKind.RETUNE]
+    assert res.fallbacks[0].pieces == rt.checker.max_subdivide  # the direct check is the fully refined one
+    assert not res.fallbacks[0].accepted and res.accepted and res.fallbacks[-1].kind is FallbackKind.RETUNE
     assert np.all(res.gains.kp > kp) and np.allclose(res.gains.kv, 2 * np.sqrt(res.gains.kp))
     lo, hi = rt.robot.gains.kp_min, rt.robot.gains.kp_max
     assert np.all(res.gains.kp >= lo - 1e-9) and np.all(res.gains.kp <= hi + 1e-9)
@@ -100,9 +99,8 @@ def test_more_segments_fallback(planar):
     # (13.5-15.5 rad/s^2 is that window for this entry: 13 passes at 64 pieces, 16 fails at 256.)
     rt = Retargeter(planar.library, disturbance=[14.5] * 3, settings=RetargetSettings(entries=1, order=("direct", "segments"), deadline=None))
     res = rt(PAPER_START, PAPER_GOAL)
-    assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT, FallbackKind.DIRECT, FallbackKind.SEGMENTS]
-    ratios = [f.worst_ratio for f in res.fallbacks]  # 8, 64 and 256 pieces: finer pieces never loosen
-    assert ratios[2] < ratios[1] <= ratios[0]
+    assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT, FallbackKind.SEGMENTS]
+    assert res.fallbacks[1].worst_ratio < res.fallbacks[0].worst_ratio  # finer pieces never loosen
     assert res.accepted
     _assert_sound_in_closed_loop(res, seeds=(0,))
 

@@ -849,11 +849,10 @@ class Retargeter:
             return self._finish(call, RetargetStatus.BOUNDARY, call.too_fast, None, None, None)
         call.candidates = self.library.nearest_states(call.states, self.settings.entries)
         call.t_query = time.perf_counter()
-        # The direct check always runs to its verdict (coarse, then fully refined where finer
-        # pieces may help): a deadline never turns away what the direct check accepts.
-        out = self._entry_attempt(call, 0, FallbackKind.DIRECT)
-        if out is None and call.tried and call.tried[0].needs_full:
-            out = self._full_attempt(call, call.tried[0], FallbackKind.DIRECT)
+        # The direct check always runs to its verdict, fully refined in one unit (as a coarse
+        # check first it would only add the coarse cost where refinement is needed): a
+        # deadline never turns away what the direct check accepts.
+        out = self._entry_attempt(call, 0, FallbackKind.DIRECT, self.checker)
         if out is not None:
             return out
         costs, steps, end = self._unit_costs, self._steps, call.deadline_at
@@ -880,12 +879,12 @@ class Retargeter:
     # refined check, which costs far more than the others when it fails.)
 
     def _direct_units(self, call):
-        """Nothing left: the direct check ran before the loop (always, to its verdict)."""
+        """Nothing left: the direct check ran before the loop (always, to its verdict, in one unit)."""
         return ()
 
     def _next_entry_units(self, call):
         for rank in range(1, len(call.candidates)):
-            yield (FallbackKind.NEXT_ENTRY, False), functools.partial(self._entry_attempt, call, rank, FallbackKind.NEXT_ENTRY)
+            yield (FallbackKind.NEXT_ENTRY, False), functools.partial(self._entry_attempt, call, rank, FallbackKind.NEXT_ENTRY, self.search_checker)
             tried = call.tried[-1] if call.tried else None
             if tried is not None and tried.needs_full and tried.entry == call.candidates[rank][0]:
                 yield (FallbackKind.NEXT_ENTRY, True), functools.partial(self._full_attempt, call, tried, FallbackKind.NEXT_ENTRY)
@@ -955,17 +954,17 @@ class Retargeter:
             call.best = (ratio, idx, report, detail)
         return passed, bool(kin or certain), slower_helps, factor
 
-    def _entry_attempt(self, call, rank, kind):
-        """Deform entry ``rank`` of the nearest and check it, first refined down to
-        ``search_pieces`` only: a motion passing there passes the full check with the same
-        computation (the refinement stops where every interval passes), and a motion failing
-        there costs a fraction of a fully refined failing check; the full check is a unit of its
-        own (:meth:`_full_attempt`), run when finer pieces may still help and time is left."""
+    def _entry_attempt(self, call, rank, kind, checker):
+        """Deform entry ``rank`` of the nearest and check it with ``checker``.  The next entries
+        are checked refined down to ``search_pieces`` first: a motion passing there passes the
+        full check with the same computation (the refinement stops where every interval
+        passes), and a motion failing there costs a fraction of a fully refined failing check;
+        the full check is then a unit of its own (:meth:`_full_attempt`), run when finer pieces
+        may still help and time is left."""
         idx = call.candidates[rank][0]
         a = time.perf_counter()
         deformed = self.deformer(idx).deform_states(call.states, call.duration)
         b = time.perf_counter()
-        checker = self.search_checker
         report = checker.check(deformed)
         c = time.perf_counter()
         call.spent_deform += b - a
