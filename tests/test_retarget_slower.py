@@ -38,6 +38,8 @@ def test_a_too_fast_goal_passes_at_the_shortest_time_scale_and_is_sound(scara):
     entry_duration = scara.library[res.entry].duration
     assert res.time_scale > 1.0 and res.duration == pytest.approx(res.time_scale * entry_duration, rel=1e-12)
     assert res.feasible_duration == pytest.approx(res.duration, rel=1e-12)
+    periods = res.duration * scara.settings.rate_hz  # the slowed motion ends on a control instant
+    assert abs(periods - round(periods)) < 1e-6
     # Shortest within the tolerance: a probe of the same entry within (1 + tol) below it fails
     # the same (fully refined) check, and re-checking that scale fails again.
     tol = scara.settings.slower_tolerance

@@ -910,7 +910,9 @@ class Retargeter:
         targets = sorted((t for t in call.tried if t.slower_helps), key=lambda t: t.estimate)[:2]
         for tried in targets:
             base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
-            search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance)
+            # Probed durations are whole controller periods: the slower motion ends on a control
+            # instant (a sampled controller cannot end it between two).
+            search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance, 1.0 / (st.rate_hz * base))
             while not search.done:
                 yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
             if not search.found:
@@ -1197,12 +1199,22 @@ class _ScaleSearch:
     does not halve the bracket.
     """
 
-    def __init__(self, ratio: float, estimate: float, cap: float, tol: float):
-        self.lo, self.lo_ratio, self.cap, self.tol = 1.0, ratio, cap, tol
+    def __init__(self, ratio: float, estimate: float, cap: float, tol: float, quantum: float = 0.0):
+        self.lo, self.lo_ratio, self.cap, self.tol, self.quantum = 1.0, ratio, cap, tol, quantum
         self.hi = self.hi_ratio = self.hi_deformed = self.hi_report = None
-        self._next = min(cap, max(estimate * (1.0 + tol), 1.0 + tol))
         self._width = None  # log(hi / lo) before the last probe inside the bracket
         self.done, self.found = cap <= 1.0, False  # no room above the requested duration
+        self._set_next(min(cap, max(estimate * (1.0 + tol), 1.0 + tol)))
+
+    def _set_next(self, sigma: float) -> None:
+        """The next probe, rounded up to a whole number of ``quantum`` (a controller period of
+        the duration: the motion ends on a control instant); a bracket that no rounded scale
+        fits inside is closed."""
+        if self.quantum > 0:
+            sigma = math.ceil(sigma / self.quantum - 1e-9) * self.quantum
+        if sigma <= self.lo or (self.hi is not None and sigma >= self.hi) or (self.hi is None and sigma > self.cap):
+            self.done, self.found = True, self.hi is not None
+        self._next = sigma
 
     def next(self) -> float:
         return self._next
@@ -1210,12 +1222,12 @@ class _ScaleSearch:
     def within(self, lo: float, lo_ratio: float) -> "_ScaleSearch":
         """A search of ``(lo, hi]`` for this search's passing ``hi`` (kept), e.g. with a finer
         check, which passes wherever this one's check did."""
-        other = _ScaleSearch(lo_ratio, 1.0, self.cap, self.tol)
+        other = _ScaleSearch(lo_ratio, 1.0, self.cap, self.tol, self.quantum)
         other.lo, other.lo_ratio = lo, lo_ratio
         other.hi, other.hi_ratio, other.hi_deformed, other.hi_report = self.hi, self.hi_ratio, self.hi_deformed, self.hi_report
         other.done = other.found = other.hi / other.lo <= 1.0 + other.tol
         if not other.done:
-            other._next = other._inside()
+            other._set_next(other._inside())
         return other
 
     def update(self, sigma, passed, ratio, deformed, report, *, stuck: bool) -> None:
@@ -1228,7 +1240,7 @@ class _ScaleSearch:
             return
         if self.hi is None:
             grow = math.sqrt(ratio) * (1.0 + self.tol) if math.isfinite(ratio) and ratio > 1 else 2.0
-            self._next = min(self.cap, sigma * max(grow, 1.25))
+            self._set_next(min(self.cap, sigma * max(grow, 1.25)))
             return
         if self.hi / self.lo <= 1.0 + self.tol:
             self.done = self.found = True
@@ -1238,7 +1250,7 @@ class _ScaleSearch:
         width = math.log(self.hi / self.lo)
         bisect = self._width is not None and width > 0.5 * self._width
         self._width = width
-        self._next = math.sqrt(self.lo * self.hi) if bisect else self._inside()
+        self._set_next(math.sqrt(self.lo * self.hi) if bisect else self._inside())
 
     def _inside(self) -> float:
         lo, hi, eps = self.lo, self.hi, self.tol / 2.5
