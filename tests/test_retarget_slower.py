@@ -175,3 +175,12 @@ def test_a_coarse_pass_is_the_full_checks_verdict_and_bounds(scara):
             assert full.accepted and np.array_equal(coarse.bound, full.bound, equal_nan=True)
             compared += 1
     assert compared >= 5
+
+
+def test_a_slowed_motion_with_a_goal_velocity_is_sound_to_its_last_control_instant(scara):
+    """A slowed duration is a whole number of periods, but the simulator's clock (dt * k) and the
+    sampler's (k / rate) may differ by an ulp at the end: the last instant is still the motion's
+    (the reference must not drop to zero velocity there)."""
+    res = scara(START, [np.linspace(-0.55, 0.9, 12)[3], 0.3], goal_vel=[0.0, 0.2])  # a grid goal of the benchmark
+    assert res.accepted and res.time_scale > 1.0
+    _closed_loop_inside_limits(res)

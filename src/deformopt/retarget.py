@@ -1031,8 +1031,11 @@ class Retargeter:
     def _probe(self, call, tried, base, search, checker):
         """One step of the duration search: the entry at ``search.next()`` times ``base``."""
         sigma = search.next()
+        # A whole number of controller periods, as the controller's own clock counts it
+        # (period * k), so that the motion's last sample is a control instant exactly.
+        period = 1.0 / self.settings.rate_hz
         a = time.perf_counter()
-        deformed = self.deformer(tried.entry).deform_states(call.states, sigma * base)
+        deformed = self.deformer(tried.entry).deform_states(call.states, period * round(sigma * base / period))
         b = time.perf_counter()
         report = checker.check(deformed)
         c = time.perf_counter()
@@ -1045,7 +1048,7 @@ class Retargeter:
 
     def _found_slower(self, call, tried, base, search) -> None:
         """Keep the shortest passing duration found so far (the call's feasible duration)."""
-        found = search.hi * base
+        found = float(search.hi_deformed.duration)
         if call.feasible_duration is None or found < call.feasible_duration:
             call.feasible_duration, call.feasible_entry = found, tried.entry
             call.slower = (found, tried.entry, search.hi_deformed, search.hi_report, search.hi)

@@ -90,7 +90,9 @@ class Reference:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         inside = np.clip(t, self.t0, self.t1)
         q, qd, qdd = self._fn(inside)
-        after = t > self.t1
+        # (a rounding tolerance: the simulator's clock dt * k and a sampler's k / rate may differ
+        # by an ulp at the final instant, which must not count as "after the end")
+        after = t > self.t1 + 1e-12 * max(1.0, abs(self.t1))
         if np.any(after):
             qd = np.where(after[:, None], 0.0, qd)
             qdd = np.where(after[:, None], 0.0, qdd)
