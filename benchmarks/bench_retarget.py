@@ -108,8 +108,11 @@ def _baseline_accept_path(quick: bool) -> dict:
             for src in (base, here):
                 env = {**os.environ, "PYTHONPATH": f"{src}{os.pathsep}{HERE}"}
                 cmd = [sys.executable, str(HERE / "_accept_path.py"), name, "quick" if quick else "full"]
-                out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, check=True).stdout.strip().splitlines()[-1]
-                runs[src].append(float(np.median(json.loads(out)["p50s"])))
+                done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, check=False)
+                if done.returncode != 0:  # e.g. the other checkout mid-merge: no comparison, say so
+                    print(f"# baseline {src} failed: {done.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+                    return got
+                runs[src].append(float(np.median(json.loads(done.stdout.strip().splitlines()[-1])["p50s"])))
         got[name] = (min(runs[here]), min(runs[base]))
     return got
 

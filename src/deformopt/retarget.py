@@ -78,13 +78,14 @@ class FallbackKind(enum.Enum):
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
 
 
-#: The default chain, the steps with the most accepts per millisecond first, as measured by the
-#: order study of ``benchmarks/bench_retarget.py`` (each step alone after a failed direct check,
-#: on both robots' grid goals the direct check fails; README "Retarget online"): the next
-#: entries (most of the planar arm's failures: deformations that cross a joint limit), then the
-#: duration search (most of the SCARA's: too fast for its drives), then finer pieces, then
-#: re-tuning (few accepts each, at several milliseconds a unit).
-DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY, FallbackKind.SLOWER, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
+#: The default chain, measured on the acceptance grid of ``benchmarks/bench_retarget.py`` (both
+#: robots, idle machine).  Each step alone after a failed direct check, without a deadline, the
+#: next entries give the most accepts per millisecond (most planar failures are deformations
+#: crossing a joint limit), then the duration search (most SCARA failures are too fast for the
+#: drives), then finer pieces, then re-tuning.  At the default deadline, though, the next entries
+#: use up the SCARA's time before its search: with the search first the grid's deadline rejects
+#: fall from 73 to 39 of 458 requests (planar 16 -> 33, SCARA 57 -> 6), so it comes first.
+DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
 
 
 class RetargetStatus(enum.Enum):
