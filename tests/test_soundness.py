@@ -27,7 +27,10 @@ SLOW = [
     ([0.8503729545579042, 0.1528659973792598], [0.7889220957286682, 0.15335200701368112]),
     ([0.2871882940846985, 0.3306646056060621], [0.610286145368913, 0.5432724017386142]),
 ]
-CONTINUOUS = RetargetSettings(warm=False, sampled_proof=False, initial_error="zero")
+# The set-up as it was: the continuous-time proof from zero error; the entries, then
+# re-tuning of each (the old chain re-tuned every entry it tried); no deadline, so that the
+# outcome does not depend on the machine's load.
+CONTINUOUS = RetargetSettings(warm=False, sampled_proof=False, initial_error="zero", order=("direct", "next_entry", "retune"), deadline=None)
 
 
 # ----------------------------------------------------------------------------- the norms
@@ -117,7 +120,8 @@ def scara_continuous():
 
 @pytest.fixture(scope="module")
 def scara_default():
-    return Retargeter("scara", disturbance=5.8, settings=RetargetSettings(warm=False))
+    # The default proof and chain; no deadline, so that every step is reached whatever the load.
+    return Retargeter("scara", disturbance=5.8, settings=RetargetSettings(warm=False, deadline=None))
 
 
 def test_continuous_proof_is_exceeded_by_the_sampled_loop(scara_continuous):

@@ -1,8 +1,13 @@
 """Threads sharing one Retargeter (and the cached one behind deformopt.retarget) get exactly the
-single-threaded results: the online path keeps no per-call state on shared objects."""
+single-threaded results: the online path keeps no per-call state on shared objects.
+
+Without a deadline a call's result depends on its request only, so threads must reproduce the
+single-threaded results exactly.  With a deadline how far the fallback chain gets depends on the
+machine's load (by design); there every accept must still be one the check accepts on its own."""
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 
@@ -91,7 +96,8 @@ def _assert_same(reference, results):
 
 @pytest.mark.parametrize("name", ["planar3dof", "scara"])
 def test_a_shared_retargeter_gives_the_single_threaded_results(name, rng):
-    rt = Retargeter(name, settings=RetargetSettings(entries=2))  # two entries: cheaper rejects, every step still taken
+    # two entries: cheaper rejects, every step still taken; no deadline: results are the request's alone
+    rt = Retargeter(name, settings=RetargetSettings(entries=2, deadline=None))
     requests = _requests(rt, rng, 200)
     reference = {i: _summary(rt(s, g, None, v)) for i, (s, g, v) in enumerate(requests)}
     kinds = {f[0] for s in reference.values() for f in s[-1]}
@@ -100,10 +106,37 @@ def test_a_shared_retargeter_gives_the_single_threaded_results(name, rng):
 
 
 def test_the_module_level_retargeter_is_safe_to_share(rng):
-    rt = Retargeter("scara")
+    rt = Retargeter("scara", settings=RetargetSettings(deadline=None))
     requests = _requests(rt, rng, 100, every=8)
     reference = {i: _summary(rt(s, g, None, v)) for i, (s, g, v) in enumerate(requests)}
-    _assert_same(reference, _run_threads(lambda s, g, sv, gv: deformopt.retarget("scara", s, g, sv, gv), requests, 11))
+    _assert_same(reference, _run_threads(lambda s, g, sv, gv: deformopt.retarget("scara", s, g, sv, gv, deadline=math.inf), requests, 11))
+
+
+@pytest.mark.parametrize("name", ["planar3dof", "scara"])
+def test_threads_under_a_deadline_accept_only_what_the_check_accepts(name, rng):
+    """With the default deadline threads may get further or less far than one thread, but an
+    accepted motion re-checked alone at its gains passes, and the shared cost records survive
+    concurrent use."""
+    rt = Retargeter(name, settings=RetargetSettings(entries=2))
+    requests = _requests(rt, rng, 120)
+    accepted = []
+    lock = threading.Lock()
+
+    def call(s, g, sv, gv):
+        res = rt(s, g, sv, gv)
+        if res.accepted:
+            with lock:
+                accepted.append(res)
+        return res
+
+    _run_threads(call, requests, 5)
+    assert accepted
+    # The finest check: it passes wherever a coarser refinement limit passes (finer pieces only
+    # tighten the bound), so it judges every step's accepts alike.
+    finest = rt.refined_checker or rt.checker
+    for res in accepted:
+        checker = finest.with_gains(res.gains.kp, res.gains.kv)
+        assert checker.check(res.trajectory).accepted, res.reason
 
 
 def _child(rt, requests, conn):
@@ -117,7 +150,7 @@ def test_a_forked_child_gets_the_parents_results(rng):
     included) gets the same results, and does not hang in OpenMP's dead thread pool."""
     import multiprocessing as mp
 
-    rt = Retargeter("planar3dof", settings=RetargetSettings(entries=2))
+    rt = Retargeter("planar3dof", settings=RetargetSettings(entries=2, deadline=None))
     requests = _requests(rt, rng, 40)
     reference = [_summary(rt(s, g, None, v)) for s, g, v in requests]
     assert any(f[0].name == "SEGMENTS" for s in reference for f in s[-1]), "the parent must have refined on many pieces"

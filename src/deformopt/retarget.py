@@ -40,6 +40,7 @@ import logging
 import math
 import numbers
 import pathlib
+import threading
 import time
 import dataclasses
 from dataclasses import dataclass, field
@@ -741,6 +742,7 @@ class Retargeter:
         # The recent costs (s) of one unit of each step: a unit is started only if the worst of
         # them fits before the deadline (a spike ages out after 16 units).
         self._unit_costs = {(kind, full): collections.deque(maxlen=16) for kind in FallbackKind for full in (False, True)}
+        self._cost_lock = threading.Lock()
         self._steps = {
             FallbackKind.DIRECT: self._direct_units,
             FallbackKind.NEXT_ENTRY: self._next_entry_units,
@@ -932,12 +934,16 @@ class Retargeter:
                 if now >= end:
                     call.stopped = kind
                     return self._reject(call)
-                if recent and now + max(recent) > end:  # this step's units do not fit: try the next step's
+                with self._cost_lock:  # threads sharing this retargeter share its cost records
+                    late = bool(recent) and now + max(recent) > end
+                    if late:
+                        recent.popleft()  # a skip forgets the oldest cost: a spike cannot bar a step for good
+                if late:  # this step's units do not fit: try the next step's
                     call.skipped.append(kind)
-                    recent.popleft()  # a skip forgets the oldest cost: a spike cannot bar a step for good
                     break
                 out = unit()
-                recent.append(time.perf_counter() - now)
+                with self._cost_lock:
+                    recent.append(time.perf_counter() - now)
                 if out is not None:
                     return out
         return self._reject(call)
