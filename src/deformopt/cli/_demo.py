@@ -34,9 +34,9 @@ SCARA_GOALS = [
 # The double pendulum hangs at q = 0 (task x points down); from its home pose (0.47, 0) m to
 # goals on both sides and above the shoulder's horizontal, at rest.
 DOUBLE_PENDULUM_GOALS = [
-    (np.array([0.47, 0.0]), np.array([0.3, 0.3])),
-    (np.array([0.47, 0.0]), np.array([0.1, 0.4])),
-    (np.array([0.47, 0.0]), np.array([-0.2, 0.3])),
+    (np.array([0.47, 0.0]), np.array([0.3, 0.3]), None, None),
+    (np.array([0.47, 0.0]), np.array([0.1, 0.4]), None, None),
+    (np.array([0.47, 0.0]), np.array([-0.2, 0.3]), None, None),
 ]
 
 
@@ -63,9 +63,36 @@ def _report(stream, label, res, sim=None):
         _line(stream, "    closed loop: peak |tau| " + ", ".join(f"{p:.2f}" for p in peak) + " N m; peak |tau| / bound " + ", ".join(f"{r:.2f}" for r in ratio) + ("  (inside the bounds)" if np.all(ratio <= 1) else "  (BOUND VIOLATED)"))
 
 
+def _show(stream, res, label, title, path, simulate: bool) -> bool:
+    """Report one retarget, simulate it in closed loop when accepted, plot it; False when the
+    simulated commanded torque left its proven bound."""
+    from ..plotting.retarget import plot_retarget
+
+    sim = res.simulate() if (simulate and res.accepted) else None
+    _report(stream, label, res, sim)
+    plot_retarget(res, sim, title=title).savefig(path, dpi=110)
+    return sim is None or bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
+
+
+def _section(stream, name: str, what: str, goals, out: pathlib.Path, simulate: bool) -> bool:
+    """The requests ``(start, goal, goal velocity, duration)`` on one shipped robot."""
+    from ..retarget import Retargeter
+
+    _line(stream)
+    _line(stream, f"deformopt demo — {name} ({what})")
+    rt = Retargeter(name)
+    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance.to_dict()}")
+    ok = True
+    for i, (start, goal, goal_vel, duration) in enumerate(goals):
+        res = rt(start, goal, goal_vel=goal_vel, duration=duration)
+        label = f"  {_fmt(start)} -> {_fmt(goal)}" + (f", goal velocity {_fmt(goal_vel)}" if goal_vel is not None else ", at rest")
+        label += f", duration {duration:g} s" if duration is not None else ", library duration"
+        ok &= _show(stream, res, label, f"{name} retarget {i + 1}", out / f"{name}_{i + 1}.png", simulate)
+    return ok
+
+
 def run_demo(out: pathlib.Path, *, simulate: bool = True, stream=None) -> int:
     """Run the demo; plots go to ``out``.  Returns 0 when every accepted motion stayed in its bounds."""
-    from ..plotting.retarget import plot_retarget
     from ..retarget import GainSet, Retargeter
 
     stream = stream or sys.stdout
@@ -86,36 +113,10 @@ def run_demo(out: pathlib.Path, *, simulate: bool = True, stream=None) -> int:
     for i, (label, goal_vel) in enumerate(requests):
         rt(PAPER["start"], PAPER["goal"], goal_vel=goal_vel)  # the first call builds the entries' deformers
         res = rt(PAPER["start"], PAPER["goal"], goal_vel=goal_vel)
-        sim = res.simulate() if (simulate and res.accepted) else None
-        _report(stream, f"  start (0, 0.30, pi/4) -> goal (-0.23, 0.56, 0.64), {label}", res, sim)
-        if sim is not None:
-            ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
-        plot_retarget(res, sim, title=f"planar3dof: paper example, {label}").savefig(out / f"planar3dof_paper_example_{i + 1}.png", dpi=110)
-
-    _line(stream)
-    _line(stream, "deformopt demo — scara (speed-dependent torque limits)")
-    rt = Retargeter("scara")
-    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance.to_dict()}")
-    for i, (start, goal, goal_vel, duration) in enumerate(SCARA_GOALS):
-        res = rt(start, goal, goal_vel=goal_vel, duration=duration)
-        sim = res.simulate() if (simulate and res.accepted) else None
-        label = f"  {_fmt(start)} -> {_fmt(goal)}" + (f", goal velocity {_fmt(goal_vel)}" if goal_vel is not None else "")
-        label += f", duration {duration:g} s" if duration is not None else ", library duration"
-        _report(stream, label, res, sim)
-        if sim is not None:
-            ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
-        plot_retarget(res, sim, title=f"scara retarget {i + 1}").savefig(out / f"scara_{i + 1}.png", dpi=110)
-    _line(stream)
-    _line(stream, "deformopt demo — double_pendulum (the DFKI double pendulum C.1, published model)")
-    rt = Retargeter("double_pendulum")
-    _line(stream, f"  library: {len(rt.library)} entries, ready in {rt.setup_time:.2f} s; disturbance: {rt.disturbance.to_dict()}")
-    for i, (start, goal) in enumerate(DOUBLE_PENDULUM_GOALS):
-        res = rt(start, goal)
-        sim = res.simulate() if (simulate and res.accepted) else None
-        _report(stream, f"  {_fmt(start)} -> {_fmt(goal)}, at rest, library duration", res, sim)
-        if sim is not None:
-            ok &= bool(np.all(np.abs(sim.tau_cmd) <= res.torque_bound_at(sim.t)))
-        plot_retarget(res, sim, title=f"double_pendulum retarget {i + 1}").savefig(out / f"double_pendulum_{i + 1}.png", dpi=110)
+        ok &= _show(stream, res, f"  start (0, 0.30, pi/4) -> goal (-0.23, 0.56, 0.64), {label}", f"planar3dof: paper example, {label}",
+                    out / f"planar3dof_paper_example_{i + 1}.png", simulate)
+    ok &= _section(stream, "scara", "speed-dependent torque limits", SCARA_GOALS, out, simulate)
+    ok &= _section(stream, "double_pendulum", "the DFKI double pendulum C.1, published model", DOUBLE_PENDULUM_GOALS, out, simulate)
     _line(stream)
     _line(stream, f"plots written to {out}/")
     return 0 if ok else 1
