@@ -15,8 +15,8 @@ grid points and, for free-time costs, the duration ``T``.  Per interval of lengt
   dynamics: ``u_j = ID(y_j, yd_j, ydd_j)`` and ``(u_j + u_{j+1}) / 2 = ID(y_c, yd_c, ydd_c)``.
 
 The implicit form (accelerations as variables, inverse dynamics as equalities) avoids the mass
-matrix inverse of the explicit form and is what makes the solve fast (issue 3: ~170 ms cold,
-~30 ms warm at N = 60 against ~575 ms for the explicit form).  The Simpson condition on the
+matrix inverse of the explicit form and is what makes the solve fast (several times faster
+than the explicit form; the README's benchmark table has the figures).  The Simpson condition on the
 position makes the Hermite cubic's derivative at the centre equal ``yd_c``, so the cubic in
 ``y`` *is* the collocation interpolant: :meth:`TrajectoryResult.sample` evaluates it (position
 cubic, velocity quadratic, acceleration linear per interval) and the stored per-interval bounds

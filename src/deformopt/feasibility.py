@@ -135,8 +135,8 @@ pieces and reduces them inside the graph).  The first pass screens every interva
 piece (:func:`_screen_function`), takes the flagged ones at ``subdivide`` pieces, and refines
 those that still fail: only the pieces that still fail are cut again
 (:meth:`FeasibilityChecker._refine_pieces`).  With the SIMD kernels (:mod:`deformopt._native`)
-that whole pass is one compiled call (about 0.25 us per piece on the SCARA and 0.5 us on the
-planar arm on a 2-core VM; large refinement rounds on ``DEFORMOPT_THREADS`` threads); on
+that whole pass is one compiled call (its cost per piece is in the README's benchmark table;
+large refinement rounds on ``DEFORMOPT_THREADS`` threads); on
 casadi's JIT it is one call per stage and numpy in between, with the same reports.  The
 bound of a piece uses the piece's own kinematic bounds, so it is never looser than the
 step-by-step route (which takes the maxima over the interval's pieces first).  A check that
@@ -2023,7 +2023,7 @@ class FeasibilityChecker:
     scope : {"segment", "cells", "region"}
         Where the robot constants come from: ``"segment"`` evaluates them on every
         superimposed interval's own joint box (interval IK of its task range, one batched
-        model evaluation: tightest, 0.1-1 ms for 40 intervals); ``"cells"`` looks them up in the
+        model evaluation: tightest, and the costliest); ``"cells"`` looks them up in the
         precomputed task-cell table (a gather: fastest, looser); ``"region"`` uses the
         maxima over the whole region (the paper's workspace constants).
     initial_error : tuple of array_like (e0, ed0), optional
