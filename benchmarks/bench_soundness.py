@@ -28,7 +28,7 @@ from deformopt.feasibility import DisturbanceBound, error_bounds, max_kp_for_rat
 from deformopt.retarget import GainSet, Retargeter, RetargetSettings
 from deformopt.simulate import worst_case_ratios
 
-from bench_retarget import CASES, _goal_grid
+from _retarget_grid import CASES, goal_grid
 
 logger = logging.getLogger("bench_soundness")
 
@@ -122,7 +122,7 @@ def acceptance(name: str, settings: RetargetSettings, quick: bool) -> dict:
     rt = Retargeter(name, settings=settings)
     case = CASES[name]
     counts = {"accepted": 0, "direct": 0, "rejected": 0}
-    for goal, gv in _goal_grid(name, quick):
+    for goal, gv in goal_grid(name, quick):
         try:
             r = rt(case["start"], goal, goal_vel=gv)
         except DeformoptError:
@@ -149,8 +149,9 @@ def rows(quick: bool) -> list[dict]:
             out.append({"name": f"{name} {mode}: worst-case closed loop, max |tau|/bound", "value": worst_bnd, "unit": "x", "goal": "<= 1",
                         "note": "; ".join(f"{lab}: {n} runs, {lb:.3f}/{bb:.3f}" for lab, n, lb, bb, _ in table)})
     for name in ROBOTS:
-        before = acceptance(name, RetargetSettings(sampled_proof=False, initial_error="zero"), quick)
-        after = acceptance(name, RetargetSettings(), quick)
+        # No deadline: the comparison is of the two proofs, not of how far a loaded machine gets.
+        before = acceptance(name, RetargetSettings(sampled_proof=False, initial_error="zero", deadline=None), quick)
+        after = acceptance(name, RetargetSettings(deadline=None), quick)
         out.append({"name": f"{name}: acceptance grid ({after['n']} goals), accepted: continuous proof / sampled 1 kHz held", "value": after["accepted"], "unit": "%",
                     "note": f"before {before['accepted']:.1f} % (direct {before['direct']:.1f} %), after {after['accepted']:.1f} % (direct {after['direct']:.1f} %)"})
     return out
