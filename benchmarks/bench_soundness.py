@@ -40,7 +40,7 @@ SCALES = {"linf": (1.0, 4.0, 10.0), "paper": (0.02, 0.1, 0.5)}
 
 
 #: Two entries per request (rejects are slow and tell nothing here); deformers built on use.
-_FAST = dict(entries=2, warm=False)
+_FAST = dict(entries=2, warm=False, deadline=None)  # no deadline: the accepts must not depend on the load
 
 
 def _setups(robot, mode: str, dist: DisturbanceBound):
