@@ -26,7 +26,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import filtfilt, savgol_coeffs, savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from ..errors import LogFormatError
 from ..models.robot import Robot
@@ -198,16 +198,15 @@ def _prepare_lowpass(mlog: MeasurementLog, max_samples: int | None, signal: Sign
     stride = int(max(1, np.floor(rate / (20.0 * cutoff)))) if max_samples else 1
     full = Lowpass(cutoff, rate, ((0, 0),))
     edge = full.edge()
-    b, a = full.coefficients
-    bs, as_ = Lowpass(min(STATE_FACTOR * cutoff, 0.25 * rate), rate, ((0, 0),)).coefficients
+    states = Lowpass(min(STATE_FACTOR * cutoff, 0.25 * rate), rate, ((0, 0),))
     parts = {k: [] for k in ("t", "q", "qd", "qdd", "tau", "core")}
     spans, psd_w, weight, start = [], 0.0, 0, 0
     for tg, qg, taug, qd_log, qdd_log in pieces:
         dt = float(tg[1] - tg[0])
-        qf = filtfilt(bs, as_, qg, axis=0)  # the states: flat through the motion band (see STATE_FACTOR)
-        tauf = filtfilt(b, a, taug, axis=0)
+        qf = states.filter(qg)  # the states: flat through the motion band (see STATE_FACTOR)
+        tauf = full.filter(taug)
         if qdd_log is not None:  # exact logged states (a model-computed log): filter them alike
-            qd, qdd = filtfilt(b, a, qd_log, axis=0), filtfilt(b, a, qdd_log, axis=0)
+            qd, qdd = full.filter(qd_log), full.filter(qdd_log)
         else:  # 5-point central differences (exact for quartics; error (w dt)^4 / 30 on the band-limited q)
             qd = savgol_filter(qf, 5, 4, deriv=1, delta=dt, axis=0, mode="interp")
             qdd = savgol_filter(qf, 5, 4, deriv=2, delta=dt, axis=0, mode="interp")

@@ -123,12 +123,16 @@ class Lowpass:
         """``(b, a)`` of the Butterworth filter (computed once per instance)."""
         return butter(ORDER, self.cutoff / (0.5 * self.rate))
 
+    def filter(self, series: np.ndarray) -> np.ndarray:
+        """``series`` (N, ...) as one stretch of samples, filtered along time, forward and backward."""
+        b, a = self.coefficients
+        return filtfilt(b, a, series, axis=0)
+
     def apply(self, series: np.ndarray) -> np.ndarray:
         """``series`` (N, ...) filtered along time, forward and backward, per segment."""
-        b, a = self.coefficients
         out = np.empty_like(np.asarray(series, dtype=float))
         for s, e in self.segments:
-            out[s:e] = filtfilt(b, a, series[s:e], axis=0)
+            out[s:e] = self.filter(series[s:e])
         return out
 
     def power_integral(self, weight_power: int = 0, n: int = 4096) -> float:
