@@ -1,0 +1,383 @@
+"""The torque bound as casadi graphs: the per-piece kernel (constants row and refined kinematic
+bounds), the torque terms and limit (:func:`_core_terms`), and the whole check of one piece, of
+one interval and of the first-pass screen; plus the compiled evaluators' cache.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+
+import casadi as ca
+import numpy as np
+
+from ..bernstein import restriction_matrices
+from ..compiled import RowEvaluator
+from .constants import _columns, _entry_functions
+from .interval_ik import _sx_interval_ik
+from .linalg import _sx_fmax, _sx_fmin, _sx_inv, _sx_norm, _sx_singular_extremes, _sx_spectral_sym
+
+logger = logging.getLogger(__name__)
+
+
+#: Names of the torque-bound terms, in the order of :attr:`FeasibilityReport.terms`.
+TERMS = ("inertial", "feedback", "coriolis", "gravity", "friction")
+
+
+def _quartic_product_weights() -> np.ndarray:
+    """``W[i, k, m]``: control point ``m`` of the product of two quadratic Beziers (indices i, k)."""
+    w = np.zeros((3, 3, 5))
+    for i in range(3):
+        for k in range(3):
+            w[i, k, i + k] = math.comb(2, i) * math.comb(2, k) / math.comb(4, i + k)
+    return w
+
+
+_QUARTIC_W = _quartic_product_weights()
+
+
+def _piece_layout(n: int) -> dict:
+    """Column layout of the fused kernel's output per piece."""
+    nc = 5 + 3 * n
+    o = {"outside": 0, "rows": slice(1, 1 + nc)}
+    o["qd"] = 1 + nc
+    o["qd_joint"] = slice(2 + nc, 2 + nc + n)
+    o["qdd"] = 2 + nc + n
+    o["qdd_joint"] = slice(3 + nc + n, 3 + nc + 2 * n)
+    o["m_abs"] = slice(3 + nc + 2 * n, 3 + nc + 2 * n + n * n)
+    end = 3 + nc + 2 * n + n * n
+    # The joint range as (-q_lo, q_hi), so the max over a piece's sub-pieces is their hull.
+    o["neg_q_lo"] = slice(end, end + n)
+    o["q_hi"] = slice(end + n, end + 2 * n)
+    o["size"] = end + 2 * n
+    return o
+
+
+def _piece_function(robot) -> ca.Function:
+    """The fused per-piece kernel as a scalar SX function.
+
+    Input ``z`` = (control points (4, dof) row-major, piece duration h, Lipschitz table
+    (n_columns, dof) row-major, task box (dof, 2) row-major, sigma_tol); output
+    laid out as :func:`_piece_layout`: outside flag (1.0: the box leaves the region or no pose
+    of it is reachable), the constants row, ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|``
+    bounds, the entry bounds ``|M_ij|`` and the joint range.  Kinematic bounds are NaN where the
+    piece may be singular, everything is NaN where it is unreachable (NaN propagates through
+    the max over pieces, so such an interval can never borrow a bound from its other pieces).
+
+    The joint range is shifted by a multiple of 2 pi so that its centre is within pi of the
+    middle of the joint limits (so the hull over pieces stays in one branch).
+    """
+    n = robot.dof
+    nc = 5 + 3 * n
+    cols = _columns(n)
+    z = ca.SX.sym("z", 4 * n + 1 + nc * n + 2 * n + 1)
+    ctrl = [[z[m * n + d] for d in range(n)] for m in range(4)]
+    h = z[4 * n]
+    o = 4 * n + 1
+    lip = [[z[o + c * n + j] for j in range(n)] for c in range(nc)]
+    o += nc * n
+    box = [(z[o + 2 * d], z[o + 2 * d + 1]) for d in range(n)]
+    tol = z[o + 2 * n]
+    lo = [_sx_fmin([ctrl[m][d] for m in range(4)]) for d in range(n)]
+    hi = [_sx_fmax([ctrl[m][d] for m in range(4)]) for d in range(n)]
+    outside = 0
+    for d in range(n):
+        outside = ca.logic_or(outside, ca.logic_or(lo[d] < box[d][0] - 1e-9, hi[d] > box[d][1] + 1e-9))
+    q_lo, q_hi, reach = _sx_interval_ik(robot.kinematics, lo, hi)
+    centre = [0.5 * (a + b) for a, b in zip(q_lo, q_hi)]
+    r = [0.5 * (b - a) for a, b in zip(q_lo, q_hi)]
+    ent = _entry_functions(robot)[0](ca.vertcat(*centre))
+    k = 0
+
+    def take(shape):
+        nonlocal k
+        size = int(np.prod(shape))
+        vals = [ent[k + s] for s in range(size)]
+        k += size
+        for dim in reversed(shape[1:]):  # row-major nesting
+            vals = [vals[s : s + dim] for s in range(0, len(vals), dim)]
+        return vals
+
+    M, Gam, G, J0, H0 = take((n, n)), take((n, n, n)), take((n,)), take((n, n)), take((n, n, n))
+    # Constants row at the centre plus the Lipschitz margin (as _box_rows).
+    row = [None] * nc
+    sig_p, sv_max = _sx_singular_extremes(J0)
+    row[cols["negsig"]] = -sig_p
+    j_p = _sx_norm([_sx_spectral_sym(H0[a]) for a in range(n)])
+    row[cols["j"]] = j_p
+    m_row = cols["m_row"].start
+    c_row = cols["c_row"].start
+    g_row = cols["g_row"].start
+    for i in range(n):
+        row[m_row + i] = _sx_norm(M[i])
+        row[c_row + i] = _sx_spectral_sym(Gam[i])
+        row[g_row + i] = ca.fabs(G[i])
+    row[cols["m"]] = _sx_spectral_sym(M)
+    row[cols["c"]] = _sx_norm(row[c_row : c_row + n])
+    row[cols["g"]] = _sx_norm(row[g_row : g_row + n])
+    dot = lambda a, b: sum(x * y for x, y in zip(a, b))  # noqa: E731
+    row = [row[c] + dot(r, lip[c]) for c in range(nc)]
+    # Refined kinematics (as _refined_kinematics).
+    lip_j, lip_h = lip[cols["negsig"]], lip[cols["j"]]
+    c1, s1 = ca.cos(centre[0]), ca.sin(centre[0])
+    jp = [list(rw) for rw in J0]
+    jp[0] = [c1 * J0[0][j] - s1 * J0[1][j] for j in range(n)]
+    jp[1] = [s1 * J0[0][j] + c1 * J0[1][j] for j in range(n)]
+    sig_lo = -row[cols["negsig"]]
+    ok = sig_lo > tol
+    dj = dot(r, lip_j) + r[0] * sv_max
+    jinv = _sx_inv(jp)
+    delta = dj / (sig_lo * sig_p)
+    d1 = [[3.0 * (ctrl[m + 1][d] - ctrl[m][d]) / h for d in range(n)] for m in range(3)]
+    d2 = [[2.0 * (d1[m + 1][d] - d1[m][d]) / h for d in range(n)] for m in range(2)]
+    v1 = [[dot(jinv[i], d1[m]) for i in range(n)] for m in range(3)]
+    v2 = [[dot(jinv[i], d2[m]) for i in range(n)] for m in range(2)]
+    x1 = _sx_fmax([_sx_norm(d) for d in d1])
+    x2 = _sx_fmax([_sx_norm(d) for d in d2])
+    y_max = _sx_fmax([_sx_norm(v) for v in v1])
+    qd_n = y_max + delta * x1
+    qd_i = [_sx_fmax([ca.fabs(v1[m][i]) for m in range(3)]) + delta * x1 for i in range(n)]
+    # Quartic Bezier J0(p)^-1 w0(p, y(t)), w0_a = y^T H0_a y with y the quadratic Bezier v1.
+    quart = [[0] * 5 for _ in range(n)]
+    for a in range(n):
+        for c in range(3):
+            hy = [dot(H0[a][row_], v1[c]) for row_ in range(n)]  # H_a y_c
+            for d in range(3):
+                w = _QUARTIC_W[c, d]
+                yhy = dot(v1[d], hy)  # y_d^T H_a y_c (H_a symmetric)
+                for m in range(5):
+                    if w[m]:
+                        quart[a][m] = quart[a][m] + float(w[m]) * yhy
+    j0inv = _sx_inv(J0)
+    jq = [[dot(j0inv[i], [quart[a][m] for a in range(n)]) for m in range(5)] for i in range(n)]
+    main = _sx_fmax([_sx_norm([jq[i][m] for i in range(n)]) for m in range(5)])
+    delta0 = dot(r, lip_j) / (sig_lo * sig_p)
+    inv_p = 1.0 / sig_p
+    v_sq = qd_n * qd_n
+    j_row = row[cols["j"]]
+    cent = main + delta0 * j_row * v_sq + inv_p * (dot(r, lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
+    cent_alt = j_row * v_sq / sig_lo
+    qdd_n = _sx_fmax([_sx_norm(v) for v in v2]) + delta * x2 + ca.fmin(cent, cent_alt)
+    rest = cent - main
+    qdd_i = [
+        _sx_fmax([ca.fabs(v2[m][i]) for m in range(2)]) + delta * x2
+        + ca.fmin(_sx_fmax([ca.fabs(jq[i][m]) for m in range(5)]) + rest, cent_alt)
+        for i in range(n)
+    ]
+    m_abs = [ca.fabs(M[i][j]) + dot(r, lip[m_row + i]) for i in range(n) for j in range(n)]
+    nan = float("nan")
+    kin_out = [ca.if_else(ok, v, nan) for v in [qd_n, *qd_i, qdd_n, *qdd_i, *m_abs]]
+    row_out = [ca.if_else(reach, v, nan) for v in row]
+    kin_out = [ca.if_else(reach, v, nan) for v in kin_out]
+    lim = robot.limits
+    q_out_lo, q_out_hi = [], []
+    for j in range(n):
+        mid = 0.5 * (float(lim.q_min[j]) + float(lim.q_max[j]))
+        shift = 2.0 * np.pi * ca.floor((mid - centre[j]) / (2.0 * np.pi) + 0.5)
+        q_out_lo.append(ca.if_else(reach, -(q_lo[j] + shift), nan))
+        q_out_hi.append(ca.if_else(reach, q_hi[j] + shift, nan))
+    out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out, *q_out_lo, *q_out_hi)
+    assert out.numel() == _piece_layout(n)["size"]
+    return ca.Function("piece_bounds", [z], [out], {"cse": True})
+
+
+#: The gain-dependent fixed inputs of :func:`_fused_function`, in order (each dof values but
+#: the constants' inflation row); :meth:`FeasibilityChecker._fused_fixed` writes them.
+_CORE_FIXED = ("e", "ed", "u", "infl", "visc", "coul", "gain", "la", "lb", "lc")
+
+
+def _core_fixed_size(n: int) -> int:
+    """Length of the gain-dependent fixed part of :func:`_fused_function`'s input."""
+    return (len(_CORE_FIXED) - 1) * n + 5 + 3 * n
+
+
+def _core_fixed_parts(fixed, n: int) -> dict:
+    """The gain-dependent fixed inputs (a sequence of SX scalars) by name (:data:`_CORE_FIXED`)."""
+    out, o = {}, 0
+    for name in _CORE_FIXED:
+        m = 5 + 3 * n if name == "infl" else n
+        out[name] = [fixed[o + i] for i in range(m)]
+        o += m
+    return out
+
+
+def _core_terms(robot, row, fixed):
+    """Torque bounds of one piece from its kernel row (SX scalars; see :func:`_fused_function`)."""
+    n = robot.dof
+    nc = 5 + 3 * n
+    cols = _columns(n)
+    lay = _piece_layout(n)
+    f = _core_fixed_parts(fixed, n)
+    ed, u, infl = f["ed"], f["u"], f["infl"]
+    visc, coul, gain, la, lb, lc = f["visc"], f["coul"], f["gain"], f["la"], f["lb"], f["lc"]
+    r0 = lay["rows"].start
+    rows = row[r0 : r0 + nc]
+    qd = row[lay["qd"]]
+    qdj = [row[lay["qd_joint"].start + i] for i in range(n)]
+    qdd = row[lay["qdd"]]
+    qddj = [row[lay["qdd_joint"].start + i] for i in range(n)]
+    m_abs = [[row[lay["m_abs"].start + i * n + j] for j in range(n)] for i in range(n)]
+    ed_norm, u_norm = _sx_norm(ed), _sx_norm(u)
+    vq = qd + ed_norm
+    qdd_sum, u_sum = sum(qddj), sum(u)
+    terms = [[None] * n for _ in range(5)]
+    bound, limit, speed = [], [], []
+    m0, c0, g0 = cols["m_row"].start, cols["c_row"].start, cols["g_row"].start
+    for i in range(n):
+        m_i = rows[m0 + i] + infl[m0 + i]
+        inertial = ca.fmin(m_i * qdd, sum(m_abs[i][j] * qddj[j] for j in range(n)) + infl[m0 + i] * qdd_sum)
+        feedback = ca.fmin(m_i * u_norm, sum(m_abs[i][j] * u[j] for j in range(n)) + infl[m0 + i] * u_sum)
+        coriolis = (rows[c0 + i] + infl[c0 + i]) * vq * vq
+        gravity = rows[g0 + i] + infl[g0 + i]
+        sp = qdj[i] + ed[i]
+        friction = visc[i] * sp + coul[i]
+        for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
+            slot[i] = a
+        bound.append((inertial + feedback + coriolis + gravity + friction) / gain[i])
+        limit.append(ca.fmin(la[i], lb[i] - lc[i] * sp) if robot.limits.torque.type != "box" else la[i])
+        speed.append(sp)
+    return terms, bound, limit, speed
+
+
+def _fused_function(robot) -> ca.Function:
+    """The whole check of one piece (kernel and torque bounds) as a scalar SX function.
+
+    Input: the kernel's input (:func:`_piece_function`: control points, duration, Lipschitz
+    table, task box, ``sigma_tol``) followed by the gain-dependent part: forced error
+    bounds ``e``, ``ed``, ``u``, the constants' inflation row, viscous and Coulomb bounds, the
+    torque gain and the three torque-limit parameters (``peak``, ``stall``, ``slope``; for a
+    box limit ``tau_max`` and two unused), dof values each but the inflation row.
+    Output: ``fail`` (1 unless the piece is inside the region, reachable, provably regular and
+    every joint's bound within its limit), the terms (5, dof), the bound, the limit, the
+    joint-speed bound and the joint range as ``(-q_lo, q_hi)`` (dof each): the max over an
+    interval's pieces is the interval's verdict, bound and range.  The arithmetic is
+    :meth:`FeasibilityChecker._finish` and :meth:`FeasibilityChecker._core` (per-joint form, the
+    checker's own gains, no initial error) on one piece; a test holds them equal.
+    """
+    n = robot.dof
+    kern = _piece_function(robot)
+    nk = int(kern.size1_in(0))
+    z = ca.SX.sym("z", nk + _core_fixed_size(n))
+    row = kern(z[:nk])
+    row = [row[i] for i in range(row.numel())]
+    lay = _piece_layout(n)
+    cols = _columns(n)
+    tol = z[nk - 1]
+    sig_lo = -row[lay["rows"].start + cols["negsig"]]
+    terms, bound, limit, speed = _core_terms(robot, row, [z[nk + i] for i in range(_core_fixed_size(n))])
+    ok = ca.logic_and(ca.logic_not(row[lay["outside"]] > 0), sig_lo > tol)
+    for b_, lim in zip(bound, limit):
+        ok = ca.logic_and(ok, b_ <= lim)
+    q = [row[lay["neg_q_lo"].start + i] for i in range(n)] + [row[lay["q_hi"].start + i] for i in range(n)]
+    out = ca.vertcat(ca.logic_not(ok), *[t for tt in terms for t in tt], *bound, *limit, *speed, *q)
+    return ca.Function("piece_check", [z], [out], {"cse": True})
+
+
+def _interval_function(robot, pieces: int) -> ca.Function:
+    """:func:`_fused_function` on ``pieces`` equal pieces of one interval, reduced in the graph.
+
+    Input: the interval's control points (4, dof) row-major, its duration, then the fixed part
+    of :func:`_fused_function`.  Output: the per-piece layout of :func:`_fused_function` for
+    the whole interval, with the meaning of :meth:`FeasibilityChecker._interval_verdict`: the
+    joint-speed bound and the joint-range hull are the max over the pieces, the limit is
+    taken at that speed bound, the bound is the largest piece bound with that piece's terms,
+    and ``fail`` is set when any piece fails or the bound exceeds the limit.  (A NaN piece
+    always fails, so the graph's NaN-ignoring ``fmax`` never hides one.)
+    """
+    n = robot.dof
+    piece = _fused_function(robot)
+    n_fixed = int(piece.size1_in(0)) - (4 * n + 1)
+    z = ca.SX.sym("z", 4 * n + 1 + n_fixed)
+    ctrl = ca.reshape(z[: 4 * n], n, 4).T  # (4, n): row-major input
+    h = z[4 * n]
+    fixed = z[4 * n + 1 :]
+    edges = np.arange(pieces + 1) / pieces
+    restrict = restriction_matrices(3, edges[:-1], edges[1:])
+    outs = [piece(ca.vertcat(ca.vec(ca.mtimes(ca.DM(restrict[p]), ctrl).T), h / pieces, fixed)) for p in range(pieces)]
+    o = 1 + 5 * n
+    fail = outs[0][0]
+    best_b = [outs[0][o + i] for i in range(n)]
+    best_t = [[outs[0][1 + t * n + i] for i in range(n)] for t in range(5)]
+    speed = [outs[0][o + 2 * n + i] for i in range(n)]
+    q = [outs[0][o + 3 * n + i] for i in range(2 * n)]
+    for out in outs[1:]:
+        fail = ca.fmax(fail, out[0])
+        for i in range(n):
+            take = out[o + i] > best_b[i]
+            best_b[i] = ca.if_else(take, out[o + i], best_b[i])
+            for t in range(5):
+                best_t[t][i] = ca.if_else(take, out[1 + t * n + i], best_t[t][i])
+            speed[i] = ca.fmax(speed[i], out[o + 2 * n + i])
+        q = [ca.fmax(a, out[o + 3 * n + j]) for j, a in enumerate(q)]
+    # The limit at the interval's speed bound (the gain-dependent part follows the kernel's).
+    core = _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n)
+    la, lb, lc = core["la"], core["lb"], core["lc"]
+    if robot.limits.torque.type != "box":
+        limit = [ca.fmin(la[i], lb[i] - lc[i] * speed[i]) for i in range(n)]
+    else:
+        limit = la
+    for b_, lim in zip(best_b, limit):
+        fail = ca.fmax(fail, ca.logic_not(b_ <= lim))
+    out = ca.vertcat(fail, *[t for tt in best_t for t in tt], *best_b, *limit, *speed, *q)
+    return ca.Function("interval_check", [z], [out], {"cse": True})
+
+
+def _screen_function(robot) -> ca.Function:
+    """:func:`_fused_function` on a whole interval (one piece), with ``fail`` also set where
+    the joint range is not inside the joint limits.
+
+    The compiled check's first pass: an interval that passes it is proven feasible with its
+    one-piece bound, and its joint range already clears the limits, so the 2-piece bounds (and
+    ranges) that :attr:`FeasibilityChecker.subdivide` asks for are computed only for the
+    intervals it flags.  The input is that of :func:`_interval_function`.
+    """
+    n = robot.dof
+    piece = _fused_function(robot)
+    z = ca.SX.sym("z", int(piece.size1_in(0)))
+    out = piece(z)
+    o = 1 + 5 * n
+    flag = out[0]
+    for j in range(n):
+        flag = ca.fmax(flag, ca.logic_not(out[o + 3 * n + j] <= -float(robot.limits.q_min[j])))
+        flag = ca.fmax(flag, ca.logic_not(out[o + 4 * n + j] <= float(robot.limits.q_max[j])))
+    return ca.Function("screen_check", [z], [ca.vertcat(flag, out[1:])], {"cse": True})
+
+
+_ENTRY_CACHE: dict = {}
+
+
+_ENTRY_LOCK = threading.Lock()
+
+
+#: JIT-compile the online model evaluation (set DEFORMOPT_JIT=0 to use casadi's interpreter).
+_JIT = os.environ.get("DEFORMOPT_JIT", "1") != "0"
+
+
+def _compiled(key: tuple, what: str, robot, build) -> RowEvaluator:
+    """The evaluator of ``build()`` (a casadi Function), built once per ``key`` and process.
+
+    The lock makes concurrent first calls (threads sharing a fresh checker) build it once; the
+    evaluator itself is safe to share (:mod:`deformopt.compiled`).
+    """
+    got = _ENTRY_CACHE.get(key)
+    if got is None:
+        with _ENTRY_LOCK:
+            got = _ENTRY_CACHE.get(key)
+            if got is None:
+                t0 = time.perf_counter()
+                got = _ENTRY_CACHE[key] = RowEvaluator(build(), jit=_JIT)
+                logger.info("%s of %s built in %.2f s (backend %s)", what, robot.name, time.perf_counter() - t0, got.backend)
+    return got
+
+
+def _kernel_for(robot) -> RowEvaluator:
+    """The fused per-piece kernel of the robot (:func:`_piece_function`), cached, JIT-compiled when possible."""
+    return _compiled(("kernel", robot.fingerprint()), "fused feasibility kernel", robot, lambda: _piece_function(robot))
+
+
+def _entries_for(robot) -> RowEvaluator:
+    """The robot's entry function as a cached (JIT-compiled when possible) batch evaluator."""
+    return _compiled(("entries", robot.fingerprint()), "entry function", robot, lambda: _entry_functions(robot)[0])

@@ -1,0 +1,420 @@
+"""The step-by-step route of the check: per-interval constants and kinematic bounds, the bound
+arithmetic vectorised over gain candidates (what the tuner minimises), and the reject's report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from .bound import TERMS, _QUARTIC_W, _entries_for
+from .constants import _box_rows
+from .disturbance import _forced
+from .interval_ik import interval_ik
+from .linalg import _fro, _inv_small, _singular_extremes, _spectral_sym
+from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED
+
+
+@dataclass(frozen=True, eq=False)
+class _Prepared:
+    """Gain-independent per-interval quantities of one check (reused by the gain tuner)."""
+
+    t_grid: np.ndarray
+    rows: np.ndarray
+    outside: np.ndarray
+    singular: np.ndarray
+    qd: np.ndarray
+    qd_joint: np.ndarray
+    qdd: np.ndarray
+    qdd_joint: np.ndarray
+    m_abs: object
+    x1: np.ndarray
+    x2: np.ndarray
+    #: Sound joint range per interval (K, dof, 2), rad, from the fused kernel's interval IK
+    #: (None on the paths without it).
+    q_range: np.ndarray | None = None
+    #: Gain-independent products the bound arithmetic reuses across gain candidates.
+    derived: dict = field(default_factory=dict, repr=False, compare=False)
+
+
+class _StepByStep:
+    """Methods of :class:`~deformopt.feasibility.FeasibilityChecker` (numeric.py)."""
+
+    def _pieces(self, deformed):
+        """Task ranges (K, S, dim, 2) and control points (K, S, 4, dim) or None of the pieces."""
+        x_range = deformed.x_range
+        ctrl = getattr(deformed, "ctrl", None)
+        if ctrl is None:
+            # Plain ranges only (no control points): sound, without the refined kinematic bound.
+            return x_range, None
+        if self.subdivide > 1:
+            sub = self._cut(np.asarray(ctrl, float), self.subdivide)
+            return np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1), sub
+        return x_range, (None if ctrl is None else np.asarray(ctrl, float)[:, None])
+
+    def prepare_deformed(self, deformed, *, refine: bool = True) -> "_Prepared":
+        """:meth:`prepare` for a deformed trajectory (what :func:`deformopt.tuning.retune` reuses).
+
+        With ``refine`` the intervals failing at the checker's gains are re-bounded on finer
+        pieces (:meth:`refine`); the gain tuner prepares without and refines at its result.
+        """
+        ctrl = getattr(deformed, "ctrl", None)
+        if ctrl is not None and self._kernel is not None:
+            # The fused kernel needs only the control points (it bounds the ranges itself).
+            t_grid, ctrl, x1, x2 = self._validated_ctrl(deformed.t_grid, ctrl, deformed.xd_bound, deformed.xdd_bound)
+            prep = self._finish(t_grid, *self._kernel_rows(self._cut(ctrl, self.subdivide), np.diff(t_grid)), x1, x2)
+        else:
+            x_range, sub = self._pieces(deformed)
+            t_grid, x_range, x1, x2, ctrl = self._validated(deformed.t_grid, x_range, deformed.xd_bound, deformed.xdd_bound, sub)
+            prep = self.prepare(t_grid, x_range, x1, x2, ctrl)
+        return self.refine(prep, deformed) if refine else prep
+
+    @staticmethod
+    def _grid_and_bounds(t_grid, xd_bound, xdd_bound):
+        """Float arrays t_grid (K+1,), xd_bound, xdd_bound (K,), checked for shape and finiteness."""
+        t_grid = np.asarray(t_grid, float)
+        x1 = np.asarray(xd_bound, float)
+        x2 = np.asarray(xdd_bound, float)
+        if t_grid.ndim != 1 or t_grid.shape[0] < 2:
+            raise InputError(f"t_grid must be a 1-D grid of at least 2 times (one interval), got shape {t_grid.shape}")
+        kk = t_grid.shape[0] - 1
+        if x1.shape != (kk,) or x2.shape != (kk,):
+            raise InputError(f"xd_bound {x1.shape} and xdd_bound {x2.shape} must have one value per interval of t_grid, ({kk},)")
+        if not (np.isfinite(x1).all() and np.isfinite(x2).all() and np.isfinite(t_grid).all()):
+            raise InputError("the deformed trajectory's grid or bounds contain NaN or inf")
+        if not np.all(np.diff(t_grid) > 0):
+            raise InputError("the deformed trajectory's t_grid must be strictly increasing")
+        return t_grid, x1, x2, kk
+
+    def _validated_ctrl(self, t_grid, ctrl, xd_bound, xdd_bound):
+        t_grid, x1, x2, kk = self._grid_and_bounds(t_grid, xd_bound, xdd_bound)
+        ctrl = np.asarray(ctrl, float)
+        n = self.robot.dof
+        if ctrl.shape != (kk, 4, n):
+            raise InputError(f"ctrl must have shape ({kk}, 4, {n}) (control points per interval of t_grid), got {ctrl.shape}")
+        if not np.isfinite(ctrl).all():
+            raise InputError("the deformed trajectory's control points contain NaN or inf")
+        return t_grid, ctrl, x1, x2
+
+    def _validated(self, t_grid, x_range, xd_bound, xdd_bound, ctrl):
+        t_grid, x1, x2, kk = self._grid_and_bounds(t_grid, xd_bound, xdd_bound)
+        x_range = np.asarray(x_range, float)
+        n = self.robot.dof
+        if x_range.ndim == 3:
+            x_range = x_range[:, None]
+        if x_range.ndim != 4 or x_range.shape[0] != kk or x_range.shape[2:] != (n, 2):
+            raise InputError(f"x_range must match t_grid ({kk} intervals): got {x_range.shape}, want ({kk}, {n}, 2)")
+        if not np.isfinite(x_range).all():
+            raise InputError("the deformed trajectory's task ranges contain NaN or inf")
+        if ctrl is not None:
+            ctrl = np.asarray(ctrl, float)
+            if ctrl.shape != x_range.shape[:2] + (4, n):
+                raise InputError(f"ctrl must have shape {x_range.shape[:2] + (4, n)}, got {ctrl.shape}")
+        return t_grid, x_range, x1, x2, ctrl
+
+    def _rows(self, x_range, h, ctrl):
+        """Per-interval constants (K, n_columns), outside mask (K,) and refined kinematic bounds.
+
+        ``x_range`` is (K, S, dim, 2); the kinematic bounds ``(||qd||, |qd_i|, ||qdd||)`` are
+        refined only for ``scope="segment"`` with control points, else ``None``.
+        """
+        kk, ns = x_range.shape[:2]
+        if ctrl is not None and self._kernel is not None:
+            return self._kernel_rows(ctrl, h)
+        flat = x_range.reshape((kk * ns,) + x_range.shape[2:])
+        use_ctrl = ctrl is not None and self.scope == "segment"
+        rows, outside, boxes = self._piece_rows(flat)
+        kin = None
+        if use_ctrl:
+            kin = self._refined_kinematics(rows, boxes, ctrl.reshape((kk * ns,) + ctrl.shape[2:]), np.repeat(h / ns, ns))
+            kin = tuple(None if a is None else a.reshape((kk, ns) + a.shape[1:]).max(axis=1) for a in kin)
+        if ns > 1:
+            rows = rows.reshape(kk, ns, -1).max(axis=1)
+            outside = outside.reshape(kk, ns).any(axis=1)
+        return rows, outside, kin
+
+    def _kernel_rows(self, ctrl, h):
+        """:meth:`_rows` from control points (K, S, 4, dim) with the fused kernel (one call)."""
+        kk, ns = ctrl.shape[:2]
+        n = self.robot.dof
+        out = self._eval_pieces(self._kernel, ctrl.reshape(kk * ns, 4 * n), np.repeat(h / ns, ns))
+        if ns > 1:
+            out = out.reshape(kk, ns, -1).max(axis=1)  # NaN (unreachable / singular piece) propagates
+        return self._unpack(out)
+
+    def _unpack(self, out):
+        """Kernel rows (K, layout size) -> (constants rows, outside, kinematic bounds)."""
+        lay = self._layout
+        kk, n = out.shape[0], self.robot.dof
+        q_range = np.stack([-out[:, lay["neg_q_lo"]], out[:, lay["q_hi"]]], axis=-1)
+        kin = (out[:, lay["qd"]].copy(), out[:, lay["qd_joint"]].copy(), out[:, lay["qdd"]].copy(), out[:, lay["qdd_joint"]].copy(),
+               out[:, lay["m_abs"]].reshape(kk, n, n).copy(), q_range)
+        return out[:, lay["rows"]].copy(), out[:, 0] > 0, kin
+
+    def _refined_kinematics(self, rows, boxes, ctrl, h):
+        """Kinematic bounds per piece from ``J^-1`` at the box centre plus its perturbation.
+
+        ``boxes = (J0, H0, centre, half)``: the Jacobian and the forward-kinematics Hessians
+        at the joint-box centre with ``q1 = 0``, the centre and the half-widths (P, dof).  With
+        ``J(q) = J(p) + D``, ``||D|| <= lip . r + r_1 ||J0(p)||`` and
+        ``||J^-1(q) - J^-1(p)|| <= ||D|| / (sigma_lo sigma_p)``.  The centripetal part
+        ``J^-1 Jd qd = J0^-1 w0`` with ``w0_a = qd^T H0_a qd`` (the base rotation cancels) is
+        bounded entry by entry from the per-joint speed bounds:
+        ``|w0_a| <= |qd|^T (|H0_a(p)| + lip_j . r) |qd|``.
+        """
+        n = self.robot.dof
+        j0, h0, centre, r, m0 = boxes
+        cols = self._cols
+        lip_j = self.constants.lipschitz[cols["negsig"]]
+        # J(p) = diag(R(p1), 1) J0(p) for a planar chain (position rows rotate with q1).
+        c1, s1 = np.cos(centre[:, 0]), np.sin(centre[:, 0])
+        jp = j0.copy()
+        jp[:, 0] = c1[:, None] * j0[:, 0] - s1[:, None] * j0[:, 1]
+        jp[:, 1] = s1[:, None] * j0[:, 0] + c1[:, None] * j0[:, 1]
+        sig_p, sv_max = _singular_extremes(j0)
+        sig_lo = -rows[:, cols["negsig"]]
+        dj = r @ lip_j + r[:, 0] * sv_max  # ||J(q) - J(p)|| <= Lip r + |q1 - p1| ||J0(p)||
+        with np.errstate(divide="ignore", invalid="ignore"):
+            jinv = _inv_small(np.where((sig_p > self.sigma_tol)[:, None, None], jp, np.eye(n)))
+            delta = np.where(sig_lo > self.sigma_tol, dj / (sig_lo * sig_p), np.nan)
+            inv_lo = np.where(sig_lo > self.sigma_tol, 1.0 / sig_lo, np.nan)
+        d1 = 3.0 * np.diff(ctrl, axis=1) / h[:, None, None]  # (P, 3, n) velocity control points
+        d2 = 2.0 * np.diff(d1, axis=1) / h[:, None, None]  # (P, 2, n)
+        jinv_t = np.swapaxes(jinv, 1, 2)
+        v1 = d1 @ jinv_t  # (P, 3, n): J(p)^-1 applied to every control point
+        v2 = d2 @ jinv_t
+        x1 = _fro(d1, -1).max(axis=1)
+        x2 = _fro(d2, -1).max(axis=1)
+        qd_n = _fro(v1, -1).max(axis=1) + delta * x1
+        qd_i = np.abs(v1).max(axis=1) + (delta * x1)[:, None]
+        # Centripetal term J^-1 Jd qd = J0(q)^-1 w0(q, qd), w0_a = qd^T H0_a qd (the base rotation
+        # cancels).  Its main part at the centre, J0(p)^-1 w0(p, y) with y = J(p)^-1 xd(t) a
+        # quadratic Bezier, is a quartic Bezier: bounded by its control points.  The rest:
+        # ||J0(q)^-1 - J0(p)^-1|| j V^2 + ||J0(p)^-1|| ((lip_j . r) V^2 + j_p (V + Y) delta x1).
+        lip_h = self.constants.lipschitz[cols["j"]]
+        yhy = (v1[:, None] @ h0) @ np.swapaxes(v1, 1, 2)[:, None]  # (P, a, 3, 3): y_c^T H_a y_d
+        quart = yhy.reshape(yhy.shape[0], yhy.shape[1], 9) @ _QUARTIC_W.reshape(9, 5)  # (P, a, 5)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            j0inv = _inv_small(np.where((sig_p > self.sigma_tol)[:, None, None], j0, np.eye(n)))
+            delta0 = np.where(sig_lo > self.sigma_tol, (r @ lip_j) / (sig_lo * sig_p), np.nan)
+            inv_p = np.where(sig_p > self.sigma_tol, 1.0 / sig_p, np.nan)
+        main = _fro(j0inv @ quart, 1).max(axis=-1)
+        j_p = _fro(_spectral_sym(h0), -1)
+        y_max = _fro(v1, -1).max(axis=1)
+        v_sq = qd_n * qd_n
+        # NaN marks singular or unreachable pieces (rejected downstream); inf * 0 there is expected.
+        with np.errstate(invalid="ignore"):
+            cent = main + delta0 * rows[:, cols["j"]] * v_sq + inv_p * ((r @ lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
+            cent_alt = inv_lo * rows[:, cols["j"]] * v_sq
+        qdd_n = _fro(v2, -1).max(axis=1) + delta * x2 + np.minimum(cent, cent_alt)
+        # Per joint: the same pieces, the joint's component of the main parts.
+        rest = cent - main
+        main_i = np.abs(j0inv @ quart).max(axis=-1)
+        qdd_i = np.abs(v2).max(axis=1) + (delta * x2)[:, None] + np.minimum(main_i + rest[:, None], cent_alt[:, None])
+        # Entry bounds of M on the box (an entry moves no more than its row's norm).
+        m_abs = np.abs(m0) + (r @ self.constants.lipschitz[cols["m_row"]].T)[:, :, None]
+        return qd_n, qd_i, qdd_n, qdd_i, m_abs, None
+
+    def _piece_rows(self, x_range):
+        c = self.constants
+        if self.scope == "cells":
+            return c.lookup(x_range) + (None,)
+        if self.scope == "region":
+            rows, outside = c.lookup(x_range)
+            return np.broadcast_to(c.region_row, rows.shape), outside, None
+        # "segment": interval IK of each interval's own task range, constants at the box centre
+        # plus the Lipschitz margin (one batched model evaluation).
+        lo_box, hi_box = c.task_box[:, 0], c.task_box[:, 1]
+        outside = ((x_range[:, :, 0] < lo_box - 1e-9) | (x_range[:, :, 1] > hi_box + 1e-9)).any(axis=1)
+        n = self.robot.dof
+        q_box, reach = interval_ik(self.robot, x_range)
+        rows = np.full((x_range.shape[0], 5 + 3 * n), -np.inf)
+        j0 = np.tile(np.eye(n), (x_range.shape[0], 1, 1))
+        h0 = np.zeros((x_range.shape[0], n, n, n))
+        m0 = np.zeros((x_range.shape[0], n, n))
+        centre = np.zeros((x_range.shape[0], n))
+        half = np.zeros((x_range.shape[0], n))
+        idx = np.flatnonzero(reach)
+        if idx.size:
+            qb = q_box[idx]
+            centre[idx] = qb.mean(axis=-1)
+            half[idx] = 0.5 * (qb[..., 1] - qb[..., 0])
+            rows[idx], j0[idx], h0[idx], m0[idx] = _box_rows(_entries_for(self.robot), c.lipschitz, centre[idx], half[idx], with_jacobian=True)
+        return rows, outside, (j0, h0, centre, half, m0)
+
+    def prepare(self, t_grid, x_range, x1, x2, ctrl=None) -> "_Prepared":
+        """The gain-independent part of a check (constants and kinematic bounds per interval)."""
+        rows, outside, kin = self._rows(x_range, np.diff(t_grid), ctrl)
+        return self._finish(t_grid, rows, outside, kin, x1, x2)
+
+    def _finish(self, t_grid, rows, outside, kin, x1, x2) -> "_Prepared":
+        # All cells touched unreachable: the motion cannot be executed on this arm.
+        outside = outside | ~np.isfinite(rows[:, 0])
+        cols = self._cols
+        sig = -rows[:, cols["negsig"]]
+        singular = (sig <= self.sigma_tol) & ~outside
+        n = self.robot.dof
+        q_range = None
+        if kin is None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv_sig = np.where(sig > self.sigma_tol, 1.0 / np.where(sig > 0, sig, 1.0), np.nan)
+            qd_b = x1 * inv_sig
+            qdd_b = (x2 + rows[:, cols["j"]] * qd_b * qd_b) * inv_sig
+            qd_joint = np.broadcast_to(qd_b[:, None], (qd_b.size, n))
+            qdd_joint = np.broadcast_to(qdd_b[:, None], (qdd_b.size, n))
+            m_abs = None
+        else:
+            qd_b, qd_joint, qdd_b, qdd_joint, m_abs, q_range = kin
+            bad = singular | outside
+            if bad.any():
+                qd_b = np.where(bad, np.nan, qd_b)
+                qdd_b = np.where(bad, np.nan, qdd_b)
+                qd_joint = np.where(bad[:, None], np.nan, qd_joint)
+                qdd_joint = np.where(bad[:, None], np.nan, qdd_joint)
+                m_abs = np.where(bad[:, None, None], np.nan, m_abs)
+        return _Prepared(
+            t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b,
+            qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2, q_range=q_range,
+        )
+
+    def _report(self, prep: "_Prepared", t_start: float) -> FeasibilityReport:
+        t_grid, rows, outside, singular = prep.t_grid, prep.rows, prep.outside, prep.singular
+        terms, bound, limit, speed = self._own_core(prep)
+        terms, bound, limit, speed = terms[:, 0], bound[0], limit[0], speed[0]
+        margin = limit - bound
+        if outside.any():
+            k = int(np.argmax(outside))
+            status = FeasibilityStatus.OUTSIDE_REGION
+            reason = (
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s) leaves the task region "
+                f"{self.constants.task_box.tolist()} of the robot constants; compute constants for a larger region"
+            )
+        elif singular.any():
+            k = int(np.argmax(singular))
+            status = FeasibilityStatus.SINGULAR
+            reason = (
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s) may pass through or near a singular pose "
+                f"(sigma_min lower bound {-rows[k, 0]:.3g} <= {self.sigma_tol:g}); joint velocities are unbounded there"
+            )
+        elif not (margin >= 0).all():
+            ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
+            k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
+            dom = TERMS[int(np.argmax(terms[:, k, i]))]
+            status = FeasibilityStatus.TORQUE_LIMIT
+            if limit[k, i] <= 0:  # a speed-dependent limit that leaves no torque at this speed
+                what = (
+                    f"the speed-dependent torque limit at the joint-speed bound {speed[k, i]:.3g} rad/s leaves no torque "
+                    f"({limit[k, i]:.4g} N m) against a bound of {bound[k, i]:.4g} N m (dominant term: {dom}): too fast for the drive"
+                )
+            else:
+                what = f"torque bound {bound[k, i]:.4g} N m exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom})"
+            reason = (
+                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: {what}; "
+                f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
+            )
+        else:
+            status = FeasibilityStatus.ACCEPTED
+            reason = _ACCEPTED
+        return self._new_report(status, reason, t_grid, bound, limit, terms, speed, t_start, prep, prep.q_range)
+
+    def _own_core(self, prep: "_Prepared"):
+        """:meth:`_core` at the checker's gains, memoised for the last ``prep`` (the refinement's
+        last round and the report need the same numbers)."""
+        memo = getattr(self._memo, "last", None)
+        if memo is not None and memo[0] is prep:
+            return memo[1]
+        out = self._core(prep, self.kp[None], own=True)
+        self._memo.last = (prep, out)
+        return out
+
+    def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True, own: bool = False):
+        """Vectorised bound arithmetic for a batch of gains ``kp`` (B, dof).
+
+        Returns terms (5, B, K, dof), bound (B, K, dof), limit (B, K, dof) and the joint
+        speed bound (B, K, dof).  ``own``: ``kp`` is ``self.kp[None]`` (its error bounds are
+        reused).
+        """
+        t_grid, rows = prep.t_grid, prep.rows
+        cols = self._cols
+        c = self.constants
+        if own:
+            eb = self.errors
+            e, ed, u = eb.e[None, None], eb.ed[None, None], eb.u[None, None]
+            box = self._e0
+        else:
+            e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv, self._dt)  # (B, dof)
+            e = e[:, None, :]
+            ed = ed[:, None, :]
+            u = u[:, None, :]
+            box = self._initial_box(kp)
+        if box is not None:
+            e0, ed0 = (np.broadcast_to(a, kp.shape)[:, None, :] for a in box)
+            eh, edh, uh = self._homogeneous(t_grid, kp[:, None, :], e0, ed0)  # broadcast (B, K, dof)
+            eh, edh, uh = np.broadcast_arrays(eh, edh, uh)
+            e, ed, u = e + eh, ed + edh, u + uh
+            infl = c.inflation(e)  # per interval: the initial error decays
+        elif own:
+            infl = self._infl[None, None, :]
+        else:
+            infl = c.inflation(e[:, 0, :])[:, None, :]
+        if self.form == "paper":
+            w = np.sqrt(kp)[:, None, :]
+            u = kp[:, None, :] * e + 2.0 * w * ed
+        qd_b, qdd_b = prep.qd, prep.qdd
+        # np.add.reduce: the ufunc directly (np.sum's Python wrapper costs more than the sum here).
+        ed_norm = np.sqrt(np.add.reduce(ed * ed, axis=-1))  # (B, K or 1)
+        u_norm = np.sqrt(np.add.reduce(u * u, axis=-1))
+        speed = prep.qd_joint[None] + ed  # (B, K, dof) bound of |qd_i|
+        vq = (qd_b[None, :] + ed_norm)[..., None]
+        if self.form == "per_joint":
+            m_i = rows[None, :, cols["m_row"]] + infl[..., cols["m_row"]]
+            inertial = m_i * qdd_b[None, :, None]
+            feedback = m_i * u_norm[..., None]
+            if prep.m_abs is not None:
+                # Entry-wise alternative |M_i. a| <= sum_j |M_ij| |a_j| with per-joint bounds.
+                # The inflation adds the same amount to every entry of row i, so
+                # sum_j (|M_ij| + infl_i) a_j = (|M| a)_i + infl_i sum_j a_j: the gain-independent
+                # product is computed once per prepared motion, not per gain candidate.
+                d = prep.derived
+                if "m_abs_qdd" not in d:
+                    d["m_abs_qdd"] = (prep.m_abs @ prep.qdd_joint[..., None])[..., 0]  # (K, n)
+                    d["qdd_sum"] = prep.qdd_joint.sum(axis=-1)[:, None]  # (K, 1)
+                infl_m = infl[..., cols["m_row"]]  # (B, 1 or K, n)
+                inertial = np.minimum(inertial, d["m_abs_qdd"] + infl_m * d["qdd_sum"])
+                kk, n = prep.m_abs.shape[:2]
+                if u.shape[1] == 1:  # one u per gain vector: one matrix product for the batch
+                    m_u = (prep.m_abs.reshape(kk * n, n) @ u[:, 0].T).reshape(kk, n, -1).transpose(2, 0, 1)
+                else:
+                    m_u = (prep.m_abs[None] @ u[..., None])[..., 0]
+                feedback = np.minimum(feedback, m_u + infl_m * np.add.reduce(u, axis=-1, keepdims=True))
+            coriolis = (rows[None, :, cols["c_row"]] + infl[..., cols["c_row"]]) * vq * vq
+            gravity = rows[None, :, cols["g_row"]] + infl[..., cols["g_row"]]
+            friction = self._v * speed + self._k
+            gain = self._gain
+        else:
+            m = rows[None, :, cols["m"]] + infl[..., cols["m"]]
+            inertial = (m * qdd_b[None, :])[..., None]
+            feedback = (m * u_norm)[..., None]
+            coriolis = (rows[None, :, cols["c"]] + infl[..., cols["c"]])[..., None] * vq * vq
+            gravity = (rows[None, :, cols["g"]] + infl[..., cols["g"]])[..., None]
+            friction = float(np.max(self._v)) * vq + float(np.linalg.norm(self._k))
+            gain = float(np.min(self._gain))
+        shape = (kp.shape[0], rows.shape[0], self.robot.dof)
+        if with_terms:
+            terms = np.empty((5,) + shape)  # assignment broadcasts (much cheaper than broadcast_to + stack)
+            for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
+                slot[...] = a
+            bound = np.add.reduce(terms, axis=0) / gain
+        else:  # the tuner needs only the sum
+            terms = None
+            bound = (inertial + feedback + coriolis + gravity + friction) / gain
+            if bound.shape != shape:
+                bound = np.broadcast_to(bound, shape)
+        if self._speed_dep:
+            limit = np.minimum(self._peak, self._stall - self._slope * speed)
+        else:
+            limit = np.empty(bound.shape)
+            limit[...] = self._tau_max
+        return terms, bound, limit, speed

@@ -1,0 +1,200 @@
+"""The refinement policy: failing intervals re-bounded on finer pieces (de Casteljau), compiled
+round by round or step by step, and the reduction of pieces to their interval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..bernstein import restriction_matrices
+from .numeric import _Prepared
+
+
+class _Refinement:
+    """Methods of :class:`~deformopt.feasibility.FeasibilityChecker` (refine.py)."""
+
+    def _interval_verdict(self, out: np.ndarray) -> np.ndarray:
+        """Rows reduced over an interval's pieces (the max of every column, the worst piece's
+        terms): the limit at the interval's speed bound, and ``fail`` where a piece failed or the
+        bound exceeds that limit (in place; returned).  The meaning of :func:`_interval_function`."""
+        n = self.robot.dof
+        o = 1 + 5 * n
+        speed = out[:, o + 2 * n : o + 3 * n]
+        if self._speed_dep:
+            out[:, o + n : o + 2 * n] = np.minimum(self._peak, self._stall - self._slope * speed)
+        over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)  # NaN compares False
+        out[:, 0] = np.maximum(out[:, 0], over)
+        return out
+
+    def _leaf_rows(self, per_piece, ctrl, h):
+        """Per-piece rows (P, width) of pieces with control points (P, 4, dim) and durations (P,)."""
+        return self._eval_pieces(per_piece, ctrl.reshape(ctrl.shape[0], -1), h).copy()
+
+    @staticmethod
+    def _eval_pieces(evaluator, ctrl_rows, h):
+        """Any of the per-piece graphs on control points (P, 4 dim) row-major and durations
+        (P,), the inputs every one of them starts with; the output is a view of the buffer
+        when it fits one (valid until the next call)."""
+        width = ctrl_rows.shape[1]
+
+        def fill(z):
+            z[:, :width] = ctrl_rows
+            z[:, width] = h
+
+        return evaluator.rows(ctrl_rows.shape[0], fill)
+
+    def _cut(self, ctrl, parts: int) -> np.ndarray:
+        """Cubic pieces (P, 4, dim) cut into ``parts`` equal pieces each, (P, parts, 4, dim): de
+        Casteljau as one product with a cached matrix."""
+        flat = self._split_cache.get(parts)
+        if flat is None:
+            edges = np.arange(parts + 1) / parts
+            flat = np.ascontiguousarray(restriction_matrices(3, edges[:-1], edges[1:]).reshape(-1, 4))
+            self._split_cache[parts] = flat
+        return (flat @ ctrl).reshape(ctrl.shape[0], parts, 4, ctrl.shape[2])
+
+    def _refine_plan(self, m0: int) -> np.ndarray:
+        """What the compiled refinement needs besides the pieces: the de Casteljau matrices of
+        :meth:`_cut` for ``m0``, 2, 3 and 4 parts, and for every output column the joint whose
+        worst piece it is taken from (-1: the maximum over the pieces)."""
+        plan = self._split_cache.get(("plan", m0))
+        if plan is None:
+            for parts in (m0, 2, 3, 4):
+                self._cut(np.zeros((1, 4, 1)), parts)  # fills the matrix cache
+            joint = np.full(self._fused[0].n_out, -1.0)
+            joint[self._term_cols] = np.arange(self.robot.dof)[None, :]
+            plan = np.concatenate([self._split_cache[m].ravel() for m in (m0, 2, 3, 4)] + [joint])
+            self._split_cache[("plan", m0)] = plan
+        return plan
+
+    def _split(self, ctrl, h, parts: int):
+        """:meth:`_cut` flattened, piece by piece in order, with the pieces' durations (P parts,)."""
+        sub = self._cut(ctrl, parts)
+        return sub.reshape(-1, 4, ctrl.shape[2]), np.repeat(h / parts, parts)
+
+    def _reduce_leaves(self, iv: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-interval rows from pieces of any widths, as :func:`_interval_function` reduces
+        them: (the intervals, their rows)."""
+        n = self.robot.dof
+        o = 1 + 5 * n
+        order = np.argsort(iv, kind="stable")
+        iv, rows = iv[order], rows[order]
+        first = np.empty(iv.size, dtype=bool)
+        first[0] = True
+        np.not_equal(iv[1:], iv[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        out = np.maximum.reduceat(rows, starts, axis=0)
+        # Each interval's worst piece per joint: the last of its pieces whose bound is the
+        # interval's max (a NaN bound, which the max propagates, is the worst), all joints at once.
+        bound = rows[:, o : o + n]
+        top = out[:, o : o + n][np.cumsum(first) - 1]
+        hit = (bound == top) | (np.isnan(bound) & np.isnan(top))
+        worst = np.maximum.reduceat(np.where(hit, np.arange(iv.size)[:, None], -1), starts, axis=0)  # (intervals, n)
+        out[:, self._term_cols] = rows[worst[:, None, :], self._term_cols[None]]
+        return iv[starts], self._interval_verdict(out)
+
+    def _refine_pieces(self, per_piece, ctrl, h, out):
+        """Re-bound the failing intervals on finer pieces, refining only the pieces that fail.
+
+        The failing intervals are cut into ``4 subdivide`` pieces; every piece that still
+        fails is cut into 4 (at the end into 2), down to ``1 / max_subdivide`` of its interval.
+        Every piece's row bounds its own stretch, so an interval is bounded by the reduction of
+        its current pieces (:meth:`_reduce_leaves`).  Returns the refined rows, or None when a
+        piece cannot be refined further, its last refinement improved it by less than its
+        remaining excess (the step-by-step route then writes the reject).
+        """
+        n = self.robot.dof
+        o = 1 + 5 * n
+        idx = np.flatnonzero(out[:, 0] > 0)
+        m = 4 * self.subdivide
+        if m > self.max_subdivide:
+            return None
+        iv = np.repeat(idx, m)
+        pc, ph = self._split(ctrl[idx], h[idx], m)
+        width = m  # pieces per interval at the current depth
+        parent = None
+        done_iv, done_rows = [], []
+        while iv.size:
+            rows = self._leaf_rows(per_piece, pc, ph)
+            bad = rows[:, 0] > 0
+            done_iv.append(iv[~bad])
+            done_rows.append(rows[~bad])
+            if not bad.any():
+                break
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
+                if parent is not None and np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio)):
+                    return None  # a refinement that will not get there
+            split = min(4, self.max_subdivide // width)
+            if split < 2:
+                return None  # as fine as allowed and still failing
+            width *= split
+            parent = np.repeat(ratio, split)
+            iv = np.repeat(iv[bad], split)
+            pc, ph = self._split(pc[bad], ph[bad], split)
+        which, rows = self._reduce_leaves(np.concatenate(done_iv), np.concatenate(done_rows))
+        out[which] = rows
+        return None if (out[:, 0] > 0).any() else out
+
+    def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
+        """``prep`` with the intervals that fail at the checker's gains re-bounded on finer pieces.
+
+        A no-op without control points or with ``max_subdivide == subdivide``; refining an
+        already refined ``prep`` again is sound (every subdivision bounds the same quantities).
+        """
+        full = getattr(deformed, "ctrl", None)
+        if self.max_subdivide > self.subdivide and full is not None:
+            prep = self._refine(prep, np.asarray(full, float))
+        return prep
+
+    def _refine(self, prep: "_Prepared", ctrl: np.ndarray) -> "_Prepared":
+        """Re-bound the failing intervals on finer pieces (x4 per round, up to ``max_subdivide``).
+
+        Each subdivision gives valid upper bounds of the same quantities, so the elementwise
+        minimum over subdivisions is one too (the paper's "more segments" fallback, applied
+        only where it is needed).
+        """
+        pieces = self.subdivide
+        prev = None
+        while pieces < self.max_subdivide:
+            _, bound, limit, _ = self._own_core(prep)
+            over = (~(bound[0] <= limit[0])).any(axis=1)
+            bad = over | prep.singular | prep.outside
+            if not bad.any():
+                break
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.nan_to_num(np.max(bound[0] / limit[0], axis=1), nan=np.inf)
+            if prev is not None:
+                # A torque failure that the last (much finer) round improved by less than its
+                # remaining excess is not fixed by the next one (the Lipschitz margins that
+                # subdivision removes shrink with the pieces): stop refining it.  This only
+                # saves work on motions that are rejected anyway; it never accepts anything.
+                with np.errstate(invalid="ignore"):  # inf - inf on rejected intervals: not hopeless
+                    hopeless = over & ~(prep.singular | prep.outside) & (ratio - 1.0 > prev - ratio)
+                bad &= ~hopeless
+            prev = ratio
+            idx = np.flatnonzero(bad)
+            if idx.size == 0:
+                break
+            pieces = min(pieces * 4, self.max_subdivide)
+            sub = self._cut(ctrl[idx], pieces)
+            xr = np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1)
+            rows_i, outside_i, kin_i = self._rows(xr, np.diff(prep.t_grid)[idx], sub if self.scope == "segment" else None)
+            rows = prep.rows.copy()
+            rows[idx] = np.fmin(rows[idx], rows_i)
+            outside = prep.outside.copy()
+            outside[idx] = outside_i | ~np.isfinite(rows_i[:, 0])
+            kin = None
+            if kin_i is not None and prep.m_abs is not None:
+                kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd, prep.qdd_joint, prep.m_abs)]
+                for full, part in zip(kin, kin_i[:5]):
+                    full[idx] = np.fmin(full[idx], part)
+                # Joint ranges are replaced, not intersected: two hulls of one set may sit in
+                # different 2 pi branches, and their intersection would then not contain it.
+                q_range = None
+                if prep.q_range is not None and kin_i[5] is not None:
+                    q_range = prep.q_range.copy()
+                    q_range[idx] = kin_i[5]
+                kin.append(q_range)
+            prep = self._finish(prep.t_grid, rows, outside, kin, prep.x1, prep.x2)
+        return prep
