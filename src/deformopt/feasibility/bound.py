@@ -242,6 +242,52 @@ def _core_terms(robot, row, fixed):
     return terms, bound, limit, speed
 
 
+def _core_terms_paper(robot, row, fixed):
+    """The theorem's all-joint form of :func:`_core_terms` (``form="paper"``): one scalar bound per
+    interval with ``||M||``, ``c``, ``||G||``, the largest viscous coefficient, ``||k||`` and the
+    smallest torque gain, compared with every joint's limit; ``u`` is then the paper's feedback
+    bound ``kp |e| + kv |ed|`` (the caller passes it)."""
+    n = robot.dof
+    nc = 5 + 3 * n
+    cols = _columns(n)
+    lay = _piece_layout(n)
+    f = _core_fixed_parts(fixed, n)
+    ed, u, infl = f["ed"], f["u"], f["infl"]
+    la, lb, lc = f["la"], f["lb"], f["lc"]
+    r0 = lay["rows"].start
+    rows = row[r0 : r0 + nc]
+    qdj = [row[lay["qd_joint"].start + i] for i in range(n)]
+    vq = row[lay["qd"]] + _sx_norm(ed)
+    m = rows[cols["m"]] + infl[cols["m"]]
+    inertial = m * row[lay["qdd"]]
+    feedback = m * _sx_norm(u)
+    coriolis = (rows[cols["c"]] + infl[cols["c"]]) * vq * vq
+    gravity = rows[cols["g"]] + infl[cols["g"]]
+    friction = _sx_fmax(f["visc"]) * vq + _sx_norm(f["coul"])
+    total = (inertial + feedback + coriolis + gravity + friction) / _sx_fmin(f["gain"])
+    terms = [[a] * n for a in (inertial, feedback, coriolis, gravity, friction)]
+    speed = [qdj[i] + ed[i] for i in range(n)]
+    limit = [ca.fmin(la[i], lb[i] - lc[i] * speed[i]) if robot.limits.torque.type != "box" else la[i] for i in range(n)]
+    return terms, [total] * n, limit, speed
+
+
+def _core_function(robot, form: str) -> ca.Function:
+    """The torque bound of one interval from its kernel row (:func:`_piece_layout`) and the
+    gain-dependent inputs (:data:`_CORE_FIXED`): the terms (5, dof), the bound, the limit and the
+    joint-speed bound (dof each), of ``form`` ``"per_joint"`` (:func:`_core_terms`, the compiled
+    check's own arithmetic) or ``"paper"`` (:func:`_core_terms_paper`).  The step-by-step route
+    evaluates it on its rows, so every route computes the bound with this one definition."""
+    n = robot.dof
+    size = _piece_layout(n)["size"]
+    nf = _core_fixed_size(n)
+    z = ca.SX.sym("z", size + nf)
+    row = [z[i] for i in range(size)]
+    fixed = [z[size + i] for i in range(nf)]
+    terms, bound, limit, speed = (_core_terms if form == "per_joint" else _core_terms_paper)(robot, row, fixed)
+    out = ca.vertcat(*[t for tt in terms for t in tt], *bound, *limit, *speed)
+    return ca.Function(f"core_{form}", [z], [out], {"cse": True})
+
+
 def _fused_function(robot) -> ca.Function:
     """The whole check of one piece (kernel and torque bounds) as a scalar SX function.
 

@@ -208,6 +208,7 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         self._kernel = None
         self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
         self._split_cache: dict = {}
+        self._core_ev = None
         if scope == "segment":
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)
@@ -280,15 +281,18 @@ class FeasibilityChecker(_Refinement, _StepByStep):
             return _initial_terms_sampled(t_grid, kp, e0, ed0, self._dt)
         return _initial_terms(t_grid, kp, e0, ed0)
 
-    def _fused_fixed(self) -> np.ndarray:
-        """The whole fixed input of :func:`_fused_function` at the current gains."""
+    def _limit_params(self) -> tuple:
+        """The torque limit's inputs of the bound graphs (``la``, ``lb``, ``lc``: peak, stall and
+        slope; a box limit's ``max`` and two unused)."""
         n = self.robot.dof
         if self._speed_dep:
-            lim = (self._peak, self._stall, self._slope)
-        else:
-            lim = (self._tau_max, np.zeros(n), np.zeros(n))
+            return self._peak, self._stall, self._slope
+        return self._tau_max, np.zeros(n), np.zeros(n)
+
+    def _fused_fixed(self) -> np.ndarray:
+        """The whole fixed input of :func:`_fused_function` at the current gains."""
         eb = self.errors
-        parts = (eb.e, eb.ed, eb.u, self._infl, self._v, self._k, self._gain) + lim  # the order of _CORE_FIXED
+        parts = (eb.e, eb.ed, eb.u, self._infl, self._v, self._k, self._gain) + self._limit_params()  # the order of _CORE_FIXED
         core = np.concatenate([np.broadcast_to(np.asarray(a, float), (np.size(a),)) for a in parts])
         return np.concatenate([self._kernel_fixed, core])
 

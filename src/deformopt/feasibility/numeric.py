@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .bound import TERMS, _QUARTIC_W, _entries_for
+from .bound import TERMS, _QUARTIC_W, _compiled, _core_function, _entries_for
 from .constants import _box_rows
 from .disturbance import _forced
 from .interval_ik import interval_ik
@@ -330,29 +330,45 @@ class _StepByStep:
         return out
 
     def _core(self, prep: "_Prepared", kp, *, with_terms: bool = True, own: bool = False):
-        """Vectorised bound arithmetic for a batch of gains ``kp`` (B, dof).
+        """The bound of :func:`~deformopt.feasibility.bound._core_function` (the compiled check's
+        own graph) on every interval of ``prep``, for a batch of gains ``kp`` (B, dof).
 
-        Returns terms (5, B, K, dof), bound (B, K, dof), limit (B, K, dof) and the joint
+        Returns terms (5, B, K, dof) (None without ``with_terms``), bound, limit and the joint
         speed bound (B, K, dof).  ``own``: ``kp`` is ``self.kp[None]`` (its error bounds are
         reused).
         """
-        t_grid, rows = prep.t_grid, prep.rows
-        cols = self._cols
+        e, ed, u, infl = self._gain_inputs(prep, kp, own)
+        rows = self._core_rows(prep)
+        b, (kk, width), n = kp.shape[0], rows.shape, self.robot.dof
+        parts = [(slice(0, width), rows[None])] + [
+            (slice(width + o, width + o + a.shape[-1]), a) for o, a in zip((0, n, 2 * n, 3 * n), (e, ed, u, infl))
+        ]
+
+        def fill(z):
+            for cols, a in parts:
+                z[:, cols] = np.broadcast_to(a, (b, kk, a.shape[-1])).reshape(b * kk, -1)
+
+        out = self._core_evaluator().rows(b * kk, fill).reshape(b, kk, 8 * n)
+        terms = out[..., : 5 * n].reshape(b, kk, 5, n).transpose(2, 0, 1, 3).copy() if with_terms else None
+        bound, limit, speed = (out[..., k * n : (k + 1) * n].copy() for k in (5, 6, 7))
+        return terms, bound, limit, speed
+
+    def _gain_inputs(self, prep: "_Prepared", kp, own: bool):
+        """The gain-dependent inputs of the bound for gains ``kp`` (B, dof): the error bounds
+        ``e``, ``ed``, ``u`` (B, 1 or K, dof; ``u`` is the paper's ``kp e + kv ed`` in the paper
+        form) and the constants' inflation (B, 1 or K, n_columns)."""
         c = self.constants
         if own:
             eb = self.errors
             e, ed, u = eb.e[None, None], eb.ed[None, None], eb.u[None, None]
             box = self._e0
         else:
-            e, ed, u, up = _forced(kp, self.disturbance.mode, self._delta, c.minv, self._dt)  # (B, dof)
-            e = e[:, None, :]
-            ed = ed[:, None, :]
-            u = u[:, None, :]
+            e, ed, u, _ = _forced(kp, self.disturbance.mode, self._delta, c.minv, self._dt)  # (B, dof)
+            e, ed, u = e[:, None, :], ed[:, None, :], u[:, None, :]
             box = self._initial_box(kp)
         if box is not None:
             e0, ed0 = (np.broadcast_to(a, kp.shape)[:, None, :] for a in box)
-            eh, edh, uh = self._homogeneous(t_grid, kp[:, None, :], e0, ed0)  # broadcast (B, K, dof)
-            eh, edh, uh = np.broadcast_arrays(eh, edh, uh)
+            eh, edh, uh = self._homogeneous(prep.t_grid, kp[:, None, :], e0, ed0)  # broadcast (B, K, dof)
             e, ed, u = e + eh, ed + edh, u + uh
             infl = c.inflation(e)  # per interval: the initial error decays
         elif own:
@@ -360,61 +376,36 @@ class _StepByStep:
         else:
             infl = c.inflation(e[:, 0, :])[:, None, :]
         if self.form == "paper":
-            w = np.sqrt(kp)[:, None, :]
-            u = kp[:, None, :] * e + 2.0 * w * ed
-        qd_b, qdd_b = prep.qd, prep.qdd
-        # np.add.reduce: the ufunc directly (np.sum's Python wrapper costs more than the sum here).
-        ed_norm = np.sqrt(np.add.reduce(ed * ed, axis=-1))  # (B, K or 1)
-        u_norm = np.sqrt(np.add.reduce(u * u, axis=-1))
-        speed = prep.qd_joint[None] + ed  # (B, K, dof) bound of |qd_i|
-        vq = (qd_b[None, :] + ed_norm)[..., None]
-        if self.form == "per_joint":
-            m_i = rows[None, :, cols["m_row"]] + infl[..., cols["m_row"]]
-            inertial = m_i * qdd_b[None, :, None]
-            feedback = m_i * u_norm[..., None]
-            if prep.m_abs is not None:
-                # Entry-wise alternative |M_i. a| <= sum_j |M_ij| |a_j| with per-joint bounds.
-                # The inflation adds the same amount to every entry of row i, so
-                # sum_j (|M_ij| + infl_i) a_j = (|M| a)_i + infl_i sum_j a_j: the gain-independent
-                # product is computed once per prepared motion, not per gain candidate.
-                d = prep.derived
-                if "m_abs_qdd" not in d:
-                    d["m_abs_qdd"] = (prep.m_abs @ prep.qdd_joint[..., None])[..., 0]  # (K, n)
-                    d["qdd_sum"] = prep.qdd_joint.sum(axis=-1)[:, None]  # (K, 1)
-                infl_m = infl[..., cols["m_row"]]  # (B, 1 or K, n)
-                inertial = np.minimum(inertial, d["m_abs_qdd"] + infl_m * d["qdd_sum"])
-                kk, n = prep.m_abs.shape[:2]
-                if u.shape[1] == 1:  # one u per gain vector: one matrix product for the batch
-                    m_u = (prep.m_abs.reshape(kk * n, n) @ u[:, 0].T).reshape(kk, n, -1).transpose(2, 0, 1)
-                else:
-                    m_u = (prep.m_abs[None] @ u[..., None])[..., 0]
-                feedback = np.minimum(feedback, m_u + infl_m * np.add.reduce(u, axis=-1, keepdims=True))
-            coriolis = (rows[None, :, cols["c_row"]] + infl[..., cols["c_row"]]) * vq * vq
-            gravity = rows[None, :, cols["g_row"]] + infl[..., cols["g_row"]]
-            friction = self._v * speed + self._k
-            gain = self._gain
-        else:
-            m = rows[None, :, cols["m"]] + infl[..., cols["m"]]
-            inertial = (m * qdd_b[None, :])[..., None]
-            feedback = (m * u_norm)[..., None]
-            coriolis = (rows[None, :, cols["c"]] + infl[..., cols["c"]])[..., None] * vq * vq
-            gravity = (rows[None, :, cols["g"]] + infl[..., cols["g"]])[..., None]
-            friction = float(np.max(self._v)) * vq + float(np.linalg.norm(self._k))
-            gain = float(np.min(self._gain))
-        shape = (kp.shape[0], rows.shape[0], self.robot.dof)
-        if with_terms:
-            terms = np.empty((5,) + shape)  # assignment broadcasts (much cheaper than broadcast_to + stack)
-            for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
-                slot[...] = a
-            bound = np.add.reduce(terms, axis=0) / gain
-        else:  # the tuner needs only the sum
-            terms = None
-            bound = (inertial + feedback + coriolis + gravity + friction) / gain
-            if bound.shape != shape:
-                bound = np.broadcast_to(bound, shape)
-        if self._speed_dep:
-            limit = np.minimum(self._peak, self._stall - self._slope * speed)
-        else:
-            limit = np.empty(bound.shape)
-            limit[...] = self._tau_max
-        return terms, bound, limit, speed
+            u = kp[:, None, :] * e + 2.0 * np.sqrt(kp)[:, None, :] * ed
+        return e, ed, u, infl
+
+    def _core_rows(self, prep: "_Prepared") -> np.ndarray:
+        """``prep`` as the kernel's rows (K, layout size), the input of the bound's graph (once per
+        prepared motion).  Without the entry bounds ``|M_ij|`` their columns hold inf, so the
+        graph's ``fmin`` (which drops a NaN ``inf * 0``) takes the norm form, as the kernel would."""
+        d = prep.derived
+        rows = d.get("core_rows")
+        if rows is None:
+            lay = self._layout
+            kk = prep.rows.shape[0]
+            rows = np.zeros((kk, lay["size"]))
+            rows[:, lay["rows"]] = prep.rows
+            rows[:, lay["qd"]] = prep.qd
+            rows[:, lay["qd_joint"]] = prep.qd_joint
+            rows[:, lay["qdd"]] = prep.qdd
+            rows[:, lay["qdd_joint"]] = prep.qdd_joint
+            rows[:, lay["m_abs"]] = np.inf if prep.m_abs is None else prep.m_abs.reshape(kk, -1)
+            d["core_rows"] = rows
+        return rows
+
+    def _core_evaluator(self):
+        """The compiled bound graph of this checker's form with its gain-independent inputs fixed
+        (friction, torque gain, limit parameters): built on first use, shared by :meth:`with_gains`
+        copies."""
+        ev = self._core_ev
+        if ev is None:
+            key = ("core", self.form, self.robot.fingerprint())
+            ev = _compiled(key, f"torque bound ({self.form})", self.robot, lambda: _core_function(self.robot, self.form))
+            ev = ev.with_fixed(np.concatenate([self._v, self._k, self._gain] + list(self._limit_params())))
+            self._core_ev = ev  # idempotent: two threads build the same evaluator
+        return ev
