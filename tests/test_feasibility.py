@@ -30,6 +30,7 @@ from deformopt.feasibility import (
     interval_ik,
     interval_maxima,
 )
+from deformopt.feasibility import _box_rows, _entries_for
 from deformopt.lte import spline_deformation
 from deformopt.simulate import Disturbance, Reference, SimulationSettings, _quintic_hermite, simulate
 
@@ -165,7 +166,6 @@ def test_cell_constants_are_upper_bounds_of_dense_samples(name):
 @pytest.mark.parametrize("name", ROBOTS)
 def test_lipschitz_constants_hold_between_random_configurations(name):
     robot, constants = robot_and_constants(name)
-    from deformopt.feasibility import _box_rows, _entries_for
 
     rng = np.random.default_rng(3)
     n = robot.dof
@@ -629,8 +629,14 @@ def test_stand_in_without_control_points_gets_the_coarse_sound_check():
 
 
 @pytest.mark.parametrize("name", ROBOTS)
-def test_fused_kernel_matches_the_numpy_reference(name):
-    """The JIT-compiled per-piece kernel is the numpy bound arithmetic, piece by piece."""
+def test_fused_kernel_rows_and_kinematic_bounds(name):
+    """The compiled per-piece kernel: its constants row is the numpy box row of the piece's
+    interval-IK box, and its kinematic bounds hold along the piece (sampled through the IK)."""
+    from math import comb
+
+    def basis(d):  # Bernstein weights of degree d at s, (41, d + 1)
+        return np.stack([comb(d, i) * s**i * (1 - s) ** (d - i) for i in range(d + 1)], axis=1)
+
     robot, constants = robot_and_constants(name)
     checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.linf(robot.disturbance.linf))
     rng = np.random.default_rng(7)
@@ -641,37 +647,42 @@ def test_fused_kernel_matches_the_numpy_reference(name):
     lo, hi = constants.task_box[:, 0], constants.task_box[:, 1]
     extra = lo + rng.uniform(0, 1, (60, 1, 1, n)) * (hi - lo) + rng.normal(scale=0.05, size=(60, 1, 4, n))
     h = np.concatenate([np.diff(deformed.t_grid), rng.uniform(0.01, 0.5, 60)])
+    s = np.linspace(0.0, 1.0, 41)
+    tested = 0
     for ctrl, hh in ((sub, h[: sub.shape[0]]), (extra, h[sub.shape[0] :])):
-        fused = checker._kernel_rows(ctrl, hh)
-        kernel, checker._kernel = checker._kernel, None
-        try:
-            ref = checker._rows(np.stack([ctrl.min(axis=2), ctrl.max(axis=2)], axis=-1), hh, ctrl)
-        finally:
-            checker._kernel = kernel
-        # The fused kernel marks unreachable pieces outside (the reference leaves -inf rows).
-        reach = np.isfinite(ref[0][:, 0])
-        assert np.array_equal(fused[1], ref[1] | ~reach)
-        assert np.all(np.isnan(fused[0][~reach]))
-        np.testing.assert_allclose(fused[0][reach], ref[0][reach], rtol=1e-9, atol=1e-12)
-        # Kinematic bounds: equal where the piece is provably regular, NaN (never finite) elsewhere.
-        regular = reach & (-ref[0][:, 0] > checker.sigma_tol)
-        assert 0 < regular.sum()
-        for a, b in zip(fused[2][:5], ref[2][:5]):
-            a, b = np.asarray(a), np.asarray(b)
-            np.testing.assert_allclose(a[regular], b[regular], rtol=1e-9, atol=1e-12)
-            assert np.all(np.isnan(a[~regular]))
-        # Joint range: the numpy interval IK of the piece's box, moved to the limits' branch.
-        # (per piece, then the hull over the interval's pieces)
+        rows, outside, kin = checker._kernel_rows(ctrl, hh)
         kk, ns = ctrl.shape[:2]
         boxes = np.stack([ctrl.min(axis=2), ctrl.max(axis=2)], axis=-1).reshape(kk * ns, n, 2)
         q_box, ok = interval_ik(robot, boxes)
-        assert np.array_equal(ok.reshape(kk, ns).all(axis=1), reach)
-        mid = 0.5 * (robot.limits.q_min + robot.limits.q_max)
-        q_box = q_box + 2 * np.pi * np.floor((mid - q_box.mean(axis=-1)) / (2 * np.pi) + 0.5)[..., None]
-        q_box = q_box.reshape(kk, ns, n, 2)
-        hull = np.stack([q_box[..., 0].min(axis=1), q_box[..., 1].max(axis=1)], axis=-1)
-        np.testing.assert_allclose(fused[2][5][reach], hull[reach], rtol=1e-9, atol=1e-12)
-        assert np.all(np.isnan(fused[2][5][~reach]))
+        reach = ok.reshape(kk, ns).all(axis=1)
+        assert np.all(outside[~reach])  # an unreachable piece is marked outside
+        assert np.all(np.isnan(rows[~reach]))
+        # The constants row: numpy's box row of the interval-IK box (max over the interval's pieces).
+        ref = _box_rows(_entries_for(robot), constants.lipschitz, q_box.mean(axis=-1), 0.5 * (q_box[..., 1] - q_box[..., 0]))
+        ref = ref.reshape(kk, ns, -1).max(axis=1)
+        inside = reach & ~outside
+        np.testing.assert_allclose(rows[inside], ref[inside], rtol=1e-9, atol=1e-12)
+        # Kinematic bounds hold along every provably regular piece.
+        qd_n, qd_i, qdd_n, qdd_i = (np.asarray(a) for a in kin[:4])
+        regular = reach & (-rows[:, 0] > checker.sigma_tol) & np.isfinite(qd_n)
+        assert np.all(np.isnan(qd_n[reach & ~(-rows[:, 0] > checker.sigma_tol)]))  # maybe singular: no bound
+        for k in np.flatnonzero(regular):
+            hp = hh[k] / ns
+            for c in ctrl[k]:
+                x = basis(3) @ c
+                xd = basis(2) @ (3 * np.diff(c, axis=0)) / hp
+                xdd = basis(1) @ (6 * np.diff(c, 2, axis=0)) / hp**2
+                try:
+                    _, qd, qdd = robot.task_to_joint(x, xd, xdd, check_limits=False)
+                except Exception:
+                    continue  # a sample the IK branch does not reach: nothing to compare
+                tol = 1 + 1e-9
+                assert np.linalg.norm(qd, axis=1).max() <= qd_n[k] * tol
+                assert np.all(np.abs(qd).max(axis=0) <= qd_i[k] * tol)
+                assert np.linalg.norm(qdd, axis=1).max() <= qdd_n[k] * tol
+                assert np.all(np.abs(qdd).max(axis=0) <= qdd_i[k] * tol)
+                tested += 1
+    assert tested > 20
 
 
 def test_nan_control_points_raise_instead_of_rejecting():

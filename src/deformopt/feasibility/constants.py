@@ -96,12 +96,11 @@ def _check_trig_degree(fun: ca.Function, dof: int, rng) -> None:
         )
 
 
-def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: np.ndarray, *, with_jacobian: bool = False):
+def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: np.ndarray):
     """Table rows (N, n_columns) of joint boxes ``centre +- half`` (N, dof).
 
     Each column is its value at the centre plus ``lipschitz @ half`` (the column-wise
-    Lipschitz constants of :func:`_lipschitz_columns`).  With ``with_jacobian`` also the
-    Jacobian at the centre with ``q1 = 0`` (N, dof, dof).
+    Lipschitz constants of :func:`_lipschitz_columns`).
     """
     n = centre.shape[1]
     M, Gam, G, J, H = _split(f(centre), n)
@@ -116,7 +115,7 @@ def _box_rows(f: ca.Function, lipschitz: np.ndarray, centre: np.ndarray, half: n
     out[:, cols["c"]] = _fro(out[:, cols["c_row"]], -1)
     out[:, cols["g"]] = _fro(out[:, cols["g_row"]], -1)
     out += half @ lipschitz.T
-    return (out, J, H, M) if with_jacobian else out
+    return out
 
 
 def _lipschitz_columns(d_all: np.ndarray, n: int, factor: float) -> np.ndarray:

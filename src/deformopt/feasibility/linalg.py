@@ -61,22 +61,6 @@ def _singular_extremes(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, np.sqrt(top) * (1.0 + _ROUND)
 
 
-def _inv_small(a: np.ndarray) -> np.ndarray:
-    """Inverses of (..., n, n) matrices, closed form (adjugate) for n <= 3."""
-    n = a.shape[-1]
-    if n == 2:
-        det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-        adj = np.stack([np.stack([a[..., 1, 1], -a[..., 0, 1]], -1), np.stack([-a[..., 1, 0], a[..., 0, 0]], -1)], -2)
-        return adj / det[..., None, None]
-    if n == 3:
-        c0 = np.cross(a[..., 1, :], a[..., 2, :])
-        c1 = np.cross(a[..., 2, :], a[..., 0, :])
-        c2 = np.cross(a[..., 0, :], a[..., 1, :])
-        det = np.sum(a[..., 0, :] * c0, axis=-1)
-        return np.stack([c0, c1, c2], axis=-1) / det[..., None, None]
-    return np.linalg.inv(a)
-
-
 def _fro(a: np.ndarray, axes) -> np.ndarray:
     return np.sqrt(np.sum(a * a, axis=axes))
 

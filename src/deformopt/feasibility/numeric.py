@@ -9,11 +9,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .bound import TERMS, _QUARTIC_W, _compiled, _core_function, _entries_for
+from .bound import TERMS, _compiled, _core_function, _entries_for
 from .constants import _box_rows
 from .disturbance import _forced
 from .interval_ik import interval_ik
-from .linalg import _fro, _inv_small, _singular_extremes, _spectral_sym
 from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED
 
 
@@ -123,13 +122,10 @@ class _StepByStep:
         kk, ns = x_range.shape[:2]
         if ctrl is not None and self._kernel is not None:
             return self._kernel_rows(ctrl, h)
+        # Without the kernel (the cells and region scopes) there are no refined kinematic bounds.
         flat = x_range.reshape((kk * ns,) + x_range.shape[2:])
-        use_ctrl = ctrl is not None and self.scope == "segment"
-        rows, outside, boxes = self._piece_rows(flat)
+        rows, outside = self._piece_rows(flat)
         kin = None
-        if use_ctrl:
-            kin = self._refined_kinematics(rows, boxes, ctrl.reshape((kk * ns,) + ctrl.shape[2:]), np.repeat(h / ns, ns))
-            kin = tuple(None if a is None else a.reshape((kk, ns) + a.shape[1:]).max(axis=1) for a in kin)
         if ns > 1:
             rows = rows.reshape(kk, ns, -1).max(axis=1)
             outside = outside.reshape(kk, ns).any(axis=1)
@@ -153,96 +149,26 @@ class _StepByStep:
                out[:, lay["m_abs"]].reshape(kk, n, n).copy(), q_range)
         return out[:, lay["rows"]].copy(), out[:, 0] > 0, kin
 
-    def _refined_kinematics(self, rows, boxes, ctrl, h):
-        """Kinematic bounds per piece from ``J^-1`` at the box centre plus its perturbation.
-
-        ``boxes = (J0, H0, centre, half)``: the Jacobian and the forward-kinematics Hessians
-        at the joint-box centre with ``q1 = 0``, the centre and the half-widths (P, dof).  With
-        ``J(q) = J(p) + D``, ``||D|| <= lip . r + r_1 ||J0(p)||`` and
-        ``||J^-1(q) - J^-1(p)|| <= ||D|| / (sigma_lo sigma_p)``.  The centripetal part
-        ``J^-1 Jd qd = J0^-1 w0`` with ``w0_a = qd^T H0_a qd`` (the base rotation cancels) is
-        bounded entry by entry from the per-joint speed bounds:
-        ``|w0_a| <= |qd|^T (|H0_a(p)| + lip_j . r) |qd|``.
-        """
-        n = self.robot.dof
-        j0, h0, centre, r, m0 = boxes
-        cols = self._cols
-        lip_j = self.constants.lipschitz[cols["negsig"]]
-        # J(p) = diag(R(p1), 1) J0(p) for a planar chain (position rows rotate with q1).
-        c1, s1 = np.cos(centre[:, 0]), np.sin(centre[:, 0])
-        jp = j0.copy()
-        jp[:, 0] = c1[:, None] * j0[:, 0] - s1[:, None] * j0[:, 1]
-        jp[:, 1] = s1[:, None] * j0[:, 0] + c1[:, None] * j0[:, 1]
-        sig_p, sv_max = _singular_extremes(j0)
-        sig_lo = -rows[:, cols["negsig"]]
-        dj = r @ lip_j + r[:, 0] * sv_max  # ||J(q) - J(p)|| <= Lip r + |q1 - p1| ||J0(p)||
-        with np.errstate(divide="ignore", invalid="ignore"):
-            jinv = _inv_small(np.where((sig_p > self.sigma_tol)[:, None, None], jp, np.eye(n)))
-            delta = np.where(sig_lo > self.sigma_tol, dj / (sig_lo * sig_p), np.nan)
-            inv_lo = np.where(sig_lo > self.sigma_tol, 1.0 / sig_lo, np.nan)
-        d1 = 3.0 * np.diff(ctrl, axis=1) / h[:, None, None]  # (P, 3, n) velocity control points
-        d2 = 2.0 * np.diff(d1, axis=1) / h[:, None, None]  # (P, 2, n)
-        jinv_t = np.swapaxes(jinv, 1, 2)
-        v1 = d1 @ jinv_t  # (P, 3, n): J(p)^-1 applied to every control point
-        v2 = d2 @ jinv_t
-        x1 = _fro(d1, -1).max(axis=1)
-        x2 = _fro(d2, -1).max(axis=1)
-        qd_n = _fro(v1, -1).max(axis=1) + delta * x1
-        qd_i = np.abs(v1).max(axis=1) + (delta * x1)[:, None]
-        # Centripetal term J^-1 Jd qd = J0(q)^-1 w0(q, qd), w0_a = qd^T H0_a qd (the base rotation
-        # cancels).  Its main part at the centre, J0(p)^-1 w0(p, y) with y = J(p)^-1 xd(t) a
-        # quadratic Bezier, is a quartic Bezier: bounded by its control points.  The rest:
-        # ||J0(q)^-1 - J0(p)^-1|| j V^2 + ||J0(p)^-1|| ((lip_j . r) V^2 + j_p (V + Y) delta x1).
-        lip_h = self.constants.lipschitz[cols["j"]]
-        yhy = (v1[:, None] @ h0) @ np.swapaxes(v1, 1, 2)[:, None]  # (P, a, 3, 3): y_c^T H_a y_d
-        quart = yhy.reshape(yhy.shape[0], yhy.shape[1], 9) @ _QUARTIC_W.reshape(9, 5)  # (P, a, 5)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            j0inv = _inv_small(np.where((sig_p > self.sigma_tol)[:, None, None], j0, np.eye(n)))
-            delta0 = np.where(sig_lo > self.sigma_tol, (r @ lip_j) / (sig_lo * sig_p), np.nan)
-            inv_p = np.where(sig_p > self.sigma_tol, 1.0 / sig_p, np.nan)
-        main = _fro(j0inv @ quart, 1).max(axis=-1)
-        j_p = _fro(_spectral_sym(h0), -1)
-        y_max = _fro(v1, -1).max(axis=1)
-        v_sq = qd_n * qd_n
-        # NaN marks singular or unreachable pieces (rejected downstream); inf * 0 there is expected.
-        with np.errstate(invalid="ignore"):
-            cent = main + delta0 * rows[:, cols["j"]] * v_sq + inv_p * ((r @ lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
-            cent_alt = inv_lo * rows[:, cols["j"]] * v_sq
-        qdd_n = _fro(v2, -1).max(axis=1) + delta * x2 + np.minimum(cent, cent_alt)
-        # Per joint: the same pieces, the joint's component of the main parts.
-        rest = cent - main
-        main_i = np.abs(j0inv @ quart).max(axis=-1)
-        qdd_i = np.abs(v2).max(axis=1) + (delta * x2)[:, None] + np.minimum(main_i + rest[:, None], cent_alt[:, None])
-        # Entry bounds of M on the box (an entry moves no more than its row's norm).
-        m_abs = np.abs(m0) + (r @ self.constants.lipschitz[cols["m_row"]].T)[:, :, None]
-        return qd_n, qd_i, qdd_n, qdd_i, m_abs, None
-
     def _piece_rows(self, x_range):
+        """Constants rows (N, n_columns) and the outside mask (N,) of task ranges (N, dim, 2)
+        without the kernel: the cells' or the region's constants, or (``scope="segment"``
+        without control points) interval IK of each range and its box's centre sample plus the
+        Lipschitz margin."""
         c = self.constants
         if self.scope == "cells":
-            return c.lookup(x_range) + (None,)
+            return c.lookup(x_range)
         if self.scope == "region":
             rows, outside = c.lookup(x_range)
-            return np.broadcast_to(c.region_row, rows.shape), outside, None
-        # "segment": interval IK of each interval's own task range, constants at the box centre
-        # plus the Lipschitz margin (one batched model evaluation).
+            return np.broadcast_to(c.region_row, rows.shape), outside
         lo_box, hi_box = c.task_box[:, 0], c.task_box[:, 1]
         outside = ((x_range[:, :, 0] < lo_box - 1e-9) | (x_range[:, :, 1] > hi_box + 1e-9)).any(axis=1)
-        n = self.robot.dof
         q_box, reach = interval_ik(self.robot, x_range)
-        rows = np.full((x_range.shape[0], 5 + 3 * n), -np.inf)
-        j0 = np.tile(np.eye(n), (x_range.shape[0], 1, 1))
-        h0 = np.zeros((x_range.shape[0], n, n, n))
-        m0 = np.zeros((x_range.shape[0], n, n))
-        centre = np.zeros((x_range.shape[0], n))
-        half = np.zeros((x_range.shape[0], n))
+        rows = np.full((x_range.shape[0], 5 + 3 * self.robot.dof), -np.inf)
         idx = np.flatnonzero(reach)
         if idx.size:
             qb = q_box[idx]
-            centre[idx] = qb.mean(axis=-1)
-            half[idx] = 0.5 * (qb[..., 1] - qb[..., 0])
-            rows[idx], j0[idx], h0[idx], m0[idx] = _box_rows(_entries_for(self.robot), c.lipschitz, centre[idx], half[idx], with_jacobian=True)
-        return rows, outside, (j0, h0, centre, half, m0)
+            rows[idx] = _box_rows(_entries_for(self.robot), c.lipschitz, qb.mean(axis=-1), 0.5 * (qb[..., 1] - qb[..., 0]))
+        return rows, outside
 
     def prepare(self, t_grid, x_range, x1, x2, ctrl=None) -> "_Prepared":
         """The gain-independent part of a check (constants and kinematic bounds per interval)."""
