@@ -201,7 +201,8 @@ everything else).
 from .disturbance import DisturbanceMode, DisturbanceBound, ErrorBounds, error_bounds, OMEGA_DT_MAX, sampled_ratio, max_kp_for_rate, held_loop_rows
 from .interval_ik import interval_ik
 from .constants import RobotConstants, compute_constants, LIBRARY_REGION_MARGIN, _friction_params, _box_rows  # noqa: F401  (private names the tests use)
-from .bound import TERMS, _ENTRY_CACHE, _interval_function, _entries_for, _fused_function, _piece_function, _screen_function, _kernel_for  # noqa: F401  (private names the tests use)
+from .cache import _ENTRY_CACHE  # noqa: F401  (the tests and benchmarks reset it)
+from .bound import TERMS, _interval_function, _entries_for, _fused_function, _piece_function, _screen_function, _kernel_for  # noqa: F401  (private names the tests use)
 from .report import FeasibilityStatus, FeasibilityReport, interval_maxima
 from .checker import joint_limit_thresholds, FeasibilityChecker, check_feasibility
 

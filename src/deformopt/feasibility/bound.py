@@ -5,22 +5,18 @@ one interval and of the first-pass screen; plus the compiled evaluators' cache.
 
 from __future__ import annotations
 
-import logging
 import math
-import os
-import threading
-import time
 
 import casadi as ca
 import numpy as np
 
 from ..bernstein import restriction_matrices
 from ..compiled import RowEvaluator
+from .cache import _compiled
 from .constants import _columns, _entry_functions
 from .interval_ik import _sx_interval_ik
 from .linalg import _sx_fmax, _sx_fmin, _sx_inv, _sx_norm, _sx_singular_extremes, _sx_spectral_sym
 
-logger = logging.getLogger(__name__)
 
 
 #: Names of the torque-bound terms, in the order of :attr:`FeasibilityReport.terms`.
@@ -390,33 +386,6 @@ def _screen_function(robot) -> ca.Function:
         flag = ca.fmax(flag, ca.logic_not(out[o + 3 * n + j] <= -float(robot.limits.q_min[j])))
         flag = ca.fmax(flag, ca.logic_not(out[o + 4 * n + j] <= float(robot.limits.q_max[j])))
     return ca.Function("screen_check", [z], [ca.vertcat(flag, out[1:])], {"cse": True})
-
-
-_ENTRY_CACHE: dict = {}
-
-
-_ENTRY_LOCK = threading.Lock()
-
-
-#: JIT-compile the online model evaluation (set DEFORMOPT_JIT=0 to use casadi's interpreter).
-_JIT = os.environ.get("DEFORMOPT_JIT", "1") != "0"
-
-
-def _compiled(key: tuple, what: str, robot, build) -> RowEvaluator:
-    """The evaluator of ``build()`` (a casadi Function), built once per ``key`` and process.
-
-    The lock makes concurrent first calls (threads sharing a fresh checker) build it once; the
-    evaluator itself is safe to share (:mod:`deformopt.compiled`).
-    """
-    got = _ENTRY_CACHE.get(key)
-    if got is None:
-        with _ENTRY_LOCK:
-            got = _ENTRY_CACHE.get(key)
-            if got is None:
-                t0 = time.perf_counter()
-                got = _ENTRY_CACHE[key] = RowEvaluator(build(), jit=_JIT)
-                logger.info("%s of %s built in %.2f s (backend %s)", what, robot.name, time.perf_counter() - t0, got.backend)
-    return got
 
 
 def _kernel_for(robot) -> RowEvaluator:

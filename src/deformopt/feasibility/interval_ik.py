@@ -1,5 +1,5 @@
-"""Sound joint boxes of task boxes: interval inverse kinematics of the planar chain (numpy and the
-same steps as casadi SX for the compiled kernel).
+"""Sound joint boxes of task boxes: interval inverse kinematics of the planar chain, written once
+in casadi SX (the compiled kernel inlines it; :func:`interval_ik` evaluates it on arrays).
 """
 
 from __future__ import annotations
@@ -11,28 +11,14 @@ import numpy as np
 
 from .._validate import finite_array
 from ..errors import InputError
+from .cache import _compiled
 from .linalg import _sx_fmax, _sx_fmin
-
-
-def _cos_range(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact range of ``cos`` over ``[lo, hi]`` (elementwise)."""
-    two_pi = 2.0 * np.pi
-    c_lo, c_hi = np.cos(lo), np.cos(hi)
-    vmin, vmax = np.minimum(c_lo, c_hi), np.maximum(c_lo, c_hi)
-    has_max = two_pi * np.ceil(lo / two_pi) <= hi
-    has_min = np.pi + two_pi * np.ceil((lo - np.pi) / two_pi) <= hi
-    return np.where(has_min, -1.0, vmin), np.where(has_max, 1.0, vmax)
-
-
-def _dist_range(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Range of ``|s|`` for ``s`` in ``[lo, hi]``."""
-    dmin = np.maximum(0.0, np.maximum(lo, -hi))
-    dmax = np.maximum(np.abs(lo), np.abs(hi))
-    return dmin, dmax
 
 
 def interval_ik(robot, box) -> tuple[np.ndarray, np.ndarray]:
     """Sound joint ranges of the set of task poses in a box (interval IK of a planar chain).
+
+    The compiled check's own steps (:func:`_sx_interval_ik`), evaluated on every box.
 
     Parameters
     ----------
@@ -54,64 +40,19 @@ def interval_ik(robot, box) -> tuple[np.ndarray, np.ndarray]:
     dof = kin.dof
     if box.ndim != 3 or box.shape[1:] != (dof, 2):
         raise InputError(f"box must have shape (N, {dof}, 2), got {box.shape}")
-    l = kin.link_lengths
-    if dof == 3:
-        phi_lo, phi_hi = box[:, 2, 0], box[:, 2, 1]
-        c_lo, c_hi = _cos_range(phi_lo, phi_hi)
-        s_lo, s_hi = _cos_range(phi_lo - np.pi / 2, phi_hi - np.pi / 2)
-        wx_lo, wx_hi = box[:, 0, 0] - l[2] * c_hi, box[:, 0, 1] - l[2] * c_lo
-        wy_lo, wy_hi = box[:, 1, 0] - l[2] * s_hi, box[:, 1, 1] - l[2] * s_lo
-    else:
-        wx_lo, wx_hi, wy_lo, wy_hi = box[:, 0, 0], box[:, 0, 1], box[:, 1, 0], box[:, 1, 1]
-    dx_min, dx_max = _dist_range(wx_lo, wx_hi)
-    dy_min, dy_max = _dist_range(wy_lo, wy_hi)
-    r2_lo, r2_hi = dx_min**2 + dy_min**2, dx_max**2 + dy_max**2
-    den = 2.0 * l[0] * l[1]
-    c2_lo, c2_hi = (r2_lo - l[0] ** 2 - l[1] ** 2) / den, (r2_hi - l[0] ** 2 - l[1] ** 2) / den
-    reachable = (c2_lo <= 1.0) & (c2_hi >= -1.0)
-    a2_lo = np.arccos(np.clip(c2_hi, -1.0, 1.0))  # |q2| range: acos is decreasing
-    a2_hi = np.arccos(np.clip(c2_lo, -1.0, 1.0))
-    if kin.elbow > 0:
-        q2_lo, q2_hi = a2_lo, a2_hi
-    else:
-        q2_lo, q2_hi = -a2_hi, -a2_lo
-    # Direction of the wrist point: a box not containing the base spans less than pi, with its
-    # extreme directions at corners; relative to the centre direction there is no wrap.
-    cx, cy = 0.5 * (wx_lo + wx_hi), 0.5 * (wy_lo + wy_hi)
-    ac = np.arctan2(cy, cx)
-    corners = [(wx_lo, wy_lo), (wx_lo, wy_hi), (wx_hi, wy_lo), (wx_hi, wy_hi)]
-    rel = np.stack([np.angle(np.exp(1j * (np.arctan2(y, x) - ac))) for x, y in corners])
-    contains = (wx_lo <= 0) & (wx_hi >= 0) & (wy_lo <= 0) & (wy_hi >= 0)
-    al_lo = np.where(contains, ac - np.pi, ac + rel.min(axis=0))
-    al_hi = np.where(contains, ac + np.pi, ac + rel.max(axis=0))
-    # beta(q2) = atan2(l2 sin q2, l1 + l2 cos q2) is continuous on one elbow branch; stationary
-    # where cos q2 = -l2 / l1.
-    beta = lambda q2: np.arctan2(l[1] * np.sin(q2), l[0] + l[1] * np.cos(q2))  # noqa: E731
-    cand = [beta(q2_lo), beta(q2_hi)]
-    if l[1] <= l[0]:
-        qs = kin.elbow * math.acos(-l[1] / l[0])
-        inside = (q2_lo <= qs) & (qs <= q2_hi)
-        bs = beta(np.full_like(q2_lo, qs))
-        cand.append(np.where(inside, bs, cand[0]))
-    cand = np.stack(cand)
-    b_lo, b_hi = cand.min(axis=0), cand.max(axis=0)
-    q1_lo, q1_hi = al_lo - b_hi, al_hi - b_lo
-    cols = [(q1_lo, q1_hi), (q2_lo, q2_hi)]
-    if dof == 3:
-        # q1 + q2 = alpha + gamma(q2), gamma = q2 - beta(q2), stationary where cos q2 = -l1 / l2:
-        # much tighter than adding the q1 and q2 ranges (they move together).
-        gamma = lambda q2: q2 - beta(q2)  # noqa: E731
-        gc = [gamma(q2_lo), gamma(q2_hi)]
-        if l[0] <= l[1]:
-            qs = kin.elbow * math.acos(-l[0] / l[1])
-            inside = (q2_lo <= qs) & (qs <= q2_hi)
-            gc.append(np.where(inside, gamma(np.full_like(q2_lo, qs)), gc[0]))
-        gc = np.stack(gc)
-        q12_lo, q12_hi = al_lo + gc.min(axis=0), al_hi + gc.max(axis=0)
-        cols.append((phi_lo - q12_hi, phi_hi - q12_lo))
-    q_box = np.stack([np.stack(c, axis=-1) for c in cols], axis=1)
+    ev = _compiled(("interval_ik", robot.fingerprint()), "interval IK", robot, lambda: _ik_function(kin))
+    out = ev(box.reshape(box.shape[0], 2 * dof)) if box.shape[0] else np.zeros((0, 2 * dof + 1))
+    reachable = out[:, -1] > 0
+    q_box = np.stack([out[:, :dof], out[:, dof : 2 * dof]], axis=-1)
     q_box[~reachable] = np.nan
     return q_box, reachable
+
+
+def _ik_function(kin) -> ca.Function:
+    """:func:`_sx_interval_ik` as a function of one box (dim, 2) row-major -> (q_lo, q_hi, reachable)."""
+    z = ca.SX.sym("box", 2 * kin.dof)
+    q_lo, q_hi, reach = _sx_interval_ik(kin, [z[2 * d] for d in range(kin.dof)], [z[2 * d + 1] for d in range(kin.dof)])
+    return ca.Function("interval_ik", [z], [ca.vertcat(*q_lo, *q_hi, reach)], {"cse": True})
 
 
 def _sx_cos_range(lo, hi):
@@ -148,8 +89,7 @@ def _sx_interval_ik(kin, lo, hi):
     q2_lo, q2_hi = (a2_lo, a2_hi) if kin.elbow > 0 else (-a2_hi, -a2_lo)
     cx, cy = 0.5 * (wx_lo + wx_hi), 0.5 * (wy_lo + wy_hi)
     ac = ca.atan2(cy, cx)
-    # A corner's direction relative to the centre's, wrapped to (-pi, pi] like numpy's
-    # angle(exp(1j (atan2(y, x) - ac))), with one atan2 instead of four trig calls.
+    # A corner's direction relative to the centre's, wrapped to (-pi, pi], with one atan2.
     rel = [ca.atan2(cx * y - cy * x, cx * x + cy * y) for x, y in ((wx_lo, wy_lo), (wx_lo, wy_hi), (wx_hi, wy_lo), (wx_hi, wy_hi))]
     contains = ca.logic_and(ca.logic_and(wx_lo <= 0, wx_hi >= 0), ca.logic_and(wy_lo <= 0, wy_hi >= 0))
     al_lo = ca.if_else(contains, ac - np.pi, ac + _sx_fmin(rel))

@@ -1,5 +1,6 @@
-"""Small dense linear algebra on stacks of matrices (numpy) and on SX scalars (for the compiled
-graphs): symmetric eigenvalues, spectral norms, singular extremes, inverses.
+"""Small dense linear algebra on stacks of matrices (numpy, for the offline constants) and on SX
+scalars (closed forms, for the compiled graphs): symmetric eigenvalues, spectral norms, singular
+extremes, inverses.
 """
 
 from __future__ import annotations
@@ -9,36 +10,22 @@ import numpy as np
 
 
 def _sym_eigvals(a: np.ndarray) -> np.ndarray:
-    """Eigenvalues (ascending) of symmetric matrices (..., n, n), closed form for n <= 3.
+    """Eigenvalues (ascending) of symmetric matrices (..., n, n).
 
-    numpy's batched LAPACK call costs microseconds per 3x3 matrix, which dominated the online
-    check; the closed forms (2x2 directly, 3x3 by the trigonometric method) are a few array
-    operations, exact to rounding.
+    LAPACK (numpy): only the offline constants and the kernel-less routes use the numpy side; the
+    compiled graphs have the closed forms of :func:`_sx_sym_eigvals`.  A matrix with a NaN
+    entry has NaN eigenvalues (LAPACK would fail on it).
     """
-    n = a.shape[-1]
-    if n == 1:
-        return a[..., 0]
-    if n == 2:
-        m = 0.5 * (a[..., 0, 0] + a[..., 1, 1])
-        r = np.hypot(0.5 * (a[..., 0, 0] - a[..., 1, 1]), a[..., 0, 1])
-        return np.stack([m - r, m + r], axis=-1)
-    if n != 3:
+    ok = np.isfinite(a).all(axis=(-2, -1))
+    if ok.all():
         return np.linalg.eigvalsh(a)
-    p1 = a[..., 0, 1] ** 2 + a[..., 0, 2] ** 2 + a[..., 1, 2] ** 2
-    q = (a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2]) / 3.0
-    d0, d1, d2 = a[..., 0, 0] - q, a[..., 1, 1] - q, a[..., 2, 2] - q
-    p = np.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
-    safe = np.where(p > 0, p, 1.0)
-    b01, b02, b12 = a[..., 0, 1] / safe, a[..., 0, 2] / safe, a[..., 1, 2] / safe
-    e0, e1, e2 = d0 / safe, d1 / safe, d2 / safe
-    det = e0 * (e1 * e2 - b12 * b12) - b01 * (b01 * e2 - b12 * b02) + b02 * (b01 * b12 - e1 * b02)
-    phi = np.arccos(np.clip(0.5 * det, -1.0, 1.0)) / 3.0
-    hi = q + 2.0 * p * np.cos(phi)
-    lo = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    return np.stack([lo, 3.0 * q - hi - lo, hi], axis=-1)
+    out = np.full(a.shape[:-1], np.nan)
+    out[ok] = np.linalg.eigvalsh(a[ok])
+    return out
 
 
-# Relative allowance for rounding in the closed forms (kept on the safe side of every bound).
+# Relative allowance for rounding in the closed forms (kept on the safe side of every bound; the
+# numpy side applies it too, so both sides' bounds are the same to rounding).
 # The trigonometric 3x3 method loses accuracy where two eigenvalues meet: acos is evaluated
 # near +-1, where a rounding error eps in its argument moves the angle by sqrt(2 eps), so the
 # eigenvalues move by up to about 2 p sqrt(20 eps) / 3 ~ 5e-8 p (p <= the spectral radius);
