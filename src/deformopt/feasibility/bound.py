@@ -12,6 +12,7 @@ import numpy as np
 
 from ..bernstein import restriction_matrices
 from ..compiled import RowEvaluator
+from ..models.robot import TorqueLimits
 from .cache import _compiled
 from .constants import _columns, _entry_functions
 from .interval_ik import _sx_interval_ik
@@ -233,7 +234,7 @@ def _core_terms(robot, row, fixed):
         for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
             slot[i] = a
         bound.append((inertial + feedback + coriolis + gravity + friction) / gain[i])
-        limit.append(ca.fmin(la[i], lb[i] - lc[i] * sp) if robot.limits.torque.type != "box" else la[i])
+        limit.append(TorqueLimits.upper(la[i], lb[i], lc[i], sp, ca.fmin) if robot.limits.torque.type != "box" else la[i])
         speed.append(sp)
     return terms, bound, limit, speed
 
@@ -263,7 +264,7 @@ def _core_terms_paper(robot, row, fixed):
     total = (inertial + feedback + coriolis + gravity + friction) / _sx_fmin(f["gain"])
     terms = [[a] * n for a in (inertial, feedback, coriolis, gravity, friction)]
     speed = [qdj[i] + ed[i] for i in range(n)]
-    limit = [ca.fmin(la[i], lb[i] - lc[i] * speed[i]) if robot.limits.torque.type != "box" else la[i] for i in range(n)]
+    limit = [TorqueLimits.upper(la[i], lb[i], lc[i], speed[i], ca.fmin) if robot.limits.torque.type != "box" else la[i] for i in range(n)]
     return terms, [total] * n, limit, speed
 
 
@@ -358,7 +359,7 @@ def _interval_function(robot, pieces: int) -> ca.Function:
     core = _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n)
     la, lb, lc = core["la"], core["lb"], core["lc"]
     if robot.limits.torque.type != "box":
-        limit = [ca.fmin(la[i], lb[i] - lc[i] * speed[i]) for i in range(n)]
+        limit = [TorqueLimits.upper(la[i], lb[i], lc[i], speed[i], ca.fmin) for i in range(n)]
     else:
         limit = la
     for b_, lim in zip(best_b, limit):

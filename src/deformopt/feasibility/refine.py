@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..bernstein import restriction_matrices
+from ..models.robot import TorqueLimits
 from .numeric import _Prepared
 
 
@@ -21,7 +22,7 @@ class _Refinement:
         o = 1 + 5 * n
         speed = out[:, o + 2 * n : o + 3 * n]
         if self._speed_dep:
-            out[:, o + n : o + 2 * n] = np.minimum(self._peak, self._stall - self._slope * speed)
+            out[:, o + n : o + 2 * n] = TorqueLimits.upper(self._peak, self._stall, self._slope, speed)
         over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)  # NaN compares False
         out[:, 0] = np.maximum(out[:, 0], over)
         return out

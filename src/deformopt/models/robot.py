@@ -57,21 +57,26 @@ class TorqueLimits:
     stall: np.ndarray | None = None
     slope: np.ndarray | None = None
 
+    @staticmethod
+    def upper(peak, stall, slope, qd, fmin=np.minimum):
+        """The upper torque limit ``min(peak, stall - slope qd)`` of a speed-dependent limit: the
+        one definition of the formula, for numpy arrays (``fmin=np.minimum``) and casadi
+        expressions (``fmin=casadi.fmin``) alike.  The lower limit is ``-upper(.., -qd)``, and the
+        magnitude allowed at every joint speed up to ``|qd| <= s`` is ``upper(.., s)``."""
+        return fmin(peak, stall - slope * qd)
+
     def symbolic(self, qd):
         if self.type == "box":
             hi = ca.DM(self.max)
             return -hi + 0 * qd, hi + 0 * qd
-        lo = ca.fmax(-ca.DM(self.peak), -ca.DM(self.stall) - ca.DM(self.slope) * qd)
-        hi = ca.fmin(ca.DM(self.peak), ca.DM(self.stall) - ca.DM(self.slope) * qd)
-        return lo, hi
+        peak, stall, slope = ca.DM(self.peak), ca.DM(self.stall), ca.DM(self.slope)
+        return -self.upper(peak, stall, slope, -qd, ca.fmin), self.upper(peak, stall, slope, qd, ca.fmin)
 
     def numeric(self, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.type == "box":
             hi = np.broadcast_to(self.max, qd.shape).copy()
             return -hi, hi
-        lo = np.maximum(-self.peak, -self.stall - self.slope * qd)
-        hi = np.minimum(self.peak, self.stall - self.slope * qd)
-        return lo, hi
+        return -self.upper(self.peak, self.stall, self.slope, -qd), self.upper(self.peak, self.stall, self.slope, qd)
 
     @property
     def magnitude(self) -> np.ndarray:
