@@ -397,7 +397,7 @@ def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen,
 
     def spy(self, *args):
         got = refine(self, *args)
-        outcomes.add(got is not None)
+        outcomes.add(not got[1])  # finished, or stopped at a piece that cannot pass
         return got
 
     verdict = FeasibilityChecker._interval_verdict

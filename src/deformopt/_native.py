@@ -120,9 +120,11 @@ static void fold(double* restrict acc, const double* restrict row, int first, co
    whose first output is > 0 is cut into min(4, max_sub / width) pieces again, down to 1/max_sub
    of its interval; each interval's row (out + i*NOUT) folds its passing pieces in the order of
    the rounds.  plan holds the de Casteljau matrices for m0, 2, 3 and 4 parts and the joint of
-   every column (tj, -1 for none); p the fixed inputs.  Returns 0, 1 when a piece still fails
-   at the finest width or its last cut improved its bound/limit ratio by less than its excess
-   (the caller then writes the reject step by step), 3 when out of memory. */
+   every column (tj, -1 for none); p the fixed inputs.  Returns 0 (every piece passed), 1 when a
+   piece cannot pass: it still fails at the finest width, or its last cut improved its
+   bound/limit ratio by less than its excess.  The refinement then stops (the motion is
+   rejected either way) and every interval's row folds all of its current pieces, failing ones
+   included: a sound bound of the interval as refined so far.  3 when out of memory. */
 static int refine(long ni, const double* restrict ctrl, const double* restrict h, double* restrict out,
            long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads)
 {
@@ -162,16 +164,25 @@ static int refine(long ni, const double* restrict ctrl, const double* restrict h
        same numbers either way); the fold below stays in order. */
     #pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1 && mm >= 64)
     for (long b = 0; b < mm / 4; ++b) block(x + 4 * b * NV, NV, p, y + 4 * b * NOUT, NOUT);
+    /* A failing piece that cannot pass stops the refinement: at the finest width, or when its
+       last cut improved its ratio by less than its remaining excess. */
+    long split = max_sub / width < 4 ? max_sub / width : 4;
+    int stop = 0;
+    for (long r = 0; r < np_; ++r) {
+      const double* row = y + r * NOUT;
+      if (!(row[0] > 0)) continue;
+      double q = -INFINITY; int nan_ = 0;
+      for (long j = 0; j < dof; ++j) { double v = row[o + j] / row[o + dof + j]; if (isnan(v)) nan_ = 1; else if (v > q) q = v; }
+      if (nan_) q = INFINITY;
+      if (split < 2 || (has_parent && isfinite(q) && q - 1.0 > par[r] - q)) stop = 1;
+      ratio[r] = q;
+    }
     long nbad = 0;
     for (long r = 0; r < np_; ++r) {
       const double* row = y + r * NOUT;
       long i = piv[r];
-      if (row[0] > 0) {
-        double q = -INFINITY; int nan_ = 0;
-        for (long j = 0; j < dof; ++j) { double v = row[o + j] / row[o + dof + j]; if (isnan(v)) nan_ = 1; else if (v > q) q = v; }
-        if (nan_) q = INFINITY;
-        if (has_parent && isfinite(q) && q - 1.0 > par[r] - q) { code = 1; goto done; }
-        ratio[nbad] = q;
+      if (row[0] > 0 && !stop) {
+        ratio[nbad] = ratio[r];  /* nbad <= r: compacted in place */
         badi[nbad++] = r;
       } else {
         fold(out + i * NOUT, row, !seen[i], tj, dof, o);
@@ -180,9 +191,8 @@ static int refine(long ni, const double* restrict ctrl, const double* restrict h
     }
     free(x); free(y);
     x = 0; y = 0;
+    if (stop) { code = 1; break; }
     if (nbad == 0) break;
-    long split = max_sub / width < 4 ? max_sub / width : 4;
-    if (split < 2) { code = 1; goto done; }
     width *= split;
     long nn = nbad * split;
     double* pc2 = malloc(sizeof(double) * nn * NC);
@@ -203,7 +213,7 @@ static int refine(long ni, const double* restrict ctrl, const double* restrict h
     ratio = 0; badi = 0;
     pc = pc2; ph = ph2; par = par2; piv = piv2; np_ = nn; has_parent = 1;
   }
-  for (long i = 0; i < ni; ++i) if (!seen[i]) code = 3;  /* cannot happen: every piece passed */
+  for (long i = 0; i < ni; ++i) if (!seen[i]) code = 3;  /* cannot happen: every piece was folded */
 done:
   free(pc); free(ph); free(par); free(piv); free(x); free(y); free(seen); free(ratio); free(badi);
   return code;
@@ -239,8 +249,11 @@ static int interval_rows(rows_fn f, const double* pf, long ni, const long* idx, 
    the columns of -q_lo are negated (q_lo, as the report holds them), and info gets the largest bound/limit (inf where a limit is not positive or a value NaN) and
    1.0 when every joint speed bound is <= jl[j] and every joint range inside [jl[dof + j],
    jl[2 dof + j]] (else 0.0).  Returns 1 (not finite), 2 (grid not increasing or too short),
-   3 (out of memory: the caller's own route), 5 (an interval fails: the caller writes the
-   reject step by step), or 0 (every interval passes). */
+   3 (out of memory: the caller's own route), 5 (a piece cannot pass, see refine(): the motion
+   is rejected, and out holds every interval's row, the failing intervals' as refined when the
+   refinement stopped), 6 (every piece passes, but an interval's reduced bound exceeds the
+   limit at its largest speed bound: the caller's step-by-step route may still pass it), or 0
+   (every interval passes). */
 int check_all(long K, const double* restrict ctrl, const double* restrict t, double* restrict out,
               rows_fn screen, const double* ps, rows_fn interval, const double* pi, long two_pass,
               long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads,
@@ -282,7 +295,7 @@ int check_all(long K, const double* restrict ctrl, const double* restrict t, dou
     sub[nf * NC + r] = h[idx[r]];
   }
   int rc = refine(nf, sub, sub + nf * NC, acc, m0, max_sub, plan, p, dof, threads);
-  if (rc) { code = rc == 1 ? 5 : rc; goto done; }
+  if (rc == 3) { code = 3; goto done; }
   for (long r = 0; r < nf; ++r) {
     double* row = acc + r * NOUT;
     int over = 0;
@@ -294,9 +307,10 @@ int check_all(long K, const double* restrict ctrl, const double* restrict t, dou
       if (!(row[o + j] <= row[o + dof + j])) over = 1;
     }
     if (!isnan(row[0]) && over > row[0]) row[0] = over;
-    if (row[0] > 0) code = 5;
+    if (row[0] > 0) code = rc ? 5 : 6;
     for (long c = 0; c < NOUT; ++c) out[idx[r] * NOUT + c] = row[c];
   }
+  if (rc && !code) code = 5;  /* cannot happen: a stopped refinement folded a failing piece */
 done:
   if (code == 0) {
     double worst = -INFINITY, within = 1.0;

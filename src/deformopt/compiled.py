@@ -235,8 +235,11 @@ class RowEvaluator:
         cap, q_lo, q_hi) per joint.  ``code`` is 0 (every interval passes; ``rows`` (K, n_out);
         ``info`` the worst bound/limit and 1.0 when every speed bound and joint range is inside
         ``joint_limits``), 1 (not finite), 2 (no interval, or a grid that does not increase), 5
-        (some interval fails) or 3 (not done: use the numpy route).  Every call allocates its
-        own output and the C code its own scratch, so ``run`` is safe to share between threads.
+        (a piece cannot pass: rejected; ``rows`` holds every interval's row, the failing ones
+        as refined when the refinement stopped), 6 (every piece passes, but an interval's
+        reduced bound exceeds the limit at its largest speed bound: the numpy route may pass it)
+        or 3 (not done: use the numpy route).  Every call allocates its own output and the C
+        code its own scratch, so ``run`` is safe to share between threads.
         """
         kernel, ks, ki = self.kernel(), screen.kernel(), interval.kernel()
         if kernel is None or ks is None or ki is None or not kernel.has_check or kernel.n_vars != 4 * dof + 1:

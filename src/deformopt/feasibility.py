@@ -1979,6 +1979,26 @@ def joint_limit_thresholds(limits, tol: float = 0.0) -> tuple[np.ndarray, np.nda
     return limits.qd_max * (1 + 1e-9), limits.q_min - tol, limits.q_max + tol
 
 
+def _torque_reason(t_grid, bound, limit, terms, speed) -> str:
+    """The reason of a torque failure: the interval and joint of the largest bound / limit, its
+    dominant term, and how many interval-joint bounds exceed their limits."""
+    margin = limit - bound
+    ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
+    k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
+    dom = TERMS[int(np.argmax(terms[:, k, i]))]
+    if limit[k, i] <= 0:  # a speed-dependent limit that leaves no torque at this speed
+        what = (
+            f"the speed-dependent torque limit at the joint-speed bound {speed[k, i]:.3g} rad/s leaves no torque "
+            f"({limit[k, i]:.4g} N m) against a bound of {bound[k, i]:.4g} N m (dominant term: {dom}): too fast for the drive"
+        )
+    else:
+        what = f"torque bound {bound[k, i]:.4g} N m exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom})"
+    return (
+        f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: {what}; "
+        f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
+    )
+
+
 def _compiled(key: tuple, what: str, robot, build) -> RowEvaluator:
     """The evaluator of ``build()`` (a casadi Function), built once per ``key`` and process.
 
@@ -2323,9 +2343,13 @@ class FeasibilityChecker:
         -----
         With control points, the per-joint form, the checker's gains and no initial error, the
         whole check is first one compiled call over all pieces (:func:`_fused_function`); when
-        every piece passes, that is the report (``prepared`` is then None).  Otherwise the
-        same bounds are computed step by step and the failing intervals refined, which gives
-        the report of a reject its full detail.
+        every piece passes, that is the report (``prepared`` is then None).  A piece that
+        cannot pass (it fails at ``1 / max_subdivide`` of its interval, or its last cut
+        improved it by less than its excess) ends the check there with a reject whose failing
+        intervals are bounded as refined so far (``prepared`` None too).  Otherwise (a
+        reduction that fails while every piece passes, a singular or unreachable interval, or
+        another form, gains or an initial error) the same bounds are computed step by step and
+        the failing intervals refined, which gives the report its full detail.
         """
         t_start = time.perf_counter()
         ctrl = getattr(deformed, "ctrl", None)
@@ -2425,54 +2449,68 @@ class FeasibilityChecker:
         The failing intervals are cut into ``4 subdivide`` pieces; every piece that still
         fails is cut into 4 (at the end into 2), down to ``1 / max_subdivide`` of its interval.
         Every piece's row bounds its own stretch, so an interval is bounded by the reduction of
-        its current pieces (:meth:`_reduce_leaves`).  Returns the refined rows, or None when a
-        piece cannot be refined further, its last refinement improved it by less than its
-        remaining excess (the step-by-step route then writes the reject).
+        its current pieces (:meth:`_reduce_leaves`).  The refinement stops as soon as a piece
+        cannot pass: it fails at the finest width, or its last cut improved its bound / limit
+        ratio by less than its remaining excess (the motion is rejected either way).  Every
+        interval's row then reduces all of its current pieces, failing ones included: a sound
+        bound of the interval as refined so far.
+
+        Returns ``(rows, stopped)``: every interval's rows (``out``, updated in place), and
+        whether the refinement stopped at a piece that cannot pass (``rows`` may also fail
+        where every piece passes: the reduction's verdict, see :meth:`_interval_verdict`).
         """
         n = self.robot.dof
         o = 1 + 5 * n
         idx = np.flatnonzero(out[:, 0] > 0)
         m = 4 * self.subdivide
         if m > self.max_subdivide:
-            return None
+            return out, True  # no refinement allowed: the intervals' own rows are the verdict
         iv = np.repeat(idx, m)
         pc, ph = self._split(ctrl[idx], h[idx], m)
         width = m  # pieces per interval at the current depth
         parent = None
         done_iv, done_rows = [], []
+        stopped = False
         while iv.size:
             rows = self._leaf_rows(per_piece, pc, ph)
             bad = rows[:, 0] > 0
+            split = min(4, self.max_subdivide // width)
+            if bad.any():
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
+                    # as fine as allowed and still failing, or a refinement that will not get there
+                    stopped = split < 2 or (parent is not None and bool(np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio))))
+            if stopped:
+                done_iv.append(iv)
+                done_rows.append(rows)
+                break
             done_iv.append(iv[~bad])
             done_rows.append(rows[~bad])
             if not bad.any():
                 break
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
-                if parent is not None and np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio)):
-                    return None  # a refinement that will not get there
-            split = min(4, self.max_subdivide // width)
-            if split < 2:
-                return None  # as fine as allowed and still failing
             width *= split
             parent = np.repeat(ratio, split)
             iv = np.repeat(iv[bad], split)
             pc, ph = self._split(pc[bad], ph[bad], split)
         which, rows = self._reduce_leaves(np.concatenate(done_iv), np.concatenate(done_rows))
         out[which] = rows
-        return None if (out[:, 0] > 0).any() else out
+        return out, stopped
 
     def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
         """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
         the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
-        SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between; None
-        when some interval still fails (the caller then takes the step-by-step route, which
-        writes the reject's full report)."""
+        SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between.
+        A piece that cannot pass stops it with a reject (:meth:`_stopped_report`); None when
+        every piece passes but an interval's reduction fails, or a failing bound is not finite
+        (the caller then takes the step-by-step route, which may pass the first and names the
+        second)."""
         run = self._first_pass()
         whole = None if run is None else run(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
         if whole is not None and whole[0] != 3:
+            if whole[0] == 5:  # a piece cannot pass: rejected
+                return self._stopped_report(whole[1], t_grid, t_start)
             if whole[0]:
-                return None  # not finite, not increasing, or failing: the step-by-step route names it
+                return None  # not finite, not increasing, or failing by the reduction: the step-by-step route
             return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True)
         n = self.robot.dof
         fused, per_interval = fused
@@ -2490,10 +2528,33 @@ class FeasibilityChecker:
             out[idx] = self._eval_pieces(per_interval, ctrl[idx].reshape(idx.size, 4 * n), h[idx])
             flagged = (out[:, 0] > 0).any()
         if flagged:
-            out = self._refine_pieces(fused, ctrl, h, out)
-            if out is None:
-                return None
+            out, stopped = self._refine_pieces(fused, ctrl, h, out)
+            if stopped:
+                return self._stopped_report(out, t_grid, t_start)
+            if (out[:, 0] > 0).any():
+                return None  # every piece passes, the reduction fails: the step-by-step route may pass it
         return self._accepted_report(out, t_grid, t_start)
+
+    def _stopped_report(self, out: np.ndarray, t_grid, t_start) -> "FeasibilityReport | None":
+        """The reject of a check whose refinement stopped at a piece that cannot pass, from its
+        rows ``out`` (K, width; the kernel's -q_lo columns), which it takes over: every bound
+        is sound, the failing intervals' as refined when the check stopped (their pieces were
+        not all refined to the finest width).  None when a failing interval's bound is not
+        finite or none exceeds its limit (singular or outside the region: the step-by-step
+        route names it)."""
+        n = self.robot.dof
+        kk = out.shape[0]
+        o = 1 + 5 * n
+        bound, limit = out[:, o : o + n], out[:, o + n : o + 2 * n]
+        failing = out[:, 0] > 0
+        if not (np.isfinite(bound[failing]).all() and np.isfinite(limit[failing]).all() and (bound > limit).any()):
+            return None
+        terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
+        np.negative(out[:, o + 3 * n : o + 4 * n], out=out[:, o + 3 * n : o + 4 * n])
+        q_range = out[:, o + 3 * n :].reshape(kk, 2, n).transpose(0, 2, 1)
+        speed = out[:, o + 2 * n : o + 3 * n]
+        reason = _torque_reason(t_grid, bound, limit, terms, speed) + " (the check stopped at a piece that cannot pass; failing intervals bounded as refined so far)"
+        return self._new_report(FeasibilityStatus.TORQUE_LIMIT, reason, t_grid, bound, limit, terms, speed, t_start, None, q_range)
 
     def _screen_evaluator(self) -> "RowEvaluator":
         """The first pass's graph: the one-piece screen, or the interval graph itself when the
@@ -2945,21 +3006,8 @@ class FeasibilityChecker:
                 f"(sigma_min lower bound {-rows[k, 0]:.3g} <= {self.sigma_tol:g}); joint velocities are unbounded there"
             )
         elif not (margin >= 0).all():
-            ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
-            k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
-            dom = TERMS[int(np.argmax(terms[:, k, i]))]
             status = FeasibilityStatus.TORQUE_LIMIT
-            if limit[k, i] <= 0:  # a speed-dependent limit that leaves no torque at this speed
-                what = (
-                    f"the speed-dependent torque limit at the joint-speed bound {speed[k, i]:.3g} rad/s leaves no torque "
-                    f"({limit[k, i]:.4g} N m) against a bound of {bound[k, i]:.4g} N m (dominant term: {dom}): too fast for the drive"
-                )
-            else:
-                what = f"torque bound {bound[k, i]:.4g} N m exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom})"
-            reason = (
-                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: {what}; "
-                f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
-            )
+            reason = _torque_reason(t_grid, bound, limit, terms, speed)
         else:
             status = FeasibilityStatus.ACCEPTED
             reason = _ACCEPTED
