@@ -2354,14 +2354,15 @@ class FeasibilityChecker:
         t_start = time.perf_counter()
         ctrl = getattr(deformed, "ctrl", None)
         fused = self._fused_evaluator() if ctrl is not None else None
+        refine = True
         if fused is not None:
             t_grid = np.asarray(deformed.t_grid, float)
             ctrl = np.asarray(ctrl, float)
             if t_grid.ndim == 1 and ctrl.shape == (t_grid.shape[0] - 1, 4, self.robot.dof):
-                rep = self._fused_check(fused, t_grid, ctrl, t_start)
+                rep, refine = self._fused_check(fused, t_grid, ctrl, t_start)
                 if rep is not None:
                     return rep
-        return self._report(self.prepare_deformed(deformed), t_start)
+        return self._report(self.prepare_deformed(deformed, refine=refine), t_start)
 
     def _interval_verdict(self, out: np.ndarray) -> np.ndarray:
         """Rows reduced over an interval's pieces (the max of every column, the worst piece's
@@ -2496,22 +2497,26 @@ class FeasibilityChecker:
         out[which] = rows
         return out, stopped
 
-    def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
+    def _fused_check(self, fused, t_grid, ctrl, t_start) -> "tuple[FeasibilityReport | None, bool]":
         """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
         the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
         SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between.
-        A piece that cannot pass stops it with a reject (:meth:`_stopped_report`); None when
-        every piece passes but an interval's reduction fails, or a failing bound is not finite
-        (the caller then takes the step-by-step route, which may pass the first and names the
-        second)."""
+        A piece that cannot pass stops it with a reject (:meth:`_stopped_report`).  Returns
+        ``(report, refine)``: the report, or None for the step-by-step route (``refine``: with
+        its refinement).  None when every piece passes but an interval's reduction fails (the
+        refined step-by-step route may pass it), or when the refinement stopped at a piece whose
+        bound is not finite (singular or outside the region at the finest width, or a cut that
+        did not help: the step-by-step route names it on the unrefined pieces, whose boxes
+        contain the refined ones)."""
         run = self._first_pass()
         whole = None if run is None else run(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
         if whole is not None and whole[0] != 3:
             if whole[0] == 5:  # a piece cannot pass: rejected
-                return self._stopped_report(whole[1], t_grid, t_start)
+                rep = self._stopped_report(whole[1], t_grid, t_start)
+                return rep, False
             if whole[0]:
-                return None  # not finite, not increasing, or failing by the reduction: the step-by-step route
-            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True)
+                return None, True  # not finite, not increasing, or failing by the reduction: the step-by-step route
+            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True), False
         n = self.robot.dof
         fused, per_interval = fused
         kk = ctrl.shape[0]
@@ -2519,7 +2524,7 @@ class FeasibilityChecker:
         # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
         h = np.diff(t_grid)
         if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
-            return None
+            return None, True
         out = self._eval_pieces(screen, ctrl.reshape(kk, 4 * n), h).copy()
         flagged = (out[:, 0] > 0).any()
         if flagged and screen is not per_interval:
@@ -2530,10 +2535,10 @@ class FeasibilityChecker:
         if flagged:
             out, stopped = self._refine_pieces(fused, ctrl, h, out)
             if stopped:
-                return self._stopped_report(out, t_grid, t_start)
+                return self._stopped_report(out, t_grid, t_start), False
             if (out[:, 0] > 0).any():
-                return None  # every piece passes, the reduction fails: the step-by-step route may pass it
-        return self._accepted_report(out, t_grid, t_start)
+                return None, True  # every piece passes, the reduction fails: the step-by-step route may pass it
+        return self._accepted_report(out, t_grid, t_start), False
 
     def _stopped_report(self, out: np.ndarray, t_grid, t_start) -> "FeasibilityReport | None":
         """The reject of a check whose refinement stopped at a piece that cannot pass, from its
