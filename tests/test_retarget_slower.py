@@ -184,3 +184,32 @@ def test_a_slowed_motion_with_a_goal_velocity_is_sound_to_its_last_control_insta
     res = scara(START, [np.linspace(-0.55, 0.9, 12)[3], 0.3], goal_vel=[0.0, 0.2])  # a grid goal of the benchmark
     assert res.accepted and res.time_scale > 1.0
     _closed_loop_inside_limits(res)
+
+
+def _soft_planar():
+    """A planar retargeter whose direct check fails on the paper request (gains far too soft)
+    with only the re-tuning after it, and the request."""
+    kp = np.full(3, 5.0)
+    rt = Retargeter("planar3dof", gains=(kp, 2 * np.sqrt(kp)), settings=RetargetSettings(entries=1, initial_error="zero", order=("direct", "retune")))
+    return rt, (np.array([0.0, 0.30, math.pi / 4]), np.array([-0.23, 0.56, 0.64]))
+
+
+def test_a_step_whose_units_never_fit_is_skipped_and_retried_only_after_many_calls():
+    """The deadline rule reads the step's recent unit costs: a step none of whose recent units
+    fits is skipped (a reject naming the deadline and the step), and retried only after
+    RETRY_SKIPS skips in a row; a spike among units that fit costs one skip."""
+    from deformopt.retarget import RETRY_SKIPS
+
+    rt, (start, goal) = _soft_planar()
+    record = rt._unit_costs[(FallbackKind.RETUNE, False)]
+    record.append(1e3)  # a unit that took far longer than any deadline
+    for _ in range(RETRY_SKIPS):
+        res = rt(start, goal, deadline=30.0)
+        assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT] and res.status is RetargetStatus.DEADLINE
+        assert "retune" in res.reason.split("not run or not finished:")[1]
+    res = rt(start, goal, deadline=30.0)  # the retry
+    assert FallbackKind.RETUNE in [f.kind for f in res.fallbacks]
+    record.extend([1e-6] * 3 + [1e3])  # a spike among units that fit
+    assert FallbackKind.RETUNE not in [f.kind for f in rt(start, goal, deadline=30.0).fallbacks]
+    assert 1e3 not in record  # forgotten at once
+    assert FallbackKind.RETUNE in [f.kind for f in rt(start, goal, deadline=30.0).fallbacks]

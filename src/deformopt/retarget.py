@@ -68,6 +68,15 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+#: A step none of whose recent unit costs fits in the time a call has left is skipped; after this
+#: many skips in a row it forgets its oldest cost and may run again (a cost measured under a
+#: passing load spike, or on a first use, must not bar the step for good).  Each retry that
+#: still does not fit doubles the skips before the next (up to 2**16 of them): a step that never
+#: fits the deadline (a re-tuning takes several deadlines) is retried ever more rarely, and
+#: each retry may overrun its call's deadline by one unit.
+RETRY_SKIPS = 64
+
+
 class FallbackKind(enum.Enum):
     """The steps of the pipeline (their order is :attr:`RetargetSettings.order`)."""
 
@@ -199,12 +208,13 @@ class RetargetSettings:
         is refused (:class:`~deformopt.errors.InputError`, with the limits), and the duration
         search goes no further.
     entries : int
-        How many nearest library entries may be tried (>= 1).  8 by default: on the acceptance
-        grid of ``benchmarks/bench_retarget.py`` (planar3dof) 4 entries rejected 18 goals, 10
-        of which a DirCol re-solve passes (the deformations of the nearest entries push joint 3
-        past its limit); 8 entries accept 8 of those 18.  An entry whose failure no gains or
-        finer pieces can fix (a joint speed beyond the speed or drive limit at a grid point)
-        costs only its check, so the extra entries make most rejects only slightly slower.
+        How many nearest library entries may be tried (>= 1).  12 by default: on the acceptance
+        grid of ``benchmarks/bench_retarget.py`` (planar3dof) most misses are deformations of
+        the nearest entries that push joint 3 past its limit, which a farther entry avoids; at
+        the default deadline 8 entries missed 7 of its 271 oracle-feasible goals, 12 missed 4
+        and 16 missed 5 (the farther entries' checks then take the time of other steps).  An
+        entry whose failure no gains or finer pieces can fix (a joint range, or a joint speed
+        beyond the speed or drive limit at a grid point) costs only its check.
     retune : bool
         Allow the ``RETUNE`` step (minimax PD re-tuning) where it is in ``order``.
     pieces, max_pieces : int
@@ -262,7 +272,7 @@ class RetargetSettings:
     slower_tolerance: float = 0.02
     search_pieces: int = 8
     max_time_scale: float = 20.0
-    entries: int = 8
+    entries: int = 12
     retune: bool = True
     pieces: int = 2
     max_pieces: int = 64
@@ -740,8 +750,12 @@ class Retargeter:
             raise LibraryError(f"library {self.library.path} has no converged entry to deform")
         self.duration_range = (min(spans) / st.max_time_scale, max(spans) * st.max_time_scale)
         # The recent costs (s) of one unit of each step: a unit is started only if the worst of
-        # them fits before the deadline (a spike ages out after 16 units).
+        # them fits before the deadline.  A skip forgets the largest cost when the cheapest would
+        # have fitted (a spike costs one skip), else the oldest after a number of skips in a row (a step
+        # whose every recent unit is too long stays skipped, and is retried ever more rarely:
+        # RETRY_SKIPS).  Per step: [skips in a row, skips before the next retry].
         self._unit_costs = {(kind, full): collections.deque(maxlen=16) for kind in FallbackKind for full in (False, True)}
+        self._skips = {key: [0, RETRY_SKIPS] for key in self._unit_costs}
         self._cost_lock = threading.Lock()
         self._steps = {
             FallbackKind.DIRECT: self._direct_units,
@@ -937,13 +951,23 @@ class Retargeter:
                 with self._cost_lock:  # threads sharing this retargeter share its cost records
                     late = bool(recent) and now + max(recent) > end
                     if late:
-                        recent.popleft()  # a skip forgets the oldest cost: a spike cannot bar a step for good
+                        skips = self._skips[key]
+                        skips[0] += 1
+                        if now + min(recent) <= end:  # a spike among units that fit: forget it
+                            recent.remove(max(recent))
+                            skips[:] = [0, RETRY_SKIPS]
+                        elif skips[0] >= skips[1]:  # none fits: retry, and wait twice as long if it still does not
+                            recent.popleft()
+                            skips[:] = [0, min(2 * skips[1], 2**16)]
                 if late:  # this step's units do not fit: try the next step's
                     call.skipped.append(kind)
                     break
                 out = unit()
                 with self._cost_lock:
-                    recent.append(time.perf_counter() - now)
+                    cost = time.perf_counter() - now
+                    recent.append(cost)
+                    if now + cost <= end:  # a unit that fits: the step's retries start afresh
+                        self._skips[key] = [0, RETRY_SKIPS]
                 if out is not None:
                     return out
         return self._reject(call)
