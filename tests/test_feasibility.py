@@ -770,3 +770,27 @@ def test_with_gains_is_a_new_checker_at_those_gains(name):
     assert ratios[1] == pytest.approx(other.report(prep).worst_ratio, rel=1e-12)
     with pytest.raises(InputError, match="critically damped"):
         checker.with_gains(kp, 2 * kv)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_a_check_stopped_at_a_piece_that_cannot_pass_rejects_what_the_full_refinement_rejects(name):
+    """The compiled check stops at the first piece that cannot pass (the finest width, or a cut
+    that improved it by less than its excess): its reject is one that the step-by-step route,
+    refining every failing interval as far as it goes, gives too; the reject's bounds are
+    finite, some exceed their limits, and its reason says where the check stopped."""
+    robot, constants = robot_and_constants(name)
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot))
+    rng = np.random.default_rng(3)
+    n = robot.dof
+    stopped = 0
+    for vel in np.linspace(0.5, 3.0, 20):
+        deformed = deform(name, rng.uniform(-0.1, 0.1, n), rng.uniform(-vel, vel, n), 2)
+        rep = checker.check(deformed)
+        if rep.accepted or "the check stopped" not in rep.reason:
+            continue
+        stopped += 1
+        assert rep.status is FeasibilityStatus.TORQUE_LIMIT and rep.prepared is None
+        assert np.isfinite(rep.bound).all() and (rep.bound > rep.limit).any() and rep.worst_ratio > 1
+        full = checker.report(checker.prepare_deformed(deformed))
+        assert not full.accepted
+    assert stopped >= 3
