@@ -86,6 +86,7 @@ static inline v4d vfabs(v4d x) { return (v4d)((v4i)x & ~(v4i)((v4d){-0., -0., -0
 # (which cost as much as the rows themselves on motions near the torque limits).
 _REFINE = r"""
 #include <stdlib.h>
+#define PAR_ROWS 2048
 /* Split piece c (4 control points of nd values, row-major) into `parts` pieces with the
    de Casteljau matrix S ((parts*4) x 4, row-major); writes parts*4*nd values to `to`. */
 static void cut(const double* restrict c, long nd, long parts, const double* restrict S, double* restrict to)
@@ -161,8 +162,10 @@ static int refine(long ni, const double* restrict ctrl, const double* restrict h
     }
     for (long r = np_; r < mm; ++r) for (long j = 0; j < NV; ++j) x[r * NV + j] = x[(np_ - 1) * NV + j];
     /* The rows are independent: the blocks of a large round go to `threads` threads (the
-       same numbers either way); the fold below stays in order. */
-    #pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1 && mm >= 64)
+       same numbers either way); the fold below stays in order.  Only rounds of PAR_ROWS rows
+       or more: a parallel region waits for its slowest thread, and on a loaded machine that
+       thread may wait for a core for longer than a whole online check takes serially. */
+    #pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1 && mm >= PAR_ROWS)
     for (long b = 0; b < mm / 4; ++b) block(x + 4 * b * NV, NV, p, y + 4 * b * NOUT, NOUT);
     /* A failing piece that cannot pass stops the refinement: at the finest width, or when its
        last cut improved its ratio by less than its remaining excess. */
