@@ -600,7 +600,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> tuple[str, bool
     return "", False
 
 
-def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
+def _certain_speed_violation(robot, deformed, report=None) -> tuple[str, float]:
     """Why no gains and no finer pieces can make this motion pass ("" when that is not certain),
     and the largest exact speed over its cap (> 1 when certain): the time scale below which no
     slower copy of the motion can pass either, since the speeds fall as ``1 / sigma``.
@@ -610,7 +610,16 @@ def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
     joint speed limit, or above the speed where a speed-dependent torque limit falls below zero
     (where every torque bound, being positive, exceeds it), fails every re-check.  Re-tuning and
     more pieces are then skipped (a reject is not made any earlier: other entries are tried).
+    The check's ``report``, when given, bounds every joint speed on every interval, grid times
+    included: where those bounds are within the caps, no exact speed can exceed them.
     """
+    lim = robot.limits
+    cap = _joint_thresholds(robot, 0.0)[0]
+    tl = lim.torque
+    if tl.type != "box":
+        cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
+    if report is not None and (np.asarray(report.joint_speed) <= cap).all():
+        return "", 1.0
     ctrl = np.asarray(deformed.ctrl, dtype=float)
     h = np.diff(deformed.t_grid)[:, None]
     x = np.concatenate([ctrl[:, 0], ctrl[-1:, 3]])
@@ -619,11 +628,6 @@ def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
         speed = np.abs(robot.inverse_velocity(robot.inverse_kinematics(x, check_limits=False), xd))
     except DeformoptError:  # unreachable or singular end points: the check's reason stands
         return "", 1.0
-    lim = robot.limits
-    cap = _joint_thresholds(robot, 0.0)[0]
-    tl = lim.torque
-    if tl.type != "box":
-        cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
     over = speed > cap
     if not over.any():
         return "", 1.0
@@ -1011,14 +1015,14 @@ class Retargeter:
             base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
             # Probed durations are whole controller periods: the slower motion ends on a control
             # instant (a sampled controller cannot end it between two).
-            search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance, 1.0 / (st.rate_hz * base))
+            search = _ScaleSearch(tried.ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance, 1.0 / (st.rate_hz * base))
             while not search.done:
                 yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
             if not search.found:
                 continue
             self._found_slower(call, tried, base, search)
             if self.search_checker is not self.checker:
-                fine = search.within(1.0, tried.report.worst_ratio if tried.full else math.inf)
+                fine = search.within(1.0, tried.ratio if tried.full else math.inf)
                 while not fine.done:
                     yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
                 if fine.found:
@@ -1036,10 +1040,12 @@ class Retargeter:
         t = self.deformer(entry).t_opt
         return float(t[-1] - t[0])
 
-    def _attempt(self, call, kind, idx, deformed, report, pieces, seconds, time_scale=1.0):
+    def _attempt(self, call, kind, idx, deformed, report, pieces, seconds, time_scale=1.0, *, exact_speeds=True):
         """Record a check of ``deformed`` (its Fallback, and the closest attempt so far):
         ``(passed, whether no gains or finer pieces can fix it, whether a longer duration may,
-        the exact speeds' largest excess over their caps)``."""
+        the exact speeds' largest excess over their caps, the worst bound / limit)``.  Without
+        ``exact_speeds`` (a duration probe, which neither re-tunes nor refines) a failure's
+        exact joint speeds are not computed: it is then not known to be unfixable."""
         ratio = report.worst_ratio
         if report.accepted:
             kin, slower_helps = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance)
@@ -1047,13 +1053,13 @@ class Retargeter:
         else:
             kin, slower_helps = "", True
             # A failure that neither re-tuning nor finer pieces can fix skips those steps.
-            certain, factor = _certain_speed_violation(self.robot, deformed)
+            certain, factor = _certain_speed_violation(self.robot, deformed, report) if exact_speeds else ("", 1.0)
         passed = bool(report.accepted) and not kin
         detail = kin or (f"{_describe(report, ratio)}; {certain}" if certain else _describe(report, ratio))
         call.fallbacks.append(Fallback(kind, idx, pieces, passed, ratio, detail, seconds, time_scale))
         if not passed and (call.best is None or ratio < call.best[0]):
             call.best = (ratio, idx, report, detail)
-        return passed, bool(kin or certain), slower_helps, factor
+        return passed, bool(kin or certain), slower_helps, factor, ratio
 
     def _entry_attempt(self, call, rank, kind, checker):
         """Deform entry ``rank`` of the nearest and check it with ``checker``.  The next entries
@@ -1070,10 +1076,10 @@ class Retargeter:
         c = time.perf_counter()
         call.spent_deform += b - a
         call.spent_check += c - b
-        passed, certain, slower_helps, factor = self._attempt(call, kind, idx, deformed, report, checker.max_subdivide, c - b)
+        passed, certain, slower_helps, factor, ratio = self._attempt(call, kind, idx, deformed, report, checker.max_subdivide, c - b)
         if passed:
             return self._accepted_entry(call, kind, rank, idx, deformed, report)
-        tried = _Tried(idx, rank, deformed, report, not certain, slower_helps, _estimate(report.worst_ratio, factor))
+        tried = _Tried(idx, rank, deformed, report, not certain, slower_helps, _estimate(ratio, factor), ratio)
         # Only a torque failure can change with finer pieces (a joint-range failure of a motion
         # within its torque limits is the full check's verdict too: no interval is refined).
         tried.needs_full = checker is not self.checker and not certain and not report.accepted
@@ -1087,12 +1093,12 @@ class Retargeter:
         report = self.checker.check(tried.deformed)
         c = time.perf_counter()
         call.spent_check += c - b
-        passed, certain, slower_helps, factor = self._attempt(call, kind, tried.entry, tried.deformed, report, self.settings.max_pieces, c - b)
+        passed, certain, slower_helps, factor, ratio = self._attempt(call, kind, tried.entry, tried.deformed, report, self.settings.max_pieces, c - b)
         if passed:
             return self._accepted_entry(call, kind, tried.rank, tried.entry, tried.deformed, report)
-        tried.report, tried.full, tried.needs_full = report, True, False
+        tried.report, tried.ratio, tried.full, tried.needs_full = report, ratio, True, False
         tried.fixable, tried.slower_helps = not certain, slower_helps
-        tried.estimate = _estimate(report.worst_ratio, factor)
+        tried.estimate = _estimate(ratio, factor)
         return None
 
     def _accepted_entry(self, call, kind, rank, idx, deformed, report):
@@ -1145,8 +1151,8 @@ class Retargeter:
         call.spent_deform += b - a
         call.spent_check += c - b
         scale = sigma * base / call.duration if call.duration is not None else sigma
-        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, checker.max_subdivide, c - a, scale)
-        search.update(sigma, passed, report.worst_ratio, deformed, report, stuck=not passed and not slower_helps)
+        passed, _, slower_helps, _, ratio = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, checker.max_subdivide, c - a, scale, exact_speeds=False)
+        search.update(sigma, passed, ratio, deformed, report, stuck=not passed and not slower_helps)
         return None
 
     def _found_slower(self, call, tried, base, search) -> None:
@@ -1267,10 +1273,10 @@ def _estimate(ratio: float, factor: float) -> float:
 class _Tried:
     """An entry checked at the requested duration: what the later steps start from."""
 
-    __slots__ = ("entry", "rank", "deformed", "report", "fixable", "slower_helps", "estimate", "needs_full", "full")
+    __slots__ = ("entry", "rank", "deformed", "report", "ratio", "fixable", "slower_helps", "estimate", "needs_full", "full")
 
-    def __init__(self, entry, rank, deformed, report, fixable, slower_helps, estimate):
-        self.entry, self.rank, self.deformed, self.report = entry, rank, deformed, report
+    def __init__(self, entry, rank, deformed, report, fixable, slower_helps, estimate, ratio):
+        self.entry, self.rank, self.deformed, self.report, self.ratio = entry, rank, deformed, report, ratio  # ratio: the report's worst
         self.fixable = fixable  # a torque failure finer pieces or other gains may fix
         self.slower_helps = slower_helps  # not a joint-range failure (which no time scale fixes)
         self.estimate = estimate  # the time scale the bound's 1 / sigma^2 terms suggest
