@@ -133,6 +133,40 @@ def _order_study(rt, failed: list) -> list:
     return out
 
 
+def _best_time_scaled(rt, goals, oracle, slowed: list, entries: int) -> list:
+    """For the goals the chain slowed down: the shortest duration over the oracle's minimum that
+    any of the ``entries`` nearest entries reaches by a uniform time scale (faster ones too),
+    each bisected to 0.1 % on the fully refined check (no deadline): what the duration search
+    could reach at best with this library and check."""
+    from deformopt.retarget import _kinematic_violation  # the chain's own joint-limit test
+
+    start = CASES[rt.robot.name]["start"]
+
+    def passes(idx, states, duration):
+        d = rt.deformer(idx).deform_states(states, duration)
+        rep = rt.checker.check(d)
+        return rep.accepted and not _kinematic_violation(rt.robot, d, rep, rt.settings.joint_tolerance)[0]
+
+    out = []
+    for i in slowed:
+        goal, gv = goals[i]
+        states = np.array([start, goal, np.zeros_like(goal), gv])
+        best = math.inf
+        for idx, _ in rt.library.nearest_states(states, entries):
+            base = rt._entry_duration(idx)
+            hi = next((s for s in (1.0, 1.25, 1.6, 2.0, 2.6, 3.4, 4.5) if passes(idx, states, s * base)), None)
+            if hi is None:
+                continue
+            lo = 0.3
+            while hi / lo > 1.001:
+                mid = math.sqrt(lo * hi)
+                lo, hi = (lo, mid) if passes(idx, states, mid * base) else (mid, hi)
+            best = min(best, hi * base / oracle[i])
+        if math.isfinite(best):
+            out.append(best)
+    return out
+
+
 def rows(quick: bool) -> list[dict]:
     out = []
     latencies = {}
@@ -218,6 +252,11 @@ def rows(quick: bool) -> list[dict]:
         if slowed_free:
             out.append({"name": f"{name}: the same without a deadline: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed_free)),
                         "unit": "x", "goal": "<= 1.3x", "note": f"{len(slowed_free)} goals slowed, p90 {np.percentile(slowed_free, 90):.2f}x"})
+            n_best = free.settings.entries
+            best = _best_time_scaled(free, goals, oracle, [i for i in feasible if unbounded[i].accepted and unbounded[i].time_scale > 1.0][: 6 if quick else None], n_best)
+            if best:
+                out.append({"name": f"{name}: the same goals, best uniform time scale of any of the {n_best} nearest entries / oracle minimum (median)", "value": float(np.median(best)),
+                            "unit": "x", "note": f"{len(best)} goals, p90 {np.percentile(best, 90):.2f}x; each entry bisected to 0.1 % on the fully refined check, faster scales too"})
         # The order study, on the goals the direct check fails.
         failed = [goals[i] for i, r in unbounded.items() if r.status is not RetargetStatus.BOUNDARY and not (r.accepted and r.fallbacks[-1].kind is FallbackKind.DIRECT)]
         for kind, got, tried, ms in _order_study(rt, failed[: 12 if quick else None]):
