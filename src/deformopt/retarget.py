@@ -89,12 +89,12 @@ class FallbackKind(enum.Enum):
 
 
 #: The default chain, measured on the acceptance grid of ``benchmarks/bench_retarget.py`` (both
-#: robots, idle machine).  Each step alone after a failed direct check, without a deadline, the
-#: next entries give the most accepts per millisecond (most planar failures are deformations
-#: crossing a joint limit), then the duration search (most SCARA failures are too fast for the
-#: drives), then finer pieces, then re-tuning.  At the default deadline, though, the next entries
-#: use up the SCARA's time before its search: with the search first the grid's deadline rejects
-#: fall from 73 to 39 of 458 requests (planar 16 -> 33, SCARA 57 -> 6), so it comes first.
+#: robots).  Each step alone after a failed direct check, without a deadline, the next entries
+#: give the most accepts per millisecond on the planar arm (most of its failures are
+#: deformations crossing a joint limit), the duration search on the SCARA (most of its failures
+#: are too fast for the drives), then finer pieces, then re-tuning.  At the default deadline the
+#: two orders miss about as many goals with 12 entries, but with more entries the next entries
+#: use up the SCARA's time before its search, so the search comes first.
 DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
 
 
