@@ -68,6 +68,15 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+#: A step none of whose recent unit costs fits in the time a call has left is skipped; after this
+#: many skips in a row it forgets its oldest cost and may run again (a cost measured under a
+#: passing load spike, or on a first use, must not bar the step for good).  Each retry that
+#: still does not fit doubles the skips before the next (up to 2**16 of them): a step that never
+#: fits the deadline (a re-tuning takes several deadlines) is retried ever more rarely, and
+#: each retry may overrun its call's deadline by one unit.
+RETRY_SKIPS = 64
+
+
 class FallbackKind(enum.Enum):
     """The steps of the pipeline (their order is :attr:`RetargetSettings.order`)."""
 
@@ -80,12 +89,12 @@ class FallbackKind(enum.Enum):
 
 
 #: The default chain, measured on the acceptance grid of ``benchmarks/bench_retarget.py`` (both
-#: robots, idle machine).  Each step alone after a failed direct check, without a deadline, the
-#: next entries give the most accepts per millisecond (most planar failures are deformations
-#: crossing a joint limit), then the duration search (most SCARA failures are too fast for the
-#: drives), then finer pieces, then re-tuning.  At the default deadline, though, the next entries
-#: use up the SCARA's time before its search: with the search first the grid's deadline rejects
-#: fall from 73 to 39 of 458 requests (planar 16 -> 33, SCARA 57 -> 6), so it comes first.
+#: robots).  Each step alone after a failed direct check, without a deadline, the next entries
+#: give the most accepts per millisecond on the planar arm (most of its failures are
+#: deformations crossing a joint limit), the duration search on the SCARA (most of its failures
+#: are too fast for the drives), then finer pieces, then re-tuning.  At the default deadline the
+#: two orders miss about as many goals with 12 entries, but with more entries the next entries
+#: use up the SCARA's time before its search, so the search comes first.
 DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
 
 
@@ -199,12 +208,13 @@ class RetargetSettings:
         is refused (:class:`~deformopt.errors.InputError`, with the limits), and the duration
         search goes no further.
     entries : int
-        How many nearest library entries may be tried (>= 1).  8 by default: on the acceptance
-        grid of ``benchmarks/bench_retarget.py`` (planar3dof) 4 entries rejected 18 goals, 10
-        of which a DirCol re-solve passes (the deformations of the nearest entries push joint 3
-        past its limit); 8 entries accept 8 of those 18.  An entry whose failure no gains or
-        finer pieces can fix (a joint speed beyond the speed or drive limit at a grid point)
-        costs only its check, so the extra entries make most rejects only slightly slower.
+        How many nearest library entries may be tried (>= 1).  12 by default: on the acceptance
+        grid of ``benchmarks/bench_retarget.py`` (planar3dof) most misses are deformations of
+        the nearest entries that push joint 3 past its limit, which a farther entry avoids; at
+        the default deadline 8 entries missed 7 of its 271 oracle-feasible goals, 12 missed 4
+        and 16 missed 5 (the farther entries' checks then take the time of other steps).  An
+        entry whose failure no gains or finer pieces can fix (a joint range, or a joint speed
+        beyond the speed or drive limit at a grid point) costs only its check.
     retune : bool
         Allow the ``RETUNE`` step (minimax PD re-tuning) where it is in ``order``.
     pieces, max_pieces : int
@@ -262,7 +272,7 @@ class RetargetSettings:
     slower_tolerance: float = 0.02
     search_pieces: int = 8
     max_time_scale: float = 20.0
-    entries: int = 8
+    entries: int = 12
     retune: bool = True
     pieces: int = 2
     max_pieces: int = 64
@@ -590,7 +600,7 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> tuple[str, bool
     return "", False
 
 
-def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
+def _certain_speed_violation(robot, deformed, report=None) -> tuple[str, float]:
     """Why no gains and no finer pieces can make this motion pass ("" when that is not certain),
     and the largest exact speed over its cap (> 1 when certain): the time scale below which no
     slower copy of the motion can pass either, since the speeds fall as ``1 / sigma``.
@@ -600,7 +610,16 @@ def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
     joint speed limit, or above the speed where a speed-dependent torque limit falls below zero
     (where every torque bound, being positive, exceeds it), fails every re-check.  Re-tuning and
     more pieces are then skipped (a reject is not made any earlier: other entries are tried).
+    The check's ``report``, when given, bounds every joint speed on every interval, grid times
+    included: where those bounds are within the caps, no exact speed can exceed them.
     """
+    lim = robot.limits
+    cap = _joint_thresholds(robot, 0.0)[0]
+    tl = lim.torque
+    if tl.type != "box":
+        cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
+    if report is not None and (np.asarray(report.joint_speed) <= cap).all():
+        return "", 1.0
     ctrl = np.asarray(deformed.ctrl, dtype=float)
     h = np.diff(deformed.t_grid)[:, None]
     x = np.concatenate([ctrl[:, 0], ctrl[-1:, 3]])
@@ -609,11 +628,6 @@ def _certain_speed_violation(robot, deformed) -> tuple[str, float]:
         speed = np.abs(robot.inverse_velocity(robot.inverse_kinematics(x, check_limits=False), xd))
     except DeformoptError:  # unreachable or singular end points: the check's reason stands
         return "", 1.0
-    lim = robot.limits
-    cap = _joint_thresholds(robot, 0.0)[0]
-    tl = lim.torque
-    if tl.type != "box":
-        cap = np.minimum(cap, np.asarray(tl.stall, float) / np.asarray(tl.slope, float))
     over = speed > cap
     if not over.any():
         return "", 1.0
@@ -740,8 +754,12 @@ class Retargeter:
             raise LibraryError(f"library {self.library.path} has no converged entry to deform")
         self.duration_range = (min(spans) / st.max_time_scale, max(spans) * st.max_time_scale)
         # The recent costs (s) of one unit of each step: a unit is started only if the worst of
-        # them fits before the deadline (a spike ages out after 16 units).
+        # them fits before the deadline.  A skip forgets the largest cost when the cheapest would
+        # have fitted (a spike costs one skip), else the oldest after a number of skips in a row (a step
+        # whose every recent unit is too long stays skipped, and is retried ever more rarely:
+        # RETRY_SKIPS).  Per step: [skips in a row, skips before the next retry].
         self._unit_costs = {(kind, full): collections.deque(maxlen=16) for kind in FallbackKind for full in (False, True)}
+        self._skips = {key: [0, RETRY_SKIPS] for key in self._unit_costs}
         self._cost_lock = threading.Lock()
         self._steps = {
             FallbackKind.DIRECT: self._direct_units,
@@ -937,13 +955,23 @@ class Retargeter:
                 with self._cost_lock:  # threads sharing this retargeter share its cost records
                     late = bool(recent) and now + max(recent) > end
                     if late:
-                        recent.popleft()  # a skip forgets the oldest cost: a spike cannot bar a step for good
+                        skips = self._skips[key]
+                        skips[0] += 1
+                        if now + min(recent) <= end:  # a spike among units that fit: forget it
+                            recent.remove(max(recent))
+                            skips[:] = [0, RETRY_SKIPS]
+                        elif skips[0] >= skips[1]:  # none fits: retry, and wait twice as long if it still does not
+                            recent.popleft()
+                            skips[:] = [0, min(2 * skips[1], 2**16)]
                 if late:  # this step's units do not fit: try the next step's
                     call.skipped.append(kind)
                     break
                 out = unit()
                 with self._cost_lock:
-                    recent.append(time.perf_counter() - now)
+                    cost = time.perf_counter() - now
+                    recent.append(cost)
+                    if now + cost <= end:  # a unit that fits: the step's retries start afresh
+                        self._skips[key] = [0, RETRY_SKIPS]
                 if out is not None:
                     return out
         return self._reject(call)
@@ -987,14 +1015,14 @@ class Retargeter:
             base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
             # Probed durations are whole controller periods: the slower motion ends on a control
             # instant (a sampled controller cannot end it between two).
-            search = _ScaleSearch(tried.report.worst_ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance, 1.0 / (st.rate_hz * base))
+            search = _ScaleSearch(tried.ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance, 1.0 / (st.rate_hz * base))
             while not search.done:
                 yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
             if not search.found:
                 continue
             self._found_slower(call, tried, base, search)
             if self.search_checker is not self.checker:
-                fine = search.within(1.0, tried.report.worst_ratio if tried.full else math.inf)
+                fine = search.within(1.0, tried.ratio if tried.full else math.inf)
                 while not fine.done:
                     yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
                 if fine.found:
@@ -1012,10 +1040,12 @@ class Retargeter:
         t = self.deformer(entry).t_opt
         return float(t[-1] - t[0])
 
-    def _attempt(self, call, kind, idx, deformed, report, pieces, seconds, time_scale=1.0):
+    def _attempt(self, call, kind, idx, deformed, report, pieces, seconds, time_scale=1.0, *, exact_speeds=True):
         """Record a check of ``deformed`` (its Fallback, and the closest attempt so far):
         ``(passed, whether no gains or finer pieces can fix it, whether a longer duration may,
-        the exact speeds' largest excess over their caps)``."""
+        the exact speeds' largest excess over their caps, the worst bound / limit)``.  Without
+        ``exact_speeds`` (a duration probe, which neither re-tunes nor refines) a failure's
+        exact joint speeds are not computed: it is then not known to be unfixable."""
         ratio = report.worst_ratio
         if report.accepted:
             kin, slower_helps = _kinematic_violation(self.robot, deformed, report, self.settings.joint_tolerance)
@@ -1023,13 +1053,13 @@ class Retargeter:
         else:
             kin, slower_helps = "", True
             # A failure that neither re-tuning nor finer pieces can fix skips those steps.
-            certain, factor = _certain_speed_violation(self.robot, deformed)
+            certain, factor = _certain_speed_violation(self.robot, deformed, report) if exact_speeds else ("", 1.0)
         passed = bool(report.accepted) and not kin
         detail = kin or (f"{_describe(report, ratio)}; {certain}" if certain else _describe(report, ratio))
         call.fallbacks.append(Fallback(kind, idx, pieces, passed, ratio, detail, seconds, time_scale))
         if not passed and (call.best is None or ratio < call.best[0]):
             call.best = (ratio, idx, report, detail)
-        return passed, bool(kin or certain), slower_helps, factor
+        return passed, bool(kin or certain), slower_helps, factor, ratio
 
     def _entry_attempt(self, call, rank, kind, checker):
         """Deform entry ``rank`` of the nearest and check it with ``checker``.  The next entries
@@ -1046,10 +1076,10 @@ class Retargeter:
         c = time.perf_counter()
         call.spent_deform += b - a
         call.spent_check += c - b
-        passed, certain, slower_helps, factor = self._attempt(call, kind, idx, deformed, report, checker.max_subdivide, c - b)
+        passed, certain, slower_helps, factor, ratio = self._attempt(call, kind, idx, deformed, report, checker.max_subdivide, c - b)
         if passed:
             return self._accepted_entry(call, kind, rank, idx, deformed, report)
-        tried = _Tried(idx, rank, deformed, report, not certain, slower_helps, _estimate(report.worst_ratio, factor))
+        tried = _Tried(idx, rank, deformed, report, not certain, slower_helps, _estimate(ratio, factor), ratio)
         # Only a torque failure can change with finer pieces (a joint-range failure of a motion
         # within its torque limits is the full check's verdict too: no interval is refined).
         tried.needs_full = checker is not self.checker and not certain and not report.accepted
@@ -1063,12 +1093,12 @@ class Retargeter:
         report = self.checker.check(tried.deformed)
         c = time.perf_counter()
         call.spent_check += c - b
-        passed, certain, slower_helps, factor = self._attempt(call, kind, tried.entry, tried.deformed, report, self.settings.max_pieces, c - b)
+        passed, certain, slower_helps, factor, ratio = self._attempt(call, kind, tried.entry, tried.deformed, report, self.settings.max_pieces, c - b)
         if passed:
             return self._accepted_entry(call, kind, tried.rank, tried.entry, tried.deformed, report)
-        tried.report, tried.full, tried.needs_full = report, True, False
+        tried.report, tried.ratio, tried.full, tried.needs_full = report, ratio, True, False
         tried.fixable, tried.slower_helps = not certain, slower_helps
-        tried.estimate = _estimate(report.worst_ratio, factor)
+        tried.estimate = _estimate(ratio, factor)
         return None
 
     def _accepted_entry(self, call, kind, rank, idx, deformed, report):
@@ -1121,8 +1151,8 @@ class Retargeter:
         call.spent_deform += b - a
         call.spent_check += c - b
         scale = sigma * base / call.duration if call.duration is not None else sigma
-        passed, _, slower_helps, _ = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, checker.max_subdivide, c - a, scale)
-        search.update(sigma, passed, report.worst_ratio, deformed, report, stuck=not passed and not slower_helps)
+        passed, _, slower_helps, _, ratio = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, checker.max_subdivide, c - a, scale, exact_speeds=False)
+        search.update(sigma, passed, ratio, deformed, report, stuck=not passed and not slower_helps)
         return None
 
     def _found_slower(self, call, tried, base, search) -> None:
@@ -1243,10 +1273,10 @@ def _estimate(ratio: float, factor: float) -> float:
 class _Tried:
     """An entry checked at the requested duration: what the later steps start from."""
 
-    __slots__ = ("entry", "rank", "deformed", "report", "fixable", "slower_helps", "estimate", "needs_full", "full")
+    __slots__ = ("entry", "rank", "deformed", "report", "ratio", "fixable", "slower_helps", "estimate", "needs_full", "full")
 
-    def __init__(self, entry, rank, deformed, report, fixable, slower_helps, estimate):
-        self.entry, self.rank, self.deformed, self.report = entry, rank, deformed, report
+    def __init__(self, entry, rank, deformed, report, fixable, slower_helps, estimate, ratio):
+        self.entry, self.rank, self.deformed, self.report, self.ratio = entry, rank, deformed, report, ratio  # ratio: the report's worst
         self.fixable = fixable  # a torque failure finer pieces or other gains may fix
         self.slower_helps = slower_helps  # not a joint-range failure (which no time scale fixes)
         self.estimate = estimate  # the time scale the bound's 1 / sigma^2 terms suggest

@@ -139,11 +139,15 @@ that whole pass is one compiled call (its cost per piece is in the README's benc
 large refinement rounds on ``DEFORMOPT_THREADS`` threads); on
 casadi's JIT it is one call per stage and numpy in between, with the same reports.  The
 bound of a piece uses the piece's own kinematic bounds, so it is never looser than the
-step-by-step route (which takes the maxima over the interval's pieces first).  A check that
-fails there is redone step by step (numpy arithmetic on the kernel's rows), which also writes
-the reject's detail.
+step-by-step route (which takes the maxima over the interval's pieces first).  The
+refinement stops at the first piece that cannot pass (still failing at ``1 / max_subdivide``
+of its interval, or its last cut improved it by less than its excess): the motion is rejected
+either way, and the reject reports every interval as bounded so far.  A check that fails
+otherwise (every piece passes but an interval's reduction does not, a singular or unreachable
+piece) is redone step by step: the same bound graph (:func:`bound._core_function`) evaluated
+on the kernel's rows, which also writes the reject's detail.
 ``scope="cells"`` looks the constants up in the precomputed task-cell table (no model
-evaluation; a few hundred microseconds, but the cells' joint boxes are wide, so it is loose
+evaluation; cheap, but the cells' joint boxes are wide, so it is loose
 and near-singular cells reject).  ``scope="region"`` uses the maxima over the whole region
 (the paper's workspace constants; usable only for regions far from singular poses).
 

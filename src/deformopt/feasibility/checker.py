@@ -19,7 +19,7 @@ from .constants import RobotConstants, _columns, _friction_params, compute_const
 from .disturbance import DisturbanceBound, DisturbanceMode, ErrorBounds, _check_gains, _check_omega_dt, _forced, _initial_terms, _initial_terms_sampled, _period
 from .numeric import _Prepared, _StepByStep
 from .refine import _Refinement
-from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED
+from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED, _torque_reason
 
 
 _FORMS = ("per_joint", "paper")
@@ -356,34 +356,47 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         -----
         With control points, the per-joint form, the checker's gains and no initial error, the
         whole check is first one compiled call over all pieces (:func:`_fused_function`); when
-        every piece passes, that is the report (``prepared`` is then None).  Otherwise the
-        same bounds are computed step by step and the failing intervals refined, which gives
-        the report of a reject its full detail.
+        every piece passes, that is the report (``prepared`` is then None).  A piece that
+        cannot pass (it fails at ``1 / max_subdivide`` of its interval, or its last cut
+        improved it by less than its excess) ends the check there with a reject whose failing
+        intervals are bounded as refined so far (``prepared`` None too).  Otherwise (a
+        reduction that fails while every piece passes, a singular or unreachable interval, or
+        another form, gains or an initial error) the same bounds are computed step by step and
+        the failing intervals refined, which gives the report its full detail.
         """
         t_start = time.perf_counter()
         ctrl = getattr(deformed, "ctrl", None)
         fused = self._fused_evaluator() if ctrl is not None else None
+        refine = True
         if fused is not None:
             t_grid = np.asarray(deformed.t_grid, float)
             ctrl = np.asarray(ctrl, float)
             if t_grid.ndim == 1 and ctrl.shape == (t_grid.shape[0] - 1, 4, self.robot.dof):
-                rep = self._fused_check(fused, t_grid, ctrl, t_start)
+                rep, refine = self._fused_check(fused, t_grid, ctrl, t_start)
                 if rep is not None:
                     return rep
-        return self._report(self.prepare_deformed(deformed), t_start)
+        return self._report(self.prepare_deformed(deformed, refine=refine), t_start)
 
-    def _fused_check(self, fused, t_grid, ctrl, t_start) -> "FeasibilityReport | None":
+    def _fused_check(self, fused, t_grid, ctrl, t_start) -> "tuple[FeasibilityReport | None, bool]":
         """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
         the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
-        SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between; None
-        when some interval still fails (the caller then takes the step-by-step route, which
-        writes the reject's full report)."""
+        SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between.
+        A piece that cannot pass stops it with a reject (:meth:`_stopped_report`).  Returns
+        ``(report, refine)``: the report, or None for the step-by-step route (``refine``: with
+        its refinement).  None when every piece passes but an interval's reduction fails (the
+        refined step-by-step route may pass it), or when the refinement stopped at a piece whose
+        bound is not finite (singular or outside the region at the finest width, or a cut that
+        did not help: the step-by-step route names it on the unrefined pieces, whose boxes
+        contain the refined ones)."""
         run = self._first_pass()
         whole = None if run is None else run(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
         if whole is not None and whole[0] != 3:
+            if whole[0] == 5:  # a piece cannot pass: rejected
+                rep = self._stopped_report(whole[1], t_grid, t_start)
+                return rep, False
             if whole[0]:
-                return None  # not finite, not increasing, or failing: the step-by-step route names it
-            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True)
+                return None, True  # not finite, not increasing, or failing by the reduction: the step-by-step route
+            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True), False
         n = self.robot.dof
         fused, per_interval = fused
         kk = ctrl.shape[0]
@@ -391,7 +404,7 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
         h = np.diff(t_grid)
         if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
-            return None
+            return None, True
         out = self._eval_pieces(screen, ctrl.reshape(kk, 4 * n), h).copy()
         flagged = (out[:, 0] > 0).any()
         if flagged and screen is not per_interval:
@@ -400,10 +413,33 @@ class FeasibilityChecker(_Refinement, _StepByStep):
             out[idx] = self._eval_pieces(per_interval, ctrl[idx].reshape(idx.size, 4 * n), h[idx])
             flagged = (out[:, 0] > 0).any()
         if flagged:
-            out = self._refine_pieces(fused, ctrl, h, out)
-            if out is None:
-                return None
-        return self._accepted_report(out, t_grid, t_start)
+            out, stopped = self._refine_pieces(fused, ctrl, h, out)
+            if stopped:
+                return self._stopped_report(out, t_grid, t_start), False
+            if (out[:, 0] > 0).any():
+                return None, True  # every piece passes, the reduction fails: the step-by-step route may pass it
+        return self._accepted_report(out, t_grid, t_start), False
+
+    def _stopped_report(self, out: np.ndarray, t_grid, t_start) -> "FeasibilityReport | None":
+        """The reject of a check whose refinement stopped at a piece that cannot pass, from its
+        rows ``out`` (K, width; the kernel's -q_lo columns), which it takes over: every bound
+        is sound, the failing intervals' as refined when the check stopped (their pieces were
+        not all refined to the finest width).  None when a failing interval's bound is not
+        finite or none exceeds its limit (singular or outside the region: the step-by-step
+        route names it)."""
+        n = self.robot.dof
+        kk = out.shape[0]
+        o = 1 + 5 * n
+        bound, limit = out[:, o : o + n], out[:, o + n : o + 2 * n]
+        failing = out[:, 0] > 0
+        if not (np.isfinite(bound[failing]).all() and np.isfinite(limit[failing]).all() and (bound > limit).any()):
+            return None
+        terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
+        np.negative(out[:, o + 3 * n : o + 4 * n], out=out[:, o + 3 * n : o + 4 * n])
+        q_range = out[:, o + 3 * n :].reshape(kk, 2, n).transpose(0, 2, 1)
+        speed = out[:, o + 2 * n : o + 3 * n]
+        reason = _torque_reason(t_grid, bound, limit, terms, speed) + " (the check stopped at a piece that cannot pass; failing intervals bounded as refined so far)"
+        return self._new_report(FeasibilityStatus.TORQUE_LIMIT, reason, t_grid, bound, limit, terms, speed, t_start, None, q_range)
 
     def _screen_evaluator(self) -> "RowEvaluator":
         """The first pass's graph: the one-piece screen, or the interval graph itself when the

@@ -9,11 +9,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .bound import TERMS, _compiled, _core_function, _entries_for
+from .bound import _compiled, _core_function, _entries_for
 from .constants import _box_rows
 from .disturbance import _forced
 from .interval_ik import interval_ik
-from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED
+from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED, _torque_reason
 
 
 @dataclass(frozen=True, eq=False)
@@ -225,21 +225,8 @@ class _StepByStep:
                 f"(sigma_min lower bound {-rows[k, 0]:.3g} <= {self.sigma_tol:g}); joint velocities are unbounded there"
             )
         elif not (margin >= 0).all():
-            ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
-            k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
-            dom = TERMS[int(np.argmax(terms[:, k, i]))]
             status = FeasibilityStatus.TORQUE_LIMIT
-            if limit[k, i] <= 0:  # a speed-dependent limit that leaves no torque at this speed
-                what = (
-                    f"the speed-dependent torque limit at the joint-speed bound {speed[k, i]:.3g} rad/s leaves no torque "
-                    f"({limit[k, i]:.4g} N m) against a bound of {bound[k, i]:.4g} N m (dominant term: {dom}): too fast for the drive"
-                )
-            else:
-                what = f"torque bound {bound[k, i]:.4g} N m exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom})"
-            reason = (
-                f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: {what}; "
-                f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
-            )
+            reason = _torque_reason(t_grid, bound, limit, terms, speed)
         else:
             status = FeasibilityStatus.ACCEPTED
             reason = _ACCEPTED

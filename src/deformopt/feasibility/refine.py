@@ -100,42 +100,52 @@ class _Refinement:
         The failing intervals are cut into ``4 subdivide`` pieces; every piece that still
         fails is cut into 4 (at the end into 2), down to ``1 / max_subdivide`` of its interval.
         Every piece's row bounds its own stretch, so an interval is bounded by the reduction of
-        its current pieces (:meth:`_reduce_leaves`).  Returns the refined rows, or None when a
-        piece cannot be refined further, its last refinement improved it by less than its
-        remaining excess (the step-by-step route then writes the reject).
+        its current pieces (:meth:`_reduce_leaves`).  The refinement stops as soon as a piece
+        cannot pass: it fails at the finest width, or its last cut improved its bound / limit
+        ratio by less than its remaining excess (the motion is rejected either way).  Every
+        interval's row then reduces all of its current pieces, failing ones included: a sound
+        bound of the interval as refined so far.
+
+        Returns ``(rows, stopped)``: every interval's rows (``out``, updated in place), and
+        whether the refinement stopped at a piece that cannot pass (``rows`` may also fail
+        where every piece passes: the reduction's verdict, see :meth:`_interval_verdict`).
         """
         n = self.robot.dof
         o = 1 + 5 * n
         idx = np.flatnonzero(out[:, 0] > 0)
         m = 4 * self.subdivide
         if m > self.max_subdivide:
-            return None
+            return out, True  # no refinement allowed: the intervals' own rows are the verdict
         iv = np.repeat(idx, m)
         pc, ph = self._split(ctrl[idx], h[idx], m)
         width = m  # pieces per interval at the current depth
         parent = None
         done_iv, done_rows = [], []
+        stopped = False
         while iv.size:
             rows = self._leaf_rows(per_piece, pc, ph)
             bad = rows[:, 0] > 0
+            split = min(4, self.max_subdivide // width)
+            if bad.any():
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
+                    # as fine as allowed and still failing, or a refinement that will not get there
+                    stopped = split < 2 or (parent is not None and bool(np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio))))
+            if stopped:
+                done_iv.append(iv)
+                done_rows.append(rows)
+                break
             done_iv.append(iv[~bad])
             done_rows.append(rows[~bad])
             if not bad.any():
                 break
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
-                if parent is not None and np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio)):
-                    return None  # a refinement that will not get there
-            split = min(4, self.max_subdivide // width)
-            if split < 2:
-                return None  # as fine as allowed and still failing
             width *= split
             parent = np.repeat(ratio, split)
             iv = np.repeat(iv[bad], split)
             pc, ph = self._split(pc[bad], ph[bad], split)
         which, rows = self._reduce_leaves(np.concatenate(done_iv), np.concatenate(done_rows))
         out[which] = rows
-        return None if (out[:, 0] > 0).any() else out
+        return out, stopped
 
     def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
         """``prep`` with the intervals that fail at the checker's gains re-bounded on finer pieces.

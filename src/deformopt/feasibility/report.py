@@ -168,3 +168,23 @@ def interval_maxima(t_grid, t, values) -> np.ndarray:
         np.maximum.at(out, idx[inside], v[inside])
     out[np.isneginf(out)] = np.nan
     return out
+
+
+def _torque_reason(t_grid, bound, limit, terms, speed) -> str:
+    """The reason of a torque failure: the interval and joint of the largest bound / limit, its
+    dominant term, and how many interval-joint bounds exceed their limits."""
+    margin = limit - bound
+    ratio = np.where(limit > 0, bound / np.where(limit > 0, limit, 1.0), np.inf)
+    k, i = np.unravel_index(int(np.argmax(np.nan_to_num(ratio, nan=np.inf))), ratio.shape)
+    dom = TERMS[int(np.argmax(terms[:, k, i]))]
+    if limit[k, i] <= 0:  # a speed-dependent limit that leaves no torque at this speed
+        what = (
+            f"the speed-dependent torque limit at the joint-speed bound {speed[k, i]:.3g} rad/s leaves no torque "
+            f"({limit[k, i]:.4g} N m) against a bound of {bound[k, i]:.4g} N m (dominant term: {dom}): too fast for the drive"
+        )
+    else:
+        what = f"torque bound {bound[k, i]:.4g} N m exceeds the limit {limit[k, i]:.4g} N m (dominant term: {dom})"
+    return (
+        f"interval {k} ([{t_grid[k]:.4g}, {t_grid[k + 1]:.4g}] s), joint {i + 1}: {what}; "
+        f"{int((margin < 0).sum())} of {margin.size} interval-joint bounds exceed their limits"
+    )
