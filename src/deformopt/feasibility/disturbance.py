@@ -295,13 +295,23 @@ def held_loop_rows(c, x, m):
         unit joint-acceleration disturbance held over one period enters ``z`` as
         ``-(1/2, 1) dt^2``.
     """
+    return _rows_of(c, x, *_held_powers(x, m))
+
+
+def _held_powers(x, m):
+    """``s_m``, ``det s_{m-1}`` of :func:`_sampled_powers` for :func:`held_loop_rows` (``m >= 0``)."""
     s, det, _ = _sampled_powers(x, m)
     s1, _, _ = _sampled_powers(x, m - 1.0)
     s1 = np.where(m == 0, -1.0 / det, s1)  # s_{-1} = -1/det makes Phi^0 = I
+    return s, det * s1
+
+
+def _rows_of(c, x, s, ds1):
+    """``c^T Phi^m`` from the powers ``s_m``, ``det s_{m-1}`` (linear in ``c``)."""
     c0, c1 = c
     p00, p01, p10, p11 = 1.0 - 0.5 * x * x, 1.0 - x, -x * x, 1.0 - 2.0 * x
-    a = s * (c0 * p00 + c1 * p10) - det * s1 * c0
-    b = s * (c0 * p01 + c1 * p11) - det * s1 * c1
+    a = s * (c0 * p00 + c1 * p10) - ds1 * c0
+    b = s * (c0 * p01 + c1 * p11) - ds1 * c1
     return a, b
 
 
@@ -406,10 +416,13 @@ def _initial_terms_sampled(t_grid: np.ndarray, kp: np.ndarray, e0: np.ndarray, e
     n_last = int(kb[-1])
     x_min = float(np.min(x))
     cut = min(n_last, int(math.ceil(40.0 / max(x_min, 1e-6))))
-    j = np.arange(cut + 1, dtype=float).reshape((-1,) + (1,) * x.ndim)
+    # s_{j-1} for j = 0 .. cut + 1 in one evaluation (the costly part), shared by the three rows.
+    s_all, det, _ = _sampled_powers(x, np.arange(-1.0, cut + 1.0).reshape((-1,) + (1,) * x.ndim))
+    s_all[0] = -1.0 / det  # s_{-1} = -1/det makes Phi^0 = I
+    powers = (s_all[1:], det * s_all[:-1])
     outs = []
     for c in ((1.0, 0.0), (0.0, 1.0), (x * x, 2.0 * x)):
-        a, b = held_loop_rows(c, x, j)
+        a, b = _rows_of(c, x, *powers)
         v = np.abs(a) * e0 + np.abs(b) * v0  # (cut + 1,) + kp.shape
         k_lo = np.minimum(ka, cut)
         peak = np.maximum(np.maximum.reduceat(v, k_lo, axis=0), v[np.minimum(kb, cut)])
