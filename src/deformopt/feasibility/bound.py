@@ -69,7 +69,6 @@ def _piece_function(robot) -> ca.Function:
     """
     n = robot.dof
     nc = 5 + 3 * n
-    cols = _columns(n)
     z = ca.SX.sym("z", 4 * n + 1 + nc * n + 2 * n + 1)
     ctrl = [[z[m * n + d] for d in range(n)] for m in range(4)]
     h = z[4 * n]
@@ -86,89 +85,14 @@ def _piece_function(robot) -> ca.Function:
     q_lo, q_hi, reach = _sx_interval_ik(robot.kinematics, lo, hi)
     centre = [0.5 * (a + b) for a, b in zip(q_lo, q_hi)]
     r = [0.5 * (b - a) for a, b in zip(q_lo, q_hi)]
-    ent = _entry_functions(robot)[0](ca.vertcat(*centre))
-    k = 0
-
-    def take(shape):
-        nonlocal k
-        size = int(np.prod(shape))
-        vals = [ent[k + s] for s in range(size)]
-        k += size
-        for dim in reversed(shape[1:]):  # row-major nesting
-            vals = [vals[s : s + dim] for s in range(0, len(vals), dim)]
-        return vals
-
-    M, Gam, G, J0, H0 = take((n, n)), take((n, n, n)), take((n,)), take((n, n)), take((n, n, n))
-    # Constants row at the centre plus the Lipschitz margin (as _box_rows).
-    row = [None] * nc
-    sig_p, sv_max = _sx_singular_extremes(J0)
-    row[cols["negsig"]] = -sig_p
-    j_p = _sx_norm([_sx_spectral_sym(H0[a]) for a in range(n)])
-    row[cols["j"]] = j_p
-    m_row = cols["m_row"].start
-    c_row = cols["c_row"].start
-    g_row = cols["g_row"].start
-    for i in range(n):
-        row[m_row + i] = _sx_norm(M[i])
-        row[c_row + i] = _sx_spectral_sym(Gam[i])
-        row[g_row + i] = ca.fabs(G[i])
-    row[cols["m"]] = _sx_spectral_sym(M)
-    row[cols["c"]] = _sx_norm(row[c_row : c_row + n])
-    row[cols["g"]] = _sx_norm(row[g_row : g_row + n])
-    dot = lambda a, b: sum(x * y for x, y in zip(a, b))  # noqa: E731
-    row = [row[c] + dot(r, lip[c]) for c in range(nc)]
-    # Refined kinematics (as _refined_kinematics).
-    lip_j, lip_h = lip[cols["negsig"]], lip[cols["j"]]
-    c1, s1 = ca.cos(centre[0]), ca.sin(centre[0])
-    jp = [list(rw) for rw in J0]
-    jp[0] = [c1 * J0[0][j] - s1 * J0[1][j] for j in range(n)]
-    jp[1] = [s1 * J0[0][j] + c1 * J0[1][j] for j in range(n)]
-    sig_lo = -row[cols["negsig"]]
-    ok = sig_lo > tol
-    dj = dot(r, lip_j) + r[0] * sv_max
-    jinv = _sx_inv(jp)
-    delta = dj / (sig_lo * sig_p)
-    d1 = [[3.0 * (ctrl[m + 1][d] - ctrl[m][d]) / h for d in range(n)] for m in range(3)]
-    d2 = [[2.0 * (d1[m + 1][d] - d1[m][d]) / h for d in range(n)] for m in range(2)]
-    v1 = [[dot(jinv[i], d1[m]) for i in range(n)] for m in range(3)]
-    v2 = [[dot(jinv[i], d2[m]) for i in range(n)] for m in range(2)]
-    x1 = _sx_fmax([_sx_norm(d) for d in d1])
-    x2 = _sx_fmax([_sx_norm(d) for d in d2])
-    y_max = _sx_fmax([_sx_norm(v) for v in v1])
-    qd_n = y_max + delta * x1
-    qd_i = [_sx_fmax([ca.fabs(v1[m][i]) for m in range(3)]) + delta * x1 for i in range(n)]
-    # Quartic Bezier J0(p)^-1 w0(p, y(t)), w0_a = y^T H0_a y with y the quadratic Bezier v1.
-    quart = [[0] * 5 for _ in range(n)]
-    for a in range(n):
-        for c in range(3):
-            hy = [dot(H0[a][row_], v1[c]) for row_ in range(n)]  # H_a y_c
-            for d in range(3):
-                w = _QUARTIC_W[c, d]
-                yhy = dot(v1[d], hy)  # y_d^T H_a y_c (H_a symmetric)
-                for m in range(5):
-                    if w[m]:
-                        quart[a][m] = quart[a][m] + float(w[m]) * yhy
-    j0inv = _sx_inv(J0)
-    jq = [[dot(j0inv[i], [quart[a][m] for a in range(n)]) for m in range(5)] for i in range(n)]
-    main = _sx_fmax([_sx_norm([jq[i][m] for i in range(n)]) for m in range(5)])
-    delta0 = dot(r, lip_j) / (sig_lo * sig_p)
-    inv_p = 1.0 / sig_p
-    v_sq = qd_n * qd_n
-    j_row = row[cols["j"]]
-    cent = main + delta0 * j_row * v_sq + inv_p * (dot(r, lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
-    cent_alt = j_row * v_sq / sig_lo
-    qdd_n = _sx_fmax([_sx_norm(v) for v in v2]) + delta * x2 + ca.fmin(cent, cent_alt)
-    rest = cent - main
-    qdd_i = [
-        _sx_fmax([ca.fabs(v2[m][i]) for m in range(2)]) + delta * x2
-        + ca.fmin(_sx_fmax([ca.fabs(jq[i][m]) for m in range(5)]) + rest, cent_alt)
-        for i in range(n)
-    ]
-    m_abs = [ca.fabs(M[i][j]) + dot(r, lip[m_row + i]) for i in range(n) for j in range(n)]
+    ent = _sx_entries(robot, centre)
+    row, extra = _sx_constants_row(n, ent, r, lip)
+    ok, kin = _sx_kinematics(n, ctrl, h, centre, r, lip, ent, row, extra, tol)
+    m_row = _columns(n)["m_row"].start
+    m_abs = [ca.fabs(ent["M"][i][j]) + _dot(r, lip[m_row + i]) for i in range(n) for j in range(n)]
     nan = float("nan")
-    kin_out = [ca.if_else(ok, v, nan) for v in [qd_n, *qd_i, qdd_n, *qdd_i, *m_abs]]
+    kin_out = [ca.if_else(reach, ca.if_else(ok, v, nan), nan) for v in [*kin, *m_abs]]
     row_out = [ca.if_else(reach, v, nan) for v in row]
-    kin_out = [ca.if_else(reach, v, nan) for v in kin_out]
     lim = robot.limits
     q_out_lo, q_out_hi = [], []
     for j in range(n):
@@ -179,6 +103,109 @@ def _piece_function(robot) -> ca.Function:
     out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out, *q_out_lo, *q_out_hi)
     assert out.numel() == _piece_layout(n)["size"]
     return ca.Function("piece_bounds", [z], [out], {"cse": True})
+
+
+def _dot(a, b):
+    return sum(x * y for x, y in zip(a, b))
+
+
+def _sx_entries(robot, centre) -> dict:
+    """The model's entries at the joint-box centre (SX): ``M`` (n, n), ``Gam`` (n, n, n), ``G``
+    (n,), ``J0`` and the Hessians ``H0`` at ``q1 = 0`` (nested lists, row-major)."""
+    n = robot.dof
+    ent = _entry_functions(robot)[0](ca.vertcat(*centre))
+    out, k = {}, 0
+    for name, shape in (("M", (n, n)), ("Gam", (n, n, n)), ("G", (n,)), ("J0", (n, n)), ("H0", (n, n, n))):
+        size = int(np.prod(shape))
+        vals = [ent[k + s] for s in range(size)]
+        k += size
+        for dim in reversed(shape[1:]):  # row-major nesting
+            vals = [vals[s : s + dim] for s in range(0, len(vals), dim)]
+        out[name] = vals
+    return out
+
+
+def _sx_constants_row(n: int, ent: dict, r, lip):
+    """The constants row of the box (:func:`_columns`): its value at the centre plus the
+    Lipschitz margin ``lip @ r`` (the SX form of :func:`~deformopt.feasibility.constants._box_rows`);
+    and ``(sigma(J0), sigma_max(J0), j)`` at the centre for the kinematic bounds."""
+    cols = _columns(n)
+    M, Gam, G, J0, H0 = ent["M"], ent["Gam"], ent["G"], ent["J0"], ent["H0"]
+    row = [None] * (5 + 3 * n)
+    sig_p, sv_max = _sx_singular_extremes(J0)
+    row[cols["negsig"]] = -sig_p
+    j_p = _sx_norm([_sx_spectral_sym(H0[a]) for a in range(n)])
+    row[cols["j"]] = j_p
+    m_row, c_row, g_row = cols["m_row"].start, cols["c_row"].start, cols["g_row"].start
+    for i in range(n):
+        row[m_row + i] = _sx_norm(M[i])
+        row[c_row + i] = _sx_spectral_sym(Gam[i])
+        row[g_row + i] = ca.fabs(G[i])
+    row[cols["m"]] = _sx_spectral_sym(M)
+    row[cols["c"]] = _sx_norm(row[c_row : c_row + n])
+    row[cols["g"]] = _sx_norm(row[g_row : g_row + n])
+    return [row[c] + _dot(r, lip[c]) for c in range(len(row))], (sig_p, sv_max, j_p)
+
+
+def _sx_kinematics(n: int, ctrl, h, centre, r, lip, ent: dict, row, extra, tol):
+    """Refined bounds of ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|`` on the piece (module
+    docstring, "Torque bound"): the control points mapped by ``J^-1`` at the centre plus the
+    perturbation; ``ok`` is False where the piece may be singular."""
+    cols = _columns(n)
+    J0, H0 = ent["J0"], ent["H0"]
+    sig_p, sv_max, j_p = extra
+    lip_j, lip_h = lip[cols["negsig"]], lip[cols["j"]]
+    c1, s1 = ca.cos(centre[0]), ca.sin(centre[0])
+    jp = [list(rw) for rw in J0]
+    jp[0] = [c1 * J0[0][j] - s1 * J0[1][j] for j in range(n)]
+    jp[1] = [s1 * J0[0][j] + c1 * J0[1][j] for j in range(n)]
+    sig_lo = -row[cols["negsig"]]
+    ok = sig_lo > tol
+    dj = _dot(r, lip_j) + r[0] * sv_max
+    jinv = _sx_inv(jp)
+    delta = dj / (sig_lo * sig_p)
+    d1 = [[3.0 * (ctrl[m + 1][d] - ctrl[m][d]) / h for d in range(n)] for m in range(3)]
+    d2 = [[2.0 * (d1[m + 1][d] - d1[m][d]) / h for d in range(n)] for m in range(2)]
+    v1 = [[_dot(jinv[i], d1[m]) for i in range(n)] for m in range(3)]
+    v2 = [[_dot(jinv[i], d2[m]) for i in range(n)] for m in range(2)]
+    x1 = _sx_fmax([_sx_norm(d) for d in d1])
+    x2 = _sx_fmax([_sx_norm(d) for d in d2])
+    y_max = _sx_fmax([_sx_norm(v) for v in v1])
+    qd_n = y_max + delta * x1
+    qd_i = [_sx_fmax([ca.fabs(v1[m][i]) for m in range(3)]) + delta * x1 for i in range(n)]
+    jq = _sx_centripetal(n, J0, H0, v1)
+    main = _sx_fmax([_sx_norm([jq[i][m] for i in range(n)]) for m in range(5)])
+    delta0 = _dot(r, lip_j) / (sig_lo * sig_p)
+    v_sq = qd_n * qd_n
+    j_row = row[cols["j"]]
+    inv_p = 1.0 / sig_p
+    cent = main + delta0 * j_row * v_sq + inv_p * (_dot(r, lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
+    cent_alt = j_row * v_sq / sig_lo
+    qdd_n = _sx_fmax([_sx_norm(v) for v in v2]) + delta * x2 + ca.fmin(cent, cent_alt)
+    rest = cent - main
+    qdd_i = [
+        _sx_fmax([ca.fabs(v2[m][i]) for m in range(2)]) + delta * x2
+        + ca.fmin(_sx_fmax([ca.fabs(jq[i][m]) for m in range(5)]) + rest, cent_alt)
+        for i in range(n)
+    ]
+    return ok, [qd_n, *qd_i, qdd_n, *qdd_i]
+
+
+def _sx_centripetal(n: int, J0, H0, v1):
+    """Control points (n, 5) of the quartic Bezier ``J0(p)^-1 w0(p, y(t))``, ``w0_a = y^T H0_a y``
+    with ``y`` the quadratic Bezier of the mapped velocity control points ``v1``."""
+    quart = [[0] * 5 for _ in range(n)]
+    for a in range(n):
+        for c in range(3):
+            hy = [_dot(H0[a][row_], v1[c]) for row_ in range(n)]  # H_a y_c
+            for d in range(3):
+                w = _QUARTIC_W[c, d]
+                yhy = _dot(v1[d], hy)  # y_d^T H_a y_c (H_a symmetric)
+                for m in range(5):
+                    if w[m]:
+                        quart[a][m] = quart[a][m] + float(w[m]) * yhy
+    j0inv = _sx_inv(J0)
+    return [[_dot(j0inv[i], [quart[a][m] for a in range(n)]) for m in range(5)] for i in range(n)]
 
 
 #: The gain-dependent fixed inputs of :func:`_fused_function`, in order (each dof values but
