@@ -35,6 +35,31 @@ def joint_limit_thresholds(limits, tol: float = 0.0) -> tuple[np.ndarray, np.nda
     return limits.qd_max * (1 + 1e-9), limits.q_min - tol, limits.q_max + tol
 
 
+def _disturbance_amplitude(disturbance, n: int):
+    """The disturbance bound as the checker uses it: (n,) rad/s^2 (``linf``) or ``d`` (``paper``)."""
+    if not isinstance(disturbance, DisturbanceBound):
+        raise InputError("disturbance must be a DisturbanceBound (DisturbanceBound.linf(delta) or .paper(d))")
+    if disturbance.mode is not DisturbanceMode.LINF:
+        return float(disturbance.bound)
+    delta = np.broadcast_to(disturbance.bound, (n,)) if np.ndim(disturbance.bound) == 0 else disturbance.bound
+    if delta.shape != (n,):
+        raise InputError(f"the linf disturbance bound must have shape ({n},), got {delta.shape}")
+    return np.array(delta, float)
+
+
+def _initial_error_bounds(initial_error, n: int):
+    """``initial_error`` as magnitudes ``(|e0|, |ed0|)``, each (n,), or None when it is zero."""
+    if initial_error is None:
+        return None
+    try:
+        e0, ed0 = initial_error
+    except (TypeError, ValueError):
+        raise InputError("initial_error must be a pair (e0, ed0) of (dof,) bounds in rad and rad/s") from None
+    # A signed error (one known initial state) bounds itself: its magnitudes are used.
+    e0, ed0 = np.abs(finite_array("e0", e0, shape=(n,))), np.abs(finite_array("ed0", ed0, shape=(n,)))
+    return (e0, ed0) if (np.any(e0 > 0) or np.any(ed0 > 0)) else None
+
+
 class FeasibilityChecker(_Refinement, _StepByStep):
     """The online torque-feasibility check, with everything motion-independent precomputed.
 
@@ -145,63 +170,24 @@ class FeasibilityChecker(_Refinement, _StepByStep):
             raise InputError(f"form must be one of {_FORMS}, got {form!r}")
         if scope not in _SCOPES:
             raise InputError(f"scope must be one of {_SCOPES}, got {scope!r}")
-        if not isinstance(disturbance, DisturbanceBound):
-            raise InputError("disturbance must be a DisturbanceBound (DisturbanceBound.linf(delta) or .paper(d))")
-        if disturbance.mode is DisturbanceMode.LINF:
-            delta = np.broadcast_to(disturbance.bound, (n,)) if np.ndim(disturbance.bound) == 0 else disturbance.bound
-            if delta.shape != (n,):
-                raise InputError(f"the linf disturbance bound must have shape ({n},), got {delta.shape}")
-            self._delta = np.array(delta, float)
-        else:
-            self._delta = float(disturbance.bound)
         if not (np.isfinite(sigma_tol) and sigma_tol > 0):
             raise InputError(f"sigma_tol must be positive, got {sigma_tol}")
-        self.robot = robot
-        self.constants = constants
-        self.disturbance = disturbance
-        self.form = form
-        self.scope = scope
-        self.sigma_tol = float(sigma_tol)
         if int(subdivide) != subdivide or subdivide < 1:
             raise InputError(f"subdivide must be a positive integer, got {subdivide!r}")
-        self.subdivide = int(subdivide)
-        if int(max_subdivide) != max_subdivide or max_subdivide < self.subdivide:
-            raise InputError(f"max_subdivide must be an integer >= subdivide = {self.subdivide}, got {max_subdivide!r}")
-        self.max_subdivide = int(max_subdivide)
-        self.screen = bool(screen)
-        self.rate_hz = None if _period(rate_hz) == 0 else float(rate_hz)
-        self._dt = _period(rate_hz)
-        if initial_error is None:
-            self._e0_user = None
-        else:
-            try:
-                e0, ed0 = initial_error
-            except (TypeError, ValueError):
-                raise InputError("initial_error must be a pair (e0, ed0) of (dof,) bounds in rad and rad/s") from None
-            # A signed error (one known initial state) bounds itself: its magnitudes are used.
-            e0, ed0 = np.abs(finite_array("e0", e0, shape=(n,))), np.abs(finite_array("ed0", ed0, shape=(n,)))
-            self._e0_user = (e0, ed0) if (np.any(e0 > 0) or np.any(ed0 > 0)) else None
-        if holding_kp is None:
-            self._hold = None
-        else:
-            kh, _ = _check_gains(holding_kp, 2.0 * np.sqrt(np.abs(finite_array("holding_kp", holding_kp))), n)
-            _check_omega_dt(kh, self._dt)
-            eh, edh, _, _ = _forced(kh, disturbance.mode, self._delta, constants.minv, self._dt)
-            self._hold = (kh, np.broadcast_to(eh, (n,)).copy(), np.broadcast_to(edh, (n,)).copy())
-        self._e0 = None
-        tl = robot.limits.torque
-        self._speed_dep = tl.type != "box"
-        if self._speed_dep:
-            self._peak, self._stall, self._slope = (np.asarray(a, float) for a in (tl.peak, tl.stall, tl.slope))
-            self._torque_curve = np.concatenate([self._peak, self._stall, self._slope])  # for the compiled verdict
-        else:
-            self._tau_max = np.asarray(tl.max, float)
-            with np.errstate(divide="ignore"):
-                self._inv_tau_max = np.where(self._tau_max > 0, 1.0 / np.where(self._tau_max > 0, self._tau_max, 1.0), np.inf)
-            self._torque_curve = np.zeros(0)
+        if int(max_subdivide) != max_subdivide or max_subdivide < subdivide:
+            raise InputError(f"max_subdivide must be an integer >= subdivide = {int(subdivide)}, got {max_subdivide!r}")
         if not (math.isfinite(joint_tolerance) and joint_tolerance >= 0):
             raise InputError(f"joint_tolerance must be a finite number >= 0 (rad), got {joint_tolerance!r}")
-        self._joint_limits = np.concatenate(joint_limit_thresholds(robot.limits, joint_tolerance))
+        self.robot, self.constants, self.disturbance = robot, constants, disturbance
+        self._delta = _disturbance_amplitude(disturbance, n)
+        self.form, self.scope, self.sigma_tol = form, scope, float(sigma_tol)
+        self.subdivide, self.max_subdivide, self.screen = int(subdivide), int(max_subdivide), bool(screen)
+        self.rate_hz = None if _period(rate_hz) == 0 else float(rate_hz)
+        self._dt = _period(rate_hz)
+        self._e0_user = _initial_error_bounds(initial_error, n)
+        self._hold = None if holding_kp is None else self._holding(holding_kp)
+        self._e0 = None
+        self._set_limits(joint_tolerance)
         self._v, self._k, self._gain = constants.viscous, constants.coulomb, constants.gain
         self._cols = _columns(n)
         self._layout = _piece_layout(n)
@@ -213,6 +199,29 @@ class FeasibilityChecker(_Refinement, _StepByStep):
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)
         self._set_gains(kp, kv)
+
+    def _holding(self, holding_kp):
+        """``(kh, e, ed)``: the holding gains and the forced error bounds of the loop that held the
+        robot before the motion (``holding_kp``)."""
+        n = self.robot.dof
+        kh, _ = _check_gains(holding_kp, 2.0 * np.sqrt(np.abs(finite_array("holding_kp", holding_kp))), n)
+        _check_omega_dt(kh, self._dt)
+        eh, edh, _, _ = _forced(kh, self.disturbance.mode, self._delta, self.constants.minv, self._dt)
+        return kh, np.broadcast_to(eh, (n,)).copy(), np.broadcast_to(edh, (n,)).copy()
+
+    def _set_limits(self, joint_tolerance: float) -> None:
+        """The torque limit's parameters and the joint limits the compiled verdict compares with."""
+        tl = self.robot.limits.torque
+        self._speed_dep = tl.type != "box"
+        if self._speed_dep:
+            self._peak, self._stall, self._slope = (np.asarray(a, float) for a in (tl.peak, tl.stall, tl.slope))
+            self._torque_curve = np.concatenate([self._peak, self._stall, self._slope])  # for the compiled verdict
+        else:
+            self._tau_max = np.asarray(tl.max, float)
+            with np.errstate(divide="ignore"):
+                self._inv_tau_max = np.where(self._tau_max > 0, 1.0 / np.where(self._tau_max > 0, self._tau_max, 1.0), np.inf)
+            self._torque_curve = np.zeros(0)
+        self._joint_limits = np.concatenate(joint_limit_thresholds(self.robot.limits, joint_tolerance))
 
     # ---- gains ---------------------------------------------------------------------------------
     def with_gains(self, kp, kv) -> "FeasibilityChecker":
