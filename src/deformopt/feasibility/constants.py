@@ -446,6 +446,34 @@ def _minv_bound(robot, lip_m: np.ndarray, budget: int = 60000) -> float:
     return float(1.0 / lam_lo)
 
 
+def _proven_lipschitz(df, n_entries: int, n: int, tp: int) -> np.ndarray:
+    """Proven Lipschitz constants (n_columns, dof) of every table column: the entries'
+    derivatives ``df`` on a torus grid of ``tp`` points per joint, times the Bernstein factor."""
+    grid1 = 2 * np.pi * np.arange(tp) / tp
+    qt = np.stack(np.meshgrid(*([grid1] * n), indexing="ij"), axis=-1).reshape(-1, n)
+    factor = 1.0 / (1.0 - n * np.pi / tp)  # sum_j h_j / 2 with h = 2 pi / tp
+    return _lipschitz_columns(df(qt).reshape(qt.shape[0], n_entries, n), n, factor)
+
+
+def _cell_table(robot, f, lip: np.ndarray, box: np.ndarray, cells: tuple) -> np.ndarray:
+    """Per-cell rows (n_cells, n_columns): interval IK of each task cell, then the centre sample
+    of its joint box plus the Lipschitz margin; NaN for cells the arm cannot reach."""
+    n = robot.dof
+    edges = [np.linspace(box[a, 0], box[a, 1], cells[a] + 1) for a in range(n)]
+    lo_idx = np.stack(np.meshgrid(*[np.arange(c) for c in cells], indexing="ij"), axis=-1).reshape(-1, n)
+    cbox = np.stack([np.stack([edges[a][lo_idx[:, a]], edges[a][lo_idx[:, a] + 1]], axis=-1) for a in range(n)], axis=1)
+    # Pad the cells so that rounding in the online index computation never misses a cell.
+    pad = 1e-9 * (box[:, 1] - box[:, 0])
+    cbox = cbox + np.stack([-pad, pad], axis=-1)[None]
+    q_box, reach = interval_ik(robot, cbox)
+    table = np.full((cbox.shape[0], 5 + 3 * n), np.nan)
+    idx = np.flatnonzero(reach)
+    if idx.size:
+        qb = q_box[idx]
+        table[idx] = _box_rows(f, lip, qb.mean(axis=-1), 0.5 * (qb[..., 1] - qb[..., 0]))
+    return table
+
+
 def compute_constants(
     robot, region=None, *, margin: float | None = None, cells=None, torus_points: int | None = None, seed: int = 0
 ) -> RobotConstants:
@@ -502,29 +530,10 @@ def compute_constants(
     f, df = RowEvaluator(f_sym), RowEvaluator(df_sym)
     _check_trig_degree(f, n, np.random.default_rng(seed))
 
-    # Proven Lipschitz constants of every entry (torus grid + Bernstein factor).
-    grid1 = 2 * np.pi * np.arange(tp) / tp
-    qt = np.stack(np.meshgrid(*([grid1] * n), indexing="ij"), axis=-1).reshape(-1, n)
-    factor = 1.0 / (1.0 - n * np.pi / tp)  # sum_j h_j / 2 with h = 2 pi / tp
-    n_e = int(f_sym.size1_out(0))
-    d_all = df(qt).reshape(qt.shape[0], n_e, n)
-    lip = _lipschitz_columns(d_all, n, factor)
+    lip = _proven_lipschitz(df, int(f_sym.size1_out(0)), n, tp)
     minv = _minv_bound(robot, lip[_columns(n)["m"]])
-
-    # Cells: interval IK -> joint box -> centre sample + Lipschitz margin.
-    edges = [np.linspace(box[a, 0], box[a, 1], cells[a] + 1) for a in range(n)]
-    lo_idx = np.stack(np.meshgrid(*[np.arange(c) for c in cells], indexing="ij"), axis=-1).reshape(-1, n)
-    cbox = np.stack([np.stack([edges[a][lo_idx[:, a]], edges[a][lo_idx[:, a] + 1]], axis=-1) for a in range(n)], axis=1)
-    # Pad the cells so that rounding in the online index computation never misses a cell.
-    pad = 1e-9 * (box[:, 1] - box[:, 0])
-    cbox = cbox + np.stack([-pad, pad], axis=-1)[None]
-    q_box, reach = interval_ik(robot, cbox)
-    ncell = cbox.shape[0]
-    table = np.full((ncell, 5 + 3 * n), np.nan)
-    idx = np.flatnonzero(reach)
-    if idx.size:
-        qb = q_box[idx]
-        table[idx] = _box_rows(f, lip, qb.mean(axis=-1), 0.5 * (qb[..., 1] - qb[..., 0]))
+    table = _cell_table(robot, f, lip, box, cells)
+    ncell, idx = table.shape[0], np.flatnonzero(np.isfinite(table[:, 0]))
     out = RobotConstants(
         robot_name=robot.name,
         fingerprint=robot.fingerprint(),
