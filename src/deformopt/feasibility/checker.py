@@ -18,7 +18,7 @@ from .bound import _compiled, _fused_function, _interval_function, _kernel_for, 
 from .constants import RobotConstants, _columns, _friction_params, compute_constants
 from .disturbance import DisturbanceBound, DisturbanceMode, ErrorBounds, _check_gains, _check_omega_dt, _forced, _initial_terms, _initial_terms_sampled, _period
 from .numeric import _Prepared, _StepByStep
-from .refine import _Refinement
+from .refine import SPLIT, _Refinement
 from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED, _torque_reason
 
 
@@ -464,7 +464,7 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         (bound once per checker, by :meth:`_set_gains`)."""
         fused, per_interval, _ = self._fused
         screen = self._screen_evaluator()
-        m0 = 4 * self.subdivide
+        m0 = SPLIT * self.subdivide
         return fused.bind_check(screen, per_interval, screen is not per_interval, m0, self.max_subdivide,
                                 self._refine_plan(m0), self.robot.dof, self._torque_curve, self._joint_limits)
 

@@ -11,6 +11,26 @@ from ..models.robot import TorqueLimits
 from .numeric import _Prepared
 
 
+#: Pieces a failing piece is cut into per refinement round (fewer at the end, down to
+#: ``1 / max_subdivide`` of its interval).
+SPLIT = 4
+
+
+def next_split(width: int, max_subdivide: int) -> int:
+    """Pieces each failing piece of an interval cut into ``width`` pieces is cut into next: up to
+    :data:`SPLIT`, never finer than ``1 / max_subdivide`` (below 2: as fine as allowed)."""
+    return min(SPLIT, max_subdivide // width)
+
+
+def hopeless(ratio: np.ndarray, parent: np.ndarray) -> np.ndarray:
+    """Failing pieces (or intervals) whose last cut improved their bound / limit ratio from
+    ``parent`` to ``ratio`` by less than their remaining excess ``ratio - 1``: the next, finer cut
+    removes less of the Lipschitz margins, so it will not get them below the limit.  Stopping
+    there only saves work on motions that are rejected either way (inf - inf is not hopeless)."""
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(ratio) & (ratio - 1.0 > parent - ratio)
+
+
 class _Refinement:
     """Methods of :class:`~deformopt.feasibility.FeasibilityChecker` (refine.py)."""
 
@@ -113,7 +133,7 @@ class _Refinement:
         n = self.robot.dof
         o = 1 + 5 * n
         idx = np.flatnonzero(out[:, 0] > 0)
-        m = 4 * self.subdivide
+        m = SPLIT * self.subdivide
         if m > self.max_subdivide:
             return out, True  # no refinement allowed: the intervals' own rows are the verdict
         iv = np.repeat(idx, m)
@@ -125,12 +145,12 @@ class _Refinement:
         while iv.size:
             rows = self._leaf_rows(per_piece, pc, ph)
             bad = rows[:, 0] > 0
-            split = min(4, self.max_subdivide // width)
+            split = next_split(width, self.max_subdivide)
             if bad.any():
                 with np.errstate(divide="ignore", invalid="ignore"):
                     ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
-                    # as fine as allowed and still failing, or a refinement that will not get there
-                    stopped = split < 2 or (parent is not None and bool(np.any(np.isfinite(ratio) & (ratio - 1.0 > parent[bad] - ratio))))
+                # as fine as allowed and still failing, or a refinement that will not get there
+                stopped = split < 2 or (parent is not None and bool(np.any(hopeless(ratio, parent[bad]))))
             if stopped:
                 done_iv.append(iv)
                 done_rows.append(rows)
@@ -176,18 +196,12 @@ class _Refinement:
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.nan_to_num(np.max(bound[0] / limit[0], axis=1), nan=np.inf)
             if prev is not None:
-                # A torque failure that the last (much finer) round improved by less than its
-                # remaining excess is not fixed by the next one (the Lipschitz margins that
-                # subdivision removes shrink with the pieces): stop refining it.  This only
-                # saves work on motions that are rejected anyway; it never accepts anything.
-                with np.errstate(invalid="ignore"):  # inf - inf on rejected intervals: not hopeless
-                    hopeless = over & ~(prep.singular | prep.outside) & (ratio - 1.0 > prev - ratio)
-                bad &= ~hopeless
+                bad &= ~(over & ~(prep.singular | prep.outside) & hopeless(ratio, prev))
             prev = ratio
             idx = np.flatnonzero(bad)
             if idx.size == 0:
                 break
-            pieces = min(pieces * 4, self.max_subdivide)
+            pieces = min(pieces * SPLIT, self.max_subdivide)
             sub = self._cut(ctrl[idx], pieces)
             xr = np.stack([sub.min(axis=2), sub.max(axis=2)], axis=-1)
             rows_i, outside_i, kin_i = self._rows(xr, np.diff(prep.t_grid)[idx], sub if self.scope == "segment" else None)
