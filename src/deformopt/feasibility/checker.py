@@ -16,7 +16,7 @@ from ..compiled import RowEvaluator
 from ..errors import InputError
 from .bound import _compiled, _fused_function, _interval_function, _kernel_for, _piece_layout, _screen_function
 from .constants import RobotConstants, _columns, _friction_params, compute_constants
-from .disturbance import DisturbanceBound, DisturbanceMode, ErrorBounds, _check_gains, _check_omega_dt, _forced, _initial_terms, _initial_terms_sampled, _period
+from .disturbance import DisturbanceBound, ErrorBounds, _disturbance_amplitude, _initial_error_bounds, _check_gains, _check_omega_dt, _forced, _initial_terms, _initial_terms_sampled, _period
 from .numeric import _Prepared, _StepByStep
 from .refine import SPLIT, _Refinement
 from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED, _torque_reason
@@ -33,31 +33,6 @@ def joint_limit_thresholds(limits, tol: float = 0.0) -> tuple[np.ndarray, np.nda
     1e-9 relative rounding allowance (rad/s), and the position limits widened by ``tol`` (rad),
     each (dof,)."""
     return limits.qd_max * (1 + 1e-9), limits.q_min - tol, limits.q_max + tol
-
-
-def _disturbance_amplitude(disturbance, n: int):
-    """The disturbance bound as the checker uses it: (n,) rad/s^2 (``linf``) or ``d`` (``paper``)."""
-    if not isinstance(disturbance, DisturbanceBound):
-        raise InputError("disturbance must be a DisturbanceBound (DisturbanceBound.linf(delta) or .paper(d))")
-    if disturbance.mode is not DisturbanceMode.LINF:
-        return float(disturbance.bound)
-    delta = np.broadcast_to(disturbance.bound, (n,)) if np.ndim(disturbance.bound) == 0 else disturbance.bound
-    if delta.shape != (n,):
-        raise InputError(f"the linf disturbance bound must have shape ({n},), got {delta.shape}")
-    return np.array(delta, float)
-
-
-def _initial_error_bounds(initial_error, n: int):
-    """``initial_error`` as magnitudes ``(|e0|, |ed0|)``, each (n,), or None when it is zero."""
-    if initial_error is None:
-        return None
-    try:
-        e0, ed0 = initial_error
-    except (TypeError, ValueError):
-        raise InputError("initial_error must be a pair (e0, ed0) of (dof,) bounds in rad and rad/s") from None
-    # A signed error (one known initial state) bounds itself: its magnitudes are used.
-    e0, ed0 = np.abs(finite_array("e0", e0, shape=(n,))), np.abs(finite_array("ed0", ed0, shape=(n,)))
-    return (e0, ed0) if (np.any(e0 > 0) or np.any(ed0 > 0)) else None
 
 
 class FeasibilityChecker(_Refinement, _StepByStep):

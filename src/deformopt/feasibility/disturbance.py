@@ -434,3 +434,28 @@ def _initial_terms_sampled(t_grid: np.ndarray, kp: np.ndarray, e0: np.ndarray, e
         outs.append(peak)
     e_h, v_h, u_h = outs
     return e_h, v_h / dt, u_h / (dt * dt)
+
+
+def _disturbance_amplitude(disturbance, n: int):
+    """The disturbance bound as the checker uses it: (n,) rad/s^2 (``linf``) or ``d`` (``paper``)."""
+    if not isinstance(disturbance, DisturbanceBound):
+        raise InputError("disturbance must be a DisturbanceBound (DisturbanceBound.linf(delta) or .paper(d))")
+    if disturbance.mode is not DisturbanceMode.LINF:
+        return float(disturbance.bound)
+    delta = np.broadcast_to(disturbance.bound, (n,)) if np.ndim(disturbance.bound) == 0 else disturbance.bound
+    if delta.shape != (n,):
+        raise InputError(f"the linf disturbance bound must have shape ({n},), got {delta.shape}")
+    return np.array(delta, float)
+
+
+def _initial_error_bounds(initial_error, n: int):
+    """``initial_error`` as magnitudes ``(|e0|, |ed0|)``, each (n,), or None when it is zero."""
+    if initial_error is None:
+        return None
+    try:
+        e0, ed0 = initial_error
+    except (TypeError, ValueError):
+        raise InputError("initial_error must be a pair (e0, ed0) of (dof,) bounds in rad and rad/s") from None
+    # A signed error (one known initial state) bounds itself: its magnitudes are used.
+    e0, ed0 = np.abs(finite_array("e0", e0, shape=(n,))), np.abs(finite_array("ed0", ed0, shape=(n,)))
+    return (e0, ed0) if (np.any(e0 > 0) or np.any(ed0 > 0)) else None
