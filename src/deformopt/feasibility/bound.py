@@ -323,9 +323,8 @@ def _fused_function(robot) -> ca.Function:
     Output: ``fail`` (1 unless the piece is inside the region, reachable, provably regular and
     every joint's bound within its limit), the terms (5, dof), the bound, the limit, the
     joint-speed bound and the joint range as ``(-q_lo, q_hi)`` (dof each): the max over an
-    interval's pieces is the interval's verdict, bound and range.  The arithmetic is
-    :meth:`FeasibilityChecker._finish` and :meth:`FeasibilityChecker._core` (per-joint form, the
-    checker's own gains, no initial error) on one piece; a test holds them equal.
+    interval's pieces is the interval's verdict, bound and range.  The torque arithmetic is
+    :func:`_core_terms`, the same that the step-by-step route evaluates (:func:`_core_function`).
     """
     n = robot.dof
     kern = _piece_function(robot)
