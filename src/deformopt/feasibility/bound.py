@@ -228,17 +228,29 @@ def _core_fixed_parts(fixed, n: int) -> dict:
     return out
 
 
+def _core_inputs(robot, row, fixed):
+    """A kernel row and the gain-dependent inputs by name (SX scalars): the constants row, the
+    layout, and the parts of :data:`_CORE_FIXED`."""
+    n = robot.dof
+    lay = _piece_layout(n)
+    r0 = lay["rows"].start
+    return row[r0 : r0 + 5 + 3 * n], lay, _core_fixed_parts(fixed, n)
+
+
+def _limits_at(robot, f: dict, speed) -> list:
+    """The torque limit of every joint at its joint-speed bound (SX)."""
+    if robot.limits.torque.type == "box":
+        return list(f["la"])
+    return [TorqueLimits.upper(f["la"][i], f["lb"][i], f["lc"][i], sp, ca.fmin) for i, sp in enumerate(speed)]
+
+
 def _core_terms(robot, row, fixed):
     """Torque bounds of one piece from its kernel row (SX scalars; see :func:`_fused_function`)."""
     n = robot.dof
-    nc = 5 + 3 * n
     cols = _columns(n)
-    lay = _piece_layout(n)
-    f = _core_fixed_parts(fixed, n)
+    rows, lay, f = _core_inputs(robot, row, fixed)
     ed, u, infl = f["ed"], f["u"], f["infl"]
-    visc, coul, gain, la, lb, lc = f["visc"], f["coul"], f["gain"], f["la"], f["lb"], f["lc"]
-    r0 = lay["rows"].start
-    rows = row[r0 : r0 + nc]
+    visc, coul, gain = f["visc"], f["coul"], f["gain"]
     qd = row[lay["qd"]]
     qdj = [row[lay["qd_joint"].start + i] for i in range(n)]
     qdd = row[lay["qdd"]]
@@ -248,7 +260,7 @@ def _core_terms(robot, row, fixed):
     vq = qd + ed_norm
     qdd_sum, u_sum = sum(qddj), sum(u)
     terms = [[None] * n for _ in range(5)]
-    bound, limit, speed = [], [], []
+    bound, speed = [], []
     m0, c0, g0 = cols["m_row"].start, cols["c_row"].start, cols["g_row"].start
     for i in range(n):
         m_i = rows[m0 + i] + infl[m0 + i]
@@ -261,9 +273,8 @@ def _core_terms(robot, row, fixed):
         for slot, a in zip(terms, (inertial, feedback, coriolis, gravity, friction)):
             slot[i] = a
         bound.append((inertial + feedback + coriolis + gravity + friction) / gain[i])
-        limit.append(TorqueLimits.upper(la[i], lb[i], lc[i], sp, ca.fmin) if robot.limits.torque.type != "box" else la[i])
         speed.append(sp)
-    return terms, bound, limit, speed
+    return terms, bound, _limits_at(robot, f, speed), speed
 
 
 def _core_terms_paper(robot, row, fixed):
@@ -272,14 +283,9 @@ def _core_terms_paper(robot, row, fixed):
     smallest torque gain, compared with every joint's limit; ``u`` is then the paper's feedback
     bound ``kp |e| + kv |ed|`` (the caller passes it)."""
     n = robot.dof
-    nc = 5 + 3 * n
     cols = _columns(n)
-    lay = _piece_layout(n)
-    f = _core_fixed_parts(fixed, n)
+    rows, lay, f = _core_inputs(robot, row, fixed)
     ed, u, infl = f["ed"], f["u"], f["infl"]
-    la, lb, lc = f["la"], f["lb"], f["lc"]
-    r0 = lay["rows"].start
-    rows = row[r0 : r0 + nc]
     qdj = [row[lay["qd_joint"].start + i] for i in range(n)]
     vq = row[lay["qd"]] + _sx_norm(ed)
     m = rows[cols["m"]] + infl[cols["m"]]
@@ -291,8 +297,7 @@ def _core_terms_paper(robot, row, fixed):
     total = (inertial + feedback + coriolis + gravity + friction) / _sx_fmin(f["gain"])
     terms = [[a] * n for a in (inertial, feedback, coriolis, gravity, friction)]
     speed = [qdj[i] + ed[i] for i in range(n)]
-    limit = [TorqueLimits.upper(la[i], lb[i], lc[i], speed[i], ca.fmin) if robot.limits.torque.type != "box" else la[i] for i in range(n)]
-    return terms, [total] * n, limit, speed
+    return terms, [total] * n, _limits_at(robot, f, speed), speed
 
 
 def _core_function(robot, form: str) -> ca.Function:
@@ -382,12 +387,7 @@ def _interval_function(robot, pieces: int) -> ca.Function:
             speed[i] = ca.fmax(speed[i], out[o + 2 * n + i])
         q = [ca.fmax(a, out[o + 3 * n + j]) for j, a in enumerate(q)]
     # The limit at the interval's speed bound (the gain-dependent part follows the kernel's).
-    core = _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n)
-    la, lb, lc = core["la"], core["lb"], core["lc"]
-    if robot.limits.torque.type != "box":
-        limit = [TorqueLimits.upper(la[i], lb[i], lc[i], speed[i], ca.fmin) for i in range(n)]
-    else:
-        limit = la
+    limit = _limits_at(robot, _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n), speed)
     for b_, lim in zip(best_b, limit):
         fail = ca.fmax(fail, ca.logic_not(b_ <= lim))
     out = ca.vertcat(fail, *[t for tt in best_t for t in tt], *best_b, *limit, *speed, *q)
