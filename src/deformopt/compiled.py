@@ -209,7 +209,7 @@ class RowEvaluator:
         call, n_vars, n_in, n_out = kernel.call, kernel.n_vars, self.n_in, self.n_out
         xp, yp = arg.ctypes.data, res.ctypes.data
         pp = xp + 8 * n_vars  # the fixed inputs of the first row
-        fast = _native.helpers()
+        fast = _native.caller()
         if fast is not None:  # the extension's caller: ctypes costs microseconds a call
             rows, at = fast.call_rows, kernel.rows_at
 

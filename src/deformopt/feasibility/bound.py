@@ -53,6 +53,18 @@ def _piece_layout(n: int) -> dict:
     return o
 
 
+def fused_layout(n: int) -> dict:
+    """Column layout of the check graphs' output (:func:`_fused_function`, :func:`_interval_function`,
+    :func:`_screen_function`) for ``n`` joints: ``fail``, then the terms (5, n) row-major, the bound,
+    the limit, the joint-speed bound and the joint range as ``(-q_lo, q_hi)``; every entry but
+    ``fail`` and ``size`` is a slice.  The compiled first pass's C reads these columns from the
+    offsets ``deformopt._native`` generates from this function."""
+    o = 1 + 5 * n
+    return {"fail": 0, "terms": slice(1, o), "bound": slice(o, o + n), "limit": slice(o + n, o + 2 * n),
+            "speed": slice(o + 2 * n, o + 3 * n), "neg_q_lo": slice(o + 3 * n, o + 4 * n), "q_hi": slice(o + 4 * n, o + 5 * n),
+            "size": o + 5 * n}
+
+
 def _piece_function(robot) -> ca.Function:
     """The fused per-piece kernel as a scalar SX function.
 
@@ -316,6 +328,7 @@ def _fused_function(robot) -> ca.Function:
         ok = ca.logic_and(ok, b_ <= lim)
     q = [row[lay["neg_q_lo"].start + i] for i in range(n)] + [row[lay["q_hi"].start + i] for i in range(n)]
     out = ca.vertcat(ca.logic_not(ok), *[t for tt in terms for t in tt], *bound, *limit, *speed, *q)
+    assert out.numel() == fused_layout(n)["size"]
     return ca.Function("piece_check", [z], [out], {"cse": True})
 
 
@@ -340,21 +353,22 @@ def _interval_function(robot, pieces: int) -> ca.Function:
     edges = np.arange(pieces + 1) / pieces
     restrict = restriction_matrices(3, edges[:-1], edges[1:])
     outs = [piece(ca.vertcat(ca.vec(ca.mtimes(ca.DM(restrict[p]), ctrl).T), h / pieces, fixed)) for p in range(pieces)]
-    o = 1 + 5 * n
-    fail = outs[0][0]
-    best_b = [outs[0][o + i] for i in range(n)]
-    best_t = [[outs[0][1 + t * n + i] for i in range(n)] for t in range(5)]
-    speed = [outs[0][o + 2 * n + i] for i in range(n)]
-    q = [outs[0][o + 3 * n + i] for i in range(2 * n)]
+    lay = fused_layout(n)
+    b0, t0, s0, q0 = lay["bound"].start, lay["terms"].start, lay["speed"].start, lay["neg_q_lo"].start
+    fail = outs[0][lay["fail"]]
+    best_b = [outs[0][b0 + i] for i in range(n)]
+    best_t = [[outs[0][t0 + t * n + i] for i in range(n)] for t in range(5)]
+    speed = [outs[0][s0 + i] for i in range(n)]
+    q = [outs[0][q0 + i] for i in range(2 * n)]  # (-q_lo, q_hi): adjacent
     for out in outs[1:]:
-        fail = ca.fmax(fail, out[0])
+        fail = ca.fmax(fail, out[lay["fail"]])
         for i in range(n):
-            take = out[o + i] > best_b[i]
-            best_b[i] = ca.if_else(take, out[o + i], best_b[i])
+            take = out[b0 + i] > best_b[i]
+            best_b[i] = ca.if_else(take, out[b0 + i], best_b[i])
             for t in range(5):
-                best_t[t][i] = ca.if_else(take, out[1 + t * n + i], best_t[t][i])
-            speed[i] = ca.fmax(speed[i], out[o + 2 * n + i])
-        q = [ca.fmax(a, out[o + 3 * n + j]) for j, a in enumerate(q)]
+                best_t[t][i] = ca.if_else(take, out[t0 + t * n + i], best_t[t][i])
+            speed[i] = ca.fmax(speed[i], out[s0 + i])
+        q = [ca.fmax(a, out[q0 + j]) for j, a in enumerate(q)]
     # The limit at the interval's speed bound (the gain-dependent part follows the kernel's).
     core = _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n)
     la, lb, lc = core["la"], core["lb"], core["lc"]
@@ -381,11 +395,11 @@ def _screen_function(robot) -> ca.Function:
     piece = _fused_function(robot)
     z = ca.SX.sym("z", int(piece.size1_in(0)))
     out = piece(z)
-    o = 1 + 5 * n
-    flag = out[0]
+    lay = fused_layout(n)
+    flag = out[lay["fail"]]
     for j in range(n):
-        flag = ca.fmax(flag, ca.logic_not(out[o + 3 * n + j] <= -float(robot.limits.q_min[j])))
-        flag = ca.fmax(flag, ca.logic_not(out[o + 4 * n + j] <= float(robot.limits.q_max[j])))
+        flag = ca.fmax(flag, ca.logic_not(out[lay["neg_q_lo"].start + j] <= -float(robot.limits.q_min[j])))
+        flag = ca.fmax(flag, ca.logic_not(out[lay["q_hi"].start + j] <= float(robot.limits.q_max[j])))
     return ca.Function("screen_check", [z], [ca.vertcat(flag, out[1:])], {"cse": True})
 
 
