@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import re
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -58,6 +61,84 @@ def test_fixed_inputs_come_from_p():
 def test_unknown_statement_is_refused():
     with pytest.raises(_native.Unsupported, match="no vector form"):
         _native.translate("  a0=tanh(a1);", 1)
+
+
+def test_untested_casadi_version_falls_back(monkeypatch):
+    """casadi's C from a version outside CASADI_TESTED is not translated: the evaluator uses casadi."""
+    lo, hi = _native.CASADI_TESTED
+    assert _native.casadi_tested(".".join(map(str, lo))) and not _native.casadi_tested(".".join(map(str, hi)))
+    assert not _native.casadi_tested("3.5.5") and not _native.casadi_tested("4.0.0") and not _native.casadi_tested("nightly")
+    x = ca.SX.sym("x", 2)
+    fun = ca.Function("untested", [x], [ca.sin(x[0]) * x[1]])
+    monkeypatch.setattr(_native, "casadi_tested", lambda version=None: False)
+    assert _native.one_row_code(fun) is None
+    with pytest.raises(_native.Unsupported, match="not a version the translator was tested on"):
+        _native.source(fun, 2)
+    ev = RowEvaluator(fun, jit=True)
+    assert ev.backend != "simd"
+    z = np.array([[0.5, 2.0], [1.0, -1.0]])
+    np.testing.assert_allclose(ev(z)[:, 0], np.sin(z[:, 0]) * z[:, 1])
+
+
+def test_installed_casadi_is_in_the_tested_range():
+    """pyproject's casadi pin and CASADI_TESTED agree with what is installed (the CI's fresh venv)."""
+    assert _native.casadi_tested(), f"casadi {ca.__version__} is outside CASADI_TESTED {_native.CASADI_TESTED}"
+
+
+@pytest.mark.parametrize("n", [2, 3, 6])
+def test_check_layout_is_generated_from_fused_layout(n):
+    """check.c reads the row's columns and the plan at #defines generated from Python's layout;
+    a kernel of another shape gets no check_all."""
+    from deformopt.feasibility.bound import fused_layout
+
+    lay = fused_layout(n)
+    text = _native._check_defines(4 * n + 1, lay["size"])
+    got = dict(re.findall(r"#define (\w+) (\d+)\n", text))
+    assert int(got["DOF"]) == n and int(got["COL_FAIL"]) == lay["fail"]
+    for name in ("bound", "limit", "speed", "neg_q_lo", "q_hi"):
+        assert int(got["COL_" + name.upper()]) == lay[name].start
+    # the terms (5, n) sit between fail and the bound, and the row ends after q_hi
+    assert lay["terms"] == slice(1, lay["bound"].start) and lay["bound"].start == 1 + 5 * n and lay["q_hi"].stop == lay["size"]
+    # the plan: matrices for m0, then 2, 3, 4 parts (4 parts x 4 each), then every column's joint
+    m0 = 8
+    plan = {k: eval(re.search(rf"#define {k}\(m0\) \((.*)\)\n", text).group(1), {"m0": m0}) for k in ("PLAN_S2", "PLAN_S3", "PLAN_S4", "PLAN_TJ")}
+    assert plan == {"PLAN_S2": 16 * m0, "PLAN_S3": 16 * m0 + 32, "PLAN_S4": 16 * m0 + 80, "PLAN_TJ": 16 * m0 + 144}
+    assert _native._check_defines(4 * n + 1, lay["size"] + 1) is None and _native._check_defines(4 * n, lay["size"]) is None
+
+
+def test_c_sources_ship_with_the_package():
+    """The C lives in files under deformopt/native (package data in pyproject), not in Python strings."""
+    import pathlib
+
+    names = {p.name for p in _native.NATIVE_DIR.iterdir()}
+    assert {"vec4.h", "check.c", "caller.c"} <= names
+    pyproject = pathlib.Path(__file__).resolve().parents[1] / "pyproject.toml"
+    if pyproject.exists():
+        text = pyproject.read_text()
+        assert '"native/*.c"' in text and '"native/*.h"' in text
+
+
+@pytest.mark.skipif(os.environ.get("DEFORMOPT_EXPECT_SIMD") != "1",
+                    reason="DEFORMOPT_EXPECT_SIMD=1 not set (.ci/run sets it on x86-64 Linux with AVX2, FMA and gcc)")
+def test_expected_simd_backend_is_active():
+    """Where the fast backend is expected, the checker's kernels and its first pass run on it
+    (a silent fallback to casadi would pass every other test, only slower)."""
+    import pathlib
+    import sysconfig
+
+    from test_feasibility import deform, robot_and_constants
+
+    assert _native.available(), "DEFORMOPT_EXPECT_SIMD=1 but the SIMD kernels are not available on this machine"
+    assert _native.casadi_tested(), f"casadi {ca.__version__} is outside CASADI_TESTED: the translator falls back"
+    robot, constants = robot_and_constants("scara")
+    checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
+    evaluators = (*checker._fused_evaluator(), checker._fused[2])
+    assert [ev.backend for ev in evaluators] == ["simd"] * 3
+    assert all(ev.kernel() is not None for ev in evaluators) and evaluators[0].kernel().has_check
+    assert checker._first_pass() is not None, "the compiled first pass (check_all) is not bound"
+    assert checker.check(deform("scara", np.array([0.05, -0.05]), np.array([0.6, -0.6]), 2)).accepted
+    if pathlib.Path(sysconfig.get_paths()["include"], "Python.h").exists():
+        assert _native.caller() is not None, "Python's headers are there but the kernel caller did not build"
 
 
 def test_switched_off_falls_back_to_casadi(monkeypatch):
