@@ -15,9 +15,21 @@ Rows: the per-interval graph alone on the K rows (pure arithmetic, one batch), t
 (``FeasibilityChecker.check``), the accept path (deform + check), and the ratios of the casadi
 routes to ``simd``.  Every backend's reports are compared with the ``simd`` ones (same verdicts,
 bounds equal to 1e-9 relative) before timing.
+
+The extension's library query and deformation products (``_native.helpers``: ``nearest``,
+``deform``) stay only if they shorten the whole accept path by at least 1.25x: the retarget
+accept path over the acceptance grid's direct accepts (``_accept_path.py``, as
+``bench_retarget``), with them and with their numpy routes (``DEFORMOPT_NATIVE_HELPERS=0``),
+each the better of two interleaved subprocess runs.
 """
 
 from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 
@@ -46,6 +58,25 @@ def _checker(robot, constants, dist, flags):
         feasibility._ENTRY_CACHE.clear()
         feasibility._ENTRY_CACHE.update(saved[2])
     return checker
+
+
+def _accept_path_helpers(quick: bool) -> dict:
+    """Per robot: the grid accept path's p50 (s, the median over goals) with the helpers and with
+    their numpy routes, each the better of two runs, interleaved so both see the same machine."""
+    from _retarget_grid import CASES
+
+    here = pathlib.Path(__file__).resolve().parent
+    got = {}
+    for name in CASES:
+        runs = {"1": [], "0": []}
+        for _ in range(2):
+            for mode in runs:
+                env = {**os.environ, "DEFORMOPT_NATIVE_HELPERS": mode, "PYTHONPATH": os.pathsep.join([str(here.parent / "src"), str(here)])}
+                cmd = [sys.executable, str(here / "_accept_path.py"), name, "quick" if quick else "full"]
+                done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, check=True)
+                runs[mode].append(float(np.median(json.loads(done.stdout.strip().splitlines()[-1])["p50s"])))
+        got[name] = (min(runs["1"]), min(runs["0"]))
+    return got
 
 
 def _cycle(fn, items):
@@ -97,4 +128,12 @@ def rows(quick: bool) -> list[dict]:
             for i, what in enumerate(("per-interval graph", f"check (K={k})", "accept path")):
                 out.append(dict(name=f"{name}: {what}, {backend} / simd", value=timed[backend][i] / timed["simd"][i], unit="x",
                                 goal=">= 2 to keep _native" if i == 1 and "O3" in backend else ""))
+    if _native.helpers() is None:
+        out.append(dict(name="accept path: no native helpers on this machine", value=float("nan"), unit="-", note="nothing to compare"))
+        return out
+    for name, (native, numpy_route) in _accept_path_helpers(quick).items():
+        what = f"{name}: retarget accept path (grid's direct accepts)"
+        out.append(dict(name=f"{what}, native nearest + deform", value=native * 1e6, unit="us p50"))
+        out.append(dict(name=f"{what}, numpy query + deformation", value=numpy_route * 1e6, unit="us p50"))
+        out.append(dict(name=f"{what}, numpy / native helpers", value=numpy_route / native, unit="x", goal=">= 1.25 to keep them"))
     return out
