@@ -7,7 +7,8 @@ preallocated numpy buffers of a fixed batch size to compiled code once and then 
 in and out.
 
 Backends, in order of preference with ``jit=True``: :mod:`deformopt._native` (the graph compiled
-for 4 rows per AVX2 instruction), casadi's JIT (the mapped function compiled with the system C
+for 4 rows per AVX2 instruction, where the machine, the compiler and the casadi version allow),
+casadi's JIT (the mapped function compiled with the system C
 compiler, buffers bound zero-copy with :meth:`casadi.Function.buffer`), and casadi's virtual
 machine; :attr:`RowEvaluator.backend` names the one in use.  All give the same numbers up to
 libm rounding (``tests/test_native.py``).
