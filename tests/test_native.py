@@ -101,7 +101,7 @@ def test_check_layout_is_generated_from_fused_layout(n):
     assert lay["terms"] == slice(1, lay["bound"].start) and lay["bound"].start == 1 + 5 * n and lay["q_hi"].stop == lay["size"]
     # the plan: matrices for m0, then 2, 3, 4 parts (4 parts x 4 each), then every column's joint
     m0 = 8
-    plan = {k: eval(re.search(rf"#define {k}\(m0\) \((.*)\)\n", text).group(1), {"m0": m0}) for k in ("PLAN_S2", "PLAN_S3", "PLAN_S4", "PLAN_TJ")}
+    plan = {k: 16 * m0 + int(c) for k, c in re.findall(r"#define (PLAN_\w+)\(m0\) \(16 \* \(m0\) \+ (\d+)\)\n", text)}
     assert plan == {"PLAN_S2": 16 * m0, "PLAN_S3": 16 * m0 + 32, "PLAN_S4": 16 * m0 + 80, "PLAN_TJ": 16 * m0 + 144}
     assert _native._check_defines(4 * n + 1, lay["size"] + 1) is None and _native._check_defines(4 * n, lay["size"]) is None
 
@@ -217,3 +217,35 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
     inf_t = t.copy()
     inf_t[5] = np.inf
     assert check(ctrl.shape[0], ctrl, inf_t, out, np.empty(2)) == 1 and (out == -7.0).all()
+
+
+def test_refine_plan_is_laid_out_as_check_c_reads_it():
+    """The checker's refinement plan holds, at the offsets generated for check.c (PLAN_*, from
+    REFINE_PARTS), the de Casteljau matrices for m0 and for every part count a round may cut
+    into, then each column's joint: the terms of joint j (fused_layout) are j's, the rest -1."""
+    from test_feasibility import robot_and_constants
+
+    from deformopt.bernstein import restriction_matrices
+    from deformopt.feasibility.bound import fused_layout
+
+    robot, constants = robot_and_constants("scara")
+    checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
+    n, m0 = robot.dof, 8
+    plan = checker._refine_plan(m0)
+    text = _native._plan_defines()
+    at = {k: 16 * m0 + int(c) for k, c in re.findall(r"#define (PLAN_\w+)\(m0\) \(16 \* \(m0\) \+ (\d+)\)\n", text)}
+    assert set(at) == {f"PLAN_S{p}" for p in _native.REFINE_PARTS} | {"PLAN_TJ"}
+
+    def cut(parts):
+        edges = np.arange(parts + 1) / parts
+        return restriction_matrices(3, edges[:-1], edges[1:]).reshape(-1, 4).ravel()
+
+    np.testing.assert_array_equal(plan[: 16 * m0], cut(m0))
+    for parts in _native.REFINE_PARTS:
+        np.testing.assert_array_equal(plan[at[f"PLAN_S{parts}"] : at[f"PLAN_S{parts}"] + 16 * parts], cut(parts))
+    lay = fused_layout(n)
+    tj = plan[at["PLAN_TJ"] :]
+    assert tj.size == lay["size"] == checker._fused[0].n_out
+    expected = np.full(lay["size"], -1.0)
+    expected[lay["terms"]] = np.tile(np.arange(n), 5)
+    np.testing.assert_array_equal(tj, expected)
