@@ -116,7 +116,7 @@ def _check_defines(n_vars: int, n_out: int) -> "str | None":
     :func:`deformopt.feasibility.bound.fused_layout`), else None (no ``check_all``)."""
     if n_vars < 5 or (n_vars - 1) % 4:
         return None
-    from .feasibility.bound import fused_layout  # the one row layout (here: bound.py imports this module)
+    from .feasibility.bound import fused_layout  # the one row layout (imported here: bound.py imports compiled, which imports this module)
 
     dof = (n_vars - 1) // 4
     lay = fused_layout(dof)
@@ -133,6 +133,7 @@ def _sources_digest() -> str:
     for path in sorted(NATIVE_DIR.glob("*.[ch]")):
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()
+
 
 _A = r"(a\d+)"
 # One casadi statement each (SX code generation writes one operation per statement).
