@@ -14,7 +14,7 @@ import numpy as np
 from .._validate import finite_array
 from ..compiled import RowEvaluator
 from ..errors import InputError
-from .bound import _compiled, _fused_function, _interval_function, _kernel_for, _piece_layout, _screen_function
+from .bound import fused_layout, _compiled, _fused_function, _interval_function, _kernel_for, _piece_layout, _screen_function
 from .constants import RobotConstants, _columns, _friction_params, compute_constants
 from .disturbance import DisturbanceBound, ErrorBounds, _disturbance_amplitude, _initial_error_bounds, _check_gains, _check_omega_dt, _forced, _initial_terms, _initial_terms_sampled, _period
 from .numeric import _Prepared, _StepByStep
@@ -413,7 +413,7 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         route names it)."""
         n = self.robot.dof
         kk = out.shape[0]
-        o = 1 + 5 * n
+        o = fused_layout(n)["bound"].start
         bound, limit = out[:, o : o + n], out[:, o + n : o + 2 * n]
         failing = out[:, 0] > 0
         if not (np.isfinite(bound[failing]).all() and np.isfinite(limit[failing]).all() and (bound > limit).any()):
@@ -449,7 +449,7 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         ``negated``: the kernel's -q_lo columns already hold q_lo."""
         n = self.robot.dof
         kk = out.shape[0]
-        o = 1 + 5 * n
+        o = fused_layout(n)["bound"].start
         terms = out[:, 1:o].reshape(kk, 5, n).transpose(1, 0, 2)
         # The kernel's (-q_lo, q_hi) as (K, dof, 2) ranges: a view of ``out``, which the report owns.
         if not negated:

@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._native import REFINE_PARTS
 from ..bernstein import restriction_matrices
 from ..models.robot import TorqueLimits
+from .bound import fused_layout
 from .numeric import _Prepared
 
 
 #: Pieces a failing piece is cut into per refinement round (fewer at the end, down to
-#: ``1 / max_subdivide`` of its interval).
-SPLIT = 4
+#: ``1 / max_subdivide`` of its interval): the largest of the compiled pass's cuts.
+SPLIT = max(REFINE_PARTS)
 
 
 def next_split(width: int, max_subdivide: int) -> int:
@@ -39,7 +41,7 @@ class _Refinement:
         terms): the limit at the interval's speed bound, and ``fail`` where a piece failed or the
         bound exceeds that limit (in place; returned).  The meaning of :func:`_interval_function`."""
         n = self.robot.dof
-        o = 1 + 5 * n
+        o = fused_layout(n)["bound"].start
         speed = out[:, o + 2 * n : o + 3 * n]
         if self._speed_dep:
             out[:, o + n : o + 2 * n] = TorqueLimits.upper(self._peak, self._stall, self._slope, speed)
@@ -80,11 +82,11 @@ class _Refinement:
         worst piece it is taken from (-1: the maximum over the pieces)."""
         plan = self._split_cache.get(("plan", m0))
         if plan is None:
-            for parts in (m0, 2, 3, 4):
+            for parts in (m0, *REFINE_PARTS):
                 self._cut(np.zeros((1, 4, 1)), parts)  # fills the matrix cache
             joint = np.full(self._fused[0].n_out, -1.0)
             joint[self._term_cols] = np.arange(self.robot.dof)[None, :]
-            plan = np.concatenate([self._split_cache[m].ravel() for m in (m0, 2, 3, 4)] + [joint])
+            plan = np.concatenate([self._split_cache[m].ravel() for m in (m0, *REFINE_PARTS)] + [joint])
             self._split_cache[("plan", m0)] = plan
         return plan
 
@@ -97,7 +99,7 @@ class _Refinement:
         """Per-interval rows from pieces of any widths, as :func:`_interval_function` reduces
         them: (the intervals, their rows)."""
         n = self.robot.dof
-        o = 1 + 5 * n
+        o = fused_layout(n)["bound"].start
         order = np.argsort(iv, kind="stable")
         iv, rows = iv[order], rows[order]
         first = np.empty(iv.size, dtype=bool)
@@ -131,7 +133,7 @@ class _Refinement:
         where every piece passes: the reduction's verdict, see :meth:`_interval_verdict`).
         """
         n = self.robot.dof
-        o = 1 + 5 * n
+        o = fused_layout(n)["bound"].start
         idx = np.flatnonzero(out[:, 0] > 0)
         m = SPLIT * self.subdivide
         if m > self.max_subdivide:
