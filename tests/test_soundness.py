@@ -265,3 +265,24 @@ def test_rate_enters_the_checker_bounds():
             assert np.array_equal(a, b)
             assert np.allclose(c, a * r[:, j])
         assert np.all(slow.u > cont.u)
+
+
+@pytest.mark.parametrize("name", ["planar3dof", "scara"])
+def test_intersample_estimate_is_an_order_dt_effect_small_against_delta(name):
+    """The measured intersample disturbance (what the proof leaves to the disturbance class) is
+    due to the sampling: it grows about tenfold from 1 kHz to 100 Hz, and at 1 kHz it is a small
+    share of the robot's documented delta (README, Guarantees)."""
+    from deformopt.simulate import intersample_disturbance
+
+    goals = {"planar3dof": ([0.0, 0.30, math.pi / 4], [-0.2, 0.45, 0.64]), "scara": ([0.8, 0.3], [0.4, 0.7])}
+    start, goal = goals[name]
+    est = {}
+    for rate in (1000.0, 100.0):
+        rt = Retargeter(name, settings=RetargetSettings(rate_hz=rate))
+        res = rt(start, goal, deadline=math.inf)
+        assert res.accepted, res.reason
+        est[rate] = intersample_disturbance(res)
+        assert est[rate].shape == (rt.robot.dof,) and np.all(np.isfinite(est[rate])) and np.all(est[rate] >= 0)
+    ratio = est[100.0].max() / est[1000.0].max()
+    assert 5.0 < ratio < 20.0, ratio
+    assert est[1000.0].max() < 0.1 * np.min(load_robot(name).disturbance.linf)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import weakref
 from dataclasses import dataclass, field
 from typing import Callable
@@ -48,6 +49,7 @@ __all__ = [
     "TorqueRatios",
     "torque_ratios",
     "worst_case_ratios",
+    "intersample_disturbance",
 ]
 
 log = logging.getLogger(__name__)
@@ -387,6 +389,35 @@ def worst_case_ratios(result, initial_error=None) -> TorqueRatios:
     worst = Disturbance.worst_case(result, t_peak, joint, direction)
     start = None if initial_error is None else worst_initial_error(result, t_peak, joint, direction, *initial_error)
     return torque_ratios(result, result.simulate(disturbance=worst, initial_error=start))
+
+
+def intersample_disturbance(result) -> np.ndarray:
+    """A measured estimate (not a bound) of what the sampled controller adds between its instants
+    on an accepted motion, as an equivalent joint-acceleration disturbance.
+
+    The torque proof covers the zero-order hold's effect on the error loop, but leaves two
+    ``O(dt)`` effects to the disturbance class: the reference acceleration changing within a
+    control period (the controller holds ``qdd_d(t_k)``) and the plant's ``M^-1 (tau - N)``
+    drifting within it (README, "Guarantees").  Run undisturbed, with the controller's own model
+    as the plant and no initial error, the closed loop's PD output ``u = kp e + kv ed`` is due to
+    them alone.  A disturbance ``|w_i| <= delta_i`` can drive ``|u_i|`` up to
+    ``(1 + 2 / e^2) delta_i``, so ``max |u_i| / (1 + 2 / e^2)`` is the smallest amplitude that
+    explains what the run shows.  Where it is not small against the checker's ``delta``, enlarge
+    ``delta`` by it (or use a faster controller).
+
+    Parameters
+    ----------
+    result : deformopt.retarget.RetargetResult
+        An accepted motion (its gains and ``rate_hz`` are used).
+
+    Returns
+    -------
+    numpy.ndarray, shape (dof,)
+        rad/s^2 per joint.
+    """
+    log = result.simulate(disturbance=Disturbance.bounded(np.zeros(result.robot.dof)))
+    u = result.gains.kp * log.error + result.gains.kv * log.error_rate
+    return np.abs(u).max(axis=0) / (1.0 + 2.0 * math.exp(-2.0))
 
 
 def linearised_worst_torque(result, time: float, joint: int, direction: float = 1.0) -> float:
