@@ -89,6 +89,9 @@ __all__ = [
     "SplineDeformer",
     "spline_deformation",
     "DeformedTrajectory",
+    "RetimedTrajectory",
+    "retime",
+    "retimed_durations",
 ]
 
 logger = logging.getLogger(__name__)
@@ -1021,6 +1024,158 @@ class DeformedTrajectory:
             t = np.append(t, t1)
         x, xd, xdd = self.evaluate(t)
         return t, x, xd, xdd
+
+
+def retimed_durations(h, rates) -> np.ndarray:
+    """The interval durations of :func:`retime`: ``h_k / L(r_k, r_{k+1})``, ``L`` the logarithmic
+    mean ``(b - a) / ln(b / a)`` (the time the rate linear in path time takes over the interval).
+
+    Parameters
+    ----------
+    h : array_like, shape (K,)
+        The source's interval durations (s).
+    rates : array_like, shape (K + 1,)
+        Positive path rates at the grid points.
+    """
+    h = np.asarray(h, dtype=float)
+    r = np.asarray(rates, dtype=float)
+    a, b = r[:-1], r[1:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = (b - a) / (np.log(b) - np.log(a))
+    return h / np.where(np.abs(b - a) <= 1e-12 * a, a, m)
+
+
+@dataclass(frozen=True, eq=False)
+class RetimedTrajectory:
+    """A trajectory retimed non-uniformly along its path (:func:`retime`): piecewise cubic on
+    its own grid, C1, with the same interface as :class:`DeformedTrajectory` for the check
+    and the executor (``t_grid``, ``ctrl``, the bounds, :meth:`evaluate`, :meth:`sample`).
+
+    What the checker bounds is what :meth:`evaluate` returns: the cubic Bezier pieces
+    ``ctrl`` on ``t_grid``, velocity and acceleration their time derivatives.
+
+    Attributes
+    ----------
+    t_grid : numpy.ndarray, shape (K + 1,)
+        The grid in s (one interval per interval of the source).
+    ctrl : numpy.ndarray, shape (K, 4, dim)
+        Bezier control points of each interval (task units).
+    rates : numpy.ndarray, shape (K + 1,)
+        The path rates ``dtau / dt`` at the grid points (1: the source's speed there).
+    source : DeformedTrajectory or RetimedTrajectory
+        The trajectory retimed.
+    time_scale : float
+        ``duration / source duration`` times the source's own ``time_scale``: the mean
+        time scale (for a uniform retiming the time scale itself).
+    """
+
+    t_grid: np.ndarray
+    ctrl: np.ndarray
+    rates: np.ndarray
+    source: object = field(repr=False)
+    time_scale: float = 1.0
+
+    @functools.cached_property
+    def _h(self) -> np.ndarray:
+        return np.diff(self.t_grid)
+
+    @functools.cached_property
+    def _vel(self) -> np.ndarray:
+        """Velocity control points per interval, (K, 3, dim), units/s."""
+        return derivative_control_points(self.ctrl, 1, self._h)
+
+    @functools.cached_property
+    def _acc(self) -> np.ndarray:
+        """Acceleration control points per interval, (K, 2, dim), units/s^2."""
+        return derivative_control_points(self.ctrl, 2, self._h)
+
+    @functools.cached_property
+    def xd_bound(self) -> np.ndarray:
+        """Upper bound of ``||xd||_2`` on each interval, (K,): the control points' largest norm."""
+        return _norm_rows(self._vel)
+
+    @functools.cached_property
+    def xdd_bound(self) -> np.ndarray:
+        """Upper bound of ``||xdd||_2`` on each interval, (K,) (exact: the acceleration is linear)."""
+        return _norm_rows(self._acc)
+
+    @functools.cached_property
+    def xd_bound_axis(self) -> np.ndarray:
+        """Exact per-axis ``max |xd_i|`` on each interval, (K, dim)."""
+        return quadratic_abs_max(self._vel)
+
+    @functools.cached_property
+    def xdd_bound_axis(self) -> np.ndarray:
+        """Exact per-axis ``max |xdd_i|`` on each interval, (K, dim)."""
+        return np.abs(self._acc).max(axis=1)
+
+    @functools.cached_property
+    def x_range(self) -> np.ndarray:
+        """Lower/upper bounds of each coordinate on each interval, (K, dim, 2): the control points' hull."""
+        return np.stack([self.ctrl.min(axis=1), self.ctrl.max(axis=1)], axis=-1)
+
+    @property
+    def duration(self) -> float:
+        """Motion time in s."""
+        return float(self.t_grid[-1] - self.t_grid[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.ctrl.shape[2])
+
+    @property
+    def n_intervals(self) -> int:
+        return int(self.ctrl.shape[0])
+
+    _locate = DeformedTrajectory._locate
+    _cubic = staticmethod(DeformedTrajectory._cubic)
+    sample = DeformedTrajectory.sample
+
+    def evaluate(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration at times ``t`` (M,) inside the motion: each (M, dim)."""
+        k, u, h = self._locate(t, self.t_grid)
+        return self._cubic(self.ctrl[k], u, h)
+
+
+def retime(trajectory, rates) -> RetimedTrajectory:
+    """The trajectory moved along its own path at the path rates ``rates`` (a time warp).
+
+    The path is the source's ``x(tau)`` (piecewise cubic on ``t_grid``, C1).  The warp
+    ``tau(t)`` has the rate ``r = dtau / dt`` linear in ``tau`` between grid points, through
+    ``rates[j]`` at grid point ``j``, so interval ``k`` lasts ``h_k / L(r_k, r_{k+1})`` (``L`` the
+    logarithmic mean).  Each interval becomes the cubic Hermite piece through the warped
+    motion's grid states: the source's position at the grid point and its velocity times
+    ``r_j`` (the grid points' positions are kept, the path between them is the Hermite cubic's,
+    equal to the source's where the rate is constant: uniform rates ``1 / sigma`` give the
+    source slowed uniformly by ``sigma``).  The result is C1 (one velocity per grid point) and
+    its boundary velocities are the source's times ``rates[0]`` and ``rates[-1]``: rates 1 at
+    the ends keep them.
+
+    Parameters
+    ----------
+    trajectory : DeformedTrajectory or RetimedTrajectory
+        Anything with ``t_grid`` (K + 1,) and ``ctrl`` (K, 4, dim), C1.
+    rates : array_like, shape (K + 1,)
+        Positive path rates at the grid points.
+
+    Returns
+    -------
+    RetimedTrajectory
+    """
+    t = np.asarray(trajectory.t_grid, dtype=float)
+    c = np.asarray(trajectory.ctrl, dtype=float)
+    r = finite_array("rates", rates, shape=(t.size,))
+    if not r.min() > 0:
+        raise InputError(f"rates must be positive, got min {r.min()}")
+    h = np.diff(t)
+    # The source's velocity at each grid point (its right piece; the last point's left one).
+    v = np.concatenate([3.0 * (c[:, 1] - c[:, 0]) / h[:, None], 3.0 * (c[-1:, 3] - c[-1:, 2]) / h[-1:, None]])
+    v = v * r[:, None]
+    h_new = retimed_durations(h, r)
+    ctrl = hermite_to_bezier(c[:, 0], v[:-1], c[:, 3], v[1:], h_new)
+    t_new = t[0] + np.concatenate([[0.0], np.cumsum(h_new)])
+    scale = float(getattr(trajectory, "time_scale", 1.0)) * (t_new[-1] - t_new[0]) / (t[-1] - t[0])
+    return RetimedTrajectory(t_grid=t_new, ctrl=ctrl, rates=r, source=trajectory, time_scale=scale)
 
 
 def _norm_rows(a: np.ndarray) -> np.ndarray:
