@@ -1,4 +1,5 @@
-"""retarget(): the deadline, the duration search (a slower feasible motion) and odd requests."""
+"""retarget(): the deadline, the duration search (a slower feasible motion), its retiming along
+the path, and odd requests."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from deformopt.errors import InputError
+from deformopt.lte import RetimedTrajectory, retime
 from deformopt.retarget import FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 
 START = np.array([0.8, 0.3])
@@ -30,7 +32,14 @@ def _closed_loop_inside_limits(res):
         assert not log.saturated.any()
 
 
-def test_a_too_fast_goal_passes_at_the_shortest_time_scale_and_is_sound(scara):
+@pytest.fixture(scope="module")
+def uniform(scara):
+    """The chain without the retiming: the duration search's own result."""
+    return Retargeter(scara.library, settings=RetargetSettings(deadline=None, order=("direct", "slower", "next_entry", "segments", "retune")))
+
+
+def test_a_too_fast_goal_passes_at_the_shortest_time_scale_and_is_sound(uniform):
+    scara = uniform
     at_entry = Retargeter(scara.library, settings=RetargetSettings(order=("direct", "next_entry"), deadline=None))(START, TOO_FAST)
     assert not at_entry.accepted and at_entry.feasible_duration is None  # no entry passes at its own duration
     res = scara(START, TOO_FAST)
@@ -83,6 +92,89 @@ def test_allow_slower_false_never_returns_a_longer_motion(scara):
     assert not capped.accepted and "beyond max_duration" in capped.reason
     with pytest.raises(InputError, match="max_duration"):
         scara(START, TOO_FAST, duration=2.0, allow_slower=True)
+
+
+def test_retime_at_a_constant_rate_is_the_uniform_time_scale(scara):
+    """Rates 1 / sigma everywhere give the motion slowed uniformly by sigma (the deformation of a
+    rest-to-rest request at sigma times the duration), to rounding."""
+    states = np.array([START, TOO_FAST, np.zeros(2), np.zeros(2)])
+    at2, at3 = (scara.deformer(0).deform_states(states, d) for d in (2.0, 3.0))
+    slowed = retime(at2, np.full(at2.t_grid.size, 1.0 / 1.5))
+    np.testing.assert_allclose(slowed.t_grid, at3.t_grid, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(slowed.ctrl, at3.ctrl, rtol=0, atol=1e-12)
+    t = 0.5 * (at3.t_grid[1:] + at3.t_grid[:-1])
+    for mine, theirs in zip(slowed.evaluate(t), at3.evaluate(t)):
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-9)
+    assert slowed.time_scale == pytest.approx(at3.time_scale)
+    np.testing.assert_allclose(slowed.x_range, at3.x_range, atol=1e-12)
+
+
+def test_retime_keeps_the_grid_states_and_is_c1(scara):
+    """Positions at the grid points are the source's, velocities the source's times the rate;
+    the velocity is continuous at every grid point (one per point), the acceleration is the
+    derivative of the velocity; the bounds bound what evaluate returns."""
+    states = np.array([START, TOO_FAST, np.zeros(2), np.array([0.0, 0.2])])
+    src = scara.deformer(0).deform_states(states, 2.5)
+    rates = 1.0 + 0.6 * np.sin(np.linspace(0.0, math.pi, src.t_grid.size))
+    rates[0] = rates[-1] = 1.0
+    out = retime(src, rates)
+    assert isinstance(out, RetimedTrajectory) and out.n_intervals == src.n_intervals
+    x_src, xd_src, _ = src.evaluate(src.t_grid)
+    x, xd, xdd = out.evaluate(out.t_grid)
+    np.testing.assert_allclose(x, x_src, atol=1e-12)
+    np.testing.assert_allclose(xd, xd_src * rates[:, None], atol=1e-9)
+    np.testing.assert_allclose(xd[[0, -1]], states[2:], atol=1e-12)  # the boundary velocities asked for
+    assert out.duration < src.duration  # faster in the middle
+    eps = 1e-9
+    left = out.evaluate(out.t_grid[1:-1] - eps)[1]
+    right = out.evaluate(out.t_grid[1:-1] + eps)[1]
+    np.testing.assert_allclose(left, right, atol=1e-6)
+    t = np.linspace(0.0, out.duration, 2001)
+    x, xd, xdd = out.evaluate(t)
+    k = np.clip(np.searchsorted(out.t_grid, t, side="right") - 1, 0, out.n_intervals - 1)
+    assert np.all(np.linalg.norm(xd, axis=1) <= out.xd_bound[k] + 1e-9)
+    assert np.all(np.linalg.norm(xdd, axis=1) <= out.xdd_bound[k] + 1e-9)
+    assert np.all((x >= out.x_range[k, :, 0] - 1e-12) & (x <= out.x_range[k, :, 1] + 1e-12))
+    num = np.gradient(xd, t, axis=0)  # the acceleration is the velocity's derivative
+    inner = (np.abs(t[:, None] - out.t_grid[None, :]).min(axis=1) > 2 * (t[1] - t[0]))
+    np.testing.assert_allclose(num[inner], xdd[inner], rtol=0, atol=1e-3 * np.abs(xdd).max())
+
+
+@pytest.mark.parametrize("goal_vel", [np.zeros(2), np.array([0.0, 0.2])])
+def test_a_too_fast_goal_retimed_is_shorter_exact_at_its_ends_and_sound(scara, uniform, goal_vel):
+    """The default chain retimes the duration search's motion: shorter than the uniform time
+    scale found, the requested boundary states exactly, a whole number of controller periods,
+    the returned motion passes the same check again, and its closed loop stays inside the
+    torque limits under the assumed disturbance."""
+    res = scara(START, TOO_FAST, goal_vel=goal_vel)
+    plain = uniform(START, TOO_FAST, goal_vel=goal_vel)
+    assert res.accepted and plain.accepted and res.entry == plain.entry
+    assert res.fallbacks[-1].kind is FallbackKind.RETIME and isinstance(res.trajectory, RetimedTrajectory)
+    assert "retimed along its path" in res.reason
+    assert res.duration < plain.duration and res.feasible_duration == pytest.approx(res.duration, rel=1e-12)
+    entry_duration = scara.library[res.entry].duration
+    assert res.time_scale == pytest.approx(res.duration / entry_duration, rel=1e-12)
+    periods = res.duration * scara.settings.rate_hz
+    assert abs(periods - round(periods)) < 1e-6
+    x, xd, _ = res.trajectory.evaluate([0.0, res.duration])
+    np.testing.assert_allclose(x, [START, TOO_FAST], atol=1e-12)
+    np.testing.assert_allclose(xd, [np.zeros(2), goal_vel], atol=1e-12)
+    np.testing.assert_allclose(res.x[[0, -1]], [START, TOO_FAST], atol=1e-12)
+    again = scara.checker.check(res.trajectory)
+    assert again.accepted and np.array_equal(again.bound, res.report.bound)
+    retimes = [f for f in res.fallbacks if f.kind is FallbackKind.RETIME]
+    assert 1 <= len(retimes) <= scara.settings.retime_checks
+    assert min(f.time_scale for f in retimes if f.accepted) == pytest.approx(res.time_scale)
+    _closed_loop_inside_limits(res)
+
+
+def test_a_retimed_motion_is_never_shorter_than_a_requested_duration(scara):
+    """With a requested duration and allow_slower, the retiming may not return a motion faster
+    than the request (it asked for no faster one): its duration is at least the requested one."""
+    for duration in (2.0, 2.4):
+        res = scara(START, TOO_FAST, duration=duration, allow_slower=True, max_duration=10.0)
+        assert res.accepted and res.duration >= duration - 1e-12
+        assert res.time_scale == pytest.approx(res.duration / duration, rel=1e-12)
 
 
 def test_a_deadline_that_is_hit_gives_a_reject_naming_it(scara):
@@ -177,13 +269,19 @@ def test_a_coarse_pass_is_the_full_checks_verdict_and_bounds(scara):
     assert compared >= 5
 
 
-def test_a_slowed_motion_with_a_goal_velocity_is_sound_to_its_last_control_instant(scara):
+def test_a_slowed_motion_with_a_goal_velocity_is_sound_to_its_last_control_instant(scara, uniform):
     """A slowed duration is a whole number of periods, but the simulator's clock (dt * k) and the
     sampler's (k / rate) may differ by an ulp at the end: the last instant is still the motion's
-    (the reference must not drop to zero velocity there)."""
-    res = scara(START, [np.linspace(-0.55, 0.9, 12)[3], 0.3], goal_vel=[0.0, 0.2])  # a grid goal of the benchmark
+    (the reference must not drop to zero velocity there).  The same for its retiming (here
+    shorter than the entry's duration: faster where the uniformly slowed motion had room)."""
+    goal = [np.linspace(-0.55, 0.9, 12)[3], 0.3]  # a grid goal of the benchmark
+    res = uniform(START, goal, goal_vel=[0.0, 0.2])
     assert res.accepted and res.time_scale > 1.0
     _closed_loop_inside_limits(res)
+    retimed = scara(START, goal, goal_vel=[0.0, 0.2])
+    assert retimed.accepted and retimed.fallbacks[-1].kind is FallbackKind.RETIME and retimed.duration < res.duration
+    np.testing.assert_allclose(retimed.xd[-1], [0.0, 0.2], atol=1e-12)
+    _closed_loop_inside_limits(retimed)
 
 
 def _soft_planar():

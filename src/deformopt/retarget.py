@@ -11,6 +11,8 @@ a chain of steps whose order is data (:attr:`RetargetSettings.order`, a tuple of
 * ``NEXT_ENTRY``: the same for the next nearest entries;
 * ``SLOWER``: the shortest time scale ``sigma >= 1`` at which an entry passes (a search over
   the duration, see :class:`RetargetSettings`);
+* ``RETIME``: that slower motion retimed along its path, faster where its torque bound leaves
+  room and slower where it does not (:func:`deformopt.lte.retime`), each retiming checked;
 * ``SEGMENTS``: the failing intervals re-bounded on finer Bernstein pieces (de Casteljau
   subdivision: tighter bounds, more computation);
 * ``RETUNE``: minimax re-tuning of the PD gains (:func:`deformopt.tuning.retune`);
@@ -83,6 +85,7 @@ class FallbackKind(enum.Enum):
     DIRECT = "direct"  # deform the nearest entry and check with the given gains
     NEXT_ENTRY = "next_entry"  # another library entry, at the same duration
     SLOWER = "slower"  # one probe of the duration search: the entry at sigma x its duration
+    RETIME = "retime"  # one non-uniform retiming of the slower motion along its path, checked
     SEGMENTS = "segments"  # more segments: failing intervals re-bounded on finer pieces
     RETUNE = "retune"  # minimax re-tuning of the PD gains
     RESOLVE = "resolve"  # opt-in: a DirCol re-solve warm-started from the nearest entry
@@ -94,8 +97,10 @@ class FallbackKind(enum.Enum):
 #: deformations crossing a joint limit), the duration search on the SCARA (most of its failures
 #: are too fast for the drives), then finer pieces, then re-tuning.  At the default deadline the
 #: two orders miss about as many goals with 12 entries, but with more entries the next entries
-#: use up the SCARA's time before its search, so the search comes first.
-DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE, FallbackKind.RESOLVE)
+#: use up the SCARA's time before its search, so the search comes first.  The retiming of the
+#: search's motion follows it (it only shortens a motion already found).
+DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
+                 FallbackKind.RESOLVE)
 
 
 class RetargetStatus(enum.Enum):
@@ -202,6 +207,22 @@ class RetargetSettings:
         interval (default 8): a probe that fails costs a fraction of a fully refined failing
         check, and one that passes is sound all the same (it may end a few per cent above the
         duration the full refinement would pass).
+    retime_checks : int
+        The most checks of the ``RETIME`` step (default 8).  A uniformly slowed motion is as slow
+        everywhere as its worst interval needs; the retiming moves it along the same path at a
+        rate that varies, from the duration search's motion and its passing report: each
+        interval's rate is set where the report's terms, scaled as the time scale acts on them
+        (the inertial and Coriolis terms as ``1 / sigma^2``, the speed-dependent limits with
+        the joint speeds), put its bound at ``retime_target`` of its limit; the rates are
+        smoothed (their logarithm changes by at most ``2 retime_gamma a / v`` per second of
+        path time, ``a`` and ``v`` the motion's largest acceleration and speed bounds), the
+        motion retimed (:func:`deformopt.lte.retime`) and checked.  A retiming that fails is
+        tried again halfway, then a quarter of the way, from the last passing one; a pass
+        becomes the start of the next.  Rates at the ends are kept where the boundary
+        velocity is not zero (so it stays the requested one), and the duration is a whole
+        number of controller periods.  What is returned passed the same check as any motion.
+    retime_target, retime_gamma : float
+        See ``retime_checks`` (defaults 0.99 and 2).
     max_time_scale : float
         The library's time scaling honours durations from ``1 / max_time_scale`` of its
         shortest entry to ``max_time_scale`` times its longest (default 20); a request outside
@@ -271,6 +292,9 @@ class RetargetSettings:
     max_duration: float | None = None
     slower_tolerance: float = 0.02
     search_pieces: int = 8
+    retime_checks: int = 8
+    retime_target: float = 0.99
+    retime_gamma: float = 2.0
     max_time_scale: float = 20.0
     entries: int = 12
     retune: bool = True
@@ -300,6 +324,8 @@ class RetargetSettings:
             duration_value(self.max_duration, "max_duration")
         if not (isinstance(self.slower_tolerance, numbers.Real) and 0 < self.slower_tolerance <= 0.5):
             raise InputError(f"slower_tolerance must be in (0, 0.5], got {self.slower_tolerance!r}")
+        if int(self.retime_checks) < 0 or not (0 < self.retime_target <= 1) or not (self.retime_gamma > 0):
+            raise InputError(f"need retime_checks >= 0, 0 < retime_target <= 1, retime_gamma > 0; got {self.retime_checks}, {self.retime_target}, {self.retime_gamma}")
         if not (isinstance(self.max_time_scale, numbers.Real) and 1 < self.max_time_scale < 1e6):
             raise InputError(f"max_time_scale must be in (1, 1e6), got {self.max_time_scale!r}")
         if int(self.entries) < 1:
@@ -325,8 +351,9 @@ class RetargetResult:
     reason : str
         Why it was accepted (which step) or rejected (with the dominating term; for a deadline,
         how far the search got).
-    trajectory : deformopt.lte.DeformedTrajectory or None
-        The accepted task-space trajectory, evaluable at any time; ``None`` when rejected.
+    trajectory : deformopt.lte.DeformedTrajectory, deformopt.lte.RetimedTrajectory or None
+        The accepted task-space trajectory, evaluable at any time (retimed when the ``RETIME``
+        step shortened a slower motion); ``None`` when rejected.
     gains : GainSet
         The gains to run the motion with (re-tuned if that was needed).
     disturbance : deformopt.feasibility.DisturbanceBound
@@ -345,7 +372,8 @@ class RetargetResult:
     status : RetargetStatus
     time_scale : float
         The accepted motion's duration over the requested one (the entry's when no duration
-        was requested): 1 unless the request was slowed down.
+        was requested): 1 unless the request was slowed down (for a retimed motion the mean
+        time scale).
     feasible_duration : float or None, s
         The shortest duration found to pass (within ``RetargetSettings.slower_tolerance``),
         also when it was not accepted (slowing down not allowed, or beyond ``max_duration``);
@@ -765,6 +793,7 @@ class Retargeter:
             FallbackKind.DIRECT: self._direct_units,
             FallbackKind.NEXT_ENTRY: self._next_entry_units,
             FallbackKind.SLOWER: self._slower_units,
+            FallbackKind.RETIME: self._retime_units,
             FallbackKind.SEGMENTS: self._segments_units,
             FallbackKind.RETUNE: self._retune_units,
             FallbackKind.RESOLVE: self._resolve_units,
@@ -1027,8 +1056,25 @@ class Retargeter:
                     yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
                 if fine.found:
                     self._found_slower(call, tried, base, fine)
-            yield (FallbackKind.SLOWER, False), functools.partial(self._slower_result, call)
+            if FallbackKind.RETIME not in st.order:  # else the retiming ends with the result
+                yield (FallbackKind.SLOWER, False), functools.partial(self._slower_result, call)
             return  # found (and not accepted): another entry is not searched
+
+    def _retime_units(self, call):
+        """Retimings of the duration search's motion along its path (``retime_checks`` at most,
+        see :class:`RetargetSettings`), then the slower motion found, if it may be returned."""
+        st = self.settings
+        if call.slower is None:
+            return
+        found, entry, deformed, report, hi, _ = call.slower
+        ends = (bool(call.states[2].any()), bool(call.states[3].any()))  # a non-zero boundary velocity keeps its rate
+        state = _Retiming(deformed, report, self.robot, st.retime_target, st.retime_gamma, 1.0 / st.rate_hz, ends, call.duration)
+        base = call.duration if call.duration is not None else self._entry_duration(entry)  # what the time scales are relative to
+        for _ in range(int(st.retime_checks)):
+            if state.done:
+                break
+            yield (FallbackKind.RETIME, False), functools.partial(self._retime_probe, call, entry, base, state)
+        yield (FallbackKind.RETIME, False), functools.partial(self._slower_result, call)
 
     def _resolve_units(self, call):
         if self._resolver is not None and call.candidates:
@@ -1157,23 +1203,53 @@ class Retargeter:
 
     def _found_slower(self, call, tried, base, search) -> None:
         """Keep the shortest passing duration found so far (the call's feasible duration)."""
-        found = float(search.hi_deformed.duration)
+        self._keep_slower(call, tried.entry, search.hi_deformed, search.hi_report, search.hi, False)
+
+    @staticmethod
+    def _keep_slower(call, entry, deformed, report, scale, retimed) -> None:
+        found = float(deformed.duration)
         if call.feasible_duration is None or found < call.feasible_duration:
-            call.feasible_duration, call.feasible_entry = found, tried.entry
-            call.slower = (found, tried.entry, search.hi_deformed, search.hi_report, search.hi)
+            call.feasible_duration, call.feasible_entry = found, entry
+            call.slower = (found, entry, deformed, report, scale, retimed)
+
+    def _retime_probe(self, call, entry, base, state):
+        """One retiming of the slower motion (:class:`_Retiming`), checked like any motion."""
+        a = time.perf_counter()
+        retimed = state.next()
+        b = time.perf_counter()
+        report = self.checker.check(retimed)
+        c = time.perf_counter()
+        call.spent_deform += b - a
+        call.spent_check += c - b
+        scale = retimed.duration / base
+        passed = self._attempt(call, FallbackKind.RETIME, entry, retimed, report, self.checker.max_subdivide, c - a, scale, exact_speeds=False)[0]
+        if passed:
+            self._keep_slower(call, entry, retimed, report, scale, True)
+        state.update(passed, report)
+        return None
 
     def _slower_result(self, call) -> "RetargetResult | None":
         """The slower motion found, accepted when the request allows it (else None)."""
         if call.slower is None:
             return None
-        found, entry, deformed, report, hi = call.slower
-        allowed = (call.duration is None or call.allow_slower) and (call.max_duration is None or found <= call.max_duration)
+        found, entry, deformed, report, hi, retimed = call.slower
+        # A retiming may pass at the requested duration itself (it is then no slower: it is
+        # returned whether slowing down is allowed or not).
+        at_request = call.duration is not None and found <= call.duration * (1.0 + 1e-12)
+        allowed = at_request or ((call.duration is None or call.allow_slower) and (call.max_duration is None or found <= call.max_duration))
         if not allowed:
             return None
-        ratio = found / call.duration if call.duration is not None else hi
+        ratio = 1.0 if at_request else found / call.duration if call.duration is not None else hi
         of = "the requested duration" if call.duration is not None else f"entry {entry}'s duration"
-        why = (f"accepted slower: {found:.4g} s, {ratio:.3f}x {of} (the shortest passing time scale found, within "
-               f"{100 * self.settings.slower_tolerance:g} %)")
+        if at_request:
+            why = ("accepted retimed at the requested duration: the motion moves along its path faster where the torque bound "
+                   "left room and slower where it did not (uniformly timed, it is too fast)")
+        elif retimed:
+            why = (f"accepted retimed: {found:.4g} s, {ratio:.3f}x {of}: the shortest passing uniform time scale found, retimed "
+                   "along its path (faster where the torque bound left room, slower where it did not)")
+        else:
+            why = (f"accepted slower: {found:.4g} s, {ratio:.3f}x {of} (the shortest passing time scale found, within "
+                   f"{100 * self.settings.slower_tolerance:g} %)")
         if call.stopped is not None or call.skipped:
             why += "; the deadline ended the search before the last refinement"
         return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, entry, time_scale=ratio)
@@ -1377,6 +1453,115 @@ class _ScaleSearch:
         root = math.sqrt(b / (1.0 - a))
         guess = root * (1.0 + eps) if hi / root > (1.0 + eps) ** 1.5 else root / (1.0 + eps)
         return guess if lo * (1.0 + eps / 4) < guess < hi / (1.0 + eps / 4) else mid
+
+
+class _Retiming:
+    """The ``RETIME`` step's state: path rates (squared, ``b``) at the grid points of a passing
+    motion ``base``, relative to it, improved one checked retiming at a time.
+
+    A proposal sets each interval's rate where the passing report's terms, scaled by the
+    squared rate ``rho`` as a time scale acts on them (inertial and Coriolis terms ``x rho``,
+    the others kept, the speed-dependent limit at the joint speed bound ``x sqrt(rho)``, the
+    joint speeds within their caps), put its bound at ``target`` of its limit (``rho`` in
+    [1/4, 4] per proposal); a grid point takes the smaller of its intervals' rates, and the
+    rates are smoothed (``log b`` changes by at most ``2 gamma a / v`` per second of path time,
+    forward and backward).  A proposal that fails is retried at half and a quarter of the way
+    (in ``log b``) from the last passing rates; a pass that shortens the motion becomes the
+    start of the next proposal; the step ends when none of the three passes, or one passes
+    without shortening the motion by 0.1 %.  The terms of
+    intervals that passed unrefined overstate their bound, so the proposal is cautious there.
+    """
+
+    LAMBDAS = (1.0, 0.5, 0.25)
+
+    def __init__(self, base, report, robot, target: float, gamma: float, period: float, fixed_ends: tuple, shortest=None):
+        self.base, self.target, self.period, self.fixed = base, target, period, fixed_ends
+        self.shortest = 0.0 if shortest is None else float(shortest)  # a requested duration: never shorter
+        self.h = np.diff(np.asarray(base.t_grid, float))
+        xd, xdd = np.asarray(base.xd_bound, float), np.asarray(base.xdd_bound, float)
+        self.alpha = gamma * float(xdd.max()) / max(float(xd.max()), 1e-12)
+        tl = robot.limits.torque
+        self.box = tl.type == "box"
+        self.limits = (np.asarray(tl.max, float),) if self.box else (np.asarray(tl.peak, float), np.asarray(tl.stall, float), np.asarray(tl.slope, float))
+        self.cap = _joint_thresholds(robot, 0.0)[0]
+        self.b_pass = np.ones(self.h.size + 1)
+        self.duration = float(base.duration)
+        self.lam, self.done = 0, False
+        self._propose(report)
+
+    def _squared_rates(self, report) -> np.ndarray:
+        """Per interval, the squared rate (relative to the passing motion) that puts the bound at
+        ``target`` of its limit under the time-scale model of the report's terms, (K,)."""
+        terms = np.asarray(report.terms, float)
+        bound = np.asarray(report.bound, float)
+        total = terms.sum(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gain = np.where(total > 0, bound / total, 1.0)  # the bound over its terms (the torque gain)
+            v = (terms[0] + terms[2]) * gain  # inertial and Coriolis: x rho
+            f = (terms[1] + terms[3] + terms[4]) * gain  # feedback, gravity, friction: kept
+            t = self.target
+            w = np.asarray(report.joint_speed, float)
+            if self.box:
+                rho = (t * self.limits[0] - f) / v
+            else:  # |tau| <= min(peak, stall - slope qd) (TorqueLimits.upper) with qd = w sqrt(rho)
+                peak, stall, slope = self.limits
+                bq = t * slope * w
+                y = (-bq + np.sqrt(bq * bq + 4.0 * v * (t * stall - f))) / (2.0 * v)
+                rho = np.minimum((t * peak - f) / v, np.where(y > 0, y * y, 0.0))
+            rho = np.minimum(rho, np.where(w > 0, (0.999 * self.cap / w) ** 2, np.inf))
+        rho = np.where(np.isfinite(bound) & ~np.isnan(rho), rho, 0.25)
+        return np.clip(rho.min(axis=1), 0.25, 4.0)
+
+    def _propose(self, report) -> None:
+        b = self.b_pass
+        inner = 0.5 * (b[:-1] + b[1:]) * self._squared_rates(report)
+        prop = np.minimum(np.r_[inner[0], inner], np.r_[inner, inner[-1]])
+        grow = np.exp(2.0 * self.alpha * self.h)
+        first, last = self.fixed
+        if first:
+            prop[0] = 1.0
+        if last:
+            prop[-1] = 1.0
+        for j in range(1, prop.size):
+            prop[j] = min(prop[j], prop[j - 1] * grow[j - 1])
+        for j in range(prop.size - 2, -1, -1):
+            prop[j] = min(prop[j], prop[j + 1] * grow[j])
+        if first:
+            prop[0] = 1.0
+        if last:
+            prop[-1] = 1.0
+        self.prop = prop
+
+    def next(self):
+        """The next retiming to check: a whole number of controller periods long, and not
+        shorter than a requested duration."""
+        from .lte import retime, retimed_durations
+
+        lam = self.LAMBDAS[self.lam]
+        r = np.sqrt(self.b_pass ** (1.0 - lam) * self.prop**lam)
+        free = np.ones(r.size, bool)
+        free[0], free[-1] = not self.fixed[0], not self.fixed[1]
+        for _ in range(40):  # scale the free rates until the duration is whole periods (the fixed ones keep theirs)
+            d = float(retimed_durations(self.h, r).sum())
+            want = math.ceil(max(d, self.shortest) / self.period - 1e-9) * self.period
+            if abs(d - want) <= 1e-14 * want:
+                break
+            r = np.where(free, r * d / want, r)
+        self._r = r
+        self.retimed = retime(self.base, r)
+        return self.retimed
+
+    def update(self, passed: bool, report) -> None:
+        b = self._r**2
+        d = float(self.retimed.duration)
+        if passed and d < self.duration * (1.0 - 1e-3):
+            self.b_pass, self.duration, self.lam = b, d, 0
+            self._propose(report)
+            return
+        self.lam += 1
+        # Done when none of the three passes, or when one passes without shortening the motion
+        # (the model has nothing left to give).
+        self.done = passed or self.lam >= len(self.LAMBDAS)
 
 
 @functools.lru_cache(maxsize=4)
