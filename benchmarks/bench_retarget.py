@@ -35,6 +35,7 @@ import numpy as np
 
 from deformopt import collocation
 from deformopt.errors import DeformoptError
+from deformopt.lte import RetimedTrajectory
 from deformopt.retarget import DEFAULT_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 from deformopt.simulate import Disturbance
 
@@ -131,6 +132,12 @@ def _order_study(rt, failed: list) -> list:
             cost.append(sum(f.seconds for f in r.fallbacks if f.kind is kind))
         out.append((kind, got, len(failed), float(np.mean(cost)) * 1e3 if cost else float("nan")))
     return out
+
+
+def _slowed(r) -> bool:
+    """An accepted motion the chain slowed down: by the duration search, retimed or not (a
+    retimed motion may end up shorter than its entry's duration)."""
+    return bool(r.accepted and r.fallbacks and r.fallbacks[-1].kind in (FallbackKind.SLOWER, FallbackKind.RETIME))
 
 
 def _best_time_scaled(rt, goals, oracle, slowed: list, entries: int) -> list:
@@ -236,8 +243,8 @@ def rows(quick: bool) -> list[dict]:
         missed = [i for i in feasible if not results[i].accepted]
         out.append({"name": f"{name}: misses: oracle-feasible goals not accepted", "value": 100.0 * len(missed) / max(len(feasible), 1), "unit": "%", "goal": "<= 2 %",
                     "note": f"{len(missed)} of {len(feasible)}; {sum(r.accepted and oracle.get(i) is None for i, r in results.items())} accepted where the oracle found none"})
-        slowed = [results[i].duration / oracle[i] for i in feasible if results[i].accepted and results[i].time_scale > 1.0]
-        direct = [results[i].duration / oracle[i] for i in feasible if results[i].accepted and results[i].time_scale == 1.0]
+        slowed = [results[i].duration / oracle[i] for i in feasible if _slowed(results[i])]
+        direct = [results[i].duration / oracle[i] for i in feasible if results[i].accepted and not _slowed(results[i])]
         if slowed:
             out.append({"name": f"{name}: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed)), "unit": "x", "goal": "<= 1.3x",
                         "note": f"{len(slowed)} goals, p90 {np.percentile(slowed, 90):.2f}x; unslowed accepts {np.median(direct):.2f}x" if direct else f"{len(slowed)} goals"})
@@ -248,12 +255,12 @@ def rows(quick: bool) -> list[dict]:
         lat_free = np.array([r.timings.total for r in unbounded.values()])
         out.append({"name": f"{name}: the same without a deadline: misses", "value": 100.0 * len(miss_free) / max(len(feasible), 1), "unit": "%",
                     "note": f"{len(miss_free)} of {len(feasible)}; latency p99 {np.percentile(lat_free, 99) * 1e3:.1f} ms, max {lat_free.max() * 1e3:.1f} ms"})
-        slowed_free = [unbounded[i].duration / oracle[i] for i in feasible if unbounded[i].accepted and unbounded[i].time_scale > 1.0]
+        slowed_free = [unbounded[i].duration / oracle[i] for i in feasible if _slowed(unbounded[i])]
         if slowed_free:
             out.append({"name": f"{name}: the same without a deadline: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed_free)),
                         "unit": "x", "goal": "<= 1.3x", "note": f"{len(slowed_free)} goals slowed, p90 {np.percentile(slowed_free, 90):.2f}x"})
             n_best = free.settings.entries
-            best = _best_time_scaled(free, goals, oracle, [i for i in feasible if unbounded[i].accepted and unbounded[i].time_scale > 1.0][: 6 if quick else None], n_best)
+            best = _best_time_scaled(free, goals, oracle, [i for i in feasible if _slowed(unbounded[i])][: 6 if quick else None], n_best)
             if best:
                 out.append({"name": f"{name}: the same goals, best uniform time scale of any of the {n_best} nearest entries / oracle minimum (median)", "value": float(np.median(best)),
                             "unit": "x", "note": f"{len(best)} goals, p90 {np.percentile(best, 90):.2f}x; each entry bisected to 0.1 % on the fully refined check, faster scales too"})
@@ -264,7 +271,7 @@ def rows(quick: bool) -> list[dict]:
                         "note": f"{got} of {tried} accepted; mean {ms:.2f} ms per goal ({got / max(tried * ms, 1e-9):.3f} accepts per goal-ms)"})
         # False accepts: closed loop under the assumed disturbance class, slowed motions included.
         accepted = [r for r in list(results.values()) + list(unbounded.values()) if r.accepted]
-        sample = sorted(accepted, key=lambda r: -r.time_scale)[: 6 if quick else 40]  # slowed motions first
+        sample = sorted(accepted, key=lambda r: (not _slowed(r), -r.time_scale))[: 6 if quick else 40]  # slowed motions first
         false, sims = 0, 0
         for r in sample:
             delta = np.asarray(r.disturbance.bound, dtype=float)
@@ -273,7 +280,8 @@ def rows(quick: bool) -> list[dict]:
                 sims += 1
                 false += int(np.any(np.abs(log.tau_cmd) > r.torque_bound_at(log.t)))
         out.append({"name": f"{name}: false accepts in closed loop", "value": false, "unit": "count", "goal": "0",
-                    "note": f"{sims} simulations of {len(sample)} accepted motions ({sum(r.time_scale > 1 for r in sample)} slowed)"})
+                    "note": f"{sims} simulations of {len(sample)} accepted motions ({sum(_slowed(r) for r in sample)} slowed, "
+                            f"{sum(isinstance(r.trajectory, RetimedTrajectory) for r in sample)} of them retimed)"})
     for name, (mine, base) in _baseline_accept_path(quick).items():
         out.append({"name": f"{name}: accept path over the grid's direct accepts, this code / baseline (side by side)", "value": mine / base, "unit": "x", "goal": "<= 1.1x",
                     "note": f"p50 {mine * 1e6:.0f} / {base * 1e6:.0f} us"})
