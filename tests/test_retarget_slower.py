@@ -311,3 +311,14 @@ def test_a_step_whose_units_never_fit_is_skipped_and_retried_only_after_many_cal
     assert FallbackKind.RETUNE not in [f.kind for f in rt(start, goal, deadline=30.0).fallbacks]
     assert 1e3 not in record  # forgotten at once
     assert FallbackKind.RETUNE in [f.kind for f in rt(start, goal, deadline=30.0).fallbacks]
+
+
+def test_a_retiming_skipped_by_the_deadline_returns_the_slower_motion_found():
+    """When the retiming's units do not fit the time left, the duration search's motion is the
+    result (the chain does not go on to the next entries)."""
+    rt = Retargeter("scara", settings=RetargetSettings(deadline=30.0))
+    rt._unit_costs[(FallbackKind.RETIME, False)].append(1e3)  # a unit far longer than the deadline
+    res = rt(START, TOO_FAST)
+    kinds = [f.kind for f in res.fallbacks]
+    assert res.accepted and kinds[-1] is FallbackKind.SLOWER and FallbackKind.RETIME not in kinds and FallbackKind.NEXT_ENTRY not in kinds
+    assert "accepted slower" in res.reason and "the deadline ended the search" in res.reason

@@ -103,6 +103,10 @@ DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, 
                  FallbackKind.RESOLVE)
 
 
+#: The steps whose last unit returns the slower motion found (when the request allows it).
+_ENDS_WITH_SLOWER = (FallbackKind.SLOWER, FallbackKind.RETIME)
+
+
 class RetargetStatus(enum.Enum):
     """The verdict of one retarget call."""
 
@@ -994,6 +998,12 @@ class Retargeter:
                             skips[:] = [0, min(2 * skips[1], 2**16)]
                 if late:  # this step's units do not fit: try the next step's
                     call.skipped.append(kind)
+                    if kind in _ENDS_WITH_SLOWER and call.slower is not None:
+                        # The duration search or its retiming found a motion: it is the result
+                        # (what the step's last unit would have returned), not the next step's.
+                        out = self._slower_result(call)
+                        if out is not None:
+                            return out
                     break
                 out = unit()
                 with self._cost_lock:
