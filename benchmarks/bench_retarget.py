@@ -10,7 +10,8 @@ against a minimum-time oracle.
 * The acceptance study at the default deadline, durations free (slowing down allowed): the
   share accepted directly / after each fallback / after slowing down, the misses, the latency
   of every call (rejects included; a histogram in ``docs/retarget_latency.png``), and the
-  accepted duration over the oracle's minimum.
+  accepted duration over the oracle's minimum; without a deadline, with and without the
+  retiming of the slowed motions (the ``RETIME`` step) in the same run.
 * The oracle: per grid goal a free-time DirCol (minimum time, N = 40, the same joint, speed and
   torque limits, the torque limits reduced by the check's feedback reserve: the smallest
   joint's median share of its limit on the demo request; cached on disk).  It is a relaxation
@@ -246,8 +247,9 @@ def rows(quick: bool) -> list[dict]:
         slowed = [results[i].duration / oracle[i] for i in feasible if _slowed(results[i])]
         direct = [results[i].duration / oracle[i] for i in feasible if results[i].accepted and not _slowed(results[i])]
         if slowed:
+            retimed = sum(isinstance(results[i].trajectory, RetimedTrajectory) for i in feasible if _slowed(results[i]))
             out.append({"name": f"{name}: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed)), "unit": "x", "goal": "<= 1.3x",
-                        "note": f"{len(slowed)} goals, p90 {np.percentile(slowed, 90):.2f}x; unslowed accepts {np.median(direct):.2f}x" if direct else f"{len(slowed)} goals"})
+                        "note": (f"{len(slowed)} goals ({retimed} retimed), p90 {np.percentile(slowed, 90):.2f}x" + (f"; unslowed accepts {np.median(direct):.2f}x" if direct else ""))})
         # Without a deadline (what the chain finds given time), for comparison.
         free = Retargeter(rt.library, settings=RetargetSettings(deadline=None))
         unbounded = {i: free(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
@@ -256,6 +258,13 @@ def rows(quick: bool) -> list[dict]:
         out.append({"name": f"{name}: the same without a deadline: misses", "value": 100.0 * len(miss_free) / max(len(feasible), 1), "unit": "%",
                     "note": f"{len(miss_free)} of {len(feasible)}; latency p99 {np.percentile(lat_free, 99) * 1e3:.1f} ms, max {lat_free.max() * 1e3:.1f} ms"})
         slowed_free = [unbounded[i].duration / oracle[i] for i in feasible if _slowed(unbounded[i])]
+        # The same chain without the retiming (the uniform time scale alone), for comparison.
+        plain = Retargeter(rt.library, settings=RetargetSettings(deadline=None, order=tuple(k for k in DEFAULT_ORDER if k is not FallbackKind.RETIME)))
+        uniform = {i: plain(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
+        slowed_uniform = [uniform[i].duration / oracle[i] for i in feasible if _slowed(uniform[i])]
+        if slowed_uniform:
+            out.append({"name": f"{name}: the same without a deadline nor the retime step (uniform time scale): accepted duration / oracle minimum, slowed goals (median)",
+                        "value": float(np.median(slowed_uniform)), "unit": "x", "note": f"{len(slowed_uniform)} goals slowed, p90 {np.percentile(slowed_uniform, 90):.2f}x"})
         if slowed_free:
             out.append({"name": f"{name}: the same without a deadline: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed_free)),
                         "unit": "x", "goal": "<= 1.3x", "note": f"{len(slowed_free)} goals slowed, p90 {np.percentile(slowed_free, 90):.2f}x"})
