@@ -1080,8 +1080,12 @@ class Retargeter:
         ends = (bool(call.states[2].any()), bool(call.states[3].any()))  # a non-zero boundary velocity keeps its rate
         state = _Retiming(deformed, report, self.robot, st.retime_target, st.retime_gamma, 1.0 / st.rate_hz, ends, call.duration)
         base = call.duration if call.duration is not None else self._entry_duration(entry)  # what the time scales are relative to
+        recent = self._unit_costs[(FallbackKind.RETIME, False)]
         for _ in range(int(st.retime_checks)):
-            if state.done:
+            # A retiming only shortens a motion already found: it starts only while the time left
+            # holds two of its worst recent units (the chain's rule is one), so that it rarely
+            # makes the call overrun its deadline.
+            if state.done or (recent and time.perf_counter() + 2.0 * max(recent) > call.deadline_at):
                 break
             yield (FallbackKind.RETIME, False), functools.partial(self._retime_probe, call, entry, base, state)
         yield (FallbackKind.RETIME, False), functools.partial(self._slower_result, call)
