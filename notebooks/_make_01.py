@@ -130,10 +130,12 @@ md(r"""
 ## A too-fast request: its feasible duration, and the slower motion accepted
 
 A long SCARA swing in a fixed 2 s is too fast for the drives: every library entry fails at
-that duration.  The duration search finds the shortest time scale that passes (within 2 %)
-and reports it as `feasible_duration`; with `allow_slower=True` and a `max_duration` the
-slower motion is returned instead (without a requested duration it is returned anyway).  No
-deadline here, so that the output does not depend on the machine's load.
+that duration.  The duration search finds the shortest uniform time scale that passes (within
+2 %), and the `retime` step then moves that motion along its path faster where its torque bound
+leaves room; the shortest motion that passed is reported as `feasible_duration`.  With
+`allow_slower=True` and a `max_duration` the slower motion is returned instead (without a
+requested duration it is returned anyway).  No deadline here, so that the output does not
+depend on the machine's load.
 """)
 code(r"""
 from deformopt.retarget import RetargetSettings
@@ -144,6 +146,7 @@ print("at 2.0 s:", fast.status.name, "- feasible duration %.3f s" % fast.feasibl
 ok = slow([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
 print("allow_slower:", ok.status.name, "- %.3f s (%.3fx); probes tried:" % (ok.duration, ok.time_scale),
       [round(f.time_scale, 3) for f in ok.fallbacks if f.kind.value == "slower"])
+print("retimings tried:", [round(f.time_scale, 3) for f in ok.fallbacks if f.kind.value == "retime"])
 log = ok.simulate(seed=0)
 print("slower motion inside its bounds in closed loop:", bool(np.all(np.abs(log.tau_cmd) <= ok.torque_bound_at(log.t))))
 fig = plot_retarget(ok, log, title="scara, slowed to %.2f s" % ok.duration)
