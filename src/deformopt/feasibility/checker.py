@@ -170,6 +170,7 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
         self._split_cache: dict = {}
         self._core_ev = None
+        self._core_evaluator()  # built now, not in the first (timed, online) step-by-step check
         if scope == "segment":
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)

@@ -313,8 +313,8 @@ class _StepByStep:
 
     def _core_evaluator(self):
         """The compiled bound graph of this checker's form with its gain-independent inputs fixed
-        (friction, torque gain, limit parameters): built on first use, shared by :meth:`with_gains`
-        copies."""
+        (friction, torque gain, limit parameters): built by the constructor, shared by
+        :meth:`with_gains` copies."""
         ev = self._core_ev
         if ev is None:
             key = ("core", self.form, self.robot.fingerprint())
