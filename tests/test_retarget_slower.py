@@ -322,3 +322,22 @@ def test_a_retiming_skipped_by_the_deadline_returns_the_slower_motion_found():
     kinds = [f.kind for f in res.fallbacks]
     assert res.accepted and kinds[-1] is FallbackKind.SLOWER and FallbackKind.RETIME not in kinds and FallbackKind.NEXT_ENTRY not in kinds
     assert "accepted slower" in res.reason and "the deadline ended the search" in res.reason
+
+
+def test_a_retimed_motion_plots_and_prints(scara, capsys):
+    """The deformation plots take a retimed motion (its bounds; the deformation of its source),
+    and the CLI names a retiming as such, with the scale of every retiming attempt."""
+    from deformopt.cli import main
+    from deformopt.plotting.deformation import plot_bounds, plot_spline
+
+    res = scara(START, TOO_FAST)
+    assert isinstance(res.trajectory, RetimedTrajectory)
+    fig = plot_bounds(res.trajectory)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels == ["true norm", "bound"]
+    assert len(plot_spline(res.trajectory).axes) == 2
+    code = main(["retarget", "scara", "--goal", ",".join(map(str, TOO_FAST)), "--start", ",".join(map(str, START)),
+                 "--deadline", "1000"])
+    out = capsys.readouterr().out
+    assert code == 0 and "retimed along its path" in out
+    assert all(" x" in line for line in out.splitlines() if line.strip().startswith("retime "))

@@ -46,11 +46,16 @@ def _retarget(args) -> int:
         print(f"{robot.name}: {'ACCEPTED' if res.accepted else 'REJECTED'} — {res.reason}")
         print(f"  entry {res.entry}, gains kp = {np.round(res.gains.kp, 1).tolist()}, kv = {np.round(res.gains.kv, 1).tolist()}")
         for f in res.fallbacks:
-            scale = f" x{f.time_scale:.3f}" if f.kind.value == "slower" else ""
+            scale = f" x{f.time_scale:.3f}" if f.time_scale != 1.0 else ""
             print(f"  {f.kind.value:<10} entry {f.entry:>4} pieces {f.pieces:>3}{scale}: {'pass' if f.accepted else 'fail'}  {f.detail}  ({f.seconds * 1e6:.0f} us)")
         print(f"  time: {res.timings.total * 1e6:.0f} us (deform {res.timings.deform * 1e6:.0f}, check {res.timings.check * 1e6:.0f}, re-tune {res.timings.retune * 1e6:.0f})")
         if res.accepted and res.time_scale != 1.0:
-            print(f"  slowed down: {res.duration:.4g} s ({res.time_scale:.3f}x)")
+            # A retimed motion moves faster than its entry where the bound leaves room: its mean
+            # time scale can be below 1 even when it is slower than what was asked.
+            from ..lte import RetimedTrajectory
+
+            how = "retimed along its path" if isinstance(res.trajectory, RetimedTrajectory) else "slowed down"
+            print(f"  {how}: {res.duration:.4g} s (mean time scale {res.time_scale:.3f}x of the entry's duration)")
         if not res.accepted and res.feasible_duration is not None:
             print(f"  feasible duration: {res.feasible_duration:.4g} s (accept it with --allow-slower --max-duration {res.feasible_duration:.4g})")
     if args.csv and res.accepted:

@@ -53,7 +53,9 @@ def plot_spline(deformed, *, names=None):
 
     Parameters
     ----------
-    deformed : deformopt.lte.DeformedTrajectory
+    deformed : deformopt.lte.DeformedTrajectory or deformopt.lte.RetimedTrajectory
+        A retimed trajectory shows the deformation of the motion it retimed (its ``source``),
+        in that motion's time.
     names : sequence of str, optional
         Coordinate labels.
 
@@ -61,6 +63,8 @@ def plot_spline(deformed, *, names=None):
     -------
     matplotlib.figure.Figure
     """
+    while hasattr(deformed, "source"):  # a retiming moves along the deformed path, it is no deformation
+        deformed = deformed.source
     dim = deformed.dim
     names = names or [f"x{i}" for i in range(dim)]
     fig, axs = plt.subplots(1, dim, figsize=(4 * dim, 3), constrained_layout=True, squeeze=False)
@@ -85,7 +89,9 @@ def plot_bounds(deformed, samples_per_interval: int = 20):
 
     Parameters
     ----------
-    deformed : deformopt.lte.DeformedTrajectory
+    deformed : deformopt.lte.DeformedTrajectory or deformopt.lte.RetimedTrajectory
+        A retimed trajectory has exact per-interval bounds and no offline part: only its total
+        bound is drawn.
     samples_per_interval : int
         Dense samples per superimposed interval for the true curves.
 
@@ -99,12 +105,13 @@ def plot_bounds(deformed, samples_per_interval: int = 20):
     _, xd, xdd = deformed.evaluate(t)
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.4), constrained_layout=True)
     for ax, true, total, off, unit, name in (
-        (axs[0], np.linalg.norm(xd, axis=1), deformed.xd_bound, deformed.xd_bound_offline, "/s", "velocity"),
-        (axs[1], np.linalg.norm(xdd, axis=1), deformed.xdd_bound, deformed.xdd_bound_offline, "/s^2", "acceleration"),
+        (axs[0], np.linalg.norm(xd, axis=1), deformed.xd_bound, getattr(deformed, "xd_bound_offline", None), "/s", "velocity"),
+        (axs[1], np.linalg.norm(xdd, axis=1), deformed.xdd_bound, getattr(deformed, "xdd_bound_offline", None), "/s^2", "acceleration"),
     ):
         ax.plot(t, true, "k", lw=1.2, label="true norm")
-        ax.stairs(total, g, color="C1", lw=1.5, label="bound: offline + online")
-        ax.stairs(off, g, color="C2", lw=1, ls="--", label="offline part")
+        ax.stairs(total, g, color="C1", lw=1.5, label="bound: offline + online" if off is not None else "bound")
+        if off is not None:
+            ax.stairs(off, g, color="C2", lw=1, ls="--", label="offline part")
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"|| {name} || [units{unit}]")
     axs[0].legend(fontsize=8)
