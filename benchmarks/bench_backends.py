@@ -36,7 +36,8 @@ import numpy as np
 import deformopt
 from _timing import percentiles
 from bench_feasibility import SETUPS, _deformer, _goals
-from deformopt import _native, compiled, feasibility
+from deformopt import _native, compiled
+from deformopt.feasibility import cache
 from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants
 
 BACKENDS = {"simd": None, "casadi -O1": ("-O1",), "casadi -O3 -march=native": ("-O3", "-march=native")}
@@ -44,9 +45,9 @@ BACKENDS = {"simd": None, "casadi -O1": ("-O1",), "casadi -O3 -march=native": ("
 
 def _checker(robot, constants, dist, flags):
     """A checker whose compiled graphs use the backend (``flags`` None: the SIMD kernels)."""
-    saved = (_native._AVAILABLE, compiled.JIT_FLAGS, dict(feasibility._ENTRY_CACHE))
+    saved = (_native._AVAILABLE, compiled.JIT_FLAGS, dict(cache._ENTRY_CACHE))
     try:
-        feasibility._ENTRY_CACHE.clear()  # compile this backend's graphs, not reuse another's
+        cache._ENTRY_CACHE.clear()  # compile this backend's graphs, not reuse another's
         if flags is not None:
             _native._AVAILABLE = False
             compiled.JIT_FLAGS = flags
@@ -55,8 +56,8 @@ def _checker(robot, constants, dist, flags):
         checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
     finally:
         _native._AVAILABLE, compiled.JIT_FLAGS = saved[0], saved[1]
-        feasibility._ENTRY_CACHE.clear()
-        feasibility._ENTRY_CACHE.update(saved[2])
+        cache._ENTRY_CACHE.clear()
+        cache._ENTRY_CACHE.update(saved[2])
     return checker
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 import deformopt
 from _timing import percentiles
-from deformopt import feasibility
+from deformopt.feasibility import cache
 from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants, interval_maxima
 from deformopt.lte import SplineDeformer
 from deformopt.simulate import Disturbance, Reference, _quintic_hermite, simulate
@@ -134,7 +134,7 @@ def rows(quick: bool) -> list[dict]:
         dist = DisturbanceBound.linf(robot.disturbance.linf)
         # One-off compile of the check's graphs (at the first checker construction; the SIMD
         # kernels are then cached on disk, so this is mostly loading them).
-        feasibility._ENTRY_CACHE.clear()
+        cache._ENTRY_CACHE.clear()
         t0 = time.perf_counter()
         first = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
         out.append(dict(name=f"{name}: checker construction incl. kernel build/load", value=time.perf_counter() - t0, unit="s",

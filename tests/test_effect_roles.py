@@ -11,6 +11,7 @@ import pytest
 
 import deformopt
 from deformopt import feasibility as F
+from deformopt.feasibility import constants
 from deformopt.errors import InputError
 from deformopt.models import effects as E
 
@@ -82,10 +83,10 @@ def test_an_effect_without_a_declared_part_is_refused(monkeypatch):
 
 def test_the_friction_bound_adds_the_declared_parts():
     robot = deformopt.load_robot("scara")
-    base = F._friction_params(robot)
+    base = constants._friction_params(robot)
     more = robot.with_effect("viscous_friction", coefficient=[0.3, 0.1]) if not robot.has_effect("viscous_friction") else robot
     more = more.with_effect("stribeck_friction", amplitude=[0.2, 0.4], velocity=[0.1, 0.1]).with_effect("torque_gain", gain=[0.9, 1.1])
-    v, k, gain = F._friction_params(more)
+    v, k, gain = constants._friction_params(more)
     vv = np.asarray(more.effect("viscous_friction").coefficient)
     kk = np.asarray(more.effect("coulomb_friction").coefficient) if more.has_effect("coulomb_friction") else 0.0
     np.testing.assert_allclose(v, vv)

@@ -16,7 +16,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import deformopt
-from deformopt import feasibility as F
 from deformopt.errors import InputError
 from deformopt.feasibility import (
     TERMS,
@@ -30,7 +29,8 @@ from deformopt.feasibility import (
     interval_ik,
     interval_maxima,
 )
-from deformopt.feasibility import _box_rows, _entries_for
+from deformopt.feasibility.bound import _entries_for
+from deformopt.feasibility.constants import _box_rows
 from deformopt.lte import spline_deformation
 from deformopt.simulate import Disturbance, Reference, SimulationSettings, _quintic_hermite, simulate
 

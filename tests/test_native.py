@@ -11,6 +11,7 @@ import pytest
 
 from deformopt import _native
 from deformopt import feasibility as F
+from deformopt.feasibility import bound
 from deformopt.compiled import RowEvaluator
 
 needs_simd = pytest.mark.skipif(not _native.available(), reason="no AVX2/FMA or no C compiler on this machine")
@@ -162,7 +163,7 @@ def test_check_graph_matches_casadi_on_real_pieces(name):
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
     simd = checker._fused_evaluator()[1]
     assert simd.backend == "simd"
-    vm = RowEvaluator(F._interval_function(robot, 2), jit=False).with_fixed(simd.fixed)
+    vm = RowEvaluator(bound._interval_function(robot, 2), jit=False).with_fixed(simd.fixed)
     rng = np.random.default_rng(3)
     n = robot.dof
     rows = []

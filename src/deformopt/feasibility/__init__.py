@@ -198,15 +198,16 @@ Two effects of the sampling are of order ``dt`` and are *not* in the bound; the 
 class must cover them: the change of the reference acceleration within a period (the
 controller holds ``qdd_d(t_k)``), and the change of the plant's ``M^-1 (tau_k - N)`` within a
 period as the state moves.  Both vanish with ``dt`` and are small for the shipped robots
-(README, "Guarantees").  The model must be the controller's model (the disturbance class covers
-everything else).
+(README, "Guarantees"; :func:`deformopt.simulate.intersample_disturbance` measures them on a
+motion).  A proof of them from the check's own bounds, by norms, comes out 20 to 100 times the
+measured effect on the planar arm, so the check does not carry one.  The model must be the
+controller's model (the disturbance class covers everything else).
 """
 
 from .disturbance import DisturbanceMode, DisturbanceBound, ErrorBounds, error_bounds, OMEGA_DT_MAX, sampled_ratio, max_kp_for_rate, held_loop_rows
 from .interval_ik import interval_ik
-from .constants import RobotConstants, compute_constants, LIBRARY_REGION_MARGIN, _friction_params, _box_rows  # noqa: F401  (private names the tests use)
-from .cache import _ENTRY_CACHE  # noqa: F401  (the tests and benchmarks reset it)
-from .bound import TERMS, _interval_function, _entries_for, _fused_function, _piece_function, _screen_function, _kernel_for  # noqa: F401  (private names the tests use)
+from .constants import RobotConstants, compute_constants, LIBRARY_REGION_MARGIN
+from .bound import TERMS
 from .report import FeasibilityStatus, FeasibilityReport, interval_maxima
 from .checker import joint_limit_thresholds, FeasibilityChecker, check_feasibility
 
