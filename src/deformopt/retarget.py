@@ -876,19 +876,11 @@ class Retargeter:
 
     def warm(self) -> None:
         """Precompute the one-segment deformers of every entry (done by the constructor unless
-        ``RetargetSettings(warm=False)``), and run one check of an entry by each checker's
-        step-by-step route (:meth:`~deformopt.feasibility.FeasibilityChecker.check_arrays`),
-        whose evaluator is built on its first use: otherwise the first online check that takes
-        that route in a process pays for it (about a deadline)."""
-        first = None
+        ``RetargetSettings(warm=False)``).  The checkers build their compiled graphs themselves,
+        when they are constructed."""
         for i in range(len(self.library)):
             if self.library[i].status.name == "CONVERGED":
                 self.deformer(i)
-                first = i if first is None else first
-        if first is not None:
-            d = self.deformer(first).deform(self.library[first].start, self.library[first].goal)
-            for c in {id(c): c for c in (self.checker, self.refined_checker, self.search_checker) if c is not None}.values():
-                c.check_arrays(d.t_grid, d.x_range, d.xd_bound, d.xdd_bound)
 
     def _boundary_speed(self, qd) -> str:
         """Why a boundary state is beyond the joint speed limits ("" if it is not)."""

@@ -14,9 +14,10 @@ import numpy as np
 from .._validate import finite_array
 from ..compiled import RowEvaluator
 from ..errors import InputError
-from .bound import fused_layout, _compiled, _fused_function, _interval_function, _kernel_for, _piece_layout, _screen_function
+from .bound import _compiled, _entries_for, _fused_function, _interval_function, _kernel_for, _piece_layout, _screen_function, fused_layout
 from .constants import RobotConstants, _columns, _friction_params, compute_constants
-from .disturbance import DisturbanceBound, ErrorBounds, _disturbance_amplitude, _initial_error_bounds, _check_gains, _check_omega_dt, _forced, _initial_terms, _initial_terms_sampled, _period
+from .disturbance import DisturbanceBound, ErrorBounds, _check_gains, _check_omega_dt, _disturbance_amplitude, _forced, _initial_error_bounds, _initial_terms, _initial_terms_sampled, _period
+from .interval_ik import ik_evaluator
 from .numeric import _Prepared, _StepByStep
 from .refine import SPLIT, _Refinement
 from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED, _torque_reason
@@ -170,7 +171,11 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         self._term_cols = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]  # (5, n) in the fused rows
         self._split_cache: dict = {}
         self._core_ev = None
-        self._core_evaluator()  # built now, not in the first (timed, online) step-by-step check
+        # Built now, not in the first (timed, online) check that takes the step-by-step route or
+        # a reject's kinematic detail: the bound graph, the interval IK and the model's entries.
+        self._core_evaluator()
+        for ev in (ik_evaluator(robot), _entries_for(robot)):
+            ev.kernel()  # their compiled code (the others load theirs in with_fixed)
         if scope == "segment":
             self._kernel_fixed = np.concatenate([constants.lipschitz.ravel(), constants.task_box.ravel(), [self.sigma_tol]])
             self._kernel = _kernel_for(robot).with_fixed(self._kernel_fixed)

@@ -40,12 +40,16 @@ def interval_ik(robot, box) -> tuple[np.ndarray, np.ndarray]:
     dof = kin.dof
     if box.ndim != 3 or box.shape[1:] != (dof, 2):
         raise InputError(f"box must have shape (N, {dof}, 2), got {box.shape}")
-    ev = _compiled(("interval_ik", robot.fingerprint()), "interval IK", robot, lambda: _ik_function(kin))
-    out = ev(box.reshape(box.shape[0], 2 * dof)) if box.shape[0] else np.zeros((0, 2 * dof + 1))
+    out = ik_evaluator(robot)(box.reshape(box.shape[0], 2 * dof)) if box.shape[0] else np.zeros((0, 2 * dof + 1))
     reachable = out[:, -1] > 0
     q_box = np.stack([out[:, :dof], out[:, dof : 2 * dof]], axis=-1)
     q_box[~reachable] = np.nan
     return q_box, reachable
+
+
+def ik_evaluator(robot):
+    """The compiled :func:`interval_ik` of ``robot`` (built once per process and model)."""
+    return _compiled(("interval_ik", robot.fingerprint()), "interval IK", robot, lambda: _ik_function(robot.kinematics))
 
 
 def _ik_function(kin) -> ca.Function:
