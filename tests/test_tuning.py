@@ -128,3 +128,20 @@ def test_retuning_leaves_the_callers_checker_alone(name):
     assert np.array_equal(after.kp, robot.gains.kp)
     np.testing.assert_array_equal(after.bound, before.bound)
     assert after.status is before.status
+
+
+def test_a_deadline_stops_the_search_with_the_best_gains_so_far_and_says_so():
+    """retune(deadline=...) evaluates no batch after the deadline: a deadline already past leaves
+    the search at its first evaluations, the verdict is still the real check at the gains
+    returned, and the note names the deadline; without one the search runs to its end."""
+    import time
+
+    robot, constants = robot_and_constants("scara")
+    checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.linf(robot.disturbance.linf))
+    deformed = deform("scara", [0.05, -0.08], [-0.03, -0.6], segments=2)
+    full = retune(checker, deformed)
+    cut = retune(checker, deformed, deadline=time.perf_counter() - 1.0)
+    assert "deadline" in cut.note and "deadline" not in full.note
+    assert cut.evaluations < full.evaluations and cut.objective >= full.objective
+    again = checker.with_gains(cut.kp, cut.kv).check(deformed)
+    assert again.accepted == (cut.status is TuningStatus.FEASIBLE)

@@ -1181,7 +1181,9 @@ class Retargeter:
         from .tuning import retune
 
         c = time.perf_counter()
-        tuned = retune(self.checker, tried.deformed, report=tried.report if tried.full else None)
+        # The search stops at the call's deadline with the best gains so far; their verdict (one
+        # check) still runs, so a re-tuning unit overruns the deadline by at most that check.
+        tuned = retune(self.checker, tried.deformed, report=tried.report if tried.full else None, deadline=call.deadline_at)
         d = time.perf_counter()
         call.spent_retune += d - c
         tr = tuned.report

@@ -165,6 +165,7 @@ def retune(
     kp_max=None,
     settings: TuningSettings = TuningSettings(),
     report: FeasibilityReport | None = None,
+    deadline: float | None = None,
 ) -> TuningResult:
     """Minimax re-tuning of the PD gains for one deformed trajectory (P37).
 
@@ -181,6 +182,10 @@ def retune(
     report : FeasibilityReport, optional
         The report of ``checker.check(deformed)`` just computed: its gain-independent part
         is reused (the re-tuning then costs only the search).
+    deadline : float, optional
+        A ``time.perf_counter()`` instant: no batch of candidates starts after it, so the
+        search ends with the best gains found so far (the result's ``note`` says so).  The
+        verdict at those gains, one check, is always computed.  Default: no deadline.
 
     Returns
     -------
@@ -236,9 +241,13 @@ def retune(
     best = float(base.bound_ratios(prep, kp[None])[0])
     evaluations += 1
     log_lo, log_hi = np.log(lo), np.log(hi)
+    late = False
     for sweep in range(settings.sweeps):
         start = best
         for i in range(n):
+            late = deadline is not None and time.perf_counter() >= deadline
+            if late:
+                break
             if hi[i] == lo[i]:
                 continue
             cand = np.exp(np.linspace(log_lo[i], log_hi[i], settings.grid))
@@ -260,8 +269,11 @@ def retune(
                 best = float(obj[j])
                 kp[i] = cand[j]
         logger.debug("retune sweep %d: objective %.4g", sweep, best)
-        if not start > best * (1.0 + settings.tol):
+        if late or not start > best * (1.0 + settings.tol):
             break
+    if late:
+        stopped = f"the search stopped at its deadline after {evaluations} gain evaluations"
+        note = f"{note}; {stopped}" if note else stopped
     kv = 2.0 * np.sqrt(kp)
     checker = base.with_gains(kp, kv)
     # The verdict is the real check at the new gains: refine what fails at them.
