@@ -374,42 +374,43 @@ def test_the_screen_changes_no_verdict_and_only_loosens_where_it_passed(name):
     assert verdicts == {True, False}
 
 
+def portable_checker(monkeypatch, robot, constants, **kw):
+    """A checker whose kernels are the portable build of the translated C (as on a machine
+    without AVX2), compiled into evaluators of its own (not the process's cached AVX2 ones)."""
+    from deformopt import _native
+    from deformopt.feasibility import cache
+
+    with monkeypatch.context() as m:
+        m.setattr(_native, "_MODE", "portable")
+        m.setattr(cache, "_ENTRY_CACHE", {})
+        checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), **kw)
+    assert checker._kernel.backend == "portable" and {ev.backend for ev in checker._fused} == {"portable"}
+    return checker
+
+
 @pytest.mark.parametrize("name", ROBOTS)
 @pytest.mark.parametrize("max_subdivide, screen", [(64, True), (256, True), (64, False)])
-def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen, monkeypatch):
-    """The whole first pass in one compiled call (RowEvaluator.bind_check: screen, flagged
-    intervals, refinement, verdict) gives the reports of the stage-by-stage route with numpy
-    in between: the same verdicts, reasons and worst pieces; the numbers differ only by the de
-    Casteljau sums' rounding (numpy's matmul may use FMA).  Refinements that finish and ones
-    that give up must both occur."""
+def test_portable_first_pass_equals_the_avx2_build(name, max_subdivide, screen, monkeypatch):
+    """The compiled first pass (RowEvaluator.bind_check: screen, flagged intervals, refinement,
+    verdict; the one refinement loop, check.c) in its portable build (libm lane by lane, no
+    target flags) gives the AVX2 build's reports: the same first-pass outcome, verdicts,
+    reasons and worst pieces, the numbers equal to libmvec's rounding.  Refinements that
+    finish, ones that give up, and (SCARA) a reduction that fails while every piece passes
+    must all occur."""
     from deformopt import _native
 
-    if not _native.available():
-        pytest.skip("no SIMD kernels on this machine")
+    if _native.mode() != "avx2":
+        pytest.skip("no AVX2 build on this machine (the portable build is the only one)")
     robot, constants = robot_and_constants(name)
-    checker = FeasibilityChecker(
-        robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), max_subdivide=max_subdivide, screen=screen
-    )
+    kw = dict(max_subdivide=max_subdivide, screen=screen)
+    avx2 = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), **kw)
+    assert avx2._kernel.backend == "simd" and {ev.backend for ev in avx2._fused} == {"simd"}
+    portable = portable_checker(monkeypatch, robot, constants, **kw)
     rng = np.random.default_rng(7)
     n = robot.dof
-    refine = FeasibilityChecker._refine_pieces
+    per_interval = avx2._fused[1]
     outcomes = set()
-
-    def spy(self, *args):
-        got = refine(self, *args)
-        outcomes.add(not got[1])  # finished, or stopped at a piece that cannot pass
-        return got
-
-    verdict = FeasibilityChecker._interval_verdict
-    flipped = []
     inside_seen = set()
-
-    def spy_verdict(self, out):
-        before = out[:, 0] <= 0
-        got = verdict(self, out)
-        flipped.append(bool((before & (got[:, 0] > 0)).any()))
-        return got
-
     requests = [(rng.uniform(-0.1, 0.1, n), rng.uniform(-vel, vel, n)) for vel in np.linspace(0.0, 3.0, 30)]
     if name == "scara":
         # Every piece passes, but the interval's largest bound exceeds the speed-dependent limit
@@ -417,27 +418,38 @@ def test_compiled_first_pass_equals_the_numpy_route(name, max_subdivide, screen,
         requests.append((np.array([0.0538, -0.0865]), np.array([-0.0347, -0.609])))
     for offset, goal_vel in requests:
         deformed = deform(name, offset, goal_vel, 2)
-        a = checker.check(deformed)
-        with monkeypatch.context() as m:
-            m.setattr(FeasibilityChecker, "_first_pass", lambda self: None)
-            m.setattr(FeasibilityChecker, "_refine_pieces", spy)
-            m.setattr(FeasibilityChecker, "_interval_verdict", spy_verdict)
-            b = checker.check(deformed)
+        ctrl, t = np.ascontiguousarray(deformed.ctrl), np.ascontiguousarray(deformed.t_grid)
+        first = [c._first_pass()(ctrl, t) for c in (avx2, portable)]
+        assert first[0][0] == first[1][0]  # the same outcome of the first pass
+        code = first[0][0]
+        if code in (0, 5):
+            x, y = first[0][1], first[1][1]
+            assert np.array_equal(np.isnan(x), np.isnan(y))
+            np.testing.assert_allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-8, atol=1e-12)
+        if code == 0:
+            z = np.concatenate([ctrl.reshape(-1, 4 * n), np.diff(t)[:, None]], axis=1)
+            refined = bool((per_interval(z)[:, 0] > 0).any())  # failing at subdivide pieces: refined
+            outcomes.add("finished" if refined else "unrefined")
+            assert first[0][2][1] == first[1][2][1] and math.isclose(first[0][2][0], first[1][2][0], rel_tol=1e-8)
+        else:
+            outcomes.add({5: "gave up", 6: "reduction fails"}.get(code, code))
+        a, b = avx2.check(deformed), portable.check(deformed)
         assert (a.accepted, a.reason) == (b.accepted, b.reason)
+        assert (a.prepared is None) == (b.prepared is None)
         for field in ("bound", "limit", "terms", "joint_speed", "joint_range"):
             x, y = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
             assert np.array_equal(np.isnan(x), np.isnan(y))
             np.testing.assert_allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-8, atol=1e-12)
         np.testing.assert_array_equal(a.dominant, b.dominant)
-        if a.accepted:  # the extremes computed with the rows
-            assert b.extremes is None and math.isclose(a.worst_ratio, b.worst_ratio, rel_tol=1e-8)
+        if a.accepted and a.extremes is not None:
+            assert a.extremes[1] == b.extremes[1] and math.isclose(a.worst_ratio, b.worst_ratio, rel_tol=1e-8)
             lim = robot.limits
-            inside = (b.joint_speed <= lim.qd_max * (1 + 1e-9)).all() and (b.joint_range[..., 0] >= lim.q_min).all() and (b.joint_range[..., 1] <= lim.q_max).all()
+            inside = (a.joint_speed <= lim.qd_max * (1 + 1e-9)).all() and (a.joint_range[..., 0] >= lim.q_min).all() and (a.joint_range[..., 1] <= lim.q_max).all()
             assert a.extremes[1] == inside
             inside_seen.add(bool(inside))
-    assert outcomes == {True, False}  # refinements that finished and ones that gave up
+    assert {"finished", "gave up"} <= outcomes  # refinements that finished and ones that gave up
+    assert ("reduction fails" in outcomes) == (name == "scara")  # a box limit cannot flip: every piece passed it
     assert inside_seen == ({True, False} if name == "planar3dof" else {True})  # (planar: joint 3 near its limit)
-    assert any(flipped) == (name == "scara")  # a box limit cannot flip: every piece passed it
 
 
 @pytest.mark.parametrize("name", ROBOTS)

@@ -1,4 +1,5 @@
-"""The SIMD backend (deformopt._native) computes what casadi computes, and falls back cleanly."""
+"""The translated kernels (deformopt._native), in their AVX2 and portable builds, compute what
+casadi computes, and fall back cleanly."""
 
 from __future__ import annotations
 
@@ -14,7 +15,9 @@ from deformopt import feasibility as F
 from deformopt.feasibility import bound
 from deformopt.compiled import RowEvaluator
 
-needs_simd = pytest.mark.skipif(not _native.available(), reason="no AVX2/FMA or no C compiler on this machine")
+needs_simd = pytest.mark.skipif(not _native.available(), reason="no C compiler on this machine")
+#: The builds to compare: the portable one wherever a C compiler is, the AVX2 one where the machine has it.
+BUILDS = [pytest.param("avx2", marks=pytest.mark.skipif(_native.mode() != "avx2", reason="no AVX2/FMA on this machine")), "portable"]
 
 
 def _casadi_rows(fun, z):
@@ -22,7 +25,8 @@ def _casadi_rows(fun, z):
 
 
 @needs_simd
-def test_every_statement_kind_matches_casadi():
+@pytest.mark.parametrize("build", BUILDS)
+def test_every_statement_kind_matches_casadi(build):
     x = ca.SX.sym("x", 4)
     a, b, c, d = (x[i] for i in range(4))
     outs = [
@@ -32,7 +36,7 @@ def test_every_statement_kind_matches_casadi():
         ca.sin(a), ca.cos(b), ca.acos(ca.fmin(ca.fmax(c, -1), 1)), ca.atan2(a, d), ca.sin(a) * ca.cos(a),
     ]
     fun = ca.Function("every_kind", [x], [ca.vertcat(*outs)])
-    kernel = _native.compile_rows(fun, 4)
+    kernel = _native.compile_rows(fun, 4, build=build)
     assert kernel is not None
     rng = np.random.default_rng(0)
     z = rng.uniform(-2, 2, (64, 4))
@@ -43,8 +47,48 @@ def test_every_statement_kind_matches_casadi():
     ref = _casadi_rows(fun, z)
     assert np.array_equal(np.isnan(y), np.isnan(ref))
     ok = ~np.isnan(ref)
-    # libmvec's sin/cos/acos/atan2 are within 4 ulp of libm; everything else is the same IEEE operation
-    np.testing.assert_allclose(y[ok], ref[ok], rtol=1e-14, atol=1e-15)
+    if build == "portable":  # libm lane by lane: casadi's own arithmetic, bit for bit
+        np.testing.assert_array_equal(y[ok], ref[ok])
+    else:  # libmvec's sin/cos/acos/atan2 are within 4 ulp of libm; everything else is the same IEEE operation
+        np.testing.assert_allclose(y[ok], ref[ok], rtol=1e-14, atol=1e-15)
+
+
+def test_build_is_chosen_by_the_machine_and_the_environment(monkeypatch):
+    """DEFORMOPT_SIMD=portable forces the portable build, 0 switches the kernels off; else the
+    AVX2 build where the CPU has AVX2 and FMA, the portable one elsewhere (a C compiler given)."""
+    expected = {"portable": "portable", "0": None, "1": "avx2" if _native._cpu_ok() else "portable"}
+    for env, want in expected.items():
+        monkeypatch.setenv("DEFORMOPT_SIMD", env)
+        monkeypatch.setattr(_native, "_MODE", None)
+        monkeypatch.setattr(_native, "_AVAILABLE", None)
+        if _native._compiler() is None:
+            want = None
+        assert _native.mode() == want and _native.available() == (want is not None)
+    monkeypatch.setenv("DEFORMOPT_SIMD", "1")
+    monkeypatch.setattr(_native, "_MODE", None)
+    monkeypatch.setattr(_native, "_AVAILABLE", None)
+    monkeypatch.setattr(_native, "_cpu_ok", lambda: False)  # an aarch64 machine, or x86-64 without AVX2
+    assert _native.mode() == ("portable" if _native._compiler() else None)
+
+
+@needs_simd
+def test_portable_build_has_no_target_code():
+    """The portable build asks for no target flags and no libmvec, and its source selects
+    vec4.h's lane-by-lane libm functions (the AVX2 one defines VEC4_AVX2)."""
+    x = ca.SX.sym("x", 2)
+    fun = ca.Function("lanes", [x], [ca.vertcat(ca.sin(x[0]), ca.sqrt(x[1]), ca.atan2(x[0], x[1]))])
+    portable, avx2 = _native.source(fun, 2, build="portable"), _native.source(fun, 2, build="avx2")
+    assert "VEC4_AVX2" not in portable and "#define VEC4_AVX2 1" in avx2
+    assert "_mm256" not in portable + avx2 and "_ZGV" not in portable + avx2  # only vec4.h names them, under VEC4_AVX2
+    assert _native.MODES["portable"]["flags"] == () and "-lmvec" not in _native.MODES["portable"]["libs"]
+    header = (_native.NATIVE_DIR / "vec4.h").read_text()
+    avx2_part = header[header.index("#ifdef VEC4_AVX2") : header.index("#else")]
+    assert "immintrin.h" in avx2_part and "_ZGVdN4v_sin" in avx2_part and "immintrin.h" not in header.replace(avx2_part, "")
+    y = np.zeros((8, 3))
+    z = np.abs(np.random.default_rng(1).normal(size=(8, 2)))
+    kernel = _native.compile_rows(fun, 2, build="portable")
+    kernel.call(8, z.ctypes.data, 2, 0, y.ctypes.data, 3)
+    np.testing.assert_array_equal(y, np.stack([np.sin(z[:, 0]), np.sqrt(z[:, 1]), np.arctan2(z[:, 0], z[:, 1])], axis=1))
 
 
 @needs_simd
@@ -129,7 +173,7 @@ def test_expected_simd_backend_is_active():
 
     from test_feasibility import deform, robot_and_constants
 
-    assert _native.available(), "DEFORMOPT_EXPECT_SIMD=1 but the SIMD kernels are not available on this machine"
+    assert _native.mode() == "avx2", f"DEFORMOPT_EXPECT_SIMD=1 but the AVX2 kernels are not active on this machine (build: {_native.mode()})"
     assert _native.casadi_tested(), f"casadi {ca.__version__} is outside CASADI_TESTED: the translator falls back"
     robot, constants = robot_and_constants("scara")
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
@@ -153,16 +197,21 @@ def test_switched_off_falls_back_to_casadi(monkeypatch):
 
 
 @needs_simd
+@pytest.mark.parametrize("build", BUILDS)
 @pytest.mark.parametrize("name", ["planar3dof", "scara"])
-def test_check_graph_matches_casadi_on_real_pieces(name):
-    """The whole per-interval check graph, SIMD against casadi's virtual machine, on the rows
-    of real deformations (reachable, mostly passing) and on perturbed ones (failing, NaN)."""
-    from test_feasibility import deform, robot_and_constants
+def test_check_graph_matches_casadi_on_real_pieces(name, build, monkeypatch):
+    """The whole per-interval check graph, each build of the translated kernels against casadi's
+    virtual machine, on the rows of real deformations (reachable, mostly passing) and on
+    perturbed ones (failing, NaN)."""
+    from test_feasibility import deform, portable_checker, robot_and_constants
 
     robot, constants = robot_and_constants(name)
-    checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
+    if build == "portable":
+        checker = portable_checker(monkeypatch, robot, constants)
+    else:
+        checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
     simd = checker._fused_evaluator()[1]
-    assert simd.backend == "simd"
+    assert simd.backend == {"avx2": "simd", "portable": "portable"}[build]
     vm = RowEvaluator(bound._interval_function(robot, 2), jit=False).with_fixed(simd.fixed)
     rng = np.random.default_rng(3)
     n = robot.dof

@@ -1,22 +1,32 @@
-"""Row-batched SX functions compiled to AVX2 code: four rows per instruction.
+"""Row-batched SX functions compiled to C on 4-row vectors: four rows per instruction on AVX2.
 
 The online check evaluates one straight-line casadi graph (a few thousand scalar operations)
 on a few hundred independent rows.  casadi's JIT compiles the graph for one row and its map
 calls it row after row, so the machine's 4-wide double vectors sit idle and every
 ``sin``/``acos``/``atan2`` is a scalar libm call.  This module translates casadi's generated C
 for one row, statement by statement, into the same statements on 4-row vectors (GCC vector
-extensions; the transcendental functions from glibc's libmvec), and compiles it once.
+extensions), and compiles it once, in one of two builds (:func:`mode`) of the same C:
+
+* ``"avx2"`` (x86-64 Linux with AVX2 and FMA): ``-mavx2 -mfma``, the transcendental functions
+  from glibc's libmvec, four lanes per call;
+* ``"portable"`` (any other machine with a GCC or Clang compiler, or ``DEFORMOPT_SIMD=portable``):
+  no target flags; the compiler lowers the vector arithmetic to the target's own vectors or to
+  scalars, and ``sqrt``, ``floor``, ``ceil``, ``sin``, ``cos``, ``acos``, ``atan2`` are libm
+  calls lane by lane (``native/vec4.h``).  The check's compiled first pass (``check.c``) is the
+  same in both, so the one refinement loop runs wherever a C compiler does.
 
 * **The same arithmetic.** Every statement maps to the vector form of the same IEEE operation
   (``fmin``/``fmax`` keep C99's NaN rule; comparisons, ``!``, ``&&`` and ``||`` give 1.0/0.0 as
-  in casadi; no fast-math, no contraction into FMA).  Only libmvec's ``sin``, ``cos``, ``acos``
-  and ``atan2`` differ from scalar libm, by at most 4 ulp (glibc's stated accuracy), far inside
-  the feasibility check's rounding allowance (1e-7 relative).  Tests compare the two routes.
+  in casadi; no fast-math, no contraction into FMA).  Only the AVX2 build's libmvec ``sin``,
+  ``cos``, ``acos`` and ``atan2`` differ from scalar libm (the portable build's and casadi's), by
+  at most 4 ulp (glibc's stated accuracy), far inside the feasibility check's rounding allowance
+  (1e-7 relative).  Tests compare the builds with each other and with casadi.
 * **Anything unexpected falls back.** A statement the translator does not know, a casadi
-  version it was not tested on (:data:`CASADI_TESTED`), a machine without AVX2 or FMA (x86-64
-  Linux only), or no working C compiler (``$CC``, else ``gcc``): :func:`compile_rows` returns
-  None and the caller uses casadi (JIT or interpreter).  Set ``DEFORMOPT_SIMD=0`` to switch it
-  off; CI sets ``DEFORMOPT_EXPECT_SIMD=1`` where it must be on, and a test then fails if it is not.
+  version it was not tested on (:data:`CASADI_TESTED`), or no working C compiler (``$CC``, else
+  ``gcc``): :func:`compile_rows` returns None and the caller uses casadi (JIT or interpreter;
+  the checker then takes its step-by-step route).  Set ``DEFORMOPT_SIMD=0`` to switch the
+  kernels off, ``DEFORMOPT_SIMD=portable`` to force the portable build; CI sets
+  ``DEFORMOPT_EXPECT_SIMD=1`` where the AVX2 build must be on, and a test then fails if it is not.
 * **Compiled once per machine.** The shared object is cached under ``DEFORMOPT_CACHE_DIR``
   (default ``$XDG_CACHE_HOME/deformopt`` or ``~/.cache/deformopt``), named by a hash of the
   source (the generated part and the shipped files), the flags and the compiler, and written
@@ -58,12 +68,19 @@ import casadi as ca
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["compile_rows", "one_row_code", "RowKernel", "available", "caller", "helpers", "casadi_tested", "LANES"]
+__all__ = ["compile_rows", "one_row_code", "RowKernel", "available", "mode", "MODES", "caller", "helpers", "casadi_tested", "LANES"]
 
 #: Rows per vector: the kernel processes ``n`` rows rounded up to a multiple of this.
 LANES = 4
 
-_FLAGS = ("-O2", "-mavx2", "-mfma", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
+_FLAGS = ("-O2", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
+
+#: The builds of the same C (see the module docstring): per build, the compiler's target flags,
+#: the libraries linked, and the #define that selects its vector functions in ``vec4.h``.
+MODES = {
+    "avx2": {"flags": ("-mavx2", "-mfma"), "libs": ("-lmvec", "-lm"), "define": "#define VEC4_AVX2 1\n"},
+    "portable": {"flags": (), "libs": ("-lm",), "define": ""},
+}
 
 #: The C sources, shipped with the package and compiled at run time: ``vec4.h`` (the vector types
 #: and helpers of every kernel), ``check.c`` (the check's first pass, in the check graphs'
@@ -151,13 +168,9 @@ _RULES = [
     (rf"{_A}=\(!{_A}\);", r"\1=sel(\2==ZERO,ONE,ZERO);"),
     (rf"{_A}=\({_A}&&{_A}\);", r"\1=sel((\2!=ZERO)&(\3!=ZERO),ONE,ZERO);"),
     (rf"{_A}=\({_A}\|\|{_A}\);", r"\1=sel((\2!=ZERO)|(\3!=ZERO),ONE,ZERO);"),
-    (rf"{_A}=sqrt\({_A}\);", r"\1=(v4d)_mm256_sqrt_pd((__m256d)\2);"),
-    (rf"{_A}=floor\({_A}\);", r"\1=(v4d)_mm256_floor_pd((__m256d)\2);"),
-    (rf"{_A}=ceil\({_A}\);", r"\1=(v4d)_mm256_ceil_pd((__m256d)\2);"),
-    (rf"{_A}=sin\({_A}\);", r"\1=_ZGVdN4v_sin(\2);"),
-    (rf"{_A}=cos\({_A}\);", r"\1=_ZGVdN4v_cos(\2);"),
-    (rf"{_A}=acos\({_A}\);", r"\1=_ZGVdN4v_acos(\2);"),
-    (rf"{_A}=atan2\({_A},{_A}\);", r"\1=_ZGVdN4vv_atan2(\2,\3);"),
+    # vec4.h's vector functions: AVX instructions and libmvec, or libm lane by lane (the build)
+    (rf"{_A}=(sqrt|floor|ceil|sin|cos|acos)\({_A}\);", r"\1=v\2(\3);"),
+    (rf"{_A}=atan2\({_A},{_A}\);", r"\1=vatan2(\2,\3);"),
     (rf"{_A}=(-?[0-9.]+(?:e[-+]?\d+)?);", r"\1=B(\2);"),
     (rf"{_A}=casadi_nan;", r"\1=B(NAN);"),
     (rf"{_A}=casadi_inf;", r"\1=B(INFINITY);"),
@@ -217,10 +230,11 @@ def _one_row_body(fun: ca.Function) -> str:
     return body[: body.index("return 0;")]
 
 
-def source(fun: ca.Function, n_vars: int, code: "str | None" = None) -> str:
+def source(fun: ca.Function, n_vars: int, code: "str | None" = None, build: str = "avx2") -> str:
     """C source of the kernel ``rows(n, x, sx, p, y, sy)`` of a one-input, one-output SX
     function whose first ``n_vars`` inputs vary per row (the rest come from ``p``); ``code``
-    is casadi's one-row C (:func:`one_row_code`), generated when not given."""
+    is casadi's one-row C (:func:`one_row_code`), generated when not given; ``build`` one of
+    :data:`MODES`."""
     if fun.n_in() != 1 or fun.n_out() != 1 or not fun.is_a("SXFunction"):
         raise Unsupported("only one-input, one-output SX functions are translated")
     body = translate(_one_row_body(fun) if code is None else code, n_vars)
@@ -230,6 +244,7 @@ def source(fun: ca.Function, n_vars: int, code: "str | None" = None) -> str:
     return (
         f"/* generated by deformopt._native from casadi's C for one row of {fun.name()}; do not edit */\n"
         + f"#define NV {n_vars}\n#define NC {n_vars - 1}\n#define NOUT {n_out}\n"
+        + MODES[build]["define"]
         + (check or "")
         + '#include "vec4.h"\n'
         + "static inline void block(const double* restrict x, long sx, const double* restrict p, double* restrict y, long sy)\n{\n"
@@ -270,14 +285,32 @@ def _cpu_ok() -> bool:
 
 
 _AVAILABLE: "bool | None" = None
+#: The build this process compiles kernels in (:func:`mode`); None before the first look.
+_MODE: "str | None" = None
+
+
+def mode() -> "str | None":
+    """The build of the kernels on this machine: ``"avx2"`` (x86-64 Linux with AVX2 and FMA),
+    ``"portable"`` (any other machine, or ``DEFORMOPT_SIMD=portable``), or None (no C compiler,
+    or ``DEFORMOPT_SIMD=0``; also when :data:`_AVAILABLE` was set False)."""
+    global _MODE
+    if _AVAILABLE is False:
+        return None
+    if _MODE is None:
+        env = os.environ.get("DEFORMOPT_SIMD", "1").strip().lower()
+        if env == "0" or _compiler() is None:
+            _MODE = ""
+        else:
+            _MODE = "portable" if env == "portable" or not _cpu_ok() else "avx2"
+    return _MODE or None
 
 
 def available() -> bool:
-    """Whether this machine can run the kernels (x86-64 Linux with AVX2 and FMA, a C
-    compiler, ``DEFORMOPT_SIMD`` not 0)."""
+    """Whether this machine can compile and run the kernels (a C compiler, ``DEFORMOPT_SIMD``
+    not 0), in either build (:func:`mode`)."""
     global _AVAILABLE
     if _AVAILABLE is None:
-        _AVAILABLE = os.environ.get("DEFORMOPT_SIMD", "1") != "0" and _cpu_ok() and _compiler() is not None
+        _AVAILABLE = mode() is not None
     return _AVAILABLE
 
 
@@ -392,7 +425,7 @@ class RowKernel:
 _EXTENSION = None  # the loaded module, False where it cannot be built, None before the first try
 
 
-def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str, ...]" = ("-lmvec", "-lm")) -> "pathlib.Path | None":
+def _build(src: str, stem: str, extra: "tuple[str, ...]" = (), libs: "tuple[str, ...]" = ("-lm",)) -> "pathlib.Path | None":
     """Compile ``src`` to a shared object in the cache (once per source, flags and compiler)."""
     cc = _compiler()
     flags = (*_FLAGS, *extra)
@@ -437,7 +470,7 @@ def _extension():
         include = sysconfig.get_paths().get("include")
         if include and (pathlib.Path(include) / "Python.h").exists():
             src = f"#define MODNAME {name}\n" + _plan_defines() + '#include "caller.c"\n'
-            so = _build(src, name, (f"-I{include}",), ("-lm",))
+            so = _build(src, name, (*MODES[mode() or "portable"]["flags"], f"-I{include}"))
             if so is not None:
                 try:
                     loader = importlib.machinery.ExtensionFileLoader(name, str(so))
@@ -471,18 +504,20 @@ def helpers():
     return caller() if _HELPERS else None
 
 
-def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None) -> "RowKernel | None":
+def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None, build: "str | None" = None) -> "RowKernel | None":
     """Compile ``fun`` (one input of ``n_in`` entries, one dense output) as a 4-row kernel
     whose first ``n_vars`` inputs vary per row, or None where that is not possible (the reason
-    is logged); ``code`` as in :func:`source`."""
-    if not available():
+    is logged); ``code`` as in :func:`source`; ``build`` one of :data:`MODES` (default: this
+    machine's, :func:`mode`)."""
+    build = build or mode()
+    if not available() or build is None:
         return None
     try:
-        src = source(fun, n_vars, code)
+        src = source(fun, n_vars, code, build)
     except (Unsupported, ValueError, RuntimeError) as exc:
         logger.info("no SIMD kernel for %s: %s", fun.name(), exc)
         return None
-    so = _build(src, fun.name(), ("-fopenmp",) if _openmp() else ())
+    so = _build(src, fun.name(), (*MODES[build]["flags"], *(("-fopenmp",) if _openmp() else ())), MODES[build]["libs"])
     if so is None:
         return None
     try:

@@ -7,11 +7,13 @@ preallocated numpy buffers of a fixed batch size to compiled code once and then 
 in and out.
 
 Backends, in order of preference with ``jit=True``: :mod:`deformopt._native` (the graph compiled
-for 4 rows per AVX2 instruction, where the machine, the compiler and the casadi version allow),
-casadi's JIT (the mapped function compiled with the system C
+for 4 rows per vector, where a C compiler and the casadi version allow: ``"simd"``, its AVX2
+build, 4 rows per instruction on x86-64 with AVX2 and FMA, else ``"portable"``, the same C for
+any GCC or Clang target), casadi's JIT (the mapped function compiled with the system C
 compiler, buffers bound zero-copy with :meth:`casadi.Function.buffer`), and casadi's virtual
 machine; :attr:`RowEvaluator.backend` names the one in use.  All give the same numbers up to
-libm rounding (``tests/test_native.py``).
+libm rounding (``tests/test_native.py``).  Only the translated kernels carry the check's
+compiled first pass (:meth:`RowEvaluator.bind_check`).
 
 Threads, processes and asyncio
 ------------------------------
@@ -67,7 +69,8 @@ def _after_fork_in_child() -> None:
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
 
-#: C compiler flags of casadi's JIT, the backend when the SIMD kernels are not available
+#: C compiler flags of casadi's JIT, the backend when the translated kernels are not (a casadi
+#: version or a statement the translator does not know)
 #: (DEFORMOPT_JIT_FLAGS, space-separated; ``benchmarks/bench_backends.py`` compares levels).
 JIT_FLAGS = tuple(os.environ.get("DEFORMOPT_JIT_FLAGS", "-O1").split())
 
@@ -81,8 +84,8 @@ class RowEvaluator:
         One input of shape (n_in,) (or any shape; it is read as a flat vector), one output of
         any shape, returned flattened row-major per row (as numpy reshapes it).
     jit : bool
-        Compile the function (SIMD kernel, else casadi's JIT); False uses casadi's virtual
-        machine.
+        Compile the function (a translated kernel, AVX2 or portable, else casadi's JIT); False
+        uses casadi's virtual machine.
 
     Notes
     -----
@@ -109,8 +112,10 @@ class RowEvaluator:
         self._code = _native.one_row_code(self.fun) if jit else None
         self._natives: "dict | None" = None if self._code is None else {}
         self._compile_lock = threading.Lock()
+        #: The build of the translated kernels (``_native.MODES``), fixed when the evaluator is made.
+        self._build = _native.mode() if self._natives is not None else None
         if self._natives is not None:
-            self.backend = "simd"
+            self.backend = "simd" if self._build == "avx2" else "portable"
         elif jit:
             try:
                 folder = tempfile.mkdtemp(prefix="deformopt_jit_")
@@ -158,7 +163,7 @@ class RowEvaluator:
         return other
 
     def kernel(self) -> "_native.RowKernel | None":
-        """The SIMD kernel for this copy's split into varying and fixed inputs, or None."""
+        """The translated kernel for this copy's split into varying and fixed inputs, or None."""
         if self._natives is None:
             return None
         n_vars = self.n_vary
@@ -167,9 +172,9 @@ class RowEvaluator:
             with self._compile_lock:
                 got = self._natives.get(n_vars, False)
                 if got is False:
-                    got = _native.compile_rows(self.fun, n_vars, self._code)
+                    got = _native.compile_rows(self.fun, n_vars, self._code, self._build)
                     if got is None:
-                        logger.warning("%s runs in casadi's virtual machine (the SIMD kernel failed)", self.fun.name())
+                        logger.warning("%s runs in casadi's virtual machine (the %s kernel failed)", self.fun.name(), self.backend)
                     self._natives[n_vars] = got
         return got
 
@@ -205,7 +210,7 @@ class RowEvaluator:
         return arg, np.zeros((size, self.n_out))
 
     def _native_slot(self, kernel, size: int):
-        """The same buffers for the SIMD kernel (``size`` is a multiple of 8)."""
+        """The same buffers for the translated kernel (``size`` is a multiple of 8)."""
         arg, res = self._buffers(size)
         call, n_vars, n_in, n_out = kernel.call, kernel.n_vars, self.n_in, self.n_out
         xp, yp = arg.ctypes.data, res.ctypes.data
@@ -228,7 +233,7 @@ class RowEvaluator:
         """The compiled check's whole first pass (see
         :meth:`deformopt.feasibility.FeasibilityChecker.check`) with everything but the motion
         bound once: ``run(ctrl, t_grid) -> (code, rows, info)`` for C-contiguous control points
-        (K, 4, dof) and grid (K + 1,); None without the SIMD kernels.
+        (K, 4, dof) and grid (K + 1,); None without translated kernels (casadi's JIT or VM).
 
         This evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
         (``two_pass`` False: the screen is the interval graph itself), ``lim`` the
@@ -238,8 +243,8 @@ class RowEvaluator:
         ``joint_limits``), 1 (not finite), 2 (no interval, or a grid that does not increase), 5
         (a piece cannot pass: rejected; ``rows`` holds every interval's row, the failing ones
         as refined when the refinement stopped), 6 (every piece passes, but an interval's
-        reduced bound exceeds the limit at its largest speed bound: the numpy route may pass it)
-        or 3 (not done: use the numpy route).  Every call allocates its own output and the C
+        reduced bound exceeds the limit at its largest speed bound: the step-by-step route may pass it)
+        or 3 (not done: use the step-by-step route).  Every call allocates its own output and the C
         code its own scratch, so ``run`` is safe to share between threads.
         """
         kernel, ks, ki = self.kernel(), screen.kernel(), interval.kernel()
