@@ -133,11 +133,12 @@ at the checker's gains the torque bounds are compiled into the same graph
 (:func:`_fused_function`; :func:`_interval_function` cuts an interval into its ``subdivide``
 pieces and reduces them inside the graph).  The first pass screens every interval as one
 piece (:func:`_screen_function`), takes the flagged ones at ``subdivide`` pieces, and refines
-those that still fail: only the pieces that still fail are cut again
-(:meth:`FeasibilityChecker._refine_pieces`).  With the SIMD kernels (:mod:`deformopt._native`)
-that whole pass is one compiled call (its cost per piece is in the README's benchmark table;
-large refinement rounds on ``DEFORMOPT_THREADS`` threads); on
-casadi's JIT it is one call per stage and numpy in between, with the same reports.  The
+those that still fail: only the pieces that still fail are cut again.  That whole pass is one
+compiled call (``native/check.c``, in the kernels of :mod:`deformopt._native`: AVX2 or portable,
+wherever a C compiler is; its cost per piece is in the README's benchmark table; large
+refinement rounds on ``DEFORMOPT_THREADS`` threads).  Without translated kernels (no C
+compiler, or a casadi version the translator was not tested on) the check takes the
+step-by-step route below: sound, with its own, possibly looser verdicts.  The
 bound of a piece uses the piece's own kinematic bounds, so it is never looser than the
 step-by-step route (which takes the maxima over the interval's pieces first).  The
 refinement stops at the first piece that cannot pass (still failing at ``1 / max_subdivide``

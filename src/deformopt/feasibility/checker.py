@@ -344,15 +344,17 @@ class FeasibilityChecker(_Refinement, _StepByStep):
 
         Notes
         -----
-        With control points, the per-joint form, the checker's gains and no initial error, the
-        whole check is first one compiled call over all pieces (:func:`_fused_function`); when
+        With control points, the per-joint form, the checker's gains, no initial error and the
+        translated kernels (:mod:`deformopt._native`, AVX2 or portable: wherever a C compiler
+        is), the whole check is first one compiled call over all pieces (:func:`_fused_function`); when
         every piece passes, that is the report (``prepared`` is then None).  A piece that
         cannot pass (it fails at ``1 / max_subdivide`` of its interval, or its last cut
         improved it by less than its excess) ends the check there with a reject whose failing
         intervals are bounded as refined so far (``prepared`` None too).  Otherwise (a
-        reduction that fails while every piece passes, a singular or unreachable interval, or
-        another form, gains or an initial error) the same bounds are computed step by step and
-        the failing intervals refined, which gives the report its full detail.
+        reduction that fails while every piece passes, a singular or unreachable interval,
+        another form, gains or an initial error, or no translated kernels) the same bounds are
+        computed step by step and the failing intervals refined, which gives the report its full
+        detail; that route's verdicts are its own (sound, possibly looser; :meth:`_fused_check`).
         """
         t_start = time.perf_counter()
         ctrl = getattr(deformed, "ctrl", None)
@@ -362,53 +364,34 @@ class FeasibilityChecker(_Refinement, _StepByStep):
             t_grid = np.asarray(deformed.t_grid, float)
             ctrl = np.asarray(ctrl, float)
             if t_grid.ndim == 1 and ctrl.shape == (t_grid.shape[0] - 1, 4, self.robot.dof):
-                rep, refine = self._fused_check(fused, t_grid, ctrl, t_start)
+                rep, refine = self._fused_check(t_grid, ctrl, t_start)
                 if rep is not None:
                     return rep
         return self._report(self.prepare_deformed(deformed, refine=refine), t_start)
 
-    def _fused_check(self, fused, t_grid, ctrl, t_start) -> "tuple[FeasibilityReport | None, bool]":
-        """The compiled check: the screen, the flagged intervals on ``subdivide`` pieces, then
-        the failing ones refined piece by piece (:meth:`_refine_pieces`), in one call with the
-        SIMD kernels (bound by :meth:`_bind_first_pass`), else stage by stage with numpy in between.
-        A piece that cannot pass stops it with a reject (:meth:`_stopped_report`).  Returns
-        ``(report, refine)``: the report, or None for the step-by-step route (``refine``: with
-        its refinement).  None when every piece passes but an interval's reduction fails (the
-        refined step-by-step route may pass it), or when the refinement stopped at a piece whose
-        bound is not finite (singular or outside the region at the finest width, or a cut that
-        did not help: the step-by-step route names it on the unrefined pieces, whose boxes
-        contain the refined ones)."""
+    def _fused_check(self, t_grid, ctrl, t_start) -> "tuple[FeasibilityReport | None, bool]":
+        """The compiled first pass (``check.c``'s ``check_all``, bound by :meth:`_bind_first_pass`):
+        the screen, the flagged intervals on ``subdivide`` pieces, then the failing ones refined
+        piece by piece, in one call.  A piece that cannot pass stops it with a reject
+        (:meth:`_stopped_report`).  Returns ``(report, refine)``: the report, or None for the
+        step-by-step route (``refine``: with its refinement).  None when every piece passes but an
+        interval's reduction fails (the refined step-by-step route may pass it), when the
+        refinement stopped at a piece whose bound is not finite (singular or outside the region
+        at the finest width, or a cut that did not help: the step-by-step route names it on the
+        unrefined pieces, whose boxes contain the refined ones), and without translated kernels
+        (no C compiler, casadi's VM, or casadi's JIT for a casadi version the translator was not
+        tested on): the step-by-step route then gives its own verdicts, as sound and possibly
+        looser (it takes the maxima of an interval's pieces' kinematic bounds before the torque
+        bound, where the first pass bounds every piece by its own)."""
         run = self._first_pass()
         whole = None if run is None else run(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
-        if whole is not None and whole[0] != 3:
-            if whole[0] == 5:  # a piece cannot pass: rejected
-                rep = self._stopped_report(whole[1], t_grid, t_start)
-                return rep, False
-            if whole[0]:
-                return None, True  # not finite, not increasing, or failing by the reduction: the step-by-step route
-            return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True), False
-        n = self.robot.dof
-        fused, per_interval = fused
-        kk = ctrl.shape[0]
-        screen = self._screen_evaluator()
-        # One scalar test for the whole input (NaN or inf anywhere makes the sum non-finite).
-        h = np.diff(t_grid)
-        if h.size == 0 or not h.min() > 0 or not math.isfinite(ctrl.sum() + t_grid.sum()):
-            return None, True
-        out = self._eval_pieces(screen, ctrl.reshape(kk, 4 * n), h).copy()
-        flagged = (out[:, 0] > 0).any()
-        if flagged and screen is not per_interval:
-            # The flagged intervals at ``subdivide`` pieces, as without the screen.
-            idx = np.flatnonzero(out[:, 0] > 0)
-            out[idx] = self._eval_pieces(per_interval, ctrl[idx].reshape(idx.size, 4 * n), h[idx])
-            flagged = (out[:, 0] > 0).any()
-        if flagged:
-            out, stopped = self._refine_pieces(fused, ctrl, h, out)
-            if stopped:
-                return self._stopped_report(out, t_grid, t_start), False
-            if (out[:, 0] > 0).any():
-                return None, True  # every piece passes, the reduction fails: the step-by-step route may pass it
-        return self._accepted_report(out, t_grid, t_start), False
+        if whole is None or whole[0] == 3:
+            return None, True  # no compiled first pass (or out of memory): the step-by-step route
+        if whole[0] == 5:  # a piece cannot pass: rejected
+            return self._stopped_report(whole[1], t_grid, t_start), False
+        if whole[0]:
+            return None, True  # not finite, not increasing, or failing by the reduction: the step-by-step route
+        return self._accepted_report(whole[1], t_grid, t_start, (float(whole[2][0]), bool(whole[2][1])), negated=True), False
 
     def _stopped_report(self, out: np.ndarray, t_grid, t_start) -> "FeasibilityReport | None":
         """The reject of a check whose refinement stopped at a piece that cannot pass, from its

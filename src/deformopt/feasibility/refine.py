@@ -18,12 +18,6 @@ from .numeric import _Prepared
 SPLIT = max(REFINE_PARTS)
 
 
-def next_split(width: int, max_subdivide: int) -> int:
-    """Pieces each failing piece of an interval cut into ``width`` pieces is cut into next: up to
-    :data:`SPLIT`, never finer than ``1 / max_subdivide`` (below 2: as fine as allowed)."""
-    return min(SPLIT, max_subdivide // width)
-
-
 def hopeless(ratio: np.ndarray, parent: np.ndarray) -> np.ndarray:
     """Failing pieces (or intervals) whose last cut improved their bound / limit ratio from
     ``parent`` to ``ratio`` by less than their remaining excess ``ratio - 1``: the next, finer cut
@@ -115,59 +109,6 @@ class _Refinement:
         worst = np.maximum.reduceat(np.where(hit, np.arange(iv.size)[:, None], -1), starts, axis=0)  # (intervals, n)
         out[:, self._term_cols] = rows[worst[:, None, :], self._term_cols[None]]
         return iv[starts], self._interval_verdict(out)
-
-    def _refine_pieces(self, per_piece, ctrl, h, out):
-        """Re-bound the failing intervals on finer pieces, refining only the pieces that fail.
-
-        The failing intervals are cut into ``4 subdivide`` pieces; every piece that still
-        fails is cut into 4 (at the end into 2), down to ``1 / max_subdivide`` of its interval.
-        Every piece's row bounds its own stretch, so an interval is bounded by the reduction of
-        its current pieces (:meth:`_reduce_leaves`).  The refinement stops as soon as a piece
-        cannot pass: it fails at the finest width, or its last cut improved its bound / limit
-        ratio by less than its remaining excess (the motion is rejected either way).  Every
-        interval's row then reduces all of its current pieces, failing ones included: a sound
-        bound of the interval as refined so far.
-
-        Returns ``(rows, stopped)``: every interval's rows (``out``, updated in place), and
-        whether the refinement stopped at a piece that cannot pass (``rows`` may also fail
-        where every piece passes: the reduction's verdict, see :meth:`_interval_verdict`).
-        """
-        n = self.robot.dof
-        o = fused_layout(n)["bound"].start
-        idx = np.flatnonzero(out[:, 0] > 0)
-        m = SPLIT * self.subdivide
-        if m > self.max_subdivide:
-            return out, True  # no refinement allowed: the intervals' own rows are the verdict
-        iv = np.repeat(idx, m)
-        pc, ph = self._split(ctrl[idx], h[idx], m)
-        width = m  # pieces per interval at the current depth
-        parent = None
-        done_iv, done_rows = [], []
-        stopped = False
-        while iv.size:
-            rows = self._leaf_rows(per_piece, pc, ph)
-            bad = rows[:, 0] > 0
-            split = next_split(width, self.max_subdivide)
-            if bad.any():
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ratio = np.nan_to_num(np.max(rows[bad, o : o + n] / rows[bad, o + n : o + 2 * n], axis=1), nan=np.inf)
-                # as fine as allowed and still failing, or a refinement that will not get there
-                stopped = split < 2 or (parent is not None and bool(np.any(hopeless(ratio, parent[bad]))))
-            if stopped:
-                done_iv.append(iv)
-                done_rows.append(rows)
-                break
-            done_iv.append(iv[~bad])
-            done_rows.append(rows[~bad])
-            if not bad.any():
-                break
-            width *= split
-            parent = np.repeat(ratio, split)
-            iv = np.repeat(iv[bad], split)
-            pc, ph = self._split(pc[bad], ph[bad], split)
-        which, rows = self._reduce_leaves(np.concatenate(done_iv), np.concatenate(done_rows))
-        out[which] = rows
-        return out, stopped
 
     def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
         """``prep`` with the intervals that fail at the checker's gains re-bounded on finer pieces.
