@@ -299,3 +299,36 @@ def test_refine_plan_is_laid_out_as_check_c_reads_it():
     expected = np.full(lay["size"], -1.0)
     expected[lay["terms"]] = np.tile(np.arange(n), 5)
     np.testing.assert_array_equal(tj, expected)
+
+
+def test_without_translated_kernels_the_check_is_the_step_by_step_route(monkeypatch):
+    """Without a C compiler (casadi's VM) there is no compiled first pass: every check with
+    control points is the step-by-step route (``prepared`` set), the same report as that route
+    of a checker on the kernels, and an accepted motion is accepted by the first pass too on
+    these requests (the first pass bounds every piece by its own kinematic bounds)."""
+    from test_feasibility import deform, robot_and_constants
+
+    from deformopt.feasibility import cache
+
+    robot, constants = robot_and_constants("scara")
+    dist = F.DisturbanceBound.from_robot(robot)
+    with monkeypatch.context() as m:
+        m.setattr(_native, "_AVAILABLE", False)
+        m.setattr(cache, "_ENTRY_CACHE", {})
+        m.setattr(cache, "_JIT", False)
+        vm = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
+    assert vm._kernel.backend == "vm" and vm._first_pass() is None
+    compiled = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, dist)
+    verdicts = set()
+    rng = np.random.default_rng(5)
+    for vel in (0.0, 0.6, 1.2, 2.4):
+        deformed = deform("scara", rng.uniform(-0.05, 0.05, 2), rng.uniform(-vel, vel, 2), 2)
+        a = vm.check(deformed)
+        assert a.prepared is not None  # the step-by-step route
+        b = compiled.report(compiled.prepare_deformed(deformed, refine=True))
+        assert (a.accepted, a.reason) == (b.accepted, b.reason)
+        np.testing.assert_allclose(a.bound, b.bound, rtol=1e-9, atol=1e-12)
+        if a.accepted:
+            assert compiled.check(deformed).accepted
+        verdicts.add(a.accepted)
+    assert verdicts == {True, False}
