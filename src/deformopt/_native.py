@@ -510,7 +510,7 @@ def compile_rows(fun: ca.Function, n_vars: int, code: "str | None" = None, build
     is logged); ``code`` as in :func:`source`; ``build`` one of :data:`MODES` (default: this
     machine's, :func:`mode`)."""
     build = build or mode()
-    if not available() or build is None:
+    if not available() or build is None or (build == "avx2" and not _cpu_ok()):  # (AVX2 code would not run here)
         return None
     try:
         src = source(fun, n_vars, code, build)
