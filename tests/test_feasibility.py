@@ -717,6 +717,31 @@ def test_nan_control_points_raise_instead_of_rejecting():
         checker.check(SimpleNamespace(t_grid=np.zeros(1), x_range=np.zeros((0, 3, 2)), xd_bound=np.zeros(0), xdd_bound=np.zeros(0), ctrl=np.zeros((0, 4, 3))))
 
 
+def _reduce_pieces(checker, rows: np.ndarray, pieces: int) -> np.ndarray:
+    """The reduction of every ``pieces`` consecutive piece rows to their interval's row, as the
+    interval graph (bound._interval_function) and check.c's fold define it, written here in numpy
+    as an independent reference: the max of every column (NaN wins), each joint's terms from the
+    last piece with its largest bound (a NaN bound is the largest), the speed-dependent limit at
+    the interval's speed bound, and ``fail`` also where the bound exceeds it."""
+    n = checker.robot.dof
+    o = 1 + 5 * n
+    kk = rows.shape[0] // pieces
+    groups = rows.reshape(kk, pieces, -1)
+    out = np.max(groups, axis=1)  # NaN propagates
+    bound = groups[:, :, o : o + n]
+    key = np.where(np.isnan(bound), np.inf, bound)
+    worst = pieces - 1 - np.argmax(key[:, ::-1, :], axis=1)  # the last of the largest
+    terms = 1 + np.arange(5)[:, None] * n + np.arange(n)[None, :]
+    for j in range(n):
+        out[:, terms[:, j]] = groups[np.arange(kk), worst[:, j]][:, terms[:, j]]
+    lim = checker.robot.limits.torque
+    if lim.type != "box":
+        out[:, o + n : o + 2 * n] = lim.upper(lim.peak, lim.stall, lim.slope, out[:, o + 2 * n : o + 3 * n])
+    over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)
+    out[:, 0] = np.maximum(out[:, 0], over)
+    return out
+
+
 @pytest.mark.parametrize("name", ROBOTS)
 def test_one_call_check_is_the_step_by_step_arithmetic(name):
     """With one piece per interval the compiled check (kernel and torque bounds fused) gives
@@ -732,11 +757,9 @@ def test_one_call_check_is_the_step_by_step_arithmetic(name):
         for _ in range(4):
             deformed = deform(name, rng.uniform(-0.04, 0.04, n), rng.uniform(-0.1, 0.1, n))
             t_grid, ctrl, _, _ = checker._validated_ctrl(deformed.t_grid, deformed.ctrl, deformed.xd_bound, deformed.xdd_bound)
-            kk = ctrl.shape[0]
-            iv = np.repeat(np.arange(kk), subdivide)
-            leaves = checker._leaf_rows(per_piece, *checker._split(ctrl, np.diff(t_grid), subdivide))
-            which, out = checker._reduce_leaves(iv, leaves)
-            assert np.array_equal(which, np.arange(kk))
+            sub = checker._cut(ctrl, subdivide).reshape(-1, 4, n)
+            leaves = checker._eval_pieces(per_piece, sub.reshape(sub.shape[0], -1), np.repeat(np.diff(t_grid) / subdivide, subdivide)).copy()
+            out = _reduce_pieces(checker, leaves, subdivide)
             # the per-interval graph (pieces cut and reduced inside) is the same numbers
             z, run, res = per_interval.batch(ctrl.shape[0])
             z[:, : 4 * n] = ctrl.reshape(-1, 4 * n)

@@ -368,7 +368,7 @@ def _interval_function(robot, pieces: int) -> ca.Function:
 
     Input: the interval's control points (4, dof) row-major, its duration, then the fixed part
     of :func:`_fused_function`.  Output: the per-piece layout of :func:`_fused_function` for
-    the whole interval, with the meaning of :meth:`FeasibilityChecker._interval_verdict`: the
+    the whole interval, as ``check.c``'s fold reduces pieces: the
     joint-speed bound and the joint-range hull are the max over the pieces, the limit is
     taken at that speed bound, the bound is the largest piece bound with that piece's terms,
     and ``fail`` is set when any piece fails or the bound exceeds the limit.  (A NaN piece

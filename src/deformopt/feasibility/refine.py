@@ -8,8 +8,6 @@ import numpy as np
 
 from .._native import REFINE_PARTS
 from ..bernstein import restriction_matrices
-from ..models.robot import TorqueLimits
-from .bound import fused_layout
 from .numeric import _Prepared
 
 
@@ -29,23 +27,6 @@ def hopeless(ratio: np.ndarray, parent: np.ndarray) -> np.ndarray:
 
 class _Refinement:
     """Methods of :class:`~deformopt.feasibility.FeasibilityChecker` (refine.py)."""
-
-    def _interval_verdict(self, out: np.ndarray) -> np.ndarray:
-        """Rows reduced over an interval's pieces (the max of every column, the worst piece's
-        terms): the limit at the interval's speed bound, and ``fail`` where a piece failed or the
-        bound exceeds that limit (in place; returned).  The meaning of :func:`_interval_function`."""
-        n = self.robot.dof
-        o = fused_layout(n)["bound"].start
-        speed = out[:, o + 2 * n : o + 3 * n]
-        if self._speed_dep:
-            out[:, o + n : o + 2 * n] = TorqueLimits.upper(self._peak, self._stall, self._slope, speed)
-        over = ~(out[:, o : o + n] <= out[:, o + n : o + 2 * n]).all(axis=1)  # NaN compares False
-        out[:, 0] = np.maximum(out[:, 0], over)
-        return out
-
-    def _leaf_rows(self, per_piece, ctrl, h):
-        """Per-piece rows (P, width) of pieces with control points (P, 4, dim) and durations (P,)."""
-        return self._eval_pieces(per_piece, ctrl.reshape(ctrl.shape[0], -1), h).copy()
 
     @staticmethod
     def _eval_pieces(evaluator, ctrl_rows, h):
@@ -83,32 +64,6 @@ class _Refinement:
             plan = np.concatenate([self._split_cache[m].ravel() for m in (m0, *REFINE_PARTS)] + [joint])
             self._split_cache[("plan", m0)] = plan
         return plan
-
-    def _split(self, ctrl, h, parts: int):
-        """:meth:`_cut` flattened, piece by piece in order, with the pieces' durations (P parts,)."""
-        sub = self._cut(ctrl, parts)
-        return sub.reshape(-1, 4, ctrl.shape[2]), np.repeat(h / parts, parts)
-
-    def _reduce_leaves(self, iv: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-interval rows from pieces of any widths, as :func:`_interval_function` reduces
-        them: (the intervals, their rows)."""
-        n = self.robot.dof
-        o = fused_layout(n)["bound"].start
-        order = np.argsort(iv, kind="stable")
-        iv, rows = iv[order], rows[order]
-        first = np.empty(iv.size, dtype=bool)
-        first[0] = True
-        np.not_equal(iv[1:], iv[:-1], out=first[1:])
-        starts = np.flatnonzero(first)
-        out = np.maximum.reduceat(rows, starts, axis=0)
-        # Each interval's worst piece per joint: the last of its pieces whose bound is the
-        # interval's max (a NaN bound, which the max propagates, is the worst), all joints at once.
-        bound = rows[:, o : o + n]
-        top = out[:, o : o + n][np.cumsum(first) - 1]
-        hit = (bound == top) | (np.isnan(bound) & np.isnan(top))
-        worst = np.maximum.reduceat(np.where(hit, np.arange(iv.size)[:, None], -1), starts, axis=0)  # (intervals, n)
-        out[:, self._term_cols] = rows[worst[:, None, :], self._term_cols[None]]
-        return iv[starts], self._interval_verdict(out)
 
     def refine(self, prep: "_Prepared", deformed) -> "_Prepared":
         """``prep`` with the intervals that fail at the checker's gains re-bounded on finer pieces.
