@@ -145,3 +145,6 @@ def test_a_deadline_stops_the_search_with_the_best_gains_so_far_and_says_so():
     assert cut.evaluations < full.evaluations and cut.objective >= full.objective
     again = checker.with_gains(cut.kp, cut.kv).check(deformed)
     assert again.accepted == (cut.status is TuningStatus.FEASIBLE)
+    for bad in ("soon", float("nan")):
+        with pytest.raises(InputError, match="deadline"):
+            retune(checker, deformed, deadline=bad)

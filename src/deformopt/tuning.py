@@ -200,6 +200,13 @@ def retune(
         A bad gain range.
     """
     t0 = time.perf_counter()
+    if deadline is not None:
+        try:
+            deadline = float(deadline)
+        except (TypeError, ValueError):
+            raise InputError(f"deadline must be a time.perf_counter() instant in s (or None), got {deadline!r}") from None
+        if math.isnan(deadline):
+            raise InputError("deadline must be a time.perf_counter() instant in s (or None), got NaN")
     base = _as_checker(checker_or_parts)
     robot = base.robot
     n = robot.dof
