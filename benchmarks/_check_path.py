@@ -11,22 +11,16 @@ from __future__ import annotations
 import json
 import sys
 
-import numpy as np
-
-import deformopt
 from _timing import percentiles
-from bench_feasibility import SETUPS, _deformer, _goals
-from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants
+from bench_feasibility import SETUPS, requests
+from deformopt.feasibility import DisturbanceBound, FeasibilityChecker
 
 
 def main(reps: int) -> None:
     got = {}
-    for name, setup in SETUPS.items():
-        robot = deformopt.load_robot(name)
-        constants = compute_constants(robot, region=setup["region"], cells=setup["cells"])
-        deformer, x = _deformer(setup)
-        goals = _goals(setup, x, 8, np.random.default_rng(1))
-        trajs = [deformer.deform(x[0], g) for g in goals]
+    for name in SETUPS:
+        req = requests(name)
+        robot, constants, deformer, x, goals, trajs = req.robot, req.constants, req.deformer, req.x, req.goals, req.trajs
         checker = FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.linf(robot.disturbance.linf))
         state = {"i": 0}
 

@@ -41,12 +41,11 @@ import sys
 
 import numpy as np
 
-import deformopt
 from _timing import percentiles
-from bench_feasibility import SETUPS, _deformer, _goals
+from bench_feasibility import SETUPS, requests
 from deformopt import _native, compiled
 from deformopt.feasibility import cache
-from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, compute_constants
+from deformopt.feasibility import DisturbanceBound, FeasibilityChecker
 
 #: Per backend: the build of the translated kernels (a key of ``_native.MODES``) or casadi's JIT flags.
 BACKENDS = {"simd": "avx2", "portable": "portable", "casadi -O1": ("-O1",), "casadi -O3 -march=native": ("-O3", "-march=native")}
@@ -124,12 +123,9 @@ def _cycle(fn, items):
 def rows(quick: bool) -> list[dict]:
     out: list[dict] = []
     reps = 30 if quick else 300
-    for name, setup in SETUPS.items():
-        robot = deformopt.load_robot(name)
-        constants = compute_constants(robot, region=setup["region"], cells=setup["cells"])
-        deformer, x = _deformer(setup)
-        goals = _goals(setup, x, 8, np.random.default_rng(1))
-        trajs = [deformer.deform(x[0], g) for g in goals]
+    for name in SETUPS:
+        req = requests(name)
+        robot, constants, deformer, x, goals, trajs = req.robot, req.constants, req.deformer, req.x, req.goals, req.trajs
         k = trajs[0].t_grid.size - 1
         dist = DisturbanceBound.linf(robot.disturbance.linf)
         n = robot.dof

@@ -26,6 +26,7 @@ With the AVX2 kernels (deformopt._native) and the one-piece screen the check is 
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -60,6 +61,19 @@ def _deformer(setup, n=100, segments=2):
 
 def _goals(setup, x, count, rng):
     return x[-1] + rng.uniform(-1, 1, (count, x.shape[1])) * np.asarray(setup["offset"])
+
+
+def requests(name: str):
+    """The checks this module and the backend benchmarks time for robot ``name``: its robot and
+    constants over the setup's region, the 100-sample deformer, its samples ``x`` and 8 goals
+    near its goal, and their deformed trajectories (K ~ 100)."""
+    setup = SETUPS[name]
+    robot = deformopt.load_robot(name)
+    constants = compute_constants(robot, region=setup["region"], cells=setup["cells"])
+    deformer, x = _deformer(setup)
+    goals = _goals(setup, x, 8, np.random.default_rng(1))
+    return SimpleNamespace(robot=robot, constants=constants, deformer=deformer, x=x, goals=goals,
+                           trajs=[deformer.deform(x[0], g) for g in goals])
 
 
 def _sim_worst(robot, deformed, kp, kv, seed):
@@ -123,13 +137,8 @@ def rows(quick: bool) -> list[dict]:
     out: list[dict] = []
     reps = 30 if quick else 300
     for name in SETUPS:
-        setup = SETUPS[name]
-        robot = deformopt.load_robot(name)
-        constants = compute_constants(robot, region=setup["region"], cells=setup["cells"])
-        deformer, x = _deformer(setup)
-        rng = np.random.default_rng(1)
-        goals = _goals(setup, x, 8, rng)
-        trajs = [deformer.deform(x[0], g) for g in goals]
+        req = requests(name)
+        robot, constants, deformer, x, goals, trajs = req.robot, req.constants, req.deformer, req.x, req.goals, req.trajs
         k = trajs[0].t_grid.size - 1
         dist = DisturbanceBound.linf(robot.disturbance.linf)
         # One-off compile of the check's graphs (at the first checker construction; the SIMD
