@@ -3,12 +3,13 @@ the path, and odd requests."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from deformopt.errors import InputError
+from deformopt.errors import DeformoptError, InputError
 from deformopt.lte import RetimedTrajectory, retime
 from deformopt.retarget import FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 
@@ -168,6 +169,77 @@ def test_a_too_fast_goal_retimed_is_shorter_exact_at_its_ends_and_sound(scara, u
     _closed_loop_inside_limits(res)
 
 
+PLANAR_START = np.array([0.0, 0.30, math.pi / 4])
+JOINT_RANGE = np.array([-0.2143, 0.42, 0.5])  # the nearest entries' deformations push joint 3 past its limit
+JOINT_RANGE_VEL = np.array([-0.2, 0.2, 0.0])
+
+
+@pytest.fixture(scope="module")
+def planar_uniform():
+    """The planar arm's chain without the retiming: the duration search's own result."""
+    return Retargeter("planar3dof", settings=RetargetSettings(deadline=None, order=("direct", "slower", "next_entry", "segments", "retune")))
+
+
+def _minimum_time(rt, entry) -> bool:
+    return rt.library.records[entry]["cost_name"] == "time"
+
+
+def test_minimum_time_entries_are_the_searchs_bases_not_the_nearest_entries(planar_uniform):
+    """A goal whose nearest entries cannot be slowed down (the direct check fails on a joint
+    range, which no duration changes) is slowed down from a minimum-time entry: the nearest
+    and next entries never include one (each fails the check at its own duration), the bases
+    are the nearest minimum-time entries, each first checked at its own duration."""
+    rt = planar_uniform
+    res = rt(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL)
+    assert res.accepted and res.fallbacks[-1].kind is FallbackKind.SLOWER and _minimum_time(rt, res.entry)
+    assert res.fallbacks[0].kind is FallbackKind.DIRECT and "joint 3 may reach" in res.fallbacks[0].detail
+    assert not _minimum_time(rt, res.fallbacks[0].entry)
+    entries = Retargeter(rt.library, settings=RetargetSettings(deadline=None, order=("direct", "next_entry")))(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL)
+    tried = {f.entry for f in entries.fallbacks}
+    assert entries.accepted and not any(_minimum_time(rt, i) for i in tried)
+    for goal in rt.library.region.x_min + np.linspace(0.1, 0.9, 5)[:, None] * (rt.library.region.x_max - rt.library.region.x_min):
+        try:
+            seen = Retargeter(rt.library, settings=RetargetSettings(deadline=None, order=("direct", "next_entry"), entries=20))(PLANAR_START, goal)
+        except DeformoptError:  # unreachable
+            continue
+        assert not any(_minimum_time(rt, f.entry) for f in seen.fallbacks)
+    bases = [f for f in res.fallbacks if f.kind is FallbackKind.SLOWER and f.time_scale == 1.0]
+    nearest = [i for i, _ in rt.library.nearest(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL, k=rt.settings.time_entries, cost_name="time")]
+    assert [f.entry for f in bases] == nearest and not any(f.accepted for f in bases)
+    assert res.entry in nearest
+    # Without the bases the chain falls back on the next entries at their own (1 s) duration.
+    plain = Retargeter(rt.library, settings=dataclasses.replace(rt.settings, time_entries=0))(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL)
+    assert plain.accepted and plain.fallbacks[-1].kind is FallbackKind.NEXT_ENTRY and res.duration < 0.5 * plain.duration
+
+
+def test_a_too_fast_goal_slowed_from_a_minimum_time_base_is_the_shortest_within_the_tolerance_and_sound(planar_uniform):
+    """The base's duration search stops at a passing time scale within ``1 + slower_tolerance``
+    of one that fails the fully refined check; the slowed motion has the requested boundary
+    states, ends on a control instant, passes the check again, and its closed loop stays inside
+    the torque limits under the assumed disturbance.  A second base (``slower_bases=2``) never
+    gives a longer motion."""
+    rt = planar_uniform
+    res = rt(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL)
+    entry_duration = rt.library[res.entry].duration
+    assert res.time_scale > 1.0 and res.duration == pytest.approx(res.time_scale * entry_duration, rel=1e-12)
+    assert res.feasible_duration == pytest.approx(res.duration, rel=1e-12)
+    assert abs(res.duration * rt.settings.rate_hz - round(res.duration * rt.settings.rate_hz)) < 1e-6
+    tol, full = rt.settings.slower_tolerance, rt.checker.max_subdivide
+    probes = [f for f in res.fallbacks if f.kind is FallbackKind.SLOWER and f.entry == res.entry and f.pieces == full]
+    below = [f.time_scale for f in probes if not f.accepted and f.time_scale < res.time_scale]
+    assert below and res.time_scale / max(below) <= 1.0 + tol
+    assert min(f.time_scale for f in probes if f.accepted) == pytest.approx(res.time_scale)
+    states = np.array([PLANAR_START, JOINT_RANGE, np.zeros(3), JOINT_RANGE_VEL])
+    assert not rt.checker.check(rt.deformer(res.entry).deform_states(states, max(below) * entry_duration)).accepted
+    again = rt.checker.check(rt.deformer(res.entry).deform_states(states, res.duration))
+    assert again.accepted and again.worst_ratio <= 1.0
+    np.testing.assert_allclose(res.x[[0, -1]], [PLANAR_START, JOINT_RANGE], atol=1e-9)
+    np.testing.assert_allclose(res.xd[[0, -1]], [np.zeros(3), JOINT_RANGE_VEL], atol=1e-9)
+    _closed_loop_inside_limits(res)
+    two = Retargeter(rt.library, settings=dataclasses.replace(rt.settings, slower_bases=2))(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL)
+    assert two.accepted and two.duration <= res.duration + 1e-12
+
+
 def test_a_retimed_motion_is_never_shorter_than_a_requested_duration(scara):
     """With a requested duration and allow_slower, the retiming may not return a motion faster
     than the request (it asked for no faster one): its duration is at least the requested one."""
@@ -211,7 +283,8 @@ def test_odd_durations_are_input_errors(scara, bad):
 
 def test_durations_beyond_the_time_scaling_are_refused_with_the_limit(scara):
     lo, hi = scara.duration_range
-    assert hi == pytest.approx(scara.settings.max_time_scale * 2.0)  # the shipped SCARA entries take 2 s at most
+    spans = [scara.library[i].duration for i in np.flatnonzero(scara.library.converged)]
+    assert lo == pytest.approx(min(spans) / scara.settings.max_time_scale) and hi == pytest.approx(max(spans) * scara.settings.max_time_scale)
     with pytest.raises(InputError, match=f"{hi:.4g}"):
         scara(START, [0.2, 0.85], duration=1e9)
     with pytest.raises(InputError, match="outside"):

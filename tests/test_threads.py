@@ -150,7 +150,8 @@ def test_a_forked_child_gets_the_parents_results(rng):
     included) gets the same results, and does not hang in OpenMP's dead thread pool."""
     import multiprocessing as mp
 
-    rt = Retargeter("planar3dof", settings=RetargetSettings(entries=2, deadline=None))
+    # (Without the minimum-time bases the duration search fails where the finer pieces run.)
+    rt = Retargeter("planar3dof", settings=RetargetSettings(entries=2, deadline=None, time_entries=0))
     requests = _requests(rt, rng, 40)
     reference = [_summary(rt(s, g, None, v)) for s, g, v in requests]
     assert any(f[0].name == "SEGMENTS" for s in reference for f in s[-1]), "the parent must have refined on many pieces"

@@ -98,7 +98,11 @@ class FallbackKind(enum.Enum):
 #: are too fast for the drives), then finer pieces, then re-tuning.  At the default deadline the
 #: two orders miss about as many goals with 12 entries, but with more entries the next entries
 #: use up the SCARA's time before its search, so the search comes first.  The retiming of the
-#: search's motion follows it (it only shortens a motion already found).
+#: search's motion follows it (it only shortens a motion already found).  With the minimum-time
+#: entries as the search's bases (``RetargetSettings.time_entries``) the search passes nearly
+#: every goal the direct check fails, and it stays first: with the next entries first, at the
+#: default deadline the SCARA missed 29 of its 185 oracle-feasible goals (0 with the search
+#: first) and the planar arm 5 of 271 (4), its next entries' motions at their 1 s.
 DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
                  FallbackKind.RESOLVE)
 
@@ -227,13 +231,34 @@ class RetargetSettings:
         number of controller periods.  What is returned passed the same check as any motion.
     retime_target, retime_gamma : float
         See ``retime_checks`` (defaults 0.99 and 2).
+    time_entries : int
+        How many of the nearest minimum-time library entries (``cost = "time"``) the duration
+        search may take as bases (0: none), after the tried entries: when no tried entry can be
+        slowed down to a pass (most often on the planar arm, whose direct failures are mostly
+        joint ranges that no duration changes), each is checked at the requested duration (its
+        own when none was requested) with the probes' check; one that passes is a motion found
+        (the retiming may shorten it), the others are searched like a tried entry, the smallest
+        estimated duration first.  Minimum-time entries are never tried at their own duration
+        as the nearest or next entries: on the shipped libraries one of them passes the check
+        there for no grid goal (its torques ride the planned limits, and the check's bound is
+        looser on such fast motions), so each would only cost a failing check; an undeformed
+        minimum-time entry passes at a median 1.70x (planar3dof) / 1.38x (scara) of its own
+        duration with a uniform time scale (``benchmarks/bench_retarget.py``).  Default 4: on
+        the acceptance grid 2 gave a longer median slowed duration (planar3dof), 8 more misses
+        at the default deadline (the bases' checks take the time of the search).
+    slower_bases : int
+        How many bases the duration search runs to a passing duration (>= 1): the shortest
+        passing motion is kept, and a later base's search stops below the shortest duration
+        found so far.  Default 1: on the acceptance grid a second base shortened no median and
+        cost retimings at the default deadline.
     max_time_scale : float
         The library's time scaling honours durations from ``1 / max_time_scale`` of its
         shortest entry to ``max_time_scale`` times its longest (default 20); a request outside
         is refused (:class:`~deformopt.errors.InputError`, with the limits), and the duration
         search goes no further.
     entries : int
-        How many nearest library entries may be tried (>= 1).  12 by default: on the acceptance
+        How many nearest library entries may be tried (>= 1; minimum-time entries are the
+        duration search's bases instead, see ``time_entries``).  12 by default: on the acceptance
         grid of ``benchmarks/bench_retarget.py`` (planar3dof) most misses are deformations of
         the nearest entries that push joint 3 past its limit, which a farther entry avoids; at
         the default deadline 8 entries missed 7 of its 271 oracle-feasible goals, 12 missed 4
@@ -299,6 +324,8 @@ class RetargetSettings:
     retime_checks: int = 8
     retime_target: float = 0.99
     retime_gamma: float = 2.0
+    time_entries: int = 4
+    slower_bases: int = 1
     max_time_scale: float = 20.0
     entries: int = 12
     retune: bool = True
@@ -332,6 +359,8 @@ class RetargetSettings:
             raise InputError(f"need retime_checks >= 0, 0 < retime_target <= 1, retime_gamma > 0; got {self.retime_checks}, {self.retime_target}, {self.retime_gamma}")
         if not (isinstance(self.max_time_scale, numbers.Real) and 1 < self.max_time_scale < 1e6):
             raise InputError(f"max_time_scale must be in (1, 1e6), got {self.max_time_scale!r}")
+        if int(self.time_entries) < 0 or int(self.slower_bases) < 1:
+            raise InputError(f"need time_entries >= 0 and slower_bases >= 1, got {self.time_entries}, {self.slower_bases}")
         if int(self.entries) < 1:
             raise InputError(f"entries must be >= 1, got {self.entries}")
         if int(self.pieces) < 1 or int(self.max_pieces) < int(self.pieces):
@@ -803,6 +832,12 @@ class Retargeter:
             FallbackKind.RESOLVE: self._resolve_units,
         }
         self._zero = np.zeros(self.robot.task_dim)  # a boundary velocity left out (read only)
+        # The minimum-time entries are bases of the duration search only (RetargetSettings.time_entries).
+        converged = self.library.converged
+        minimum_time = [rec["cost_name"] == "time" for rec in self.library.records]
+        self._n_minimum_time = int(np.sum(converged & np.array(minimum_time, dtype=bool)))
+        # (A library of minimum-time entries only keeps them all as candidates.)
+        self._minimum_time = frozenset(i for i, t in enumerate(minimum_time) if t) if self._n_minimum_time < int(converged.sum()) else frozenset()
         self._resolver = self._build_resolver() if st.resolve else None
         if st.warm:
             self.warm()
@@ -970,7 +1005,7 @@ class Retargeter:
         if call.too_fast:  # no time scale helps: a boundary state itself is beyond the limits
             call.t_query = call.t_val
             return self._finish(call, RetargetStatus.BOUNDARY, call.too_fast, None, None, None)
-        call.candidates = self.library.nearest_states(call.states, self.settings.entries)
+        call.candidates = self._candidates(call.states)
         call.t_query = time.perf_counter()
         # The direct check always runs to its verdict, fully refined in one unit (as a coarse
         # check first it would only add the coarse cost where refinement is needed): a
@@ -1016,6 +1051,17 @@ class Retargeter:
                     return out
         return self._reject(call)
 
+    def _candidates(self, states) -> list:
+        """The nearest ``settings.entries`` entries that are not minimum-time ones (those are the
+        duration search's bases), of the nearest twice as many (a library with a minimum-time
+        twin of every entry still fills the list)."""
+        k = self.settings.entries
+        if not self._minimum_time:
+            return self.library.nearest_states(states, k)
+        skip = self._minimum_time
+        near = self.library.nearest_states(states, 2 * k)
+        return [c for c in near if c[0] not in skip][:k] or near[:k]
+
     # ---- the steps: each yields its units of work (callables: an accepted result or None) ----
 
     # (Each unit comes with the key of its cost record: the step, and whether it is a fully
@@ -1045,31 +1091,60 @@ class Retargeter:
                     yield (FallbackKind.RETUNE, False), functools.partial(self._retune_attempt, call, tried)
 
     def _slower_units(self, call):
-        """The duration search, on the tried entries a longer duration may help, most promising
-        first (the smallest estimated time scale), at most two of them: first with the probes'
-        coarse check, then, between 1 and the coarse result, with the fully refined check (which
-        may pass a little sooner)."""
+        """The duration search: first on the tried entries a longer duration may help, the most
+        promising first (the smallest estimated time scale); then, while fewer than
+        ``slower_bases`` searches found a duration, on the nearest minimum-time entries
+        (``time_entries``, each first checked at the request's duration: :meth:`_base_attempt`),
+        the smallest estimated duration first.  Each search runs first with the probes' coarse
+        check, then, between 1 and the coarse result, with the fully refined check (which may
+        pass a little sooner); a later search stops at the shortest duration found so far."""
         st = self.settings
-        targets = sorted((t for t in call.tried if t.slower_helps), key=lambda t: t.estimate)[:2]
-        for tried in targets:
-            base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
-            # Probed durations are whole controller periods: the slower motion ends on a control
-            # instant (a sampled controller cannot end it between two).
-            search = _ScaleSearch(tried.ratio, tried.estimate, self.duration_range[1] / base, st.slower_tolerance, 1.0 / (st.rate_hz * base))
-            while not search.done:
-                yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
-            if not search.found:
-                continue
-            self._found_slower(call, tried, base, search)
-            if self.search_checker is not self.checker:
-                fine = search.within(1.0, tried.ratio if tried.full else math.inf)
-                while not fine.done:
-                    yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
-                if fine.found:
-                    self._found_slower(call, tried, base, fine)
-            if FallbackKind.RETIME not in st.order:  # else the retiming ends with the result
-                yield (FallbackKind.SLOWER, False), functools.partial(self._slower_result, call)
-            return  # found (and not accepted): another entry is not searched
+        found = 0
+
+        def search_all(targets):
+            nonlocal found
+            for tried in targets:
+                if found >= st.slower_bases:
+                    return
+                base = call.duration if call.duration is not None else self._entry_duration(tried.entry)
+                cap = self.duration_range[1] / base
+                if call.feasible_duration is not None:  # only a shorter motion than the one found is of use
+                    cap = min(cap, call.feasible_duration / base / (1.0 + st.slower_tolerance))
+                    if tried.estimate >= cap:
+                        continue
+                # Probed durations are whole controller periods: the slower motion ends on a control
+                # instant (a sampled controller cannot end it between two).
+                search = _ScaleSearch(tried.ratio, tried.estimate, cap, st.slower_tolerance, 1.0 / (st.rate_hz * base))
+                while not search.done:
+                    yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
+                if not search.found:
+                    continue
+                found += 1
+                self._found_slower(call, tried, base, search)
+                if self.search_checker is not self.checker:
+                    fine = search.within(1.0, tried.ratio if tried.full else math.inf)
+                    while not fine.done:
+                        yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
+                    if fine.found:
+                        self._found_slower(call, tried, base, fine)
+
+        yield from search_all(sorted((t for t in call.tried if t.slower_helps), key=lambda t: t.estimate))
+        if found < st.slower_bases and st.time_entries and self._n_minimum_time:
+            start, goal, start_vel, goal_vel = call.states
+            seen = {t.entry for t in call.tried}
+            near = self.library.nearest(start, goal, start_vel, goal_vel, k=min(int(st.time_entries), self._n_minimum_time), cost_name="time")
+            first = len(call.fallbacks)
+            for idx, _ in near:
+                if idx not in seen:
+                    yield (FallbackKind.SLOWER, False), functools.partial(self._base_attempt, call, idx)
+            found += sum(f.accepted for f in call.fallbacks[first:])  # a base that passes at the request's duration
+            if call.duration is None:
+                key = lambda t: t.estimate * self._entry_duration(t.entry)  # noqa: E731
+            else:
+                key = lambda t: t.estimate  # noqa: E731
+            yield from search_all(sorted((t for t in call.bases if t.slower_helps), key=key))
+        if call.slower is not None and FallbackKind.RETIME not in st.order:  # else the retiming ends with the result
+            yield (FallbackKind.SLOWER, False), functools.partial(self._slower_result, call)
 
     def _retime_units(self, call):
         """Retimings of the duration search's motion along its path (``retime_checks`` at most,
@@ -1215,7 +1290,29 @@ class Retargeter:
         call.spent_check += c - b
         scale = sigma * base / call.duration if call.duration is not None else sigma
         passed, _, slower_helps, _, ratio = self._attempt(call, FallbackKind.SLOWER, tried.entry, deformed, report, checker.max_subdivide, c - a, scale, exact_speeds=False)
-        search.update(sigma, passed, ratio, deformed, report, stuck=not passed and not slower_helps)
+        # A motion that leaves the region of the robot constants (or comes near a singular pose)
+        # at a longer duration does not come back at a still longer one: a rest-to-rest path
+        # does not change with the duration, and a boundary velocity carries it further out.
+        left = report.status.name in ("OUTSIDE_REGION", "SINGULAR")
+        search.update(sigma, passed, ratio, deformed, report, stuck=not passed and (not slower_helps or left))
+        return None
+
+    def _base_attempt(self, call, idx):
+        """A minimum-time entry as a base of the duration search: deformed to the request's
+        duration (its own when none was requested) and checked with the probes' check.  A pass
+        is a motion found (time scale 1); a failure that a longer duration may help is a base."""
+        a = time.perf_counter()
+        deformed = self.deformer(idx).deform_states(call.states, call.duration)
+        b = time.perf_counter()
+        report = self.search_checker.check(deformed)
+        c = time.perf_counter()
+        call.spent_deform += b - a
+        call.spent_check += c - b
+        passed, certain, slower_helps, factor, ratio = self._attempt(call, FallbackKind.SLOWER, idx, deformed, report, self.search_checker.max_subdivide, c - a)
+        if passed:
+            self._keep_slower(call, idx, deformed, report, 1.0, False)
+        else:
+            call.bases.append(_Tried(idx, None, deformed, report, not certain, slower_helps, _estimate(ratio, factor), ratio))
         return None
 
     def _found_slower(self, call, tried, base, search) -> None:
@@ -1258,9 +1355,13 @@ class Retargeter:
             return None
         ratio = 1.0 if at_request else found / call.duration if call.duration is not None else hi
         of = "the requested duration" if call.duration is not None else f"entry {entry}'s duration"
-        if at_request:
+        if at_request and not retimed:
+            why = f"accepted with minimum-time entry {entry} at the requested duration (a base of the duration search)"
+        elif at_request:
             why = ("accepted retimed at the requested duration: the motion moves along its path faster where the torque bound "
                    "left room and slower where it did not (uniformly timed, it is too fast)")
+        elif hi <= 1.0 and not retimed:
+            why = f"accepted with minimum-time entry {entry} at its own duration, {found:.4g} s (a base of the duration search)"
         elif retimed:
             why = (f"accepted retimed: {found:.4g} s, {ratio:.3f}x {of}: the shortest passing uniform time scale found, retimed "
                    "along its path (faster where the torque bound left room, slower where it did not)")
@@ -1381,13 +1482,13 @@ class _Call:
     """The state of one retarget call (the retargeter keeps none of it)."""
 
     __slots__ = ("states", "duration", "t_start", "deadline_at", "allow_slower", "max_duration", "deadline", "too_fast", "t_val", "t_query",
-                 "candidates", "tried", "fallbacks", "best", "stopped", "skipped", "feasible_duration", "feasible_entry", "resolved", "slower",
+                 "candidates", "tried", "bases", "fallbacks", "best", "stopped", "skipped", "feasible_duration", "feasible_entry", "resolved", "slower",
                  "spent_deform", "spent_check", "spent_retune", "spent_resolve")
 
     def __init__(self, states, duration, t_start, deadline_at, allow_slower, max_duration):
         self.states, self.duration, self.t_start, self.deadline_at = states, duration, t_start, deadline_at
         self.allow_slower, self.max_duration = allow_slower, max_duration
-        self.candidates, self.tried, self.fallbacks, self.skipped = (), [], [], []
+        self.candidates, self.tried, self.bases, self.fallbacks, self.skipped = (), [], [], [], []
         self.best = self.stopped = self.feasible_duration = self.feasible_entry = self.slower = None
         self.resolved = False
         self.spent_deform = self.spent_check = self.spent_retune = self.spent_resolve = 0.0
