@@ -14,7 +14,7 @@ intervals), per robot and backend:
   route, with its own verdicts;
 * ``casadi -O3 -march=native``: the same with casadi's C compiled at ``-O3 -march=native``.
 
-Rows: the per-interval graph alone on the K rows (pure arithmetic, one batch), the whole check
+Rows: the per-piece graph alone on the K rows, one piece per interval (pure arithmetic, one batch), the whole check
 (``FeasibilityChecker.check``), the accept path (deform + check), and the ratios of the other
 backends to ``simd``.  The portable build's reports are compared with the ``simd`` ones (same
 verdicts, bounds equal to 1e-8 relative) before timing; the casadi routes' verdicts are counted
@@ -134,8 +134,8 @@ def rows(quick: bool) -> list[dict]:
         reference = [checkers["simd"].check(t) for t in trajs]
         timed = {}
         for backend, checker in checkers.items():
-            per_interval = checker._fused_evaluator()[1]
-            if backend == "simd" and per_interval.backend != "simd":
+            piece = checker._fused_evaluator()
+            if backend == "simd" and piece.backend != "simd":
                 out.append(dict(name=f"{name}: no SIMD kernels on this machine", value=float("nan"), unit="-", note="nothing to compare"))
                 break
             agree = 0
@@ -143,20 +143,20 @@ def rows(quick: bool) -> list[dict]:
                 got = checker.check(t)
                 agree += got.accepted == ref.accepted
                 if backend == "portable":  # the same first pass: the same reports, to libmvec's rounding
-                    assert per_interval.backend == "portable" and got.accepted == ref.accepted, f"{backend}: another verdict"
+                    assert piece.backend == "portable" and got.accepted == ref.accepted, f"{backend}: another verdict"
                     np.testing.assert_allclose(got.bound, ref.bound, rtol=1e-8, atol=1e-12)
-            graph = percentiles(_cycle(per_interval, z), repeat=reps, warmup=3)
+            graph = percentiles(_cycle(piece, z), repeat=reps, warmup=3)
             check = percentiles(_cycle(checker.check, trajs), repeat=reps, warmup=3)
             accept = percentiles(_cycle(lambda g, c=checker: c.check(deformer.deform(x[0], g)), goals), repeat=reps, warmup=3)
             timed[backend] = (graph["p50"], check["p50"], accept["p50"])
-            note = f"backend {per_interval.backend}; simd accepted {sum(r.accepted for r in reference)}/{len(trajs)}, same verdict {agree}/{len(trajs)}"
-            out.append(dict(name=f"{name}: per-interval graph on {k} rows, {backend}", value=graph["p50"] * 1e6, unit="us p50", note=note))
+            note = f"backend {piece.backend}; simd accepted {sum(r.accepted for r in reference)}/{len(trajs)}, same verdict {agree}/{len(trajs)}"
+            out.append(dict(name=f"{name}: per-piece graph on {k} rows, {backend}", value=graph["p50"] * 1e6, unit="us p50", note=note))
             out.append(dict(name=f"{name}: check (K={k}), {backend}", value=check["p50"] * 1e6, unit="us p50", note=f"p99 {check['p99'] * 1e6:.0f} us"))
             out.append(dict(name=f"{name}: accept path deform + check, {backend}", value=accept["p50"] * 1e6, unit="us p50"))
         for backend in BACKENDS:
             if backend == "simd" or backend not in timed or "simd" not in timed:
                 continue
-            for i, what in enumerate(("per-interval graph", f"check (K={k})", "accept path")):
+            for i, what in enumerate(("per-piece graph", f"check (K={k})", "accept path")):
                 out.append(dict(name=f"{name}: {what}, {backend} / simd", value=timed[backend][i] / timed["simd"][i], unit="x",
                                 goal=">= 2 to keep _native" if i == 1 and "O3" in backend else ""))
     for name, got in _baseline_check_path(reps).items():

@@ -396,7 +396,8 @@ def test_portable_first_pass_equals_the_avx2_build(name, max_subdivide, screen, 
     target flags) gives the AVX2 build's reports: the same first-pass outcome, verdicts,
     reasons and worst pieces, the numbers equal to libmvec's rounding.  Refinements that
     finish, ones that give up, and (SCARA) a reduction that fails while every piece passes
-    must all occur."""
+    must all occur; that interval is refined again from four times as many pieces, and at
+    ``max_subdivide = 256`` those pieces' speed bounds let its reduction pass."""
     from deformopt import _native
 
     if _native.mode() != "avx2":
@@ -408,7 +409,7 @@ def test_portable_first_pass_equals_the_avx2_build(name, max_subdivide, screen, 
     portable = portable_checker(monkeypatch, robot, constants, **kw)
     rng = np.random.default_rng(7)
     n = robot.dof
-    per_interval = avx2._fused[1]
+    screen = avx2._fused[1]
     outcomes = set()
     inside_seen = set()
     requests = [(rng.uniform(-0.1, 0.1, n), rng.uniform(-vel, vel, n)) for vel in np.linspace(0.0, 3.0, 30)]
@@ -416,19 +417,21 @@ def test_portable_first_pass_equals_the_avx2_build(name, max_subdivide, screen, 
         # Every piece passes, but the interval's largest bound exceeds the speed-dependent limit
         # at the interval's largest speed: only the reduction's verdict rejects it.
         requests.append((np.array([0.0538, -0.0865]), np.array([-0.0347, -0.609])))
+    codes = []
     for offset, goal_vel in requests:
         deformed = deform(name, offset, goal_vel, 2)
         ctrl, t = np.ascontiguousarray(deformed.ctrl), np.ascontiguousarray(deformed.t_grid)
         first = [c._first_pass()(ctrl, t) for c in (avx2, portable)]
         assert first[0][0] == first[1][0]  # the same outcome of the first pass
         code = first[0][0]
+        codes.append(code)
         if code in (0, 5):
             x, y = first[0][1], first[1][1]
             assert np.array_equal(np.isnan(x), np.isnan(y))
             np.testing.assert_allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-8, atol=1e-12)
         if code == 0:
             z = np.concatenate([ctrl.reshape(-1, 4 * n), np.diff(t)[:, None]], axis=1)
-            refined = bool((per_interval(z)[:, 0] > 0).any())  # failing at subdivide pieces: refined
+            refined = bool((screen(z)[:, 0] > 0).any())  # flagged by the screen: refined
             outcomes.add("finished" if refined else "unrefined")
             assert first[0][2][1] == first[1][2][1] and math.isclose(first[0][2][0], first[1][2][0], rel_tol=1e-8)
         else:
@@ -448,7 +451,10 @@ def test_portable_first_pass_equals_the_avx2_build(name, max_subdivide, screen, 
             assert a.extremes[1] == inside
             inside_seen.add(bool(inside))
     assert {"finished", "gave up"} <= outcomes  # refinements that finished and ones that gave up
-    assert ("reduction fails" in outcomes) == (name == "scara")  # a box limit cannot flip: every piece passed it
+    # A box limit cannot flip when every piece passed it; the SCARA's speed-dependent one can.
+    assert ("reduction fails" in outcomes) == (name == "scara" and max_subdivide < 256)
+    if name == "scara":
+        assert codes[-1] == (0 if max_subdivide == 256 else 6)
     assert inside_seen == ({True, False} if name == "planar3dof" else {True})  # (planar: joint 3 near its limit)
 
 
@@ -718,9 +724,9 @@ def test_nan_control_points_raise_instead_of_rejecting():
 
 
 def _reduce_pieces(checker, rows: np.ndarray, pieces: int) -> np.ndarray:
-    """The reduction of every ``pieces`` consecutive piece rows to their interval's row, as the
-    interval graph (bound._interval_function) and check.c's fold define it, written here in numpy
-    as an independent reference: the max of every column (NaN wins), each joint's terms from the
+    """The reduction of every ``pieces`` consecutive piece rows to their interval's row, as
+    check.c's fold and interval verdict define it, written here in numpy as an independent
+    reference: the max of every column (NaN wins), each joint's terms from the
     last piece with its largest bound (a NaN bound is the largest), the speed-dependent limit at
     the interval's speed bound, and ``fail`` also where the bound exceeds it."""
     n = checker.robot.dof
@@ -745,26 +751,30 @@ def _reduce_pieces(checker, rows: np.ndarray, pieces: int) -> np.ndarray:
 @pytest.mark.parametrize("name", ROBOTS)
 def test_one_call_check_is_the_step_by_step_arithmetic(name):
     """With one piece per interval the compiled check (kernel and torque bounds fused) gives
-    the numpy route's numbers; with more pieces its per-piece bounds are never looser."""
+    the numpy route's numbers; with more pieces its per-piece bounds are never looser.  The
+    compiled first pass without screen or refinement reduces the pieces to their intervals
+    exactly as the numpy reference does."""
     robot, constants = robot_and_constants(name)
     rng = np.random.default_rng(11)
     n = robot.dof
     for subdivide in (1, 2):
         checker = FeasibilityChecker(
-            robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), subdivide=subdivide, max_subdivide=subdivide
+            robot, constants, robot.gains.kp, robot.gains.kv, DisturbanceBound.from_robot(robot), subdivide=subdivide, max_subdivide=subdivide,
+            screen=False,
         )
-        per_piece, per_interval = checker._fused_evaluator()
+        per_piece = checker._fused_evaluator()
         for _ in range(4):
             deformed = deform(name, rng.uniform(-0.04, 0.04, n), rng.uniform(-0.1, 0.1, n))
             t_grid, ctrl, _, _ = checker._validated_ctrl(deformed.t_grid, deformed.ctrl, deformed.xd_bound, deformed.xdd_bound)
             sub = checker._cut(ctrl, subdivide).reshape(-1, 4, n)
             leaves = checker._eval_pieces(per_piece, sub.reshape(sub.shape[0], -1), np.repeat(np.diff(t_grid) / subdivide, subdivide)).copy()
             out = _reduce_pieces(checker, leaves, subdivide)
-            # the per-interval graph (pieces cut and reduced inside) is the same numbers
-            z, run, res = per_interval.batch(ctrl.shape[0])
-            z[:, : 4 * n] = ctrl.reshape(-1, 4 * n)
-            z[:, 4 * n] = np.diff(t_grid)
-            run()
+            # the compiled first pass (pieces cut and reduced in check.c) is the same numbers
+            code, res, _ = checker._first_pass()(np.ascontiguousarray(ctrl), np.ascontiguousarray(t_grid))
+            o = 1 + 5 * n
+            if code == 0:  # its report's columns: q_lo, not -q_lo
+                res[:, o + 3 * n : o + 4 * n] *= -1
+            assert code in (0, 5, 6)
             np.testing.assert_allclose(res, out, rtol=1e-9, atol=1e-12)
             step = checker.report(checker.prepare_deformed(deformed, refine=False))
             o = 1 + 5 * n

@@ -177,8 +177,8 @@ def test_expected_simd_backend_is_active():
     assert _native.casadi_tested(), f"casadi {ca.__version__} is outside CASADI_TESTED: the translator falls back"
     robot, constants = robot_and_constants("scara")
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
-    evaluators = (*checker._fused_evaluator(), checker._fused[2])
-    assert [ev.backend for ev in evaluators] == ["simd"] * 3
+    evaluators = checker._fused
+    assert [ev.backend for ev in evaluators] == ["simd"] * 2
     assert all(ev.kernel() is not None for ev in evaluators) and evaluators[0].kernel().has_check
     assert checker._first_pass() is not None, "the compiled first pass (check_all) is not bound"
     assert checker.check(deform("scara", np.array([0.05, -0.05]), np.array([0.6, -0.6]), 2)).accepted
@@ -200,9 +200,9 @@ def test_switched_off_falls_back_to_casadi(monkeypatch):
 @pytest.mark.parametrize("build", BUILDS)
 @pytest.mark.parametrize("name", ["planar3dof", "scara"])
 def test_check_graph_matches_casadi_on_real_pieces(name, build, monkeypatch):
-    """The whole per-interval check graph, each build of the translated kernels against casadi's
-    virtual machine, on the rows of real deformations (reachable, mostly passing) and on
-    perturbed ones (failing, NaN)."""
+    """The whole per-piece check graph and the screen, each build of the translated kernels
+    against casadi's virtual machine, on the rows of real deformations (reachable, mostly
+    passing) and on perturbed ones (failing, NaN)."""
     from test_feasibility import deform, portable_checker, robot_and_constants
 
     robot, constants = robot_and_constants(name)
@@ -210,9 +210,7 @@ def test_check_graph_matches_casadi_on_real_pieces(name, build, monkeypatch):
         checker = portable_checker(monkeypatch, robot, constants)
     else:
         checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
-    simd = checker._fused_evaluator()[1]
-    assert simd.backend == {"avx2": "simd", "portable": "portable"}[build]
-    vm = RowEvaluator(bound._interval_function(robot, 2), jit=False).with_fixed(simd.fixed)
+    assert {ev.backend for ev in checker._fused} == {{"avx2": "simd", "portable": "portable"}[build]}
     rng = np.random.default_rng(3)
     n = robot.dof
     rows = []
@@ -221,11 +219,12 @@ def test_check_graph_matches_casadi_on_real_pieces(name, build, monkeypatch):
         z = np.concatenate([deformed.ctrl.reshape(-1, 4 * n), np.diff(deformed.t_grid)[:, None]], axis=1)
         rows += [z, z * rng.uniform(0.8, 1.25, z.shape)]
     z = np.concatenate(rows)
-    a, b = simd(z), vm(z)
-    assert np.isfinite(b).all(axis=1).mean() > 0.3 and (b[:, 0] == 0).any() and (b[:, 0] > 0).any()
-    assert np.array_equal(np.isnan(a), np.isnan(b))
-    ok = ~np.isnan(b)
-    np.testing.assert_allclose(a[ok], b[ok], rtol=1e-9, atol=1e-9)
+    for compiled, graph in zip(checker._fused, (bound._fused_function, bound._screen_function)):
+        a, b = compiled(z), RowEvaluator(graph(robot), jit=False).with_fixed(compiled.fixed)(z)
+        assert np.isfinite(b).all(axis=1).mean() > 0.3 and (b[:, 0] == 0).any() and (b[:, 0] > 0).any()
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        ok = ~np.isnan(b)
+        np.testing.assert_allclose(a[ok], b[ok], rtol=1e-9, atol=1e-9)
 
 
 @needs_simd
@@ -237,13 +236,12 @@ def test_whole_first_pass_without_the_extension_uses_ctypes(monkeypatch):
 
     robot, constants = robot_and_constants("scara")
     checker = F.FeasibilityChecker(robot, constants, robot.gains.kp, robot.gains.kv, F.DisturbanceBound.from_robot(robot))
-    per_piece, per_interval = checker._fused_evaluator()
-    screen = checker._fused[2]
+    per_piece, screen = checker._fused
     deformed = deform("scara", np.array([0.05, -0.05]), np.array([0.6, -0.6]), 2)  # passes, 9 intervals flagged
     ctrl, t = np.ascontiguousarray(deformed.ctrl), np.ascontiguousarray(deformed.t_grid)
     kernel = per_piece.kernel()
-    args = (screen.kernel().rows_at, screen._fixed_at, per_interval.kernel().rows_at, per_interval._fixed_at, 1, 8, 64,
-            checker._refine_plan(8), per_piece._fixed_at, robot.dof, 1, checker._torque_curve, checker._joint_limits)
+    args = (screen.kernel().rows_at, screen._fixed_at, 1, 2, 64,
+            checker._refine_plan(2), per_piece._fixed_at, robot.dof, 1, checker._torque_curve, checker._joint_limits)
     runs = []
     for caller in (True, False):
         if not caller:

@@ -391,8 +391,8 @@ class RowKernel:
         if hasattr(self._lib, "check_all"):
             fc = self._lib.check_all
             fc.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                           ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_void_p,
-                           ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+                           ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
+                           ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
             fc.restype = ctypes.c_int
             self._check = fc
 
@@ -401,24 +401,24 @@ class RowKernel:
         """Whether this kernel has ``check_all`` (piece graphs do)."""
         return self._check is not None
 
-    def bind_check(self, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, jl):
+    def bind_check(self, screen, ps, screen_on, m0, max_sub, plan, p, dof, threads, lim, jl):
         """``check_all`` with everything but the motion bound once: ``run(K, ctrl, t, out,
-        info) -> code``.  ``screen`` and ``interval`` are the other kernels' :attr:`rows_at`,
-        ``ps``, ``pi`` and ``p`` the fixed inputs' addresses of the three kernels, ``plan``,
+        info) -> code``.  ``screen`` is the screen kernel's :attr:`rows_at` (used when
+        ``screen_on``), ``ps`` and ``p`` the fixed inputs' addresses of the two kernels, ``plan``,
         ``lim`` (empty: a box torque limit) and ``jl`` float64 arrays (kept alive by ``run``);
         ``ctrl`` (K, 4, dim) and ``t`` (K + 1,) C-contiguous float64, ``out`` (K, n_out) and
         ``info`` (2,) writable ones."""
         fc = self._check
         if fc is None:
             raise ValueError(f"{self.path.name} has no check_all (not a piece graph)")
-        two_pass, m0, max_sub, dof, threads = int(two_pass), int(m0), int(max_sub), int(dof), int(threads)
+        screen_on, m0, max_sub, dof, threads = int(screen_on), int(m0), int(max_sub), int(dof), int(threads)
         extension = _extension()
         if extension:
             check, at, nc, n_out = extension.call_check, ctypes.cast(fc, ctypes.c_void_p).value, self.n_vars - 1, self.n_out
             return lambda K, ctrl, t, out, info: check(
-                at, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof, threads, lim, nc, n_out, jl, info)
+                at, K, ctrl, t, out, screen, ps, screen_on, m0, max_sub, plan, p, dof, threads, lim, nc, n_out, jl, info)
         return lambda K, ctrl, t, out, info: fc(
-            K, ctrl.ctypes.data, t.ctypes.data, out.ctypes.data, screen, ps, interval, pi, two_pass, m0, max_sub,
+            K, ctrl.ctypes.data, t.ctypes.data, out.ctypes.data, screen, ps, screen_on, m0, max_sub,
             plan.ctypes.data, p, dof, threads, lim.ctypes.data if lim.size else None, jl.ctypes.data, info.ctypes.data)
 
 

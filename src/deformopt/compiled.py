@@ -228,31 +228,32 @@ class RowEvaluator:
 
         return (None, run, arg, res)
 
-    def bind_check(self, screen: "RowEvaluator", interval: "RowEvaluator", two_pass: bool, m0: int, max_sub: int,
+    def bind_check(self, screen: "RowEvaluator", screen_on: bool, m0: int, max_sub: int,
                    plan: np.ndarray, dof: int, lim: np.ndarray, joint_limits: np.ndarray):
         """The compiled check's whole first pass (see
         :meth:`deformopt.feasibility.FeasibilityChecker.check`) with everything but the motion
         bound once: ``run(ctrl, t_grid) -> (code, rows, info)`` for C-contiguous control points
         (K, 4, dof) and grid (K + 1,); None without translated kernels (casadi's JIT or VM).
 
-        This evaluator is the per-piece graph, ``screen`` and ``interval`` the other two
-        (``two_pass`` False: the screen is the interval graph itself), ``lim`` the
-        speed-dependent torque limit's (peak, stall, slope) or empty, ``joint_limits`` (speed
-        cap, q_lo, q_hi) per joint.  ``code`` is 0 (every interval passes; ``rows`` (K, n_out);
-        ``info`` the worst bound/limit and 1.0 when every speed bound and joint range is inside
-        ``joint_limits``), 1 (not finite), 2 (no interval, or a grid that does not increase), 5
-        (a piece cannot pass: rejected; ``rows`` holds every interval's row, the failing ones
-        as refined when the refinement stopped), 6 (every piece passes, but an interval's
-        reduced bound exceeds the limit at its largest speed bound: the step-by-step route may pass it)
-        or 3 (not done: use the step-by-step route).  Every call allocates its own output and the C
-        code its own scratch, so ``run`` is safe to share between threads.
+        This evaluator is the per-piece graph, ``screen`` the one-piece screen (run first when
+        ``screen_on``; the refinement then starts from ``m0`` pieces of the flagged intervals),
+        ``lim`` the speed-dependent torque limit's (peak, stall, slope) or empty,
+        ``joint_limits`` (speed cap, q_lo, q_hi) per joint.  ``code`` is 0 (every interval
+        passes; ``rows`` (K, n_out); ``info`` the worst bound/limit and 1.0 when every speed
+        bound and joint range is inside ``joint_limits``), 1 (not finite), 2 (no interval, or a
+        grid that does not increase), 5 (a piece cannot pass: rejected; ``rows`` holds every
+        interval's row, the failing ones as refined when the refinement stopped), 6 (every
+        piece passes, but an interval's reduced bound exceeds the limit at its largest speed
+        bound even at the finest width: the step-by-step route may pass it) or 3 (not done: use
+        the step-by-step route).  Every call allocates its own output and the C code its own
+        scratch, so ``run`` is safe to share between threads.
         """
-        kernel, ks, ki = self.kernel(), screen.kernel(), interval.kernel()
-        if kernel is None or ks is None or ki is None or not kernel.has_check or kernel.n_vars != 4 * dof + 1:
+        kernel, ks = self.kernel(), screen.kernel()
+        if kernel is None or ks is None or not kernel.has_check or kernel.n_vars != 4 * dof + 1:
             return None
         for a in (plan, lim, joint_limits):
             a.flags.writeable = False  # the C code reads them on every call
-        calls = [kernel.bind_check(ks.rows_at, screen._fixed_at, ki.rows_at, interval._fixed_at, two_pass, m0, max_sub, plan,
+        calls = [kernel.bind_check(ks.rows_at, screen._fixed_at, screen_on, m0, max_sub, plan,
                                    self._fixed_at, dof, threads, lim, joint_limits) for threads in sorted({THREADS, 1})]
         n_out = self.n_out
 
@@ -261,8 +262,8 @@ class RowEvaluator:
             out, info = np.empty((n, n_out)), np.empty(2)
             return calls[0 if _FORKED else -1](n, ctrl, t_grid, out, info), out, info
 
-        # The call holds the addresses of the three evaluators' fixed inputs: keep them alive.
-        run.fixed = (self._fixed, screen._fixed, interval._fixed, plan, lim, joint_limits)
+        # The call holds the addresses of the two evaluators' fixed inputs: keep them alive.
+        run.fixed = (self._fixed, screen._fixed, plan, lim, joint_limits)
         return run
 
     def batch(self, n: int):

@@ -130,10 +130,12 @@ the tight mode: the whole per-piece computation (interval IK, model entries at t
 Lipschitz margins, refined kinematic bounds) is one scalar casadi graph
 (:func:`_piece_function`), mapped over the pieces and JIT-compiled.  For the per-joint form
 at the checker's gains the torque bounds are compiled into the same graph
-(:func:`_fused_function`; :func:`_interval_function` cuts an interval into its ``subdivide``
-pieces and reduces them inside the graph).  The first pass screens every interval as one
-piece (:func:`_screen_function`), takes the flagged ones at ``subdivide`` pieces, and refines
-those that still fail: only the pieces that still fail are cut again.  That whole pass is one
+(:func:`_fused_function`).  The first pass screens every interval as one piece
+(:func:`_screen_function`), then refines the flagged ones from ``subdivide`` pieces: only the
+pieces that still fail are cut again, and an interval is the reduction of its pieces (``check.c``'s
+``fold``, the only one: the maximum of every column, the worst piece's terms, the limit at the
+largest speed bound).  An interval whose pieces all pass but whose reduction fails is refined
+again from four times as many pieces.  That whole pass is one
 compiled call (``native/check.c``, in the kernels of :mod:`deformopt._native`: AVX2 or portable,
 wherever a C compiler is; its cost per piece is in the README's benchmark table; large
 refinement rounds on ``DEFORMOPT_THREADS`` threads).  Without translated kernels (no C

@@ -10,7 +10,6 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..bernstein import restriction_matrices
 from ..compiled import RowEvaluator
 from ..models.robot import TorqueLimits
 from .cache import _compiled
@@ -54,7 +53,7 @@ def _piece_layout(n: int) -> dict:
 
 
 def fused_layout(n: int) -> dict:
-    """Column layout of the check graphs' output (:func:`_fused_function`, :func:`_interval_function`,
+    """Column layout of the check graphs' output (:func:`_fused_function` and
     :func:`_screen_function`) for ``n`` joints: ``fail``, then the terms (5, n) row-major, the bound,
     the limit, the joint-speed bound and the joint range as ``(-q_lo, q_hi)``; every entry but
     ``fail`` and ``size`` is a slice.  The compiled first pass's C reads these columns from the
@@ -363,51 +362,6 @@ def _fused_function(robot) -> ca.Function:
     return ca.Function("piece_check", [z], [out], {"cse": True})
 
 
-def _interval_function(robot, pieces: int) -> ca.Function:
-    """:func:`_fused_function` on ``pieces`` equal pieces of one interval, reduced in the graph.
-
-    Input: the interval's control points (4, dof) row-major, its duration, then the fixed part
-    of :func:`_fused_function`.  Output: the per-piece layout of :func:`_fused_function` for
-    the whole interval, as ``check.c``'s fold reduces pieces: the
-    joint-speed bound and the joint-range hull are the max over the pieces, the limit is
-    taken at that speed bound, the bound is the largest piece bound with that piece's terms,
-    and ``fail`` is set when any piece fails or the bound exceeds the limit.  (A NaN piece
-    always fails, so the graph's NaN-ignoring ``fmax`` never hides one.)
-    """
-    n = robot.dof
-    piece = _fused_function(robot)
-    n_fixed = int(piece.size1_in(0)) - (4 * n + 1)
-    z = ca.SX.sym("z", 4 * n + 1 + n_fixed)
-    ctrl = ca.reshape(z[: 4 * n], n, 4).T  # (4, n): row-major input
-    h = z[4 * n]
-    fixed = z[4 * n + 1 :]
-    edges = np.arange(pieces + 1) / pieces
-    restrict = restriction_matrices(3, edges[:-1], edges[1:])
-    outs = [piece(ca.vertcat(ca.vec(ca.mtimes(ca.DM(restrict[p]), ctrl).T), h / pieces, fixed)) for p in range(pieces)]
-    lay = fused_layout(n)
-    b0, t0, s0, q0 = lay["bound"].start, lay["terms"].start, lay["speed"].start, lay["neg_q_lo"].start
-    fail = outs[0][lay["fail"]]
-    best_b = [outs[0][b0 + i] for i in range(n)]
-    best_t = [[outs[0][t0 + t * n + i] for i in range(n)] for t in range(5)]
-    speed = [outs[0][s0 + i] for i in range(n)]
-    q = [outs[0][q0 + i] for i in range(2 * n)]  # (-q_lo, q_hi): adjacent
-    for out in outs[1:]:
-        fail = ca.fmax(fail, out[lay["fail"]])
-        for i in range(n):
-            take = out[b0 + i] > best_b[i]
-            best_b[i] = ca.if_else(take, out[b0 + i], best_b[i])
-            for t in range(5):
-                best_t[t][i] = ca.if_else(take, out[t0 + t * n + i], best_t[t][i])
-            speed[i] = ca.fmax(speed[i], out[s0 + i])
-        q = [ca.fmax(a, out[q0 + j]) for j, a in enumerate(q)]
-    # The limit at the interval's speed bound (the gain-dependent part follows the kernel's).
-    limit = _limits_at(robot, _core_fixed_parts(fixed[n_fixed - _core_fixed_size(n) :], n), speed)
-    for b_, lim in zip(best_b, limit):
-        fail = ca.fmax(fail, ca.logic_not(b_ <= lim))
-    out = ca.vertcat(fail, *[t for tt in best_t for t in tt], *best_b, *limit, *speed, *q)
-    return ca.Function("interval_check", [z], [out], {"cse": True})
-
-
 def _screen_function(robot) -> ca.Function:
     """:func:`_fused_function` on a whole interval (one piece), with ``fail`` also set where
     the joint range is not inside the joint limits.
@@ -415,7 +369,9 @@ def _screen_function(robot) -> ca.Function:
     The compiled check's first pass: an interval that passes it is proven feasible with its
     one-piece bound, and its joint range already clears the limits, so the 2-piece bounds (and
     ranges) that :attr:`FeasibilityChecker.subdivide` asks for are computed only for the
-    intervals it flags.  The input is that of :func:`_interval_function`.
+    intervals it flags (``check.c`` refines them from there, reducing their pieces to the
+    interval's row as :func:`_fused_function` documents).  The input is that of
+    :func:`_fused_function`.
     """
     n = robot.dof
     piece = _fused_function(robot)

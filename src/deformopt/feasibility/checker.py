@@ -14,12 +14,12 @@ import numpy as np
 from .._validate import finite_array
 from ..compiled import RowEvaluator
 from ..errors import InputError
-from .bound import _compiled, _entries_for, _fused_function, _interval_function, _kernel_for, _piece_layout, _screen_function, fused_layout
+from .bound import _compiled, _entries_for, _fused_function, _kernel_for, _piece_layout, _screen_function, fused_layout
 from .constants import RobotConstants, _columns, _friction_params, compute_constants
 from .disturbance import DisturbanceBound, ErrorBounds, _check_gains, _check_omega_dt, _disturbance_amplitude, _forced, _initial_error_bounds, _initial_terms, _initial_terms_sampled, _period
 from .interval_ik import ik_evaluator
 from .numeric import _Prepared, _StepByStep
-from .refine import SPLIT, _Refinement
+from .refine import _Refinement
 from .report import FeasibilityReport, FeasibilityStatus, _ACCEPTED, _torque_reason
 
 
@@ -286,23 +286,18 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         core = np.concatenate([np.broadcast_to(np.asarray(a, float), (np.size(a),)) for a in parts])
         return np.concatenate([self._kernel_fixed, core])
 
-    def _fused_evaluator(self) -> "tuple[RowEvaluator, RowEvaluator] | None":
-        """The compiled whole check (per-joint form, own gains, no initial error) per piece
-        and per interval of ``subdivide`` pieces, or None (the first-pass screen, see
-        :func:`_screen_function`, is ``self._fused[2]``)."""
+    def _fused_evaluator(self) -> "RowEvaluator | None":
+        """The compiled whole check of one piece (per-joint form, own gains, no initial error),
+        or None (the first-pass screen, see :func:`_screen_function`, is ``self._fused[1]``)."""
         if self.form != "per_joint" or self._e0 is not None or self._kernel is None:
             return None
         if self._fused is None:
             fixed = self._fused_fixed()
-            evaluators = []
-            for key, build in (
-                (("fused", self.robot.fingerprint()), lambda: _fused_function(self.robot)),
-                (("interval", self.subdivide, self.robot.fingerprint()), lambda: _interval_function(self.robot, self.subdivide)),
-                (("screen", self.robot.fingerprint()), lambda: _screen_function(self.robot)),
-            ):
-                evaluators.append(_compiled(key, f"compiled check {key[0]}", self.robot, build).with_fixed(fixed))
-            self._fused = tuple(evaluators)
-        return self._fused[:2]
+            self._fused = tuple(
+                _compiled(key, f"compiled check {key[0]}", self.robot, build).with_fixed(fixed)
+                for key, build in ((("fused", self.robot.fingerprint()), lambda: _fused_function(self.robot)),
+                                   (("screen", self.robot.fingerprint()), lambda: _screen_function(self.robot))))
+        return self._fused[0]
 
     def error_envelope(self, t_grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bounds of ``|e_i|``, ``|ed_i|`` and ``|u_i|`` on every interval of ``t_grid``.
@@ -371,11 +366,12 @@ class FeasibilityChecker(_Refinement, _StepByStep):
 
     def _fused_check(self, t_grid, ctrl, t_start) -> "tuple[FeasibilityReport | None, bool]":
         """The compiled first pass (``check.c``'s ``check_all``, bound by :meth:`_bind_first_pass`):
-        the screen, the flagged intervals on ``subdivide`` pieces, then the failing ones refined
-        piece by piece, in one call.  A piece that cannot pass stops it with a reject
+        the screen, then the flagged intervals refined from ``subdivide`` pieces each, piece by
+        piece, in one call.  A piece that cannot pass stops it with a reject
         (:meth:`_stopped_report`).  Returns ``(report, refine)``: the report, or None for the
         step-by-step route (``refine``: with its refinement).  None when every piece passes but an
-        interval's reduction fails (the refined step-by-step route may pass it), when the
+        interval's reduction fails even on its finest pieces (the refined step-by-step route may
+        pass it), when the
         refinement stopped at a piece whose bound is not finite (singular or outside the region
         at the finest width, or a cut that did not help: the step-by-step route names it on the
         unrefined pieces, whose boxes contain the refined ones), and without translated kernels
@@ -414,22 +410,17 @@ class FeasibilityChecker(_Refinement, _StepByStep):
         reason = _torque_reason(t_grid, bound, limit, terms, speed) + " (the check stopped at a piece that cannot pass; failing intervals bounded as refined so far)"
         return self._new_report(FeasibilityStatus.TORQUE_LIMIT, reason, t_grid, bound, limit, terms, speed, t_start, None, q_range)
 
-    def _screen_evaluator(self) -> "RowEvaluator":
-        """The first pass's graph: the one-piece screen, or the interval graph itself when the
-        screen is off (or ``subdivide`` is 1, where the two are the same bound)."""
-        return self._fused[2] if self.screen and self.subdivide > 1 else self._fused[1]
-
     def _first_pass(self):
         """The compiled first pass bound to this checker (``run(ctrl, t_grid)``), or None."""
         return self._bound_check
 
     def _bind_first_pass(self):
         """:meth:`RowEvaluator.bind_check` for this checker's evaluators and settings, or None
-        (bound once per checker, by :meth:`_set_gains`)."""
-        fused, per_interval, _ = self._fused
-        screen = self._screen_evaluator()
-        m0 = SPLIT * self.subdivide
-        return fused.bind_check(screen, per_interval, screen is not per_interval, m0, self.max_subdivide,
+        (bound once per checker, by :meth:`_set_gains`).  The screen runs when it can spare
+        work: with it on and ``subdivide`` > 1 (at 1 it is the refinement's first round)."""
+        fused, screen = self._fused
+        m0 = self.subdivide
+        return fused.bind_check(screen, self.screen and m0 > 1, m0, self.max_subdivide,
                                 self._refine_plan(m0), self.robot.dof, self._torque_curve, self._joint_limits)
 
     def _accepted_report(self, out: np.ndarray, t_grid, t_start, extremes=None, negated: bool = False) -> FeasibilityReport:

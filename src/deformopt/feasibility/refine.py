@@ -20,7 +20,8 @@ def hopeless(ratio: np.ndarray, parent: np.ndarray) -> np.ndarray:
     """Failing pieces (or intervals) whose last cut improved their bound / limit ratio from
     ``parent`` to ``ratio`` by less than their remaining excess ``ratio - 1``: the next, finer cut
     removes less of the Lipschitz margins, so it will not get them below the limit.  Stopping
-    there only saves work on motions that are rejected either way (inf - inf is not hopeless)."""
+    there only saves work on motions that are rejected either way (inf - inf is not hopeless; a
+    limit <= 0 makes a ratio infinite)."""
     with np.errstate(invalid="ignore"):
         return np.isfinite(ratio) & (ratio - 1.0 > parent - ratio)
 
@@ -91,8 +92,8 @@ class _Refinement:
             bad = over | prep.singular | prep.outside
             if not bad.any():
                 break
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.nan_to_num(np.max(bound[0] / limit[0], axis=1), nan=np.inf)
+            with np.errstate(divide="ignore", invalid="ignore"):  # a limit <= 0: an infinite ratio
+                ratio = np.nan_to_num(np.max(np.where(limit[0] > 0, bound[0] / limit[0], np.inf), axis=1), nan=np.inf)
             if prev is not None:
                 bad &= ~(over & ~(prep.singular | prep.outside) & hopeless(ratio, prev))
             prev = ratio

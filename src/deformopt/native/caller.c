@@ -10,34 +10,31 @@
 #include <Python.h>
 #include <math.h>
 #include <stdlib.h>
-typedef int (*check_fn)(long, const double*, const double*, double*, void*, const double*, void*, const double*, long,
+typedef int (*check_fn)(long, const double*, const double*, double*, void*, const double*, long,
                         long, long, const double*, const double*, long, long, const double*, const double*, double*);
-/* call_check(fn, K, ctrl, t, out, screen, ps, interval, pi, two_pass, m0, max_sub, plan, p, dof,
-   threads, lim, nc, n_out, jl, info): fn, screen, ps, interval, pi, p are addresses; ctrl, t,
-   plan, lim, jl C-contiguous float64 buffers (lim empty: a box torque limit), out and info
-   writable ones */
+/* call_check(fn, K, ctrl, t, out, screen, ps, screen_on, m0, max_sub, plan, p, dof, threads, lim,
+   nc, n_out, jl, info): fn, screen, ps, p are addresses; ctrl, t, plan, lim, jl C-contiguous
+   float64 buffers (lim empty: a box torque limit), out and info writable ones */
 static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
 {
-  if (nargs != 21) { PyErr_SetString(PyExc_TypeError, "call_check takes 21 arguments"); return NULL; }
+  if (nargs != 19) { PyErr_SetString(PyExc_TypeError, "call_check takes 19 arguments"); return NULL; }
   check_fn fn = (check_fn)PyLong_AsVoidPtr(args[0]);
   long K = PyLong_AsLong(args[1]);
   void* screen = PyLong_AsVoidPtr(args[5]);
   const double* ps = (const double*)PyLong_AsVoidPtr(args[6]);
-  void* interval = PyLong_AsVoidPtr(args[7]);
-  const double* pi = (const double*)PyLong_AsVoidPtr(args[8]);
-  long two_pass = PyLong_AsLong(args[9]);
-  long m0 = PyLong_AsLong(args[10]);
-  long max_sub = PyLong_AsLong(args[11]);
-  const double* p = (const double*)PyLong_AsVoidPtr(args[13]);
-  long dof = PyLong_AsLong(args[14]);
-  long threads = PyLong_AsLong(args[15]);
-  long nc = PyLong_AsLong(args[17]);
-  long n_out = PyLong_AsLong(args[18]);
+  long screen_on = PyLong_AsLong(args[7]);
+  long m0 = PyLong_AsLong(args[8]);
+  long max_sub = PyLong_AsLong(args[9]);
+  const double* p = (const double*)PyLong_AsVoidPtr(args[11]);
+  long dof = PyLong_AsLong(args[12]);
+  long threads = PyLong_AsLong(args[13]);
+  long nc = PyLong_AsLong(args[15]);
+  long n_out = PyLong_AsLong(args[16]);
   if (PyErr_Occurred()) return NULL;
   Py_buffer b[7];
   int flags[7] = {PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS,
                   PyBUF_C_CONTIGUOUS, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE};
-  int which[7] = {2, 3, 4, 12, 16, 19, 20};
+  int which[7] = {2, 3, 4, 10, 14, 17, 18};
   for (int k = 0; k < 7; ++k)
     if (PyObject_GetBuffer(args[which[k]], &b[k], flags[k]) < 0) { while (k--) PyBuffer_Release(&b[k]); return NULL; }
   int code = 2;  /* too short a buffer: refused, not read past */
@@ -45,7 +42,7 @@ static PyObject* call_check(PyObject* self, PyObject* const* args, Py_ssize_t na
       && b[2].len >= (Py_ssize_t)(K * n_out * sizeof(double)) && b[3].len >= (Py_ssize_t)((PLAN_TJ(m0) + n_out) * sizeof(double))
       && (b[4].len == 0 || b[4].len >= (Py_ssize_t)(3 * dof * sizeof(double))) && b[5].len >= (Py_ssize_t)(3 * dof * sizeof(double))
       && b[6].len >= (Py_ssize_t)(2 * sizeof(double)))
-    code = fn(K, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, screen, ps, interval, pi, two_pass,
+    code = fn(K, (const double*)b[0].buf, (const double*)b[1].buf, (double*)b[2].buf, screen, ps, screen_on,
               m0, max_sub, (const double*)b[3].buf, p, dof, threads, b[4].len ? (const double*)b[4].buf : NULL,
               (const double*)b[5].buf, (double*)b[6].buf);
   for (int k = 0; k < 7; ++k) PyBuffer_Release(&b[k]);

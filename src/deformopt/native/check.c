@@ -46,24 +46,26 @@ static void fold(double* restrict acc, const double* restrict row, int first, co
     else acc[c] = (isnan(acc[c]) || isnan(row[c])) ? NAN : (row[c] > acc[c] ? row[c] : acc[c]);
   }
 }
-/* Intervals i < ni (control points ctrl + i*NC, duration h[i]) cut into m0 pieces; every piece
-   whose first output is > 0 is cut into min(4, max_sub / width) pieces again, down to 1/max_sub
-   of its interval; each interval's row (out + i*NOUT) folds its passing pieces in the order of
-   the rounds.  plan holds the de Casteljau matrices for m0, 2, 3 and 4 parts and the joint of
-   every column (tj, -1 for none); p the fixed inputs.  Returns 0 (every piece passed), 1 when a
-   piece cannot pass: it still fails at the finest width, or its last cut improved its
-   bound/limit ratio by less than its excess.  The refinement then stops (the motion is
-   rejected either way) and every interval's row folds all of its current pieces, failing ones
+/* Intervals i < ni (control points ctrl + i*NC, duration h[i]) cut into m0 * MAX_SPLIT^levels
+   pieces; every piece whose first output is > 0 is cut into min(4, max_sub / width) pieces again,
+   down to 1/max_sub of its interval; each interval's row (out + i*NOUT) folds its passing pieces
+   in the order of the rounds.  plan holds the de Casteljau matrices for m0, 2, 3 and 4 parts and
+   the joint of every column (tj, -1 for none); p the fixed inputs.  Returns 0 (every piece
+   passed), 1 when a piece cannot pass: it still fails at the finest width, or its last cut
+   improved its bound/limit ratio by less than its excess.  The refinement then stops (the motion
+   is rejected either way) and every interval's row folds all of its current pieces, failing ones
    included: a sound bound of the interval as refined so far.  3 when out of memory. */
 static int refine(long ni, const double* restrict ctrl, const double* restrict h, double* restrict out,
-           long m0, long max_sub, const double* restrict plan, const double* restrict p, long threads)
+           long m0, long levels, long max_sub, const double* restrict plan, const double* restrict p, long threads)
 {
   const long nd = NC / 4;
   const double* S[MAX_SPLIT + 1] = {0, 0, plan + PLAN_S2(m0), plan + PLAN_S3(m0), plan + PLAN_S4(m0)};
   const double* tj = plan + PLAN_TJ(m0);
   if (ni <= 0) return 3;
   int code = 0;
-  long np_ = ni * m0, width = m0, has_parent = 0;
+  long per = m0;
+  for (long l = 0; l < levels; ++l) per *= MAX_SPLIT;
+  long np_ = ni * per, width = per, has_parent = 0;
   double* pc = malloc(sizeof(double) * np_ * NC);
   double* ph = malloc(sizeof(double) * np_);
   double* par = malloc(sizeof(double) * np_);
@@ -75,8 +77,17 @@ static int refine(long ni, const double* restrict ctrl, const double* restrict h
   long* badi = 0;
   if (!pc || !ph || !par || !piv || !seen) { code = 3; goto done; }
   for (long i = 0; i < ni; ++i) {
-    cut(ctrl + i * NC, nd, m0, plan, pc + i * m0 * NC);
-    for (long a = 0; a < m0; ++a) { ph[i * m0 + a] = h[i] / m0; piv[i * m0 + a] = i; }
+    double* to = pc + i * per * NC;
+    cut(ctrl + i * NC, nd, m0, plan, to);
+    /* each level splits every piece in MAX_SPLIT, the last piece first: its parts land at or
+       after the pieces still to split, which it then no longer needs */
+    double tmp[MAX_SPLIT * NC];
+    for (long l = 0, n = m0; l < levels; ++l, n *= MAX_SPLIT)
+      for (long k = n - 1; k >= 0; --k) {
+        cut(to + k * NC, nd, MAX_SPLIT, S[MAX_SPLIT], tmp);
+        for (long j = 0; j < MAX_SPLIT * NC; ++j) to[k * MAX_SPLIT * NC + j] = tmp[j];
+      }
+    for (long a = 0; a < per; ++a) { ph[i * per + a] = h[i] / per; piv[i * per + a] = i; }
   }
   while (np_ > 0) {
     long mm = (np_ + 3) / 4 * 4;
@@ -104,7 +115,11 @@ static int refine(long ni, const double* restrict ctrl, const double* restrict h
       const double* row = y + r * NOUT;
       if (!(row[COL_FAIL] > 0)) continue;
       double q = -INFINITY; int nan_ = 0;
-      for (long j = 0; j < DOF; ++j) { double v = row[COL_BOUND + j] / row[COL_LIMIT + j]; if (isnan(v)) nan_ = 1; else if (v > q) q = v; }
+      /* a limit <= 0 makes the ratio infinite (a negative ratio would look like a big gain) */
+      for (long j = 0; j < DOF; ++j) {
+        double l = row[COL_LIMIT + j], v = l > 0 ? row[COL_BOUND + j] / l : INFINITY;
+        if (isnan(v)) nan_ = 1; else if (v > q) q = v;
+      }
       if (nan_) q = INFINITY;
       if (split < 2 || (has_parent && isfinite(q) && q - 1.0 > par[r] - q)) stop = 1;
       ratio[r] = q;
@@ -172,22 +187,43 @@ static int interval_rows(rows_fn f, const double* pf, long ni, const long* idx, 
   return 0;
 }
 
+/* The post-step of a refinement: the interval's row folded from its pieces gets the interval's
+   verdict: the limit at its speed bound when lim holds peak, stall, slope per joint
+   (TorqueLimits.upper: min(peak, stall - slope * speed)), and fail where a bound exceeds it.
+   Returns whether the interval fails. */
+static int interval_verdict(double* restrict row, const double* lim)
+{
+  int over = 0;
+  for (long j = 0; j < DOF; ++j) {
+    if (lim) {
+      double v = lim[DOF + j] - lim[2 * DOF + j] * row[COL_SPEED + j];
+      row[COL_LIMIT + j] = (isnan(v) || v < lim[j]) ? v : lim[j];
+    }
+    if (!(row[COL_BOUND + j] <= row[COL_LIMIT + j])) over = 1;
+  }
+  if (!isnan(row[COL_FAIL]) && over > row[COL_FAIL]) row[COL_FAIL] = over;
+  return row[COL_FAIL] > 0;
+}
+
 /* The compiled check's whole first pass (FeasibilityChecker._fused_check): K intervals with
-   control points ctrl (K x NC) on the grid t (K + 1); every interval through `screen` (fixed
-   inputs ps); when two_pass, the flagged ones through `interval` (pi); the ones still failing
-   refined (refine(), this kernel, fixed inputs p), their reduced rows given the interval verdict
-   (the limit at the speed bound when lim holds peak, stall, slope per joint; fail where a bound
-   exceeds its limit).  out (K x NOUT) gets every interval's row.  When every interval passes,
-   the columns of -q_lo are negated (q_lo, as the report holds them), and info gets the largest bound/limit (inf where a limit is not positive or a value NaN) and
-   1.0 when every joint speed bound is <= jl[j] and every joint range inside [jl[dof + j],
+   control points ctrl (K x NC) on the grid t (K + 1); when screen_on, every interval through
+   `screen` (fixed inputs ps: one piece per interval, flagged where it fails or its joint range
+   leaves the joint limits); the flagged ones (every interval without the screen) refined
+   (refine(): this kernel, fixed inputs p, from m0 pieces each) and given the interval verdict
+   (interval_verdict()).  An interval whose every piece passes while its reduced bound exceeds
+   the limit at its largest speed bound is refined again from MAX_SPLIT times as many pieces,
+   all of them, while that is within max_sub.  out (K x NOUT) gets every interval's row.  When
+   every interval passes, the columns of -q_lo are negated (q_lo, as the report holds them), and
+   info gets the largest bound/limit (inf where a limit is not positive or a value NaN) and 1.0
+   when every joint speed bound is <= jl[j] and every joint range inside [jl[dof + j],
    jl[2 dof + j]] (else 0.0).  Returns 1 (not finite), 2 (grid not increasing or too short),
    3 (out of memory: the caller's own route), 5 (a piece cannot pass, see refine(): the motion
    is rejected, and out holds every interval's row, the failing intervals' as refined when the
    refinement stopped), 6 (every piece passes, but an interval's reduced bound exceeds the
-   limit at its largest speed bound: the caller's step-by-step route may still pass it), or 0
-   (every interval passes). */
+   limit at its largest speed bound at the finest width: the caller's step-by-step route may
+   still pass it), or 0 (every interval passes). */
 int check_all(long K, const double* restrict ctrl, const double* restrict t, double* restrict out,
-              rows_fn screen, const double* ps, rows_fn interval, const double* pi, long two_pass,
+              rows_fn screen, const double* ps, long screen_on,
               long m0, long max_sub, const double* restrict plan, const double* restrict p, long dof, long threads,
               const double* lim, const double* restrict jl, double* restrict info)
 {
@@ -208,41 +244,37 @@ int check_all(long K, const double* restrict ctrl, const double* restrict t, dou
   }
   if (bad) { code = bad & 1 ? 1 : 2; goto done; }
   for (long i = 0; i < K; ++i) idx[i] = i;
-  if ((code = interval_rows(screen, ps, K, idx, ctrl, h, out))) goto done;
-  long nf = 0;
-  for (long i = 0; i < K; ++i) if (out[i * NOUT + COL_FAIL] > 0) idx[nf++] = i;
-  if (nf && two_pass) {
-    if ((code = interval_rows(interval, pi, nf, idx, ctrl, h, out))) goto done;
-    long m = 0;
-    for (long r = 0; r < nf; ++r) if (out[idx[r] * NOUT + COL_FAIL] > 0) idx[m++] = idx[r];
-    nf = m;
+  long nf = K;
+  if (screen_on) {
+    if ((code = interval_rows(screen, ps, K, idx, ctrl, h, out))) goto done;
+    nf = 0;
+    for (long i = 0; i < K; ++i) if (out[i * NOUT + COL_FAIL] > 0) idx[nf++] = i;
   }
   if (!nf) goto done;
   if (m0 > max_sub) { code = 5; goto done; }
   acc = malloc(sizeof(double) * nf * NOUT);
   sub = malloc(sizeof(double) * nf * (NC + 1));
   if (!acc || !sub) { code = 3; goto done; }
-  for (long r = 0; r < nf; ++r) {
-    for (long j = 0; j < NC; ++j) sub[r * NC + j] = ctrl[idx[r] * NC + j];
-    sub[nf * NC + r] = h[idx[r]];
-  }
-  int rc = refine(nf, sub, sub + nf * NC, acc, m0, max_sub, plan, p, threads);
-  if (rc == 3) { code = 3; goto done; }
-  for (long r = 0; r < nf; ++r) {
-    double* row = acc + r * NOUT;
-    int over = 0;
-    for (long j = 0; j < DOF; ++j) {
-      if (lim) {  /* TorqueLimits.upper: min(peak, stall - slope * speed) */
-        double v = lim[DOF + j] - lim[2 * DOF + j] * row[COL_SPEED + j];
-        row[COL_LIMIT + j] = (isnan(v) || v < lim[j]) ? v : lim[j];
-      }
-      if (!(row[COL_BOUND + j] <= row[COL_LIMIT + j])) over = 1;
+  for (long levels = 0, width = m0;; ++levels, width *= MAX_SPLIT) {
+    for (long r = 0; r < nf; ++r) {
+      for (long j = 0; j < NC; ++j) sub[r * NC + j] = ctrl[idx[r] * NC + j];
+      sub[nf * NC + r] = h[idx[r]];
     }
-    if (!isnan(row[COL_FAIL]) && over > row[COL_FAIL]) row[COL_FAIL] = over;
-    if (row[COL_FAIL] > 0) code = rc ? 5 : 6;
-    for (long c = 0; c < NOUT; ++c) out[idx[r] * NOUT + c] = row[c];
+    int rc = refine(nf, sub, sub + nf * NC, acc, m0, levels, max_sub, plan, p, threads);
+    if (rc == 3) { code = 3; goto done; }
+    long m = 0;
+    for (long r = 0; r < nf; ++r) {
+      double* row = acc + r * NOUT;
+      long i = idx[r];
+      int fails = interval_verdict(row, lim);
+      for (long c = 0; c < NOUT; ++c) out[i * NOUT + c] = row[c];
+      if (fails) idx[m++] = i;  /* m <= r: compacted in place */
+    }
+    if (rc) { code = 5; break; }  /* a piece cannot pass (the stopped refinement folded it): rejected */
+    if (!m) break;                /* every interval passes */
+    if (width * MAX_SPLIT > max_sub) { code = 6; break; }
+    nf = m;
   }
-  if (rc && !code) code = 5;  /* cannot happen: a stopped refinement folded a failing piece */
 done:
   if (code == 0) {
     double worst = -INFINITY, within = 1.0;
