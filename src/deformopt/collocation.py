@@ -399,16 +399,16 @@ class SolverSettings:
                     "ipopt.warm_start_slack_bound_push": push,
                     "ipopt.warm_start_slack_bound_frac": push,
                     "ipopt.warm_start_mult_bound_push": push,
-                    # IPOPT's gradient-based scaling costs one more constraint Jacobian per call (~3 ms
-                    # of ~40 ms at N = 60) and left the problem unscaled anyway (bit-identical warm
+                    # IPOPT's gradient-based scaling costs one more constraint Jacobian per call (the
+                    # README's warm-solve rows) and left the problem unscaled anyway (bit-identical warm
                     # solutions on planar3dof at N = 60; the same library entries on both robots at
                     # N = 40); a stalled warm start retries cold, with the scaling.
                     "ipopt.nlp_scaling_method": "none",
                 }
             )
             if self.linear_solver == "mumps":
-                # MUMPS' own (permuting) scaling of the KKT matrix is recomputed on every call and was
-                # measured to be ~8 ms of a ~48 ms warm solve (planar3dof, N = 60); near the optimum
+                # MUMPS' own (permuting) scaling of the KKT matrix is recomputed on every call, a
+                # sixth of a warm solve when measured (planar3dof, N = 60); near the optimum
                 # the KKT system is well conditioned without it (same iterations, same solutions).
                 opts.update({"ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0})
         return opts
