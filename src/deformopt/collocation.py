@@ -399,8 +399,8 @@ class SolverSettings:
                     "ipopt.warm_start_slack_bound_push": push,
                     "ipopt.warm_start_slack_bound_frac": push,
                     "ipopt.warm_start_mult_bound_push": push,
-                    # IPOPT's gradient-based scaling costs one more constraint Jacobian per call (the
-                    # README's warm-solve rows) and left the problem unscaled anyway (bit-identical warm
+                    # IPOPT's gradient-based scaling costs one more constraint Jacobian per call
+                    # and left the problem unscaled anyway (bit-identical warm
                     # solutions on planar3dof at N = 60; the same library entries on both robots at
                     # N = 40); a stalled warm start retries cold, with the scaling.
                     "ipopt.nlp_scaling_method": "none",
