@@ -11,7 +11,11 @@ against a minimum-time oracle.
   share accepted directly / after each fallback / after slowing down, the misses, the latency
   of every call (rejects included; a histogram in ``docs/retarget_latency.png``), and the
   accepted duration over the oracle's minimum; without a deadline, with and without the
-  retiming of the slowed motions (the ``RETIME`` step) in the same run.
+  retiming of the slowed motions (the ``RETIME`` step), and without the minimum-time bases of
+  the duration search (``RetargetSettings.time_entries = 0``), in the same run; the default
+  deadline with the next entries before the duration search.
+* The floor of the duration search: every minimum-time entry undeformed, the shortest uniform
+  time scale of its own duration that the fully refined check passes.
 * The oracle: per grid goal a free-time DirCol (minimum time, N = 40, the same joint, speed and
   torque limits, the torque limits reduced by the check's feedback reserve: the smallest
   joint's median share of its limit on the demo request; cached on disk).  It is a relaxation
@@ -141,20 +145,33 @@ def _slowed(r) -> bool:
     return bool(r.accepted and r.fallbacks and r.fallbacks[-1].kind in (FallbackKind.SLOWER, FallbackKind.RETIME))
 
 
-def _best_time_scaled(rt, goals, oracle, slowed: list, entries: int) -> list:
-    """For the goals the chain slowed down: the shortest duration over the oracle's minimum that
-    any of the ``entries`` nearest entries reaches by a uniform time scale (faster ones too),
-    each bisected to 0.1 % on the fully refined check (no deadline): what the duration search
-    could reach at best with this library and check."""
+def _shortest_uniform(rt, idx: int, states, base: float, passes=None) -> float | None:
+    """The shortest time scale of ``base`` (s) at which entry ``idx`` deformed to ``states``
+    passes the fully refined check and the joint-limit test, bisected to 0.1 % (faster scales
+    than 1 too); None when none up to 4.5 passes."""
     from deformopt.retarget import _kinematic_violation  # the chain's own joint-limit test
 
-    start = CASES[rt.robot.name]["start"]
-
-    def passes(idx, states, duration):
+    def ok(duration):
         d = rt.deformer(idx).deform_states(states, duration)
         rep = rt.checker.check(d)
         return rep.accepted and not _kinematic_violation(rt.robot, d, rep, rt.settings.joint_tolerance)[0]
 
+    hi = next((s for s in (1.0, 1.25, 1.6, 2.0, 2.6, 3.4, 4.5) if ok(s * base)), None)
+    if hi is None:
+        return None
+    lo = 0.3
+    while hi / lo > 1.001:
+        mid = math.sqrt(lo * hi)
+        lo, hi = (lo, mid) if ok(mid * base) else (mid, hi)
+    return hi
+
+
+def _best_time_scaled(rt, goals, oracle, slowed: list, entries: int) -> list:
+    """For the goals the chain slowed down: the shortest duration over the oracle's minimum that
+    any of the ``entries`` nearest entries (minimum-time ones included) reaches by a uniform time
+    scale (faster ones too), each bisected to 0.1 % on the fully refined check (no deadline):
+    what a uniform duration search could reach at best with this library and check."""
+    start = CASES[rt.robot.name]["start"]
     out = []
     for i in slowed:
         goal, gv = goals[i]
@@ -162,16 +179,27 @@ def _best_time_scaled(rt, goals, oracle, slowed: list, entries: int) -> list:
         best = math.inf
         for idx, _ in rt.library.nearest_states(states, entries):
             base = rt._entry_duration(idx)
-            hi = next((s for s in (1.0, 1.25, 1.6, 2.0, 2.6, 3.4, 4.5) if passes(idx, states, s * base)), None)
-            if hi is None:
-                continue
-            lo = 0.3
-            while hi / lo > 1.001:
-                mid = math.sqrt(lo * hi)
-                lo, hi = (lo, mid) if passes(idx, states, mid * base) else (mid, hi)
-            best = min(best, hi * base / oracle[i])
+            sigma = _shortest_uniform(rt, idx, states, base)
+            if sigma is not None:
+                best = min(best, sigma * base / oracle[i])
         if math.isfinite(best):
             out.append(best)
+    return out
+
+
+def _minimum_time_floor(rt, quick: bool) -> list:
+    """Each minimum-time entry undeformed (its own boundary states): the shortest uniform time
+    scale of its own duration that the fully refined check passes.  The entry is the minimum
+    time under the planned limits (90 % of the torque limits), so no deformation or path is to
+    blame: what is above 1 is the check's bound on that fastest motion."""
+    out = []
+    idx = [i for i, rec in enumerate(rt.library.records) if rec["cost_name"] == "time" and rt.library.converged[i]]
+    for i in idx[:: 8 if quick else 1]:
+        e = rt.library[i]
+        states = np.array([e.start, e.goal, e.start_vel, e.goal_vel])
+        sigma = _shortest_uniform(rt, i, states, rt._entry_duration(i))
+        if sigma is not None:
+            out.append(sigma)
     return out
 
 
@@ -273,6 +301,28 @@ def rows(quick: bool) -> list[dict]:
             if best:
                 out.append({"name": f"{name}: the same goals, best uniform time scale of any of the {n_best} nearest entries / oracle minimum (median)", "value": float(np.median(best)),
                             "unit": "x", "note": f"{len(best)} goals, p90 {np.percentile(best, 90):.2f}x; each entry bisected to 0.1 % on the fully refined check, faster scales too"})
+        # The same chain without the minimum-time bases of the duration search, for comparison.
+        no_bases = Retargeter(rt.library, settings=RetargetSettings(deadline=None, time_entries=0))
+        without = {i: no_bases(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
+        slowed_without = [without[i].duration / oracle[i] for i in feasible if _slowed(without[i])]
+        all_with = [unbounded[i].duration / oracle[i] for i in feasible if unbounded[i].accepted]
+        all_without = [without[i].duration / oracle[i] for i in feasible if without[i].accepted]
+        out.append({"name": f"{name}: the same without a deadline nor the minimum-time bases (time_entries=0): misses", "value": 100.0 * sum(not without[i].accepted for i in feasible) / max(len(feasible), 1),
+                    "unit": "%", "note": (f"slowed goals {len(slowed_without)}, accepted duration / oracle minimum median {np.median(slowed_without) if slowed_without else float('nan'):.2f}x; "
+                                          f"over every accepted goal median {np.median(all_without):.2f}x without the bases, {np.median(all_with):.2f}x with them")})
+        floor = _minimum_time_floor(rt, quick)
+        if floor:
+            out.append({"name": f"{name}: minimum-time entries undeformed: shortest uniform time scale of their own duration the check passes (median)", "value": float(np.median(floor)), "unit": "x",
+                        "note": f"{len(floor)} entries, p10 {np.percentile(floor, 10):.2f}x, p90 {np.percentile(floor, 90):.2f}x; bisected to 0.1 % on the fully refined check: the check's bound on the fastest motions"})
+        # The order with the next entries before the duration search, at the default deadline.
+        swapped = (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY) + tuple(k for k in DEFAULT_ORDER if k not in (FallbackKind.DIRECT, FallbackKind.NEXT_ENTRY))
+        other = Retargeter(rt.library, settings=RetargetSettings(order=swapped))
+        for _ in range(2):  # a warm-up pass, then the counted one (as the study above)
+            alt = {i: other(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
+        slowed_alt = [alt[i].duration / oracle[i] for i in feasible if _slowed(alt[i])]
+        out.append({"name": f"{name}: order study: next entries before the duration search, default deadline: misses", "value": 100.0 * sum(not alt[i].accepted for i in feasible) / max(len(feasible), 1),
+                    "unit": "%", "note": (f"{sum(not alt[i].accepted for i in feasible)} of {len(feasible)}; slowed goals {len(slowed_alt)}, median {np.median(slowed_alt) if slowed_alt else float('nan'):.2f}x; "
+                                          f"over every accepted goal median {np.median([alt[i].duration / oracle[i] for i in feasible if alt[i].accepted]):.2f}x")})
         # The order study, on the goals the direct check fails.
         failed = [goals[i] for i, r in unbounded.items() if r.status is not RetargetStatus.BOUNDARY and not (r.accepted and r.fallbacks[-1].kind is FallbackKind.DIRECT)]
         for kind, got, tried, ms in _order_study(rt, failed[: 12 if quick else None]):
