@@ -240,6 +240,20 @@ def test_a_too_fast_goal_slowed_from_a_minimum_time_base_is_the_shortest_within_
     assert two.accepted and two.duration <= res.duration + 1e-12
 
 
+def test_a_minimum_time_base_that_passes_at_the_requested_duration_is_the_result(planar_uniform):
+    """With a requested duration that a minimum-time base passes at, the result is that base at
+    exactly the requested duration, uniformly timed (no retiming can be shorter), also without
+    allow_slower, and it passes the check again."""
+    rt = Retargeter(planar_uniform.library, settings=RetargetSettings(deadline=None))  # the default chain, retiming included
+    res = rt(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL, duration=0.5)
+    assert res.accepted and res.duration == pytest.approx(0.5, abs=1e-12) and res.time_scale == 1.0
+    assert _minimum_time(rt, res.entry) and not isinstance(res.trajectory, RetimedTrajectory)
+    assert res.fallbacks[-1].kind is FallbackKind.SLOWER and res.fallbacks[-1].accepted and res.fallbacks[-1].time_scale == 1.0
+    assert not any(f.kind is FallbackKind.RETIME for f in res.fallbacks)
+    assert "minimum-time entry" in res.reason and "requested duration" in res.reason
+    assert rt.checker.check(res.trajectory).accepted
+
+
 def test_a_retimed_motion_is_never_shorter_than_a_requested_duration(scara):
     """With a requested duration and allow_slower, the retiming may not return a motion faster
     than the request (it asked for no faster one): its duration is at least the requested one."""

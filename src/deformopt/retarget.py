@@ -1153,6 +1153,9 @@ class Retargeter:
         if call.slower is None:
             return
         found, entry, deformed, report, hi, _ = call.slower
+        if call.duration is not None and found <= call.duration * (1.0 + 1e-12):  # at the requested duration: no retiming can be shorter
+            yield (FallbackKind.RETIME, False), functools.partial(self._slower_result, call)
+            return
         ends = (bool(call.states[2].any()), bool(call.states[3].any()))  # a non-zero boundary velocity keeps its rate
         state = _Retiming(deformed, report, self.robot, st.retime_target, st.retime_gamma, 1.0 / st.rate_hz, ends, call.duration)
         base = call.duration if call.duration is not None else self._entry_duration(entry)  # what the time scales are relative to
@@ -1300,7 +1303,8 @@ class Retargeter:
     def _base_attempt(self, call, idx):
         """A minimum-time entry as a base of the duration search: deformed to the request's
         duration (its own when none was requested) and checked with the probes' check.  A pass
-        is a motion found (time scale 1); a failure that a longer duration may help is a base."""
+        is a motion found (time scale 1), and the result at once at a requested duration (no
+        motion may be shorter); a failure that a longer duration may help is a base."""
         a = time.perf_counter()
         deformed = self.deformer(idx).deform_states(call.states, call.duration)
         b = time.perf_counter()
@@ -1311,6 +1315,8 @@ class Retargeter:
         passed, certain, slower_helps, factor, ratio = self._attempt(call, FallbackKind.SLOWER, idx, deformed, report, self.search_checker.max_subdivide, c - a)
         if passed:
             self._keep_slower(call, idx, deformed, report, 1.0, False)
+            if call.duration is not None:  # a pass at the requested duration: nothing can be shorter
+                return self._slower_result(call)
         else:
             call.bases.append(_Tried(idx, None, deformed, report, not certain, slower_helps, _estimate(ratio, factor), ratio))
         return None
