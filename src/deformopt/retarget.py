@@ -101,8 +101,9 @@ class FallbackKind(enum.Enum):
 #: search's motion follows it (it only shortens a motion already found).  With the minimum-time
 #: entries as the search's bases (``RetargetSettings.time_entries``) the search passes nearly
 #: every goal the direct check fails, and it stays first: with the next entries first, at the
-#: default deadline the SCARA missed 29 of its 185 oracle-feasible goals (0 with the search
-#: first) and the planar arm 5 of 271 (4), its next entries' motions at their 1 s.
+#: default deadline the SCARA missed 1-29 of its 185 oracle-feasible goals (0-7 with the search
+#: first, three runs with other jobs on the machine) and the planar arm 5 of 271 (4), and the
+#: planar goals the next entries accepted took their 1 s (about 4x the shortest motion).
 DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
                  FallbackKind.RESOLVE)
 
