@@ -243,7 +243,7 @@ class RetargetSettings:
         as the nearest or next entries: on the shipped libraries one of them passes the check
         there for no grid goal (its torques ride the planned limits, and the check's bound is
         looser on such fast motions), so each would only cost a failing check; an undeformed
-        minimum-time entry passes at a median 1.70x (planar3dof) / 1.38x (scara) of its own
+        minimum-time entry passes at a median 1.70x (planar3dof) / 1.37x (scara) of its own
         duration with a uniform time scale (``benchmarks/bench_retarget.py``).  Default 4: on
         the acceptance grid 2 gave a longer median slowed duration (planar3dof), 8 more misses
         at the default deadline (the bases' checks take the time of the search).
