@@ -108,6 +108,15 @@ DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, 
                  FallbackKind.RESOLVE)
 
 
+#: The duration search's coarse probes stop at this many times ``RetargetSettings.slower_tolerance``
+#: when the fully refined probes follow (they close the bracket to the tolerance, between 1 and
+#: the coarse result, and the full check passes a few per cent below the coarse one anyway).  On
+#: the acceptance grid at the default deadline 3 instead of 1 left more time for the retiming:
+#: the slowed goals' median fell from 1.59-1.61x to 1.53x of the oracle's minimum (planar3dof)
+#: and from 1.38x to 1.36x (scara), two interleaved runs; without a deadline it is unchanged.
+COARSE_TOLERANCE = 3.0
+
+
 #: The steps whose last unit returns the slower motion found (when the request allows it).
 _ENDS_WITH_SLOWER = (FallbackKind.SLOWER, FallbackKind.RETIME)
 
@@ -210,7 +219,8 @@ class RetargetSettings:
         falls with the time scale (every term but gravity and the feedback term does, and the
         speed-dependent limits rise), but the check's verdict is not exactly monotone in it
         (its refinement adapts to the motion), so a passing scale may exist below a failing
-        one: the result is the bracket's end, not a global minimum.  Default 0.02.
+        one: the result is the bracket's end, not a global minimum.  Default 0.02.  (The coarse
+        probes, when fully refined ones follow, stop at :data:`COARSE_TOLERANCE` times it.)
     search_pieces : int
         The duration search's probes use the check refined down to ``1 / search_pieces`` of an
         interval (default 8): a probe that fails costs a fraction of a fully refined failing
@@ -1115,7 +1125,8 @@ class Retargeter:
                         continue
                 # Probed durations are whole controller periods: the slower motion ends on a control
                 # instant (a sampled controller cannot end it between two).
-                search = _ScaleSearch(tried.ratio, tried.estimate, cap, st.slower_tolerance, 1.0 / (st.rate_hz * base))
+                coarse = st.slower_tolerance * (COARSE_TOLERANCE if self.search_checker is not self.checker else 1.0)
+                search = _ScaleSearch(tried.ratio, tried.estimate, cap, coarse, 1.0 / (st.rate_hz * base))
                 while not search.done:
                     yield (FallbackKind.SLOWER, False), functools.partial(self._probe, call, tried, base, search, self.search_checker)
                 if not search.found:
@@ -1123,7 +1134,7 @@ class Retargeter:
                 found += 1
                 self._found_slower(call, tried, base, search)
                 if self.search_checker is not self.checker:
-                    fine = search.within(1.0, tried.ratio if tried.full else math.inf)
+                    fine = search.within(1.0, tried.ratio if tried.full else math.inf, st.slower_tolerance)
                     while not fine.done:
                         yield (FallbackKind.SLOWER, True), functools.partial(self._probe, call, tried, base, fine, self.checker)
                     if fine.found:
@@ -1532,10 +1543,10 @@ class _ScaleSearch:
     def next(self) -> float:
         return self._next
 
-    def within(self, lo: float, lo_ratio: float) -> "_ScaleSearch":
+    def within(self, lo: float, lo_ratio: float, tol: float | None = None) -> "_ScaleSearch":
         """A search of ``(lo, hi]`` for this search's passing ``hi`` (kept), e.g. with a finer
-        check, which passes wherever this one's check did."""
-        other = _ScaleSearch(lo_ratio, 1.0, self.cap, self.tol, self.quantum)
+        check, which passes wherever this one's check did (to ``tol``, default this one's)."""
+        other = _ScaleSearch(lo_ratio, 1.0, self.cap, self.tol if tol is None else tol, self.quantum)
         other.lo, other.lo_ratio = lo, lo_ratio
         other.hi, other.hi_ratio, other.hi_deformed, other.hi_report = self.hi, self.hi_ratio, self.hi_deformed, self.hi_report
         other.done = other.found = other.hi / other.lo <= 1.0 + other.tol
