@@ -1016,7 +1016,7 @@ class Retargeter:
         if call.too_fast:  # no time scale helps: a boundary state itself is beyond the limits
             call.t_query = call.t_val
             return self._finish(call, RetargetStatus.BOUNDARY, call.too_fast, None, None, None)
-        call.candidates = self._candidates(call.states)
+        call.candidates = self._candidates(call.states, 1)  # the direct check's entry (the others when it fails)
         call.t_query = time.perf_counter()
         # The direct check always runs to its verdict, fully refined in one unit (as a coarse
         # check first it would only add the coarse cost where refinement is needed): a
@@ -1024,6 +1024,7 @@ class Retargeter:
         out = self._entry_attempt(call, 0, FallbackKind.DIRECT, self.checker)
         if out is not None:
             return out
+        call.candidates = self._candidates(call.states)
         costs, steps, end = self._unit_costs, self._steps, call.deadline_at
         for kind in self.settings.order:
             for key, unit in steps[kind](call):
@@ -1062,16 +1063,21 @@ class Retargeter:
                     return out
         return self._reject(call)
 
-    def _candidates(self, states) -> list:
-        """The nearest ``settings.entries`` entries that are not minimum-time ones (those are the
-        duration search's bases), of the nearest twice as many (a library with a minimum-time
-        twin of every entry still fills the list)."""
-        k = self.settings.entries
+    def _candidates(self, states, k: int | None = None) -> list:
+        """The nearest ``k`` (default ``settings.entries``) entries that are not minimum-time ones
+        (those are the duration search's bases), of the nearest twice as many (a library with a
+        minimum-time twin of every entry still fills the list).  A shorter list than asked for
+        is the first ``k`` of the default one's."""
+        full = self.settings.entries
+        k = full if k is None else k
         if not self._minimum_time:
             return self.library.nearest_states(states, k)
         skip = self._minimum_time
         near = self.library.nearest_states(states, 2 * k)
-        return [c for c in near if c[0] not in skip][:k] or near[:k]
+        got = [c for c in near if c[0] not in skip][:k]
+        if len(got) < k and k < full:  # too few in the short query: the default one decides
+            return self._candidates(states)[:k]
+        return got or near[:k]
 
     # ---- the steps: each yields its units of work (callables: an accepted result or None) ----
 
