@@ -1180,9 +1180,11 @@ class Retargeter:
         recent = self._unit_costs[(FallbackKind.RETIME, False)]
         for _ in range(int(st.retime_checks)):
             # A retiming only shortens a motion already found: it starts only while the time left
-            # holds two of its worst recent units (the chain's rule is one), so that it rarely
-            # makes the call overrun its deadline.
-            if state.done or (recent and time.perf_counter() + 2.0 * max(recent) > call.deadline_at):
+            # holds two of its cheapest recent units, and the chain's rule applies as to any unit
+            # (the worst recent one must fit; a spike is forgotten after one skip).  (Two of the
+            # worst recent ones, a rule that never forgot a spike, left most of the planar arm's
+            # slowed goals unretimed at the default deadline in some runs.)
+            if state.done or (recent and time.perf_counter() + 2.0 * min(recent) > call.deadline_at):
                 break
             yield (FallbackKind.RETIME, False), functools.partial(self._retime_probe, call, entry, base, state)
         yield (FallbackKind.RETIME, False), functools.partial(self._slower_result, call)
