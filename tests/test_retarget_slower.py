@@ -11,15 +11,17 @@ import pytest
 
 from deformopt.errors import DeformoptError, InputError
 from deformopt.lte import RetimedTrajectory, retime
-from deformopt.retarget import FallbackKind, Retargeter, RetargetSettings, RetargetStatus
+from deformopt.retarget import DEFAULT_ORDER, FAST_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 
 START = np.array([0.8, 0.3])
 TOO_FAST = np.array([-0.55, 0.3])  # the nearest entries' 2 s is too fast for the drives on this long swing
+#: The chain with the retiming and the minimum-time bases (not the default: see DEFAULT_ORDER).
+FAST = dict(order=FAST_ORDER, time_entries=4)
 
 
 @pytest.fixture(scope="module")
 def scara():
-    return Retargeter("scara", settings=RetargetSettings(deadline=None))
+    return Retargeter("scara", settings=RetargetSettings(deadline=None, **FAST))
 
 
 def _closed_loop_inside_limits(res):
@@ -36,7 +38,7 @@ def _closed_loop_inside_limits(res):
 @pytest.fixture(scope="module")
 def uniform(scara):
     """The chain without the retiming: the duration search's own result."""
-    return Retargeter(scara.library, settings=RetargetSettings(deadline=None, order=("direct", "slower", "next_entry", "segments", "retune")))
+    return Retargeter(scara.library, settings=RetargetSettings(deadline=None, order=("direct", "slower", "next_entry", "segments", "retune"), time_entries=4))
 
 
 def test_a_too_fast_goal_passes_at_the_shortest_time_scale_and_is_sound(uniform):
@@ -177,7 +179,7 @@ JOINT_RANGE_VEL = np.array([-0.2, 0.2, 0.0])
 @pytest.fixture(scope="module")
 def planar_uniform():
     """The planar arm's chain without the retiming: the duration search's own result."""
-    return Retargeter("planar3dof", settings=RetargetSettings(deadline=None, order=("direct", "slower", "next_entry", "segments", "retune")))
+    return Retargeter("planar3dof", settings=RetargetSettings(deadline=None, order=("direct", "slower", "next_entry", "segments", "retune"), time_entries=4))
 
 
 def _minimum_time(rt, entry) -> bool:
@@ -244,7 +246,7 @@ def test_a_minimum_time_base_that_passes_at_the_requested_duration_is_the_result
     """With a requested duration that a minimum-time base passes at, the result is that base at
     exactly the requested duration, uniformly timed (no retiming can be shorter), also without
     allow_slower, and it passes the check again."""
-    rt = Retargeter(planar_uniform.library, settings=RetargetSettings(deadline=None))  # the default chain, retiming included
+    rt = Retargeter(planar_uniform.library, settings=RetargetSettings(deadline=None, **FAST))  # the fast chain, retiming included
     res = rt(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL, duration=0.5)
     assert res.accepted and res.duration == pytest.approx(0.5, abs=1e-12) and res.time_scale == 1.0
     assert _minimum_time(rt, res.entry) and not isinstance(res.trajectory, RetimedTrajectory)
@@ -272,6 +274,20 @@ def test_a_deadline_that_is_hit_gives_a_reject_naming_it(scara):
     tight = Retargeter(scara.library, settings=RetargetSettings(deadline=1e-6))
     assert tight(START, TOO_FAST).status is RetargetStatus.DEADLINE  # the settings' deadline
     assert tight(START, TOO_FAST, deadline=math.inf).accepted  # overridden per call
+
+
+def test_the_default_chain_neither_retimes_nor_starts_from_minimum_time_entries():
+    """The default chain keeps to the motions whose intersample effect is a small share of the
+    disturbance bound (tests/test_intersample_contract.py): no retiming, no minimum-time bases,
+    and a goal that the fast chain slows down from a minimum-time base is served from an energy
+    entry."""
+    st = RetargetSettings()
+    assert FallbackKind.RETIME not in st.order and st.order == DEFAULT_ORDER and st.time_entries == 0
+    assert FAST_ORDER[2] is FallbackKind.RETIME and FAST_ORDER[:2] + FAST_ORDER[3:] == DEFAULT_ORDER
+    rt = Retargeter("planar3dof", settings=RetargetSettings(deadline=None))
+    res = rt(PLANAR_START, JOINT_RANGE, goal_vel=JOINT_RANGE_VEL)
+    assert res.accepted and rt.library.records[res.entry]["cost_name"] != "time"
+    assert not any(rt.library.records[f.entry]["cost_name"] == "time" for f in res.fallbacks)
 
 
 def test_the_order_is_one_setting():
@@ -403,7 +419,7 @@ def test_a_step_whose_units_never_fit_is_skipped_and_retried_only_after_many_cal
 def test_a_retiming_skipped_by_the_deadline_returns_the_slower_motion_found():
     """When the retiming's units do not fit the time left, the duration search's motion is the
     result (the chain does not go on to the next entries)."""
-    rt = Retargeter("scara", settings=RetargetSettings(deadline=30.0))
+    rt = Retargeter("scara", settings=RetargetSettings(deadline=30.0, **FAST))
     rt._unit_costs[(FallbackKind.RETIME, False)].append(1e3)  # a unit far longer than the deadline
     res = rt(START, TOO_FAST)
     kinds = [f.kind for f in res.fallbacks]
@@ -424,7 +440,7 @@ def test_a_retimed_motion_plots_and_prints(scara, capsys):
     assert labels == ["true norm", "bound"]
     assert len(plot_spline(res.trajectory).axes) == 2
     code = main(["retarget", "scara", "--goal", ",".join(map(str, TOO_FAST)), "--start", ",".join(map(str, START)),
-                 "--deadline", "1000"])
+                 "--deadline", "1000", "--fast"])
     out = capsys.readouterr().out
     assert code == 0 and "retimed along its path" in out
     assert all(" x" in line for line in out.splitlines() if line.strip().startswith("retime "))

@@ -56,6 +56,7 @@ from .retarget_front import RequestFront, boundary_states, duration_value, expla
 
 __all__ = [
     "DEFAULT_ORDER",
+    "FAST_ORDER",
     "Fallback",
     "FallbackKind",
     "GainSet",
@@ -104,8 +105,19 @@ class FallbackKind(enum.Enum):
 #: default deadline the SCARA missed 1-29 of its 185 oracle-feasible goals (0-7 with the search
 #: first, three runs with other jobs on the machine) and the planar arm 5 of 271 (4), and the
 #: planar goals the next entries accepted took their 1 s (about 4x the shortest motion).
-DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
+#:
+#: The retiming is not in the default order, and the minimum-time entries are no bases by default
+#: (``RetargetSettings.time_entries = 0``): their motions ride the limits with fast torque changes,
+#: which a sampled controller follows late.  On the planar arm at 1 kHz such a motion needs up to
+#: about 1.5 times the disturbance bound on top of it (the proven intersample bound,
+#: :func:`deformopt.feasibility.certify_sampled`), where the library's energy motions need a few
+#: percent (README, "Guarantees").  :data:`FAST_ORDER` with ``time_entries = 4`` gives the
+#: shorter motions; certify each one at the controller's rate before running it.
+DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
                  FallbackKind.RESOLVE)
+#: The order with the retiming of the duration search's motion (see :data:`DEFAULT_ORDER`).
+FAST_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
+              FallbackKind.RESOLVE)
 
 
 #: The duration search's coarse probes stop at this many times ``RetargetSettings.slower_tolerance``
@@ -254,9 +266,12 @@ class RetargetSettings:
         there for no grid goal (its torques ride the planned limits, and the check's bound is
         looser on such fast motions), so each would only cost a failing check; an undeformed
         minimum-time entry passes at a median 1.70x (planar3dof) / 1.37x (scara) of its own
-        duration with a uniform time scale (``benchmarks/bench_retarget.py``).  Default 4: on
-        the acceptance grid 2 gave a longer median slowed duration (planar3dof), 8 more misses
-        at the default deadline (the bases' checks take the time of the search).
+        duration with a uniform time scale (``benchmarks/bench_retarget.py``).  Default 0 (none):
+        a minimum-time motion's intersample effect at the controller rate is far beyond the
+        disturbance share the default chain's motions keep (see :data:`DEFAULT_ORDER`).  With
+        :data:`FAST_ORDER`, 4: on the acceptance grid 2 gave a longer median slowed duration
+        (planar3dof), 8 more misses at the default deadline (the bases' checks take the time of
+        the search).
     slower_bases : int
         How many bases the duration search runs to a passing duration (>= 1): the shortest
         passing motion is kept, and a later base's search stops below the shortest duration
@@ -335,7 +350,7 @@ class RetargetSettings:
     retime_checks: int = 8
     retime_target: float = 0.99
     retime_gamma: float = 2.0
-    time_entries: int = 4
+    time_entries: int = 0
     slower_bases: int = 1
     max_time_scale: float = 20.0
     entries: int = 12

@@ -19,11 +19,17 @@ def _vector(text: str | None, name: str):
         raise InputError(f"--{name} must be comma-separated numbers like 0.1,0.4,0.7, got {text!r}") from None
 
 
-def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False, deadline: float | None = None):
-    from ..retarget import Retargeter, RetargetSettings
+def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False, deadline: float | None = None,
+                fast: bool = False):
+    from ..retarget import FAST_ORDER, Retargeter, RetargetSettings
 
+    kw: dict = {"resolve": resolve}
     # A re-solve takes longer than the default deadline: with --resolve and no --deadline, none.
-    settings = RetargetSettings(resolve=resolve) if deadline is None and not resolve else RetargetSettings(resolve=resolve, deadline=deadline)
+    if deadline is not None or resolve:
+        kw["deadline"] = deadline
+    if fast:
+        kw.update(order=FAST_ORDER, time_entries=4)
+    settings = RetargetSettings(**kw)
     return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance, settings=settings)
 
 
@@ -37,7 +43,7 @@ def _retarget(args) -> int:
             raise InputError(f"robot {robot.name!r} has no home pose; give --start")
         start = robot.home
     deadline = None if args.deadline is None else args.deadline * 1e-3
-    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve, deadline)
+    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve, deadline, args.fast)
     res = rt(start, _vector(args.goal, "goal"), _vector(args.start_vel, "start-vel"), _vector(args.goal_vel, "goal-vel"), args.duration,
              allow_slower=args.allow_slower, max_duration=args.max_duration)
     if args.json:
@@ -88,6 +94,8 @@ def register(sub) -> None:
     p.add_argument("--mode", choices=("linf", "paper"), default="linf", help="tracking-error bound (default linf)")
     p.add_argument("--disturbance", help="disturbance bound: per joint rad/s^2 (linf) or d (paper)")
     p.add_argument("--resolve", action="store_true", help="when no library entry passes, re-solve DirCol (warm) and check that")
+    p.add_argument("--fast", action="store_true", help="retime a slowed motion and slow minimum-time entries too (shorter; "
+                   "their intersample effect may exceed the disturbance bound: certify them at your controller rate)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--samples", action="store_true", help="include the sampled trajectory in the JSON")
     p.add_argument("--csv", help="write the sampled trajectory to this CSV file")
