@@ -10,9 +10,10 @@ against a minimum-time oracle.
 * The acceptance study at the default deadline, durations free (slowing down allowed): the
   share accepted directly / after each fallback / after slowing down, the misses, the latency
   of every call (rejects included; a histogram in ``docs/retarget_latency.png``), and the
-  accepted duration over the oracle's minimum; without a deadline, with and without the
-  retiming of the slowed motions (the ``RETIME`` step), and without the minimum-time bases of
-  the duration search (``RetargetSettings.time_entries = 0``), in the same run; the default
+  accepted duration over the oracle's minimum; without a deadline, for the default chain and
+  for the fast chain (the ``RETIME`` step and the minimum-time bases of the duration search:
+  ``FAST_ORDER``, ``time_entries = 4``), with the measured intersample effect of both chains'
+  slowed motions (why the fast chain is not the default), in the same run; the default
   deadline with the next entries before the duration search.
 * The floor of the duration search: every minimum-time entry undeformed, the shortest uniform
   time scale of its own duration that the fully refined check passes.
@@ -41,8 +42,8 @@ import numpy as np
 from deformopt import collocation
 from deformopt.errors import DeformoptError
 from deformopt.lte import RetimedTrajectory
-from deformopt.retarget import DEFAULT_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
-from deformopt.simulate import Disturbance
+from deformopt.retarget import DEFAULT_ORDER, FAST_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
+from deformopt.simulate import Disturbance, intersample_disturbance
 
 from _retarget_grid import CASES, goal_grid
 from _timing import percentiles
@@ -286,13 +287,6 @@ def rows(quick: bool) -> list[dict]:
         out.append({"name": f"{name}: the same without a deadline: misses", "value": 100.0 * len(miss_free) / max(len(feasible), 1), "unit": "%",
                     "note": f"{len(miss_free)} of {len(feasible)}; latency p99 {np.percentile(lat_free, 99) * 1e3:.1f} ms, max {lat_free.max() * 1e3:.1f} ms"})
         slowed_free = [unbounded[i].duration / oracle[i] for i in feasible if _slowed(unbounded[i])]
-        # The same chain without the retiming (the uniform time scale alone), for comparison.
-        plain = Retargeter(rt.library, settings=RetargetSettings(deadline=None, order=tuple(k for k in DEFAULT_ORDER if k is not FallbackKind.RETIME)))
-        uniform = {i: plain(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
-        slowed_uniform = [uniform[i].duration / oracle[i] for i in feasible if _slowed(uniform[i])]
-        if slowed_uniform:
-            out.append({"name": f"{name}: the same without a deadline nor the retime step (uniform time scale): accepted duration / oracle minimum, slowed goals (median)",
-                        "value": float(np.median(slowed_uniform)), "unit": "x", "note": f"{len(slowed_uniform)} goals slowed, p90 {np.percentile(slowed_uniform, 90):.2f}x"})
         if slowed_free:
             out.append({"name": f"{name}: the same without a deadline: accepted duration / oracle minimum, slowed goals (median)", "value": float(np.median(slowed_free)),
                         "unit": "x", "goal": "<= 1.3x", "note": f"{len(slowed_free)} goals slowed, p90 {np.percentile(slowed_free, 90):.2f}x"})
@@ -301,15 +295,20 @@ def rows(quick: bool) -> list[dict]:
             if best:
                 out.append({"name": f"{name}: the same goals, best uniform time scale of any of the {n_best} nearest entries / oracle minimum (median)", "value": float(np.median(best)),
                             "unit": "x", "note": f"{len(best)} goals, p90 {np.percentile(best, 90):.2f}x; each entry bisected to 0.1 % on the fully refined check, faster scales too"})
-        # The same chain without the minimum-time bases of the duration search, for comparison.
-        no_bases = Retargeter(rt.library, settings=RetargetSettings(deadline=None, time_entries=0))
-        without = {i: no_bases(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
-        slowed_without = [without[i].duration / oracle[i] for i in feasible if _slowed(without[i])]
-        all_with = [unbounded[i].duration / oracle[i] for i in feasible if unbounded[i].accepted]
-        all_without = [without[i].duration / oracle[i] for i in feasible if without[i].accepted]
-        out.append({"name": f"{name}: the same without a deadline nor the minimum-time bases (time_entries=0): misses", "value": 100.0 * sum(not without[i].accepted for i in feasible) / max(len(feasible), 1),
-                    "unit": "%", "note": (f"slowed goals {len(slowed_without)}, accepted duration / oracle minimum median {np.median(slowed_without) if slowed_without else float('nan'):.2f}x; "
-                                          f"over every accepted goal median {np.median(all_without):.2f}x without the bases, {np.median(all_with):.2f}x with them")})
+        # The fast chain (the retiming and the minimum-time bases, not the default), for comparison.
+        fast_free = Retargeter(rt.library, settings=RetargetSettings(deadline=None, order=FAST_ORDER, time_entries=4))
+        quick_ = {i: fast_free(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
+        slowed_fast = [quick_[i].duration / oracle[i] for i in feasible if _slowed(quick_[i])]
+        if slowed_fast:
+            out.append({"name": f"{name}: the fast chain (FAST_ORDER, time_entries=4) without a deadline: accepted duration / oracle minimum, slowed goals (median)",
+                        "value": float(np.median(slowed_fast)), "unit": "x", "goal": "<= 1.3x",
+                        "note": f"{len(slowed_fast)} goals slowed, p90 {np.percentile(slowed_fast, 90):.2f}x; misses {sum(not quick_[i].accepted for i in feasible)} of {len(feasible)}"})
+        # Why the fast chain is not the default: its motions' intersample effect at the controller rate.
+        for label, got in (("default chain", unbounded), ("fast chain", quick_)):
+            shares = [float(np.max(intersample_disturbance(r) / np.asarray(r.disturbance.bound, float))) for r in [got[i] for i in feasible if _slowed(got[i])][: 8 if quick else 30]]
+            if shares:
+                out.append({"name": f"{name}: {label}, slowed motions: measured intersample effect / disturbance bound at {rt.settings.rate_hz:g} Hz (max over joints; median)",
+                            "value": float(np.median(shares)), "unit": "x", "note": f"max {max(shares):.2f}x over {len(shares)} motions (deformopt.simulate.intersample_disturbance)"})
         floor = _minimum_time_floor(rt, quick)
         if floor:
             out.append({"name": f"{name}: minimum-time entries undeformed: shortest uniform time scale of their own duration the check passes (median)", "value": float(np.median(floor)), "unit": "x",
