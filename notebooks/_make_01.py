@@ -131,10 +131,13 @@ md(r"""
 
 A long SCARA swing in a fixed 2 s is too fast for the drives: every library entry fails at
 that duration.  The duration search finds the shortest uniform time scale that passes (within
-2 %), and the `retime` step then moves that motion along its path faster where its torque bound
-leaves room; the shortest motion that passed is reported as `feasible_duration`.  With
+2 %); the shortest motion that passed is reported as `feasible_duration`.  With
 `allow_slower=True` and a `max_duration` the slower motion is returned instead (without a
-requested duration it is returned anyway).  No deadline here, so that the output does not
+requested duration it is returned anyway).  The fast chain (`FAST_ORDER`, `time_entries=4`)
+also slows minimum-time entries and retimes the result along its path, faster where its torque
+bound leaves room: a shorter motion, but one whose torque changes so fast that a 1 kHz
+controller's intersample effect is no longer a small part of the disturbance bound (README,
+"Guarantees"), so it is not the default.  No deadline here, so that the output does not
 depend on the machine's load.
 """)
 code(r"""
@@ -146,7 +149,14 @@ print("at 2.0 s:", fast.status.name, "- feasible duration %.3f s" % fast.feasibl
 ok = slow([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
 print("allow_slower:", ok.status.name, "- %.3f s (%.3fx); probes tried:" % (ok.duration, ok.time_scale),
       [round(f.time_scale, 3) for f in ok.fallbacks if f.kind.value == "slower"])
-print("retimings tried:", [round(f.time_scale, 3) for f in ok.fallbacks if f.kind.value == "retime"])
+from deformopt.retarget import FAST_ORDER
+from deformopt.simulate import intersample_disturbance
+
+quick = Retargeter(slow.library, settings=RetargetSettings(deadline=None, order=FAST_ORDER, time_entries=4))
+short = quick([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
+for label, r in (("default chain", ok), ("fast chain", short)):
+    share = intersample_disturbance(r) / np.asarray(r.disturbance.bound, float)
+    print(f"{label}: {r.duration:.3f} s, intersample effect at 1 kHz {np.round(share, 3)} of the disturbance bound")
 log = ok.simulate(seed=0)
 print("slower motion inside its bounds in closed loop:", bool(np.all(np.abs(log.tau_cmd) <= ok.torque_bound_at(log.t))))
 fig = plot_retarget(ok, log, title="scara, slowed to %.2f s" % ok.duration)
