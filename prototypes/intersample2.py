@@ -1,0 +1,397 @@
+"""Prototype (issue 20): a proven, tight bound of a sampled controller's intersample effect.
+
+Not library code: numpy on top of the public API (``RetargetResult``, ``Robot``'s casadi
+functions, ``deformopt.feasibility.error_bounds`` / ``held_loop_rows``, ``deformopt.bernstein``).
+``linf`` mode only; the controller's model equal to the plant's; no Coulomb (or any non-smooth)
+friction (refused); the robot held at the start by the result's own gains (``initial_error =
+"held"`` with unchanged gains) or started with zero error.
+
+Model and the one identity everything rests on
+----------------------------------------------
+Plant ``qdd = D(x, tau) + w``, ``x = (q, qd)``, ``D = M(q)^-1 (tau - N(x))``, ``|w_i| <= delta_i``.
+The controller samples at ``t_k`` and holds ``tau_k = M(q_k)(a_k + u_k) + N(x_k)`` on
+``[t_k, t_k + dt)``, ``a_k = qdd_d(t_k)``, ``u_k = kp e_k + kv ed_k``, ``e = q_d - q``.  Between
+samples the reference is the C2 quintic Hermite through the samples ``(q, qd, qdd)(t_k)``
+(what :func:`deformopt.simulate.simulate` runs; any C1 interpolant through the samples whose
+``qdd(t_k+) = a_k`` gives a valid proof, and only the sampled state enters the torque).  Since
+``D(x_k, tau_k) = a_k + u_k``, on the period
+
+    edd(s) = -u_k - w(s) + eta(s),
+    eta(s) = [qdd_d(s) - a_k] - [D(x(s), tau_k) - D(x_k, tau_k)].                       (1)
+
+With ``tau_d = ID(x_d, qdd_d)`` along the interpolant and ``D`` affine in ``tau``,
+``D(x_d(s), tau_d(t_k)) = qdd_d(s) - M(q_d(s))^-1 (tau_d(s) - tau_d(t_k))`` exactly, so
+
+    eta = A + B,  A(s) = M(q_d(s))^-1 (tau_d(s) - tau_d(t_k)),                              (2)
+    B(s) = int_{t_k}^s [Psi(P1(r)) - Psi(P2(r))] dr,   Psi = dD/dx . xdot = -M^-1 [(d_v M) D + d_v N],
+
+``P1 = (x_d, xdot_d, D1 = D(x_d, tau_d(t_k)))``, ``P2 = (x, xdot, D2 = D(x, tau_k))``.  (RIGOROUS,
+exact algebra; ``D1 = qdd_d - A``, ``D2 = qdd_d + u_k - eta``.)
+
+How eta enters the error bounds (RIGOROUS)
+------------------------------------------
+Per joint, ``z = (e, ed dt)`` obeys ``z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1)(w - eta) ds``, so
+an output ``c^T z_k`` (``c`` = ``(1, 0)``: e, ``(0, 1)``: ed dt, ``(x^2, 2x)``: u dt^2) is a sum of
+``int_0^1 k_m(s) (w - eta)(t_{k-1-m} + s dt) ds`` with ``k_m(s) = c^T Phi^m (1 - s, 1)``
+(:func:`deformopt.feasibility.held_loop_rows`).  With the *envelope* ``|eta_i(t_p + s dt)| <= s
+rho_{p,i}`` (both A and B vanish at ``s = 0`` and are bounded linearly in ``s`` below):
+
+    |c^T z_k| <= L1(c) delta + sum_m W_m(c) rho_{k-1-m},   W_m(c) = int_0^1 |k_m(s)| s ds     (3)
+
+(periods before the start: the holding phase's ``rho_hold``; beyond the series' truncation at
+``60 / x`` terms, its tail bound, the one of ``disturbance._sampled_norms``).  The checker's bounds
+are ``L1_chk(c) (delta + eta_bar)`` with ``L1_chk >= L1 >= L1_trunc`` (the truncated sum), so
+
+    eta_bar_i = max over c in {e, ed, u} and k of [sum_m W_m(c) rho_{k-1-m}] / L1_trunc(c)        (4)
+
+makes the checker's error bounds, computed with ``delta + eta_bar``, cover the sampled loop with
+``eta``: the verdict stays a proof with ``delta`` replaced by ``delta + eta_bar``.  The ``s``
+weight is worth 2x on smooth stretches (an eta that ramps up within each period acts like half
+its peak); the convolution makes an isolated jump (the library's acceleration jumps at knots,
+the start from rest) cost what one period's kernel weighs, not ``L1 x peak``.
+
+Bounding A (RIGOROUS given the constants below)
+----------------------------------------------
+Write ``tau_d(s) - tau_d(t_p) = s Dtau_p + r(s)``, ``Dtau_p = tau_d(t_{p+1}) - tau_d(t_p)`` from the
+inverse dynamics *at the samples* (exact), ``|r_j(s)| <= s (1 - s) dt^2 T2_{p,j} / 2`` (the linear
+interpolation remainder, ``T2 >= sup |d^2 tau_d / dt^2|`` over the period), and
+``|M^-1_ij(q_d(s)) - M^-1_ij(q_p)| <= dt minv^2 ||M'||_F``.  Then
+
+    |A_i(s)| <= s [ |(M^-1(q_p) Dtau_p)_i| + dt minv^2 ||M'||_F ||Dtau_p||_1 + minv dt^2 ||T2_p||_2 / 2 ].
+
+``T2`` comes from the product rule on ``tau = M(q) qdd + Gamma(q)[qd, qd] + g(q) + f qd`` with the
+per-period sups of the quintic's derivatives 1..4 (Bezier control-point bounds, exact hulls) and
+torus sups of ``M``, the Christoffel symbols ``Gamma`` and ``g`` and of their first and second
+angle derivatives.  Those are *exact*: every entry is a trigonometric polynomial of degree <= 1
+in each joint angle (checked here on random points, as ``feasibility.constants`` checks it), so
+its Fourier coefficients ``c_alpha``, ``alpha in {-1, 0, 1}^n``, are the DFT of a 3^n grid and
+``sup |d^beta f| <= sum_alpha |c_alpha| prod |alpha_l|^beta_l``.  ``minv`` is
+``RobotConstants.minv`` (proven ``sup ||M^-1||_2``).  The leading term is the exact sampled value;
+the remainders are ``O(dt^2)`` with crude (torus-wide) constants.
+
+Bounding B (RIGOROUS, crude constants, O(dt x tracking error))
+-------------------------------------------------------------
+``|B_i(s)| <= ||B(s)||_2 <= s dt sup_r ||Psi(P1) - Psi(P2)||_2`` and
+``Psi1 - Psi2 = -M1^-1 (K1 - K2) - (M1^-1 - M2^-1) K2`` with ``K = (d_v M) D + d_v N`` multilinear in
+``(f(q), qd, v_q = qd, v_qd = qdd, D)``: each product's difference is bounded by telescoping
+(sum over factors of its change times the other factors' magnitudes; a ``q``-coefficient changes by
+at most its torus derivative sum times ``|e|``).  Changes: ``|e| <= E + dt ED`` (within the period),
+``|ed| <= ED`` (the sampled loop's velocity error peaks at the samples, method.md 6.1), the
+acceleration difference ``|edd| <= U + delta + eta``, ``|D1 - D2| <= |A| + U + eta``; magnitudes:
+the reference's per-period sups plus these.  ``(E, ED, U)`` are the checker's sampled-loop bounds
+(:func:`deformopt.feasibility.error_bounds`) at ``delta + eta_bar`` -- hence a fixed point.
+
+The fixed point (RIGOROUS by a bootstrap)
+-----------------------------------------
+``rho = F(rho)`` with ``F`` monotone and affine-like with slope ``O(dt x gradients)``; iterate from
+``rho = A``-part; it converges geometrically (the printed contraction is the largest observed
+ratio of successive changes).  Soundness needs a post-fixed point ``F(rho*) <= rho*``: the result is
+inflated by ``1e-6`` relative and that inequality is checked.  Then, as long as ``|eta| <= s rho*``
+has held on all earlier periods, the errors obey the checker's bounds at ``delta + eta_bar``, so
+``|eta| <= s F(rho*) <= s rho*`` on the next one (induction over periods: every quantity on a period
+depends on the state at its start and the disturbance, whose bounds are the induction hypothesis).
+
+Not rigorous / not covered
+--------------------------
+* Floating-point rounding is not tracked (relative 1e-9 margins would cover it; not added).
+* ``paper`` mode; a controller model other than the plant's; a gain switch at the start (the
+  holding phase uses the result's gains); Coulomb friction (a held compensation misses a sign
+  change: a jump term, bounded as the old prototype did, not done here).
+* The intersample velocity-error bound ``ED`` relies on method.md 6.1's convexity argument.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy.signal import fftconvolve
+
+from deformopt.bernstein import control_point_bound
+from deformopt.feasibility import DisturbanceBound, error_bounds, held_loop_rows
+
+__all__ = ["TorusSums", "torus_sums", "IntersampleBound", "intersample_bound"]
+
+
+# ------------------------------------------------------------------------ torus constants
+@dataclass(frozen=True)
+class TorusSums:
+    """Sup bounds over all configurations (exact Fourier sums) of ``M``, ``Gamma``, ``g`` and their
+    angle derivatives: ``*0`` the value, ``*1[..., l]`` d/dq_l, ``*2[..., l, m]`` d^2/dq_l dq_m.
+
+    ``Gamma[i, j, k]`` are the Christoffel symbols, ``C(q, qd) qd = Gamma[:, j, k] qd_j qd_k``;
+    ``visc`` the viscous coefficients (``F(qd) = visc * qd``); ``minv`` proven ``sup ||M^-1||_2``.
+    """
+
+    M0: np.ndarray
+    M1: np.ndarray
+    M2: np.ndarray
+    G0: np.ndarray
+    G1: np.ndarray
+    G2: np.ndarray
+    g0: np.ndarray
+    g1: np.ndarray
+    g2: np.ndarray
+    visc: np.ndarray
+    minv: float
+
+
+def _fourier_sums(values: np.ndarray, n: int):
+    """values (3,)*n + shape on the grid q_l in {0, 2pi/3, 4pi/3}: (S0, S1, S2) of every entry."""
+    c = np.fft.fftn(values, axes=tuple(range(n))) / 3**n  # coefficient of e^{i alpha q}, alpha mod 3
+    alpha = np.array([0.0, 1.0, 1.0])  # |alpha| for fft index 0, 1, 2 (= 0, +1, -1)
+    mag = np.abs(c)
+    grids = np.meshgrid(*([alpha] * n), indexing="ij")
+    extra = (1,) * (values.ndim - n)
+    s0 = mag.sum(axis=tuple(range(n)))
+    s1 = np.stack([(mag * grids[l].reshape(grids[l].shape + extra)).sum(axis=tuple(range(n))) for l in range(n)], axis=-1)
+    s2 = np.stack([np.stack([(mag * (grids[l] * grids[m]).reshape(grids[l].shape + extra)).sum(axis=tuple(range(n))) for m in range(n)], axis=-1) for l in range(n)], axis=-2)
+    return s0, s1, s2, c
+
+
+def torus_sums(robot, minv: float, *, seed: int = 0) -> TorusSums:
+    """:class:`TorusSums` of ``robot``; raises if an entry is not of degree <= 1 per angle or the
+    inverse dynamics is not ``M qdd + Gamma[qd, qd] + g + visc qd`` (e.g. Coulomb friction)."""
+    n = robot.dof
+    q = ca.SX.sym("q", n)
+    M = robot.functions.M(q)
+    dM = [ca.jacobian(M[:, j], q) for j in range(n)]  # dM[j][i, k] = dM_ij/dq_k
+    gam = ca.vertcat(*[0.5 * (dM[j][i, k] + dM[k][i, j] - dM[j][k, i]) for i in range(n) for j in range(n) for k in range(n)])
+    fun = ca.Function("entries", [q], [ca.vertcat(ca.vec(M), gam, robot.functions.G(q))])
+    axis = 2.0 * np.pi * np.arange(3) / 3.0
+    pts = np.array(list(itertools.product(axis, repeat=n)))
+    vals = np.asarray(fun.map(pts.shape[0])(pts.T)).T  # (3^n, entries)
+    grid = vals.reshape((3,) * n + (vals.shape[1],))
+    s0, s1, s2, coef = _fourier_sums(grid, n)
+    # Degree check: the Fourier series from the 3^n grid must reproduce random points.
+    rng = np.random.default_rng(seed)
+    qr = rng.uniform(-np.pi, np.pi, (16, n))
+    freq = np.array([0.0, 1.0, -1.0])
+    recon = np.zeros((16, vals.shape[1]), complex)
+    for idx in itertools.product(range(3), repeat=n):
+        ph = np.exp(1j * (qr @ freq[list(idx)]))
+        recon += ph[:, None] * coef[idx][None, :]
+    truth = np.asarray(fun.map(16)(qr.T)).T
+    if np.max(np.abs(recon.real - truth)) > 1e-9 * max(1.0, np.max(np.abs(truth))):
+        raise ValueError("an entry of M, Gamma or g is not a trigonometric polynomial of degree <= 1 per angle")
+    nm, ng = n * n, n**3
+    split = lambda s, lo, hi, shape: s[lo:hi].reshape(shape + s.shape[1:])  # noqa: E731
+    # ca.vec is column-major: entry (i, j) of M at j * n + i.
+    M0 = split(s0, 0, nm, (n, n)).transpose(1, 0)
+    M1 = split(s1, 0, nm, (n, n)).transpose(1, 0, 2)
+    M2 = split(s2, 0, nm, (n, n)).transpose(1, 0, 2, 3)
+    G0, G1, G2 = (split(s, nm, nm + ng, (n, n, n)) for s in (s0, s1, s2))
+    g0, g1, g2 = (s[nm + ng :] for s in (s0, s1, s2))
+    # The inverse dynamics must be M qdd + Gamma[qd, qd] + g + visc qd.
+    x = rng.uniform(-np.pi, np.pi, (8, n))
+    v = rng.uniform(-2, 2, (8, n))
+    a = rng.uniform(-2, 2, (8, n))
+    tau = robot.inverse_dynamics(x, v, a)
+    gam_pts = np.asarray(ca.Function("g", [q], [gam]).map(8)(x.T)).T.reshape(8, n, n, n)
+    base = np.einsum("pij,pj->pi", robot.mass_matrix(x), a) + np.einsum("pijk,pj,pk->pi", gam_pts, v, v) + robot.gravity_torque(x)
+    rest = tau - base  # = F(qd): must be visc * qd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        visc = np.median(rest / v, axis=0)
+    if np.max(np.abs(rest - visc * v)) > 1e-8 * max(1.0, np.max(np.abs(tau))):
+        raise ValueError("the inverse dynamics is not M qdd + C qd + g + viscous friction (Coulomb or other friction: not covered)")
+    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv))
+
+
+# ------------------------------------------------------------------------ the quintic reference
+def _quintic_ctrl(q, qd, qdd, dt):
+    """Bezier control points (P, 6, n) of the quintic Hermite on every period."""
+    y0, y1 = q[:-1], q[1:]
+    v0, v1 = qd[:-1] * dt, qd[1:] * dt
+    a0, a1 = qdd[:-1] * dt * dt, qdd[1:] * dt * dt
+    return np.stack([y0, y0 + v0 / 5, y0 + 2 * v0 / 5 + a0 / 20, y1 - 2 * v1 / 5 + a1 / 20, y1 - v1 / 5, y1], axis=1)
+
+
+def _derivative_sups(ctrl, dt):
+    """Per-period per-joint sups of |q^(r)|, r = 1..4 (Bezier hulls): (4, P, n)."""
+    return np.stack([control_point_bound(ctrl, order=r, duration=dt, axis=True) for r in (1, 2, 3, 4)])
+
+
+# ------------------------------------------------------------------------ the kernel weights
+def _abs_lin(alpha, beta, weight_s: bool):
+    """int_0^1 |alpha + beta s| (s if weight_s else 1) ds, exact (elementwise)."""
+    if weight_s:
+        F = lambda s: alpha * s * s / 2 + beta * s**3 / 3  # noqa: E731
+    else:
+        F = lambda s: alpha * s + beta * s * s / 2  # noqa: E731
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s0 = np.where(beta != 0, -alpha / np.where(beta != 0, beta, 1.0), -1.0)
+    cross = (s0 > 0) & (s0 < 1)
+    s0c = np.clip(s0, 0, 1)
+    return np.where(cross, np.abs(F(s0c) - F(0.0)) + np.abs(F(1.0) - F(s0c)), np.abs(F(1.0) - F(0.0)))
+
+
+def _kernel_weights(x: float):
+    """For c in (e, ed dt, u dt^2): W (3, Mt) = int |k_m| s ds, L1_trunc (3,), tail (3,) at omega dt = x."""
+    mt = int(math.ceil(60.0 / x)) + 8
+    m = np.arange(mt, dtype=float)
+    tr = 2.0 - 2.0 * x - 0.5 * x * x
+    det = 1.0 - 2.0 * x + 0.5 * x * x
+    l1 = 0.5 * (tr + x**1.5 * math.sqrt(2.0 + 0.25 * x))
+    phi_inf = max(abs(1.0 - 0.5 * x * x) + abs(1.0 - x), x * x + abs(1.0 - 2.0 * x))
+    geo = (mt * l1 ** (mt - 2) * (1.0 - l1) + l1 ** (mt - 1)) / (1.0 - l1) ** 2
+    W, L1, tail = np.empty((3, mt)), np.empty(3), np.empty(3)
+    for j, c in enumerate(((1.0, 0.0), (0.0, 1.0), (x * x, 2.0 * x))):
+        a, b = held_loop_rows(np.array(c), np.float64(x), m)
+        # k_m(s) = a (1 - s) + b = (a + b) - a s
+        W[j] = _abs_lin(a + b, -a, True)
+        L1[j] = float(np.sum(_abs_lin(a + b, -a, False)))
+        tail[j] = (abs(c[0]) + abs(c[1])) * (phi_inf + det) * geo
+    return W, L1, tail
+
+
+def _equivalent(rho, rho_hold, W, L1, tail):
+    """eta_bar (4) of one joint: rho (P,) per-period envelope slopes -> max_k bound / L1 over outputs."""
+    P = rho.size
+    best = 0.0
+    top = max(float(rho.max(initial=0.0)), rho_hold)
+    for j in range(3):
+        w = W[j]
+        conv = fftconvolve(rho, w)[:P] if P else np.zeros(0)  # sample k = p + 1 sees rho_p with m = 0
+        # holding periods before the start: rho_hold times the kernel weight from lag k on
+        cum = np.concatenate([[0.0], np.cumsum(w)])  # cum[k] = sum_{m < k} w_m
+        k = np.arange(P + 1)
+        hold = rho_hold * (cum[-1] - cum[np.minimum(k, w.size)])
+        total = np.concatenate([[0.0], np.maximum(conv, 0.0)]) + hold + tail[j] * top
+        best = max(best, float(total.max()) / L1[j])
+    return best
+
+
+# ------------------------------------------------------------------------ the bound
+@dataclass(frozen=True)
+class IntersampleBound:
+    """What :func:`intersample_bound` returns.
+
+    eta_bar : (dof,) rad/s^2 -- add to ``delta`` (the proven enlargement).
+    sup_eta : (dof,) -- ``max_p rho_p``, a proven bound of ``sup |eta|`` itself (for comparison).
+    share_a : (dof,) -- the A part's share of ``sum_p rho_p``.
+    iterations, contraction : the fixed point's iteration count and observed contraction factor.
+    post_fixed : whether ``F(rho*) <= rho*`` was verified.
+    seconds : wall time of the computation (the torus sums excluded, they are per robot).
+    """
+
+    eta_bar: np.ndarray
+    sup_eta: np.ndarray
+    share_a: np.ndarray
+    iterations: int
+    contraction: float
+    post_fixed: bool
+    seconds: float
+
+
+def _prod_diff(coef0, coef_d, factors):
+    """Bound of |prod(first) - prod(second)| for a term coef(q) * prod(factors): coef sup ``coef0``,
+    its change ``coef_d``; factors as (mag, change) pairs (broadcast arrays)."""
+    mags = [f[0] for f in factors]
+    total = coef_d * np.prod(np.broadcast_arrays(*mags), axis=0) if mags else coef_d
+    for i, (_, d) in enumerate(factors):
+        other = [mags[j] for j in range(len(mags)) if j != i]
+        total = total + coef0 * d * (np.prod(np.broadcast_arrays(*other), axis=0) if other else 1.0)
+    return total
+
+
+def intersample_bound(result, sums: TorusSums, *, iterations: int = 60) -> IntersampleBound:
+    """Proven ``eta_bar`` (module docstring) for an accepted ``linf`` result at its rate and gains."""
+    t0 = time.perf_counter()
+    robot = result.robot
+    n = robot.dof
+    dt = 1.0 / float(result.rate_hz)
+    kp, kv = np.asarray(result.gains.kp, float), np.asarray(result.gains.kv, float)
+    delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), (n,)).copy()
+    q, qd, qdd = result.q, result.qd, result.qdd
+    P = q.shape[0] - 1
+    minv = sums.minv
+    # --- reference: samples and per-period sups
+    tau = robot.inverse_dynamics(q, qd, qdd)
+    Mi = np.linalg.inv(robot.mass_matrix(q[:-1]))
+    dtau = np.diff(tau, axis=0)
+    V, Aa, J, S = _derivative_sups(_quintic_ctrl(q, qd, qdd, dt), dt)  # (P, n) each
+    # --- T2: sup |tau_d''| per period (product rule, torus sums)
+    F1 = lambda s1: np.einsum("...l,pl->p...", s1, V)  # noqa: E731  (d/dt of a q-coefficient)
+    F2 = lambda s1, s2: np.einsum("...lm,pl,pm->p...", s2, V, V) + np.einsum("...l,pl->p...", s1, Aa)  # noqa: E731
+    T2 = np.einsum("pjk,pk->pj", F2(sums.M1, sums.M2), Aa) + 2 * np.einsum("pjk,pk->pj", F1(sums.M1), J) + np.einsum("jk,pk->pj", sums.M0, S)
+    T2 += (np.einsum("pjkl,pk,pl->pj", F2(sums.G1, sums.G2), V, V)
+           + 2 * np.einsum("pjkl,pk,pl->pj", F1(sums.G1), Aa, V) + 2 * np.einsum("pjkl,pk,pl->pj", F1(sums.G1), V, Aa)
+           + np.einsum("jkl,pk,pl->pj", sums.G0, J, V) + 2 * np.einsum("jkl,pk,pl->pj", sums.G0, Aa, Aa) + np.einsum("jkl,pk,pl->pj", sums.G0, V, J))
+    T2 += F2(sums.g1, sums.g2) + sums.visc * J
+    mdot = np.sqrt(np.sum(np.einsum("ijl,pl->pij", sums.M1, V) ** 2, axis=(1, 2)))  # ||M'||_F bound
+    # |M^-1_ij(q_d(s))| on the period (elementwise) and ||M^-1(q_d(s))||_2.
+    mbar = np.abs(Mi) + (dt * minv**2 * mdot)[:, None, None]
+    mnorm = np.linalg.norm(Mi, ord=2, axis=(1, 2)) + dt * minv**2 * mdot
+    # (a) linear interpolation of the sampled tau_d plus its remainder (tight on smooth periods)
+    a_lin = (np.abs(np.einsum("pij,pj->pi", Mi, dtau)) + (dt * minv**2 * mdot * np.abs(dtau).sum(axis=1))[:, None]
+             + np.einsum("pij,pj->pi", mbar, dt * dt * T2 / 2))
+    # (b) the direct product-rule bound of |tau_d'| (robust where the quintic bends hard: knots)
+    F1M, F1G, F1g = F1(sums.M1), F1(sums.G1), F1(sums.g1)
+    taudot = (np.einsum("jk,pk->pj", sums.M0, J) + np.einsum("pjk,pk->pj", F1M, Aa)
+              + np.einsum("pjkl,pk,pl->pj", F1G, V, V) + np.einsum("jkl,pk,pl->pj", sums.G0, Aa, V) + np.einsum("jkl,pk,pl->pj", sums.G0, V, Aa)
+              + F1g + sums.visc * Aa)
+    a_dir = np.einsum("pij,pj->pi", mbar, dt * taudot)
+    a_env = np.minimum(a_lin, a_dir)  # (P, n): slope of the envelope |A_i| <= s a_env
+    a_parts = (a_lin, a_dir)
+    # --- B: per-period envelope slope dt * beta (same for every joint: a 2-norm bound)
+    qd_sup, qdd_sup = V, Aa  # reference speed / acceleration sups per period
+
+    def beta(eta_eq, rho, hold=False):
+        eb = error_bounds(kp, kv, DisturbanceBound.linf(delta + eta_eq), rate_hz=result.rate_hz)
+        E, ED, U = eb.e + dt * eb.ed, eb.ed, eb.u
+        vref = np.zeros((1, n)) if hold else qd_sup
+        aref = np.zeros((1, n)) if hold else qdd_sup
+        aa = np.zeros((1, n)) if hold else a_env
+        d_edd = U + delta + rho  # |xdot_qd difference| = |edd|
+        d_D = aa + U + rho  # |D1 - D2|
+        vmag = vref + ED  # speed magnitude (both points)
+        amag = aref + U + delta + rho  # acceleration magnitude (both points)
+        Dmag = aref + np.maximum(aa, U + rho)  # |D| at both points
+        dq = lambda s1: np.einsum("...l,l->...", s1, E)  # noqa: E731 (change of a q-coefficient)
+        # K_i = dM_ij/dq_l v_l D_j + dGamma_ijk/dq_l qd_j qd_k v_l + dg_i/dq_l v_l + (Gamma_ijk + Gamma_ikj) qd_k a_j + visc_i a_i
+        K = _prod_diff(sums.M1[None], dq(sums.M2)[None], [(vmag[:, None, None, :], ED[None, None, None, :]), (Dmag[:, None, :, None], d_D[:, None, :, None])]).sum(axis=(2, 3))
+        K += _prod_diff(sums.G1[None], dq(sums.G2)[None], [(vmag[:, None, :, None, None], ED[None, None, :, None, None]),
+                                                          (vmag[:, None, None, :, None], ED[None, None, None, :, None]),
+                                                          (vmag[:, None, None, None, :], ED[None, None, None, None, :])]).sum(axis=(2, 3, 4))
+        K += _prod_diff(sums.g1[None], dq(sums.g2)[None], [(vmag[:, None, :], ED[None, None, :])]).sum(axis=2)
+        Gs = sums.G0 + sums.G0.transpose(0, 2, 1)
+        Gs1 = sums.G1 + sums.G1.transpose(0, 2, 1, 3)
+        K += _prod_diff(Gs[None], dq(Gs1)[None], [(vmag[:, None, None, :], ED[None, None, None, :]), (amag[:, None, :, None], d_edd[:, None, :, None])]).sum(axis=(2, 3))
+        K += sums.visc * d_edd
+        K2 = (np.einsum("ijl,pl,pj->pi", sums.M1, vmag, Dmag) + np.einsum("ijkl,pj,pk,pl->pi", sums.G1, vmag, vmag, vmag)
+              + np.einsum("il,pl->pi", sums.g1, vmag) + np.einsum("ijk,pk,pj->pi", Gs, vmag, amag) + sums.visc * amag)
+        dM = np.sqrt(np.sum(np.einsum("ijl,l->ij", sums.M1, E) ** 2))
+        mloc = (mnorm[:1] if hold else mnorm) + minv**2 * dM  # ||M^-1|| at both points
+        b = mloc * np.linalg.norm(K, axis=1) + mloc * minv * dM * np.linalg.norm(K2, axis=1)
+        return dt * b  # (P,) or (1,)
+
+    rho = a_env.copy()
+    eta_eq = np.zeros(n)
+    kern = [_kernel_weights(float(np.sqrt(kp[i]) * dt)) for i in range(n)]
+    changes = []
+    rho_hold = np.zeros(n)
+    for it in range(iterations):
+        bb = beta(eta_eq, rho)
+        bh = beta(eta_eq, rho_hold[None, :], hold=True)[0]
+        new_rho = a_env + bb[:, None]
+        new_hold = np.full(n, bh)
+        new_eq = np.array([_equivalent(new_rho[:, i], new_hold[i], *kern[i]) for i in range(n)])
+        ch = float(np.max(np.abs(new_eq - eta_eq)))
+        changes.append(ch)
+        rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
+        if ch <= 1e-12 * max(1.0, float(np.max(eta_eq))):
+            break
+    contraction = max((changes[i + 1] / changes[i] for i in range(len(changes) - 1) if changes[i] > 0), default=0.0)
+    # Post-fixed point: inflate and verify F(rho*) <= rho*.
+    rho_s, hold_s = rho * (1 + 1e-6) + 1e-15, rho_hold * (1 + 1e-6) + 1e-15
+    eq_s = np.array([_equivalent(rho_s[:, i], hold_s[i], *kern[i]) for i in range(n)])
+    f_rho = a_env + beta(eq_s, rho_s)[:, None]
+    f_hold = beta(eq_s, hold_s[None, :], hold=True)[0]
+    ok = bool(np.all(f_rho <= rho_s) and np.all(f_hold <= hold_s))
+    share = a_env.sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
+    return IntersampleBound(eta_bar=eq_s, sup_eta=rho_s.max(axis=0), share_a=share, iterations=it + 1, contraction=contraction,
+                            post_fixed=ok, seconds=time.perf_counter() - t0)
