@@ -111,7 +111,7 @@ import casadi as ca
 import numpy as np
 from scipy.signal import fftconvolve
 
-from deformopt.bernstein import control_point_bound
+from deformopt.bernstein import bernstein_basis, control_point_bound, derivative_control_points
 from deformopt.feasibility import DisturbanceBound, error_bounds, held_loop_rows
 
 __all__ = ["TorusSums", "torus_sums", "IntersampleBound", "intersample_bound"]
@@ -138,6 +138,8 @@ class TorusSums:
     g2: np.ndarray
     visc: np.ndarray
     minv: float
+    local: object = None  # casadi q -> (dM [i,j,l], Gamma [i,j,k], dGamma [i,j,k,l], dg [i,l]) at a point
+    local2: object = None  # casadi q -> the same with second derivatives (:func:`_local_values2`)
 
 
 def _fourier_sums(values: np.ndarray, n: int):
@@ -198,7 +200,48 @@ def torus_sums(robot, minv: float, *, seed: int = 0) -> TorusSums:
         visc = np.median(rest / v, axis=0)
     if np.max(np.abs(rest - visc * v)) > 1e-8 * max(1.0, np.max(np.abs(tau))):
         raise ValueError("the inverse dynamics is not M qdd + C qd + g + viscous friction (Coulomb or other friction: not covered)")
-    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv))
+    dMl = ca.vertcat(*[ca.vec(ca.jacobian(M[i, :].T, q).T) for i in range(n)])  # [i][l, j] -> reshaped below
+    gl = ca.vertcat(*[gam])
+    dgam = ca.jacobian(gam, q)  # (n^3, n): [ijk, l]
+    dg = ca.jacobian(robot.functions.G(q), q)  # [i, l]
+    local = ca.Function("local", [q], [ca.vertcat(dMl, gl, ca.vec(dgam.T), ca.vec(dg.T))])
+    # C-order flat entries and their first and second angle derivatives (index order [entry, l, m]).
+    def chain(flat):
+        d1 = ca.vec(ca.jacobian(flat, q).T)
+        return [flat, d1, ca.vec(ca.jacobian(d1, q).T)]
+    parts = chain(ca.vec(M.T))[1:] + chain(gam) + chain(robot.functions.G(q))[1:]
+    local2 = ca.Function("local2", [q], [ca.vertcat(*parts)])
+    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv), local, local2)
+
+
+def _local_values2(sums: TorusSums, q: np.ndarray) -> dict:
+    """Exact values at q (P, n): dM [p,i,j,l], d2M [p,i,j,l,m], Gam [p,i,j,k], dGam [.., l], d2Gam [.., l, m], dg [p,i,l], d2g [p,i,l,m]."""
+    P, n = q.shape
+    v = np.asarray(sums.local2.map(P)(q.T)).T
+    shapes = {"dM": (n,) * 3, "d2M": (n,) * 4, "Gam": (n,) * 3, "dGam": (n,) * 4, "d2Gam": (n,) * 5, "dg": (n,) * 2, "d2g": (n,) * 3}
+    out, o = {}, 0
+    for k, sh in shapes.items():
+        size = int(np.prod(sh))
+        out[k] = v[:, o : o + size].reshape((P,) + sh)
+        o += size
+    return out
+
+
+def _local_values(sums: TorusSums, q: np.ndarray):
+    """dM (P,n,n,n) [p,i,j,l], Gamma (P,n,n,n), dGamma (P,n,n,n,n) [p,i,j,k,l], dg (P,n,n) [p,i,l] at q (P, n)."""
+    P, n = q.shape
+    v = np.asarray(sums.local.map(P)(q.T)).T
+    o = 0
+    # dMl: for each row i, vec(jacobian(M[i,:]^T, q)^T) = column-major of (l, j) -> index j * n + l
+    dM = v[:, : n**3].reshape(P, n, n, n)  # [p, i, j, l]
+    o = n**3
+    gam = v[:, o : o + n**3].reshape(P, n, n, n)
+    o += n**3
+    dgam = v[:, o : o + n**4].reshape(P, n**3, n)  # vec(dgam^T) col-major of (l, ijk): index ijk * n + l
+    dgam = dgam.reshape(P, n, n, n, n)
+    o += n**4
+    dg = v[:, o : o + n * n].reshape(P, n, n)  # vec(dg^T): index i * n + l
+    return dM, gam, dgam, dg
 
 
 # ------------------------------------------------------------------------ the quintic reference
@@ -273,6 +316,7 @@ class IntersampleBound:
     eta_bar : (dof,) rad/s^2 -- add to ``delta`` (the proven enlargement).
     sup_eta : (dof,) -- ``max_p rho_p``, a proven bound of ``sup |eta|`` itself (for comparison).
     share_a : (dof,) -- the A part's share of ``sum_p rho_p``.
+    eta_a : (dof,) -- eta_bar of the A part alone (B = 0: what an undisturbed, error-free run has).
     iterations, contraction : the fixed point's iteration count and observed contraction factor.
     post_fixed : whether ``F(rho*) <= rho*`` was verified.
     seconds : wall time of the computation (the torus sums excluded, they are per robot).
@@ -281,6 +325,7 @@ class IntersampleBound:
     eta_bar: np.ndarray
     sup_eta: np.ndarray
     share_a: np.ndarray
+    eta_a: np.ndarray
     iterations: int
     contraction: float
     post_fixed: bool
@@ -298,8 +343,12 @@ def _prod_diff(coef0, coef_d, factors):
     return total
 
 
-def intersample_bound(result, sums: TorusSums, *, iterations: int = 60) -> IntersampleBound:
-    """Proven ``eta_bar`` (module docstring) for an accepted ``linf`` result at its rate and gains."""
+def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
+    """Proven ``eta_bar`` (module docstring) for an accepted ``linf`` result at its rate and gains.
+
+    ``subpoints``: the inverse dynamics along the quintic is evaluated exactly at that many
+    points per period (the interpolation remainder then shrinks by that factor).
+    """
     t0 = time.perf_counter()
     robot = result.robot
     n = robot.dof
@@ -309,13 +358,14 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60) -> Inter
     q, qd, qdd = result.q, result.qd, result.qdd
     P = q.shape[0] - 1
     minv = sums.minv
-    # --- reference: samples and per-period sups
+    # --- reference: samples and per-period sups of the quintic's derivatives
     tau = robot.inverse_dynamics(q, qd, qdd)
     Mi = np.linalg.inv(robot.mass_matrix(q[:-1]))
     dtau = np.diff(tau, axis=0)
-    V, Aa, J, S = _derivative_sups(_quintic_ctrl(q, qd, qdd, dt), dt)  # (P, n) each
-    # --- T2: sup |tau_d''| per period (product rule, torus sums)
-    F1 = lambda s1: np.einsum("...l,pl->p...", s1, V)  # noqa: E731  (d/dt of a q-coefficient)
+    ctrl = _quintic_ctrl(q, qd, qdd, dt)
+    V, Aa, J, S = _derivative_sups(ctrl, dt)  # (P, n) each
+    # --- T2 >= sup |tau_d''| per period (product rule, torus sums)
+    F1 = lambda s1: np.einsum("...l,pl->p...", s1, V)  # noqa: E731  (bound of d/dt of a q-coefficient)
     F2 = lambda s1, s2: np.einsum("...lm,pl,pm->p...", s2, V, V) + np.einsum("...l,pl->p...", s1, Aa)  # noqa: E731
     T2 = np.einsum("pjk,pk->pj", F2(sums.M1, sums.M2), Aa) + 2 * np.einsum("pjk,pk->pj", F1(sums.M1), J) + np.einsum("jk,pk->pj", sums.M0, S)
     T2 += (np.einsum("pjkl,pk,pl->pj", F2(sums.G1, sums.G2), V, V)
@@ -323,75 +373,141 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60) -> Inter
            + np.einsum("jkl,pk,pl->pj", sums.G0, J, V) + 2 * np.einsum("jkl,pk,pl->pj", sums.G0, Aa, Aa) + np.einsum("jkl,pk,pl->pj", sums.G0, V, J))
     T2 += F2(sums.g1, sums.g2) + sums.visc * J
     mdot = np.sqrt(np.sum(np.einsum("ijl,pl->pij", sums.M1, V) ** 2, axis=(1, 2)))  # ||M'||_F bound
-    # |M^-1_ij(q_d(s))| on the period (elementwise) and ||M^-1(q_d(s))||_2.
+    # |M^-1_ij(q_d(s))| on the period (elementwise).
     mbar = np.abs(Mi) + (dt * minv**2 * mdot)[:, None, None]
-    mnorm = np.linalg.norm(Mi, ord=2, axis=(1, 2)) + dt * minv**2 * mdot
-    # (a) linear interpolation of the sampled tau_d plus its remainder (tight on smooth periods)
+    # (a) linear interpolation of the sampled tau_d plus its remainder (signed leading term)
     a_lin = (np.abs(np.einsum("pij,pj->pi", Mi, dtau)) + (dt * minv**2 * mdot * np.abs(dtau).sum(axis=1))[:, None]
              + np.einsum("pij,pj->pi", mbar, dt * dt * T2 / 2))
-    # (b) the direct product-rule bound of |tau_d'| (robust where the quintic bends hard: knots)
+    # (b) the direct product-rule bound of |tau_d'| (no sample information)
     F1M, F1G, F1g = F1(sums.M1), F1(sums.G1), F1(sums.g1)
     taudot = (np.einsum("jk,pk->pj", sums.M0, J) + np.einsum("pjk,pk->pj", F1M, Aa)
               + np.einsum("pjkl,pk,pl->pj", F1G, V, V) + np.einsum("jkl,pk,pl->pj", sums.G0, Aa, V) + np.einsum("jkl,pk,pl->pj", sums.G0, V, Aa)
               + F1g + sums.visc * Aa)
     a_dir = np.einsum("pij,pj->pi", mbar, dt * taudot)
-    a_env = np.minimum(a_lin, a_dir)  # (P, n): slope of the envelope |A_i| <= s a_env
-    a_parts = (a_lin, a_dir)
-    # --- B: per-period envelope slope dt * beta (same for every joint: a 2-norm bound)
-    qd_sup, qdd_sup = V, Aa  # reference speed / acceleration sups per period
+    # (c) tau_d exactly at subpoints s_m = m / S of every period, linear in between:
+    #     |g(s)| / s <= max_m |g(s_m)| / s_m + (1 / (2 S)) dt^2 T2   (g = tau_d(s) - tau_d(t_p))
+    sub = int(subpoints)
+    if sub > 1:
+        sm = np.arange(1, sub) / sub
+        B5 = bernstein_basis(5, sm)  # (S-1, 6)
+        qs = np.einsum("mk,pkj->pmj", B5, ctrl)
+        qds = np.einsum("mk,pkj->pmj", bernstein_basis(4, sm), derivative_control_points(ctrl, 1, dt))
+        qdds = np.einsum("mk,pkj->pmj", bernstein_basis(3, sm), derivative_control_points(ctrl, 2, dt))
+        ts = robot.inverse_dynamics(qs.reshape(-1, n), qds.reshape(-1, n), qdds.reshape(-1, n)).reshape(P, sub - 1, n)
+        g = np.abs(ts - tau[:-1, None, :]) / sm[None, :, None]
+        slope = np.maximum(g.max(axis=1), np.abs(dtau)) + dt * dt * T2 / (2 * sub)
+        a_sub = np.einsum("pij,pj->pi", mbar, slope)
+    else:
+        a_sub = a_dir
+    a_env = np.minimum(np.minimum(a_lin, a_dir), a_sub)  # (P, n): |A_i(t_p + s dt)| <= s a_env
+    # --- B: Psi = -M^-1 K = -sum_f h_f(q) prod(factors), h_f = M^-1 f for the coefficient
+    #     functions f of K: d_l M_ij (factors v_l, D_j), d_l Gamma_ijk (qd_j, qd_k, v_l),
+    #     d_l g_i (v_l), Gs_ijk = Gamma_ijk + Gamma_ikj (a_j, qd_k), visc_j (a_j).  h and its
+    #     gradient h'_m = -M^-1 (d_m M) h + M^-1 d_m f are exact at S_B + 1 points of every period;
+    #     around them (reach r = V dt / (2 S_B) + E) |h - h(q_s)| <= |h'| r + H[r, r] / 2 with the
+    #     crude (norm, torus) second-derivative bound H of M^-1 f.
+    sub_b = int(np.clip(np.ceil(float(V.max(initial=0.0)) * dt / 2e-3), 1, max(int(subpoints), 1)))
+    sb = np.arange(0, sub_b + 1) / sub_b
+    qb = np.einsum("mk,pkj->pmj", bernstein_basis(5, sb), ctrl).reshape(-1, n)  # (P (S_B+1), n)
+    Mib = np.linalg.inv(robot.mass_matrix(qb))
+    lv = _local_values2(sums, qb)
+    eye = np.eye(n)
+    Gs0 = sums.G0 + sums.G0.transpose(0, 2, 1)
+    Gs1 = sums.G1 + sums.G1.transpose(0, 2, 1, 3)
+    Gs2 = sums.G2 + sums.G2.transpose(0, 2, 1, 3, 4)
+    # (value f, gradient df [.., m], torus S0, S1 [.., m], S2 [.., m, k]) per coefficient; the
+    # third angle derivatives of a degree-1 trig polynomial are bounded by its S2 (|alpha| <= 1).
+    coefs = {
+        "M": (lv["dM"], lv["d2M"], sums.M1, sums.M2, sums.M2[..., None].repeat(n, axis=-1)),
+        "G": (lv["dGam"], lv["d2Gam"], sums.G1, sums.G2, sums.G2[..., None].repeat(n, axis=-1)),
+        "g": (lv["dg"], lv["d2g"], sums.g1, sums.g2, sums.g2[..., None].repeat(n, axis=-1)),
+        "Gs": (lv["Gam"] + lv["Gam"].transpose(0, 1, 3, 2), lv["dGam"] + lv["dGam"].transpose(0, 1, 3, 2, 4), Gs0, Gs1, Gs2),
+        "v": (np.broadcast_to(np.diag(sums.visc), (qb.shape[0], n, n)), np.zeros((qb.shape[0], n, n, n)), np.diag(sums.visc), np.zeros((n, n, n)), np.zeros((n, n, n, n))),
+    }
+    aM = np.sqrt(np.sum(sums.M1**2, axis=(0, 1)))  # ||d_m M||_F, (n,)
+    aMM = np.sqrt(np.sum(sums.M2**2, axis=(0, 1)))  # ||d_mk M||_F, (n, n)
+    mloc_p = np.linalg.norm(Mi, ord=2, axis=(1, 2)) + dt * minv**2 * mdot  # ||M^-1|| on the period
+    hl = {}
+    for key, (fb, dfb, S0, S1, S2) in coefs.items():
+        h = np.einsum("xab,xb...->xa...", Mib, fb)
+        hp = -np.einsum("xai,xijm,xj...->xa...m", Mib, lv["dM"], h) + np.einsum("xai,xi...m->xa...m", Mib, dfb)
+        rs = lambda a: a.reshape((P, sub_b + 1) + a.shape[1:])  # noqa: E731
+        h, hp = np.abs(rs(h)), np.abs(rs(hp))
+        Fc = np.sqrt(np.sum(S0**2, axis=0))  # (rest,)
+        F1 = np.sqrt(np.sum(S1**2, axis=0))  # (rest, m)
+        F2 = np.sqrt(np.sum(S2**2, axis=0))  # (rest, m, k)
+        hl[key] = (h, hp, Fc, F1, F2)
+
+    def coef(key, reach, E, mloc):
+        """(sup |h| over the reach, its change between the reference and the plant state): (P, i, rest)."""
+        h, hp, Fc, F1, F2 = hl[key]
+        ml = mloc.reshape((-1,) + (1,) * (Fc.ndim + 2))
+        H = (2 * ml**3 * (aM[:, None] * aM[None, :]) * Fc[..., None, None] + ml**2 * aMM * Fc[..., None, None]
+             + ml**2 * (aM[:, None] * F1[..., None, :] + aM[None, :] * F1[..., :, None]) + ml * F2)  # (P, rest, m, k)
+        ex = (slice(None),) + (None,) * (Fc.ndim + 1)
+        r = reach[:, None, :]  # (P, 1, m) broadcast over the points
+        hsup = h + np.einsum("ps...m,pm->ps...", hp, reach) + 0.5 * np.einsum("p...mk,pm,pk->p...", H, reach, reach)[:, None, None]
+        hpsup = hp + np.einsum("p...mk,pk->p...m", H, reach)[:, None, None]
+        del ex, r
+        return hsup.max(axis=1), np.einsum("p...m,m->p...", hpsup.max(axis=1), E)
 
     def beta(eta_eq, rho, hold=False):
+        """(P, n) slope of the envelope |B_i| <= s dt beta (or (1, n) at rest before the start)."""
         eb = error_bounds(kp, kv, DisturbanceBound.linf(delta + eta_eq), rate_hz=result.rate_hz)
         E, ED, U = eb.e + dt * eb.ed, eb.ed, eb.u
-        vref = np.zeros((1, n)) if hold else qd_sup
-        aref = np.zeros((1, n)) if hold else qdd_sup
+        vref = np.zeros((1, n)) if hold else V
+        aref = np.zeros((1, n)) if hold else Aa
         aa = np.zeros((1, n)) if hold else a_env
+        reach = (np.zeros((1, n)) if hold else V * dt / (2 * sub_b)) + E  # to the nearest evaluated point
+        mloc = (mloc_p[:1] if hold else mloc_p) + minv**2 * float(np.dot(aM, E))
         d_edd = U + delta + rho  # |xdot_qd difference| = |edd|
         d_D = aa + U + rho  # |D1 - D2|
-        vmag = vref + ED  # speed magnitude (both points)
-        amag = aref + U + delta + rho  # acceleration magnitude (both points)
-        Dmag = aref + np.maximum(aa, U + rho)  # |D| at both points
-        dq = lambda s1: np.einsum("...l,l->...", s1, E)  # noqa: E731 (change of a q-coefficient)
-        # K_i = dM_ij/dq_l v_l D_j + dGamma_ijk/dq_l qd_j qd_k v_l + dg_i/dq_l v_l + (Gamma_ijk + Gamma_ikj) qd_k a_j + visc_i a_i
-        K = _prod_diff(sums.M1[None], dq(sums.M2)[None], [(vmag[:, None, None, :], ED[None, None, None, :]), (Dmag[:, None, :, None], d_D[:, None, :, None])]).sum(axis=(2, 3))
-        K += _prod_diff(sums.G1[None], dq(sums.G2)[None], [(vmag[:, None, :, None, None], ED[None, None, :, None, None]),
-                                                          (vmag[:, None, None, :, None], ED[None, None, None, :, None]),
-                                                          (vmag[:, None, None, None, :], ED[None, None, None, None, :])]).sum(axis=(2, 3, 4))
-        K += _prod_diff(sums.g1[None], dq(sums.g2)[None], [(vmag[:, None, :], ED[None, None, :])]).sum(axis=2)
-        Gs = sums.G0 + sums.G0.transpose(0, 2, 1)
-        Gs1 = sums.G1 + sums.G1.transpose(0, 2, 1, 3)
-        K += _prod_diff(Gs[None], dq(Gs1)[None], [(vmag[:, None, None, :], ED[None, None, None, :]), (amag[:, None, :, None], d_edd[:, None, :, None])]).sum(axis=(2, 3))
-        K += sums.visc * d_edd
-        K2 = (np.einsum("ijl,pl,pj->pi", sums.M1, vmag, Dmag) + np.einsum("ijkl,pj,pk,pl->pi", sums.G1, vmag, vmag, vmag)
-              + np.einsum("il,pl->pi", sums.g1, vmag) + np.einsum("ijk,pk,pj->pi", Gs, vmag, amag) + sums.visc * amag)
-        dM = np.sqrt(np.sum(np.einsum("ijl,l->ij", sums.M1, E) ** 2))
-        mloc = (mnorm[:1] if hold else mnorm) + minv**2 * dM  # ||M^-1|| at both points
-        b = mloc * np.linalg.norm(K, axis=1) + mloc * minv * dM * np.linalg.norm(K2, axis=1)
-        return dt * b  # (P,) or (1,)
+        vmag = vref + ED
+        amag = aref + U + delta + rho
+        Dmag = aref + np.maximum(aa, U + rho)
 
-    rho = a_env.copy()
-    eta_eq = np.zeros(n)
+        def c(key):
+            h0, hd = coef(key, reach, E, mloc)
+            if hold:  # the held pose is the start's: the first period's values
+                h0, hd = h0[:1], hd[:1]
+            return h0, hd
+
+        c0, cd = c("M")  # (P, i, j, l)
+        b = _prod_diff(c0, cd, [(vmag[:, None, None, :], ED[None, None, None, :]), (Dmag[:, None, :, None], d_D[:, None, :, None])]).sum(axis=(2, 3))
+        c0, cd = c("G")  # (P, i, j, k, l)
+        b += _prod_diff(c0, cd, [(vmag[:, None, :, None, None], ED[None, None, :, None, None]), (vmag[:, None, None, :, None], ED[None, None, None, :, None]),
+                                 (vmag[:, None, None, None, :], ED[None, None, None, None, :])]).sum(axis=(2, 3, 4))
+        c0, cd = c("g")  # (P, i, l)
+        b += _prod_diff(c0, cd, [(vmag[:, None, :], ED[None, None, :])]).sum(axis=2)
+        c0, cd = c("Gs")  # (P, i, j, k): factor a_j, qd_k
+        b += _prod_diff(c0, cd, [(amag[:, None, :, None], d_edd[:, None, :, None]), (vmag[:, None, None, :], ED[None, None, None, :])]).sum(axis=(2, 3))
+        c0, cd = c("v")  # (P, i, j): factor a_j
+        b += _prod_diff(c0, cd, [(amag[:, None, :], d_edd[:, None, :])]).sum(axis=2)
+        return dt * b
+
     kern = [_kernel_weights(float(np.sqrt(kp[i]) * dt)) for i in range(n)]
+    equiv = lambda r, h: np.array([_equivalent(r[:, i], h[i], *kern[i]) for i in range(n)])  # noqa: E731
+    rho, rho_hold = a_env.copy(), np.zeros(n)
+    eta_eq = equiv(rho, rho_hold)
+    eta_a = eta_eq.copy()  # the A part alone (what an undisturbed run shows)
     changes = []
-    rho_hold = np.zeros(n)
     for it in range(iterations):
-        bb = beta(eta_eq, rho)
-        bh = beta(eta_eq, rho_hold[None, :], hold=True)[0]
-        new_rho = a_env + bb[:, None]
-        new_hold = np.full(n, bh)
-        new_eq = np.array([_equivalent(new_rho[:, i], new_hold[i], *kern[i]) for i in range(n)])
+        new_rho = a_env + beta(eta_eq, rho)
+        new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
+        if not (np.all(np.isfinite(new_rho)) and np.all(new_rho < 1e6)):
+            break
+        new_eq = equiv(new_rho, new_hold)
         ch = float(np.max(np.abs(new_eq - eta_eq)))
         changes.append(ch)
         rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
-        if ch <= 1e-12 * max(1.0, float(np.max(eta_eq))):
+        if ch <= 1e-10 * max(1.0, float(np.max(eta_eq))):
             break
     contraction = max((changes[i + 1] / changes[i] for i in range(len(changes) - 1) if changes[i] > 0), default=0.0)
     # Post-fixed point: inflate and verify F(rho*) <= rho*.
-    rho_s, hold_s = rho * (1 + 1e-6) + 1e-15, rho_hold * (1 + 1e-6) + 1e-15
-    eq_s = np.array([_equivalent(rho_s[:, i], hold_s[i], *kern[i]) for i in range(n)])
-    f_rho = a_env + beta(eq_s, rho_s)[:, None]
-    f_hold = beta(eq_s, hold_s[None, :], hold=True)[0]
-    ok = bool(np.all(f_rho <= rho_s) and np.all(f_hold <= hold_s))
+    pad = 1e-6 * max(float(rho.max()), float(rho_hold.max()), 1e-12)
+    rho_s, hold_s = rho * (1 + 1e-6) + pad, rho_hold * (1 + 1e-6) + pad
+    eq_s = equiv(rho_s, hold_s)
+    ok = bool(np.all(a_env + beta(eq_s, rho_s) <= rho_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s))
     share = a_env.sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
-    return IntersampleBound(eta_bar=eq_s, sup_eta=rho_s.max(axis=0), share_a=share, iterations=it + 1, contraction=contraction,
-                            post_fixed=ok, seconds=time.perf_counter() - t0)
+    return IntersampleBound(eta_bar=eq_s if ok else np.full(n, np.inf), sup_eta=rho_s.max(axis=0), share_a=share, eta_a=eta_a, iterations=it + 1,
+                            contraction=contraction, post_fixed=ok, seconds=time.perf_counter() - t0)
