@@ -140,6 +140,8 @@ class TorusSums:
     minv: float
     local: object = None  # casadi q -> (dM [i,j,l], Gamma [i,j,k], dGamma [i,j,k,l], dg [i,l]) at a point
     local2: object = None  # casadi q -> the same with second derivatives (:func:`_local_values2`)
+    freqs: np.ndarray = None  # (3^n, n) integer frequencies alpha
+    coef: np.ndarray = None  # (3^n, entries) complex Fourier coefficients of (vec_C(M), Gamma, g)
 
 
 def _fourier_sums(values: np.ndarray, n: int):
@@ -211,7 +213,34 @@ def torus_sums(robot, minv: float, *, seed: int = 0) -> TorusSums:
         return [flat, d1, ca.vec(ca.jacobian(d1, q).T)]
     parts = chain(ca.vec(M.T))[1:] + chain(gam) + chain(robot.functions.G(q))[1:]
     local2 = ca.Function("local2", [q], [ca.vertcat(*parts)])
-    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv), local, local2)
+    idx = list(itertools.product(range(3), repeat=n))
+    freqs = np.array([[freq[i] for i in ix] for ix in idx])
+    cflat = np.array([coef[ix] for ix in idx])  # (3^n, entries): entries as in `fun` (vec(M) column-major, Gamma, g)
+    # reorder M's entries to C order
+    perm = np.concatenate([np.array([j * n + i for i in range(n) for j in range(n)]), np.arange(nm, cflat.shape[1])])
+    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv), local, local2, freqs, cflat[:, perm])
+
+
+def fourier_values(sums: TorusSums, q: np.ndarray, order: int = 2) -> dict:
+    """Exact M, Gamma, g and their angle derivatives up to ``order`` at q (P, n), from the Fourier
+    series (numpy only): keys M, dM, d2M, Gam, dGam, d2Gam, g, dg, d2g; derivative indices last."""
+    P, n = q.shape
+    E = np.exp(1j * (q @ sums.freqs.T))  # (P, F)
+    ia = 1j * sums.freqs  # (F, n)
+    out = {}
+    c = sums.coef
+    nm, ng = n * n, n**3
+    blocks = {"M": (0, nm, (n, n)), "Gam": (nm, nm + ng, (n, n, n)), "g": (nm + ng, nm + ng + n, (n,))}
+    for key, (lo, hi, sh) in blocks.items():
+        cc = c[:, lo:hi]
+        out[key] = (E @ cc).real.reshape((P,) + sh)
+        if order >= 1:
+            d1 = np.einsum("fe,fl->fel", cc, ia)  # (F, e, l)
+            out["d" + key] = (E @ d1.reshape(d1.shape[0], -1)).real.reshape((P,) + sh + (n,))
+        if order >= 2:
+            d2 = np.einsum("fe,fl,fm->felm", cc, ia, ia)
+            out["d2" + key] = (E @ d2.reshape(d2.shape[0], -1)).real.reshape((P,) + sh + (n, n))
+    return out
 
 
 def _local_values2(sums: TorusSums, q: np.ndarray) -> dict:
@@ -244,6 +273,12 @@ def _local_values(sums: TorusSums, q: np.ndarray):
     return dM, gam, dgam, dg
 
 
+def _inverse_dynamics(sums: TorusSums, fv: dict, qd, qdd):
+    """tau = M qdd + Gamma[qd, qd] + g + visc qd from :func:`fourier_values` (the structure
+    :func:`torus_sums` verified against the robot's inverse dynamics)."""
+    return np.einsum("pij,pj->pi", fv["M"], qdd) + np.einsum("pijk,pj,pk->pi", fv["Gam"], qd, qd) + fv["g"] + sums.visc * qd
+
+
 # ------------------------------------------------------------------------ the quintic reference
 def _quintic_ctrl(q, qd, qdd, dt):
     """Bezier control points (P, 6, n) of the quintic Hermite on every period."""
@@ -273,7 +308,8 @@ def _abs_lin(alpha, beta, weight_s: bool):
 
 
 def _kernel_weights(x: float):
-    """For c in (e, ed dt, u dt^2): W (3, Mt) = int |k_m| s ds, L1_trunc (3,), tail (3,) at omega dt = x."""
+    """For c in (e, ed dt, u dt^2) at omega dt = x: Ws (3, Mt) = int |k_m| s ds, W1 (3, Mt) =
+    int |k_m| ds, L1_trunc (3,) = sum W1, tail (3,) bounding sum_{m >= Mt} int |k_m|."""
     mt = int(math.ceil(60.0 / x)) + 8
     m = np.arange(mt, dtype=float)
     tr = 2.0 - 2.0 * x - 0.5 * x * x
@@ -281,29 +317,30 @@ def _kernel_weights(x: float):
     l1 = 0.5 * (tr + x**1.5 * math.sqrt(2.0 + 0.25 * x))
     phi_inf = max(abs(1.0 - 0.5 * x * x) + abs(1.0 - x), x * x + abs(1.0 - 2.0 * x))
     geo = (mt * l1 ** (mt - 2) * (1.0 - l1) + l1 ** (mt - 1)) / (1.0 - l1) ** 2
-    W, L1, tail = np.empty((3, mt)), np.empty(3), np.empty(3)
+    Ws, W1, L1, tail = np.empty((3, mt)), np.empty((3, mt)), np.empty(3), np.empty(3)
     for j, c in enumerate(((1.0, 0.0), (0.0, 1.0), (x * x, 2.0 * x))):
         a, b = held_loop_rows(np.array(c), np.float64(x), m)
         # k_m(s) = a (1 - s) + b = (a + b) - a s
-        W[j] = _abs_lin(a + b, -a, True)
-        L1[j] = float(np.sum(_abs_lin(a + b, -a, False)))
+        Ws[j] = _abs_lin(a + b, -a, True)
+        W1[j] = _abs_lin(a + b, -a, False)
+        L1[j] = float(np.sum(W1[j]))
         tail[j] = (abs(c[0]) + abs(c[1])) * (phi_inf + det) * geo
-    return W, L1, tail
+    return Ws, W1, L1, tail
 
 
-def _equivalent(rho, rho_hold, W, L1, tail):
-    """eta_bar (4) of one joint: rho (P,) per-period envelope slopes -> max_k bound / L1 over outputs."""
-    P = rho.size
+def _equivalent(rho_s, rho_1, rho_hold, Ws, W1, L1, tail):
+    """eta_bar of one joint.  Period p has the envelope |eta(t_p + s dt)| <= s rho_s[p] + rho_1[p]
+    (one of the two is zero: a slope or a flat bound); before the start rho_hold (flat).
+    Returns max over outputs c and samples k of the bound (3) over L1_trunc(c)."""
+    P = rho_s.size
     best = 0.0
-    top = max(float(rho.max(initial=0.0)), rho_hold)
+    top = max(float(np.max(rho_s + rho_1, initial=0.0)), rho_hold)
+    k = np.arange(P + 1)
     for j in range(3):
-        w = W[j]
-        conv = fftconvolve(rho, w)[:P] if P else np.zeros(0)  # sample k = p + 1 sees rho_p with m = 0
-        # holding periods before the start: rho_hold times the kernel weight from lag k on
-        cum = np.concatenate([[0.0], np.cumsum(w)])  # cum[k] = sum_{m < k} w_m
-        k = np.arange(P + 1)
-        hold = rho_hold * (cum[-1] - cum[np.minimum(k, w.size)])
-        total = np.concatenate([[0.0], np.maximum(conv, 0.0)]) + hold + tail[j] * top
+        conv = (fftconvolve(rho_s, Ws[j])[:P] + fftconvolve(rho_1, W1[j])[:P]) if P else np.zeros(0)
+        cum = np.concatenate([[0.0], np.cumsum(W1[j])])  # holding periods: lags m >= k
+        hold = rho_hold * (cum[-1] - cum[np.minimum(k, W1[j].size)])
+        total = np.concatenate([[0.0], np.maximum(conv, 0.0)]) * (1 + 1e-9) + hold + tail[j] * top
         best = max(best, float(total.max()) / L1[j])
     return best
 
@@ -346,12 +383,12 @@ def _prod_diff(coef0, coef_d, factors):
 def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
     """Proven ``eta_bar`` (module docstring) for an accepted ``linf`` result at its rate and gains.
 
-    ``subpoints``: the inverse dynamics along the quintic is evaluated exactly at that many
-    points per period (the interpolation remainder then shrinks by that factor).
+    ``subpoints``: where the linear interpolation of the sampled ``tau_d`` is loose (the
+    library's acceleration jumps at knots), the inverse dynamics along the quintic is evaluated
+    exactly at that many points of the period.
     """
     t0 = time.perf_counter()
-    robot = result.robot
-    n = robot.dof
+    n = result.robot.dof
     dt = 1.0 / float(result.rate_hz)
     kp, kv = np.asarray(result.gains.kp, float), np.asarray(result.gains.kv, float)
     delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), (n,)).copy()
@@ -359,68 +396,66 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     P = q.shape[0] - 1
     minv = sums.minv
     # --- reference: samples and per-period sups of the quintic's derivatives
-    tau = robot.inverse_dynamics(q, qd, qdd)
-    Mi = np.linalg.inv(robot.mass_matrix(q[:-1]))
+    fv = fourier_values(sums, q, 0)
+    tau = _inverse_dynamics(sums, fv, qd, qdd)
+    Mi = np.linalg.inv(fv["M"][:-1])
     dtau = np.diff(tau, axis=0)
+    lead = np.abs(dtau)
     ctrl = _quintic_ctrl(q, qd, qdd, dt)
     V, Aa, J, S = _derivative_sups(ctrl, dt)  # (P, n) each
     # --- T2 >= sup |tau_d''| per period (product rule, torus sums)
     F1 = lambda s1: np.einsum("...l,pl->p...", s1, V)  # noqa: E731  (bound of d/dt of a q-coefficient)
-    F2 = lambda s1, s2: np.einsum("...lm,pl,pm->p...", s2, V, V) + np.einsum("...l,pl->p...", s1, Aa)  # noqa: E731
-    T2 = np.einsum("pjk,pk->pj", F2(sums.M1, sums.M2), Aa) + 2 * np.einsum("pjk,pk->pj", F1(sums.M1), J) + np.einsum("jk,pk->pj", sums.M0, S)
-    T2 += (np.einsum("pjkl,pk,pl->pj", F2(sums.G1, sums.G2), V, V)
-           + 2 * np.einsum("pjkl,pk,pl->pj", F1(sums.G1), Aa, V) + 2 * np.einsum("pjkl,pk,pl->pj", F1(sums.G1), V, Aa)
-           + np.einsum("jkl,pk,pl->pj", sums.G0, J, V) + 2 * np.einsum("jkl,pk,pl->pj", sums.G0, Aa, Aa) + np.einsum("jkl,pk,pl->pj", sums.G0, V, J))
+    F2 = lambda s1, s2: np.einsum("...lm,pl,pm->p...", s2, V, V, optimize=True) + np.einsum("...l,pl->p...", s1, Aa)  # noqa: E731
+    ein = lambda sub, *ops: np.einsum(sub, *ops, optimize=True)  # noqa: E731
+    T2 = ein("pjk,pk->pj", F2(sums.M1, sums.M2), Aa) + 2 * ein("pjk,pk->pj", F1(sums.M1), J) + ein("jk,pk->pj", sums.M0, S)
+    T2 += (ein("pjkl,pk,pl->pj", F2(sums.G1, sums.G2), V, V)
+           + 2 * ein("pjkl,pk,pl->pj", F1(sums.G1), Aa, V) + 2 * ein("pjkl,pk,pl->pj", F1(sums.G1), V, Aa)
+           + ein("jkl,pk,pl->pj", sums.G0, J, V) + 2 * ein("jkl,pk,pl->pj", sums.G0, Aa, Aa) + ein("jkl,pk,pl->pj", sums.G0, V, J))
     T2 += F2(sums.g1, sums.g2) + sums.visc * J
-    mdot = np.sqrt(np.sum(np.einsum("ijl,pl->pij", sums.M1, V) ** 2, axis=(1, 2)))  # ||M'||_F bound
-    # |M^-1_ij(q_d(s))| on the period (elementwise).
-    mbar = np.abs(Mi) + (dt * minv**2 * mdot)[:, None, None]
-    # (a) linear interpolation of the sampled tau_d plus its remainder (signed leading term)
-    a_lin = (np.abs(np.einsum("pij,pj->pi", Mi, dtau)) + (dt * minv**2 * mdot * np.abs(dtau).sum(axis=1))[:, None]
-             + np.einsum("pij,pj->pi", mbar, dt * dt * T2 / 2))
-    # (b) the direct product-rule bound of |tau_d'| (no sample information)
-    F1M, F1G, F1g = F1(sums.M1), F1(sums.G1), F1(sums.g1)
-    taudot = (np.einsum("jk,pk->pj", sums.M0, J) + np.einsum("pjk,pk->pj", F1M, Aa)
-              + np.einsum("pjkl,pk,pl->pj", F1G, V, V) + np.einsum("jkl,pk,pl->pj", sums.G0, Aa, V) + np.einsum("jkl,pk,pl->pj", sums.G0, V, Aa)
-              + F1g + sums.visc * Aa)
-    a_dir = np.einsum("pij,pj->pi", mbar, dt * taudot)
-    # (c) tau_d exactly at subpoints s_m = m / S of every period, linear in between:
-    #     |g(s)| / s <= max_m |g(s_m)| / s_m + (1 / (2 S)) dt^2 T2   (g = tau_d(s) - tau_d(t_p))
+    mdot = np.sqrt(np.sum(ein("ijl,pl->pij", sums.M1, V) ** 2, axis=(1, 2)))  # ||M'||_F bound
+    mbar = np.abs(Mi) + (dt * minv**2 * mdot)[:, None, None]  # |M^-1_ij(q_d(s))| on the period
+    # --- A: slope envelope |A_i| <= s a_slope (linear interpolation of the sampled tau_d, signed
+    #     leading term) and flat envelope |A_i| <= a_flat (for periods where A rises early).
+    a_slope = (np.abs(ein("pij,pj->pi", Mi, dtau)) + (dt * minv**2 * mdot * lead.sum(axis=1))[:, None]
+               + ein("pij,pj->pi", mbar, dt * dt * T2 / 2))
+    a_flat = ein("pij,pj->pi", mbar, lead + dt * dt * T2 / 8)
     sub = int(subpoints)
-    if sub > 1:
+    need = np.flatnonzero(np.any(dt * dt * T2 / 2 > 0.1 * np.maximum(lead, 1e-12), axis=1)) if sub > 1 else np.zeros(0, int)
+    if need.size:
         sm = np.arange(1, sub) / sub
-        B5 = bernstein_basis(5, sm)  # (S-1, 6)
-        qs = np.einsum("mk,pkj->pmj", B5, ctrl)
-        qds = np.einsum("mk,pkj->pmj", bernstein_basis(4, sm), derivative_control_points(ctrl, 1, dt))
-        qdds = np.einsum("mk,pkj->pmj", bernstein_basis(3, sm), derivative_control_points(ctrl, 2, dt))
-        ts = robot.inverse_dynamics(qs.reshape(-1, n), qds.reshape(-1, n), qdds.reshape(-1, n)).reshape(P, sub - 1, n)
-        g = np.abs(ts - tau[:-1, None, :]) / sm[None, :, None]
-        slope = np.maximum(g.max(axis=1), np.abs(dtau)) + dt * dt * T2 / (2 * sub)
-        a_sub = np.einsum("pij,pj->pi", mbar, slope)
-    else:
-        a_sub = a_dir
-    a_env = np.minimum(np.minimum(a_lin, a_dir), a_sub)  # (P, n): |A_i(t_p + s dt)| <= s a_env
+        cr = ctrl[need]
+        qs = ein("mk,pkj->pmj", bernstein_basis(5, sm), cr).reshape(-1, n)
+        qds = ein("mk,pkj->pmj", bernstein_basis(4, sm), derivative_control_points(cr, 1, dt)).reshape(-1, n)
+        qdds = ein("mk,pkj->pmj", bernstein_basis(3, sm), derivative_control_points(cr, 2, dt)).reshape(-1, n)
+        g = np.abs(_inverse_dynamics(sums, fourier_values(sums, qs, 0), qds, qdds).reshape(need.size, sub - 1, n) - tau[need, None, :])
+        # |g(s)| / s <= max_m |g(s_m)| / s_m + dt^2 T2 / (2 S);  sup |g| <= max_m |g(s_m)| + dt^2 T2 / (8 S^2)
+        slope = np.maximum((g / sm[None, :, None]).max(axis=1), lead[need]) + dt * dt * T2[need] / (2 * sub)
+        flat = np.maximum(g.max(axis=1), lead[need]) + dt * dt * T2[need] / (8 * sub * sub)
+        a_slope[need] = np.minimum(a_slope[need], ein("pij,pj->pi", mbar[need], slope))
+        a_flat[need] = np.minimum(a_flat[need], ein("pij,pj->pi", mbar[need], flat))
+    a_sup = np.minimum(a_slope, a_flat)  # sup |A_i| on the period
+    use_flat = a_flat < 0.5 * a_slope  # per period and joint: which envelope enters the convolution
     # --- B: Psi = -M^-1 K = -sum_f h_f(q) prod(factors), h_f = M^-1 f for the coefficient
     #     functions f of K: d_l M_ij (factors v_l, D_j), d_l Gamma_ijk (qd_j, qd_k, v_l),
     #     d_l g_i (v_l), Gs_ijk = Gamma_ijk + Gamma_ikj (a_j, qd_k), visc_j (a_j).  h and its
-    #     gradient h'_m = -M^-1 (d_m M) h + M^-1 d_m f are exact at S_B + 1 points of every period;
-    #     around them (reach r = V dt / (2 S_B) + E) |h - h(q_s)| <= |h'| r + H[r, r] / 2 with the
-    #     crude (norm, torus) second-derivative bound H of M^-1 f.
-    sub_b = int(np.clip(np.ceil(float(V.max(initial=0.0)) * dt / 2e-3), 1, max(int(subpoints), 1)))
-    sb = np.arange(0, sub_b + 1) / sub_b
-    qb = np.einsum("mk,pkj->pmj", bernstein_basis(5, sb), ctrl).reshape(-1, n)  # (P (S_B+1), n)
-    Mib = np.linalg.inv(robot.mass_matrix(qb))
-    lv = _local_values2(sums, qb)
-    eye = np.eye(n)
+    #     gradient h'_m = -M^-1 (d_m M) h + M^-1 d_m f are exact at the midpoints of S_B equal
+    #     parts of every period; around them (reach r = V dt / (2 S_B) + E)
+    #     |h - h(q_s)| <= |h'| r + H[r, r] / 2 with the crude (norm, torus) bound H of (M^-1 f)''.
+    sub_b = int(np.clip(np.ceil(float(V.max(initial=0.0)) * dt / 4e-3), 1, max(sub, 1)))
+    sb = (np.arange(sub_b) + 0.5) / sub_b
+    qb = ein("mk,pkj->pmj", bernstein_basis(5, sb), ctrl).reshape(-1, n)  # (P S_B, n)
+    lv = fourier_values(sums, qb, 2)
+    Mib = np.linalg.inv(lv["M"])
     Gs0 = sums.G0 + sums.G0.transpose(0, 2, 1)
     Gs1 = sums.G1 + sums.G1.transpose(0, 2, 1, 3)
     Gs2 = sums.G2 + sums.G2.transpose(0, 2, 1, 3, 4)
     # (value f, gradient df [.., m], torus S0, S1 [.., m], S2 [.., m, k]) per coefficient; the
     # third angle derivatives of a degree-1 trig polynomial are bounded by its S2 (|alpha| <= 1).
+    rep = lambda a: np.repeat(a[..., None], n, axis=-1)  # noqa: E731
     coefs = {
-        "M": (lv["dM"], lv["d2M"], sums.M1, sums.M2, sums.M2[..., None].repeat(n, axis=-1)),
-        "G": (lv["dGam"], lv["d2Gam"], sums.G1, sums.G2, sums.G2[..., None].repeat(n, axis=-1)),
-        "g": (lv["dg"], lv["d2g"], sums.g1, sums.g2, sums.g2[..., None].repeat(n, axis=-1)),
+        "M": (lv["dM"], lv["d2M"], sums.M1, sums.M2, rep(sums.M2)),
+        "G": (lv["dGam"], lv["d2Gam"], sums.G1, sums.G2, rep(sums.G2)),
+        "g": (lv["dg"], lv["d2g"], sums.g1, sums.g2, rep(sums.g2)),
         "Gs": (lv["Gam"] + lv["Gam"].transpose(0, 1, 3, 2), lv["dGam"] + lv["dGam"].transpose(0, 1, 3, 2, 4), Gs0, Gs1, Gs2),
         "v": (np.broadcast_to(np.diag(sums.visc), (qb.shape[0], n, n)), np.zeros((qb.shape[0], n, n, n)), np.diag(sums.visc), np.zeros((n, n, n)), np.zeros((n, n, n, n))),
     }
@@ -429,85 +464,89 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     mloc_p = np.linalg.norm(Mi, ord=2, axis=(1, 2)) + dt * minv**2 * mdot  # ||M^-1|| on the period
     hl = {}
     for key, (fb, dfb, S0, S1, S2) in coefs.items():
-        h = np.einsum("xab,xb...->xa...", Mib, fb)
-        hp = -np.einsum("xai,xijm,xj...->xa...m", Mib, lv["dM"], h) + np.einsum("xai,xi...m->xa...m", Mib, dfb)
-        rs = lambda a: a.reshape((P, sub_b + 1) + a.shape[1:])  # noqa: E731
-        h, hp = np.abs(rs(h)), np.abs(rs(hp))
-        Fc = np.sqrt(np.sum(S0**2, axis=0))  # (rest,)
-        F1 = np.sqrt(np.sum(S1**2, axis=0))  # (rest, m)
-        F2 = np.sqrt(np.sum(S2**2, axis=0))  # (rest, m, k)
-        hl[key] = (h, hp, Fc, F1, F2)
+        h = ein("xab,xb...->xa...", Mib, fb)
+        hp = -ein("xai,xijm,xj...->xa...m", Mib, lv["dM"], h) + ein("xai,xi...m->xa...m", Mib, dfb)
+        rs = lambda a: a.reshape((P, sub_b) + a.shape[1:])  # noqa: E731
+        hl[key] = (np.abs(rs(h)), np.abs(rs(hp)), np.sqrt(np.sum(S0**2, axis=0)), np.sqrt(np.sum(S1**2, axis=0)), np.sqrt(np.sum(S2**2, axis=0)))
 
-    def coef(key, reach, E, mloc):
-        """(sup |h| over the reach, its change between the reference and the plant state): (P, i, rest)."""
-        h, hp, Fc, F1, F2 = hl[key]
+    def coef(key, reach, E, mloc, rows):
+        """(sup |h| over the reach, its change between the reference and the plant state): (R, i, rest)."""
+        h, hp, Fc, F1_, F2_ = hl[key]
+        h, hp = h[rows], hp[rows]
         ml = mloc.reshape((-1,) + (1,) * (Fc.ndim + 2))
         H = (2 * ml**3 * (aM[:, None] * aM[None, :]) * Fc[..., None, None] + ml**2 * aMM * Fc[..., None, None]
-             + ml**2 * (aM[:, None] * F1[..., None, :] + aM[None, :] * F1[..., :, None]) + ml * F2)  # (P, rest, m, k)
-        ex = (slice(None),) + (None,) * (Fc.ndim + 1)
-        r = reach[:, None, :]  # (P, 1, m) broadcast over the points
-        hsup = h + np.einsum("ps...m,pm->ps...", hp, reach) + 0.5 * np.einsum("p...mk,pm,pk->p...", H, reach, reach)[:, None, None]
-        hpsup = hp + np.einsum("p...mk,pk->p...m", H, reach)[:, None, None]
-        del ex, r
-        return hsup.max(axis=1), np.einsum("p...m,m->p...", hpsup.max(axis=1), E)
+             + ml**2 * (aM[:, None] * F1_[..., None, :] + aM[None, :] * F1_[..., :, None]) + ml * F2_)  # (R, rest, m, k)
+        hsup = h + ein("ps...m,pm->ps...", hp, reach) + 0.5 * ein("p...mk,pm,pk->p...", H, reach, reach)[:, None, None]
+        hpsup = hp + ein("p...mk,pk->p...m", H, reach)[:, None, None]
+        return hsup.max(axis=1), ein("p...m,m->p...", hpsup.max(axis=1), E)
 
     def beta(eta_eq, rho, hold=False):
-        """(P, n) slope of the envelope |B_i| <= s dt beta (or (1, n) at rest before the start)."""
+        """(P, n) bound of sup_s |B_i| / s (dt included), or (1, n) at rest before the start."""
         eb = error_bounds(kp, kv, DisturbanceBound.linf(delta + eta_eq), rate_hz=result.rate_hz)
         E, ED, U = eb.e + dt * eb.ed, eb.ed, eb.u
+        rows = slice(0, 1) if hold else slice(None)
         vref = np.zeros((1, n)) if hold else V
         aref = np.zeros((1, n)) if hold else Aa
-        aa = np.zeros((1, n)) if hold else a_env
-        reach = (np.zeros((1, n)) if hold else V * dt / (2 * sub_b)) + E  # to the nearest evaluated point
+        aa = np.zeros((1, n)) if hold else a_sup
+        reach = (np.zeros((1, n)) if hold else V * dt / (2 * sub_b)) + E
         mloc = (mloc_p[:1] if hold else mloc_p) + minv**2 * float(np.dot(aM, E))
-        d_edd = U + delta + rho  # |xdot_qd difference| = |edd|
+        d_edd = U + delta + rho  # |edd| (the acceleration difference)
         d_D = aa + U + rho  # |D1 - D2|
         vmag = vref + ED
         amag = aref + U + delta + rho
         Dmag = aref + np.maximum(aa, U + rho)
-
-        def c(key):
-            h0, hd = coef(key, reach, E, mloc)
-            if hold:  # the held pose is the start's: the first period's values
-                h0, hd = h0[:1], hd[:1]
-            return h0, hd
-
-        c0, cd = c("M")  # (P, i, j, l)
+        c0, cd = coef("M", reach, E, mloc, rows)  # (P, i, j, l)
         b = _prod_diff(c0, cd, [(vmag[:, None, None, :], ED[None, None, None, :]), (Dmag[:, None, :, None], d_D[:, None, :, None])]).sum(axis=(2, 3))
-        c0, cd = c("G")  # (P, i, j, k, l)
+        c0, cd = coef("G", reach, E, mloc, rows)  # (P, i, j, k, l)
         b += _prod_diff(c0, cd, [(vmag[:, None, :, None, None], ED[None, None, :, None, None]), (vmag[:, None, None, :, None], ED[None, None, None, :, None]),
                                  (vmag[:, None, None, None, :], ED[None, None, None, None, :])]).sum(axis=(2, 3, 4))
-        c0, cd = c("g")  # (P, i, l)
+        c0, cd = coef("g", reach, E, mloc, rows)  # (P, i, l)
         b += _prod_diff(c0, cd, [(vmag[:, None, :], ED[None, None, :])]).sum(axis=2)
-        c0, cd = c("Gs")  # (P, i, j, k): factor a_j, qd_k
+        c0, cd = coef("Gs", reach, E, mloc, rows)  # (P, i, j, k): factor a_j, qd_k
         b += _prod_diff(c0, cd, [(amag[:, None, :, None], d_edd[:, None, :, None]), (vmag[:, None, None, :], ED[None, None, None, :])]).sum(axis=(2, 3))
-        c0, cd = c("v")  # (P, i, j): factor a_j
+        c0, cd = coef("v", reach, E, mloc, rows)  # (P, i, j): factor a_j
         b += _prod_diff(c0, cd, [(amag[:, None, :], d_edd[:, None, :])]).sum(axis=2)
         return dt * b
 
     kern = [_kernel_weights(float(np.sqrt(kp[i]) * dt)) for i in range(n)]
-    equiv = lambda r, h: np.array([_equivalent(r[:, i], h[i], *kern[i]) for i in range(n)])  # noqa: E731
-    rho, rho_hold = a_env.copy(), np.zeros(n)
-    eta_eq = equiv(rho, rho_hold)
-    eta_a = eta_eq.copy()  # the A part alone (what an undisturbed run shows)
+
+    def envelope(bb):
+        """(slope part, flat part, sup) per period and joint from the B bound bb (P, n)."""
+        rs_ = np.where(use_flat, 0.0, a_slope + bb)
+        r1_ = np.where(use_flat, a_flat + bb, 0.0)
+        return rs_, r1_, np.where(use_flat, r1_, rs_)
+
+    def equiv(rs_, r1_, hold):
+        return np.array([_equivalent(rs_[:, i], r1_[:, i], hold[i], *kern[i]) for i in range(n)])
+
+    rs_, r1_, rho = envelope(np.zeros((P, n)))
+    rho_hold = np.zeros(n)
+    eta_eq = equiv(rs_, r1_, rho_hold)
+    eta_a = eta_eq.copy()  # the A part alone (what an undisturbed, error-free run has)
     changes = []
+    diverged = False
     for it in range(iterations):
-        new_rho = a_env + beta(eta_eq, rho)
+        rs_, r1_, new_rho = envelope(beta(eta_eq, rho))
         new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
-        if not (np.all(np.isfinite(new_rho)) and np.all(new_rho < 1e6)):
+        if not (np.all(np.isfinite(new_rho)) and float(new_rho.max()) < 1e6):
+            diverged = True
             break
-        new_eq = equiv(new_rho, new_hold)
+        new_eq = equiv(rs_, r1_, new_hold)
         ch = float(np.max(np.abs(new_eq - eta_eq)))
         changes.append(ch)
         rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
         if ch <= 1e-10 * max(1.0, float(np.max(eta_eq))):
             break
     contraction = max((changes[i + 1] / changes[i] for i in range(len(changes) - 1) if changes[i] > 0), default=0.0)
-    # Post-fixed point: inflate and verify F(rho*) <= rho*.
-    pad = 1e-6 * max(float(rho.max()), float(rho_hold.max()), 1e-12)
-    rho_s, hold_s = rho * (1 + 1e-6) + pad, rho_hold * (1 + 1e-6) + pad
-    eq_s = equiv(rho_s, hold_s)
-    ok = bool(np.all(a_env + beta(eq_s, rho_s) <= rho_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s))
-    share = a_env.sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
-    return IntersampleBound(eta_bar=eq_s if ok else np.full(n, np.inf), sup_eta=rho_s.max(axis=0), share_a=share, eta_a=eta_a, iterations=it + 1,
-                            contraction=contraction, post_fixed=ok, seconds=time.perf_counter() - t0)
+    # Post-fixed point: inflate and verify F(rho*) <= rho* (the envelopes' B parts and the holding bound).
+    ok = False
+    if not diverged:
+        pad = 1e-6 * max(float(rho.max()), float(rho_hold.max()), 1e-12)
+        b_s = (rho - np.where(use_flat, a_flat, a_slope)) * (1 + 1e-6) + pad  # the B part of the envelope, inflated
+        hold_s = rho_hold * (1 + 1e-6) + pad
+        rs_, r1_, rho_s = envelope(b_s)
+        eq_s = equiv(rs_, r1_, hold_s)
+        ok = bool(np.all(beta(eq_s, rho_s) <= b_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s))
+    share = np.where(use_flat, a_flat, a_slope).sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
+    return IntersampleBound(eta_bar=eq_s if ok else np.full(n, np.inf), sup_eta=(rho_s if ok else rho).max(axis=0), share_a=share, eta_a=eta_a,
+                            iterations=it + 1, contraction=contraction, post_fixed=ok, seconds=time.perf_counter() - t0)
