@@ -395,6 +395,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     q, qd, qdd = result.q, result.qd, result.qdd
     P = q.shape[0] - 1
     minv = sums.minv
+    sub = int(subpoints)
     # --- reference: samples and per-period sups of the quintic's derivatives
     fv = fourier_values(sums, q, 0)
     tau = _inverse_dynamics(sums, fv, qd, qdd)
@@ -413,13 +414,31 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
            + ein("jkl,pk,pl->pj", sums.G0, J, V) + 2 * ein("jkl,pk,pl->pj", sums.G0, Aa, Aa) + ein("jkl,pk,pl->pj", sums.G0, V, J))
     T2 += F2(sums.g1, sums.g2) + sums.visc * J
     mdot = np.sqrt(np.sum(ein("ijl,pl->pij", sums.M1, V) ** 2, axis=(1, 2)))  # ||M'||_F bound
-    mbar = np.abs(Mi) + (dt * minv**2 * mdot)[:, None, None]  # |M^-1_ij(q_d(s))| on the period
+    # Elementwise bound N >= |M^-1(q_d(s))| on the period: with Mdb >= |M'| (torus d_l M times the
+    # speed sups), |M^-1(s) - M^-1(s')| <= |s - s'| dt N Mdb N, so any N >= max_m |M^-1(q_m)| + h N Mdb N
+    # (h: the largest distance to an evaluated point q_m) works (continuity); found by iteration, checked.
+    sub_b = int(np.clip(np.ceil(float(V.max(initial=0.0)) * dt / 4e-3), 1, max(sub, 1)))
+    sb = (np.arange(sub_b) + 0.5) / sub_b
+    qb = ein("mk,pkj->pmj", bernstein_basis(5, sb), ctrl).reshape(-1, n)  # (P S_B, n)
+    lv = fourier_values(sums, qb, 2)
+    Mib = np.linalg.inv(lv["M"])
+    Mdb = ein("ijl,pl->pij", sums.M1, V)
+    base = np.abs(Mib).reshape(P, sub_b, n, n).max(axis=1)  # |M^-1| at the parts' midpoints
+    hN = dt / (2 * sub_b)  # every point of the period is within hN of a midpoint
+    N = base.copy()
+    for _ in range(12):
+        N = base + hN * N @ Mdb @ N
+    N = N * (1 + 1e-6) + 1e-6 * N.max(axis=(1, 2), keepdims=True)
+    okN = np.all(base + hN * N @ Mdb @ N <= N, axis=(1, 2))
+    if not np.all(okN):
+        raise ValueError(f"no elementwise bound of M^-1 over {int(np.sum(~okN))} periods (the period is too long for the speed)")
+    Dm = N @ Mdb @ N  # |d/dt M^-1| <= Dm on the period
+    mbar = N
     # --- A: slope envelope |A_i| <= s a_slope (linear interpolation of the sampled tau_d, signed
     #     leading term) and flat envelope |A_i| <= a_flat (for periods where A rises early).
-    a_slope = (np.abs(ein("pij,pj->pi", Mi, dtau)) + (dt * minv**2 * mdot * lead.sum(axis=1))[:, None]
+    a_slope = (np.abs(ein("pij,pj->pi", Mi, dtau)) + dt * ein("pij,pj->pi", Dm, lead)
                + ein("pij,pj->pi", mbar, dt * dt * T2 / 2))
     a_flat = ein("pij,pj->pi", mbar, lead + dt * dt * T2 / 8)
-    sub = int(subpoints)
     need = np.flatnonzero(np.any(dt * dt * T2 / 2 > 0.1 * np.maximum(lead, 1e-12), axis=1)) if sub > 1 else np.zeros(0, int)
     if need.size:
         sm = np.arange(1, sub) / sub
@@ -441,11 +460,6 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     #     gradient h'_m = -M^-1 (d_m M) h + M^-1 d_m f are exact at the midpoints of S_B equal
     #     parts of every period; around them (reach r = V dt / (2 S_B) + E)
     #     |h - h(q_s)| <= |h'| r + H[r, r] / 2 with the crude (norm, torus) bound H of (M^-1 f)''.
-    sub_b = int(np.clip(np.ceil(float(V.max(initial=0.0)) * dt / 4e-3), 1, max(sub, 1)))
-    sb = (np.arange(sub_b) + 0.5) / sub_b
-    qb = ein("mk,pkj->pmj", bernstein_basis(5, sb), ctrl).reshape(-1, n)  # (P S_B, n)
-    lv = fourier_values(sums, qb, 2)
-    Mib = np.linalg.inv(lv["M"])
     Gs0 = sums.G0 + sums.G0.transpose(0, 2, 1)
     Gs1 = sums.G1 + sums.G1.transpose(0, 2, 1, 3)
     Gs2 = sums.G2 + sums.G2.transpose(0, 2, 1, 3, 4)
@@ -461,7 +475,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     }
     aM = np.sqrt(np.sum(sums.M1**2, axis=(0, 1)))  # ||d_m M||_F, (n,)
     aMM = np.sqrt(np.sum(sums.M2**2, axis=(0, 1)))  # ||d_mk M||_F, (n, n)
-    mloc_p = np.linalg.norm(Mi, ord=2, axis=(1, 2)) + dt * minv**2 * mdot  # ||M^-1|| on the period
+    mloc_p = np.linalg.norm(N, ord=2, axis=(1, 2))  # ||M^-1|| on the period (N dominates it elementwise)
     hl = {}
     for key, (fb, dfb, S0, S1, S2) in coefs.items():
         h = ein("xab,xb...->xa...", Mib, fb)
