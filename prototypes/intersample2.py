@@ -102,6 +102,7 @@ Not rigorous / not covered
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import time
@@ -138,8 +139,6 @@ class TorusSums:
     g2: np.ndarray
     visc: np.ndarray
     minv: float
-    local: object = None  # casadi q -> (dM [i,j,l], Gamma [i,j,k], dGamma [i,j,k,l], dg [i,l]) at a point
-    local2: object = None  # casadi q -> the same with second derivatives (:func:`_local_values2`)
     freqs: np.ndarray = None  # (3^n, n) integer frequencies alpha
     coef: np.ndarray = None  # (3^n, entries) complex Fourier coefficients of (vec_C(M), Gamma, g)
 
@@ -202,75 +201,51 @@ def torus_sums(robot, minv: float, *, seed: int = 0) -> TorusSums:
         visc = np.median(rest / v, axis=0)
     if np.max(np.abs(rest - visc * v)) > 1e-8 * max(1.0, np.max(np.abs(tau))):
         raise ValueError("the inverse dynamics is not M qdd + C qd + g + viscous friction (Coulomb or other friction: not covered)")
-    dMl = ca.vertcat(*[ca.vec(ca.jacobian(M[i, :].T, q).T) for i in range(n)])  # [i][l, j] -> reshaped below
-    gl = ca.vertcat(*[gam])
-    dgam = ca.jacobian(gam, q)  # (n^3, n): [ijk, l]
-    dg = ca.jacobian(robot.functions.G(q), q)  # [i, l]
-    local = ca.Function("local", [q], [ca.vertcat(dMl, gl, ca.vec(dgam.T), ca.vec(dg.T))])
-    # C-order flat entries and their first and second angle derivatives (index order [entry, l, m]).
-    def chain(flat):
-        d1 = ca.vec(ca.jacobian(flat, q).T)
-        return [flat, d1, ca.vec(ca.jacobian(d1, q).T)]
-    parts = chain(ca.vec(M.T))[1:] + chain(gam) + chain(robot.functions.G(q))[1:]
-    local2 = ca.Function("local2", [q], [ca.vertcat(*parts)])
     idx = list(itertools.product(range(3), repeat=n))
     freqs = np.array([[freq[i] for i in ix] for ix in idx])
     cflat = np.array([coef[ix] for ix in idx])  # (3^n, entries): entries as in `fun` (vec(M) column-major, Gamma, g)
     # reorder M's entries to C order
     perm = np.concatenate([np.array([j * n + i for i in range(n) for j in range(n)]), np.arange(nm, cflat.shape[1])])
-    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv), local, local2, freqs, cflat[:, perm])
+    return TorusSums(M0, M1, M2, G0, G1, G2, g0, g1, g2, np.abs(visc), float(minv), freqs, cflat[:, perm])
 
 
-def fourier_values(sums: TorusSums, q: np.ndarray, order: int = 2) -> dict:
-    """Exact M, Gamma, g and their angle derivatives up to ``order`` at q (P, n), from the Fourier
-    series (numpy only): keys M, dM, d2M, Gam, dGam, d2Gam, g, dg, d2g; derivative indices last."""
-    P, n = q.shape
-    E = np.exp(1j * (q @ sums.freqs.T))  # (P, F)
-    ia = 1j * sums.freqs  # (F, n)
-    out = {}
-    c = sums.coef
+@functools.lru_cache(maxsize=8)
+def _fourier_tables(key: int, order):
+    """Real coefficient tables (cos part, sin part) per block and derivative order (cached per sums)."""
+    sums = _SUMS[key]
+    n = sums.freqs.shape[1]
     nm, ng = n * n, n**3
+    ia = 1j * sums.freqs
+    out = {}
     blocks = {"M": (0, nm, (n, n)), "Gam": (nm, nm + ng, (n, n, n)), "g": (nm + ng, nm + ng + n, (n,))}
-    for key, (lo, hi, sh) in blocks.items():
-        cc = c[:, lo:hi]
-        out[key] = (E @ cc).real.reshape((P,) + sh)
+    orders = dict(zip(blocks, order)) if isinstance(order, tuple) else dict.fromkeys(blocks, order)
+    for name, (lo, hi, sh) in blocks.items():
+        order = orders[name]
+        cc = sums.coef[:, lo:hi]
+        tabs = [("", cc, sh)]
         if order >= 1:
-            d1 = np.einsum("fe,fl->fel", cc, ia)  # (F, e, l)
-            out["d" + key] = (E @ d1.reshape(d1.shape[0], -1)).real.reshape((P,) + sh + (n,))
+            tabs.append(("d", np.einsum("fe,fl->fel", cc, ia).reshape(cc.shape[0], -1), sh + (n,)))
         if order >= 2:
-            d2 = np.einsum("fe,fl,fm->felm", cc, ia, ia)
-            out["d2" + key] = (E @ d2.reshape(d2.shape[0], -1)).real.reshape((P,) + sh + (n, n))
+            tabs.append(("d2", np.einsum("fe,fl,fm->felm", cc, ia, ia).reshape(cc.shape[0], -1), sh + (n, n)))
+        for pre, c, shape in tabs:
+            out[pre + name] = (np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag), shape)
     return out
 
 
-def _local_values2(sums: TorusSums, q: np.ndarray) -> dict:
-    """Exact values at q (P, n): dM [p,i,j,l], d2M [p,i,j,l,m], Gam [p,i,j,k], dGam [.., l], d2Gam [.., l, m], dg [p,i,l], d2g [p,i,l,m]."""
-    P, n = q.shape
-    v = np.asarray(sums.local2.map(P)(q.T)).T
-    shapes = {"dM": (n,) * 3, "d2M": (n,) * 4, "Gam": (n,) * 3, "dGam": (n,) * 4, "d2Gam": (n,) * 5, "dg": (n,) * 2, "d2g": (n,) * 3}
-    out, o = {}, 0
-    for k, sh in shapes.items():
-        size = int(np.prod(sh))
-        out[k] = v[:, o : o + size].reshape((P,) + sh)
-        o += size
-    return out
+_SUMS: dict = {}
 
 
-def _local_values(sums: TorusSums, q: np.ndarray):
-    """dM (P,n,n,n) [p,i,j,l], Gamma (P,n,n,n), dGamma (P,n,n,n,n) [p,i,j,k,l], dg (P,n,n) [p,i,l] at q (P, n)."""
-    P, n = q.shape
-    v = np.asarray(sums.local.map(P)(q.T)).T
-    o = 0
-    # dMl: for each row i, vec(jacobian(M[i,:]^T, q)^T) = column-major of (l, j) -> index j * n + l
-    dM = v[:, : n**3].reshape(P, n, n, n)  # [p, i, j, l]
-    o = n**3
-    gam = v[:, o : o + n**3].reshape(P, n, n, n)
-    o += n**3
-    dgam = v[:, o : o + n**4].reshape(P, n**3, n)  # vec(dgam^T) col-major of (l, ijk): index ijk * n + l
-    dgam = dgam.reshape(P, n, n, n, n)
-    o += n**4
-    dg = v[:, o : o + n * n].reshape(P, n, n)  # vec(dg^T): index i * n + l
-    return dM, gam, dgam, dg
+def fourier_values(sums: TorusSums, q: np.ndarray, order=2) -> dict:
+    """Exact M, Gamma, g and their angle derivatives up to ``order`` at q (P, n), from the Fourier
+    series (numpy only): keys M, dM, d2M, Gam, dGam, d2Gam, g, dg, d2g; derivative indices last.
+    ``order``: one for all, or a tuple (M, Gamma, g).
+    ``Re(c e^{i theta}) = Re c cos theta - Im c sin theta``: two real matrix products per table."""
+    key = id(sums)
+    _SUMS[key] = sums
+    P = q.shape[0]
+    th = q @ sums.freqs.T  # (P, F)
+    co, si = np.cos(th), np.sin(th)
+    return {k: (co @ re - si @ im).reshape((P,) + sh) for k, (re, im, sh) in _fourier_tables(key, order).items()}
 
 
 def _inverse_dynamics(sums: TorusSums, fv: dict, qd, qdd):
@@ -399,7 +374,8 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     # --- reference: samples and per-period sups of the quintic's derivatives
     fv = fourier_values(sums, q, 0)
     tau = _inverse_dynamics(sums, fv, qd, qdd)
-    Mi = np.linalg.inv(fv["M"][:-1])
+    Mi_all = np.linalg.inv(fv["M"])
+    Mi = Mi_all[:-1]
     dtau = np.diff(tau, axis=0)
     lead = np.abs(dtau)
     ctrl = _quintic_ctrl(q, qd, qdd, dt)
@@ -420,7 +396,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     sub_b = int(np.clip(np.ceil(float(V.max(initial=0.0)) * dt / 4e-3), 1, max(sub, 1)))
     sb = (np.arange(sub_b) + 0.5) / sub_b
     qb = ein("mk,pkj->pmj", bernstein_basis(5, sb), ctrl).reshape(-1, n)  # (P S_B, n)
-    lv = fourier_values(sums, qb, 2)
+    lv = fourier_values(sums, qb, (2, 1, 2))
     Mib = np.linalg.inv(lv["M"])
     Mdb = ein("ijl,pl->pij", sums.M1, V)
     base = np.abs(Mib).reshape(P, sub_b, n, n).max(axis=1)  # |M^-1| at the parts' midpoints
@@ -446,14 +422,28 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         qs = ein("mk,pkj->pmj", bernstein_basis(5, sm), cr).reshape(-1, n)
         qds = ein("mk,pkj->pmj", bernstein_basis(4, sm), derivative_control_points(cr, 1, dt)).reshape(-1, n)
         qdds = ein("mk,pkj->pmj", bernstein_basis(3, sm), derivative_control_points(cr, 2, dt)).reshape(-1, n)
-        g = np.abs(_inverse_dynamics(sums, fourier_values(sums, qs, 0), qds, qdds).reshape(need.size, sub - 1, n) - tau[need, None, :])
-        # |g(s)| / s <= max_m |g(s_m)| / s_m + dt^2 T2 / (2 S);  sup |g| <= max_m |g(s_m)| + dt^2 T2 / (8 S^2)
-        slope = np.maximum((g / sm[None, :, None]).max(axis=1), lead[need]) + dt * dt * T2[need] / (2 * sub)
-        flat = np.maximum(g.max(axis=1), lead[need]) + dt * dt * T2[need] / (8 * sub * sub)
-        a_slope[need] = np.minimum(a_slope[need], ein("pij,pj->pi", mbar[need], slope))
-        a_flat[need] = np.minimum(a_flat[need], ein("pij,pj->pi", mbar[need], flat))
+        fs = fourier_values(sums, qs, 0)
+        gs = _inverse_dynamics(sums, fs, qds, qdds).reshape(need.size, sub - 1, n) - tau[need, None, :]
+        As = np.einsum("xij,xj->xi", np.linalg.inv(fs["M"]), gs.reshape(-1, n)).reshape(gs.shape)
+        # append s = 1 (the next sample): g = Dtau, A = M^-1(q_{p+1}) Dtau
+        gs = np.concatenate([gs, dtau[need, None, :]], axis=1)
+        As = np.concatenate([As, np.einsum("pij,pj->pi", Mi_all[need + 1], dtau[need])[:, None, :]], axis=1)
+        sp = np.arange(1, sub + 1) / sub
+        # Between s_m and s_{m+1}: A = M^-1(s) [(1 - l) g_m + l g_{m+1} + r], |r| <= dt^2 T2 / (8 S^2), and
+        # |M^-1(s) g_m| <= |A_m| + (dt / S) Dm |g_m|: X_m = |A_m| + (dt / S) Dm |g_m| at every point.
+        X = np.abs(As) + (dt / sub) * np.einsum("pij,pmj->pmi", Dm[need], np.abs(gs))
+        rem = np.einsum("pij,pj->pi", N[need], dt * dt * T2[need])
+        flat = X.max(axis=1) + rem / (8 * sub * sub)
+        # |A(s)| / s on [s_m, s_{m+1}] is below the linear-fractional ((1 - l) X_m + l X_{m+1}) / s, whose
+        # maximum is at an end: max_m X_m / s_m (A(0) = 0 on the first part); plus the remainder / s <= dt^2 T2 / (2 S)
+        slope = (X / sp[None, :, None]).max(axis=1) + rem / (2 * sub)
+        # the unsigned variant (|M^-1| |g|, no M^-1 variation term) is sometimes smaller: keep the smaller
+        ga = np.abs(gs)
+        slope = np.minimum(slope, np.einsum("pij,pj->pi", N[need], (ga / sp[None, :, None]).max(axis=1) + dt * dt * T2[need] / (2 * sub)))
+        flat = np.minimum(flat, np.einsum("pij,pj->pi", N[need], ga.max(axis=1) + dt * dt * T2[need] / (8 * sub * sub)))
+        a_slope[need] = np.minimum(a_slope[need], slope)
+        a_flat[need] = np.minimum(a_flat[need], flat)
     a_sup = np.minimum(a_slope, a_flat)  # sup |A_i| on the period
-    use_flat = a_flat < 0.5 * a_slope  # per period and joint: which envelope enters the convolution
     # --- B: Psi = -M^-1 K = -sum_f h_f(q) prod(factors), h_f = M^-1 f for the coefficient
     #     functions f of K: d_l M_ij (factors v_l, D_j), d_l Gamma_ijk (qd_j, qd_k, v_l),
     #     d_l g_i (v_l), Gs_ijk = Gamma_ijk + Gamma_ikj (a_j, qd_k), visc_j (a_j).  h and its
@@ -468,7 +458,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     rep = lambda a: np.repeat(a[..., None], n, axis=-1)  # noqa: E731
     coefs = {
         "M": (lv["dM"], lv["d2M"], sums.M1, sums.M2, rep(sums.M2)),
-        "G": (lv["dGam"], lv["d2Gam"], sums.G1, sums.G2, rep(sums.G2)),
+        "G": (lv["dGam"], None, sums.G1, sums.G2, rep(sums.G2)),  # gradient by norms (a small term)
         "g": (lv["dg"], lv["d2g"], sums.g1, sums.g2, rep(sums.g2)),
         "Gs": (lv["Gam"] + lv["Gam"].transpose(0, 1, 3, 2), lv["dGam"] + lv["dGam"].transpose(0, 1, 3, 2, 4), Gs0, Gs1, Gs2),
         "v": (np.broadcast_to(np.diag(sums.visc), (qb.shape[0], n, n)), np.zeros((qb.shape[0], n, n, n)), np.diag(sums.visc), np.zeros((n, n, n)), np.zeros((n, n, n, n))),
@@ -479,20 +469,30 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     hl = {}
     for key, (fb, dfb, S0, S1, S2) in coefs.items():
         h = ein("xab,xb...->xa...", Mib, fb)
-        hp = -ein("xai,xijm,xj...->xa...m", Mib, lv["dM"], h) + ein("xai,xi...m->xa...m", Mib, dfb)
-        rs = lambda a: a.reshape((P, sub_b) + a.shape[1:])  # noqa: E731
-        hl[key] = (np.abs(rs(h)), np.abs(rs(hp)), np.sqrt(np.sum(S0**2, axis=0)), np.sqrt(np.sum(S1**2, axis=0)), np.sqrt(np.sum(S2**2, axis=0)))
+        rs = lambda a: np.abs(a).reshape((P, sub_b) + a.shape[1:]).max(axis=1)  # noqa: E731  (max over the points)
+        Fc, F1_, F2_ = (np.sqrt(np.sum(S**2, axis=0)) for S in (S0, S1, S2))
+        if dfb is None:  # |h'_m| <= ||M^-1|| ||d_m f|| + ||M^-1||^2 ||d_m M|| ||f|| (column norms, torus)
+            ml_ = mloc_p.reshape((P,) + (1,) * (Fc.ndim + 1))
+            hpm = np.broadcast_to((ml_ * F1_[None] + ml_**2 * aM * Fc[None, ..., None])[:, None], (P, n) + F1_.shape)
+        else:
+            hpm = rs(-ein("xai,xijm,xj...->xa...m", Mib, lv["dM"], h) + ein("xai,xi...m->xa...m", Mib, dfb))
+        # H = ml^3 X3 + ml^2 X2 + ml X1 bounds |d_m d_k (M^-1 f)| (norm over rows, so for every row)
+        X3 = 2 * (aM[:, None] * aM[None, :]) * Fc[..., None, None]
+        X2 = aMM * Fc[..., None, None] + aM[:, None] * F1_[..., None, :] + aM[None, :] * F1_[..., :, None]
+        hl[key] = (rs(h), hpm, X3, X2, F2_)
 
     def coef(key, reach, E, mloc, rows):
         """(sup |h| over the reach, its change between the reference and the plant state): (R, i, rest)."""
-        h, hp, Fc, F1_, F2_ = hl[key]
+        h, hp, X3, X2, X1 = hl[key]
         h, hp = h[rows], hp[rows]
-        ml = mloc.reshape((-1,) + (1,) * (Fc.ndim + 2))
-        H = (2 * ml**3 * (aM[:, None] * aM[None, :]) * Fc[..., None, None] + ml**2 * aMM * Fc[..., None, None]
-             + ml**2 * (aM[:, None] * F1_[..., None, :] + aM[None, :] * F1_[..., :, None]) + ml * F2_)  # (R, rest, m, k)
-        hsup = h + ein("ps...m,pm->ps...", hp, reach) + 0.5 * ein("p...mk,pm,pk->p...", H, reach, reach)[:, None, None]
-        hpsup = hp + ein("p...mk,pk->p...m", H, reach)[:, None, None]
-        return hsup.max(axis=1), ein("p...m,m->p...", hpsup.max(axis=1), E)
+        ml = mloc.reshape((-1,) + (1,) * (X1.ndim - 2))
+        rr = lambda X: ein("...mk,pm,pk->p...", X, reach, reach)  # noqa: E731
+        r1 = lambda X: ein("...mk,pk->p...m", X, reach)  # noqa: E731
+        Hrr = ml**3 * rr(X3) + ml**2 * rr(X2) + ml * rr(X1)
+        Hr = ml[..., None] ** 3 * r1(X3) + ml[..., None] ** 2 * r1(X2) + ml[..., None] * r1(X1)
+        hsup = h + ein("p...m,pm->p...", hp, reach) + 0.5 * Hrr[:, None]
+        hpsup = hp + Hr[:, None]
+        return hsup, ein("p...m,m->p...", hpsup, E)
 
     def beta(eta_eq, rho, hold=False):
         """(P, n) bound of sup_s |B_i| / s (dt included), or (1, n) at rest before the start."""
@@ -523,6 +523,10 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         return dt * b
 
     kern = [_kernel_weights(float(np.sqrt(kp[i]) * dt)) for i in range(n)]
+    # per period and joint, the envelope (slope or flat) with the smaller total kernel weight
+    # (a choice only: either one is a valid bound)
+    kappa = np.array([min(k[0][j].sum() / k[1][j].sum() for j in range(3)) for k in kern])
+    use_flat = a_flat < kappa * a_slope
 
     def envelope(bb):
         """(slope part, flat part, sup) per period and joint from the B bound bb (P, n)."""
@@ -549,7 +553,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         ch = float(np.max(np.abs(new_eq - eta_eq)))
         changes.append(ch)
         rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
-        if ch <= 1e-10 * max(1.0, float(np.max(eta_eq))):
+        if ch <= 1e-9 * max(1e-3, float(np.max(eta_eq))):
             break
     contraction = max((changes[i + 1] / changes[i] for i in range(len(changes) - 1) if changes[i] > 0), default=0.0)
     # Post-fixed point: inflate and verify F(rho*) <= rho* (the envelopes' B parts and the holding bound).
