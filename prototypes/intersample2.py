@@ -329,6 +329,7 @@ class IntersampleBound:
     sup_eta : (dof,) -- ``max_p rho_p``, a proven bound of ``sup |eta|`` itself (for comparison).
     share_a : (dof,) -- the A part's share of ``sum_p rho_p``.
     eta_a : (dof,) -- eta_bar of the A part alone (B = 0: what an undisturbed, error-free run has).
+    slope, flat : (P, dof) -- the proven per-period envelope |eta_i(t_p + s dt)| <= s slope + flat.
     iterations, contraction : the fixed point's iteration count and observed contraction factor.
     post_fixed : whether ``F(rho*) <= rho*`` was verified.
     seconds : wall time of the computation (the torus sums excluded, they are per robot).
@@ -338,6 +339,8 @@ class IntersampleBound:
     sup_eta: np.ndarray
     share_a: np.ndarray
     eta_a: np.ndarray
+    slope: np.ndarray
+    flat: np.ndarray
     iterations: int
     contraction: float
     post_fixed: bool
@@ -566,5 +569,10 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         eq_s = equiv(rs_, r1_, hold_s)
         ok = bool(np.all(beta(eq_s, rho_s) <= b_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s))
     share = np.where(use_flat, a_flat, a_slope).sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
+    if ok:
+        sl_, fl_, _ = envelope(b_s)
+    else:
+        sl_, fl_ = np.full((P, n), np.inf), np.full((P, n), np.inf)
     return IntersampleBound(eta_bar=eq_s if ok else np.full(n, np.inf), sup_eta=(rho_s if ok else rho).max(axis=0), share_a=share, eta_a=eta_a,
+                            slope=sl_, flat=fl_,
                             iterations=it + 1, contraction=contraction, post_fixed=ok, seconds=time.perf_counter() - t0)

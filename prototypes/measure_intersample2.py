@@ -54,7 +54,8 @@ def run(name, rate):
             if not same and rt2.refined_checker is not None:
                 same = rt2.refined_checker.check(r.trajectory).status is FeasibilityStatus.ACCEPTED
             r2 = rt2(case["start"], goal, goal_vel=gv)
-            row.update(same=same, rerun=bool(r2.accepted), rerun_kind=r2.fallbacks[-1].kind.value if r2.accepted else r2.status.value)
+            row.update(same=same, rerun=bool(r2.accepted), rerun_kind=r2.fallbacks[-1].kind.value if r2.accepted else r2.status.value,
+                       duration=float(r.duration), rerun_duration=float(r2.duration) if r2.accepted else None)
         rows.append(row)
         print(name, rate, i, np.round(b.eta_bar, 4), np.round(meas, 4), f"{cost * 1e3:.0f} ms", row.get("same"), row.get("rerun"), flush=True)
     return rows
@@ -67,7 +68,11 @@ def summary(rows):
     return dict(n=len(rows), proven=int(sum(r["post_fixed"] for r in rows)), ratio_median=float(np.median(ratio)), ratio_p90=float(np.percentile(ratio, 90)),
                 ratio_max=float(ratio.max()), eta_max=eta.max(axis=0).tolist(), meas_max=meas.max(axis=0).tolist(),
                 same_rejected=int(sum(not r.get("same", False) for r in rows)), rerun_rejected=int(sum(not r.get("rerun", False) for r in rows)),
-                ms_median=float(np.median([r["ms"] for r in rows])), ms_max=float(np.max([r["ms"] for r in rows])))
+                ms_median=float(np.median([r["ms"] for r in rows])), ms_max=float(np.max([r["ms"] for r in rows])),
+                slower_median=float(np.median([r["rerun_duration"] / r["duration"] for r in rows if r.get("rerun_duration")])),
+                slower_max=float(np.max([r["rerun_duration"] / r["duration"] for r in rows if r.get("rerun_duration")])),
+                ratio_motion_median=float(np.median((eta / meas).max(axis=1))), ratio_motion_max=float((eta / meas).max(axis=1).max()),
+                ratio_of_maxima_max=float((eta.max(axis=1) / meas.max(axis=1)).max()))
 
 
 if __name__ == "__main__":
