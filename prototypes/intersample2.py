@@ -1,103 +1,128 @@
 """Prototype (issue 20): a proven, tight bound of a sampled controller's intersample effect.
 
-Not library code: numpy on top of the public API (``RetargetResult``, ``Robot``'s casadi
-functions, ``deformopt.feasibility.error_bounds`` / ``held_loop_rows``, ``deformopt.bernstein``).
-``linf`` mode only; the controller's model equal to the plant's; no Coulomb (or any non-smooth)
-friction (refused); the robot held at the start by the result's own gains (``initial_error =
-"held"`` with unchanged gains) or started with zero error.
+Not library code: numpy on top of the public API (``RetargetResult``, the robot's casadi functions
+for set-up checks, ``deformopt.feasibility.error_bounds`` / ``held_loop_rows``, ``deformopt.bernstein``).
+Scope: ``linf`` mode; the controller's model equal to the plant's; inverse dynamics of the form
+``M(q) qdd + Gamma(q)[qd, qd] + g(q) + visc qd`` (checked; Coulomb or other friction is refused);
+the robot held before the start by the result's own gains under the same disturbance class (or
+started with zero error, a special case).  :func:`intersample_bound` returns ``eta_bar`` (per joint):
+the checker's proof holds for the sampled loop when it uses ``delta + eta_bar`` in place of ``delta``.
 
-Model and the one identity everything rests on
-----------------------------------------------
-Plant ``qdd = D(x, tau) + w``, ``x = (q, qd)``, ``D = M(q)^-1 (tau - N(x))``, ``|w_i| <= delta_i``.
-The controller samples at ``t_k`` and holds ``tau_k = M(q_k)(a_k + u_k) + N(x_k)`` on
-``[t_k, t_k + dt)``, ``a_k = qdd_d(t_k)``, ``u_k = kp e_k + kv ed_k``, ``e = q_d - q``.  Between
-samples the reference is the C2 quintic Hermite through the samples ``(q, qd, qdd)(t_k)``
-(what :func:`deformopt.simulate.simulate` runs; any C1 interpolant through the samples whose
-``qdd(t_k+) = a_k`` gives a valid proof, and only the sampled state enters the torque).  Since
-``D(x_k, tau_k) = a_k + u_k``, on the period
+Notation: ``P`` periods ``[t_p, t_p + dt)``, ``s in [0, 1]`` the normalised time in a period,
+``x = (q, qd)``, ``D(x, tau) = M(q)^-1 (tau - N(x))``, ``|w_i| <= delta_i``.  The controller holds
+``tau_p = M(q_p)(a_p + u_p) + N(x_p)``, ``a_p = qdd_d(t_p)``, ``u = kp e + kv ed``, ``e = q_d - q``.
 
-    edd(s) = -u_k - w(s) + eta(s),
-    eta(s) = [qdd_d(s) - a_k] - [D(x(s), tau_k) - D(x_k, tau_k)].                       (1)
-
-With ``tau_d = ID(x_d, qdd_d)`` along the interpolant and ``D`` affine in ``tau``,
-``D(x_d(s), tau_d(t_k)) = qdd_d(s) - M(q_d(s))^-1 (tau_d(s) - tau_d(t_k))`` exactly, so
-
-    eta = A + B,  A(s) = M(q_d(s))^-1 (tau_d(s) - tau_d(t_k)),                              (2)
-    B(s) = int_{t_k}^s [Psi(P1(r)) - Psi(P2(r))] dr,   Psi = dD/dx . xdot = -M^-1 [(d_v M) D + d_v N],
-
-``P1 = (x_d, xdot_d, D1 = D(x_d, tau_d(t_k)))``, ``P2 = (x, xdot, D2 = D(x, tau_k))``.  (RIGOROUS,
-exact algebra; ``D1 = qdd_d - A``, ``D2 = qdd_d + u_k - eta``.)
-
-How eta enters the error bounds (RIGOROUS)
+1. The identity (RIGOROUS, exact algebra)
 ------------------------------------------
-Per joint, ``z = (e, ed dt)`` obeys ``z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1)(w - eta) ds``, so
-an output ``c^T z_k`` (``c`` = ``(1, 0)``: e, ``(0, 1)``: ed dt, ``(x^2, 2x)``: u dt^2) is a sum of
-``int_0^1 k_m(s) (w - eta)(t_{k-1-m} + s dt) ds`` with ``k_m(s) = c^T Phi^m (1 - s, 1)``
-(:func:`deformopt.feasibility.held_loop_rows`).  With the *envelope* ``|eta_i(t_p + s dt)| <= s
-rho_{p,i}`` (both A and B vanish at ``s = 0`` and are bounded linearly in ``s`` below):
+Between samples the reference is the C2 quintic Hermite through the samples ``(q, qd, qdd)(t_p)``
+(what :func:`deformopt.simulate.simulate` runs).  Any C1 interpolant through the samples with
+``qdd(t_p+) = a_p`` would do: only the sampled state enters the torque.  ``D(x_p, tau_p) = a_p + u_p``, so
 
-    |c^T z_k| <= L1(c) delta + sum_m W_m(c) rho_{k-1-m},   W_m(c) = int_0^1 |k_m(s)| s ds     (3)
+    edd(s) = -u_p - w(s) + eta(s),   eta(s) = [qdd_d(s) - a_p] - [D(x(s), tau_p) - D(x_p, tau_p)].
 
-(periods before the start: the holding phase's ``rho_hold``; beyond the series' truncation at
-``60 / x`` terms, its tail bound, the one of ``disturbance._sampled_norms``).  The checker's bounds
-are ``L1_chk(c) (delta + eta_bar)`` with ``L1_chk >= L1 >= L1_trunc`` (the truncated sum), so
+``tau_d = ID(x_d, qdd_d)`` along the interpolant and ``D`` affine in ``tau`` give exactly
+``D(x_d(s), tau_d(t_p)) = qdd_d(s) - M(q_d(s))^-1 (tau_d(s) - tau_d(t_p))``, hence ``eta = A + B``,
 
-    eta_bar_i = max over c in {e, ed, u} and k of [sum_m W_m(c) rho_{k-1-m}] / L1_trunc(c)        (4)
+    A(s) = M(q_d(s))^-1 (tau_d(s) - tau_d(t_p)),
+    B(s) = int_{t_p}^{s} [Psi(P1(r)) - Psi(P2(r))] dr,   Psi = (dD/dx) xdot = -M^-1 [(d_v M) D + d_v N],
 
-makes the checker's error bounds, computed with ``delta + eta_bar``, cover the sampled loop with
-``eta``: the verdict stays a proof with ``delta`` replaced by ``delta + eta_bar``.  The ``s``
-weight is worth 2x on smooth stretches (an eta that ramps up within each period acts like half
-its peak); the convolution makes an isolated jump (the library's acceleration jumps at knots,
-the start from rest) cost what one period's kernel weighs, not ``L1 x peak``.
+``P1 = (x_d, xdot_d, D1)``, ``D1 = D(x_d, tau_d(t_p)) = qdd_d - A``; ``P2 = (x, xdot, D2)``,
+``D2 = D(x, tau_p) = qdd_d + u_p - eta``.  A is the reference's torque change (the jerk and the
+plant's drift along the reference cancel in it); B is O(dt x tracking error).
 
-Bounding A (RIGOROUS given the constants below)
-----------------------------------------------
-Write ``tau_d(s) - tau_d(t_p) = s Dtau_p + r(s)``, ``Dtau_p = tau_d(t_{p+1}) - tau_d(t_p)`` from the
-inverse dynamics *at the samples* (exact), ``|r_j(s)| <= s (1 - s) dt^2 T2_{p,j} / 2`` (the linear
-interpolation remainder, ``T2 >= sup |d^2 tau_d / dt^2|`` over the period), and
-``|M^-1_ij(q_d(s)) - M^-1_ij(q_p)| <= dt minv^2 ||M'||_F``.  Then
+2. From a per-period envelope to eta_bar (RIGOROUS)
+---------------------------------------------------
+Per joint, ``z = (e, ed dt)`` obeys ``z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1)(w - eta) ds``
+(:mod:`deformopt.feasibility.disturbance`).  An output ``c^T z_k`` (``c`` = ``(1, 0)``: e; ``(0, 1)``:
+ed dt; ``(x^2, 2x)``: u dt^2) is ``-dt^2 sum_m int k_m(s) (w - eta)(t_{k-1-m} + s dt) ds`` with the
+kernel ``k_m(s) = c^T Phi^m (1 - s, 1)`` (:func:`~deformopt.feasibility.held_loop_rows`), linear in
+``s``.  With a per-period envelope ``|eta_i(t_p + s dt)| <= s rho_s[p] + rho_1[p]`` (a slope or a
+flat bound per period, sections 3-4):
 
-    |A_i(s)| <= s [ |(M^-1(q_p) Dtau_p)_i| + dt minv^2 ||M'||_F ||Dtau_p||_1 + minv dt^2 ||T2_p||_2 / 2 ].
+    |c^T z_k| / dt^2 <= L1(c) delta + sum_m [Ws_m rho_s[k-1-m] + W1_m rho_1[k-1-m]],
+    Ws_m = int |k_m| s ds,  W1_m = int |k_m| ds  (exact: |linear| integrals),
 
-``T2`` comes from the product rule on ``tau = M(q) qdd + Gamma(q)[qd, qd] + g(q) + f qd`` with the
-per-period sups of the quintic's derivatives 1..4 (Bezier control-point bounds, exact hulls) and
-torus sups of ``M``, the Christoffel symbols ``Gamma`` and ``g`` and of their first and second
-angle derivatives.  Those are *exact*: every entry is a trigonometric polynomial of degree <= 1
-in each joint angle (checked here on random points, as ``feasibility.constants`` checks it), so
-its Fourier coefficients ``c_alpha``, ``alpha in {-1, 0, 1}^n``, are the DFT of a 3^n grid and
-``sup |d^beta f| <= sum_alpha |c_alpha| prod |alpha_l|^beta_l``.  ``minv`` is
-``RobotConstants.minv`` (proven ``sup ||M^-1||_2``).  The leading term is the exact sampled value;
-the remainders are ``O(dt^2)`` with crude (torus-wide) constants.
+periods before the start carrying the holding phase's flat ``rho_hold``, and beyond the series'
+truncation at ``60 / x`` terms its tail bound (that of ``disturbance._sampled_norms``) times
+``max rho``.  The checker's bounds are ``L1_chk(c) (delta + eta_bar)`` with
+``L1_chk >= L1 >= L1_trunc = sum_{m < Mt} W1_m``, so
 
-Bounding B (RIGOROUS, crude constants, O(dt x tracking error))
--------------------------------------------------------------
-``|B_i(s)| <= ||B(s)||_2 <= s dt sup_r ||Psi(P1) - Psi(P2)||_2`` and
-``Psi1 - Psi2 = -M1^-1 (K1 - K2) - (M1^-1 - M2^-1) K2`` with ``K = (d_v M) D + d_v N`` multilinear in
-``(f(q), qd, v_q = qd, v_qd = qdd, D)``: each product's difference is bounded by telescoping
-(sum over factors of its change times the other factors' magnitudes; a ``q``-coefficient changes by
-at most its torus derivative sum times ``|e|``).  Changes: ``|e| <= E + dt ED`` (within the period),
-``|ed| <= ED`` (the sampled loop's velocity error peaks at the samples, method.md 6.1), the
-acceleration difference ``|edd| <= U + delta + eta``, ``|D1 - D2| <= |A| + U + eta``; magnitudes:
-the reference's per-period sups plus these.  ``(E, ED, U)`` are the checker's sampled-loop bounds
-(:func:`deformopt.feasibility.error_bounds`) at ``delta + eta_bar`` -- hence a fixed point.
+    eta_bar_i = max over c in {e, ed, u} and samples k of the sum above / L1_trunc(c)
 
-The fixed point (RIGOROUS by a bootstrap)
------------------------------------------
-``rho = F(rho)`` with ``F`` monotone and affine-like with slope ``O(dt x gradients)``; iterate from
-``rho = A``-part; it converges geometrically (the printed contraction is the largest observed
-ratio of successive changes).  Soundness needs a post-fixed point ``F(rho*) <= rho*``: the result is
-inflated by ``1e-6`` relative and that inequality is checked.  Then, as long as ``|eta| <= s rho*``
-has held on all earlier periods, the errors obey the checker's bounds at ``delta + eta_bar``, so
-``|eta| <= s F(rho*) <= s rho*`` on the next one (induction over periods: every quantity on a period
-depends on the state at its start and the disturbance, whose bounds are the induction hypothesis).
+makes every error bound of the checker (``e``, ``ed``, ``u``) cover the sampled loop with eta.
+Why it is tight: the ``s`` weight halves a ramp (what A is on smooth stretches); the convolution
+charges an isolated large period (the library's acceleration jumps at its knots, the start from
+rest) by its one-period kernel weight (about ``2 omega dt / 1.27`` of it for ``u``), not ``L1 x peak``.
+The choice slope/flat per period is free (either is a valid bound): the smaller kernel weight.
+
+3. Bounding A (RIGOROUS given exact constants; leading terms exact at the samples)
+---------------------------------------------------------------------------------
+* Torus constants, exact: every entry of ``M``, ``Gamma`` (Christoffel symbols) and ``g`` is a
+  trigonometric polynomial of degree <= 1 in each angle (checked on random points against the
+  robot's casadi functions), so its Fourier coefficients are the DFT of a ``3^n`` grid and
+  ``sup |d^beta f| <= sum_alpha |c_alpha| prod |alpha_l|^beta_l`` (``M1``, ``M2``, ... below); the
+  series also evaluates ``M``, ``Gamma``, ``g`` and their derivatives exactly at any point
+  (:func:`fourier_values`, numpy).
+* Per-period sups ``V, A, J, S`` of the quintic's derivatives 1..4 per joint: Bezier control-point
+  bounds (convex hull, exact).  ``T2 >= sup |tau_d''|`` by the product rule on
+  ``M qdd + Gamma[qd, qd] + g + visc qd`` with those sups and the torus constants.
+* ``N >= |M^-1(q_d(s))|`` elementwise on the period: ``|d/dt M^-1| = |M^-1 M' M^-1| <= N Mdb N``
+  (``Mdb = sum_l M1[., ., l] V_l``), so any ``N >= max_m |M^-1(q_m)| + h N Mdb N`` works, ``q_m``
+  exact values at points within ``h`` of every point of the period; found by iteration and checked.
+  ``Dm = N Mdb N`` bounds ``|d/dt M^-1|``.
+* Slope, every period: ``tau_d(s) - tau_d(t_p) = s Dtau_p + r(s)``, ``Dtau_p`` exact (inverse dynamics
+  at the samples), ``|r| <= s (1 - s) dt^2 T2 / 2``, and ``M^-1(s) = M^-1(q_p) + O(s dt Dm)``:
+  ``|A_i(s)| / s <= |(M^-1(q_p) Dtau_p)_i| + dt (Dm |Dtau_p|)_i + (N dt^2 T2 / 2)_i``.
+  Flat: ``(N (|Dtau_p| + dt^2 T2 / 8))_i``.
+* Where that remainder exceeds a tenth of ``|Dtau_p|`` (knots; most periods at 100 Hz),
+  ``tau_d`` and ``A`` are evaluated exactly at ``S`` points ``s_m = m / S``; between them
+  ``A(s) = M^-1(s)[(1 - l) g_m + l g_{m+1} + r]`` with ``|r| <= dt^2 T2 / (8 S^2)`` and
+  ``|M^-1(s) g_m| <= |A_m| + (dt / S) Dm |g_m| =: X_m``; ``|A| / s`` is below a linear-fractional
+  function on each part, maximal at an end: slope ``max_m X_m / s_m + N dt^2 T2 / (2 S)``, flat
+  ``max_m X_m + N dt^2 T2 / (8 S^2)`` (and the unsigned variants with ``N |g_m|``; the smaller is kept).
+
+4. Bounding B (RIGOROUS; exact local values, crude second-order terms)
+----------------------------------------------------------------------
+``|B_i(s)| <= s dt sup_r |Psi1_i - Psi2_i|``.  ``Psi = -sum_f h_f(q) prod(factors)`` with
+``h_f = M^-1 f`` for the coefficient functions of ``K = (d_v M) D + d_v N``: ``d_l M_ij`` (factors
+``v_l, D_j``), ``d_l Gamma_ijk`` (``qd_j, qd_k, v_l``), ``d_l g_i`` (``v_l``),
+``Gamma_ijk + Gamma_ikj`` (``a_j, qd_k``: the ``qd``-derivative of the Coriolis term along the
+acceleration), ``visc_j`` (``a_j``).  Each product's difference between P1 and P2 is bounded by
+telescoping: the sum over factors of the factor's change times the other factors' magnitudes, plus
+the coefficient's change.  ``h_f`` and its gradient ``h'_m = -M^-1 (d_m M) h + M^-1 d_m f`` are
+exact at the midpoints of ``S_B`` parts of the period (the ``Gamma`` gradient by norms: a small
+term); around them, over the reach ``r = V dt / (2 S_B) + E``, ``|h - h(q_m)| <= |h'| r + H[r, r] / 2``
+with ``H`` a norm bound of ``(M^-1 f)''`` from ``||M^-1|| <= ||N||_2`` and the torus sums.  Changes
+and magnitudes: ``|e| <= E + dt ED`` within the period, ``|ed| <= ED`` (the sampled loop's
+velocity error peaks at the samples, method.md 6.1), ``|edd| <= U + delta + |eta|``,
+``|D1 - D2| <= |A| + U + |eta|``; the speeds and accelerations are the reference's per-period sups
+plus these.  ``(E, ED, U)`` are the checker's sampled-loop bounds
+(:func:`deformopt.feasibility.error_bounds`) at ``delta + eta_bar``: a fixed point.
+
+5. The fixed point (RIGOROUS by induction over periods)
+-------------------------------------------------------
+``rho = F(rho)``, ``F`` monotone; iterated from the A part (B = 0), it converges geometrically
+(observed contraction 5e-4 to 1e-2 at 1 kHz, up to about 0.2 on the planar arm at 100 Hz).  Soundness
+needs a post-fixed point ``F(rho*) <= rho*``: ``rho`` is inflated (``1e-6`` relative plus ``1e-6`` of
+its largest value) and the inequality checked; if it fails (no fixed point: a period too long for
+the motion) the result is ``inf``.  Then: if the envelope held on all earlier periods, the errors
+obey the checker's bounds at ``delta + eta_bar`` at the period's start (section 2), so
+``|eta| <= F(rho*) <= rho*`` on the period (sections 3-4: every quantity on a period depends on the
+state at its start, the held torque and the disturbance).
 
 Not rigorous / not covered
 --------------------------
-* Floating-point rounding is not tracked (relative 1e-9 margins would cover it; not added).
+* Floating-point rounding is not tracked (margins of 1e-9 relative in the convolution only).
+* The FFT convolution is exact up to rounding (not interval arithmetic).
 * ``paper`` mode; a controller model other than the plant's; a gain switch at the start (the
-  holding phase uses the result's gains); Coulomb friction (a held compensation misses a sign
-  change: a jump term, bounded as the old prototype did, not done here).
-* The intersample velocity-error bound ``ED`` relies on method.md 6.1's convexity argument.
+  holding phase uses the result's gains); Coulomb friction (a held compensation misses a sign change:
+  a jump term, as the old prototype had); delays.
+* ``ED`` between samples relies on method.md 6.1's convexity argument.
+
+Checked in ``prototypes/test_intersample2.py``: along finely integrated closed-loop motion under
+the worst-case and random bang-bang disturbances, ``|eta|`` stays below the envelope on every
+period (up to 0.93-0.996 of it: the envelope is nearly exact per period), and the closed loop's
+``u``, ``e`` stay below the checker's bounds at ``delta + eta_bar``.
 """
 
 from __future__ import annotations
@@ -347,6 +372,11 @@ class IntersampleBound:
     seconds: float
 
 
+def _ein(subscripts, *ops):
+    """np.einsum: a greedy contraction order for three or more operands (two: the plain loop)."""
+    return np.einsum(subscripts, *ops, optimize="greedy" if len(ops) > 2 else False)
+
+
 def _prod_diff(coef0, coef_d, factors):
     """Bound of |prod(first) - prod(second)| for a term coef(q) * prod(factors): coef sup ``coef0``,
     its change ``coef_d``; factors as (mag, change) pairs (broadcast arrays)."""
@@ -386,7 +416,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     # --- T2 >= sup |tau_d''| per period (product rule, torus sums)
     F1 = lambda s1: np.einsum("...l,pl->p...", s1, V)  # noqa: E731  (bound of d/dt of a q-coefficient)
     F2 = lambda s1, s2: np.einsum("...lm,pl,pm->p...", s2, V, V, optimize=True) + np.einsum("...l,pl->p...", s1, Aa)  # noqa: E731
-    ein = lambda sub, *ops: np.einsum(sub, *ops, optimize=True)  # noqa: E731
+    ein = _ein
     T2 = ein("pjk,pk->pj", F2(sums.M1, sums.M2), Aa) + 2 * ein("pjk,pk->pj", F1(sums.M1), J) + ein("jk,pk->pj", sums.M0, S)
     T2 += (ein("pjkl,pk,pl->pj", F2(sums.G1, sums.G2), V, V)
            + 2 * ein("pjkl,pk,pl->pj", F1(sums.G1), Aa, V) + 2 * ein("pjkl,pk,pl->pj", F1(sums.G1), V, Aa)
