@@ -36,11 +36,13 @@ Per joint, ``z = (e, ed dt)`` obeys ``z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1
 (:mod:`deformopt.feasibility.disturbance`).  An output ``c^T z_k`` (``c`` = ``(1, 0)``: e; ``(0, 1)``:
 ed dt; ``(x^2, 2x)``: u dt^2) is ``-dt^2 sum_m int k_m(s) (w - eta)(t_{k-1-m} + s dt) ds`` with the
 kernel ``k_m(s) = c^T Phi^m (1 - s, 1)`` (:func:`~deformopt.feasibility.held_loop_rows`), linear in
-``s``.  With a per-period envelope ``|eta_i(t_p + s dt)| <= s rho_s[p] + rho_1[p]`` (a slope or a
-flat bound per period, sections 3-4):
+``s``.  Each period carries one of three bounds (sections 3-4), charged with its own exact weight:
 
-    |c^T z_k| / dt^2 <= L1(c) delta + sum_m [Ws_m rho_s[k-1-m] + W1_m rho_1[k-1-m]],
-    Ws_m = int |k_m| s ds,  W1_m = int |k_m| ds  (exact: |linear| integrals),
+    |eta_i(t_p + s dt)| <= s rho_s[p]    ->  Ws_m = int |k_m| s ds
+    |eta_i(t_p + s dt)| <= rho_1[p]      ->  W1_m = int |k_m| ds
+    int_0^1 |eta_i| ds  <= rho_m[p]      ->  Wi_m = max_s |k_m(s)|   (int |k eta| <= max|k| int |eta|)
+
+    |c^T z_k| / dt^2 <= L1(c) delta + sum_m [Ws_m rho_s + W1_m rho_1 + Wi_m rho_m][k-1-m],
 
 periods before the start carrying the holding phase's flat ``rho_hold``, and beyond the series'
 truncation at ``60 / x`` terms its tail bound (that of ``disturbance._sampled_norms``) times
@@ -52,8 +54,10 @@ truncation at ``60 / x`` terms its tail bound (that of ``disturbance._sampled_no
 makes every error bound of the checker (``e``, ``ed``, ``u``) cover the sampled loop with eta.
 Why it is tight: the ``s`` weight halves a ramp (what A is on smooth stretches); the convolution
 charges an isolated large period (the library's acceleration jumps at its knots, the start from
-rest) by its one-period kernel weight (about ``2 omega dt / 1.27`` of it for ``u``), not ``L1 x peak``.
-The choice slope/flat per period is free (either is a valid bound): the smaller kernel weight.
+rest) by its one-period kernel weight (about ``2 omega dt / 1.27`` of it for ``u``), not ``L1 x peak``,
+and the mean bound charges such a period by the mean of |eta| over it (a jump inside the period is
+charged for the part of the period after it).  The choice per period is free (each is a valid
+bound): the one with the smallest total ``u`` weight.
 
 3. Bounding A (RIGOROUS given exact constants; leading terms exact at the samples)
 ---------------------------------------------------------------------------------
@@ -79,11 +83,13 @@ The choice slope/flat per period is free (either is a valid bound): the smaller 
   ``A(s) = M^-1(s)[(1 - l) g_m + l g_{m+1} + r]`` with ``|r| <= dt^2 T2 / (8 S^2)`` and
   ``|M^-1(s) g_m| <= |A_m| + (dt / S) Dm |g_m| =: X_m``; ``|A| / s`` is below a linear-fractional
   function on each part, maximal at an end: slope ``max_m X_m / s_m + N dt^2 T2 / (2 S)``, flat
-  ``max_m X_m + N dt^2 T2 / (8 S^2)`` (and the unsigned variants with ``N |g_m|``; the smaller is kept).
+  ``max_m X_m + N dt^2 T2 / (8 S^2)``, mean ``(1/S) sum_m (X_m + X_{m+1}) / 2 + N dt^2 T2 / (8 S^2)``
+  (``X_0 = 0``; and the unsigned variants with ``N |g_m|``; the smaller is kept).  Elsewhere the
+  mean bound is the slope's ``a / 2``.
 
 4. Bounding B (RIGOROUS; exact local values, crude second-order terms)
 ----------------------------------------------------------------------
-``|B_i(s)| <= s dt sup_r |Psi1_i - Psi2_i|``.  ``Psi = -sum_f h_f(q) prod(factors)`` with
+``|B_i(s)| <= s dt sup_r |Psi1_i - Psi2_i| =: s beta`` (slope ``beta``, flat ``beta``, mean ``beta / 2``).  ``Psi = -sum_f h_f(q) prod(factors)`` with
 ``h_f = M^-1 f`` for the coefficient functions of ``K = (d_v M) D + d_v N``: ``d_l M_ij`` (factors
 ``v_l, D_j``), ``d_l Gamma_ijk`` (``qd_j, qd_k, v_l``), ``d_l g_i`` (``v_l``),
 ``Gamma_ijk + Gamma_ikj`` (``a_j, qd_k``: the ``qd``-derivative of the Coriolis term along the
@@ -121,8 +127,9 @@ Not rigorous / not covered
 
 Checked in ``prototypes/test_intersample2.py``: along finely integrated closed-loop motion under
 the worst-case and random bang-bang disturbances, ``|eta|`` stays below the envelope on every
-period (up to 0.93-0.996 of it: the envelope is nearly exact per period), and the closed loop's
-``u``, ``e`` stay below the checker's bounds at ``delta + eta_bar``.
+period (up to 0.93-0.996 of it: the envelope is nearly exact per period), so does
+``int |eta| ds`` below the mean bound, and the closed loop's ``u``, ``e`` stay below the checker's
+bounds at ``delta + eta_bar``.
 """
 
 from __future__ import annotations
@@ -317,27 +324,29 @@ def _kernel_weights(x: float):
     l1 = 0.5 * (tr + x**1.5 * math.sqrt(2.0 + 0.25 * x))
     phi_inf = max(abs(1.0 - 0.5 * x * x) + abs(1.0 - x), x * x + abs(1.0 - 2.0 * x))
     geo = (mt * l1 ** (mt - 2) * (1.0 - l1) + l1 ** (mt - 1)) / (1.0 - l1) ** 2
-    Ws, W1, L1, tail = np.empty((3, mt)), np.empty((3, mt)), np.empty(3), np.empty(3)
+    Ws, W1, Wi, L1, tail = np.empty((3, mt)), np.empty((3, mt)), np.empty((3, mt)), np.empty(3), np.empty(3)
     for j, c in enumerate(((1.0, 0.0), (0.0, 1.0), (x * x, 2.0 * x))):
         a, b = held_loop_rows(np.array(c), np.float64(x), m)
         # k_m(s) = a (1 - s) + b = (a + b) - a s
         Ws[j] = _abs_lin(a + b, -a, True)
         W1[j] = _abs_lin(a + b, -a, False)
+        Wi[j] = np.maximum(np.abs(a + b), np.abs(b))  # max_s |k_m(s)| (linear in s)
         L1[j] = float(np.sum(W1[j]))
         tail[j] = (abs(c[0]) + abs(c[1])) * (phi_inf + det) * geo
-    return Ws, W1, L1, tail
+    return Ws, W1, Wi, L1, tail
 
 
-def _equivalent(rho_s, rho_1, rho_hold, Ws, W1, L1, tail):
-    """eta_bar of one joint.  Period p has the envelope |eta(t_p + s dt)| <= s rho_s[p] + rho_1[p]
-    (one of the two is zero: a slope or a flat bound); before the start rho_hold (flat).
-    Returns max over outputs c and samples k of the bound (3) over L1_trunc(c)."""
+def _equivalent(rho_s, rho_1, rho_m, rho_hold, Ws, W1, Wi, L1, tail):
+    """eta_bar of one joint.  Period p has one of three bounds: |eta(t_p + s dt)| <= s rho_s[p]
+    (weight Ws), <= rho_1[p] (weight W1), or int_0^1 |eta| ds <= rho_m[p] (weight Wi = max_s |k_m|);
+    the other two are zero.  Before the start rho_hold (flat).  Returns max over outputs c and
+    samples k of the bound over L1_trunc(c)."""
     P = rho_s.size
     best = 0.0
-    top = max(float(np.max(rho_s + rho_1, initial=0.0)), rho_hold)
+    top = max(float(np.max(np.maximum(rho_s, rho_1), initial=0.0)), float(np.max(rho_m, initial=0.0)), rho_hold)
     k = np.arange(P + 1)
     for j in range(3):
-        conv = (fftconvolve(rho_s, Ws[j])[:P] + fftconvolve(rho_1, W1[j])[:P]) if P else np.zeros(0)
+        conv = (fftconvolve(rho_s, Ws[j])[:P] + fftconvolve(rho_1, W1[j])[:P] + fftconvolve(rho_m, Wi[j])[:P]) if P else np.zeros(0)
         cum = np.concatenate([[0.0], np.cumsum(W1[j])])  # holding periods: lags m >= k
         hold = rho_hold * (cum[-1] - cum[np.minimum(k, W1[j].size)])
         total = np.concatenate([[0.0], np.maximum(conv, 0.0)]) * (1 + 1e-9) + hold + tail[j] * top
@@ -355,6 +364,7 @@ class IntersampleBound:
     share_a : (dof,) -- the A part's share of ``sum_p rho_p``.
     eta_a : (dof,) -- eta_bar of the A part alone (B = 0: what an undisturbed, error-free run has).
     slope, flat : (P, dof) -- the proven per-period envelope |eta_i(t_p + s dt)| <= s slope + flat.
+    mean : (P, dof) -- proven bound of int_0^1 |eta_i(t_p + s dt)| ds.
     iterations, contraction : the fixed point's iteration count and observed contraction factor.
     post_fixed : whether ``F(rho*) <= rho*`` was verified.
     seconds : wall time of the computation (the torus sums excluded, they are per robot).
@@ -366,6 +376,7 @@ class IntersampleBound:
     eta_a: np.ndarray
     slope: np.ndarray
     flat: np.ndarray
+    mean: np.ndarray
     iterations: int
     contraction: float
     post_fixed: bool
@@ -448,6 +459,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     a_slope = (np.abs(ein("pij,pj->pi", Mi, dtau)) + dt * ein("pij,pj->pi", Dm, lead)
                + ein("pij,pj->pi", mbar, dt * dt * T2 / 2))
     a_flat = ein("pij,pj->pi", mbar, lead + dt * dt * T2 / 8)
+    a_mean = a_slope / 2  # int_0^1 s a ds
     need = np.flatnonzero(np.any(dt * dt * T2 / 2 > 0.1 * np.maximum(lead, 1e-12), axis=1)) if sub > 1 else np.zeros(0, int)
     if need.size:
         sm = np.arange(1, sub) / sub
@@ -474,8 +486,14 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         ga = np.abs(gs)
         slope = np.minimum(slope, np.einsum("pij,pj->pi", N[need], (ga / sp[None, :, None]).max(axis=1) + dt * dt * T2[need] / (2 * sub)))
         flat = np.minimum(flat, np.einsum("pij,pj->pi", N[need], ga.max(axis=1) + dt * dt * T2[need] / (8 * sub * sub)))
+        # mean over the period of the piecewise-linear bound ((X_j + X_{j+1}) / 2 per part, X_0 = 0) plus the remainder
+        Xz = np.concatenate([np.zeros_like(X[:, :1]), X], axis=1)
+        mean = 0.5 * (Xz[:, 1:] + Xz[:, :-1]).mean(axis=1) + rem / (8 * sub * sub)
+        gz = np.concatenate([np.zeros_like(ga[:, :1]), ga], axis=1)
+        mean = np.minimum(mean, np.einsum("pij,pj->pi", N[need], 0.5 * (gz[:, 1:] + gz[:, :-1]).mean(axis=1) + dt * dt * T2[need] / (8 * sub * sub)))
         a_slope[need] = np.minimum(a_slope[need], slope)
         a_flat[need] = np.minimum(a_flat[need], flat)
+        a_mean[need] = np.minimum(np.minimum(a_mean[need], mean), a_slope[need] / 2)
     a_sup = np.minimum(a_slope, a_flat)  # sup |A_i| on the period
     # --- B: Psi = -M^-1 K = -sum_f h_f(q) prod(factors), h_f = M^-1 f for the coefficient
     #     functions f of K: d_l M_ij (factors v_l, D_j), d_l Gamma_ijk (qd_j, qd_k, v_l),
@@ -558,31 +576,33 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     kern = [_kernel_weights(float(np.sqrt(kp[i]) * dt)) for i in range(n)]
     # per period and joint, the envelope (slope or flat) with the smaller total kernel weight
     # (a choice only: either one is a valid bound)
-    kappa = np.array([min(k[0][j].sum() / k[1][j].sum() for j in range(3)) for k in kern])
-    use_flat = a_flat < kappa * a_slope
+    w_u = np.array([[k[0][2].sum(), k[1][2].sum(), k[2][2].sum()] for k in kern])  # (n, 3): slope, flat, mean weights of u
+    kind = np.argmin(np.stack([a_slope * w_u[:, 0], a_flat * w_u[:, 1], a_mean * w_u[:, 2]]), axis=0)  # (P, n)
 
     def envelope(bb):
-        """(slope part, flat part, sup) per period and joint from the B bound bb (P, n)."""
-        rs_ = np.where(use_flat, 0.0, a_slope + bb)
-        r1_ = np.where(use_flat, a_flat + bb, 0.0)
-        return rs_, r1_, np.where(use_flat, r1_, rs_)
+        """(slope, flat, mean) sequences for the convolution and the pointwise sup bound, from the B bound bb (P, n)."""
+        return (np.where(kind == 0, a_slope + bb, 0.0), np.where(kind == 1, a_flat + bb, 0.0), np.where(kind == 2, a_mean + bb / 2, 0.0),
+                np.minimum(a_slope, a_flat) + bb)
 
-    def equiv(rs_, r1_, hold):
-        return np.array([_equivalent(rs_[:, i], r1_[:, i], hold[i], *kern[i]) for i in range(n)])
+    def equiv(env, hold):
+        rs_, r1_, rm_, _ = env
+        return np.array([_equivalent(rs_[:, i], r1_[:, i], rm_[:, i], hold[i], *kern[i]) for i in range(n)])
 
-    rs_, r1_, rho = envelope(np.zeros((P, n)))
+    env = envelope(np.zeros((P, n)))
+    rho = env[3]
     rho_hold = np.zeros(n)
-    eta_eq = equiv(rs_, r1_, rho_hold)
+    eta_eq = equiv(env, rho_hold)
     eta_a = eta_eq.copy()  # the A part alone (what an undisturbed, error-free run has)
     changes = []
     diverged = False
     for it in range(iterations):
-        rs_, r1_, new_rho = envelope(beta(eta_eq, rho))
+        env = envelope(beta(eta_eq, rho))
+        new_rho = env[3]
         new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
         if not (np.all(np.isfinite(new_rho)) and float(new_rho.max()) < 1e6):
             diverged = True
             break
-        new_eq = equiv(rs_, r1_, new_hold)
+        new_eq = equiv(env, new_hold)
         ch = float(np.max(np.abs(new_eq - eta_eq)))
         changes.append(ch)
         rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
@@ -593,16 +613,18 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     ok = False
     if not diverged:
         pad = 1e-6 * max(float(rho.max()), float(rho_hold.max()), 1e-12)
-        b_s = (rho - np.where(use_flat, a_flat, a_slope)) * (1 + 1e-6) + pad  # the B part of the envelope, inflated
+        b_s = (rho - np.minimum(a_slope, a_flat)) * (1 + 1e-6) + pad  # the B part of the envelope, inflated
         hold_s = rho_hold * (1 + 1e-6) + pad
-        rs_, r1_, rho_s = envelope(b_s)
-        eq_s = equiv(rs_, r1_, hold_s)
-        ok = bool(np.all(beta(eq_s, rho_s) <= b_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s))
-    share = np.where(use_flat, a_flat, a_slope).sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
+        env_s = envelope(b_s)
+        eq_s = equiv(env_s, hold_s)
+        ok = bool(np.all(beta(eq_s, env_s[3]) <= b_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s))
+    share = np.minimum(a_slope, a_flat).sum(axis=0) / np.maximum(rho.sum(axis=0), 1e-300)
     if ok:
-        sl_, fl_, _ = envelope(b_s)
+        sl_ = np.where(kind == 0, a_slope + b_s, 0.0)
+        fl_ = np.where(kind == 0, 0.0, a_flat + b_s)
+        mn_ = np.minimum(a_mean + b_s / 2, (a_slope + b_s) / 2)
     else:
-        sl_, fl_ = np.full((P, n), np.inf), np.full((P, n), np.inf)
-    return IntersampleBound(eta_bar=eq_s if ok else np.full(n, np.inf), sup_eta=(rho_s if ok else rho).max(axis=0), share_a=share, eta_a=eta_a,
-                            slope=sl_, flat=fl_,
+        sl_ = fl_ = mn_ = np.full((P, n), np.inf)
+    return IntersampleBound(eta_bar=eq_s if ok else np.full(n, np.inf), sup_eta=(env_s[3] if ok else rho).max(axis=0), share_a=share, eta_a=eta_a,
+                            slope=sl_, flat=fl_, mean=mn_,
                             iterations=it + 1, contraction=contraction, post_fixed=ok, seconds=time.perf_counter() - t0)

@@ -78,7 +78,7 @@ def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate):
     assert results
     sums = torus_sums(rt.robot, rt.constants.minv)
     rng = np.random.default_rng(0)
-    worst_fill = 0.0
+    worst_fill = worst_mean = 0.0
     for r in results:
         b = intersample_bound(r, sums)
         assert b.post_fixed and np.all(np.isfinite(b.eta_bar))
@@ -92,10 +92,14 @@ def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate):
             eta = _eta_inside(r, sums, log, log.w)
             assert np.all(eta <= env * (1 + 1e-9) + 1e-9), f"envelope exceeded: max ratio {np.max(eta / env):.3f}"
             worst_fill = max(worst_fill, float(np.max(eta / env)))
+            # the mean bound: int_0^1 |eta| ds by the trapezoid rule on the 24 points (eta(0) = 0)
+            integral = (eta.sum(axis=1) - 0.5 * eta[:, -1]) / 24
+            assert np.all(integral <= b.mean * (1 + 1e-3) + 1e-9), f"mean bound exceeded: max ratio {np.max(integral / b.mean):.3f}"
+            worst_mean = max(worst_mean, float(np.max(integral / b.mean)))
             u = r.gains.kp * log.error + r.gains.kv * log.error_rate
             assert np.all(np.abs(u[: P + 1]) <= eb.u * (1 + 1e-9))
             assert np.all(np.abs(log.error[: P + 1]) <= eb.e * (1 + 1e-9))
-    print(f"{name} @ {rate:g} Hz: largest |eta| / envelope {worst_fill:.3f}")
+    print(f"{name} @ {rate:g} Hz: largest |eta| / envelope {worst_fill:.3f}, int |eta| / mean bound {worst_mean:.3f}")
 
 
 def test_fourier_series_reproduce_the_dynamics():
