@@ -545,31 +545,44 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         hpsup = hp + Hr[:, None]
         return hsup, ein("p...m,m->p...", hpsup, E)
 
+    cache = {"factor": 1.25}
+
+    def coefs_at(E, hold):
+        """The coefficient bounds of every key at an error cap >= E (monotone in E: valid for any
+        smaller E); recomputed at 1.25 E when E exceeds the cap."""
+        cap = cache.get(("cap", hold))
+        if cap is None or np.any(E > cap):
+            cap = cache["factor"] * E
+            rows = slice(0, 1) if hold else slice(None)
+            reach = (np.zeros((1, n)) if hold else V * dt / (2 * sub_b)) + cap
+            mloc = (mloc_p[:1] if hold else mloc_p) + minv**2 * float(np.dot(aM, cap))
+            cache[("cap", hold)] = cap
+            cache[hold] = {key: coef(key, reach, cap, mloc, rows) for key in hl}
+        return cache[hold]
+
     def beta(eta_eq, rho, hold=False):
         """(P, n) bound of sup_s |B_i| / s (dt included), or (1, n) at rest before the start."""
         eb = error_bounds(kp, kv, DisturbanceBound.linf(delta + eta_eq), rate_hz=result.rate_hz)
         E, ED, U = eb.e + dt * eb.ed, eb.ed, eb.u
-        rows = slice(0, 1) if hold else slice(None)
         vref = np.zeros((1, n)) if hold else V
         aref = np.zeros((1, n)) if hold else Aa
         aa = np.zeros((1, n)) if hold else a_sup
-        reach = (np.zeros((1, n)) if hold else V * dt / (2 * sub_b)) + E
-        mloc = (mloc_p[:1] if hold else mloc_p) + minv**2 * float(np.dot(aM, E))
+        cf = coefs_at(E, hold)
         d_edd = U + delta + rho  # |edd| (the acceleration difference)
         d_D = aa + U + rho  # |D1 - D2|
         vmag = vref + ED
         amag = aref + U + delta + rho
         Dmag = aref + np.maximum(aa, U + rho)
-        c0, cd = coef("M", reach, E, mloc, rows)  # (P, i, j, l)
+        c0, cd = cf["M"]  # (P, i, j, l)
         b = _prod_diff(c0, cd, [(vmag[:, None, None, :], ED[None, None, None, :]), (Dmag[:, None, :, None], d_D[:, None, :, None])]).sum(axis=(2, 3))
-        c0, cd = coef("G", reach, E, mloc, rows)  # (P, i, j, k, l)
+        c0, cd = cf["G"]  # (P, i, j, k, l)
         b += _prod_diff(c0, cd, [(vmag[:, None, :, None, None], ED[None, None, :, None, None]), (vmag[:, None, None, :, None], ED[None, None, None, :, None]),
                                  (vmag[:, None, None, None, :], ED[None, None, None, None, :])]).sum(axis=(2, 3, 4))
-        c0, cd = coef("g", reach, E, mloc, rows)  # (P, i, l)
+        c0, cd = cf["g"]  # (P, i, l)
         b += _prod_diff(c0, cd, [(vmag[:, None, :], ED[None, None, :])]).sum(axis=2)
-        c0, cd = coef("Gs", reach, E, mloc, rows)  # (P, i, j, k): factor a_j, qd_k
+        c0, cd = cf["Gs"]  # (P, i, j, k): factor a_j, qd_k
         b += _prod_diff(c0, cd, [(amag[:, None, :, None], d_edd[:, None, :, None]), (vmag[:, None, None, :], ED[None, None, None, :])]).sum(axis=(2, 3))
-        c0, cd = coef("v", reach, E, mloc, rows)  # (P, i, j): factor a_j
+        c0, cd = cf["v"]  # (P, i, j): factor a_j
         b += _prod_diff(c0, cd, [(amag[:, None, :], d_edd[:, None, :])]).sum(axis=2)
         return dt * b
 
@@ -595,20 +608,29 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     eta_a = eta_eq.copy()  # the A part alone (what an undisturbed, error-free run has)
     changes = []
     diverged = False
-    for it in range(iterations):
-        env = envelope(beta(eta_eq, rho))
-        new_rho = env[3]
-        new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
-        if not (np.all(np.isfinite(new_rho)) and float(new_rho.max()) < 1e6):
-            diverged = True
+    first = None
+    for phase in (1.25, 1.0 + 1e-3):  # a loose error cap first (few coefficient evaluations), then a tight one
+        if first is None and changes:
+            first = list(changes)
+        cache.clear()
+        cache["factor"] = phase
+        for it in range(iterations):
+            env = envelope(beta(eta_eq, rho))
+            new_rho = env[3]
+            new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
+            if not (np.all(np.isfinite(new_rho)) and float(new_rho.max()) < 1e6):
+                diverged = True
+                break
+            new_eq = equiv(env, new_hold)
+            ch = float(np.max(np.abs(new_eq - eta_eq)))
+            changes.append(ch)
+            rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
+            if ch <= 1e-9 * max(1e-3, float(np.max(eta_eq))):
+                break
+        if diverged:
             break
-        new_eq = equiv(env, new_hold)
-        ch = float(np.max(np.abs(new_eq - eta_eq)))
-        changes.append(ch)
-        rho, rho_hold, eta_eq = new_rho, new_hold, new_eq
-        if ch <= 1e-9 * max(1e-3, float(np.max(eta_eq))):
-            break
-    contraction = max((changes[i + 1] / changes[i] for i in range(len(changes) - 1) if changes[i] > 0), default=0.0)
+    c1 = first if first is not None else changes  # the observed contraction of the first phase
+    contraction = max((c1[i + 1] / c1[i] for i in range(len(c1) - 1) if c1[i] > 0), default=0.0)
     # Post-fixed point: inflate and verify F(rho*) <= rho* (the envelopes' B parts and the holding bound).
     ok = False
     if not diverged:
