@@ -413,6 +413,10 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
     delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), (n,)).copy()
     q, qd, qdd = result.q, result.qd, result.qdd
     P = q.shape[0] - 1
+    if np.max(np.abs(np.diff(result.t) - dt)) > 1e-9 * dt:
+        raise ValueError("the samples are not spaced by the control period")
+    if getattr(result.disturbance.mode, "value", result.disturbance.mode) != "linf":
+        raise ValueError("linf mode only")
     minv = sums.minv
     sub = int(subpoints)
     # --- reference: samples and per-period sups of the quintic's derivatives
@@ -554,7 +558,7 @@ def intersample_bound(result, sums: TorusSums, *, iterations: int = 60, subpoint
         if cap is None or np.any(E > cap):
             cap = cache["factor"] * E
             rows = slice(0, 1) if hold else slice(None)
-            reach = (np.zeros((1, n)) if hold else V * dt / (2 * sub_b)) + cap
+            reach = (V[:1] if hold else V) * dt / (2 * sub_b) + cap  # the held pose q_0 is within V_0 dt / (2 S_B) of the first point
             mloc = (mloc_p[:1] if hold else mloc_p) + minv**2 * float(np.dot(aM, cap))
             cache[("cap", hold)] = cap
             cache[hold] = {key: coef(key, reach, cap, mloc, rows) for key in hl}
