@@ -18,11 +18,12 @@ from intersample2 import _inverse_dynamics, fourier_values, intersample_bound, t
 from deformopt.feasibility import DisturbanceBound, error_bounds  # noqa: E402
 from deformopt.models import load_robot  # noqa: E402
 from deformopt.retarget import Retargeter, RetargetSettings  # noqa: E402
-from deformopt.simulate import Disturbance, Reference  # noqa: E402
+from deformopt.simulate import Disturbance, Reference, intersample_disturbance  # noqa: E402
 
 
-def _results(name, rate, count):
-    rt = Retargeter(name, settings=RetargetSettings(rate_hz=rate, deadline=None))
+def _results(name, rate, count, kp=None):
+    gains = None if kp is None else (np.full(load_robot(name).dof, kp), np.full(load_robot(name).dof, 2.0 * np.sqrt(kp)))
+    rt = Retargeter(name, gains=gains, settings=RetargetSettings(rate_hz=rate, deadline=None))
     out = []
     for goal, gv in goal_grid(name, True)[::7]:
         r = rt(CASES[name]["start"], goal, goal_vel=gv)
@@ -72,9 +73,11 @@ def _disturbances(result, rng):
     return [worst, bang]
 
 
-@pytest.mark.parametrize("name, rate", [("planar3dof", 1000.0), ("planar3dof", 100.0), ("scara", 1000.0), ("scara", 100.0)])
-def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate):
-    rt, results = _results(name, rate, 2)
+@pytest.mark.parametrize("name, rate, kp", [("planar3dof", 1000.0, None), ("planar3dof", 100.0, None), ("scara", 1000.0, None), ("scara", 100.0, None),
+                                            ("scara", 1000.0, 2500.0), ("planar3dof", 100.0, 2500.0)])
+def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate, kp):
+    """Default gains, and kp at the largest the sampled proof allows (omega dt = 0.05 on the SCARA at 1 kHz, 0.5 on the planar arm at 100 Hz)."""
+    rt, results = _results(name, rate, 2, kp)
     assert results
     sums = torus_sums(rt.robot, rt.constants.minv)
     rng = np.random.default_rng(0)
@@ -99,7 +102,8 @@ def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate):
             u = r.gains.kp * log.error + r.gains.kv * log.error_rate
             assert np.all(np.abs(u[: P + 1]) <= eb.u * (1 + 1e-9))
             assert np.all(np.abs(log.error[: P + 1]) <= eb.e * (1 + 1e-9))
-    print(f"{name} @ {rate:g} Hz: largest |eta| / envelope {worst_fill:.3f}, int |eta| / mean bound {worst_mean:.3f}")
+    meas = [float(np.max(intersample_bound(r, sums).eta_bar / np.maximum(intersample_disturbance(r), 1e-12))) for r in results]
+    print(f"{name} @ {rate:g} Hz, kp {kp}: largest |eta| / envelope {worst_fill:.3f}, int |eta| / mean bound {worst_mean:.3f}, eta_bar / measured {np.round(meas, 2)}")
 
 
 def test_fourier_series_reproduce_the_dynamics():
