@@ -213,6 +213,7 @@ from .constants import RobotConstants, compute_constants, LIBRARY_REGION_MARGIN
 from .bound import TERMS
 from .report import FeasibilityStatus, FeasibilityReport, interval_maxima
 from .checker import joint_limit_thresholds, FeasibilityChecker, check_feasibility
+from .intersample import IntersampleBound, intersample_bound, CertificateStatus, SampledCertificate, certify_sampled
 
 __all__ = [
     "TERMS",
@@ -234,4 +235,9 @@ __all__ = [
     "check_feasibility",
     "interval_maxima",
     "LIBRARY_REGION_MARGIN",
+    "IntersampleBound",
+    "intersample_bound",
+    "CertificateStatus",
+    "SampledCertificate",
+    "certify_sampled",
 ]

@@ -1,0 +1,494 @@
+"""A proven bound of the sampled controller's intersample effect, and the certificate built on it.
+
+The checker's sampled-data proof (:mod:`deformopt.feasibility`, "Sampled-data controller")
+treats ``edd = -u_p - w`` inside a control period.  The true loop has an extra term ``eta``: the
+controller holds ``qdd_d(t_p)`` and the torque of the sampled state while the reference and the
+plant move on.  :func:`intersample_bound` proves an amount ``eta_bar`` (per joint) such that the
+checker's proof holds for the zero-order-hold loop when it uses ``delta + eta_bar`` in place of
+``delta``; :func:`certify_sampled` re-checks an accepted motion at that disturbance bound.
+
+Scope: ``linf`` mode; the controller's model equal to the plant's; inverse dynamics of the form
+``M(q) qdd + Gamma(q)[qd, qd] + g(q) + visc qd`` with every entry a trigonometric polynomial of
+degree <= 1 per angle (checked by :func:`deformopt.feasibility.torus.torus_sums`; Coulomb or
+other friction is refused); samples spaced by the control period; the robot held before the
+start by the result's own gains under the same disturbance class (or started with zero error).
+
+Notation: ``P`` periods ``[t_p, t_p + dt)``, ``s in [0, 1]`` the normalised time in a period,
+``x = (q, qd)``, ``D(x, tau) = M(q)^-1 (tau - N(x))``, ``|w_i| <= delta_i``.  The controller
+holds ``tau_p = M(q_p)(a_p + u_p) + N(x_p)``, ``a_p = qdd_d(t_p)``, ``u = kp e + kv ed``, ``e = q_d - q``.
+
+1. The identity (RIGOROUS, exact algebra)
+-----------------------------------------
+Between samples the reference is the C2 quintic Hermite through the samples ``(q, qd, qdd)(t_p)``
+(what :func:`deformopt.simulate.simulate` runs); any C1 interpolant with ``qdd(t_p+) = a_p`` would
+do, only the sampled state enters the torque.  ``D(x_p, tau_p) = a_p + u_p``, so::
+
+    edd(s) = -u_p - w(s) + eta(s),   eta(s) = [qdd_d(s) - a_p] - [D(x(s), tau_p) - D(x_p, tau_p)].
+
+``tau_d = ID(x_d, qdd_d)`` along the interpolant and ``D`` affine in ``tau`` give exactly
+``D(x_d(s), tau_d(t_p)) = qdd_d(s) - M(q_d(s))^-1 (tau_d(s) - tau_d(t_p))``, hence ``eta = A + B``::
+
+    A(s) = M(q_d(s))^-1 (tau_d(s) - tau_d(t_p)),
+    B(s) = int_{t_p}^{s} [Psi(P1(r)) - Psi(P2(r))] dr,   Psi = (dD/dx) xdot = -M^-1 [(d_v M) D + d_v N],
+
+``P1 = (x_d, xdot_d, D1)``, ``D1 = D(x_d, tau_d(t_p)) = qdd_d - A``; ``P2 = (x, xdot, D2)``,
+``D2 = D(x, tau_p) = qdd_d + u_p - eta``.  A is the reference's torque change (the jerk and the
+plant's drift along the reference cancel in it); B is ``O(dt x tracking error)``.
+
+2. From a per-period envelope to eta_bar (RIGOROUS)
+---------------------------------------------------
+Per joint, ``z = (e, ed dt)`` obeys ``z_{k+1} = Phi z_k - dt^2 int_0^1 (1 - s, 1)(w - eta) ds``
+(:mod:`deformopt.feasibility.disturbance`).  An output ``c^T z_k`` (``c = (1, 0)``: e; ``(0, 1)``:
+ed dt; ``(x^2, 2x)``: u dt^2) is ``-dt^2 sum_m int k_m(s) (w - eta)(t_{k-1-m} + s dt) ds`` with the
+kernel ``k_m(s) = c^T Phi^m (1 - s, 1)`` (:func:`~deformopt.feasibility.held_loop_rows`), linear in
+``s``.  Each period carries one of three bounds (sections 3-4), charged with its own exact weight::
+
+    |eta_i(t_p + s dt)| <= s rho_s[p]    ->  Ws_m = int |k_m| s ds
+    |eta_i(t_p + s dt)| <= rho_1[p]      ->  W1_m = int |k_m| ds
+    int_0^1 |eta_i| ds  <= rho_m[p]      ->  Wi_m = max_s |k_m(s)|   (int |k eta| <= max|k| int |eta|)
+
+    |c^T z_k| / dt^2 <= L1(c) delta + sum_m [Ws_m rho_s + W1_m rho_1 + Wi_m rho_m][k-1-m],
+
+periods before the start carrying the holding phase's flat ``rho_hold``, and beyond the series'
+truncation at ``60 / x`` terms its tail bound times ``max rho``.  The checker's bounds are
+``L1_chk(c) (delta + eta_bar)`` with ``L1_chk >= L1 >= L1_trunc = sum_{m < Mt} W1_m``, so::
+
+    eta_bar_i = max over c in {e, ed, u} and samples k of the sum above / L1_trunc(c)
+
+makes every error bound of the checker (``e``, ``ed``, ``u``) cover the sampled loop with eta.
+It is tight because the ``s`` weight halves a ramp (what A is on smooth stretches), and the
+convolution charges an isolated large period (the library's acceleration jumps at its knots, the
+start from rest) by its one-period kernel weight, not ``L1 x peak``; the mean bound charges a jump
+inside a period for the part of the period after it.  The kind per period is a free choice (each
+is valid): the one with the smallest total ``u`` weight.
+
+3. Bounding A (RIGOROUS given exact constants; leading terms exact at the samples)
+---------------------------------------------------------------------------------
+* Torus constants (:mod:`deformopt.feasibility.torus`): every entry of ``M``, ``Gamma``, ``g`` is a
+  trigonometric polynomial of degree <= 1 per angle, so its Fourier coefficients from a ``3^n``
+  grid bound every derivative and evaluate the model exactly at any point.
+* Per-period sups ``V, A, J, S`` of the quintic's derivatives 1..4 per joint: Bezier control-point
+  bounds (convex hull, exact).  ``T2 >= sup |tau_d''|`` by the product rule.
+* ``N >= |M^-1(q_d(s))|`` elementwise on the period: ``|d/dt M^-1| <= N Mdb N``
+  (``Mdb = sum_l M1[., ., l] V_l``), so any ``N >= max_m |M^-1(q_m)| + h N Mdb N`` works (``q_m``
+  exact values at points within ``h`` of every point of the period); found by iteration, checked.
+* Slope, every period: ``tau_d(s) - tau_d(t_p) = s Dtau_p + r(s)``, ``Dtau_p`` exact (inverse
+  dynamics at the samples), ``|r| <= s (1 - s) dt^2 T2 / 2``, ``M^-1(s) = M^-1(q_p) + O(s dt Dm)``:
+  ``|A_i(s)| / s <= |(M^-1(q_p) Dtau_p)_i| + dt (Dm |Dtau_p|)_i + (N dt^2 T2 / 2)_i``.
+  Flat: ``(N (|Dtau_p| + dt^2 T2 / 8))_i``.
+* Where that remainder exceeds a tenth of ``|Dtau_p|`` (knots; most periods at 100 Hz), ``A`` is
+  evaluated exactly at ``S`` points ``s_m = m / S``; between them a linear-fractional bound, maximal
+  at an end, plus an ``O(dt^2 / S^2)`` remainder (:func:`.intersample_terms._a_subpoints`).
+
+4. Bounding B (RIGOROUS; exact local values, crude second-order terms)
+----------------------------------------------------------------------
+``|B_i(s)| <= s dt sup_r |Psi1_i - Psi2_i| =: s beta``.  ``Psi = -sum_f h_f(q) prod(factors)`` with
+``h_f = M^-1 f`` for the coefficient functions of ``K = (d_v M) D + d_v N``: ``d_l M_ij`` (factors
+``v_l, D_j``), ``d_l Gamma_ijk`` (``qd_j, qd_k, v_l``), ``d_l g_i`` (``v_l``),
+``Gamma_ijk + Gamma_ikj`` (``a_j, qd_k``), ``visc_j`` (``a_j``).  Each product's difference
+between P1 and P2 is bounded by telescoping.  ``h_f`` and its gradient are exact at the midpoints
+of ``S_B`` parts of the period; around them a second-order remainder with a norm bound from
+``||M^-1|| <= ||N||_2`` and the torus sums.  Changes and magnitudes: ``|e| <= E + dt ED`` within the
+period, ``|ed| <= ED`` (the sampled loop's velocity error peaks at the samples, method.md 6.1),
+``|edd| <= U + delta + |eta|``, ``|D1 - D2| <= |A| + U + |eta|``.  ``(E, ED, U)`` are the
+checker's sampled-loop bounds (:func:`deformopt.feasibility.error_bounds`) at ``delta + eta_bar``:
+a fixed point.
+
+5. The fixed point (RIGOROUS by induction over periods)
+-------------------------------------------------------
+``rho = F(rho)``, ``F`` monotone, iterated from the A part (B = 0): a loose error cap for B's
+coefficients first, then a tight one.  Soundness needs a post-fixed point ``F(rho*) <= rho*``:
+``rho`` is inflated (``1e-6`` relative plus ``1e-6`` of its largest value) and the inequality
+checked; if it fails (no fixed point: a period too long for the motion) no bound is given.  Then,
+if the envelope held on all earlier periods, the errors obey the checker's bounds at
+``delta + eta_bar`` at the period's start (section 2), so ``|eta| <= F(rho*) <= rho*`` on the
+period (sections 3-4: everything on a period depends on the state at its start, the held torque
+and the disturbance).
+
+6. The certificate
+------------------
+:func:`certify_sampled` builds a :class:`~deformopt.feasibility.FeasibilityChecker` at
+``delta + eta_bar`` with the result's gains and rate and the retargeter's settings (its most
+refined piece limit) and checks the same motion: a pass proves the torque bound for the sampled
+loop (``PROVEN``); a failure means this motion at this rate is not certified (``REFUTED``: the
+reason names the joint and the amount); inputs the bound does not cover give ``NOT_COVERED``.
+
+Not rigorous / not covered
+--------------------------
+* Floating-point rounding is not tracked (margins of ``1e-9`` relative in the convolution only);
+  the FFT convolution is exact up to rounding, not interval arithmetic.
+* ``paper`` mode; a controller model other than the plant's; a gain switch at the start (the
+  holding phase uses the result's gains) and a stated ``initial_error`` box; Coulomb friction (a
+  held compensation misses a sign change within a period: a jump term); delays; a last period
+  shorter than the others.
+* ``ED`` between samples relies on method.md 6.1's convexity argument.
+* The online check does not include ``eta_bar``: an accepted result is proven for the
+  continuous-time loop plus the sampled loop's error bounds, and for the intersample effect only
+  after :func:`certify_sampled` says ``PROVEN``.
+"""
+
+from __future__ import annotations
+
+import enum
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import DeformoptError, InputError
+from .checker import FeasibilityChecker
+from .disturbance import DisturbanceBound, DisturbanceMode, OMEGA_DT_MAX
+from .intersample_terms import BBound, a_envelopes, equivalent, kernel_weights, sampled_reference
+from .report import FeasibilityReport
+from .torus import TorusSums, torus_sums
+
+__all__ = ["IntersampleBound", "intersample_bound", "CertificateStatus", "SampledCertificate", "certify_sampled"]
+
+
+@dataclass(frozen=True, eq=False)
+class IntersampleBound:
+    """What :func:`intersample_bound` returns.
+
+    Attributes
+    ----------
+    eta_bar : numpy.ndarray, shape (dof,)
+        rad/s^2: the proven enlargement of the disturbance bound ``delta``.
+    eta_a : numpy.ndarray, shape (dof,)
+        rad/s^2: ``eta_bar`` of the reference part A alone (what an undisturbed, error-free run has).
+    sup_eta : numpy.ndarray, shape (dof,)
+        rad/s^2: a proven bound of ``sup |eta|`` itself (for comparison; ``eta_bar`` is smaller).
+    slope, flat : numpy.ndarray, shape (P, dof)
+        rad/s^2: the proven per-period envelope ``|eta_i(t_p + s dt)| <= s slope[p, i] + flat[p, i]``
+        (one of the two is zero on each period), ``P`` the number of control periods.
+    mean : numpy.ndarray, shape (P, dof)
+        rad/s^2: a proven bound of ``int_0^1 |eta_i(t_p + s dt)| ds``.
+    iterations : int
+        Iterations of the fixed point (section 5).
+    contraction : float
+        Its observed contraction factor (first phase).
+    rate_hz : float
+        The controller rate the bound is for, Hz.
+    """
+
+    eta_bar: np.ndarray
+    eta_a: np.ndarray
+    sup_eta: np.ndarray
+    slope: np.ndarray
+    flat: np.ndarray
+    mean: np.ndarray
+    iterations: int
+    contraction: float
+    rate_hz: float
+
+
+_SUMS_CACHE: dict = {}
+_CONSTANTS_CACHE: dict = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def _torus_for(robot, minv: float) -> TorusSums:
+    """:func:`torus_sums` of ``robot``, cached per model fingerprint and ``minv``."""
+    key = (robot.fingerprint(), float(minv))
+    with _CACHE_LOCK:
+        sums = _SUMS_CACHE.get(key)
+    if sums is None:
+        sums = torus_sums(robot, minv)
+        with _CACHE_LOCK:
+            _SUMS_CACHE[key] = sums
+    return sums
+
+
+def _default_constants(robot):
+    """The robot constants of the shipped library of ``robot`` (recomputed over its region when the
+    model differs; ``minv`` is taken over all configurations either way), cached per fingerprint."""
+    from .. import library
+    from .constants import RobotConstants, compute_constants
+
+    key = robot.fingerprint()
+    with _CACHE_LOCK:
+        c = _CONSTANTS_CACHE.get(key)
+    if c is None:
+        lib = library.load(robot.name, check_robot=False)
+        stored = lib.extras.get("constants")
+        c = RobotConstants.from_dict(stored) if stored is not None else None
+        if c is None or c.fingerprint != key:
+            c = compute_constants(robot, region=lib.region)
+        with _CACHE_LOCK:
+            _CONSTANTS_CACHE[key] = c
+    return c
+
+
+def _scope(result) -> tuple:
+    """``(dt, kp, kv, delta)`` of an accepted ``linf`` result with uniform samples, or InputError."""
+    if not getattr(result, "accepted", False):
+        raise InputError(f"the result was rejected ({getattr(result, 'reason', '?')}); only an accepted motion has an intersample bound")
+    n = result.robot.dof
+    if DisturbanceMode(result.disturbance.mode) is not DisturbanceMode.LINF:
+        raise InputError("the intersample bound covers the 'linf' disturbance mode only; retarget with mode='linf' to certify a sampled controller")
+    rate = float(result.rate_hz)
+    if not (np.isfinite(rate) and rate > 0):
+        raise InputError(f"the result's rate_hz must be a positive finite controller rate, got {result.rate_hz!r}")
+    dt = 1.0 / rate
+    if result.t.size < 2 or np.max(np.abs(np.diff(result.t) - dt)) > 1e-9 * dt:
+        raise InputError(
+            f"the motion's samples are not spaced by the control period ({dt:g} s): its duration {result.duration:.6g} s is not a "
+            "multiple of it (a shorter last period is not covered); request a duration that is a multiple of 1 / rate_hz"
+        )
+    kp, kv = np.asarray(result.gains.kp, float), np.asarray(result.gains.kv, float)
+    if np.any(np.sqrt(kp) * dt > OMEGA_DT_MAX):
+        raise InputError(f"sqrt(kp) / rate_hz exceeds {OMEGA_DT_MAX} (no sampled-loop bound is proven there); lower kp or raise rate_hz")
+    delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), (n,)).copy()
+    return dt, kp, kv, delta
+
+
+class _Envelopes:
+    """Section 2: the kind of bound per period and joint, and ``eta_bar`` from the envelopes."""
+
+    def __init__(self, kp, dt, a_slope, a_flat, a_mean):
+        self.a_slope, self.a_flat, self.a_mean = a_slope, a_flat, a_mean
+        self.a_sup = np.minimum(a_slope, a_flat)  # sup |A_i| on the period
+        self.kern = [kernel_weights(float(np.sqrt(k) * dt)) for k in kp]
+        w_u = np.array([[k[0][2].sum(), k[1][2].sum(), k[2][2].sum()] for k in self.kern])  # (n, 3): slope, flat, mean weights of u
+        self.kind = np.argmin(np.stack([a_slope * w_u[:, 0], a_flat * w_u[:, 1], a_mean * w_u[:, 2]]), axis=0)  # (P, n)
+
+    def __call__(self, bb):
+        """``(slope, flat, mean, sup)`` (P, n) sequences from the B bound ``bb`` (P, n)."""
+        k = self.kind
+        return (np.where(k == 0, self.a_slope + bb, 0.0), np.where(k == 1, self.a_flat + bb, 0.0),
+                np.where(k == 2, self.a_mean + bb / 2, 0.0), self.a_sup + bb)
+
+    def equiv(self, env, hold) -> np.ndarray:
+        """``eta_bar`` (n,) of the envelopes ``env`` with the holding phase's ``hold`` (n,)."""
+        rs, r1, rm, _ = env
+        return np.array([equivalent(rs[:, i], r1[:, i], rm[:, i], hold[i], *self.kern[i]) for i in range(len(self.kern))])
+
+
+def _fixed_point(env: _Envelopes, beta: BBound, iterations: int):
+    """Section 5: iterate ``rho = F(rho)``; returns ``(rho, rho_hold, eta_eq, eta_a, iterations,
+    contraction)``, ``rho`` None when it diverged."""
+    P, n = env.a_sup.shape
+    e0 = env(np.zeros((P, n)))
+    rho, rho_hold = e0[3], np.zeros(n)
+    eta_eq = eta_a = env.equiv(e0, rho_hold)
+    changes, first, it = [], None, 0
+    for factor in (1.25, 1.0 + 1e-3):  # a loose error cap first (few coefficient evaluations), then a tight one
+        if first is None and changes:
+            first = list(changes)
+        beta.reset(factor)
+        for it in range(iterations):
+            e = env(beta(eta_eq, rho))
+            new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
+            if not (np.all(np.isfinite(e[3])) and float(e[3].max(initial=0.0)) < 1e6):
+                return None, None, None, eta_a, it + 1, np.inf
+            new_eq = env.equiv(e, new_hold)
+            ch = float(np.max(np.abs(new_eq - eta_eq)))
+            changes.append(ch)
+            rho, rho_hold, eta_eq = e[3], new_hold, new_eq
+            if ch <= 1e-9 * max(1e-3, float(np.max(eta_eq))):
+                break
+    c1 = first if first is not None else changes
+    contraction = max((c1[i + 1] / c1[i] for i in range(len(c1) - 1) if c1[i] > 0), default=0.0)
+    return rho, rho_hold, eta_eq, eta_a, it + 1, contraction
+
+
+def _post_fixed(env: _Envelopes, beta: BBound, rho, rho_hold):
+    """Inflate the fixed point and verify ``F(rho*) <= rho*``: ``(eta_bar, envelope)`` or None."""
+    pad = 1e-6 * max(float(rho.max(initial=0.0)), float(rho_hold.max()), 1e-12)
+    b_s = (rho - env.a_sup) * (1 + 1e-6) + pad  # the B part of the envelope, inflated
+    hold_s = rho_hold * (1 + 1e-6) + pad
+    e_s = env(b_s)
+    eq_s = env.equiv(e_s, hold_s)
+    if np.all(beta(eq_s, e_s[3]) <= b_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s):
+        return eq_s, e_s, b_s
+    return None
+
+
+def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
+    """The proven intersample bound ``eta_bar`` of an accepted result at its own rate and gains.
+
+    Parameters
+    ----------
+    result : deformopt.retarget.RetargetResult
+        An accepted ``linf`` result whose samples ``result.t`` are spaced by ``1 / rate_hz``.
+    constants : deformopt.feasibility.RobotConstants, optional
+        For the proven ``sup ||M^-1||`` (e.g. ``Retargeter.constants``); default: those of the
+        robot's shipped library.
+    iterations : int
+        Most iterations per phase of the fixed point.
+    subpoints : int
+        Where the linear interpolation of the sampled ``tau_d`` is loose (the library's
+        acceleration jumps at knots), the inverse dynamics along the quintic is evaluated
+        exactly at that many points of the period.
+
+    Returns
+    -------
+    IntersampleBound
+
+    Raises
+    ------
+    InputError
+        A rejected result, ``paper`` mode, samples not spaced by the control period, gains
+        outside the sampled proof's range, or a model the bound does not cover (Coulomb
+        friction, entries not of degree <= 1 per angle).
+    DeformoptError
+        No bound exists at this rate (the fixed point diverges, or no elementwise bound of
+        ``M^-1`` over a period): raise the controller rate or slow the motion.
+    """
+    dt, kp, kv, delta = _scope(result)
+    if int(iterations) < 1 or int(subpoints) < 1:
+        raise InputError(f"iterations and subpoints must be positive integers, got {iterations!r}, {subpoints!r}")
+    consts = constants if constants is not None else _default_constants(result.robot)
+    sums = _torus_for(result.robot, consts.minv)
+    try:
+        ref = sampled_reference(sums, result.q, result.qd, result.qdd, dt, int(subpoints))
+    except ValueError as exc:
+        raise DeformoptError(f"no intersample bound at {result.rate_hz:g} Hz: {exc}; raise the controller rate or slow the motion") from None
+    env = _Envelopes(kp, dt, *a_envelopes(sums, ref, int(subpoints)))
+    beta = BBound(sums, ref, kp, kv, delta, float(result.rate_hz), env.a_sup)
+    rho, rho_hold, _, eta_a, its, contraction = _fixed_point(env, beta, int(iterations))
+    post = None if rho is None else _post_fixed(env, beta, rho, rho_hold)
+    if post is None:
+        raise DeformoptError(
+            f"no intersample bound at {result.rate_hz:g} Hz: the error loop with the intersample term has no proven fixed point "
+            "(a control period too long for this motion's speed and the gains); raise the controller rate or slow the motion"
+        )
+    eta_bar, e_s, b_s = post
+    kind = env.kind
+    return IntersampleBound(
+        eta_bar=eta_bar, eta_a=eta_a, sup_eta=e_s[3].max(axis=0, initial=0.0),
+        slope=np.where(kind == 0, env.a_slope + b_s, 0.0), flat=np.where(kind == 0, 0.0, env.a_flat + b_s),
+        mean=np.minimum(env.a_mean + b_s / 2, (env.a_slope + b_s) / 2), iterations=its, contraction=contraction,
+        rate_hz=float(result.rate_hz),
+    )
+
+
+# ------------------------------------------------------------------------ the certificate
+class CertificateStatus(enum.Enum):
+    """Verdict of :func:`certify_sampled`."""
+
+    #: The motion's torque bound holds for the zero-order-hold loop, intersample effect included.
+    PROVEN = "proven"
+    #: The re-check at ``delta + eta_bar`` fails (or no bound exists at this rate): not certified.
+    REFUTED = "refuted"
+    #: The bound does not cover this result (paper mode, friction, a gain switch, ...).
+    NOT_COVERED = "not covered"
+
+
+@dataclass(frozen=True, eq=False)
+class SampledCertificate:
+    """What :func:`certify_sampled` returns.
+
+    Attributes
+    ----------
+    status : CertificateStatus
+    reason : str
+        Why (for ``REFUTED``: the joint, the amounts, and what to change).
+    eta_bar : numpy.ndarray, shape (dof,), or None
+        rad/s^2: the proven intersample bound (None when not computed).
+    bound : IntersampleBound or None
+    report : deformopt.feasibility.FeasibilityReport or None
+        The re-check's report at ``delta + eta_bar`` (None when it did not run).
+    """
+
+    status: CertificateStatus
+    reason: str
+    eta_bar: np.ndarray | None = None
+    bound: IntersampleBound | None = None
+    report: FeasibilityReport | None = None
+
+    @property
+    def proven(self) -> bool:
+        return self.status is CertificateStatus.PROVEN
+
+
+def _recheck_setup(result, retargeter):
+    """``(settings, holding_kp or None, constants or None)`` of the retargeter that produced ``result``
+    (the defaults of ``Retargeter(robot name)`` when it is None), or a NOT_COVERED reason (str)."""
+    from ..retarget import RetargetSettings
+
+    if retargeter is None:
+        st, gains_kp, constants = RetargetSettings(rate_hz=float(result.rate_hz)), np.asarray(result.robot.gains.kp, float), None
+    else:
+        if retargeter.robot.fingerprint() != result.robot.fingerprint():
+            raise InputError("the retargeter's robot model is not the result's; pass the retargeter that produced the result")
+        st, gains_kp, constants = retargeter.settings, np.asarray(retargeter.gains.kp, float), retargeter.constants
+    if not isinstance(st.initial_error, str):
+        return "a stated initial_error box is not covered (the intersample bound assumes the error loop's own forced bounds at the start)"
+    holding = None
+    if st.initial_error == "held":
+        holding = gains_kp if st.holding_kp is None else np.asarray(st.holding_kp, float)
+        if not np.array_equal(np.broadcast_to(holding, result.gains.kp.shape), np.asarray(result.gains.kp, float)):
+            return (f"a gain switch at the start (the robot is held by kp = {np.round(holding, 6).tolist()}, the motion runs with "
+                    f"kp = {np.round(np.asarray(result.gains.kp), 6).tolist()}) is not covered; retarget with retune=False, or with "
+                    "holding_kp equal to the motion's gains, or initial_error='zero' when the start error is guaranteed zero")
+    return st, holding, constants
+
+
+def _refuted_reason(result, report: FeasibilityReport, delta, eta_bar) -> str:
+    """The joint, interval and amounts of the failing re-check, and what to change."""
+    ratio = np.nan_to_num(report.normalised, nan=np.inf)
+    k, i = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    where = (f"joint {i + 1}: torque bound {report.bound[k, i]:.6g} N m against the limit {report.limit[k, i]:.6g} N m "
+             f"({ratio[k, i]:.4f}x) on interval {k} (t = {report.t_grid[k]:.4g}-{report.t_grid[k + 1]:.4g} s)"
+             if report.status.name == "TORQUE_LIMIT" else report.reason)
+    return (f"at delta + eta_bar the check fails ({report.status.value}): {where}; the intersample allowance on joint {i + 1} is "
+            f"eta_bar = {eta_bar[i]:.4g} rad/s^2 ({100.0 * eta_bar[i] / max(delta[i], 1e-300):.1f} % of delta = {delta[i]:.4g}) at "
+            f"{result.rate_hz:g} Hz; raise the controller rate, slow the motion, or enlarge delta (retarget with the disturbance "
+            "bound delta + eta_bar)")
+
+
+def certify_sampled(result, retargeter=None) -> SampledCertificate:
+    """Certify an accepted motion for the zero-order-hold controller, intersample effect included.
+
+    Computes :func:`intersample_bound` and re-checks the same motion with a
+    :class:`~deformopt.feasibility.FeasibilityChecker` at the disturbance bound
+    ``delta + eta_bar``, the result's gains and rate, and the retargeter's settings (form,
+    scope, pieces, the larger of ``max_pieces`` and ``fallback_pieces``, joint tolerance,
+    holding gains).
+
+    Parameters
+    ----------
+    result : deformopt.retarget.RetargetResult
+        An accepted result.
+    retargeter : deformopt.retarget.Retargeter, optional
+        The retargeter that produced ``result`` (its settings, holding gains and constants).
+        Default: those of ``Retargeter(result.robot.name)`` at the result's rate.
+
+    Returns
+    -------
+    SampledCertificate
+        ``PROVEN`` when the re-check passes; ``REFUTED`` when it fails or no bound exists at
+        this rate (the reason names the joint and the amount); ``NOT_COVERED`` for what the
+        bound refuses (paper mode, friction, a gain switch at the start, a stated initial
+        error box, samples not spaced by the period).
+
+    Raises
+    ------
+    InputError
+        A rejected result, or a retargeter of another robot model.
+    """
+    if not getattr(result, "accepted", False):
+        raise InputError(f"the result was rejected ({getattr(result, 'reason', '?')}); only an accepted motion can be certified")
+    setup = _recheck_setup(result, retargeter)
+    if isinstance(setup, str):
+        return SampledCertificate(CertificateStatus.NOT_COVERED, setup)
+    st, holding, constants = setup
+    try:
+        b = intersample_bound(result, constants=constants)
+    except InputError as exc:
+        return SampledCertificate(CertificateStatus.NOT_COVERED, str(exc))
+    except DeformoptError as exc:
+        return SampledCertificate(CertificateStatus.REFUTED, str(exc))
+    delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), b.eta_bar.shape)
+    checker = FeasibilityChecker(
+        result.robot, constants if constants is not None else _default_constants(result.robot), result.gains.kp, result.gains.kv,
+        DisturbanceBound.linf(delta + b.eta_bar), form=st.form, scope=st.scope, subdivide=st.pieces,
+        max_subdivide=max(st.max_pieces, st.fallback_pieces), joint_tolerance=st.joint_tolerance, rate_hz=float(result.rate_hz),
+        holding_kp=holding,
+    )
+    report = checker.check(result.trajectory)
+    if report.accepted:
+        reason = (f"the same motion passes the check at delta + eta_bar (eta_bar = {np.round(b.eta_bar, 6).tolist()} rad/s^2, "
+                  f"{result.rate_hz:g} Hz): its torque bound holds for the zero-order-hold loop")
+        return SampledCertificate(CertificateStatus.PROVEN, reason, b.eta_bar, b, report)
+    return SampledCertificate(CertificateStatus.REFUTED, _refuted_reason(result, report, delta, b.eta_bar), b.eta_bar, b, report)
