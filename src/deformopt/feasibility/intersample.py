@@ -428,9 +428,14 @@ def _refuted_reason(result, report: FeasibilityReport, delta, eta_bar) -> str:
     """The joint, interval and amounts of the failing re-check, and what to change."""
     ratio = np.nan_to_num(report.normalised, nan=np.inf)
     k, i = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-    where = (f"joint {i + 1}: torque bound {report.bound[k, i]:.6g} N m against the limit {report.limit[k, i]:.6g} N m "
-             f"({ratio[k, i]:.4f}x) on interval {k} (t = {report.t_grid[k]:.4g}-{report.t_grid[k + 1]:.4g} s)"
-             if report.status.name == "TORQUE_LIMIT" else report.reason)
+    span = f"on interval {k} (t = {report.t_grid[k]:.4g}-{report.t_grid[k + 1]:.4g} s)"
+    if report.status.name != "TORQUE_LIMIT":
+        where = report.reason
+    elif report.limit[k, i] > 0:
+        where = f"joint {i + 1}: torque bound {report.bound[k, i]:.6g} N m against the limit {report.limit[k, i]:.6g} N m ({ratio[k, i]:.4f}x) {span}"
+    else:
+        where = (f"joint {i + 1}: the speed-dependent torque limit falls to {report.limit[k, i]:.6g} N m at the joint-speed bound "
+                 f"{report.joint_speed[k, i]:.6g} rad/s {span}")
     return (f"at delta + eta_bar the check fails ({report.status.value}): {where}; the intersample allowance on joint {i + 1} is "
             f"eta_bar = {eta_bar[i]:.4g} rad/s^2 ({100.0 * eta_bar[i] / max(delta[i], 1e-300):.1f} % of delta = {delta[i]:.4g}) at "
             f"{result.rate_hz:g} Hz; raise the controller rate, slow the motion, or enlarge delta (retarget with the disturbance "

@@ -11,7 +11,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import fftconvolve
 
 from ..bernstein import bernstein_basis, control_point_bound, derivative_control_points
 from .disturbance import DisturbanceBound, error_bounds, held_loop_rows
@@ -325,6 +324,8 @@ def equivalent(rho_s, rho_1, rho_m, rho_hold: float, Ws, W1, Wi, L1, tail) -> fl
     """``eta_bar`` of one joint (rad/s^2): the largest over the outputs and samples of the kernel
     convolution of the per-period bounds (``rho_s``: slope, ``rho_1``: flat, ``rho_m``: mean, each
     (P,), zero where another kind is used; ``rho_hold`` flat before the start) over ``L1``."""
+    from scipy.signal import fftconvolve  # here: importing scipy.signal costs most of a second
+
     P = rho_s.size
     best = 0.0
     top = max(float(np.max(np.maximum(rho_s, rho_1), initial=0.0)), float(np.max(rho_m, initial=0.0)), rho_hold)

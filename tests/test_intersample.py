@@ -1,0 +1,183 @@
+"""The intersample bound (deformopt.feasibility.intersample) against the physics, and its certificate.
+
+The per-period envelope is checked against eta computed along finely integrated plant motion
+inside every period (from the closed loop's state at the period's start, the held torque and the
+held disturbance there) under adversarial disturbances, and the checker's error bounds at
+delta + eta_bar against the closed loop's PD output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from deformopt.errors import DeformoptError, InputError
+from deformopt.feasibility import (
+    CertificateStatus,
+    DisturbanceBound,
+    FeasibilityChecker,
+    certify_sampled,
+    error_bounds,
+    intersample_bound,
+)
+from deformopt.feasibility.torus import fourier_values, inverse_dynamics, torus_sums
+from deformopt.models import load_robot
+from deformopt.retarget import Retargeter, RetargetSettings
+from deformopt.simulate import Disturbance, Reference, intersample_disturbance
+
+START = {"planar3dof": np.array([0.0, 0.30, np.pi / 4]), "scara": np.array([0.8, 0.3])}
+
+
+def _result(name, rate, goal, kp=None, **settings):
+    n = load_robot(name).dof
+    gains = None if kp is None else (np.full(n, kp), np.full(n, 2.0 * np.sqrt(kp)))
+    rt = Retargeter(name, gains=gains, settings=RetargetSettings(rate_hz=rate, deadline=None, **settings))
+    r = rt(START[name], np.asarray(goal, float))
+    assert r.accepted, r.reason
+    return rt, r
+
+
+def _forward(sums, q, qd, tau):
+    fv = fourier_values(sums, q, 0)
+    return np.linalg.solve(fv["M"], (tau - inverse_dynamics(sums, fv, qd, np.zeros_like(qd)))[..., None])[..., 0]
+
+
+def _eta_inside(result, sums, log, w, sub=24):
+    """|eta| (P, sub, n) at s = j / sub, j = 1..sub, in every period: RK4 (sub steps) from the log's state."""
+    dt = 1.0 / result.rate_hz
+    P = result.q.shape[0] - 1
+    ref = Reference.from_joint(result.t, result.q, result.qd, result.qdd)
+    q, v = log.q_true[:P].copy(), log.qd_true[:P].copy()
+    tau, wk = log.tau_cmd[:P], w[:P]
+    d0 = _forward(sums, q, v, tau)
+    a_k = result.qdd[:P]
+    h = dt / sub
+    out = np.empty((P, sub, q.shape[1]))
+    f = lambda q_, v_: _forward(sums, q_, v_, tau) + wk  # noqa: E731
+    for j in range(sub):
+        a1 = f(q, v)
+        a2 = f(q + h / 2 * v, v + h / 2 * a1)
+        a3 = f(q + h / 2 * (v + h / 2 * a1), v + h / 2 * a2)
+        a4 = f(q + h * (v + h / 2 * a2), v + h * a3)
+        q, v = q + h / 6 * (v + 2 * (v + h / 2 * a1) + 2 * (v + h / 2 * a2) + (v + h * a3)), v + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+        _, _, qdd_d = ref.evaluate(result.t[:P] + (j + 1) / sub * dt)
+        out[:, j] = np.abs((qdd_d - a_k) - (_forward(sums, q, v, tau) - d0))
+    return out
+
+
+def _disturbances(result, rng):
+    """Held per-period disturbances in the class: the worst case at the closest-to-limit instant, and random bang-bang."""
+    t, joint, direction = result.closest_to_limit()
+    delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), (result.robot.dof,))
+    bang = Disturbance.held(result.t[0], 1.0 / result.rate_hz, delta * rng.choice([-1.0, 1.0], size=(result.q.shape[0], delta.size)))
+    return [Disturbance.worst_case(result, t, joint, direction), bang]
+
+
+# default gains, and kp at the largest the sampled proof allows (omega dt = 0.05 on the SCARA at 1 kHz, 0.5 on the planar arm at 100 Hz)
+@pytest.mark.parametrize("name, rate, goal, kp", [("planar3dof", 1000.0, [-0.3, 0.3, 0.64], None), ("planar3dof", 100.0, [0.1, 0.3, 0.64], 2500.0),
+                                                  ("scara", 1000.0, [-0.1875, 0.5166666666666666], 2500.0), ("scara", 100.0, [0.175, 0.3], None)])
+def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate, goal, kp):
+    rt, r = _result(name, rate, goal, kp)
+    b = intersample_bound(r, constants=rt.constants)
+    assert b.rate_hz == rate and b.eta_bar.shape == (r.robot.dof,) and np.all(np.isfinite(b.eta_bar)) and np.all(b.eta_bar > 0)
+    assert np.all(b.eta_a <= b.eta_bar) and np.all(b.eta_bar <= b.sup_eta * (1 + 1e-9))  # B adds; the convolution is below the sup
+    sums = torus_sums(rt.robot, rt.constants.minv)
+    P = r.q.shape[0] - 1
+    assert b.slope.shape == b.flat.shape == b.mean.shape == (P, r.robot.dof)
+    env = (np.arange(1, 25) / 24)[None, :, None] * b.slope[:, None, :] + b.flat[:, None, :]
+    delta = np.broadcast_to(np.asarray(r.disturbance.bound, float), (r.robot.dof,))
+    eb = error_bounds(r.gains.kp, r.gains.kv, DisturbanceBound.linf(delta + b.eta_bar), rate_hz=rate)
+    worst = 0.0
+    for dist in _disturbances(r, np.random.default_rng(0)):
+        log = r.simulate(disturbance=dist)
+        eta = _eta_inside(r, sums, log, log.w)
+        assert np.all(eta <= env * (1 + 1e-9) + 1e-9), f"envelope exceeded: max ratio {np.max(eta / env):.3f}"
+        worst = max(worst, float(np.max(eta / env)))
+        integral = (eta.sum(axis=1) - 0.5 * eta[:, -1]) / 24  # int_0^1 |eta| ds, trapezoid rule (eta(0) = 0)
+        assert np.all(integral <= b.mean * (1 + 1e-3) + 1e-9), f"mean bound exceeded: max ratio {np.max(integral / b.mean):.3f}"
+        u = r.gains.kp * log.error + r.gains.kv * log.error_rate
+        assert np.all(np.abs(u[: P + 1]) <= eb.u * (1 + 1e-9))
+        assert np.all(np.abs(log.error[: P + 1]) <= eb.e * (1 + 1e-9))
+    assert worst > 0.5  # the envelope is nearly exact on some period, not vacuous
+    # proven above measured, and not by much
+    ratio = b.eta_bar / intersample_disturbance(r)
+    assert np.all(ratio >= 1.0) and np.all(ratio < 4.0), ratio
+
+
+def test_certificate_proves_a_motion_with_margin():
+    rt, r = _result("scara", 1000.0, [0.175, 0.3])
+    c = certify_sampled(r, rt)
+    assert c.status is CertificateStatus.PROVEN and c.proven, c.reason
+    assert c.report.accepted and np.array_equal(c.report.kp, r.gains.kp)
+    delta = np.asarray(r.disturbance.bound, float)
+    # the re-check ran at delta + eta_bar: its error bounds are the sampled loop's at that bound
+    eb = error_bounds(r.gains.kp, r.gains.kv, DisturbanceBound.linf(delta + c.eta_bar), rate_hz=1000.0)
+    assert np.allclose(c.report.errors.u, eb.u) and np.all(c.report.errors.u > error_bounds(r.gains.kp, r.gains.kv, r.disturbance, rate_hz=1000.0).u)
+    assert np.array_equal(c.eta_bar, c.bound.eta_bar)
+
+
+def test_certificate_refutes_a_retimed_motion_at_100_hz():
+    """A RETIME result rides its limit: at 100 Hz the intersample effect breaks its proof, and the
+    check fails even at delta plus the *measured* effect (so not because eta_bar is loose)."""
+    rt, r = _result("scara", 100.0, [-0.1875, 0.3])
+    assert r.fallbacks[-1].kind.value == "retime" and r.report.worst_ratio > 0.98
+    c = certify_sampled(r, rt)
+    assert c.status is CertificateStatus.REFUTED, c.reason
+    assert not c.report.accepted and c.report.worst_ratio > 1.0
+    assert "joint 1" in c.reason and "eta_bar" in c.reason and "raise the controller rate, slow the motion, or enlarge delta" in c.reason
+    measured = intersample_disturbance(r)
+    assert np.all(measured <= c.eta_bar) and np.any(measured > 0.5 * np.asarray(r.disturbance.bound))
+    st = rt.settings
+    checker = FeasibilityChecker(r.robot, rt.constants, r.gains.kp, r.gains.kv, DisturbanceBound.linf(np.asarray(r.disturbance.bound) + measured),
+                                 form=st.form, scope=st.scope, subdivide=st.pieces, max_subdivide=st.fallback_pieces,
+                                 joint_tolerance=st.joint_tolerance, rate_hz=100.0, holding_kp=r.gains.kp)
+    assert not checker.check(r.trajectory).accepted
+
+
+def test_what_the_bound_refuses():
+    rt, r = _result("scara", 1000.0, [0.175, 0.3])
+    # a result resampled at a rate whose period does not divide its duration: a shorter last period
+    odd = dataclasses.replace(r, rate_hz=999.7)
+    with pytest.raises(InputError, match="not spaced by the control period"):
+        intersample_bound(odd, constants=rt.constants)
+    assert certify_sampled(odd, rt).status is CertificateStatus.NOT_COVERED
+    # a rejected result
+    bad = dataclasses.replace(r, accepted=False, reason="rejected for the test")
+    with pytest.raises(InputError, match="rejected"):
+        intersample_bound(bad)
+    with pytest.raises(InputError, match="rejected"):
+        certify_sampled(bad)
+    # the paper (energy) disturbance mode
+    paper = dataclasses.replace(r, disturbance=DisturbanceBound("paper", 0.05))
+    with pytest.raises(InputError, match="'linf' disturbance mode only"):
+        intersample_bound(paper, constants=rt.constants)
+    # a gain switch at the start: the robot held by other gains than the motion's
+    rt2, r2 = _result("scara", 1000.0, [0.175, 0.3], holding_kp=np.full(2, 400.0))
+    c = certify_sampled(r2, rt2)
+    assert c.status is CertificateStatus.NOT_COVERED and "gain switch" in c.reason and c.report is None
+    # gains beyond the sampled proof's omega dt range at this rate
+    fast = dataclasses.replace(r, gains=dataclasses.replace(r.gains, kp=np.full(2, 1e6), kv=np.full(2, 2e3)))
+    with pytest.raises(InputError, match="lower kp or raise rate_hz"):
+        intersample_bound(fast, constants=rt.constants)
+    # Coulomb friction (the double pendulum's description has it)
+    with pytest.raises(InputError, match="Coulomb"):
+        torus_sums(load_robot("double_pendulum"), 1.0)
+    assert issubclass(InputError, DeformoptError)
+
+
+def test_fourier_series_reproduce_the_dynamics():
+    for name in ("planar3dof", "scara"):
+        robot = load_robot(name)
+        sums = torus_sums(robot, 1.0)
+        rng = np.random.default_rng(1)
+        q, qd, qdd = (rng.uniform(-3, 3, (6, robot.dof)) for _ in range(3))
+        fv = fourier_values(sums, q)
+        assert np.allclose(fv["M"], robot.mass_matrix(q))
+        assert np.allclose(inverse_dynamics(sums, fv, qd, qdd), robot.inverse_dynamics(q, qd, qdd))
+        qq = rng.uniform(-np.pi, np.pi, (300, robot.dof))
+        g = fourier_values(sums, qq)
+        for k, S in (("dM", sums.M1), ("d2M", sums.M2), ("Gam", sums.G0), ("dGam", sums.G1), ("d2Gam", sums.G2), ("dg", sums.g1), ("d2g", sums.g2)):
+            assert np.all(np.abs(g[k]) <= S[None] + 1e-12), k
+            assert np.max(np.abs(g[k]) / np.maximum(S[None], 1e-300)) > 0.3 or np.all(S < 1e-12), k  # the sums are not vacuous
