@@ -9,6 +9,7 @@ delta + eta_bar against the closed loop's PD output.
 from __future__ import annotations
 
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -44,15 +45,16 @@ def _forward(sums, q, qd, tau):
     return np.linalg.solve(fv["M"], (tau - inverse_dynamics(sums, fv, qd, np.zeros_like(qd)))[..., None])[..., 0]
 
 
-def _eta_inside(result, sums, log, w, sub=24):
-    """|eta| (P, sub, n) at s = j / sub, j = 1..sub, in every period: RK4 (sub steps) from the log's state."""
+def _eta_inside(result, sums, log, w, P, sub=24):
+    """|eta| (P, sub, n) at s = j / sub, j = 1..sub, in every period: RK4 (sub steps) from the log's
+    state; NaN after the motion's end (a last period that is shorter than dt)."""
     dt = 1.0 / result.rate_hz
-    P = result.q.shape[0] - 1
+    t0 = result.t[0] + dt * np.arange(P)
     ref = Reference.from_joint(result.t, result.q, result.qd, result.qdd)
     q, v = log.q_true[:P].copy(), log.qd_true[:P].copy()
     tau, wk = log.tau_cmd[:P], w[:P]
     d0 = _forward(sums, q, v, tau)
-    a_k = result.qdd[:P]
+    _, _, a_k = ref.evaluate(t0)
     h = dt / sub
     out = np.empty((P, sub, q.shape[1]))
     f = lambda q_, v_: _forward(sums, q_, v_, tau) + wk  # noqa: E731
@@ -62,8 +64,9 @@ def _eta_inside(result, sums, log, w, sub=24):
         a3 = f(q + h / 2 * (v + h / 2 * a1), v + h / 2 * a2)
         a4 = f(q + h * (v + h / 2 * a2), v + h * a3)
         q, v = q + h / 6 * (v + 2 * (v + h / 2 * a1) + 2 * (v + h / 2 * a2) + (v + h * a3)), v + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
-        _, _, qdd_d = ref.evaluate(result.t[:P] + (j + 1) / sub * dt)
-        out[:, j] = np.abs((qdd_d - a_k) - (_forward(sums, q, v, tau) - d0))
+        tj = t0 + (j + 1) / sub * dt
+        _, _, qdd_d = ref.evaluate(tj)
+        out[:, j] = np.where((tj <= result.t[-1] + 1e-12)[:, None], np.abs((qdd_d - a_k) - (_forward(sums, q, v, tau) - d0)), np.nan)
     return out
 
 
@@ -76,30 +79,37 @@ def _disturbances(result, rng):
 
 
 # default gains, and kp at the largest the sampled proof allows (omega dt = 0.05 on the SCARA at 1 kHz, 0.5 on the planar arm at 100 Hz)
+# (999.7 Hz: the 2 s motion ends 0.4 of a period after its last controller instant)
 @pytest.mark.parametrize("name, rate, goal, kp", [("planar3dof", 1000.0, [-0.3, 0.3, 0.64], None), ("planar3dof", 100.0, [0.1, 0.3, 0.64], 2500.0),
-                                                  ("scara", 1000.0, [-0.1875, 0.5166666666666666], 2500.0), ("scara", 100.0, [0.175, 0.3], None)])
+                                                  ("scara", 1000.0, [-0.1875, 0.5166666666666666], 2500.0), ("scara", 100.0, [0.175, 0.3], None),
+                                                  ("scara", 999.7, [0.175, 0.95], None)])
 def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate, goal, kp):
     rt, r = _result(name, rate, goal, kp)
     b = intersample_bound(r, constants=rt.constants)
     assert b.rate_hz == rate and b.eta_bar.shape == (r.robot.dof,) and np.all(np.isfinite(b.eta_bar)) and np.all(b.eta_bar > 0)
     assert np.all(b.eta_a <= b.eta_bar) and np.all(b.eta_bar <= b.sup_eta * (1 + 1e-9))  # B adds; the convolution is below the sup
     sums = torus_sums(rt.robot, rt.constants.minv)
-    P = r.q.shape[0] - 1
+    P = r.q.shape[0] - 1  # control periods starting inside the motion (the last one may be shorter)
     assert b.slope.shape == b.flat.shape == b.mean.shape == (P, r.robot.dof)
+    assert (r.t[-1] - r.t[-2] < 0.5 / rate) == (rate == 999.7)
     env = (np.arange(1, 25) / 24)[None, :, None] * b.slope[:, None, :] + b.flat[:, None, :]
     delta = np.broadcast_to(np.asarray(r.disturbance.bound, float), (r.robot.dof,))
     eb = error_bounds(r.gains.kp, r.gains.kv, DisturbanceBound.linf(delta + b.eta_bar), rate_hz=rate)
     worst = 0.0
     for dist in _disturbances(r, np.random.default_rng(0)):
         log = r.simulate(disturbance=dist)
-        eta = _eta_inside(r, sums, log, log.w)
-        assert np.all(eta <= env * (1 + 1e-9) + 1e-9), f"envelope exceeded: max ratio {np.max(eta / env):.3f}"
-        worst = max(worst, float(np.max(eta / env)))
-        integral = (eta.sum(axis=1) - 0.5 * eta[:, -1]) / 24  # int_0^1 |eta| ds, trapezoid rule (eta(0) = 0)
-        assert np.all(integral <= b.mean * (1 + 1e-3) + 1e-9), f"mean bound exceeded: max ratio {np.max(integral / b.mean):.3f}"
+        eta = _eta_inside(r, sums, log, log.w, P)
+        inside = ~np.isnan(eta)
+        assert np.all(eta[inside] <= env[inside] * (1 + 1e-9) + 1e-9), f"envelope exceeded: max ratio {np.nanmax(eta / env):.3f}"
+        worst = max(worst, float(np.nanmax(eta / env)))
+        full = eta[: P - 1] if rate == 999.7 else eta
+        integral = (full.sum(axis=1) - 0.5 * full[:, -1]) / 24  # int_0^1 |eta| ds, trapezoid rule (eta(0) = 0)
+        mean = b.mean[: full.shape[0]]
+        assert np.all(integral <= mean * (1 + 1e-3) + 1e-9), f"mean bound exceeded: max ratio {np.max(integral / mean):.3f}"
+        instants = log.t <= r.t[-1] + 1e-12  # the controller instants inside the motion
         u = r.gains.kp * log.error + r.gains.kv * log.error_rate
-        assert np.all(np.abs(u[: P + 1]) <= eb.u * (1 + 1e-9))
-        assert np.all(np.abs(log.error[: P + 1]) <= eb.e * (1 + 1e-9))
+        assert np.all(np.abs(u[instants]) <= eb.u * (1 + 1e-9))
+        assert np.all(np.abs(log.error[instants]) <= eb.e * (1 + 1e-9))
     assert worst > 0.5  # the envelope is nearly exact on some period, not vacuous
     # proven above measured, and not by much
     ratio = b.eta_bar / intersample_disturbance(r)
@@ -136,13 +146,29 @@ def test_certificate_refutes_a_retimed_motion_at_100_hz():
     assert not checker.check(r.trajectory).accepted
 
 
+def test_no_bound_for_a_minimum_time_motion_at_100_hz():
+    """A minimum-time entry's request on the planar arm, retimed to a pass at 100 Hz: its measured
+    intersample effect is several times delta, and the bound has no fixed point (REFUTED)."""
+    rt = Retargeter("planar3dof", settings=RetargetSettings(rate_hz=100.0, deadline=None))
+    e = rt.library[188]
+    assert e.cost_name == "time"
+    r = rt(e.start, e.goal, e.start_vel, e.goal_vel, duration=float(e.duration), allow_slower=True, max_duration=10 * float(e.duration))
+    assert r.accepted and r.entry == 188
+    assert np.all(intersample_disturbance(r) > 2.0 * np.asarray(r.disturbance.bound))
+    with pytest.raises(DeformoptError, match="no intersample bound at 100 Hz"):
+        intersample_bound(r, constants=rt.constants)
+    c = certify_sampled(r, rt)
+    assert c.status is CertificateStatus.REFUTED and "raise the controller rate or slow the motion" in c.reason and c.eta_bar is None
+
+
 def test_what_the_bound_refuses():
     rt, r = _result("scara", 1000.0, [0.175, 0.3])
-    # a result resampled at a rate whose period does not divide its duration: a shorter last period
-    odd = dataclasses.replace(r, rate_hz=999.7)
+    # samples not spaced by the control period (other than a shorter last one)
+    t = r.t.copy()
+    t[5] += 0.3e-3
+    odd = types.SimpleNamespace(**{k: getattr(r, k) for k in ("accepted", "robot", "disturbance", "rate_hz", "duration", "gains")}, t=t)
     with pytest.raises(InputError, match="not spaced by the control period"):
         intersample_bound(odd, constants=rt.constants)
-    assert certify_sampled(odd, rt).status is CertificateStatus.NOT_COVERED
     # a rejected result
     bad = dataclasses.replace(r, accepted=False, reason="rejected for the test")
     with pytest.raises(InputError, match="rejected"):

@@ -10,8 +10,17 @@ checker's proof holds for the zero-order-hold loop when it uses ``delta + eta_ba
 Scope: ``linf`` mode; the controller's model equal to the plant's; inverse dynamics of the form
 ``M(q) qdd + Gamma(q)[qd, qd] + g(q) + visc qd`` with every entry a trigonometric polynomial of
 degree <= 1 per angle (checked by :func:`deformopt.feasibility.torus.torus_sums`; Coulomb or
-other friction is refused); samples spaced by the control period; the robot held before the
-start by the result's own gains under the same disturbance class (or started with zero error).
+other friction is refused); the robot held before the start by the result's own gains under the
+same disturbance class (or started with zero error).
+
+Samples: the controller acts at ``t_k = t_0 + k dt``.  ``RetargetResult.t`` holds them, plus the
+end time ``t_end`` when the duration is no multiple of ``dt``.  The last period
+``[t_{P-1}, t_{P-1} + dt)`` then extends past ``t_end``, where the motion (and its reference) ends;
+it carries a flat bound of ``|eta|`` over ``[t_{P-1}, t_end]`` only (sections 3-4 on a period of
+length ``h = t_end - t_{P-1}``).  That is enough (RIGOROUS, causality): the errors up to ``t_end``
+do not depend on ``eta`` after it, so they are those of a loop whose ``eta`` after ``t_end`` is
+any signal inside the same flat bound, and for that loop the envelope holds on every period.
+What the controller commands after ``t_end`` (holding the goal) is no part of the motion's proof.
 
 Notation: ``P`` periods ``[t_p, t_p + dt)``, ``s in [0, 1]`` the normalised time in a period,
 ``x = (q, qd)``, ``D(x, tau) = M(q)^-1 (tau - N(x))``, ``|w_i| <= delta_i``.  The controller
@@ -119,8 +128,7 @@ Not rigorous / not covered
   the FFT convolution is exact up to rounding, not interval arithmetic.
 * ``paper`` mode; a controller model other than the plant's; a gain switch at the start (the
   holding phase uses the result's gains) and a stated ``initial_error`` box; Coulomb friction (a
-  held compensation misses a sign change within a period: a jump term); delays; a last period
-  shorter than the others.
+  held compensation misses a sign change within a period: a jump term); delays.
 * ``ED`` between samples relies on method.md 6.1's convexity argument.
 * The online check does not include ``eta_bar``: an accepted result is proven for the
   continuous-time loop plus the sampled loop's error bounds, and for the intersample effect only
@@ -159,7 +167,8 @@ class IntersampleBound:
         rad/s^2: a proven bound of ``sup |eta|`` itself (for comparison; ``eta_bar`` is smaller).
     slope, flat : numpy.ndarray, shape (P, dof)
         rad/s^2: the proven per-period envelope ``|eta_i(t_p + s dt)| <= s slope[p, i] + flat[p, i]``
-        (one of the two is zero on each period), ``P`` the number of control periods.
+        (one of the two is zero on each period), ``P`` the number of control periods that start
+        inside the motion (a last, shorter one: its flat bound up to the motion's end).
     mean : numpy.ndarray, shape (P, dof)
         rad/s^2: a proven bound of ``int_0^1 |eta_i(t_p + s dt)| ds``.
     iterations : int
@@ -219,7 +228,8 @@ def _default_constants(robot):
 
 
 def _scope(result) -> tuple:
-    """``(dt, kp, kv, delta)`` of an accepted ``linf`` result with uniform samples, or InputError."""
+    """``(dt, kp, kv, delta, samples)`` of an accepted ``linf`` result (``samples``: how many of
+    ``result.t`` are controller instants ``t_0 + k dt``), or InputError."""
     if not getattr(result, "accepted", False):
         raise InputError(f"the result was rejected ({getattr(result, 'reason', '?')}); only an accepted motion has an intersample bound")
     n = result.robot.dof
@@ -229,16 +239,22 @@ def _scope(result) -> tuple:
     if not (np.isfinite(rate) and rate > 0):
         raise InputError(f"the result's rate_hz must be a positive finite controller rate, got {result.rate_hz!r}")
     dt = 1.0 / rate
-    if result.t.size < 2 or np.max(np.abs(np.diff(result.t) - dt)) > 1e-9 * dt:
+    gaps = np.diff(np.asarray(result.t, float))
+    full = np.abs(gaps - dt) <= 1e-9 * dt
+    # a last period shorter than dt (a duration that is no multiple of it): module docstring, "Samples"
+    if gaps.size == 0 or not (np.all(full[:-1]) and (full[-1] or 0.0 < gaps[-1] < dt)) or (gaps.size == 1 and not full[-1]):
         raise InputError(
-            f"the motion's samples are not spaced by the control period ({dt:g} s): its duration {result.duration:.6g} s is not a "
-            "multiple of it (a shorter last period is not covered); request a duration that is a multiple of 1 / rate_hz"
+            f"the motion's samples are not spaced by the control period {dt:g} s (only the last period may be shorter), or it is "
+            "shorter than one period; pass a result sampled at its own rate_hz (RetargetResult.t)"
         )
+    samples = gaps.size + 1 if full[-1] else gaps.size
+    if samples < 2:
+        raise InputError(f"the motion ({result.duration:.6g} s) is shorter than one control period ({dt:g} s): nothing to bound")
     kp, kv = np.asarray(result.gains.kp, float), np.asarray(result.gains.kv, float)
     if np.any(np.sqrt(kp) * dt > OMEGA_DT_MAX):
         raise InputError(f"sqrt(kp) / rate_hz exceeds {OMEGA_DT_MAX} (no sampled-loop bound is proven there); lower kp or raise rate_hz")
     delta = np.broadcast_to(np.asarray(result.disturbance.bound, float), (n,)).copy()
-    return dt, kp, kv, delta
+    return dt, kp, kv, delta, samples
 
 
 class _Envelopes:
@@ -303,13 +319,52 @@ def _post_fixed(env: _Envelopes, beta: BBound, rho, rho_hold):
     return None
 
 
+class _JoinedB:
+    """The B bound of the full periods followed by that of a last, shorter period (flat only)."""
+
+    def __init__(self, full: BBound, last: BBound):
+        self.full, self.last = full, last
+
+    def reset(self, factor: float) -> None:
+        self.full.reset(factor)
+        self.last.reset(factor)
+
+    def __call__(self, eta_eq, rho, hold: bool = False) -> np.ndarray:
+        if hold:
+            return self.full(eta_eq, rho, hold=True)
+        return np.concatenate([self.full(eta_eq, rho[:-1]), self.last(eta_eq, rho[-1:])])
+
+
+def _terms(result, sums, dt, kp, kv, delta, m: int, sub: int):
+    """``(_Envelopes, B bound)`` of the motion's ``m`` uniform samples and, when the duration is no
+    multiple of ``dt``, of its last, shorter period (module docstring, "Samples")."""
+    q, qd, qdd = result.q, result.qd, result.qdd
+    rate = float(result.rate_hz)
+    try:
+        ref = sampled_reference(sums, q[:m], qd[:m], qdd[:m], dt, sub)
+        slope, flat, mean = a_envelopes(sums, ref, sub)
+        last = None
+        if q.shape[0] > m:  # one period of length h = t_end - t_{m-1} < dt: its flat bound only
+            h = float(result.t[-1] - result.t[m - 1])
+            last = sampled_reference(sums, q[m - 1:], qd[m - 1:], qdd[m - 1:], h, sub)
+            inf = np.full((1, kp.size), np.inf)
+            slope, flat, mean = (np.concatenate([a, b]) for a, b in ((slope, inf), (flat, a_envelopes(sums, last, sub)[1]), (mean, inf)))
+    except ValueError as exc:
+        raise DeformoptError(f"no intersample bound at {rate:g} Hz: {exc}; raise the controller rate or slow the motion") from None
+    env = _Envelopes(kp, dt, slope, flat, mean)
+    if last is None:
+        return env, BBound(sums, ref, kp, kv, delta, rate, env.a_sup)
+    return env, _JoinedB(BBound(sums, ref, kp, kv, delta, rate, env.a_sup[:-1]), BBound(sums, last, kp, kv, delta, rate, env.a_sup[-1:]))
+
+
 def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
     """The proven intersample bound ``eta_bar`` of an accepted result at its own rate and gains.
 
     Parameters
     ----------
     result : deformopt.retarget.RetargetResult
-        An accepted ``linf`` result whose samples ``result.t`` are spaced by ``1 / rate_hz``.
+        An accepted ``linf`` result, sampled at its ``rate_hz`` (``result.t``: spaced by
+        ``1 / rate_hz``, the last period possibly shorter: module docstring, "Samples").
     constants : deformopt.feasibility.RobotConstants, optional
         For the proven ``sup ||M^-1||`` (e.g. ``Retargeter.constants``); default: those of the
         robot's shipped library.
@@ -334,17 +389,12 @@ def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints
         No bound exists at this rate (the fixed point diverges, or no elementwise bound of
         ``M^-1`` over a period): raise the controller rate or slow the motion.
     """
-    dt, kp, kv, delta = _scope(result)
+    dt, kp, kv, delta, m = _scope(result)
     if int(iterations) < 1 or int(subpoints) < 1:
         raise InputError(f"iterations and subpoints must be positive integers, got {iterations!r}, {subpoints!r}")
     consts = constants if constants is not None else _default_constants(result.robot)
     sums = _torus_for(result.robot, consts.minv)
-    try:
-        ref = sampled_reference(sums, result.q, result.qd, result.qdd, dt, int(subpoints))
-    except ValueError as exc:
-        raise DeformoptError(f"no intersample bound at {result.rate_hz:g} Hz: {exc}; raise the controller rate or slow the motion") from None
-    env = _Envelopes(kp, dt, *a_envelopes(sums, ref, int(subpoints)))
-    beta = BBound(sums, ref, kp, kv, delta, float(result.rate_hz), env.a_sup)
+    env, beta = _terms(result, sums, dt, kp, kv, delta, m, int(subpoints))
     rho, rho_hold, _, eta_a, its, contraction = _fixed_point(env, beta, int(iterations))
     post = None if rho is None else _post_fixed(env, beta, rho, rho_hold)
     if post is None:
@@ -357,7 +407,7 @@ def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints
     return IntersampleBound(
         eta_bar=eta_bar, eta_a=eta_a, sup_eta=e_s[3].max(axis=0, initial=0.0),
         slope=np.where(kind == 0, env.a_slope + b_s, 0.0), flat=np.where(kind == 0, 0.0, env.a_flat + b_s),
-        mean=np.minimum(env.a_mean + b_s / 2, (env.a_slope + b_s) / 2), iterations=its, contraction=contraction,
+        mean=np.minimum(np.minimum(env.a_mean + b_s / 2, (env.a_slope + b_s) / 2), env.a_sup + b_s), iterations=its, contraction=contraction,
         rate_hz=float(result.rate_hz),
     )
 
@@ -465,7 +515,7 @@ def certify_sampled(result, retargeter=None) -> SampledCertificate:
         ``PROVEN`` when the re-check passes; ``REFUTED`` when it fails or no bound exists at
         this rate (the reason names the joint and the amount); ``NOT_COVERED`` for what the
         bound refuses (paper mode, friction, a gain switch at the start, a stated initial
-        error box, samples not spaced by the period).
+        error box).
 
     Raises
     ------
