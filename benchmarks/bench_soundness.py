@@ -14,6 +14,13 @@ A row reports the worst ``|tau| / limit`` and ``|tau| / bound`` and how many run
 The acceptance rows repeat the acceptance study of ``bench_retarget.py`` (its goal grid, 1 kHz,
 the description's gains) with the continuous-time proof from zero error (the proof before the
 sampled-data bounds) and with the default settings (sampled proof, held start).
+
+The certificate rows (``certificate_rows``; alone: ``python benchmarks/bench_soundness.py
+--certificate``) run :func:`deformopt.feasibility.certify_sampled` on every accepted motion of the
+quick acceptance grid at 1 kHz and 100 Hz (default settings, no deadline) and on the requests of the
+library's minimum-time entries (their own duration, slowing allowed: they end as slowed or retimed
+motions): ``eta_bar`` against :func:`deformopt.simulate.intersample_disturbance` (measured), the
+PROVEN share, and the cost per motion.
 """
 
 from __future__ import annotations
@@ -24,9 +31,9 @@ import time
 import numpy as np
 
 from deformopt.errors import DeformoptError
-from deformopt.feasibility import DisturbanceBound, error_bounds, max_kp_for_rate
+from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, certify_sampled, error_bounds, intersample_bound, max_kp_for_rate
 from deformopt.retarget import GainSet, Retargeter, RetargetSettings
-from deformopt.simulate import worst_case_ratios
+from deformopt.simulate import intersample_disturbance, worst_case_ratios
 
 from _retarget_grid import CASES, goal_grid
 
@@ -133,8 +140,95 @@ def acceptance(name: str, settings: RetargetSettings, quick: bool) -> dict:
     return {k: 100.0 * v / max(n, 1) for k, v in counts.items()} | {"n": n}
 
 
-def rows(quick: bool) -> list[dict]:
+def _fails_at_measured(rt, r, measured) -> bool:
+    """Whether the same motion also fails the check at delta + the *measured* intersample effect
+    (then a REFUTED verdict does not come from the bound's looseness)."""
+    st = rt.settings
+    holding = rt.gains.kp if st.holding_kp is None else st.holding_kp
+    checker = FeasibilityChecker(rt.robot, rt.constants, r.gains.kp, r.gains.kv, DisturbanceBound.linf(np.asarray(r.disturbance.bound, float) + measured),
+                                 form=st.form, scope=st.scope, subdivide=st.pieces, max_subdivide=max(st.max_pieces, st.fallback_pieces),
+                                 joint_tolerance=st.joint_tolerance, rate_hz=r.rate_hz, holding_kp=holding)
+    return not checker.check(r.trajectory).accepted
+
+
+def _certified(rt, requests):
+    """certify_sampled on every accepted request: per motion (step, status, eta_bar / measured per
+    joint, measured / delta max, intersample_bound ms, certify_sampled ms)."""
     out = []
+    for args, kw in requests:
+        try:
+            r = rt(*args, **kw)
+        except DeformoptError:
+            continue
+        if not r.accepted:
+            continue
+        if not out:  # untimed first call: the per-robot Fourier tables, numpy's first calls
+            certify_sampled(r, rt)
+        t0 = time.perf_counter()
+        try:
+            b = intersample_bound(r, constants=rt.constants).eta_bar
+        except DeformoptError:
+            b = None
+        t1 = time.perf_counter()
+        c = certify_sampled(r, rt)
+        t2 = time.perf_counter()
+        meas = intersample_disturbance(r)
+        out.append(dict(kind=r.fallbacks[-1].kind.value, status=c.status.name, ratio=None if b is None else (b / meas).tolist(),
+                        meas_delta=float(np.max(meas / np.asarray(r.disturbance.bound, float))), bound_ms=(t1 - t0) * 1e3, cert_ms=(t2 - t1) * 1e3,
+                        duration=float(r.duration), reason=c.reason,
+                        real=c.status.name == "REFUTED" and _fails_at_measured(rt, r, meas)))
+    return out
+
+
+def _status_note(runs) -> str:
+    by = {}
+    for r in runs:
+        by.setdefault(r["kind"], []).append(r["status"])
+    parts = [f"{k}: {v.count('PROVEN')}/{v.count('REFUTED')}/{v.count('NOT_COVERED')}" for k, v in sorted(by.items())]
+    real = sum(r["real"] for r in runs)
+    return ("proven / refuted / not covered by step: " + ", ".join(parts)
+            + f"; {real} of the refuted also fail at delta + the measured effect (not the bound's looseness)")
+
+
+def certificate_rows() -> list[dict]:
+    """certify_sampled on the quick acceptance grid (1 kHz and 100 Hz, default settings, no deadline)
+    and on the requests of the minimum-time library entries (their own duration, slowing allowed)."""
+    out = []
+    load0 = open("/proc/loadavg").read().split()[:3]
+    for name in ROBOTS:
+        for rate in (1000.0, 100.0):
+            rt = Retargeter(name, settings=RetargetSettings(rate_hz=rate, deadline=None))
+            case = CASES[name]
+            grid = _certified(rt, [((case["start"], g), dict(goal_vel=gv)) for g, gv in goal_grid(name, True)])
+            lib = rt.library
+            mt = [i for i in range(len(lib)) if lib[i].cost_name == "time" and lib[i].ok]
+            mins = _certified(rt, [((lib[i].start, lib[i].goal, lib[i].start_vel, lib[i].goal_vel),
+                                    dict(duration=float(lib[i].duration), allow_slower=True, max_duration=10.0 * float(lib[i].duration))) for i in mt])
+            label = f"{name} @ {rate / 1000:g} kHz" if rate >= 1000 else f"{name} @ {rate:g} Hz"
+            ratio = np.concatenate([r["ratio"] for r in grid if r["ratio"] is not None])
+            worst = [max(r["ratio"]) for r in grid if r["ratio"] is not None]
+            out.append({"name": f"{label}: eta_bar / measured intersample effect per joint (quick grid), median", "value": float(np.median(ratio)), "unit": "x",
+                        "note": f"p90 {np.percentile(ratio, 90):.2f}, max {ratio.max():.2f} over {ratio.size} joint values of {len(worst)} motions; worst joint per motion: median {np.median(worst):.2f}, max {max(worst):.2f}"})
+            proven = sum(r["status"] == "PROVEN" for r in grid)
+            out.append({"name": f"{label}: certified share of accepted motions (PROVEN, quick grid)", "value": 100.0 * proven / max(len(grid), 1), "unit": "%",
+                        "note": f"{proven} of {len(grid)} accepted; {_status_note(grid)}"})
+            bms, cms = (np.array([r[k] for r in grid]) for k in ("bound_ms", "cert_ms"))
+            out.append({"name": f"{label}: cost per motion, intersample_bound / certify_sampled (median)", "value": float(np.median(cms)), "unit": "ms",
+                        "note": f"bound {np.median(bms):.0f} / p90 {np.percentile(bms, 90):.0f} / max {bms.max():.0f} ms; certify (bound + re-check) {np.median(cms):.0f} / {np.percentile(cms, 90):.0f} / {cms.max():.0f} ms; numpy, offline"})
+            refuted = sum(r["status"] == "REFUTED" for r in mins)
+            md = np.array([r["meas_delta"] for r in mins]) if mins else np.zeros(1)
+            out.append({"name": f"{label}: minimum-time entries' requests (own duration, slowing allowed), REFUTED", "value": refuted, "unit": "motions",
+                        "note": f"of {len(mins)} accepted ({len(mt)} requests); {_status_note(mins)}; measured effect / delta: median {np.median(md):.2f}, max {md.max():.2f}"})
+            for row in out[-4:]:
+                logger.info("%s", row)
+    load1 = open("/proc/loadavg").read().split()[:3]
+    for row in out:
+        row["note"] += f" (load {'/'.join(load0)} -> {'/'.join(load1)})"
+    return out
+
+
+def rows(quick: bool) -> list[dict]:
+    out = certificate_rows()
     per_setup = 6 if quick else 60
     for name in ROBOTS:
         for mode in MODES:
@@ -158,5 +252,8 @@ def rows(quick: bool) -> list[dict]:
 
 
 if __name__ == "__main__":
-    for row in rows(quick=False):
+    import sys
+
+    logging.basicConfig(level=logging.INFO)
+    for row in (certificate_rows() if "--certificate" in sys.argv else rows(quick=False)):
         print(row)

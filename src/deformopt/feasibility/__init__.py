@@ -197,14 +197,14 @@ added.
 
 Limits of the proof
 -------------------
-Two effects of the sampling are of order ``dt`` and are *not* in the bound; the disturbance
-class must cover them: the change of the reference acceleration within a period (the
-controller holds ``qdd_d(t_k)``), and the change of the plant's ``M^-1 (tau_k - N)`` within a
-period as the state moves.  Both vanish with ``dt`` and are small for the shipped robots
-(README, "Guarantees"; :func:`deformopt.simulate.intersample_disturbance` measures them on a
-motion).  A proof of them from the check's own bounds, by norms, comes out 20 to 100 times the
-measured effect on the planar arm, so the check does not carry one.  The model must be the
-controller's model (the disturbance class covers everything else).
+Two effects of the sampling are of order ``dt`` and are *not* in the online check's bound:
+the change of the reference acceleration within a period (the controller holds
+``qdd_d(t_k)``), and the change of the plant's ``M^-1 (tau_k - N)`` within a period as the state
+moves.  :func:`intersample_bound` proves them per motion, offline, as an enlargement
+``eta_bar`` of the disturbance bound, and :func:`certify_sampled` re-checks the accepted motion
+at ``delta + eta_bar`` (:mod:`deformopt.feasibility.intersample`: the derivation, and what it
+does not cover); :func:`deformopt.simulate.intersample_disturbance` measures them.  The model
+must be the controller's model (the disturbance class covers everything else).
 """
 
 from .disturbance import DisturbanceMode, DisturbanceBound, ErrorBounds, error_bounds, OMEGA_DT_MAX, sampled_ratio, max_kp_for_rate, held_loop_rows
