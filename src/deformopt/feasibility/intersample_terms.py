@@ -324,7 +324,7 @@ def equivalent(rho_s, rho_1, rho_m, rho_hold: float, Ws, W1, Wi, L1, tail) -> fl
     """``eta_bar`` of one joint (rad/s^2): the largest over the outputs and samples of the kernel
     convolution of the per-period bounds (``rho_s``: slope, ``rho_1``: flat, ``rho_m``: mean, each
     (P,), zero where another kind is used; ``rho_hold`` flat before the start) over ``L1``."""
-    from scipy.signal import fftconvolve  # here: importing scipy.signal costs most of a second
+    from scipy.signal import fftconvolve  # imported on use: scipy.signal is slow to import
 
     P = rho_s.size
     best = 0.0
