@@ -179,6 +179,7 @@ def test_what_the_bound_refuses():
     paper = dataclasses.replace(r, disturbance=DisturbanceBound("paper", 0.05))
     with pytest.raises(InputError, match="'linf' disturbance mode only"):
         intersample_bound(paper, constants=rt.constants)
+    assert certify_sampled(paper, rt).status is CertificateStatus.NOT_COVERED
     # a gain switch at the start: the robot held by other gains than the motion's
     rt2, r2 = _result("scara", 1000.0, [0.175, 0.3], holding_kp=np.full(2, 400.0))
     c = certify_sampled(r2, rt2)

@@ -217,7 +217,11 @@ def _default_constants(robot):
     with _CACHE_LOCK:
         c = _CONSTANTS_CACHE.get(key)
     if c is None:
-        lib = library.load(robot.name, check_robot=False)
+        try:
+            lib = library.load(robot.name, check_robot=False)
+        except DeformoptError as exc:
+            raise InputError(f"no shipped library for robot {robot.name!r} to take its constants from ({exc}); pass constants= "
+                             "(e.g. Retargeter.constants, or compute_constants(robot))") from None
         stored = lib.extras.get("constants")
         c = RobotConstants.from_dict(stored) if stored is not None else None
         if c is None or c.fingerprint != key:
@@ -470,7 +474,9 @@ def _recheck_setup(result, retargeter):
         if not np.array_equal(np.broadcast_to(holding, result.gains.kp.shape), np.asarray(result.gains.kp, float)):
             return (f"a gain switch at the start (the robot is held by kp = {np.round(holding, 6).tolist()}, the motion runs with "
                     f"kp = {np.round(np.asarray(result.gains.kp), 6).tolist()}) is not covered; retarget with retune=False, or with "
-                    "holding_kp equal to the motion's gains, or initial_error='zero' when the start error is guaranteed zero")
+                    "holding_kp equal to the motion's gains, or initial_error='zero' when the start error is guaranteed zero"
+                    + ("; without a retargeter the holding gains are the description's: pass the retargeter that produced the result"
+                       if retargeter is None else ""))
     return st, holding, constants
 
 
