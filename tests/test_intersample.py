@@ -86,13 +86,17 @@ def _disturbances(result, rng):
 def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate, goal, kp):
     rt, r = _result(name, rate, goal, kp)
     b = intersample_bound(r, constants=rt.constants)
+    b0 = intersample_bound(r, held=False, constants=rt.constants)  # zero error at the start: nothing before it is charged
+    assert np.all(b0.eta_bar <= b.eta_bar * (1 + 1e-9))
     assert b.rate_hz == rate and b.eta_bar.shape == (r.robot.dof,) and np.all(np.isfinite(b.eta_bar)) and np.all(b.eta_bar > 0)
     assert np.all(b.eta_a <= b.eta_bar) and np.all(b.eta_bar <= b.sup_eta * (1 + 1e-9))  # B adds; the convolution is below the sup
     sums = torus_sums(rt.robot, rt.constants.minv)
     P = r.q.shape[0] - 1  # control periods starting inside the motion (the last one may be shorter)
     assert b.slope.shape == b.flat.shape == b.mean.shape == (P, r.robot.dof)
     assert (r.t[-1] - r.t[-2] < 0.5 / rate) == (rate == 999.7)
-    env = (np.arange(1, 25) / 24)[None, :, None] * b.slope[:, None, :] + b.flat[:, None, :]
+    sl = (np.arange(1, 25) / 24)[None, :, None]
+    env = sl * b.slope[:, None, :] + b.flat[:, None, :]
+    env0 = sl * b0.slope[:, None, :] + b0.flat[:, None, :]  # the closed loop below starts with zero error
     delta = np.broadcast_to(np.asarray(r.disturbance.bound, float), (r.robot.dof,))
     eb = error_bounds(r.gains.kp, r.gains.kv, DisturbanceBound.linf(delta + b.eta_bar), rate_hz=rate)
     worst = 0.0
@@ -101,6 +105,7 @@ def test_envelope_and_error_bounds_hold_in_closed_loop(name, rate, goal, kp):
         eta = _eta_inside(r, sums, log, log.w, P)
         inside = ~np.isnan(eta)
         assert np.all(eta[inside] <= env[inside] * (1 + 1e-9) + 1e-9), f"envelope exceeded: max ratio {np.nanmax(eta / env):.3f}"
+        assert np.all(eta[inside] <= env0[inside] * (1 + 1e-9) + 1e-9)
         worst = max(worst, float(np.nanmax(eta / env)))
         full = eta[: P - 1] if rate == 999.7 else eta
         integral = (full.sum(axis=1) - 0.5 * full[:, -1]) / 24  # int_0^1 |eta| ds, trapezoid rule (eta(0) = 0)
@@ -184,6 +189,14 @@ def test_what_the_bound_refuses():
     rt2, r2 = _result("scara", 1000.0, [0.175, 0.3], holding_kp=np.full(2, 400.0))
     c = certify_sampled(r2, rt2)
     assert c.status is CertificateStatus.NOT_COVERED and "gain switch" in c.reason and c.report is None
+    # a held start in motion (what the robot tracked before is unknown); with a zero start error it is covered
+    for ie, status in (("held", CertificateStatus.NOT_COVERED), ("zero", CertificateStatus.PROVEN)):
+        rt3 = Retargeter("scara", settings=RetargetSettings(rate_hz=1000.0, deadline=None, initial_error=ie))
+        r3 = rt3(START["scara"], np.array([0.175, 0.3]), start_vel=np.array([0.0, 0.1]))
+        assert r3.accepted and np.all(np.abs(r3.qd[0]) > 0.05)
+        c3 = certify_sampled(r3, rt3)
+        assert c3.status is status, c3.reason
+    assert "starts in motion" in certify_sampled(r3, rt).reason  # rt: the default held start
     # gains beyond the sampled proof's omega dt range at this rate
     fast = dataclasses.replace(r, gains=dataclasses.replace(r.gains, kp=np.full(2, 1e6), kv=np.full(2, 2e3)))
     with pytest.raises(InputError, match="lower kp or raise rate_hz"):

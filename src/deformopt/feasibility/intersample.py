@@ -10,8 +10,9 @@ checker's proof holds for the zero-order-hold loop when it uses ``delta + eta_ba
 Scope: ``linf`` mode; the controller's model equal to the plant's; inverse dynamics of the form
 ``M(q) qdd + Gamma(q)[qd, qd] + g(q) + visc qd`` with every entry a trigonometric polynomial of
 degree <= 1 per angle (checked by :func:`deformopt.feasibility.torus.torus_sums`; Coulomb or
-other friction is refused); the robot held before the start by the result's own gains under the
-same disturbance class (or started with zero error).
+other friction is refused); the robot held at rest at the start pose before the start by the
+result's own gains under the same disturbance class (``held``: the holding phase's own
+intersample effect, B at rest, is charged), or started with zero error.
 
 Samples: the controller acts at ``t_k = t_0 + k dt``.  ``RetargetResult.t`` holds them, plus the
 end time ``t_end`` when the duration is no multiple of ``dt``.  The last period
@@ -127,7 +128,8 @@ Not rigorous / not covered
 * Floating-point rounding is not tracked (margins of ``1e-9`` relative in the convolution only);
   the FFT convolution is exact up to rounding, not interval arithmetic.
 * ``paper`` mode; a controller model other than the plant's; a gain switch at the start (the
-  holding phase uses the result's gains) and a stated ``initial_error`` box; Coulomb friction (a
+  holding phase uses the result's gains), a held start in motion (what was tracked before is
+  unknown) and a stated ``initial_error`` box; Coulomb friction (a
   held compensation misses a sign change within a period: a jump term); delays.
 * ``ED`` between samples relies on method.md 6.1's convexity argument.
 * The online check does not include ``eta_bar``: an accepted result is proven for the
@@ -283,9 +285,10 @@ class _Envelopes:
         return np.array([equivalent(rs[:, i], r1[:, i], rm[:, i], hold[i], *self.kern[i]) for i in range(len(self.kern))])
 
 
-def _fixed_point(env: _Envelopes, beta: BBound, iterations: int):
+def _fixed_point(env: _Envelopes, beta: BBound, iterations: int, held: bool):
     """Section 5: iterate ``rho = F(rho)``; returns ``(rho, rho_hold, eta_eq, eta_a, iterations,
-    contraction)``, ``rho`` None when it diverged."""
+    contraction)``, ``rho`` None when it diverged.  ``held``: the robot was held at rest before
+    the start (``rho_hold`` from B at rest), else zero error at the start (``rho_hold = 0``)."""
     P, n = env.a_sup.shape
     e0 = env(np.zeros((P, n)))
     rho, rho_hold = e0[3], np.zeros(n)
@@ -297,7 +300,7 @@ def _fixed_point(env: _Envelopes, beta: BBound, iterations: int):
         beta.reset(factor)
         for it in range(iterations):
             e = env(beta(eta_eq, rho))
-            new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0]
+            new_hold = beta(eta_eq, rho_hold[None, :], hold=True)[0] if held else rho_hold
             if not (np.all(np.isfinite(e[3])) and float(e[3].max(initial=0.0)) < 1e6):
                 return None, None, None, eta_a, it + 1, np.inf
             new_eq = env.equiv(e, new_hold)
@@ -311,14 +314,14 @@ def _fixed_point(env: _Envelopes, beta: BBound, iterations: int):
     return rho, rho_hold, eta_eq, eta_a, it + 1, contraction
 
 
-def _post_fixed(env: _Envelopes, beta: BBound, rho, rho_hold):
+def _post_fixed(env: _Envelopes, beta: BBound, rho, rho_hold, held: bool):
     """Inflate the fixed point and verify ``F(rho*) <= rho*``: ``(eta_bar, envelope)`` or None."""
     pad = 1e-6 * max(float(rho.max(initial=0.0)), float(rho_hold.max()), 1e-12)
     b_s = (rho - env.a_sup) * (1 + 1e-6) + pad  # the B part of the envelope, inflated
-    hold_s = rho_hold * (1 + 1e-6) + pad
+    hold_s = rho_hold * (1 + 1e-6) + pad if held else rho_hold
     e_s = env(b_s)
     eq_s = env.equiv(e_s, hold_s)
-    if np.all(beta(eq_s, e_s[3]) <= b_s) and np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s):
+    if np.all(beta(eq_s, e_s[3]) <= b_s) and (not held or np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s)):
         return eq_s, e_s, b_s
     return None
 
@@ -361,7 +364,7 @@ def _terms(result, sums, dt, kp, kv, delta, m: int, sub: int):
     return env, _JoinedB(BBound(sums, ref, kp, kv, delta, rate, env.a_sup[:-1]), BBound(sums, last, kp, kv, delta, rate, env.a_sup[-1:]))
 
 
-def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
+def intersample_bound(result, *, held: bool = True, constants=None, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
     """The proven intersample bound ``eta_bar`` of an accepted result at its own rate and gains.
 
     Parameters
@@ -369,6 +372,11 @@ def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints
     result : deformopt.retarget.RetargetResult
         An accepted ``linf`` result, sampled at its ``rate_hz`` (``result.t``: spaced by
         ``1 / rate_hz``, the last period possibly shorter: module docstring, "Samples").
+    held : bool
+        True: before the start the robot was held at rest at the start pose by the result's own
+        gains, under the same disturbance class (``RetargetSettings.initial_error="held"``); the
+        start must then be at rest.  False: the error is zero at the start (``"zero"``; the
+        caller guarantees it), and nothing before the start is charged.
     constants : deformopt.feasibility.RobotConstants, optional
         For the proven ``sup ||M^-1||`` (e.g. ``Retargeter.constants``); default: those of the
         robot's shipped library.
@@ -394,13 +402,19 @@ def intersample_bound(result, *, constants=None, iterations: int = 60, subpoints
         ``M^-1`` over a period): raise the controller rate or slow the motion.
     """
     dt, kp, kv, delta, m = _scope(result)
+    if held and np.any(np.abs(result.qd[0]) > 1e-9):
+        raise InputError(
+            "the motion starts in motion (joint speeds " + str(np.round(result.qd[0], 6).tolist()) + " rad/s) but held=True assumes the "
+            "robot held at rest before the start; the intersample effect of what it tracked before is not covered: pass "
+            "held=False (initial_error='zero') when the error at the start is guaranteed zero"
+        )
     if int(iterations) < 1 or int(subpoints) < 1:
         raise InputError(f"iterations and subpoints must be positive integers, got {iterations!r}, {subpoints!r}")
     consts = constants if constants is not None else _default_constants(result.robot)
     sums = _torus_for(result.robot, consts.minv)
     env, beta = _terms(result, sums, dt, kp, kv, delta, m, int(subpoints))
-    rho, rho_hold, _, eta_a, its, contraction = _fixed_point(env, beta, int(iterations))
-    post = None if rho is None else _post_fixed(env, beta, rho, rho_hold)
+    rho, rho_hold, _, eta_a, its, contraction = _fixed_point(env, beta, int(iterations), held)
+    post = None if rho is None else _post_fixed(env, beta, rho, rho_hold, held)
     if post is None:
         raise DeformoptError(
             f"no intersample bound at {result.rate_hz:g} Hz: the error loop with the intersample term has no proven fixed point "
@@ -520,8 +534,8 @@ def certify_sampled(result, retargeter=None) -> SampledCertificate:
     SampledCertificate
         ``PROVEN`` when the re-check passes; ``REFUTED`` when it fails or no bound exists at
         this rate (the reason names the joint and the amount); ``NOT_COVERED`` for what the
-        bound refuses (paper mode, friction, a gain switch at the start, a stated initial
-        error box).
+        bound refuses (paper mode, friction, a gain switch at the start, a held start in
+        motion, a stated initial error box).
 
     Raises
     ------
@@ -535,7 +549,7 @@ def certify_sampled(result, retargeter=None) -> SampledCertificate:
         return SampledCertificate(CertificateStatus.NOT_COVERED, setup)
     st, holding, constants = setup
     try:
-        b = intersample_bound(result, constants=constants)
+        b = intersample_bound(result, held=holding is not None, constants=constants)
     except InputError as exc:
         return SampledCertificate(CertificateStatus.NOT_COVERED, str(exc))
     except DeformoptError as exc:
