@@ -1,7 +1,8 @@
-"""The sampled controller's O(dt) effects that the torque proof leaves to the disturbance class
-(README, "Guarantees") stay the small part of it that the README states, on the motions the
-default chain returns after slowing down: a motion the chain builds must not need a larger
-disturbance bound than the one it was proven for."""
+"""The sampled controller's O(dt) effects that the online torque proof leaves to the disturbance
+class (README, "Guarantees") stay a small part of it on the motions the default chain returns
+after slowing down for ordinary requests (near library entries, at their durations).  The
+retimed and minimum-time motions of the fast chain do not, which is why it is not the default;
+what a motion needs is proven by deformopt.feasibility.certify_sampled (tests/test_intersample.py)."""
 
 from __future__ import annotations
 

@@ -1411,6 +1411,9 @@ class Retargeter:
                    f"{100 * self.settings.slower_tolerance:g} %)")
         if call.stopped is not None or call.skipped:
             why += "; the deadline ended the search before the last refinement"
+        # A motion slowed (or retimed) to a pass rides its limit: its intersample effect at the
+        # controller rate is the part of the proof the online check leaves to the disturbance class.
+        why += "; it rides its torque limit: certify it at the controller rate (deformopt.feasibility.certify_sampled)"
         return self._finish(call, RetargetStatus.ACCEPTED, why, deformed, report, entry, time_scale=ratio)
 
     def _resolve_attempt(self, call):
