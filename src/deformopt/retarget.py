@@ -239,7 +239,8 @@ class RetargetSettings:
         check, and one that passes is sound all the same (it may end a few per cent above the
         duration the full refinement would pass).
     retime_checks : int
-        The most checks of the ``RETIME`` step (default 8).  A uniformly slowed motion is as slow
+        The most checks of the ``RETIME`` step (default 8; the step is in :data:`FAST_ORDER`, not
+        the default order).  A uniformly slowed motion is as slow
         everywhere as its worst interval needs; the retiming moves it along the same path at a
         rate that varies, from the duration search's motion and its passing report: each
         interval's rate is set where the report's terms, scaled as the time scale acts on them
