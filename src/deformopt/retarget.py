@@ -332,6 +332,14 @@ class RetargetSettings:
         (:meth:`Retargeter.check_optimum`).  Off by default (the pipeline of method.md
         section 7 rejects there); a re-solve takes longer than the default deadline, so use
         it with a longer one.
+    certify : bool
+        Accept only motions that :func:`deformopt.feasibility.certify_sampled` proves for the
+        zero-order-hold controller at ``rate_hz``, its intersample effect included (a motion it
+        refutes or does not cover is a failed attempt, recorded in ``fallbacks``, and the chain
+        goes on; the certificate is the result's ``certificate``).  Off by default: the
+        certificate is offline work (its cost per motion is in the README's table), so it needs
+        ``deadline=None``.  With it, the motions returned are proven for what the controller
+        runs; re-tuned gains with the default held start are not covered (a gain switch).
     warm : bool
         Build every converged entry's deformer with the retargeter (0.3-0.4 s for the shipped
         libraries), so that no online call pays for one; False builds them on first use.
@@ -367,6 +375,7 @@ class RetargetSettings:
     scope: str = "segment"
     joint_tolerance: float = 0.02
     resolve: bool = False
+    certify: bool = False
     warm: bool = True
 
     def __post_init__(self):
@@ -398,6 +407,9 @@ class RetargetSettings:
             raise InputError(f"joint_tolerance must be >= 0 rad, got {self.joint_tolerance}")
         if isinstance(self.initial_error, str) and self.initial_error not in ("held", "zero"):
             raise InputError(f"initial_error must be 'held', 'zero' or a pair (e0, ed0) of bounds, got {self.initial_error!r}")
+        if self.certify and self.deadline is not None and math.isfinite(self.deadline):
+            raise InputError("certify=True needs deadline=None: the certificate of a motion (certify_sampled) is offline work, "
+                             "far beyond an online deadline")
 
 
 @dataclass(frozen=True, eq=False)
@@ -438,6 +450,9 @@ class RetargetResult:
         The shortest duration found to pass (within ``RetargetSettings.slower_tolerance``),
         also when it was not accepted (slowing down not allowed, or beyond ``max_duration``);
         None when no duration search passed or none ran.
+    certificate : deformopt.feasibility.SampledCertificate or None
+        With ``RetargetSettings.certify``: the accepted motion's certificate (``PROVEN``);
+        otherwise None.
     """
 
     accepted: bool
@@ -458,6 +473,7 @@ class RetargetResult:
     status: RetargetStatus = RetargetStatus.REJECTED
     time_scale: float = 1.0
     feasible_duration: float | None = None
+    certificate: object = None
     @property
     def duration(self) -> float | None:
         return None if self.trajectory is None else self.trajectory.duration
@@ -572,6 +588,7 @@ class RetargetResult:
             "reason": self.reason,
             "time_scale": self.time_scale,
             "feasible_duration": self.feasible_duration,
+            "certificate": None if self.certificate is None else self.certificate.status.value,
             "entry": self.entry,
             "duration": self.duration,
             "start": self.start.tolist(),
@@ -986,6 +1003,8 @@ class Retargeter:
         if max_duration is not None and duration is not None and max_duration < duration:
             raise InputError(f"max_duration {max_duration:g} s is shorter than the requested duration {duration:g} s")
         limit = st.deadline if deadline is None else deadline
+        if st.certify and limit is not None and math.isfinite(limit):
+            raise InputError("this retargeter certifies its motions (RetargetSettings.certify): call it without a deadline")
         call = _Call(states, duration, t_start, t_start + _deadline_value(limit), bool(allow_slower), max_duration)
         call.deadline = limit
         if joint is not None:
@@ -1037,7 +1056,7 @@ class Retargeter:
         # The direct check always runs to its verdict, fully refined in one unit (as a coarse
         # check first it would only add the coarse cost where refinement is needed): a
         # deadline never turns away what the direct check accepts.
-        out = self._entry_attempt(call, 0, FallbackKind.DIRECT, self.checker)
+        out = self._certified(call, self._entry_attempt(call, 0, FallbackKind.DIRECT, self.checker))
         if out is not None:
             return out
         call.candidates = self._candidates(call.states)
@@ -1065,11 +1084,11 @@ class Retargeter:
                     if kind in _ENDS_WITH_SLOWER and call.slower is not None:
                         # The duration search or its retiming found a motion: it is the result
                         # (what the step's last unit would have returned), not the next step's.
-                        out = self._slower_result(call)
+                        out = self._certified(call, self._slower_result(call))
                         if out is not None:
                             return out
                     break
-                out = unit()
+                out = self._certified(call, unit())
                 with self._cost_lock:
                     cost = time.perf_counter() - now
                     recent.append(cost)
@@ -1078,6 +1097,32 @@ class Retargeter:
                 if out is not None:
                     return out
         return self._reject(call)
+
+    def _certified(self, call, out):
+        """``out`` (an accepted result or None), with ``settings.certify`` only when
+        :func:`~deformopt.feasibility.certify_sampled` proves it, with its certificate; a motion
+        it refutes or does not cover becomes a failed attempt in ``call.fallbacks`` (None: the
+        chain goes on, and a slowed motion refuted is no longer the duration search's result)."""
+        if out is None or not self.settings.certify or not out.accepted:
+            return out
+        from .feasibility import CertificateStatus, certify_sampled
+
+        a = time.perf_counter()
+        cert = certify_sampled(out, self)
+        if cert.status is CertificateStatus.PROVEN:
+            return dataclasses.replace(out, certificate=cert)
+        last = out.fallbacks[-1]
+        call.fallbacks.append(Fallback(last.kind, last.entry, last.pieces, False, cert.report.worst_ratio if cert.report is not None else math.inf,
+                                       f"not certified for the sampled controller ({cert.status.value}): {cert.reason}", time.perf_counter() - a,
+                                       last.time_scale))
+        retimed = call.slower is not None and call.slower[5]
+        retry, call.slower, call.uniform = (call.uniform if retimed else None), None, None
+        if call.feasible_duration is not None and out.duration is not None and abs(call.feasible_duration - out.duration) < 1e-12:
+            call.feasible_duration = None  # passing the check is not enough here
+        if retry is not None:  # a refuted retiming: the duration search's own motion may still be proven
+            call.slower, call.feasible_duration = retry, retry[0]
+            return self._certified(call, self._slower_result(call))
+        return None
 
     def _candidates(self, states, k: int | None = None) -> list:
         """The nearest ``k`` (default ``settings.entries``) entries that are not minimum-time ones
@@ -1367,6 +1412,8 @@ class Retargeter:
         if call.feasible_duration is None or found < call.feasible_duration:
             call.feasible_duration, call.feasible_entry = found, entry
             call.slower = (found, entry, deformed, report, scale, retimed)
+        if not retimed:  # the duration search's own motion (what a refuted retiming falls back on)
+            call.uniform = (found, entry, deformed, report, scale, retimed)
 
     def _retime_probe(self, call, entry, base, state):
         """One retiming of the slower motion (:class:`_Retiming`), checked like any motion."""
@@ -1528,13 +1575,13 @@ class _Call:
 
     __slots__ = ("states", "duration", "t_start", "deadline_at", "allow_slower", "max_duration", "deadline", "too_fast", "t_val", "t_query",
                  "candidates", "tried", "bases", "fallbacks", "best", "stopped", "skipped", "feasible_duration", "feasible_entry", "resolved", "slower",
-                 "spent_deform", "spent_check", "spent_retune", "spent_resolve")
+                 "uniform", "spent_deform", "spent_check", "spent_retune", "spent_resolve")
 
     def __init__(self, states, duration, t_start, deadline_at, allow_slower, max_duration):
         self.states, self.duration, self.t_start, self.deadline_at = states, duration, t_start, deadline_at
         self.allow_slower, self.max_duration = allow_slower, max_duration
         self.candidates, self.tried, self.bases, self.fallbacks, self.skipped = (), [], [], [], []
-        self.best = self.stopped = self.feasible_duration = self.feasible_entry = self.slower = None
+        self.best = self.stopped = self.feasible_duration = self.feasible_entry = self.slower = self.uniform = None
         self.resolved = False
         self.spent_deform = self.spent_check = self.spent_retune = self.spent_resolve = 0.0
 

@@ -20,7 +20,7 @@ def _vector(text: str | None, name: str):
 
 
 def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False, deadline: float | None = None,
-                fast: bool = False):
+                fast: bool = False, certify: bool = False):
     from ..retarget import FAST_ORDER, Retargeter, RetargetSettings
 
     kw: dict = {"resolve": resolve}
@@ -29,6 +29,10 @@ def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve
         kw["deadline"] = deadline
     if fast:
         kw.update(order=FAST_ORDER, time_entries=4)
+    if certify:  # offline work: no deadline
+        if deadline is not None:
+            raise InputError("--certify runs without a deadline (the certificate is offline work): drop --deadline")
+        kw.update(certify=True, deadline=None)
     settings = RetargetSettings(**kw)
     return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance, settings=settings)
 
@@ -43,7 +47,7 @@ def _retarget(args) -> int:
             raise InputError(f"robot {robot.name!r} has no home pose; give --start")
         start = robot.home
     deadline = None if args.deadline is None else args.deadline * 1e-3
-    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve, deadline, args.fast)
+    rt = _retargeter(args.robot, args.library, args.mode, _vector(args.disturbance, "disturbance"), args.resolve, deadline, args.fast, args.certify)
     res = rt(start, _vector(args.goal, "goal"), _vector(args.start_vel, "start-vel"), _vector(args.goal_vel, "goal-vel"), args.duration,
              allow_slower=args.allow_slower, max_duration=args.max_duration)
     if args.json:
@@ -96,6 +100,8 @@ def register(sub) -> None:
     p.add_argument("--resolve", action="store_true", help="when no library entry passes, re-solve DirCol (warm) and check that")
     p.add_argument("--fast", action="store_true", help="retime a slowed motion and slow minimum-time entries too (shorter; "
                    "their intersample effect may exceed the disturbance bound: certify them at your controller rate)")
+    p.add_argument("--certify", action="store_true", help="accept only motions proven for the sampled controller, intersample "
+                   "effect included (certify_sampled; offline: no deadline)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--samples", action="store_true", help="include the sampled trajectory in the JSON")
     p.add_argument("--csv", help="write the sampled trajectory to this CSV file")
