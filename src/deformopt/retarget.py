@@ -1115,7 +1115,9 @@ class Retargeter:
         call.fallbacks.append(Fallback(last.kind, last.entry, last.pieces, False, cert.report.worst_ratio if cert.report is not None else math.inf,
                                        f"not certified for the sampled controller ({cert.status.value}): {cert.reason}", time.perf_counter() - a,
                                        last.time_scale))
-        retimed = call.slower is not None and call.slower[5]
+        if call.slower is None or out.trajectory is not call.slower[2]:
+            return None  # not the duration search's motion: that one stays as it is
+        retimed = call.slower[5] and call.uniform is not None and call.uniform[2] is not out.trajectory
         retry, call.slower, call.uniform = (call.uniform if retimed else None), None, None
         if call.feasible_duration is not None and out.duration is not None and abs(call.feasible_duration - out.duration) < 1e-12:
             call.feasible_duration = None  # passing the check is not enough here
