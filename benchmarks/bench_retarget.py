@@ -42,7 +42,7 @@ import numpy as np
 from deformopt import collocation
 from deformopt.errors import DeformoptError
 from deformopt.lte import RetimedTrajectory
-from deformopt.retarget import DEFAULT_ORDER, FAST_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
+from deformopt.retarget import DEFAULT_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 from deformopt.simulate import Disturbance, intersample_disturbance
 
 from _retarget_grid import CASES, goal_grid
@@ -296,7 +296,7 @@ def rows(quick: bool) -> list[dict]:
                 out.append({"name": f"{name}: the same goals, best uniform time scale of any of the {n_best} nearest entries / oracle minimum (median)", "value": float(np.median(best)),
                             "unit": "x", "note": f"{len(best)} goals, p90 {np.percentile(best, 90):.2f}x; each entry bisected to 0.1 % on the fully refined check, faster scales too"})
         # The fast chain (the retiming and the minimum-time bases, not the default), for comparison.
-        fast_free = Retargeter(rt.library, settings=RetargetSettings(deadline=None, order=FAST_ORDER, time_entries=4))
+        fast_free = Retargeter(rt.library, settings=RetargetSettings.fast(deadline=None))
         quick_ = {i: fast_free(case["start"], goals[i][0], goal_vel=goals[i][1]) for i in results}
         slowed_fast = [quick_[i].duration / oracle[i] for i in feasible if _slowed(quick_[i])]
         if slowed_fast:

@@ -133,7 +133,7 @@ A long SCARA swing in a fixed 2 s is too fast for the drives: every library entr
 that duration.  The duration search finds the shortest uniform time scale that passes (within
 2 %); the shortest motion that passed is reported as `feasible_duration`.  With
 `allow_slower=True` and a `max_duration` the slower motion is returned instead (without a
-requested duration it is returned anyway).  The fast chain (`FAST_ORDER`, `time_entries=4`)
+requested duration it is returned anyway).  The fast chain (`RetargetSettings.fast()`: `FAST_ORDER`, `time_entries=4`)
 also slows minimum-time entries and retimes the result along its path, faster where its torque
 bound leaves room: a shorter motion, but one whose torque changes so fast that a 1 kHz
 controller's intersample effect is no longer a small part of the disturbance bound (README,
@@ -149,10 +149,9 @@ print("at 2.0 s:", fast.status.name, "- feasible duration %.3f s" % fast.feasibl
 ok = slow([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
 print("allow_slower:", ok.status.name, "- %.3f s (%.3fx); probes tried:" % (ok.duration, ok.time_scale),
       [round(f.time_scale, 3) for f in ok.fallbacks if f.kind.value == "slower"])
-from deformopt.retarget import FAST_ORDER
 from deformopt.simulate import intersample_disturbance
 
-quick = Retargeter(slow.library, settings=RetargetSettings(deadline=None, order=FAST_ORDER, time_entries=4))
+quick = Retargeter(slow.library, settings=RetargetSettings.fast(deadline=None))
 short = quick([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
 for label, r in (("default chain", ok), ("fast chain", short)):
     share = intersample_disturbance(r) / np.asarray(r.disturbance.bound, float)

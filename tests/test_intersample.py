@@ -25,10 +25,10 @@ from deformopt.feasibility import (
 )
 from deformopt.feasibility.torus import fourier_values, inverse_dynamics, torus_sums
 from deformopt.models import load_robot
-from deformopt.retarget import FAST_ORDER, Retargeter, RetargetSettings
+from deformopt.retarget import Retargeter, RetargetSettings
 
 #: The chain that retimes and slows minimum-time entries (not the default: README, "Guarantees").
-FAST = dict(order=FAST_ORDER, time_entries=4)
+FAST = {k: getattr(RetargetSettings.fast(), k) for k in ("order", "time_entries")}
 from deformopt.simulate import Disturbance, Reference, intersample_disturbance
 
 START = {"planar3dof": np.array([0.0, 0.30, np.pi / 4]), "scara": np.array([0.8, 0.3])}

@@ -8,7 +8,7 @@ import pytest
 
 from deformopt.errors import InputError
 from deformopt.feasibility import CertificateStatus, certify_sampled
-from deformopt.retarget import FAST_ORDER, Retargeter, RetargetSettings
+from deformopt.retarget import Retargeter, RetargetSettings
 
 START = np.array([0.8, 0.3])
 GOAL = np.array([-0.1875, 0.3])  # its fast-chain motion at 100 Hz is a retiming that the certificate refutes
@@ -26,12 +26,12 @@ def test_a_refuted_retiming_falls_back_on_the_proven_uniform_motion():
     """At 100 Hz the fast chain's retimed motion is refuted; with certify the chain records the
     refutation and returns the duration search's own (uniformly slowed) motion, which the
     certificate proves, and which certify_sampled proves again."""
-    fast = dict(rate_hz=100.0, deadline=None, order=FAST_ORDER, time_entries=4)
-    plain_rt = Retargeter("scara", settings=RetargetSettings(**fast))
+    fast = dict(rate_hz=100.0, deadline=None)
+    plain_rt = Retargeter("scara", settings=RetargetSettings.fast(**fast))
     plain = plain_rt(START, GOAL)
     assert plain.accepted and plain.certificate is None
     assert certify_sampled(plain, plain_rt).status is CertificateStatus.REFUTED
-    rt = Retargeter(plain_rt.library, settings=RetargetSettings(**fast, certify=True))
+    rt = Retargeter(plain_rt.library, settings=RetargetSettings.fast(**fast, certify=True))
     res = rt(START, GOAL)
     assert res.accepted and res.certificate is not None and res.certificate.status is CertificateStatus.PROVEN
     assert res.duration > plain.duration  # slower than the refuted retiming

@@ -16,7 +16,7 @@ from deformopt.retarget import DEFAULT_ORDER, FAST_ORDER, FallbackKind, Retarget
 START = np.array([0.8, 0.3])
 TOO_FAST = np.array([-0.55, 0.3])  # the nearest entries' 2 s is too fast for the drives on this long swing
 #: The chain with the retiming and the minimum-time bases (not the default: see DEFAULT_ORDER).
-FAST = dict(order=FAST_ORDER, time_entries=4)
+FAST = {k: getattr(RetargetSettings.fast(), k) for k in ("order", "time_entries")}
 
 
 @pytest.fixture(scope="module")

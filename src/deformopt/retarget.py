@@ -116,8 +116,7 @@ class FallbackKind(enum.Enum):
 DEFAULT_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
                  FallbackKind.RESOLVE)
 #: The order with the retiming of the duration search's motion (see :data:`DEFAULT_ORDER`).
-FAST_ORDER = (FallbackKind.DIRECT, FallbackKind.SLOWER, FallbackKind.RETIME, FallbackKind.NEXT_ENTRY, FallbackKind.SEGMENTS, FallbackKind.RETUNE,
-              FallbackKind.RESOLVE)
+FAST_ORDER = DEFAULT_ORDER[:2] + (FallbackKind.RETIME,) + DEFAULT_ORDER[2:]
 
 
 #: The duration search's coarse probes stop at this many times ``RetargetSettings.slower_tolerance``
@@ -377,6 +376,13 @@ class RetargetSettings:
     resolve: bool = False
     certify: bool = False
     warm: bool = True
+
+    @classmethod
+    def fast(cls, **changes) -> "RetargetSettings":
+        """The fast chain: :data:`FAST_ORDER` with the 4 nearest minimum-time entries as the
+        duration search's bases (``time_entries``), and any other field given.  Its motions are
+        shorter and need certifying at the controller rate (:data:`DEFAULT_ORDER`)."""
+        return cls(**{"order": FAST_ORDER, "time_entries": 4, **changes})
 
     def __post_init__(self):
         try:

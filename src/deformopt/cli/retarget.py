@@ -21,19 +21,17 @@ def _vector(text: str | None, name: str):
 
 def _retargeter(robot: str, library: str | None, mode: str, disturbance, resolve: bool = False, deadline: float | None = None,
                 fast: bool = False, certify: bool = False):
-    from ..retarget import FAST_ORDER, Retargeter, RetargetSettings
+    from ..retarget import Retargeter, RetargetSettings
 
     kw: dict = {"resolve": resolve}
     # A re-solve takes longer than the default deadline: with --resolve and no --deadline, none.
     if deadline is not None or resolve:
         kw["deadline"] = deadline
-    if fast:
-        kw.update(order=FAST_ORDER, time_entries=4)
     if certify:  # offline work: no deadline
         if deadline is not None:
             raise InputError("--certify runs without a deadline (the certificate is offline work): drop --deadline")
         kw.update(certify=True, deadline=None)
-    settings = RetargetSettings(**kw)
+    settings = RetargetSettings.fast(**kw) if fast else RetargetSettings(**kw)
     return Retargeter(library or robot, robot=robot if library else None, mode=mode, disturbance=disturbance, settings=settings)
 
 
