@@ -192,11 +192,12 @@ check is what makes a motion safe).
 """)
 
 code(r"""
-from deformopt.retarget import Retargeter
+from deformopt.retarget import Retargeter, RetargetSettings
 
-nominal_rt = Retargeter("planar3dof", disturbance=result.delta_before)
+# No deadline: what either pipeline accepts then does not depend on the machine's load.
+nominal_rt = Retargeter("planar3dof", disturbance=result.delta_before, settings=RetargetSettings(deadline=None))
 lib = nominal_rt.library
-fitted_rt = Retargeter(lib, robot=result.robot, disturbance=result.delta_after, allow_model_update=True)
+fitted_rt = Retargeter(lib, robot=result.robot, disturbance=result.delta_after, allow_model_update=True, settings=RetargetSettings(deadline=None))
 rng = np.random.default_rng(1)
 found = None
 for _ in range(300):   # faster requests near library motions: the first the nominal pipeline rejects and the fitted one accepts
