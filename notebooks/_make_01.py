@@ -113,9 +113,9 @@ Too fast in the library's 2 s, accepted when we allow 2.5 s.
 of joint 1 is not constant, because the drive's torque limit falls with joint speed (method.md,
 the thesis's SCARA).  The check compares each interval's bound with the limit at the
 interval's joint-speed bound (the fastest the joint can turn there, tracking error included);
-the 2 s version was rejected on exactly that (joint 1's
-speed-dependent limit, in the reason printed below).  At 2.5 s the bound stays under the limit
-also where the limit dips.
+the library's 2 s version fails on exactly that (joint 1's speed-dependent limit).  With
+``duration=None`` the retargeter searches the shortest passing duration itself (the first line
+printed below); at 2.5 s the bound stays under the limit also where the limit dips.
 """)
 code(r"""
 rs = Retargeter("scara")

@@ -143,7 +143,7 @@ torque-feasibility check is proven for that class.  With the nominal model the m
 small remainder is.  The fitted `delta` is stored in the saved description (`[disturbance] linf`).
 
 The check below is `deformopt.feasibility.FeasibilityChecker` on the paper's example deformation
-(start `(0, 0.30, pi/4)`, goal `(-0.23, 0.56, 0.64)`), slowed to 4.1 s, with the paper's gains.
+(start `(0, 0.30, pi/4)`, goal `(-0.23, 0.56, 0.64)`), slowed to 3.7 s, with the paper's gains.
 """)
 
 code(r"""
@@ -160,7 +160,7 @@ def stand_in(start, goal, goal_vel, duration, n=41):
 start = np.array([0.0, 0.30, np.pi / 4])
 t, x, xd, xdd = stand_in(start, [0.18, 0.46, np.pi / 4], [-0.4, 0.4, 0.08], 2.0)
 goal, goal_vel = np.array([-0.23, 0.56, 0.64]), np.array([-0.53, 0.66, 0.03])
-duration = 4.1
+duration = 3.7
 deformed = spline_deformation(t, x, xd, xdd, start=start, goal=goal, goal_vel=goal_vel * 2.0 / duration, segments=2, duration=duration)
 kp, kv = robot.gains.kp, robot.gains.kv
 

@@ -416,7 +416,7 @@ def test_portable_first_pass_equals_the_avx2_build(name, max_subdivide, screen, 
     if name == "scara":
         # Every piece passes, but the interval's largest bound exceeds the speed-dependent limit
         # at the interval's largest speed: only the reduction's verdict rejects it.
-        requests.append((np.array([0.0538, -0.0865]), np.array([-0.0347, -0.609])))
+        requests.append((np.array([0.0071, -0.11]), np.array([-0.1346, -0.6089])))
     codes = []
     for offset, goal_vel in requests:
         deformed = deform(name, offset, goal_vel, 2)

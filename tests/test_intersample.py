@@ -139,7 +139,7 @@ def test_certificate_proves_a_motion_with_margin():
 def test_certificate_refutes_a_retimed_motion_at_100_hz():
     """A RETIME result rides its limit: at 100 Hz the intersample effect breaks its proof, and the
     check fails even at delta plus the *measured* effect (so not because eta_bar is loose)."""
-    rt, r = _result("scara", 100.0, [-0.1875, 0.3], **FAST)
+    rt, r = _result("scara", 100.0, [-0.2864, 0.4857], **FAST)
     assert r.fallbacks[-1].kind.value == "retime" and r.report.worst_ratio > 0.98
     c = certify_sampled(r, rt)
     assert c.status is CertificateStatus.REFUTED, c.reason

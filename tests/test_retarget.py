@@ -11,6 +11,7 @@ import pytest
 import deformopt
 from deformopt.errors import InputError, LibraryError, UnreachableError
 from deformopt.retarget import FallbackKind, GainSet, Retargeter, RetargetSettings, retarget
+from deformopt.feasibility import TERMS
 from deformopt.simulate import Disturbance
 
 PAPER_START = np.array([0.0, 0.30, math.pi / 4])
@@ -98,8 +99,8 @@ def test_retune_fallback(planar):
 
 def test_more_segments_fallback(planar):
     """A disturbance bound at which 64 pieces per interval are not tight enough but 256 are."""
-    # (13.5-15.5 rad/s^2 is that window for this entry: 13 passes at 64 pieces, 16 fails at 256.)
-    rt = Retargeter(planar.library, disturbance=[14.5] * 3, settings=RetargetSettings(entries=1, order=("direct", "segments"), deadline=None))
+    # (15-19 rad/s^2 bounds that window for this entry: 15 passes at 64 pieces, 19 fails at 256.)
+    rt = Retargeter(planar.library, disturbance=[17.0] * 3, settings=RetargetSettings(entries=1, order=("direct", "segments"), deadline=None))
     res = rt(PAPER_START, PAPER_GOAL)
     assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT, FallbackKind.SEGMENTS]
     assert res.fallbacks[1].worst_ratio < res.fallbacks[0].worst_ratio  # finer pieces never loosen
@@ -202,8 +203,11 @@ def test_a_reidentified_model_is_checked_with_its_own_dynamics(planar):
 
     nominal = unrefined(planar).check(a.trajectory)
     loaded = unrefined(rt).check(a.trajectory)
-    # joint 1 carries the payload's weight at every pose: its bound grows on every interval
-    assert np.all(loaded.bound[:, 0] > nominal.bound[:, 0])
+    # joint 1 carries the payload's weight: its gravity term changes on every interval and grows
+    # overall (not on every interval: at some poses the payload's moment opposes the links')
+    g0, g1 = (r.terms[TERMS.index("gravity"), :, 0] for r in (nominal, loaded))
+    assert np.all(np.abs(g1 - g0) > 1e-3 * g0) and g1.mean() > 1.2 * g0.mean()
+    assert loaded.bound[:, 0].mean() > nominal.bound[:, 0].mean()
     b = rt(PAPER_START, PAPER_GOAL)
     if b.accepted:  # whatever the verdict, an accepted motion must be sound for the new plant
         _assert_sound_in_closed_loop(b, seeds=(0,))

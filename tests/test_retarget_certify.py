@@ -11,7 +11,7 @@ from deformopt.feasibility import CertificateStatus, certify_sampled
 from deformopt.retarget import Retargeter, RetargetSettings
 
 START = np.array([0.8, 0.3])
-GOAL = np.array([-0.1875, 0.3])  # its fast-chain motion at 100 Hz is a retiming that the certificate refutes
+GOAL = np.array([-0.2864, 0.4857])  # its fast-chain motion at 100 Hz is a retiming that the certificate refutes
 
 
 def test_certify_needs_no_deadline():

@@ -11,7 +11,7 @@ import pytest
 
 from deformopt.errors import DeformoptError, InputError
 from deformopt.lte import RetimedTrajectory, retime
-from deformopt.retarget import DEFAULT_ORDER, FAST_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
+from deformopt.retarget import _kinematic_violation, DEFAULT_ORDER, FAST_ORDER, FallbackKind, Retargeter, RetargetSettings, RetargetStatus
 
 START = np.array([0.8, 0.3])
 TOO_FAST = np.array([-0.55, 0.3])  # the nearest entries' 2 s is too fast for the drives on this long swing
@@ -232,7 +232,11 @@ def test_a_too_fast_goal_slowed_from_a_minimum_time_base_is_the_shortest_within_
     assert below and res.time_scale / max(below) <= 1.0 + tol
     assert min(f.time_scale for f in probes if f.accepted) == pytest.approx(res.time_scale)
     states = np.array([PLANAR_START, JOINT_RANGE, np.zeros(3), JOINT_RANGE_VEL])
-    assert not rt.checker.check(rt.deformer(res.entry).deform_states(states, max(below) * entry_duration)).accepted
+    # the failing probe fails the retargeter's verdict again: the torque check, or (a passing
+    # torque check) the joint-speed bound against the limit
+    failing_motion = rt.deformer(res.entry).deform_states(states, max(below) * entry_duration)
+    failing = rt.checker.check(failing_motion)
+    assert not failing.accepted or _kinematic_violation(rt.robot, failing_motion, failing, rt.settings.joint_tolerance)[0]
     again = rt.checker.check(rt.deformer(res.entry).deform_states(states, res.duration))
     assert again.accepted and again.worst_ratio <= 1.0
     np.testing.assert_allclose(res.x[[0, -1]], [PLANAR_START, JOINT_RANGE], atol=1e-9)
@@ -377,7 +381,7 @@ def test_a_slowed_motion_with_a_goal_velocity_is_sound_to_its_last_control_insta
     sampler's (k / rate) may differ by an ulp at the end: the last instant is still the motion's
     (the reference must not drop to zero velocity there).  The same for its retiming (here
     shorter than the entry's duration: faster where the uniformly slowed motion had room)."""
-    goal = [np.linspace(-0.55, 0.9, 12)[3], 0.3]  # a grid goal of the benchmark
+    goal = [np.linspace(-0.55, 0.9, 12)[2], np.linspace(0.3, 0.95, 8)[1]]  # a grid goal of the benchmark
     res = uniform(START, goal, goal_vel=[0.0, 0.2])
     assert res.accepted and res.time_scale > 1.0
     _closed_loop_inside_limits(res)

@@ -60,7 +60,15 @@ with ``||D|| <= Lip r + r_1 ||J0(p)||``), the same per joint, the same for ``xdd
 centripetal part the quartic Bezier ``J0(p)^-1 w0(p, y(t))`` with ``y = J(p)^-1 xd(t)``
 (control points of the product of two quadratics) plus its perturbation; the inertial and
 feedback terms then also have the entry-wise form ``sum_j |M_ij| |a_j|`` with per-joint
-acceleration bounds, and the smaller of the two is used.  Intervals whose bound still
+acceleration bounds, and the smaller of the two is used.  On fast motions ``J^-1 xdd`` and the
+centripetal part largely cancel (the arm's acceleration mostly turns its velocity), and so do the
+joints' inertial torques, so both are also bounded signed: ``qdd`` by the quartic Bezier
+``sig = J(p)^-1 xdd - J0(p)^-1 w0`` (the linear ``xdd`` part degree-elevated) plus the same
+perturbations ``eps``, and the inertial term by ``max_m |(M(p) sig_m)_i| + sum_j |M_ij(p)| eps +
+dM_i sum_j |qdd_j|`` (``dM_i`` row ``i``'s entry change over the joint box); each is a sound
+bound, the smallest is used.  On the library's minimum-time entries this lowers the time
+scale at which their own motion passes from a median 1.73 to 1.47 (planar arm) and 1.38 to
+1.27 (SCARA).  Intervals whose bound still
 exceeds the limit, or looks singular, are re-bounded on 4x finer pieces (de Casteljau),
 repeatedly up to ``max_subdivide`` pieces — the paper's "more segments" remedy applied where
 it is needed; every subdivision gives valid bounds, so their minimum is one.  A torque

@@ -48,7 +48,8 @@ def _piece_layout(n: int) -> dict:
     # The joint range as (-q_lo, q_hi), so the max over a piece's sub-pieces is their hull.
     o["neg_q_lo"] = slice(end, end + n)
     o["q_hi"] = slice(end + n, end + 2 * n)
-    o["size"] = end + 2 * n
+    o["inert"] = slice(end + 2 * n, end + 3 * n)
+    o["size"] = end + 3 * n
     return o
 
 
@@ -98,11 +99,11 @@ def _piece_function(robot) -> ca.Function:
     r = [0.5 * (b - a) for a, b in zip(q_lo, q_hi)]
     ent = _sx_entries(robot, centre)
     row, extra = _sx_constants_row(n, ent, r, lip)
-    ok, kin = _sx_kinematics(n, ctrl, h, centre, r, lip, ent, row, extra, tol)
-    m_row = _columns(n)["m_row"].start
-    m_abs = [ca.fabs(ent["M"][i][j]) + _dot(r, lip[m_row + i]) for i in range(n) for j in range(n)]
+    ok, kin, inert = _sx_kinematics(n, ctrl, h, centre, r, lip, ent, row, extra, tol)
+    m_abs = [ca.fabs(ent["M"][i][j]) + _dot(r, lip[_columns(n)["m_row"].start + i]) for i in range(n) for j in range(n)]
     nan = float("nan")
     kin_out = [ca.if_else(reach, ca.if_else(ok, v, nan), nan) for v in [*kin, *m_abs]]
+    inert_out = [ca.if_else(reach, ca.if_else(ok, v, nan), nan) for v in inert]
     row_out = [ca.if_else(reach, v, nan) for v in row]
     lim = robot.limits
     q_out_lo, q_out_hi = [], []
@@ -111,7 +112,7 @@ def _piece_function(robot) -> ca.Function:
         shift = 2.0 * np.pi * ca.floor((mid - centre[j]) / (2.0 * np.pi) + 0.5)
         q_out_lo.append(ca.if_else(reach, -(q_lo[j] + shift), nan))
         q_out_hi.append(ca.if_else(reach, q_hi[j] + shift, nan))
-    out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out, *q_out_lo, *q_out_hi)
+    out = ca.vertcat(ca.logic_or(outside, ca.logic_not(reach)), *row_out, *kin_out, *q_out_lo, *q_out_hi, *inert_out)
     assert out.numel() == _piece_layout(n)["size"]
     return ca.Function("piece_bounds", [z], [out], {"cse": True})
 
@@ -161,7 +162,8 @@ def _sx_constants_row(n: int, ent: dict, r, lip):
 def _sx_kinematics(n: int, ctrl, h, centre, r, lip, ent: dict, row, extra, tol):
     """Refined bounds of ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|`` on the piece (module
     docstring, "Torque bound"): the control points mapped by ``J^-1`` at the centre plus the
-    perturbation; ``ok`` is False where the piece may be singular."""
+    perturbation; ``ok`` is False where the piece may be singular.  Also ``|(M(q) qdd)_i|``
+    bounded through the signed ``qdd`` (``inert``, n values)."""
     cols = _columns(n)
     J0, H0 = ent["J0"], ent["H0"]
     sig_p, sv_max, j_p = extra
@@ -192,14 +194,29 @@ def _sx_kinematics(n: int, ctrl, h, centre, r, lip, ent: dict, row, extra, tol):
     inv_p = 1.0 / sig_p
     cent = main + delta0 * j_row * v_sq + inv_p * (_dot(r, lip_h) * v_sq + j_p * (qd_n + y_max) * delta * x1)
     cent_alt = j_row * v_sq / sig_lo
-    qdd_n = _sx_fmax([_sx_norm(v) for v in v2]) + delta * x2 + ca.fmin(cent, cent_alt)
     rest = cent - main
+    # qdd = J^-1 xdd - J^-1 w: on fast motions the two parts largely cancel (the arm's
+    # acceleration mostly turns its velocity), so their signed sum is bounded as one quartic
+    # Bezier (the linear xdd part degree-elevated) as well as term by term; the smaller holds.
+    sig = [[v2[0][i] * (1.0 - m / 4.0) + v2[1][i] * (m / 4.0) - jq[i][m] for i in range(n)] for m in range(5)]
+    qdd_n = delta * x2 + ca.fmin(_sx_fmax([_sx_norm(v) for v in v2]) + ca.fmin(cent, cent_alt), _sx_fmax([_sx_norm(v) for v in sig]) + rest)
     qdd_i = [
-        _sx_fmax([ca.fabs(v2[m][i]) for m in range(2)]) + delta * x2
-        + ca.fmin(_sx_fmax([ca.fabs(jq[i][m]) for m in range(5)]) + rest, cent_alt)
+        delta * x2 + ca.fmin(
+            _sx_fmax([ca.fabs(v2[m][i]) for m in range(2)]) + ca.fmin(_sx_fmax([ca.fabs(jq[i][m]) for m in range(5)]) + rest, cent_alt),
+            _sx_fmax([ca.fabs(sig[m][i]) for m in range(5)]) + rest,
+        )
         for i in range(n)
     ]
-    return ok, [qd_n, *qd_i, qdd_n, *qdd_i]
+    # |(M(q) qdd)_i| <= max_m |(M(p) sig_m)_i| + sum_j |M_ij(p)| eps + dM_i sum_j |qdd_j|: the
+    # signed product, where the row-wise sums of absolute values miss that the joints' inertial
+    # torques cancel (eps: qdd's distance from the hull of sig; dM_i: row i's entry change on the box).
+    eps = delta * x2 + rest
+    m_p, d_m = ent["M"], [_dot(r, lip[cols["m_row"].start + i]) for i in range(n)]
+    inert = [
+        _sx_fmax([ca.fabs(_dot(m_p[i], sig[m])) for m in range(5)]) + sum(ca.fabs(a) for a in m_p[i]) * eps + d_m[i] * sum(qdd_i)
+        for i in range(n)
+    ]
+    return ok, [qd_n, *qd_i, qdd_n, *qdd_i], inert
 
 
 def _sx_centripetal(n: int, J0, H0, v1):
@@ -267,6 +284,7 @@ def _core_terms(robot, row, fixed):
     qdd = row[lay["qdd"]]
     qddj = [row[lay["qdd_joint"].start + i] for i in range(n)]
     m_abs = [[row[lay["m_abs"].start + i * n + j] for j in range(n)] for i in range(n)]
+    inert = [row[lay["inert"].start + i] for i in range(n)]
     ed_norm, u_norm = _sx_norm(ed), _sx_norm(u)
     vq = qd + ed_norm
     qdd_sum, u_sum = sum(qddj), sum(u)
@@ -275,7 +293,7 @@ def _core_terms(robot, row, fixed):
     m0, c0, g0 = cols["m_row"].start, cols["c_row"].start, cols["g_row"].start
     for i in range(n):
         m_i = rows[m0 + i] + infl[m0 + i]
-        inertial = ca.fmin(m_i * qdd, sum(m_abs[i][j] * qddj[j] for j in range(n)) + infl[m0 + i] * qdd_sum)
+        inertial = ca.fmin(m_i * qdd, ca.fmin(sum(m_abs[i][j] * qddj[j] for j in range(n)), inert[i]) + infl[m0 + i] * qdd_sum)
         feedback = ca.fmin(m_i * u_norm, sum(m_abs[i][j] * u[j] for j in range(n)) + infl[m0 + i] * u_sum)
         coriolis = (rows[c0 + i] + infl[c0 + i]) * vq * vq
         gravity = rows[g0 + i] + infl[g0 + i]

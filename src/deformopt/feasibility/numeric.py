@@ -34,6 +34,9 @@ class _Prepared:
     #: Sound joint range per interval (K, dof, 2), rad, from the fused kernel's interval IK
     #: (None on the paths without it).
     q_range: np.ndarray | None = None
+    #: Bound of ``|(M(q) qdd)_i|`` per interval (K, dof), N m, through the signed acceleration
+    #: (the fused kernel's ``inert``; None on the paths without it).
+    inert: np.ndarray | None = None
     #: Gain-independent products the bound arithmetic reuses across gain candidates.
     derived: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -146,7 +149,7 @@ class _StepByStep:
         kk, n = out.shape[0], self.robot.dof
         q_range = np.stack([-out[:, lay["neg_q_lo"]], out[:, lay["q_hi"]]], axis=-1)
         kin = (out[:, lay["qd"]].copy(), out[:, lay["qd_joint"]].copy(), out[:, lay["qdd"]].copy(), out[:, lay["qdd_joint"]].copy(),
-               out[:, lay["m_abs"]].reshape(kk, n, n).copy(), q_range)
+               out[:, lay["m_abs"]].reshape(kk, n, n).copy(), out[:, lay["inert"]].copy(), q_range)
         return out[:, lay["rows"]].copy(), out[:, 0] > 0, kin
 
     def _piece_rows(self, x_range):
@@ -190,9 +193,9 @@ class _StepByStep:
             qdd_b = (x2 + rows[:, cols["j"]] * qd_b * qd_b) * inv_sig
             qd_joint = np.broadcast_to(qd_b[:, None], (qd_b.size, n))
             qdd_joint = np.broadcast_to(qdd_b[:, None], (qdd_b.size, n))
-            m_abs = None
+            m_abs = inert = None
         else:
-            qd_b, qd_joint, qdd_b, qdd_joint, m_abs, q_range = kin
+            qd_b, qd_joint, qdd_b, qdd_joint, m_abs, inert, q_range = kin
             bad = singular | outside
             if bad.any():
                 qd_b = np.where(bad, np.nan, qd_b)
@@ -200,9 +203,10 @@ class _StepByStep:
                 qd_joint = np.where(bad[:, None], np.nan, qd_joint)
                 qdd_joint = np.where(bad[:, None], np.nan, qdd_joint)
                 m_abs = np.where(bad[:, None, None], np.nan, m_abs)
+                inert = np.where(bad[:, None], np.nan, inert)
         return _Prepared(
             t_grid=t_grid, rows=rows, outside=outside, singular=singular, qd=qd_b, qd_joint=qd_joint, qdd=qdd_b,
-            qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2, q_range=q_range,
+            qdd_joint=qdd_joint, m_abs=m_abs, x1=x1, x2=x2, q_range=q_range, inert=inert,
         )
 
     def _report(self, prep: "_Prepared", t_start: float) -> FeasibilityReport:
@@ -308,6 +312,7 @@ class _StepByStep:
             rows[:, lay["qdd"]] = prep.qdd
             rows[:, lay["qdd_joint"]] = prep.qdd_joint
             rows[:, lay["m_abs"]] = np.inf if prep.m_abs is None else prep.m_abs.reshape(kk, -1)
+            rows[:, lay["inert"]] = np.inf if prep.inert is None else prep.inert
             d["core_rows"] = rows
         return rows
 

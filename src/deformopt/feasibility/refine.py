@@ -110,15 +110,15 @@ class _Refinement:
             outside[idx] = outside_i | ~np.isfinite(rows_i[:, 0])
             kin = None
             if kin_i is not None and prep.m_abs is not None:
-                kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd, prep.qdd_joint, prep.m_abs)]
-                for full, part in zip(kin, kin_i[:5]):
+                kin = [np.array(a, copy=True) for a in (prep.qd, prep.qd_joint, prep.qdd, prep.qdd_joint, prep.m_abs, prep.inert)]
+                for full, part in zip(kin, kin_i[:6]):
                     full[idx] = np.fmin(full[idx], part)
                 # Joint ranges are replaced, not intersected: two hulls of one set may sit in
                 # different 2 pi branches, and their intersection would then not contain it.
                 q_range = None
-                if prep.q_range is not None and kin_i[5] is not None:
+                if prep.q_range is not None and kin_i[6] is not None:
                     q_range = prep.q_range.copy()
-                    q_range[idx] = kin_i[5]
+                    q_range[idx] = kin_i[6]
                 kin.append(q_range)
             prep = self._finish(prep.t_grid, rows, outside, kin, prep.x1, prep.x2)
         return prep
