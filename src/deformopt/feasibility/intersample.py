@@ -148,7 +148,7 @@ import numpy as np
 from ..errors import DeformoptError, InputError
 from .checker import FeasibilityChecker
 from .disturbance import DisturbanceBound, DisturbanceMode, OMEGA_DT_MAX
-from .intersample_terms import BBound, a_envelopes, equivalent, kernel_weights, sampled_reference
+from .intersample_terms import BBound, Equivalent, a_envelopes, kernel_weights, sampled_reference
 from .report import FeasibilityReport
 from .torus import TorusSums, torus_sums
 
@@ -272,6 +272,7 @@ class _Envelopes:
         self.kern = [kernel_weights(float(np.sqrt(k) * dt)) for k in kp]
         w_u = np.array([[k[0][2].sum(), k[1][2].sum(), k[2][2].sum()] for k in self.kern])  # (n, 3): slope, flat, mean weights of u
         self.kind = np.argmin(np.stack([a_slope * w_u[:, 0], a_flat * w_u[:, 1], a_mean * w_u[:, 2]]), axis=0)  # (P, n)
+        self._equiv = Equivalent(self.kern, a_slope.shape[0])
 
     def __call__(self, bb):
         """``(slope, flat, mean, sup)`` (P, n) sequences from the B bound ``bb`` (P, n)."""
@@ -282,7 +283,7 @@ class _Envelopes:
     def equiv(self, env, hold) -> np.ndarray:
         """``eta_bar`` (n,) of the envelopes ``env`` with the holding phase's ``hold`` (n,)."""
         rs, r1, rm, _ = env
-        return np.array([equivalent(rs[:, i], r1[:, i], rm[:, i], hold[i], *self.kern[i]) for i in range(len(self.kern))])
+        return self._equiv(rs, r1, rm, np.asarray(hold, float))
 
 
 def _fixed_point(env: _Envelopes, beta: BBound, iterations: int, held: bool):

@@ -320,20 +320,39 @@ def kernel_weights(x: float):
     return Ws, W1, Wi, L1, tail
 
 
-def equivalent(rho_s, rho_1, rho_m, rho_hold: float, Ws, W1, Wi, L1, tail) -> float:
-    """``eta_bar`` of one joint (rad/s^2): the largest over the outputs and samples of the kernel
-    convolution of the per-period bounds (``rho_s``: slope, ``rho_1``: flat, ``rho_m``: mean, each
-    (P,), zero where another kind is used; ``rho_hold`` flat before the start) over ``L1``."""
-    from scipy.signal import fftconvolve  # imported on use: scipy.signal is slow to import
+class Equivalent:
+    """``eta_bar`` (n,) rad/s^2 from per-period bounds: per joint, the largest over the outputs and
+    samples of the kernel convolution of the bounds (``rho_s``: slope, ``rho_1``: flat, ``rho_m``:
+    mean, each (P, n), zero where another kind is used; ``rho_hold`` (n,) flat before the start)
+    over ``L1``.  Built once per motion from the joints' :func:`kernel_weights` and ``P``: the
+    kernels' spectra are kept (only their first ``P`` taps reach the first ``P`` outputs), so a
+    call costs three forward and three inverse real FFTs over all joints."""
 
-    P = rho_s.size
-    best = 0.0
-    top = max(float(np.max(np.maximum(rho_s, rho_1), initial=0.0)), float(np.max(rho_m, initial=0.0)), rho_hold)
-    k = np.arange(P + 1)
-    for j in range(3):
-        conv = (fftconvolve(rho_s, Ws[j])[:P] + fftconvolve(rho_1, W1[j])[:P] + fftconvolve(rho_m, Wi[j])[:P]) if P else np.zeros(0)
-        cum = np.concatenate([[0.0], np.cumsum(W1[j])])  # the holding periods: lags m >= k
-        hold = rho_hold * (cum[-1] - cum[np.minimum(k, W1[j].size)])
-        total = np.concatenate([[0.0], np.maximum(conv, 0.0)]) * (1 + 1e-9) + hold + tail[j] * top
-        best = max(best, float(total.max()) / L1[j])
-    return best
+    def __init__(self, kern, P: int):
+        from scipy import fft  # imported on use: scipy.fft is slow to import
+
+        self.P, self.fft = int(P), fft
+        self.nfft = fft.next_fast_len(max(2 * self.P - 1, 1), real=True)
+        # spec[j, kind, f, i]: output j (e, ed, u), kind (slope, flat, mean), joint i
+        taps = np.stack([np.stack([Ws[:, : self.P], W1[:, : self.P], Wi[:, : self.P]], axis=1) for Ws, W1, Wi, _, _ in kern], axis=-1)
+        self.spec = fft.rfft(taps, n=self.nfft, axis=2)
+        self.L1 = np.stack([k[3] for k in kern], axis=-1)  # (3, n)
+        self.tail = np.stack([k[4] for k in kern], axis=-1)
+        # the holding periods before the start: lags m >= k, weight sum_{m >= k} W1_m
+        cum = [np.concatenate([np.zeros((3, 1)), np.cumsum(k[1], axis=1)], axis=1) for k in kern]
+        idx = np.arange(self.P + 1)
+        self.hold_w = np.stack([c[:, -1:] - c[:, np.minimum(idx, c.shape[1] - 1)] for c in cum], axis=-1)  # (3, P + 1, n)
+
+    def __call__(self, rho_s, rho_1, rho_m, rho_hold) -> np.ndarray:
+        P, n = self.P, self.L1.shape[1]
+        top = np.maximum(np.maximum(rho_s, rho_1).max(axis=0, initial=0.0), rho_m.max(axis=0, initial=0.0))
+        top = np.maximum(top, rho_hold)
+        zero = np.zeros((1, n))
+        if P:
+            src = self.fft.rfft(np.stack([rho_s, rho_1, rho_m]), n=self.nfft, axis=1)  # (kind, f, n)
+            conv = self.fft.irfft(np.einsum("jkfi,kfi->jfi", self.spec, src), n=self.nfft, axis=1)[:, :P]
+            conv = np.concatenate([np.broadcast_to(zero, (3, 1, n)), np.maximum(conv, 0.0)], axis=1)
+        else:
+            conv = np.zeros((3, 1, n))
+        total = conv * (1 + 1e-9) + rho_hold * self.hold_w + self.tail[:, None, :] * top
+        return (total.max(axis=1) / self.L1).max(axis=0)
