@@ -649,7 +649,8 @@ def test_stand_in_without_control_points_gets_the_coarse_sound_check():
 @pytest.mark.parametrize("name", ROBOTS)
 def test_fused_kernel_rows_and_kinematic_bounds(name):
     """The compiled per-piece kernel: its constants row is the numpy box row of the piece's
-    interval-IK box, and its kinematic bounds hold along the piece (sampled through the IK)."""
+    interval-IK box, and its kinematic bounds hold along the piece (sampled through the IK),
+    the signed inertial bound ``|(M(q) qdd)_i|`` included."""
     from math import comb
 
     def basis(d):  # Bernstein weights of degree d at s, (41, d + 1)
@@ -666,7 +667,7 @@ def test_fused_kernel_rows_and_kinematic_bounds(name):
     extra = lo + rng.uniform(0, 1, (60, 1, 1, n)) * (hi - lo) + rng.normal(scale=0.05, size=(60, 1, 4, n))
     h = np.concatenate([np.diff(deformed.t_grid), rng.uniform(0.01, 0.5, 60)])
     s = np.linspace(0.0, 1.0, 41)
-    tested = 0
+    tested = signed_wins = 0
     for ctrl, hh in ((sub, h[: sub.shape[0]]), (extra, h[sub.shape[0] :])):
         rows, outside, kin = checker._kernel_rows(ctrl, hh)
         kk, ns = ctrl.shape[:2]
@@ -682,7 +683,10 @@ def test_fused_kernel_rows_and_kinematic_bounds(name):
         np.testing.assert_allclose(rows[inside], ref[inside], rtol=1e-9, atol=1e-12)
         # Kinematic bounds hold along every provably regular piece.
         qd_n, qd_i, qdd_n, qdd_i = (np.asarray(a) for a in kin[:4])
+        m_abs, inert = np.asarray(kin[4]), np.asarray(kin[5])
         regular = reach & (-rows[:, 0] > checker.sigma_tol) & np.isfinite(qd_n)
+        # the signed inertial bound is the binding one somewhere (it is not vacuous)
+        signed_wins += int(np.sum(inert[regular] < 0.9 * np.einsum("kij,kj->ki", m_abs[regular], qdd_i[regular])))
         assert np.all(np.isnan(qd_n[reach & ~(-rows[:, 0] > checker.sigma_tol)]))  # maybe singular: no bound
         for k in np.flatnonzero(regular):
             hp = hh[k] / ns
@@ -699,8 +703,10 @@ def test_fused_kernel_rows_and_kinematic_bounds(name):
                 assert np.all(np.abs(qd).max(axis=0) <= qd_i[k] * tol)
                 assert np.linalg.norm(qdd, axis=1).max() <= qdd_n[k] * tol
                 assert np.all(np.abs(qdd).max(axis=0) <= qdd_i[k] * tol)
+                m_q = np.stack([np.asarray(robot.mass_matrix(qq)) for qq in robot.task_to_joint(x, xd, xdd, check_limits=False)[0]])
+                assert np.all(np.abs(np.einsum("tij,tj->ti", m_q, qdd)).max(axis=0) <= inert[k] * tol)  # |(M(q) qdd)_i|
                 tested += 1
-    assert tested > 20
+    assert tested > 20 and signed_wins > 0
 
 
 def test_nan_control_points_raise_instead_of_rejecting():
