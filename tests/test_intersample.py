@@ -227,3 +227,28 @@ def test_fourier_series_reproduce_the_dynamics():
         for k, S in (("dM", sums.M1), ("d2M", sums.M2), ("Gam", sums.G0), ("dGam", sums.G1), ("d2Gam", sums.G2), ("dg", sums.g1), ("d2g", sums.g2)):
             assert np.all(np.abs(g[k]) <= S[None] + 1e-12), k
             assert np.max(np.abs(g[k]) / np.maximum(S[None], 1e-300)) > 0.3 or np.all(S < 1e-12), k  # the sums are not vacuous
+
+
+@pytest.mark.parametrize("P, kps, dt", [(1000, (1369.0, 1089.0, 841.0), 1e-3), (3000, (2500.0, 100.0), 1e-2), (40, (2500.0, 100.0), 1e-2), (1, (100.0,), 1e-3)])
+def test_the_batched_convolution_is_the_direct_sum(P, kps, dt):
+    """eta_bar from the kept kernel spectra equals the direct convolution sum (section 2), also
+    when the joints' series have different lengths and are shorter than the motion."""
+    from deformopt.feasibility.intersample_terms import Equivalent, kernel_weights
+
+    rng = np.random.default_rng(3)
+    kern = [kernel_weights(float(np.sqrt(k) * dt)) for k in kps]
+    n = len(kps)
+    kind = rng.integers(0, 3, (P, n))
+    rho = [np.where(kind == j, rng.exponential(1.0, (P, n)), 0.0) for j in range(3)]
+    hold = rng.exponential(0.1, n)
+    got = Equivalent(kern, P)(*rho, hold)
+    for i, (Ws, W1, Wi, L1, tail) in enumerate(kern):
+        top = max(max(r[:, i].max() for r in rho), hold[i])
+        best = 0.0
+        for j in range(3):
+            conv = sum(np.convolve(r[:, i], w[j])[:P] for r, w in zip(rho, (Ws, W1, Wi)))
+            cum = np.concatenate([[0.0], np.cumsum(W1[j])])
+            held = hold[i] * (cum[-1] - cum[np.minimum(np.arange(P + 1), W1[j].size)])
+            total = np.concatenate([[0.0], conv]) + held + tail[j] * top
+            best = max(best, total.max() / L1[j])
+        assert got[i] == pytest.approx(best, rel=1e-8)

@@ -334,7 +334,11 @@ class Equivalent:
         self.P, self.fft = int(P), fft
         self.nfft = fft.next_fast_len(max(2 * self.P - 1, 1), real=True)
         # spec[j, kind, f, i]: output j (e, ed, u), kind (slope, flat, mean), joint i
-        taps = np.stack([np.stack([Ws[:, : self.P], W1[:, : self.P], Wi[:, : self.P]], axis=1) for Ws, W1, Wi, _, _ in kern], axis=-1)
+        # (3, 3, P, n); a joint's series may be shorter than P (its taps beyond are zero: the tail)
+        taps = np.zeros((3, 3, self.P, len(kern)))
+        for i, (Ws, W1, Wi, _, _) in enumerate(kern):
+            m = min(self.P, Ws.shape[1])
+            taps[:, :, :m, i] = np.stack([Ws[:, :m], W1[:, :m], Wi[:, :m]], axis=1)
         self.spec = fft.rfft(taps, n=self.nfft, axis=2)
         self.L1 = np.stack([k[3] for k in kern], axis=-1)  # (3, n)
         self.tail = np.stack([k[4] for k in kern], axis=-1)
