@@ -191,10 +191,6 @@ def test_what_the_bound_refuses():
     with pytest.raises(InputError, match="'linf' disturbance mode only"):
         intersample_bound(paper, constants=rt.constants)
     assert certify_sampled(paper, rt).status is CertificateStatus.NOT_COVERED
-    # a gain switch at the start: the robot held by other gains than the motion's
-    rt2, r2 = _result("scara", 1000.0, [0.175, 0.3], holding_kp=np.full(2, 400.0))
-    c = certify_sampled(r2, rt2)
-    assert c.status is CertificateStatus.NOT_COVERED and "gain switch" in c.reason and c.report is None
     # a held start in motion (what the robot tracked before is unknown); with a zero start error it is covered
     for ie, status in (("held", CertificateStatus.NOT_COVERED), ("zero", CertificateStatus.PROVEN)):
         rt3 = Retargeter("scara", settings=RetargetSettings(rate_hz=1000.0, deadline=None, initial_error=ie))
@@ -252,3 +248,44 @@ def test_the_batched_convolution_is_the_direct_sum(P, kps, dt):
             total = np.concatenate([[0.0], conv]) + held + tail[j] * top
             best = max(best, total.max() / L1[j])
         assert got[i] == pytest.approx(best, rel=1e-8)
+
+
+@pytest.mark.parametrize("rate", [1000.0, 100.0])
+def test_a_gain_switch_at_the_start_is_certified_from_the_holding_loops_bound(rate):
+    """Held by softer gains, then switched to the motion's: the certificate re-checks from the
+    holding loop's error bound at delta plus its own intersample effect (section 6), and that
+    bound holds the worst-case closed loop started from the box's worst corner."""
+    from deformopt.feasibility import holding_box
+    from deformopt.simulate import worst_case_ratios
+
+    kh = np.full(2, 400.0)
+    rt, r = _result("scara", rate, [0.175, 0.3], holding_kp=kh)
+    c = certify_sampled(r, rt)
+    assert c.status is CertificateStatus.PROVEN, c.reason
+    e0, ed0 = holding_box(r, kh, constants=rt.constants)
+    forced = error_bounds(kh, 2.0 * np.sqrt(kh), r.disturbance, rate_hz=rate)
+    assert np.all(e0 > forced.e) and np.all(e0 < 1.2 * forced.e) and np.all(ed0 > forced.ed)  # the hold's own effect, small at rest
+    # the re-check ran from that box at delta + eta_bar: its bound is above the plain report's
+    assert np.all(c.report.bound >= r.report.bound - 1e-9) and c.report.accepted
+    certified = dataclasses.replace(r, report=c.report)
+    ratios = worst_case_ratios(certified, (e0, ed0))
+    assert ratios.bound <= 1.0 and ratios.limit <= 1.0
+    if rate == 100.0:  # the online check's own bound does not hold here (1.001x): the certificate's does
+        assert worst_case_ratios(r, (e0, ed0)).bound > 1.0
+
+
+def test_a_stated_initial_error_box_is_certified_with_it():
+    box = (np.full(2, 2e-3), np.full(2, 2e-2))
+    rt = Retargeter("scara", settings=RetargetSettings(rate_hz=1000.0, deadline=None, initial_error=box))
+    r = rt(START["scara"], np.array([0.175, 0.3]))
+    assert r.accepted
+    c = certify_sampled(r, rt)
+    assert c.status is CertificateStatus.PROVEN, c.reason
+    # the box enters eta_bar (through B's error magnitudes) and the re-check
+    plain = intersample_bound(r, held=False, constants=rt.constants)
+    with_box = intersample_bound(r, held=False, initial=box, constants=rt.constants)
+    assert np.all(with_box.eta_bar >= plain.eta_bar) and np.any(with_box.eta_bar > plain.eta_bar)
+    np.testing.assert_allclose(c.eta_bar, with_box.eta_bar)
+    assert np.all(c.report.bound >= r.report.bound - 1e-9)
+    with pytest.raises(InputError, match="held=False"):
+        intersample_bound(r, initial=box, constants=rt.constants)

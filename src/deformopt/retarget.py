@@ -338,7 +338,8 @@ class RetargetSettings:
         goes on; the certificate is the result's ``certificate``).  Off by default: the
         certificate is offline work (its cost per motion is in the README's table), so it needs
         ``deadline=None``.  With it, the motions returned are proven for what the controller
-        runs; re-tuned gains with the default held start are not covered (a gain switch).
+        runs, re-tuned gains with the default held start included (the gain switch is
+        certified from the holding loop's bound, :func:`~deformopt.feasibility.holding_box`).
     warm : bool
         Build every converged entry's deformer with the retargeter (0.3-0.4 s for the shipped
         libraries), so that no online call pays for one; False builds them on first use.

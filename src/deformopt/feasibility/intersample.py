@@ -12,7 +12,8 @@ Scope: ``linf`` mode; the controller's model equal to the plant's; inverse dynam
 degree <= 1 per angle (checked by :func:`deformopt.feasibility.torus.torus_sums`; Coulomb or
 other friction is refused); the robot held at rest at the start pose before the start by the
 result's own gains under the same disturbance class (``held``: the holding phase's own
-intersample effect, B at rest, is charged), or started with zero error.
+intersample effect, B at rest, is charged), or started with zero error, or from an error box
+(stated, or the holding loop's bound at a gain switch: section 6).
 
 Samples: the controller acts at ``t_k = t_0 + k dt``.  ``RetargetResult.t`` holds them, plus the
 end time ``t_end`` when the duration is no multiple of ``dt``.  The last period
@@ -115,7 +116,19 @@ if the envelope held on all earlier periods, the errors obey the checker's bound
 period (sections 3-4: everything on a period depends on the state at its start, the held torque
 and the disturbance).
 
-6. The certificate
+6. An initial error box and a gain switch (RIGOROUS, linearity)
+------------------------------------------------------------------
+With an error ``z_0`` at the start inside a box ``(e0, ed0)``, ``z_k = Phi^k z_0 + (forced by w -
+eta)``: the response to ``z_0`` is additive, so the equivalence of section 2 is unchanged and
+the checker's bounds at ``delta + eta_bar`` with the same box hold.  B (section 4) takes the
+error magnitudes of the whole loop: the forced bounds plus the sups of ``|c^T Phi^k z_0|`` over the
+motion (the checker's own per-sample bounds, :func:`_initial_terms_sampled`).  At a gain switch
+the box is the holding loop's (gains ``kh``, held at rest at the start pose long enough for its
+start-up transient to have decayed, same rate and class): its forced bounds at
+``delta + rho_h (L1 + tail) / L1``, ``rho_h`` a post-fixed point of B at rest with ``kh``
+(A is zero at rest), checked as in section 5 (:func:`holding_box`).
+
+7. The certificate
 ------------------
 :func:`certify_sampled` builds a :class:`~deformopt.feasibility.FeasibilityChecker` at
 ``delta + eta_bar`` with the result's gains and rate and the retargeter's settings (its most
@@ -127,9 +140,8 @@ Not rigorous / not covered
 --------------------------
 * Floating-point rounding is not tracked (margins of ``1e-9`` relative in the convolution only);
   the FFT convolution is exact up to rounding, not interval arithmetic.
-* ``paper`` mode; a controller model other than the plant's; a gain switch at the start (the
-  holding phase uses the result's gains), a held start in motion (what was tracked before is
-  unknown) and a stated ``initial_error`` box; Coulomb friction (a
+* ``paper`` mode; a controller model other than the plant's; a held start in motion (what was
+  tracked before is unknown); Coulomb friction (a
   held compensation misses a sign change within a period: a jump term); delays.
 * ``ED`` between samples relies on method.md 6.1's convexity argument.
 * The online check does not include ``eta_bar``: an accepted result is proven for the
@@ -147,12 +159,13 @@ import numpy as np
 
 from ..errors import DeformoptError, InputError
 from .checker import FeasibilityChecker
-from .disturbance import DisturbanceBound, DisturbanceMode, OMEGA_DT_MAX
+from .._validate import finite_array
+from .disturbance import DisturbanceBound, DisturbanceMode, OMEGA_DT_MAX, _initial_terms_sampled, error_bounds
 from .intersample_terms import BBound, Equivalent, a_envelopes, kernel_weights, sampled_reference
 from .report import FeasibilityReport
 from .torus import TorusSums, torus_sums
 
-__all__ = ["IntersampleBound", "intersample_bound", "CertificateStatus", "SampledCertificate", "certify_sampled"]
+__all__ = ["IntersampleBound", "intersample_bound", "holding_box", "CertificateStatus", "SampledCertificate", "certify_sampled"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -343,9 +356,10 @@ class _JoinedB:
         return np.concatenate([self.full(eta_eq, rho[:-1]), self.last(eta_eq, rho[-1:])])
 
 
-def _terms(result, sums, dt, kp, kv, delta, m: int, sub: int):
+def _terms(result, sums, dt, kp, kv, delta, m: int, sub: int, initial=None):
     """``(_Envelopes, B bound)`` of the motion's ``m`` uniform samples and, when the duration is no
-    multiple of ``dt``, of its last, shorter period (module docstring, "Samples")."""
+    multiple of ``dt``, of its last, shorter period (module docstring, "Samples"); ``initial``:
+    the sups of the initial error's response (section 6)."""
     q, qd, qdd = result.q, result.qd, result.qdd
     rate = float(result.rate_hz)
     try:
@@ -361,11 +375,18 @@ def _terms(result, sums, dt, kp, kv, delta, m: int, sub: int):
         raise DeformoptError(f"no intersample bound at {rate:g} Hz: {exc}; raise the controller rate or slow the motion") from None
     env = _Envelopes(kp, dt, slope, flat, mean)
     if last is None:
-        return env, BBound(sums, ref, kp, kv, delta, rate, env.a_sup)
-    return env, _JoinedB(BBound(sums, ref, kp, kv, delta, rate, env.a_sup[:-1]), BBound(sums, last, kp, kv, delta, rate, env.a_sup[-1:]))
+        return env, BBound(sums, ref, kp, kv, delta, rate, env.a_sup, initial)
+    return env, _JoinedB(BBound(sums, ref, kp, kv, delta, rate, env.a_sup[:-1], initial), BBound(sums, last, kp, kv, delta, rate, env.a_sup[-1:], initial))
 
 
-def intersample_bound(result, *, held: bool = True, constants=None, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
+def _initial_sups(result, kp, dt: float, box) -> tuple:
+    """Sups over the motion ``(e, ed, u)`` (n,) of the sampled loop's response to an initial error
+    in ``box = (e0, ed0)`` (the checker's own per-interval bounds, on the controller's samples)."""
+    e0, ed0 = (np.broadcast_to(np.abs(np.asarray(a, float)), kp.shape) for a in box)
+    return tuple(a.max(axis=0) for a in _initial_terms_sampled(np.asarray(result.t, float), kp, e0, ed0, dt))
+
+
+def intersample_bound(result, *, held: bool = True, initial=None, constants=None, iterations: int = 60, subpoints: int = 8) -> IntersampleBound:
     """The proven intersample bound ``eta_bar`` of an accepted result at its own rate and gains.
 
     Parameters
@@ -378,6 +399,11 @@ def intersample_bound(result, *, held: bool = True, constants=None, iterations: 
         gains, under the same disturbance class (``RetargetSettings.initial_error="held"``); the
         start must then be at rest.  False: the error is zero at the start (``"zero"``; the
         caller guarantees it), and nothing before the start is charged.
+    initial : (e0, ed0), optional
+        Per-joint bounds (rad, rad/s; (dof,) each) of the error at the start, in place of the
+        held start (``held`` must then be False): a stated box, or the holding loop's bound at
+        a gain switch (:func:`holding_box`).  Its response enters the error magnitudes of B
+        (module docstring, section 6); the checker then takes the same box.
     constants : deformopt.feasibility.RobotConstants, optional
         For the proven ``sup ||M^-1||`` (e.g. ``Retargeter.constants``); default: those of the
         robot's shipped library.
@@ -411,9 +437,15 @@ def intersample_bound(result, *, held: bool = True, constants=None, iterations: 
         )
     if int(iterations) < 1 or int(subpoints) < 1:
         raise InputError(f"iterations and subpoints must be positive integers, got {iterations!r}, {subpoints!r}")
+    sups = None
+    if initial is not None:
+        if held:
+            raise InputError("initial= replaces the held start: pass held=False with it")
+        box = [finite_array(name, a, shape=kp.shape) for name, a in zip(("initial e0", "initial ed0"), initial)]
+        sups = _initial_sups(result, kp, dt, box)
     consts = constants if constants is not None else _default_constants(result.robot)
     sums = _torus_for(result.robot, consts.minv)
-    env, beta = _terms(result, sums, dt, kp, kv, delta, m, int(subpoints))
+    env, beta = _terms(result, sums, dt, kp, kv, delta, m, int(subpoints), sups)
     rho, rho_hold, _, eta_a, its, contraction = _fixed_point(env, beta, int(iterations), held)
     post = None if rho is None else _post_fixed(env, beta, rho, rho_hold, held)
     if post is None:
@@ -429,6 +461,69 @@ def intersample_bound(result, *, held: bool = True, constants=None, iterations: 
         mean=np.minimum(np.minimum(env.a_mean + b_s / 2, (env.a_slope + b_s) / 2), env.a_sup + b_s), iterations=its, contraction=contraction,
         rate_hz=float(result.rate_hz),
     )
+
+
+def holding_box(result, holding_kp, *, constants=None, iterations: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    """The error bound ``(e0, ed0)`` at the start of a motion whose robot was held at rest at its
+    start pose by other PD gains before it (a gain switch at the start), intersample effect of
+    the holding loop included (module docstring, section 6).
+
+    Parameters
+    ----------
+    result : deformopt.retarget.RetargetResult
+        An accepted ``linf`` result sampled at its rate, starting at rest.
+    holding_kp : array_like, shape (dof,)
+        1/s^2: the holding loop's gains (``kv = 2 sqrt(kp)``), at the result's rate, under the
+        result's disturbance class, held long enough for its start-up transient to have decayed.
+    constants : deformopt.feasibility.RobotConstants, optional
+        As for :func:`intersample_bound`.
+
+    Returns
+    -------
+    e0, ed0 : numpy.ndarray, shape (dof,)
+        rad, rad/s: the holding loop's forced bounds at ``delta + eta_hold``.
+
+    Raises
+    ------
+    InputError
+        As :func:`intersample_bound`, a start in motion, or holding gains outside the sampled
+        proof's range.
+    DeformoptError
+        No proven bound of the holding loop's intersample effect (no fixed point).
+    """
+    dt, kp, _, delta, _ = _scope(result)
+    kh = finite_array("holding_kp", holding_kp, shape=kp.shape)
+    if np.any(kh <= 0) or np.any(np.sqrt(kh) * dt > OMEGA_DT_MAX):
+        raise InputError(f"holding_kp must be positive with sqrt(kp) / rate_hz <= {OMEGA_DT_MAX}, got {kh.tolist()} at {result.rate_hz:g} Hz")
+    if np.any(np.abs(result.qd[0]) > 1e-9):
+        raise InputError("the motion starts in motion, not held at rest: the holding loop's error before it is not covered")
+    kvh = 2.0 * np.sqrt(kh)
+    consts = constants if constants is not None else _default_constants(result.robot)
+    sums = _torus_for(result.robot, consts.minv)
+    rate = float(result.rate_hz)
+    try:
+        ref = sampled_reference(sums, result.q[:2], result.qd[:2], result.qdd[:2], dt, 8)
+    except ValueError as exc:
+        raise DeformoptError(f"no intersample bound of the holding loop at {rate:g} Hz: {exc}") from None
+    beta = BBound(sums, ref, kh, kvh, delta, rate, np.zeros((1, kh.size)))
+    # A flat bound rho over the whole holding phase is the disturbance rho (L1 + tail) / L1 for the
+    # checker's bounds (section 2, every lag charged with the flat kernel weight).
+    kern = [kernel_weights(float(np.sqrt(k) * dt)) for k in kh]
+    gain = np.array([float(np.max((k[3] + k[4]) / k[3])) for k in kern])
+    rho = np.zeros(kh.size)
+    for factor in (1.25, 1.0 + 1e-3):
+        beta.reset(factor)
+        for _ in range(int(iterations)):
+            new = beta(rho * gain, rho[None, :], hold=True)[0]
+            done = float(np.max(np.abs(new - rho))) <= 1e-9 * max(1e-3, float(np.max(new)))
+            rho = new
+            if done:
+                break
+    rho_s = rho * (1 + 1e-6) + 1e-6 * max(float(rho.max(initial=0.0)), 1e-12)
+    if not (np.all(np.isfinite(rho_s)) and np.all(beta(rho_s * gain, rho_s[None, :], hold=True)[0] <= rho_s)):
+        raise DeformoptError(f"no intersample bound of the holding loop at {rate:g} Hz (no proven fixed point): raise the controller rate")
+    eb = error_bounds(kh, kvh, DisturbanceBound.linf(delta + rho_s * gain), rate_hz=rate)
+    return eb.e, eb.ed
 
 
 # ------------------------------------------------------------------------ the certificate
@@ -471,8 +566,9 @@ class SampledCertificate:
 
 
 def _recheck_setup(result, retargeter):
-    """``(settings, holding_kp or None, constants or None)`` of the retargeter that produced ``result``
-    (the defaults of ``Retargeter(robot name)`` when it is None), or a NOT_COVERED reason (str)."""
+    """``(settings, holding_kp or None, constants or None, switched)`` of the retargeter that
+    produced ``result`` (the defaults of ``Retargeter(robot name)`` when it is None; ``switched``:
+    the holding gains differ from the result's), or a NOT_COVERED reason (str)."""
     from ..retarget import RetargetSettings
 
     if retargeter is None:
@@ -481,18 +577,11 @@ def _recheck_setup(result, retargeter):
         if retargeter.robot.fingerprint() != result.robot.fingerprint():
             raise InputError("the retargeter's robot model is not the result's; pass the retargeter that produced the result")
         st, gains_kp, constants = retargeter.settings, np.asarray(retargeter.gains.kp, float), retargeter.constants
-    if not isinstance(st.initial_error, str):
-        return "a stated initial_error box is not covered (the intersample bound assumes the error loop's own forced bounds at the start)"
-    holding = None
-    if st.initial_error == "held":
-        holding = gains_kp if st.holding_kp is None else np.asarray(st.holding_kp, float)
-        if not np.array_equal(np.broadcast_to(holding, result.gains.kp.shape), np.asarray(result.gains.kp, float)):
-            return (f"a gain switch at the start (the robot is held by kp = {np.round(holding, 6).tolist()}, the motion runs with "
-                    f"kp = {np.round(np.asarray(result.gains.kp), 6).tolist()}) is not covered; retarget with retune=False, or with "
-                    "holding_kp equal to the motion's gains, or initial_error='zero' when the start error is guaranteed zero"
-                    + ("; without a retargeter the holding gains are the description's: pass the retargeter that produced the result"
-                       if retargeter is None else ""))
-    return st, holding, constants
+    holding, switched = None, False
+    if isinstance(st.initial_error, str) and st.initial_error == "held":
+        holding = np.broadcast_to(gains_kp if st.holding_kp is None else np.asarray(st.holding_kp, float), result.gains.kp.shape)
+        switched = not np.array_equal(holding, np.asarray(result.gains.kp, float))
+    return st, holding, constants, switched
 
 
 def _refuted_reason(result, report: FeasibilityReport, delta, eta_bar) -> str:
@@ -535,8 +624,9 @@ def certify_sampled(result, retargeter=None) -> SampledCertificate:
     SampledCertificate
         ``PROVEN`` when the re-check passes; ``REFUTED`` when it fails or no bound exists at
         this rate (the reason names the joint and the amount); ``NOT_COVERED`` for what the
-        bound refuses (paper mode, friction, a gain switch at the start, a held start in
-        motion, a stated initial error box).
+        bound refuses (paper mode, friction, a held start in motion).  A stated
+        ``initial_error`` box and a gain switch at the start (re-tuned gains with the held
+        start) are covered (module docstring, section 6).
 
     Raises
     ------
@@ -545,12 +635,14 @@ def certify_sampled(result, retargeter=None) -> SampledCertificate:
     """
     if not getattr(result, "accepted", False):
         raise InputError(f"the result was rejected ({getattr(result, 'reason', '?')}); only an accepted motion can be certified")
-    setup = _recheck_setup(result, retargeter)
-    if isinstance(setup, str):
-        return SampledCertificate(CertificateStatus.NOT_COVERED, setup)
-    st, holding, constants = setup
+    st, holding, constants, switched = _recheck_setup(result, retargeter)
+    # The start: held by the motion's own gains (the hold phase is charged in eta_bar), or an
+    # error box, stated or the holding loop's bound at a gain switch (section 6).
+    box = None if isinstance(st.initial_error, str) else tuple(np.asarray(a, float) for a in st.initial_error)
     try:
-        b = intersample_bound(result, held=holding is not None, constants=constants)
+        if switched:
+            box = holding_box(result, holding, constants=constants)
+        b = intersample_bound(result, held=holding is not None and not switched, initial=box, constants=constants)
     except InputError as exc:
         return SampledCertificate(CertificateStatus.NOT_COVERED, str(exc))
     except DeformoptError as exc:
@@ -560,7 +652,7 @@ def certify_sampled(result, retargeter=None) -> SampledCertificate:
         result.robot, constants if constants is not None else _default_constants(result.robot), result.gains.kp, result.gains.kv,
         DisturbanceBound.linf(delta + b.eta_bar), form=st.form, scope=st.scope, subdivide=st.pieces,
         max_subdivide=max(st.max_pieces, st.fallback_pieces), joint_tolerance=st.joint_tolerance, rate_hz=float(result.rate_hz),
-        holding_kp=holding,
+        initial_error=box, holding_kp=None if box is not None else holding,
     )
     report = checker.check(result.trajectory)
     if report.accepted:

@@ -221,10 +221,12 @@ def _coefficient_tables(sums: TorusSums, ref: Reference) -> dict:
 
 class BBound:
     """``beta`` (section 4): ``|B_i(t_p + s dt)| <= s beta_i[p]`` given the envelope ``rho`` of eta
-    and the error bounds at ``delta + eta_eq``; monotone in both."""
+    and the error bounds at ``delta + eta_eq``; monotone in both.  ``initial`` ``(e, ed, u)``
+    (n,): sups of the response to an initial error, added to the forced bounds (section 6)."""
 
-    def __init__(self, sums: TorusSums, ref: Reference, kp, kv, delta, rate_hz: float, a_sup):
+    def __init__(self, sums: TorusSums, ref: Reference, kp, kv, delta, rate_hz: float, a_sup, initial=None):
         self.sums, self.ref, self.kp, self.kv, self.delta, self.rate_hz, self.a_sup = sums, ref, kp, kv, delta, rate_hz, a_sup
+        self.initial = initial
         self.c = _coefficient_tables(sums, ref)
         self.factor = 1.25
         self.cache = {}
@@ -262,7 +264,10 @@ class BBound:
         """(P, n) bound of ``sup_s |B_i| / s`` (rad/s^2), or (1, n) at rest before the start (``hold``)."""
         n = self.kp.size
         eb = error_bounds(self.kp, self.kv, DisturbanceBound.linf(self.delta + eta_eq), rate_hz=self.rate_hz)
-        E, ED, U = eb.e + self.ref.dt * eb.ed, eb.ed, eb.u
+        e, ed, u = eb.e, eb.ed, eb.u
+        if self.initial is not None and not hold:
+            e, ed, u = e + self.initial[0], ed + self.initial[1], u + self.initial[2]
+        E, ED, U = e + self.ref.dt * ed, ed, u
         z = np.zeros((1, n))
         vref, aref, aa = (z, z, z) if hold else (self.ref.V, self.ref.Aa, self.a_sup)
         cf = self._coefs_at(E, hold)
