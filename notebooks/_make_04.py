@@ -222,4 +222,46 @@ above: which gains are safest depends on the disturbance class, which is why the
 of the robot description and of every verdict.
 """)
 
+md(r"""
+## The sampled controller: what the online check leaves out, and the certificate
+
+The online check proves the torque bound for the error loop of a zero-order-hold controller at
+`rate_hz`, but leaves one `O(dt)` term to the disturbance class: within a control period the
+controller holds `qdd_d(t_k)` and the torque of the sampled state while the reference and the
+plant move on.  `certify_sampled(res, rt)` proves a bound `eta_bar` of that term for the motion
+and re-checks it at `delta + eta_bar` (README, "Guarantees").  Below: a SCARA motion at 100 Hz,
+the robot held at the start by `kp = 400` and then run at the description's `kp = 100` (a gain
+switch).  We run the closed loop under the worst-case disturbance of the class for its interval
+closest to the limit, from the worst corner of the holding loop's error box, and compare the
+commanded torque with both bounds.
+""")
+
+code(r"""
+import dataclasses
+from deformopt.feasibility import certify_sampled, holding_box
+from deformopt.retarget import Retargeter, RetargetSettings
+from deformopt.simulate import worst_case_ratios
+
+kh = np.full(2, 400.0)
+rs = Retargeter("scara", settings=RetargetSettings(rate_hz=100.0, deadline=None, holding_kp=kh))
+r = rs(np.array([0.8, 0.3]), np.array([0.175, 0.3]))
+cert = certify_sampled(r, rs)
+box = holding_box(r, kh, constants=rs.constants)
+print(f"{r.status.name} at 100 Hz, kp = {r.gains.kp}, held by kp = {kh}")
+print(f"certificate: {cert.status.name}, eta_bar = {np.round(cert.eta_bar, 4)} rad/s^2 (delta = {r.disturbance.bound})")
+plain = worst_case_ratios(r, box)
+certified = worst_case_ratios(dataclasses.replace(r, report=cert.report), box)
+print(f"worst-case closed loop: max |tau| / online bound {plain.bound:.4f}, / certified bound {certified.bound:.4f}, / limit {plain.limit:.3f}")
+assert cert.proven and plain.bound > 1.0 and certified.bound <= 1.0
+""")
+
+md(r"""
+**What it shows.** The online check's bound is exceeded, by about 0.1 %, in the worst-case closed
+loop at 100 Hz.  The intersample term is what exceeds it.  The certified bound, at
+`delta + eta_bar`, holds.  The limit itself is far away here (this slow motion uses a quarter of
+it); on a motion that rides its limit, the same effect can cross it.  Certify a motion before
+running it on a slow controller, or retarget with `RetargetSettings(certify=True, deadline=None)`,
+which returns only certified motions.
+""")
+
 nb.write("04_feasibility.ipynb")
