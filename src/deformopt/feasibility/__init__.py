@@ -221,7 +221,8 @@ from .constants import RobotConstants, compute_constants, LIBRARY_REGION_MARGIN
 from .bound import TERMS
 from .report import FeasibilityStatus, FeasibilityReport, interval_maxima
 from .checker import joint_limit_thresholds, FeasibilityChecker, check_feasibility
-from .intersample import IntersampleBound, intersample_bound, holding_box, CertificateStatus, SampledCertificate, certify_sampled
+from .intersample import IntersampleBound, intersample_bound, holding_box
+from .certificate import CertificateStatus, SampledCertificate, certify_sampled
 
 __all__ = [
     "TERMS",
