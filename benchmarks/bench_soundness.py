@@ -2,8 +2,11 @@
 
 For each robot and disturbance mode (``linf``, ``paper``) and each controller set-up — 1 kHz
 and 100 Hz with the description's gains, 1 kHz with gains at ``kp_max`` (capped by the
-``omega dt`` rule), and 1 kHz started from an initial error at the checker's own forced bound
-— requests near the library's entries (each entry's start and goal moved by a few cm, at
+``omega dt`` rule), 1 kHz started from an initial error at the checker's own forced bound,
+and (linf) 100 Hz held by the largest gains the 100 Hz proof allows and run at the
+description's gains, each motion certified (``certify=True``) and compared with the certificate's
+bound from the holding loop's box (:func:`deformopt.feasibility.holding_box`; its label also
+gives the online bound alone) — requests near the library's entries (each entry's start and goal moved by a few cm, at
 1, 4 and 10 times the description's disturbance bound) are retargeted.  Every accepted motion
 is run in closed loop (zero-order hold at the controller rate, RK4 plant) under
 :meth:`deformopt.simulate.Disturbance.worst_case` for the interval and joint closest to its
@@ -25,13 +28,14 @@ PROVEN share, and the cost per motion.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
 import numpy as np
 
 from deformopt.errors import DeformoptError
-from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, certify_sampled, error_bounds, intersample_bound, max_kp_for_rate
+from deformopt.feasibility import DisturbanceBound, FeasibilityChecker, certify_sampled, error_bounds, holding_box, intersample_bound, max_kp_for_rate
 from deformopt.retarget import GainSet, Retargeter, RetargetSettings
 from deformopt.simulate import intersample_disturbance, worst_case_ratios
 
@@ -64,6 +68,13 @@ def _setups(robot, mode: str, dist: DisturbanceBound):
         eb = error_bounds(kp, 2.0 * np.sqrt(kp), dist, rate_hz=1000.0)
         box = (eb.e, eb.ed)
         out.append(("1 kHz, initial error at the forced bound", 1000.0, kp, RetargetSettings(rate_hz=1000.0, initial_error=box, **_FAST), box))
+        # A gain switch at a slow rate, certified: held stiffly (the largest gains the 100 Hz
+        # proof allows), run at the description's gains; compared with the certificate's bound.
+        # (The other way round, soft to stiff, the switch transient rejects every motion.)
+        stiff = np.minimum(np.asarray(robot.gains.kp_max, float), max_kp_for_rate(100.0))
+        if np.all(kp <= max_kp_for_rate(100.0)):
+            out.append(("100 Hz, held by kp_max, run at the description gains, certified", 100.0, kp,
+                        RetargetSettings(rate_hz=100.0, retune=False, holding_kp=stiff, certify=True, **_FAST), None))
     return out
 
 
@@ -104,6 +115,7 @@ def soundness(name: str, mode: str, per_setup: int, seed: int = 0):
         for label, rate, kp, st, box in _setups(robot, mode, dist):
             rt = Retargeter(name, gains=GainSet(kp, 2.0 * np.sqrt(kp)), disturbance=bound, mode=mode, settings=st)
             runs, lim, bnd, over = 0, 0.0, 0.0, 0
+            online = [0.0, 0]  # the certified set-up: the online check's own bound, max and runs over it
             tries = 0
             target = per_setup // len(scales)
             while runs < target and tries < 3 * target:
@@ -115,11 +127,18 @@ def soundness(name: str, mode: str, per_setup: int, seed: int = 0):
                         continue
                     if not res.accepted:
                         continue
-                    r = _run(res, box, kp, dist, rate, rt.constants.minv)
+                    if st.certify:
+                        held = holding_box(res, st.holding_kp, constants=rt.constants)
+                        plain = _run(res, None, st.holding_kp, dist, rate, rt.constants.minv)
+                        online = [max(online[0], plain.bound), online[1] + int(plain.bound > 1.0)]
+                        r = worst_case_ratios(dataclasses.replace(res, report=res.certificate.report), held)
+                    else:
+                        r = _run(res, box, kp, dist, rate, rt.constants.minv)
                     runs += 1
                     lim, bnd = max(lim, r.limit), max(bnd, r.bound)
                     over += int(r.limit > 1.0 or r.bound > 1.0)
-            rows.append((f"{label}, {scale:g}x disturbance", runs, lim, bnd, over))
+            extra = f" (the online bound alone: max {online[0]:.4f}, {online[1]} over)" if st.certify else ""
+            rows.append((f"{label}, {scale:g}x disturbance{extra}", runs, lim, bnd, over))
             logger.info("%s %s: %s", name, mode, rows[-1])
     return rows
 
