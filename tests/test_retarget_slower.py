@@ -412,8 +412,9 @@ def test_a_step_whose_units_never_fit_is_skipped_and_retried_only_after_many_cal
         res = rt(start, goal, deadline=30.0)
         assert [f.kind for f in res.fallbacks] == [FallbackKind.DIRECT] and res.status is RetargetStatus.DEADLINE
         assert "retune" in res.reason.split("not run or not finished:")[1]
-    res = rt(start, goal, deadline=30.0)  # the retry
-    assert FallbackKind.RETUNE in [f.kind for f in res.fallbacks]
+    assert (FallbackKind.RETUNE, False) in rt._retrying  # its record emptied: the retry needs half the deadline left
+    res = rt(start, goal, deadline=30.0)  # the retry (30 s left, plenty)
+    assert FallbackKind.RETUNE in [f.kind for f in res.fallbacks] and (FallbackKind.RETUNE, False) not in rt._retrying
     record.extend([1e-6] * 3 + [1e3])  # a spike among units that fit
     assert FallbackKind.RETUNE not in [f.kind for f in rt(start, goal, deadline=30.0).fallbacks]
     assert 1e3 not in record  # forgotten at once
@@ -448,3 +449,17 @@ def test_a_retimed_motion_plots_and_prints(scara, capsys):
     out = capsys.readouterr().out
     assert code == 0 and "retimed along its path" in out
     assert all(" x" in line for line in out.splitlines() if line.strip().startswith("retime "))
+
+
+def test_a_retried_unit_starts_only_while_half_the_deadline_is_left():
+    """The deadline rule: a recorded cost must fit; a retry that forgot the last one needs half
+    the call's deadline left, so it overruns only by what it costs beyond that half; a first use
+    always starts (a step reached only late must get a cost)."""
+    from deformopt.retarget import UNKNOWN_COST_SHARE, _unit_late
+
+    assert UNKNOWN_COST_SHARE == 0.5
+    assert not _unit_late([], 0.004, 0.010, 0.0, True) and _unit_late([], 0.0061, 0.010, 0.0, True)  # 6 / 3.9 ms of 10 left
+    assert not _unit_late([], 0.0099, 0.010, 0.0, False)  # a first use
+    assert not _unit_late([0.001, 0.002], 0.008, 0.010, 0.0, True) and _unit_late([0.001, 0.0021], 0.008, 0.010, 0.0, False)
+    assert not _unit_late([], 1e6, math.inf, 0.0, True) and not _unit_late([1e3], 1e6, math.inf, 0.0, False)  # no deadline
+

@@ -75,9 +75,16 @@ log = logging.getLogger(__name__)
 #: many skips in a row it forgets its oldest cost and may run again (a cost measured under a
 #: passing load spike, or on a first use, must not bar the step for good).  Each retry that
 #: still does not fit doubles the skips before the next (up to 2**16 of them): a step that never
-#: fits the deadline (a re-tuning takes several deadlines) is retried ever more rarely, and
-#: each retry may overrun its call's deadline by one unit.
+#: fits the deadline (a re-tuning takes several deadlines) is retried ever more rarely.  A retry
+#: that forgot the step's last recorded cost starts only while at least
+#: :data:`UNKNOWN_COST_SHARE` of the call's deadline is left, so it overruns the deadline only by
+#: what its unit costs beyond that share.
 RETRY_SKIPS = 64
+
+#: The share of a call's deadline that must be left to start a retried unit whose step has no
+#: recorded cost left.  A retried 5.5 ms re-tuning unit started with 0.3 ms left overran a
+#: 10 ms deadline by 5 ms (the planar arm's acceptance grid); with half the deadline left it fits.
+UNKNOWN_COST_SHARE = 0.5
 
 
 class FallbackKind(enum.Enum):
@@ -712,6 +719,17 @@ def _kinematic_violation(robot, deformed, report, tol: float) -> tuple[str, bool
     return "", False
 
 
+def _unit_late(recent, now: float, end: float, t_start: float, retry: bool) -> bool:
+    """Whether a unit of a step must not start at ``now`` (s, ``time.perf_counter``) in a call
+    that started at ``t_start`` and ends at ``end``: the worst of its step's ``recent`` unit costs
+    (s) does not fit, or, for a retry that forgot the last of them, less than
+    :data:`UNKNOWN_COST_SHARE` of the deadline is left.  A first use always starts (a step that
+    is only ever reached late must get a cost; no deadline: ``end = inf``, never late)."""
+    if recent:
+        return now + max(recent) > end
+    return retry and end - now < UNKNOWN_COST_SHARE * (end - t_start)
+
+
 def _certain_speed_violation(robot, deformed, report=None) -> tuple[str, float]:
     """Why no gains and no finer pieces can make this motion pass ("" when that is not certain),
     and the largest exact speed over its cap (> 1 when certain): the time scale below which no
@@ -872,6 +890,7 @@ class Retargeter:
         # RETRY_SKIPS).  Per step: [skips in a row, skips before the next retry].
         self._unit_costs = {(kind, full): collections.deque(maxlen=16) for kind in FallbackKind for full in (False, True)}
         self._skips = {key: [0, RETRY_SKIPS] for key in self._unit_costs}
+        self._retrying: set = set()  # steps whose record a retry emptied (UNKNOWN_COST_SHARE)
         self._cost_lock = threading.Lock()
         self._steps = {
             FallbackKind.DIRECT: self._direct_units,
@@ -1076,15 +1095,17 @@ class Retargeter:
                     call.stopped = kind
                     return self._reject(call)
                 with self._cost_lock:  # threads sharing this retargeter share its cost records
-                    late = bool(recent) and now + max(recent) > end
+                    late = _unit_late(recent, now, end, call.t_start, key in self._retrying)
                     if late:
                         skips = self._skips[key]
                         skips[0] += 1
-                        if now + min(recent) <= end:  # a spike among units that fit: forget it
+                        if recent and now + min(recent) <= end:  # a spike among units that fit: forget it
                             recent.remove(max(recent))
                             skips[:] = [0, RETRY_SKIPS]
-                        elif skips[0] >= skips[1]:  # none fits: retry, and wait twice as long if it still does not
+                        elif recent and skips[0] >= skips[1]:  # none fits: retry, and wait twice as long if it still does not
                             recent.popleft()
+                            if not recent:
+                                self._retrying.add(key)
                             skips[:] = [0, min(2 * skips[1], 2**16)]
                 if late:  # this step's units do not fit: try the next step's
                     call.skipped.append(kind)
@@ -1099,6 +1120,7 @@ class Retargeter:
                 with self._cost_lock:
                     cost = time.perf_counter() - now
                     recent.append(cost)
+                    self._retrying.discard(key)
                     if now + cost <= end:  # a unit that fits: the step's retries start afresh
                         self._skips[key] = [0, RETRY_SKIPS]
                 if out is not None:
