@@ -161,4 +161,24 @@ print("slower motion inside its bounds in closed loop:", bool(np.all(np.abs(log.
 fig = plot_retarget(ok, log, title="scara, slowed to %.2f s" % ok.duration)
 """)
 
+md(r"""
+**Certify before running a fast motion.**  `certify_sampled` proves a bound of the intersample
+effect for the motion at its rate and re-checks it there (README, "Guarantees").  The fast
+chain's motion above is proven for a 1 kHz controller; the same request for a 100 Hz controller
+gives a motion the certificate refutes, and `certify=True` returns the one it proves instead.
+""")
+code(r"""
+from deformopt.feasibility import certify_sampled
+
+print("fast chain, 1 kHz:", f"{short.duration:.3f} s,", certify_sampled(short, quick).status.name)
+q100 = Retargeter(slow.library, settings=RetargetSettings.fast(deadline=None, rate_hz=100.0))
+s100 = q100([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
+c100 = certify_sampled(s100, q100)
+print("fast chain, 100 Hz:", f"{s100.duration:.3f} s,", c100.status.name, "-", c100.reason[:120], "...")
+sure = Retargeter(slow.library, settings=RetargetSettings.fast(deadline=None, rate_hz=100.0, certify=True))
+proven = sure([0.8, 0.3], [-0.55, 0.3], duration=2.0, allow_slower=True, max_duration=5.0)
+print("certify=True, 100 Hz:", f"{proven.duration:.3f} s,", proven.certificate.status.name)
+assert proven.certificate.proven
+""")
+
 nb.write("01_quickstart.ipynb")
