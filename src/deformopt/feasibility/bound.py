@@ -99,8 +99,10 @@ def _piece_function(robot) -> ca.Function:
     r = [0.5 * (b - a) for a, b in zip(q_lo, q_hi)]
     ent = _sx_entries(robot, centre)
     row, extra = _sx_constants_row(n, ent, r, lip)
-    ok, kin, inert = _sx_kinematics(n, ctrl, h, centre, r, lip, ent, row, extra, tol)
-    m_abs = [ca.fabs(ent["M"][i][j]) + _dot(r, lip[_columns(n)["m_row"].start + i]) for i in range(n) for j in range(n)]
+    m_row = _columns(n)["m_row"].start
+    d_m = [_dot(r, lip[m_row + i]) for i in range(n)]  # row i's entry change over the joint box
+    ok, kin, inert = _sx_kinematics(n, ctrl, h, centre, r, lip, ent, row, extra, tol, d_m)
+    m_abs = [ca.fabs(ent["M"][i][j]) + d_m[i] for i in range(n) for j in range(n)]
     nan = float("nan")
     kin_out = [ca.if_else(reach, ca.if_else(ok, v, nan), nan) for v in [*kin, *m_abs]]
     inert_out = [ca.if_else(reach, ca.if_else(ok, v, nan), nan) for v in inert]
@@ -159,11 +161,12 @@ def _sx_constants_row(n: int, ent: dict, r, lip):
     return [row[c] + _dot(r, lip[c]) for c in range(len(row))], (sig_p, sv_max, j_p)
 
 
-def _sx_kinematics(n: int, ctrl, h, centre, r, lip, ent: dict, row, extra, tol):
+def _sx_kinematics(n: int, ctrl, h, centre, r, lip, ent: dict, row, extra, tol, d_m):
     """Refined bounds of ``||qd||``, ``|qd_i|``, ``||qdd||``, ``|qdd_i|`` on the piece (module
     docstring, "Torque bound"): the control points mapped by ``J^-1`` at the centre plus the
     perturbation; ``ok`` is False where the piece may be singular.  Also ``|(M(q) qdd)_i|``
-    bounded through the signed ``qdd`` (``inert``, n values)."""
+    bounded through the signed ``qdd`` (``inert``, n values; ``d_m[i]`` bounds the change of
+    row ``i``'s entries of ``M`` over the joint box)."""
     cols = _columns(n)
     J0, H0 = ent["J0"], ent["H0"]
     sig_p, sv_max, j_p = extra
@@ -211,7 +214,7 @@ def _sx_kinematics(n: int, ctrl, h, centre, r, lip, ent: dict, row, extra, tol):
     # signed product, where the row-wise sums of absolute values miss that the joints' inertial
     # torques cancel (eps: qdd's distance from the hull of sig; dM_i: row i's entry change on the box).
     eps = delta * x2 + rest
-    m_p, d_m = ent["M"], [_dot(r, lip[cols["m_row"].start + i]) for i in range(n)]
+    m_p = ent["M"]
     inert = [
         _sx_fmax([ca.fabs(_dot(m_p[i], sig[m])) for m in range(5)]) + sum(ca.fabs(a) for a in m_p[i]) * eps + d_m[i] * sum(qdd_i)
         for i in range(n)
