@@ -289,3 +289,11 @@ def test_a_stated_initial_error_box_is_certified_with_it():
     assert np.all(c.report.bound >= r.report.bound - 1e-9)
     with pytest.raises(InputError, match="held=False"):
         intersample_bound(r, initial=box, constants=rt.constants)
+    for bad, match in (((np.full(2, -1e-3), box[1]), ">= 0"), ((np.array([np.nan, 0.0]), box[1]), "NaN"), ((np.zeros(3), box[1]), "shape")):
+        with pytest.raises(InputError, match=match):
+            intersample_bound(r, held=False, initial=bad, constants=rt.constants)
+    from deformopt.feasibility import holding_box
+
+    for bad, match in (([np.nan, 100.0], "NaN"), ([100.0], "shape"), ([-1.0, 100.0], "positive"), ([1e8, 1e8], "sqrt")):
+        with pytest.raises(InputError, match=match):
+            holding_box(r, bad, constants=rt.constants)

@@ -379,7 +379,7 @@ def _terms(result, sums, dt, kp, kv, delta, m: int, sub: int, initial=None):
 def _initial_sups(result, kp, dt: float, box) -> tuple:
     """Sups over the motion ``(e, ed, u)`` (n,) of the sampled loop's response to an initial error
     in ``box = (e0, ed0)`` (the checker's own per-interval bounds, on the controller's samples)."""
-    e0, ed0 = (np.broadcast_to(np.abs(np.asarray(a, float)), kp.shape) for a in box)
+    e0, ed0 = (np.broadcast_to(np.asarray(a, float), kp.shape) for a in box)
     return tuple(a.max(axis=0) for a in _initial_terms_sampled(np.asarray(result.t, float), kp, e0, ed0, dt))
 
 
@@ -439,6 +439,8 @@ def intersample_bound(result, *, held: bool = True, initial=None, constants=None
         if held:
             raise InputError("initial= replaces the held start: pass held=False with it")
         box = [finite_array(name, a, shape=kp.shape) for name, a in zip(("initial e0", "initial ed0"), initial)]
+        if any(np.any(a < 0) for a in box):
+            raise InputError(f"initial (e0, ed0) are bounds of |e| and |ed| at the start and must be >= 0, got {[a.tolist() for a in box]}")
         sups = _initial_sups(result, kp, dt, box)
     consts = constants if constants is not None else _default_constants(result.robot)
     sums = _torus_for(result.robot, consts.minv)
