@@ -325,11 +325,17 @@ def _fixed_point(env: _Envelopes, beta: BBound, iterations: int, held: bool):
     return rho, rho_hold, eta_eq, eta_a, it + 1, contraction
 
 
+def _inflated(x, top: float):
+    """``x`` inflated for the post-fixed-point check (section 5): ``1e-6`` relative plus ``1e-6``
+    of ``top``, the largest value of the envelope."""
+    return x * (1 + 1e-6) + 1e-6 * max(top, 1e-12)
+
+
 def _post_fixed(env: _Envelopes, beta: BBound, rho, rho_hold, held: bool):
     """Inflate the fixed point and verify ``F(rho*) <= rho*``: ``(eta_bar, envelope)`` or None."""
-    pad = 1e-6 * max(float(rho.max(initial=0.0)), float(rho_hold.max()), 1e-12)
-    b_s = (rho - env.a_sup) * (1 + 1e-6) + pad  # the B part of the envelope, inflated
-    hold_s = rho_hold * (1 + 1e-6) + pad if held else rho_hold
+    top = max(float(rho.max(initial=0.0)), float(rho_hold.max()))
+    b_s = _inflated(rho - env.a_sup, top)  # the B part of the envelope
+    hold_s = _inflated(rho_hold, top) if held else rho_hold
     e_s = env(b_s)
     eq_s = env.equiv(e_s, hold_s)
     if np.all(beta(eq_s, e_s[3]) <= b_s) and (not held or np.all(beta(eq_s, hold_s[None, :], hold=True)[0] <= hold_s)):
@@ -518,7 +524,7 @@ def holding_box(result, holding_kp, *, constants=None, iterations: int = 60) -> 
             rho = new
             if done:
                 break
-    rho_s = rho * (1 + 1e-6) + 1e-6 * max(float(rho.max(initial=0.0)), 1e-12)
+    rho_s = _inflated(rho, float(rho.max(initial=0.0)))
     if not (np.all(np.isfinite(rho_s)) and np.all(beta(rho_s * gain, rho_s[None, :], hold=True)[0] <= rho_s)):
         raise DeformoptError(f"no intersample bound of the holding loop at {rate:g} Hz (no proven fixed point): raise the controller rate")
     eb = error_bounds(kh, kvh, DisturbanceBound.linf(delta + rho_s * gain), rate_hz=rate)
